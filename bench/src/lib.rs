@@ -1,0 +1,1 @@
+//! Benchmarks of reach live in `benches/`; see `bench/README.md`.

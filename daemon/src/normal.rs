@@ -1,0 +1,174 @@
+//! Face normal estimation from stripe directions with quaternions (method.md §3).
+//!
+//! Each measured stripe direction l_k (camera frame) is rotated into the
+//! world, w_k = q_k (0, l_k) q̄_k, with the orientation the robot reported for
+//! that sample. The face normal n_W is orthogonal to every w_k, so it is the
+//! eigenvector of the smallest eigenvalue of M = Σ c_k w_k w_kᵀ. Older
+//! directions fade with a time constant, so the estimate follows the newest
+//! data; when all retained directions are nearly parallel (λ₂/λ₃ below the
+//! threshold) the normal is not observable and the last good estimate (or
+//! the prior) is kept.
+
+use nalgebra::{Matrix3, SymmetricEigen, UnitQuaternion, Vector3};
+
+/// Tuning of the normal estimator.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NormalConfig {
+    /// Directions fade as exp(−Δt / forget_time_s).
+    pub forget_time_s: f64,
+    /// λ₂/λ₃ at or above which the normal counts as observed.
+    pub observability_threshold: f64,
+}
+
+impl Default for NormalConfig {
+    fn default() -> Self {
+        Self { forget_time_s: 5.0, observability_threshold: 1e-3 }
+    }
+}
+
+/// The estimator's answer after an update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalEstimate {
+    /// Unit face normal in the world frame, pointing away from the camera.
+    pub normal_in_world: Vector3<f64>,
+    /// λ₂/λ₃ of the weighted scatter.
+    pub observability: f64,
+    /// Whether `normal_in_world` comes from the current data (true) or is the
+    /// last good estimate / prior held over (false).
+    pub observed: bool,
+}
+
+/// Face normal estimator.
+#[derive(Debug, Clone)]
+pub struct NormalEstimator {
+    config: NormalConfig,
+    scatter: Matrix3<f64>,
+    last_time_s: Option<f64>,
+    held: Option<Vector3<f64>>,
+    ever_observed: bool,
+}
+
+impl NormalEstimator {
+    /// An empty estimator; `prior` is used until the data make the normal observable.
+    #[must_use]
+    pub fn new(config: NormalConfig, prior: Option<Vector3<f64>>) -> Self {
+        Self {
+            config,
+            scatter: Matrix3::zeros(),
+            last_time_s: None,
+            held: prior.map(|p| p.normalize()),
+            ever_observed: false,
+        }
+    }
+
+    /// Whether the normal has been observed at least once since construction.
+    #[must_use]
+    pub const fn ever_observed(&self) -> bool {
+        self.ever_observed
+    }
+
+    /// Adds one sample's stripe directions (camera frame, any length) seen at
+    /// orientation `camera_in_world` and time `time_s`; `towards_face` is a
+    /// camera-frame vector from the camera to the stripe (for the sign).
+    /// Returns `None` until some normal (observed or prior) is available.
+    pub fn update(
+        &mut self,
+        time_s: f64,
+        camera_in_world: &UnitQuaternion<f64>,
+        directions_in_camera: &[Vector3<f64>],
+        towards_face_in_camera: &Vector3<f64>,
+    ) -> Option<NormalEstimate> {
+        if let Some(last) = self.last_time_s {
+            let dt = (time_s - last).max(0.0);
+            self.scatter *= (-dt / self.config.forget_time_s).exp();
+        }
+        self.last_time_s = Some(time_s);
+        for d in directions_in_camera {
+            let norm = d.norm();
+            if norm > 1e-12 && norm.is_finite() {
+                let w = camera_in_world * (d / norm);
+                self.scatter += w * w.transpose();
+            }
+        }
+        let eig = SymmetricEigen::new(self.scatter);
+        let mut order = [0usize, 1, 2];
+        order.sort_unstable_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        let (l2, l3) = (eig.eigenvalues[order[1]], eig.eigenvalues[order[2]]);
+        let observability = if l3 > 1e-300 { (l2 / l3).max(0.0) } else { 0.0 };
+        let towards_world = camera_in_world * towards_face_in_camera;
+        let observed = observability >= self.config.observability_threshold;
+        if observed {
+            let mut n: Vector3<f64> = eig.eigenvectors.column(order[0]).into_owned();
+            if n.dot(&towards_world) < 0.0 {
+                n = -n;
+            }
+            self.held = Some(n);
+            self.ever_observed = true;
+        }
+        self.held.map(|normal_in_world| NormalEstimate { normal_in_world, observability, observed })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sheet::LightSheet;
+
+    /// Stripe direction in the camera for a face n_W·X = d seen from pose (q, c).
+    fn stripe_dir(sheet: &LightSheet, q: &UnitQuaternion<f64>, c: &Vector3<f64>, n_w: &Vector3<f64>, d: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let n_c = q.inverse() * n_w;
+        let r = d - n_w.dot(c);
+        let line = sheet.stripe_line(&n_c, r).unwrap();
+        let dir = sheet.stripe_direction(&line);
+        // A point of the stripe: on the optical-axis-nearest part, any point works for the sign.
+        let p = n_c * r;
+        (dir, p)
+    }
+
+    #[test]
+    fn one_sheet_at_two_orientations_ten_degrees_apart_recovers_the_face() {
+        let sheet = LightSheet::crossing_axis(0.05, 0.3, false);
+        let n_w = Vector3::new(0.1, 0.25, 1.0).normalize();
+        let c = Vector3::new(0.01, -0.02, 0.0);
+        let q0 = UnitQuaternion::from_scaled_axis(Vector3::new(0.05, -0.03, 0.02));
+        let q1 = q0 * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 10f64.to_radians()));
+        let mut est = NormalEstimator::new(NormalConfig::default(), None);
+        let (d0, p0) = stripe_dir(&sheet, &q0, &c, &n_w, 0.4);
+        assert!(est.update(0.0, &q0, &[d0], &p0).is_none(), "one direction cannot fix a normal");
+        let (d1, p1) = stripe_dir(&sheet, &q1, &c, &n_w, 0.4);
+        let e = est.update(0.001, &q1, &[d1], &p1).unwrap();
+        assert!(e.observed);
+        let err = e.normal_in_world.angle(&n_w).to_degrees();
+        assert!(err < 0.5, "error {err}°");
+    }
+
+    #[test]
+    fn two_sheets_in_one_sample_recover_the_face() {
+        let sheets = [LightSheet::crossing_axis(0.05, 0.3, false), LightSheet::crossing_axis(0.05, 0.3, true)];
+        let n_w = Vector3::new(-0.3, 0.1, 1.0).normalize();
+        let q = UnitQuaternion::from_scaled_axis(Vector3::new(0.2, 0.1, -0.4));
+        let c = Vector3::zeros();
+        let (a, p) = stripe_dir(&sheets[0], &q, &c, &n_w, 0.35);
+        let (b, _) = stripe_dir(&sheets[1], &q, &c, &n_w, 0.35);
+        let mut est = NormalEstimator::new(NormalConfig::default(), None);
+        let e = est.update(0.0, &q, &[a, b], &p).unwrap();
+        assert!(e.observed && e.observability > 0.1);
+        assert!(e.normal_in_world.angle(&n_w).to_degrees() < 0.5);
+    }
+
+    #[test]
+    fn the_prior_is_held_until_observed_and_the_last_good_after() {
+        let prior = Vector3::new(0.0, 0.0, 1.0);
+        let mut est = NormalEstimator::new(NormalConfig { forget_time_s: 0.01, ..NormalConfig::default() }, Some(prior));
+        let q = UnitQuaternion::identity();
+        let e = est.update(0.0, &q, &[Vector3::x()], &Vector3::z()).unwrap();
+        assert!(!e.observed && e.normal_in_world == prior);
+        let e = est.update(0.001, &q, &[Vector3::new(0.0, 1.0, 0.3)], &Vector3::z()).unwrap();
+        assert!(e.observed);
+        let good = e.normal_in_world;
+        // Much later, only one direction remains in memory: hold the last good one.
+        let e = est.update(10.0, &q, &[Vector3::x()], &Vector3::z()).unwrap();
+        assert!(!e.observed && e.normal_in_world == good);
+    }
+}

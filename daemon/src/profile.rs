@@ -1,0 +1,515 @@
+//! From a laser profile to the grasping face's stripe line (method.md §2, "Profiles").
+//!
+//! One sheet crossing several faces of a polyhedron gives a polyline of peaks
+//! ordered along the image rows. The pipeline, all on fixed-capacity buffers:
+//!
+//! 1. copy the valid peaks (intensity > 0) and refuse NaN/Inf outright;
+//! 2. flag isolated outliers (specular spots) whose distance from the chords
+//!    of their neighbours exceeds a threshold;
+//! 3. split the ordered polyline recursively at the point farthest from the
+//!    chord (split-and-merge), then merge neighbours that one line fits;
+//! 4. fit each segment by total least squares (the principal axis of the 2×2
+//!    scatter), refit on the inliers, and report (θ, ρ) with its covariance;
+//! 5. track the grasping face's segment from sample to sample: the nearest
+//!    segment in (θ, ρ) to the last one, inside a gate.
+//!
+//! Fitting is done in pixels, where the peak noise is isotropic; the servo
+//! maps the line to normalised coordinates with the intrinsics in use.
+
+use crate::geometry::{ImageLine, wrap_angle};
+use ipc_types::{MAX_POINTS, StripePoint};
+use nalgebra::{Matrix2, Vector2};
+
+/// Most segments one profile may split into.
+pub const MAX_SEGMENTS: usize = 16;
+const MAX_RANGES: usize = 64;
+
+/// Tuning of the profile processing; pixels and radians.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProfileConfig {
+    /// A range splits where a point lies farther than this from its chord.
+    pub split_threshold_px: f64,
+    /// Points farther than this from the fitted line are not inliers.
+    pub inlier_threshold_px: f64,
+    /// An isolated peak farther than this from its neighbours' chords is an outlier.
+    pub outlier_threshold_px: f64,
+    /// Segments with fewer inliers are discarded.
+    pub min_segment_points: usize,
+    /// Tracking gate on θ between samples.
+    pub gate_theta_rad: f64,
+    /// Tracking gate on ρ between samples.
+    pub gate_rho_px: f64,
+    /// Assumed peak noise, a floor for the covariance.
+    pub noise_floor_px: f64,
+}
+
+impl Default for ProfileConfig {
+    fn default() -> Self {
+        Self {
+            split_threshold_px: 2.0,
+            inlier_threshold_px: 1.0,
+            outlier_threshold_px: 3.0,
+            min_segment_points: 5,
+            gate_theta_rad: 0.2,
+            gate_rho_px: 40.0,
+            noise_floor_px: 0.05,
+        }
+    }
+}
+
+/// Why a profile gave no line. `Copy`: it reaches the hot path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ProfileError {
+    /// A coordinate is NaN or infinite.
+    #[error("a profile point is NaN or infinite")]
+    NonFinite,
+    /// More points than the capacity.
+    #[error("the profile has more points than its capacity")]
+    OverCapacity,
+    /// Fewer valid points than a segment needs.
+    #[error("too few valid points for a line")]
+    TooFewPoints,
+    /// The points do not spread along a line.
+    #[error("the points do not form a line")]
+    Degenerate,
+    /// No segment fell inside the tracking gate.
+    #[error("no segment inside the tracking gate")]
+    TrackLost,
+}
+
+/// A total-least-squares line fit of one segment, in pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LineFit {
+    /// The fitted line.
+    pub line: ImageLine,
+    /// Covariance of (θ, ρ).
+    pub covariance: Matrix2<f64>,
+    /// Inliers used.
+    pub inliers: usize,
+    /// RMS orthogonal residual of the inliers, pixels.
+    pub rms_px: f64,
+    /// First index (into the kept points) of the segment.
+    pub first: usize,
+    /// Last index, inclusive.
+    pub last: usize,
+}
+
+/// Fits a line by total least squares to `points` where `mask` is true.
+/// The scatter is accumulated about a provisional origin (the first point)
+/// so large pixel coordinates do not cancel.
+pub fn tls_fit(points: &[Vector2<f64>], mask: &[bool], noise_floor_px: f64) -> Result<LineFit, ProfileError> {
+    let origin = match points.iter().zip(mask).find(|(_, m)| **m) {
+        Some((p, _)) => *p,
+        None => return Err(ProfileError::TooFewPoints),
+    };
+    let (mut n, mut sx, mut sy) = (0usize, 0.0, 0.0);
+    for (p, _) in points.iter().zip(mask).filter(|(_, m)| **m) {
+        n += 1;
+        sx += p.x - origin.x;
+        sy += p.y - origin.y;
+    }
+    if n < 2 {
+        return Err(ProfileError::TooFewPoints);
+    }
+    let nf = n as f64;
+    let (mx, my) = (sx / nf, sy / nf);
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for (p, _) in points.iter().zip(mask).filter(|(_, m)| **m) {
+        let (dx, dy) = (p.x - origin.x - mx, p.y - origin.y - my);
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+    }
+    let half_trace = 0.5 * (sxx + syy);
+    let root = (0.25 * (sxx - syy) * (sxx - syy) + sxy * sxy).sqrt();
+    let lambda_max = half_trace + root;
+    let lambda_min = (half_trace - root).max(0.0);
+    if !(lambda_max.is_finite() && lambda_max > 1e-18) {
+        return Err(ProfileError::Degenerate);
+    }
+    if lambda_min > 0.25 * lambda_max {
+        return Err(ProfileError::Degenerate);
+    }
+    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let normal = Vector2::new(-phi.sin(), phi.cos());
+    let centroid = Vector2::new(origin.x + mx, origin.y + my);
+    let mut rho = normal.dot(&centroid);
+    let mut theta = normal.y.atan2(normal.x);
+    if rho < 0.0 {
+        rho = -rho;
+        theta = wrap_angle(theta + core::f64::consts::PI);
+    }
+    // Covariance of (θ, ρ): residual variance σ² over the spread along the
+    // line for θ; σ²/N at the centroid for ρ, carried to the origin by the
+    // centroid's along-line coordinate.
+    let dof = if n > 2 { nf - 2.0 } else { 1.0 };
+    let sigma2 = (lambda_min / dof).max(noise_floor_px * noise_floor_px);
+    let var_theta = sigma2 / lambda_max;
+    let along = Vector2::new(-theta.sin(), theta.cos()).dot(&centroid);
+    let covariance = Matrix2::new(
+        var_theta,
+        along * var_theta,
+        along * var_theta,
+        sigma2 / nf + along * along * var_theta,
+    );
+    Ok(LineFit {
+        line: ImageLine { theta, rho },
+        covariance,
+        inliers: n,
+        rms_px: (lambda_min / nf).sqrt(),
+        first: 0,
+        last: 0,
+    })
+}
+
+fn distance_to_chord(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
+    let d = b - a;
+    let len = d.norm();
+    if len < 1e-12 {
+        return (p - a).norm();
+    }
+    (d.x * (p.y - a.y) - d.y * (p.x - a.x)).abs() / len
+}
+
+fn distance_to_line(p: &Vector2<f64>, line: &ImageLine) -> f64 {
+    (p.x * line.theta.cos() + p.y * line.theta.sin() - line.rho).abs()
+}
+
+/// Segments a profile and tracks the grasping face's line. All buffers are
+/// owned and sized at construction.
+#[derive(Debug, Clone)]
+pub struct ProfileProcessor {
+    config: ProfileConfig,
+    points: [Vector2<f64>; MAX_POINTS],
+    kept: usize,
+    mask: [bool; MAX_POINTS],
+    segments: heapless::Vec<LineFit, MAX_SEGMENTS>,
+    tracked: Option<ImageLine>,
+    tracked_index: usize,
+}
+
+impl ProfileProcessor {
+    /// A processor with the given tuning.
+    #[must_use]
+    pub fn new(config: ProfileConfig) -> Self {
+        Self {
+            config,
+            points: [Vector2::zeros(); MAX_POINTS],
+            kept: 0,
+            mask: [false; MAX_POINTS],
+            segments: heapless::Vec::new(),
+            tracked: None,
+            tracked_index: 0,
+        }
+    }
+
+    /// Forgets the tracked segment; the next profile picks the longest one.
+    pub fn reset_tracking(&mut self) {
+        self.tracked = None;
+    }
+
+    /// Seeds the tracker with the line to look for first (for example the
+    /// previous run's, or the goal's).
+    pub fn seed_tracking(&mut self, line: ImageLine) {
+        self.tracked = Some(line);
+    }
+
+    /// Segments found in the last profile.
+    #[must_use]
+    pub fn segments(&self) -> &[LineFit] {
+        &self.segments
+    }
+
+    /// Inlier pixels of the tracked segment of the last profile.
+    pub fn tracked_points(&self) -> impl Iterator<Item = Vector2<f64>> + '_ {
+        let seg = self.segments.get(self.tracked_index).copied();
+        let (first, last) = seg.map_or((1, 0), |s| (s.first, s.last));
+        let line = seg.map(|s| s.line);
+        let threshold = self.config.inlier_threshold_px;
+        (first..=last).filter_map(move |i| {
+            let p = self.points[i];
+            match line {
+                Some(l) if self.mask[i] && distance_to_line(&p, &l) <= threshold => Some(p),
+                _ => None,
+            }
+        })
+    }
+
+    /// Processes one profile; returns the tracked face's fit.
+    pub fn process(&mut self, profile: &[StripePoint]) -> Result<LineFit, ProfileError> {
+        self.segments.clear();
+        if profile.len() > MAX_POINTS {
+            return Err(ProfileError::OverCapacity);
+        }
+        self.kept = 0;
+        for p in profile {
+            if !(p.u.is_finite() && p.v.is_finite() && p.intensity.is_finite()) {
+                return Err(ProfileError::NonFinite);
+            }
+            if p.intensity > 0.0 {
+                self.points[self.kept] = Vector2::new(p.u, p.v);
+                self.kept += 1;
+            }
+        }
+        if self.kept < self.config.min_segment_points.max(2) {
+            return Err(ProfileError::TooFewPoints);
+        }
+        self.flag_outliers();
+        self.split_and_fit();
+        if self.segments.is_empty() {
+            return Err(ProfileError::Degenerate);
+        }
+        self.merge_neighbours();
+        self.track()
+    }
+
+    fn flag_outliers(&mut self) {
+        let n = self.kept;
+        let thr = self.config.outlier_threshold_px;
+        for i in 0..n {
+            let p = &self.points[i];
+            let near = (i >= 1 && i + 1 < n)
+                .then(|| distance_to_chord(p, &self.points[i - 1], &self.points[i + 1]));
+            let wide = (i >= 2 && i + 2 < n)
+                .then(|| distance_to_chord(p, &self.points[i - 2], &self.points[i + 2]));
+            // At the ends, compare with the line through the next two inward points.
+            let end = if i < 2 && i + 2 < n {
+                Some(distance_to_chord(p, &self.points[i + 1], &self.points[i + 2]))
+            } else if i + 2 >= n && i >= 2 {
+                Some(distance_to_chord(p, &self.points[i - 1], &self.points[i - 2]))
+            } else {
+                None
+            };
+            let outlier = match (near, wide) {
+                (Some(a), Some(b)) => a > thr && b > thr,
+                (Some(a), None) => a > thr && end.is_none_or(|e| e > thr),
+                (None, _) => end.is_some_and(|e| e > thr),
+            };
+            self.mask[i] = !outlier;
+        }
+    }
+
+    fn split_and_fit(&mut self) {
+        let n = self.kept;
+        let mut stack = [(0usize, 0usize); MAX_RANGES];
+        let mut depth = 0;
+        // Skip leading and trailing outliers for the first chord.
+        let Some(first) = (0..n).find(|&i| self.mask[i]) else { return };
+        let Some(last) = (0..n).rev().find(|&i| self.mask[i]) else { return };
+        stack[0] = (first, last);
+        depth += 1;
+        // Leaves come out left to right: push the right half first.
+        while depth > 0 {
+            depth -= 1;
+            let (a, b) = stack[depth];
+            let (pa, pb) = (self.points[a], self.points[b]);
+            let mut worst = (0.0, a);
+            for i in a + 1..b {
+                if self.mask[i] {
+                    let d = distance_to_chord(&self.points[i], &pa, &pb);
+                    if d > worst.0 {
+                        worst = (d, i);
+                    }
+                }
+            }
+            let splittable = worst.0 > self.config.split_threshold_px && depth + 2 <= MAX_RANGES;
+            if splittable {
+                let k = worst.1;
+                stack[depth] = (k, b);
+                stack[depth + 1] = (a, k);
+                depth += 2;
+            } else if let Ok(fit) = self.fit_range(a, b) {
+                if self.segments.push(fit).is_err() {
+                    return;
+                }
+            }
+        }
+    }
+
+    /// TLS on the masked points of [a, b], then once more on its inliers.
+    fn fit_range(&self, a: usize, b: usize) -> Result<LineFit, ProfileError> {
+        let floor = self.config.noise_floor_px;
+        let coarse = tls_fit(&self.points[a..=b], &self.mask[a..=b], floor)?;
+        let mut inlier = [false; MAX_POINTS];
+        let mut count = 0;
+        for i in a..=b {
+            let ok = self.mask[i]
+                && distance_to_line(&self.points[i], &coarse.line) <= self.config.inlier_threshold_px;
+            inlier[i - a] = ok;
+            count += usize::from(ok);
+        }
+        if count < self.config.min_segment_points {
+            return Err(ProfileError::TooFewPoints);
+        }
+        let mut fit = tls_fit(&self.points[a..=b], &inlier[..=b - a], floor)?;
+        fit.first = a;
+        fit.last = b;
+        Ok(fit)
+    }
+
+    fn merge_neighbours(&mut self) {
+        let mut i = 0;
+        while i + 1 < self.segments.len() {
+            let (left, right) = (self.segments[i], self.segments[i + 1]);
+            let similar = wrap_angle(left.line.theta - right.line.theta).abs()
+                < 0.5 * self.config.gate_theta_rad;
+            let merged = similar.then(|| self.fit_range(left.first, right.last)).and_then(Result::ok);
+            match merged {
+                Some(m) if m.rms_px <= 0.5 * self.config.inlier_threshold_px
+                    && m.inliers + 2 >= left.inliers + right.inliers =>
+                {
+                    self.segments[i] = m;
+                    self.segments.remove(i + 1);
+                }
+                _ => i += 1,
+            }
+        }
+    }
+
+    fn track(&mut self) -> Result<LineFit, ProfileError> {
+        let cfg = self.config;
+        let chosen = match self.tracked {
+            None => self
+                .segments
+                .iter()
+                .enumerate()
+                .max_by_key(|(_, s)| s.inliers)
+                .map(|(i, _)| i),
+            Some(last) => {
+                let mut best: Option<(f64, usize)> = None;
+                for (i, s) in self.segments.iter().enumerate() {
+                    let dt = wrap_angle(s.line.theta - last.theta) / cfg.gate_theta_rad;
+                    let dr = (s.line.rho - last.rho) / cfg.gate_rho_px;
+                    let d = dt * dt + dr * dr;
+                    if d <= 1.0 && best.is_none_or(|(bd, _)| d < bd) {
+                        best = Some((d, i));
+                    }
+                }
+                best.map(|(_, i)| i)
+            }
+        };
+        let Some(index) = chosen else { return Err(ProfileError::TrackLost) };
+        self.tracked_index = index;
+        let fit = self.segments[index];
+        self.tracked = Some(fit.line);
+        Ok(fit)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic generator for test noise (xorshift; no dependency).
+    struct Noise(u64);
+    impl Noise {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            let (a, b) = (self.uniform().max(1e-300), self.uniform());
+            (-2.0 * a.ln()).sqrt() * (2.0 * core::f64::consts::PI * b).cos()
+        }
+    }
+
+    fn peak(u: f64, v: f64) -> StripePoint {
+        StripePoint { u, v, intensity: 1.0, flags: 0 }
+    }
+
+    /// One peak per row on the line x cos θ + y sin θ = ρ.
+    fn profile_on(line: ImageLine, rows: core::ops::Range<i32>, noise: &mut Noise, sigma: f64) -> Vec<StripePoint> {
+        rows.map(|v| {
+            let v = f64::from(v);
+            let u = (line.rho - v * line.theta.sin()) / line.theta.cos();
+            peak(u + sigma * noise.gauss(), v)
+        })
+        .collect()
+    }
+
+    #[test]
+    fn tls_recovers_a_known_line_despite_ten_percent_outliers() {
+        let truth = ImageLine { theta: 0.35, rho: 300.0 };
+        let mut noise = Noise(0x9e37_79b9_7f4a_7c15);
+        let mut profile = profile_on(truth, 0..480, &mut noise, 0.1);
+        for (i, p) in profile.iter_mut().enumerate() {
+            if i % 10 == 3 {
+                p.u += 15.0 + 60.0 * noise.uniform();
+            }
+        }
+        let mut proc = ProfileProcessor::new(ProfileConfig::default());
+        let fit = proc.process(&profile).unwrap();
+        assert!((fit.line.theta - truth.theta).abs() < 2e-4, "θ {}", fit.line.theta);
+        assert!((fit.line.rho - truth.rho).abs() < 0.1, "ρ {}", fit.line.rho);
+        assert!(fit.inliers >= 420, "inliers {}", fit.inliers);
+        // The covariance is consistent with 0.1 px noise over 480 rows.
+        let sd_theta = fit.covariance[(0, 0)].sqrt();
+        assert!(sd_theta > 1e-6 && sd_theta < 1e-3, "σθ {sd_theta}");
+    }
+
+    #[test]
+    fn a_three_face_polyline_splits_into_three_segments() {
+        // Corners of the polyline (u, v): three faces meeting at rows 160 and 320.
+        let corners = [(300.0, 0.0), (360.0, 160.0), (330.0, 320.0), (250.0, 480.0)];
+        let line_through = |a: (f64, f64), b: (f64, f64)| {
+            let (du, dv) = (b.0 - a.0, b.1 - a.1);
+            let len = du.hypot(dv);
+            let (nx, ny) = (-dv / len, du / len);
+            let rho = nx * a.0 + ny * a.1;
+            if rho < 0.0 {
+                ImageLine { theta: wrap_angle((ny).atan2(nx) + core::f64::consts::PI), rho: -rho }
+            } else {
+                ImageLine { theta: ny.atan2(nx), rho }
+            }
+        };
+        let faces = [
+            line_through(corners[0], corners[1]),
+            line_through(corners[1], corners[2]),
+            line_through(corners[2], corners[3]),
+        ];
+        let mut noise = Noise(7);
+        let mut profile = Vec::new();
+        for v in 0..480 {
+            let v = f64::from(v);
+            let face = usize::from(v >= 160.0) + usize::from(v >= 320.0);
+            let (a, b) = (corners[face], corners[face + 1]);
+            let u = a.0 + (b.0 - a.0) * (v - a.1) / (b.1 - a.1);
+            profile.push(peak(u + 0.1 * noise.gauss(), v));
+        }
+        let mut proc = ProfileProcessor::new(ProfileConfig::default());
+        proc.process(&profile).unwrap();
+        let segs = proc.segments();
+        assert_eq!(segs.len(), 3, "{segs:?}");
+        for (seg, truth) in segs.iter().zip(faces) {
+            assert!(wrap_angle(seg.line.theta - truth.theta).abs() < 2e-3, "{seg:?} vs {truth:?}");
+            assert!((seg.line.rho - truth.rho).abs() < 0.5, "{seg:?} vs {truth:?}");
+        }
+    }
+
+    #[test]
+    fn tracking_follows_the_nearest_segment_and_reports_loss() {
+        let mut proc = ProfileProcessor::new(ProfileConfig::default());
+        let mut noise = Noise(3);
+        let a = ImageLine { theta: 0.2, rho: 200.0 };
+        proc.seed_tracking(ImageLine { theta: 0.21, rho: 205.0 });
+        let fit = proc.process(&profile_on(a, 0..200, &mut noise, 0.0)).unwrap();
+        assert!((fit.line.theta - 0.2).abs() < 1e-9);
+        // A line far outside the gate is not silently accepted.
+        let far = ImageLine { theta: 1.2, rho: 50.0 };
+        assert_eq!(proc.process(&profile_on(far, 0..200, &mut noise, 0.0)), Err(ProfileError::TrackLost));
+    }
+
+    #[test]
+    fn bad_profiles_give_typed_errors() {
+        let mut proc = ProfileProcessor::new(ProfileConfig::default());
+        assert_eq!(proc.process(&[]), Err(ProfileError::TooFewPoints));
+        let mut p: Vec<_> = (0..50).map(|v| peak(10.0, f64::from(v))).collect();
+        p[7].u = f64::NAN;
+        assert_eq!(proc.process(&p), Err(ProfileError::NonFinite));
+        let same: Vec<_> = (0..50).map(|_| peak(10.0, 10.0)).collect();
+        assert_eq!(proc.process(&same), Err(ProfileError::Degenerate));
+    }
+}

@@ -1,0 +1,476 @@
+//! Every message that crosses a process boundary in reach (architecture.md,
+//! "Services").
+//!
+//! The types are plain data: `#[repr(C)]`, `Copy`, fixed arrays and numbers
+//! only, so that iceoryx2 can place them in shared memory and any process
+//! built from the same layout reads them without decoding. Each type name
+//! carries [`LAYOUT_VERSION`]; a process built against another layout fails to
+//! open the service with a type mismatch instead of misreading bytes. The
+//! header also carries the version so a consumer can reject (and count) a
+//! sample whose layout it does not understand.
+#![no_std]
+// The ZeroCopySend derive emits `unsafe impl`; it is the one unsafe item here
+// and iceoryx2's contract for it is met by construction (repr(C), no pointers).
+#![allow(unsafe_code)]
+
+use iceoryx2_bb_derive_macros::ZeroCopySend;
+// The derive macro names the trait by its bare identifier.
+#[allow(unused_imports)]
+use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
+
+/// Version of the binary layout of every type in this crate. Bump it with any
+/// change of a field, and change the `type_name` strings with it.
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// Capacity of one sheet's profile: one peak per image row or column.
+pub const MAX_POINTS: usize = 1024;
+
+/// Light sheets one sample can carry (a cross-hair head has two).
+pub const MAX_SHEETS: usize = 2;
+
+/// Default namespace of every service name.
+pub const DEFAULT_NAMESPACE: &str = "reach";
+
+/// Leaf names of the services; the full name is `{namespace}/{leaf}`.
+pub mod service {
+    /// `StripeSample`, reach-sim → reachd, reach-rec.
+    pub const STRIPE: &str = "stripe";
+    /// `RobotState`, reach-sim → reachd, reach-rec.
+    pub const ROBOT_STATE: &str = "robot_state";
+    /// `TwistCommand`, reachd → reach-sim, reach-rec.
+    pub const COMMAND: &str = "command";
+    /// `ServoStatus`, reachd → reach-rec.
+    pub const STATUS: &str = "status";
+    /// `SimTruth`, reach-sim → reach-rec, tests.
+    pub const TRUTH: &str = "truth";
+    /// All leaves, in a fixed order.
+    pub const ALL: [&str; 5] = [STRIPE, ROBOT_STATE, COMMAND, STATUS, TRUTH];
+}
+
+/// Longest service name [`service_name`] builds.
+pub const MAX_SERVICE_NAME: usize = 128;
+
+/// A namespace or leaf that cannot form a service name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceNameError {
+    /// The namespace is empty.
+    EmptyNamespace,
+    /// `{namespace}/{leaf}` exceeds [`MAX_SERVICE_NAME`] bytes.
+    TooLong,
+}
+
+impl core::fmt::Display for ServiceNameError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::EmptyNamespace => f.write_str("the namespace is empty"),
+            Self::TooLong => write!(f, "service name longer than {MAX_SERVICE_NAME} bytes"),
+        }
+    }
+}
+
+/// Builds `{namespace}/{leaf}` into `buf` without allocating.
+pub fn service_name<'a>(
+    namespace: &str,
+    leaf: &str,
+    buf: &'a mut [u8; MAX_SERVICE_NAME],
+) -> Result<&'a str, ServiceNameError> {
+    if namespace.is_empty() {
+        return Err(ServiceNameError::EmptyNamespace);
+    }
+    let len = namespace.len() + 1 + leaf.len();
+    if len > MAX_SERVICE_NAME {
+        return Err(ServiceNameError::TooLong);
+    }
+    buf[..namespace.len()].copy_from_slice(namespace.as_bytes());
+    buf[namespace.len()] = b'/';
+    buf[namespace.len() + 1..len].copy_from_slice(leaf.as_bytes());
+    // Both parts are &str and '/' is ASCII, so the bytes are valid UTF-8.
+    core::str::from_utf8(&buf[..len]).map_err(|_| ServiceNameError::TooLong)
+}
+
+/// Starts every payload.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.Header.v1")]
+pub struct Header {
+    /// Per-stream sequence number, +1 per message.
+    pub seq: u64,
+    /// CLOCK_MONOTONIC when the message was made, comparable across processes.
+    pub stamp_ns: u64,
+    /// Simulated (or sensor) time the content refers to.
+    pub sim_time_ns: u64,
+    /// [`LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// Explicit padding, always zero.
+    pub reserved: u32,
+}
+
+impl Header {
+    /// A header of the current layout.
+    #[must_use]
+    pub const fn new(seq: u64, stamp_ns: u64, sim_time_ns: u64) -> Self {
+        Self { seq, stamp_ns, sim_time_ns, layout_version: LAYOUT_VERSION, reserved: 0 }
+    }
+}
+
+/// One laser peak in the image.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.StripePoint.v1")]
+pub struct StripePoint {
+    /// Column, pixels (sub-pixel).
+    pub u: f64,
+    /// Row, pixels (sub-pixel).
+    pub v: f64,
+    /// Peak intensity, 0..1; 0 marks a row without a valid peak.
+    pub intensity: f32,
+    /// Reserved for sensor flags, zero.
+    pub flags: u32,
+}
+
+/// The profile of one light sheet.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.SheetProfile.v1")]
+pub struct SheetProfile {
+    /// Index of the light sheet in the sensor's calibration.
+    pub sheet_id: u32,
+    /// Valid entries at the front of `points`.
+    pub point_count: u32,
+    /// The peaks; only `..point_count` are meaningful.
+    pub points: [StripePoint; MAX_POINTS],
+}
+
+impl Default for SheetProfile {
+    fn default() -> Self {
+        Self { sheet_id: 0, point_count: 0, points: [StripePoint::default(); MAX_POINTS] }
+    }
+}
+
+impl SheetProfile {
+    /// The meaningful points, or `None` when `point_count` exceeds the capacity.
+    #[must_use]
+    pub fn points(&self) -> Option<&[StripePoint]> {
+        self.points.get(..self.point_count as usize)
+    }
+}
+
+/// One camera frame of the laser head: a profile per light sheet.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.StripeSample.v1")]
+pub struct StripeSample {
+    /// seq = frame number; stamp and sim time of the exposure.
+    pub header: Header,
+    /// Sheets present at the front of `sheets`.
+    pub sheet_count: u32,
+    /// Explicit padding, zero.
+    pub reserved: u32,
+    /// One profile per sheet.
+    pub sheets: [SheetProfile; MAX_SHEETS],
+}
+
+impl Default for StripeSample {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            sheet_count: 0,
+            reserved: 0,
+            sheets: [SheetProfile::default(); MAX_SHEETS],
+        }
+    }
+}
+
+/// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.Pose.v1")]
+pub struct Pose {
+    /// Rotation, scalar first.
+    pub orientation_wxyz: [f64; 4],
+    /// Translation, metres.
+    pub position_m: [f64; 3],
+}
+
+impl Default for Pose {
+    fn default() -> Self {
+        Self { orientation_wxyz: [1.0, 0.0, 0.0, 0.0], position_m: [0.0; 3] }
+    }
+}
+
+/// A twist: linear velocity (m/s) and angular velocity (rad/s).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.Twist.v1")]
+pub struct Twist {
+    /// Velocity of the frame origin, m/s.
+    pub linear_m_s: [f64; 3],
+    /// Angular velocity, rad/s.
+    pub angular_rad_s: [f64; 3],
+}
+
+/// What the robot reports each control period.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.RobotState.v1")]
+pub struct RobotState {
+    /// seq per message; sim time of the reading.
+    pub header: Header,
+    /// T_WC: the camera frame in the world, as the robot's kinematics reports it.
+    pub camera_in_world: Pose,
+    /// The camera twist the robot is executing, in the camera frame.
+    pub twist_in_camera: Twist,
+    /// seq of the last command the robot applied (0: none yet).
+    pub applied_command_seq: u64,
+}
+
+/// [`TwistCommand::flags`]: the twist is a valid control output.
+pub const COMMAND_VALID: u32 = 1;
+/// [`TwistCommand::flags`]: stop; the twist is zero.
+pub const COMMAND_HALT: u32 = 2;
+
+/// The daemon's output each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.TwistCommand.v1")]
+pub struct TwistCommand {
+    /// seq per command; stamp when published.
+    pub header: Header,
+    /// seq of the `StripeSample` this command answers (0: none yet).
+    pub source_seq: u64,
+    /// stamp_ns of that sample.
+    pub source_stamp_ns: u64,
+    /// The camera twist to execute, camera frame.
+    pub twist_in_camera: Twist,
+    /// [`COMMAND_VALID`] | [`COMMAND_HALT`].
+    pub flags: u32,
+    /// The daemon's state when it made this command ([`ServoState`] as u32).
+    pub state: u32,
+}
+
+impl TwistCommand {
+    /// Whether the halt flag is set.
+    #[must_use]
+    pub const fn is_halt(&self) -> bool {
+        self.flags & COMMAND_HALT != 0
+    }
+}
+
+/// The daemon's state machine (architecture.md, reachd).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u32)]
+pub enum ServoState {
+    /// Ports being created.
+    #[default]
+    Starting = 0,
+    /// No usable sample yet.
+    WaitingForSensor = 1,
+    /// One sheet: rolling to make the face normal observable.
+    Acquiring = 2,
+    /// Closing the loop.
+    Servoing = 3,
+    /// Errors inside tolerance; holding.
+    Converged = 4,
+    /// Stale or invalid input: zero twist with halt until good input returns.
+    Halted = 5,
+    /// Unsafe to continue.
+    Fault = 6,
+}
+
+impl ServoState {
+    /// Decodes the wire value; unknown values read as `Fault`.
+    #[must_use]
+    pub const fn from_u32(value: u32) -> Self {
+        match value {
+            0 => Self::Starting,
+            1 => Self::WaitingForSensor,
+            2 => Self::Acquiring,
+            3 => Self::Servoing,
+            4 => Self::Converged,
+            5 => Self::Halted,
+            _ => Self::Fault,
+        }
+    }
+
+    /// Human name, as used in logs, `STATUS=` and recordings.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Starting => "Starting",
+            Self::WaitingForSensor => "WaitingForSensor",
+            Self::Acquiring => "Acquiring",
+            Self::Servoing => "Servoing",
+            Self::Converged => "Converged",
+            Self::Halted => "Halted",
+            Self::Fault => "Fault",
+        }
+    }
+}
+
+/// Safety counters of the daemon, monotonic over its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.Counters.v1")]
+pub struct Counters {
+    /// Loop iterations.
+    pub ticks: u64,
+    /// Samples used by the servo.
+    pub samples_used: u64,
+    /// Samples rejected for NaN/Inf coordinates.
+    pub rejected_non_finite: u64,
+    /// Samples rejected for a point count over capacity or a bad sheet count.
+    pub rejected_capacity: u64,
+    /// Samples rejected for a timestamp going backwards.
+    pub rejected_backwards: u64,
+    /// Samples rejected for a layout version mismatch.
+    pub rejected_layout: u64,
+    /// Samples rejected by the profile processing (no line found).
+    pub rejected_profile: u64,
+    /// Ticks on which input was stale.
+    pub stale_ticks: u64,
+    /// Ticks whose wake-up was later than the period.
+    pub deadline_misses: u64,
+    /// Transitions into Halted.
+    pub halts: u64,
+    /// Status or command messages that could not be published.
+    pub publish_failures: u64,
+    /// Robot states rejected (NaN, non-unit quaternion, backwards time).
+    pub rejected_robot_state: u64,
+}
+
+impl Counters {
+    /// All rejected stripe samples.
+    #[must_use]
+    pub const fn rejected_samples(&self) -> u64 {
+        self.rejected_non_finite
+            + self.rejected_capacity
+            + self.rejected_backwards
+            + self.rejected_layout
+            + self.rejected_profile
+    }
+}
+
+/// Features per sample: (θ, ρ) per sheet.
+pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
+
+/// The daemon's status each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.ServoStatus.v1")]
+pub struct ServoStatus {
+    /// seq per status; sim_time of the sample used.
+    pub header: Header,
+    /// [`ServoState`] as u32.
+    pub state: u32,
+    /// Sheets in `features`.
+    pub sheet_count: u32,
+    /// Measured (θ, ρ) per sheet, pixels and radians.
+    pub features: [f64; MAX_FEATURES],
+    /// Goal (θ*, ρ*) per sheet.
+    pub features_goal: [f64; MAX_FEATURES],
+    /// Distance ratio τ = r / r*.
+    pub tau: f64,
+    /// τ*.
+    pub tau_goal: f64,
+    /// Estimated face distance r, metres.
+    pub distance_m: f64,
+    /// Estimated face normal, camera frame.
+    pub normal_in_camera: [f64; 3],
+    /// Estimated face normal, world frame.
+    pub normal_in_world: [f64; 3],
+    /// λ₂/λ₃ of the direction scatter: how well the normal is observed.
+    pub observability: f64,
+    /// Intrinsics in use (α_u, α_v, u0, v0).
+    pub intrinsics: [f64; 4],
+    /// One-sigma uncertainty of each intrinsic (0 when known).
+    pub intrinsics_std: [f64; 4],
+    /// Condition number of the control Jacobian.
+    pub cond: f64,
+    /// The twist published with this status.
+    pub twist_in_camera: Twist,
+    /// Time spent in `Servo::step`, ns.
+    pub step_ns: u64,
+    /// Lateness of this tick's wake-up, ns.
+    pub late_ns: i64,
+    /// Safety counters.
+    pub counters: Counters,
+}
+
+/// Ground truth from the simulator; never read by the daemon.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.SimTruth.v1")]
+pub struct SimTruth {
+    /// seq = the frame number of the matching `StripeSample`.
+    pub header: Header,
+    /// True T_WC.
+    pub camera_in_world: Pose,
+    /// The goal camera pose T_WC*.
+    pub goal_in_world: Pose,
+    /// The camera pose at the start of the run.
+    pub start_in_world: Pose,
+    /// Grasping face normal in the camera frame (away from the camera).
+    pub normal_in_camera: [f64; 3],
+    /// Grasping face distance from the camera centre, metres.
+    pub distance_m: f64,
+    /// True τ = r / r*.
+    pub tau: f64,
+    /// Sheets in `features`.
+    pub sheet_count: u32,
+    /// Index of the grasping face in the scene.
+    pub face_id: u32,
+    /// True pixel (θ, ρ) per sheet, from the model.
+    pub features: [f64; MAX_FEATURES],
+    /// Goal pixel (θ*, ρ*) per sheet.
+    pub features_goal: [f64; MAX_FEATURES],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn service_names_are_namespaced() {
+        let mut buf = [0u8; MAX_SERVICE_NAME];
+        assert_eq!(service_name("reach", service::STRIPE, &mut buf), Ok("reach/stripe"));
+        assert_eq!(service_name("", service::STRIPE, &mut buf), Err(ServiceNameError::EmptyNamespace));
+        let long = core::str::from_utf8(&[b'a'; MAX_SERVICE_NAME]).unwrap();
+        assert_eq!(service_name(long, service::STRIPE, &mut buf), Err(ServiceNameError::TooLong));
+    }
+
+    #[test]
+    fn every_type_name_carries_the_layout_version() {
+        let suffix = [b'.', b'v', b'0' + LAYOUT_VERSION as u8];
+        // SAFETY-free: type_name is an `unsafe fn` only by trait signature.
+        let names = unsafe {
+            [
+                Header::type_name(),
+                StripeSample::type_name(),
+                RobotState::type_name(),
+                TwistCommand::type_name(),
+                ServoStatus::type_name(),
+                SimTruth::type_name(),
+            ]
+        };
+        for name in names {
+            assert!(name.as_bytes().ends_with(&suffix), "{name} lacks the layout version");
+            assert!(name.starts_with("reach."), "{name}");
+        }
+    }
+
+    #[test]
+    fn state_round_trips_through_u32() {
+        for s in [
+            ServoState::Starting,
+            ServoState::WaitingForSensor,
+            ServoState::Acquiring,
+            ServoState::Servoing,
+            ServoState::Converged,
+            ServoState::Halted,
+            ServoState::Fault,
+        ] {
+            assert_eq!(ServoState::from_u32(s as u32), s);
+        }
+        assert_eq!(ServoState::from_u32(99), ServoState::Fault);
+    }
+}
