@@ -1,1 +1,44 @@
-//! Benchmarks of reach live in `benches/`; see `bench/README.md`.
+//! Shared inputs of reach's benchmarks: recorded-style samples from the
+//! simulator, so every benchmark measures the same work.
+
+use ipc_types::{RobotState, StripeSample};
+use reach::control::ControllerKind;
+use reach::servo::{Servo, ServoConfig};
+use reach_sim::Simulator;
+use reach_sim::scenario::Scenario;
+
+/// A servo and `n` samples of the workcell at its start pose, with `sheets` sheets.
+#[must_use]
+pub fn workcell_inputs(
+    sheets: usize,
+    n: usize,
+) -> (Servo, ServoConfig, Vec<(StripeSample, RobotState)>) {
+    let mut scenario =
+        Scenario::from_toml(Scenario::bundled("workcell").expect("bundled")).expect("valid");
+    scenario.sheets.truncate(sheets);
+    let config = scenario
+        .servo_config(ControllerKind::Quaternion)
+        .expect("config");
+    let servo = Servo::new(&config).expect("servo");
+    let mut sim = Simulator::new(scenario).expect("sim");
+    let mut inputs = Vec::with_capacity(n);
+    for _ in 0..n {
+        let mut sample = StripeSample::default();
+        let mut robot = RobotState::default();
+        sim.sample(0, &mut sample);
+        sim.robot_state(0, &mut robot);
+        inputs.push((sample, robot));
+        sim.advance();
+    }
+    (servo, config, inputs)
+}
+
+/// Percentile of sorted nanoseconds.
+#[must_use]
+pub fn percentile(sorted_ns: &[u64], p: f64) -> u64 {
+    if sorted_ns.is_empty() {
+        return 0;
+    }
+    let i = ((sorted_ns.len() - 1) as f64 * p).round() as usize;
+    sorted_ns[i]
+}

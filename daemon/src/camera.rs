@@ -24,7 +24,12 @@ impl Intrinsics {
     /// From the σ vector (α_u, α_v, u0, v0).
     #[must_use]
     pub const fn from_array(s: [f64; 4]) -> Self {
-        Self { alpha_u: s[0], alpha_v: s[1], u0: s[2], v0: s[3] }
+        Self {
+            alpha_u: s[0],
+            alpha_v: s[1],
+            u0: s[2],
+            v0: s[3],
+        }
     }
 
     /// The σ vector.
@@ -42,7 +47,17 @@ impl Intrinsics {
     /// K.
     #[must_use]
     pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(self.alpha_u, 0.0, self.u0, 0.0, self.alpha_v, self.v0, 0.0, 0.0, 1.0)
+        Matrix3::new(
+            self.alpha_u,
+            0.0,
+            self.u0,
+            0.0,
+            self.alpha_v,
+            self.v0,
+            0.0,
+            0.0,
+            1.0,
+        )
     }
 
     /// K⁻ᵀ, which maps normalised line coefficients to pixel ones.
@@ -65,7 +80,10 @@ impl Intrinsics {
     /// Normalised point (x, y) of pixel (u, v).
     #[must_use]
     pub fn pixel_to_normalised(&self, pixel: Vector2<f64>) -> Vector2<f64> {
-        Vector2::new((pixel.x - self.u0) / self.alpha_u, (pixel.y - self.v0) / self.alpha_v)
+        Vector2::new(
+            (pixel.x - self.u0) / self.alpha_u,
+            (pixel.y - self.v0) / self.alpha_v,
+        )
     }
 
     /// Pixel (u, v) of normalised point (x, y).
@@ -105,7 +123,12 @@ impl Intrinsics {
 mod tests {
     use super::*;
 
-    const K: Intrinsics = Intrinsics { alpha_u: 600.0, alpha_v: 580.0, u0: 320.0, v0: 240.0 };
+    const K: Intrinsics = Intrinsics {
+        alpha_u: 600.0,
+        alpha_v: 580.0,
+        u0: 320.0,
+        v0: 240.0,
+    };
 
     #[test]
     fn points_round_trip() {
@@ -116,7 +139,10 @@ mod tests {
 
     #[test]
     fn a_line_maps_with_its_points() {
-        let line = ImageLine { theta: 0.4, rho: 0.1 };
+        let line = ImageLine {
+            theta: 0.4,
+            rho: 0.1,
+        };
         let pixel_line = K.line_to_pixel(&line).unwrap();
         // Two points on the normalised line must lie on the pixel line.
         let (c, s) = (line.theta.cos(), line.theta.sin());
@@ -133,8 +159,16 @@ mod tests {
     #[test]
     fn paper_eq_36_37_agree_with_the_homogeneous_map() {
         // tan θ_p = (α_u/α_v) tan θ_n; ρ_p = u0 cos θ_p + v0 sin θ_p + α_u ρ_n cos θ_p / cos θ_n.
-        let k = Intrinsics { alpha_u: 18.0, alpha_v: 16.0, u0: 10.0, v0: 10.0 };
-        let n = ImageLine { theta: 0.3, rho: 0.2 };
+        let k = Intrinsics {
+            alpha_u: 18.0,
+            alpha_v: 16.0,
+            u0: 10.0,
+            v0: 10.0,
+        };
+        let n = ImageLine {
+            theta: 0.3,
+            rho: 0.2,
+        };
         let p = k.line_to_pixel(&n).unwrap();
         assert!((p.theta.tan() - k.alpha_u / k.alpha_v * n.theta.tan()).abs() < 1e-12);
         let rho = k.u0 * p.theta.cos()

@@ -26,7 +26,10 @@ impl ConfigError {
     /// An error for `key`.
     #[must_use]
     pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self { key: key.into(), reason: reason.into() }
+        Self {
+            key: key.into(),
+            reason: reason.into(),
+        }
     }
 }
 
@@ -35,7 +38,10 @@ pub fn in_range(key: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigErr
     if value.is_finite() && (lo..=hi).contains(&value) {
         Ok(())
     } else {
-        Err(ConfigError::new(key, format!("{value} is outside the allowed range [{lo}, {hi}]")))
+        Err(ConfigError::new(
+            key,
+            format!("{value} is outside the allowed range [{lo}, {hi}]"),
+        ))
     }
 }
 
@@ -44,7 +50,10 @@ pub fn in_range_open_low(key: &str, value: f64, lo: f64, hi: f64) -> Result<(), 
     if value.is_finite() && value > lo && value <= hi {
         Ok(())
     } else {
-        Err(ConfigError::new(key, format!("{value} is outside the allowed range ({lo}, {hi}]")))
+        Err(ConfigError::new(
+            key,
+            format!("{value} is outside the allowed range ({lo}, {hi}]"),
+        ))
     }
 }
 
@@ -53,7 +62,10 @@ pub fn positive_or_inf(key: &str, value: f64) -> Result<(), ConfigError> {
     if value > 0.0 && !value.is_nan() {
         Ok(())
     } else {
-        Err(ConfigError::new(key, format!("{value} must be > 0 (use inf for no limit)")))
+        Err(ConfigError::new(
+            key,
+            format!("{value} must be > 0 (use inf for no limit)"),
+        ))
     }
 }
 
@@ -62,7 +74,10 @@ pub fn count_in_range(key: &str, value: usize, lo: usize, hi: usize) -> Result<(
     if (lo..=hi).contains(&value) {
         Ok(())
     } else {
-        Err(ConfigError::new(key, format!("{value} is outside the allowed range [{lo}, {hi}]")))
+        Err(ConfigError::new(
+            key,
+            format!("{value} is outside the allowed range [{lo}, {hi}]"),
+        ))
     }
 }
 

@@ -68,7 +68,10 @@ impl CameraTwist {
     /// The zero twist.
     #[must_use]
     pub fn zero() -> Self {
-        Self { v: Vector3::zeros(), w: Vector3::zeros() }
+        Self {
+            v: Vector3::zeros(),
+            w: Vector3::zeros(),
+        }
     }
 
     /// Whether every component is finite.
@@ -86,7 +89,10 @@ impl CameraTwist {
     /// From a stacked (v, ω).
     #[must_use]
     pub fn from_stacked(x: &Vector6<f64>) -> Self {
-        Self { v: Vector3::new(x[0], x[1], x[2]), w: Vector3::new(x[3], x[4], x[5]) }
+        Self {
+            v: Vector3::new(x[0], x[1], x[2]),
+            w: Vector3::new(x[3], x[4], x[5]),
+        }
     }
 }
 
@@ -132,17 +138,30 @@ pub fn quaternion_law(
 
 /// IBVS: twist = −λ L⁺ (s − s*). Returns the twist and cond(L).
 #[must_use]
-pub fn ibvs_law(interaction: &Interaction, error: &FeatureVector, gain: f64, sheets: usize, damping: f64) -> (CameraTwist, f64) {
+pub fn ibvs_law(
+    interaction: &Interaction,
+    error: &FeatureVector,
+    gain: f64,
+    sheets: usize,
+    damping: f64,
+) -> (CameraTwist, f64) {
     let (pinv, cond) = damped_pinv(interaction, (2 * sheets + 1).min(6), damping);
     (CameraTwist::from_stacked(&(pinv * error * -gain)), cond)
 }
 
 /// Stacks [[J_v, J_ω], [∂τ/∂v, 0]].
 #[must_use]
-pub fn interaction_matrix(j_v: &LineJacobian, j_w: &LineJacobian, normal: &Vector3<f64>, goal_distance_m: f64) -> Interaction {
+pub fn interaction_matrix(
+    j_v: &LineJacobian,
+    j_w: &LineJacobian,
+    normal: &Vector3<f64>,
+    goal_distance_m: f64,
+) -> Interaction {
     let mut l = Interaction::zeros();
-    l.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 0).copy_from(j_v);
-    l.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 3).copy_from(j_w);
+    l.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 0)
+        .copy_from(j_v);
+    l.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 3)
+        .copy_from(j_w);
     let jt = crate::jacobian::tau_jacobian(normal, goal_distance_m);
     l.fixed_view_mut::<1, 3>(FEATURES - 1, 0).copy_from(&jt);
     l
@@ -212,7 +231,9 @@ impl KalmanJacobian {
     /// One predict/update with the feature change `ds` over the camera
     /// displacement `dx` (twist × Δt). `active` masks the feature rows in use.
     pub fn update(&mut self, ds: &FeatureVector, dx: &Vector6<f64>, active: &[bool; FEATURES]) {
-        if !(dx.norm() > self.config.min_motion) || !ds.iter().all(|c| c.is_finite()) {
+        if dx.norm().partial_cmp(&self.config.min_motion) != Some(core::cmp::Ordering::Greater)
+            || !ds.iter().all(|c| c.is_finite())
+        {
             return;
         }
         let c = &self.config;
@@ -249,14 +270,20 @@ mod tests {
 
     #[test]
     fn saturation_scales_the_whole_twist() {
-        let mut t = CameraTwist { v: Vector3::new(0.3, 0.4, 0.0), w: Vector3::new(0.0, 0.0, 0.5) };
+        let mut t = CameraTwist {
+            v: Vector3::new(0.3, 0.4, 0.0),
+            w: Vector3::new(0.0, 0.0, 0.5),
+        };
         let s = saturate(&mut t, 0.25, 1.0);
         assert!((s - 0.5).abs() < 1e-12);
         assert!((t.v.norm() - 0.25).abs() < 1e-12);
         // Direction kept.
         assert!((t.v.normalize() - Vector3::new(0.6, 0.8, 0.0)).norm() < 1e-12);
         assert!((t.w.z - 0.25).abs() < 1e-12);
-        let mut t = CameraTwist { v: Vector3::new(0.0, 0.0, 1.0), w: Vector3::new(4.0, 0.0, 0.0) };
+        let mut t = CameraTwist {
+            v: Vector3::new(0.0, 0.0, 1.0),
+            w: Vector3::new(4.0, 0.0, 0.0),
+        };
         saturate(&mut t, 0.25, 1.0);
         assert!((t.w.norm() - 1.0).abs() < 1e-12 && (t.v.norm() - 0.25).abs() < 1e-12);
     }
@@ -290,7 +317,14 @@ mod tests {
                 truth[(i, j)] = ((i * 5 + j * 3) % 7) as f64 * 0.3 - 0.9;
             }
         }
-        let mut kf = KalmanJacobian::new(KfConfig { process_variance: 0.0, rho_variance: 1e-6, ..KfConfig::default() }, &Interaction::zeros());
+        let mut kf = KalmanJacobian::new(
+            KfConfig {
+                process_variance: 0.0,
+                rho_variance: 1e-6,
+                ..KfConfig::default()
+            },
+            &Interaction::zeros(),
+        );
         let active = [true, true, false, false, true];
         let mut seed = 1u64;
         for _ in 0..200 {

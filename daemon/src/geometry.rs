@@ -62,12 +62,18 @@ impl ImageLine {
     #[must_use]
     pub fn from_homogeneous(l: &Vector3<f64>) -> Option<(Self, f64)> {
         let h = l.x.hypot(l.y);
-        if !(h.is_finite() && h > 1e-300) || !l.z.is_finite() {
+        if !(h.is_finite() && h > 1e-300 && l.z.is_finite()) {
             return None;
         }
         let sign = if -l.z / h < 0.0 { -1.0 } else { 1.0 };
         let (a, b, c) = (sign * l.x / h, sign * l.y / h, sign * l.z / h);
-        Some((Self { theta: b.atan2(a), rho: -c }, sign))
+        Some((
+            Self {
+                theta: b.atan2(a),
+                rho: -c,
+            },
+            sign,
+        ))
     }
 
     /// Homogeneous coefficients (cos θ, sin θ, −ρ).

@@ -11,7 +11,9 @@ use nalgebra::{SMatrix, SVector};
 /// Eigen-decomposition of a symmetric `a`: (eigenvalues, eigenvectors as
 /// columns), unsorted.
 #[must_use]
-pub fn symmetric_eigen<const N: usize>(mut a: SMatrix<f64, N, N>) -> (SVector<f64, N>, SMatrix<f64, N, N>) {
+pub fn symmetric_eigen<const N: usize>(
+    mut a: SMatrix<f64, N, N>,
+) -> (SVector<f64, N>, SMatrix<f64, N, N>) {
     let mut v = SMatrix::<f64, N, N>::identity();
     for _sweep in 0..32 {
         let mut off = 0.0;

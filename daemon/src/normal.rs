@@ -23,7 +23,10 @@ pub struct NormalConfig {
 
 impl Default for NormalConfig {
     fn default() -> Self {
-        Self { forget_time_s: 5.0, observability_threshold: 1e-3 }
+        Self {
+            forget_time_s: 5.0,
+            observability_threshold: 1e-3,
+        }
     }
 }
 
@@ -106,7 +109,11 @@ impl NormalEstimator {
             self.held = Some(n);
             self.ever_observed = true;
         }
-        self.held.map(|normal_in_world| NormalEstimate { normal_in_world, observability, observed })
+        self.held.map(|normal_in_world| NormalEstimate {
+            normal_in_world,
+            observability,
+            observed,
+        })
     }
 }
 
@@ -116,7 +123,13 @@ mod tests {
     use crate::sheet::LightSheet;
 
     /// Stripe direction in the camera for a face n_W·X = d seen from pose (q, c).
-    fn stripe_dir(sheet: &LightSheet, q: &UnitQuaternion<f64>, c: &Vector3<f64>, n_w: &Vector3<f64>, d: f64) -> (Vector3<f64>, Vector3<f64>) {
+    fn stripe_dir(
+        sheet: &LightSheet,
+        q: &UnitQuaternion<f64>,
+        c: &Vector3<f64>,
+        n_w: &Vector3<f64>,
+        d: f64,
+    ) -> (Vector3<f64>, Vector3<f64>) {
         let n_c = q.inverse() * n_w;
         let r = d - n_w.dot(c);
         let line = sheet.stripe_line(&n_c, r).unwrap();
@@ -135,7 +148,10 @@ mod tests {
         let q1 = q0 * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 10f64.to_radians()));
         let mut est = NormalEstimator::new(NormalConfig::default(), None);
         let (d0, p0) = stripe_dir(&sheet, &q0, &c, &n_w, 0.4);
-        assert!(est.update(0.0, &q0, &[d0], &p0).is_none(), "one direction cannot fix a normal");
+        assert!(
+            est.update(0.0, &q0, &[d0], &p0).is_none(),
+            "one direction cannot fix a normal"
+        );
         let (d1, p1) = stripe_dir(&sheet, &q1, &c, &n_w, 0.4);
         let e = est.update(0.001, &q1, &[d1], &p1).unwrap();
         assert!(e.observed);
@@ -145,7 +161,10 @@ mod tests {
 
     #[test]
     fn two_sheets_in_one_sample_recover_the_face() {
-        let sheets = [LightSheet::crossing_axis(0.05, 0.3, false), LightSheet::crossing_axis(0.05, 0.3, true)];
+        let sheets = [
+            LightSheet::crossing_axis(0.05, 0.3, false),
+            LightSheet::crossing_axis(0.05, 0.3, true),
+        ];
         let n_w = Vector3::new(-0.3, 0.1, 1.0).normalize();
         let q = UnitQuaternion::from_scaled_axis(Vector3::new(0.2, 0.1, -0.4));
         let c = Vector3::zeros();
@@ -160,15 +179,25 @@ mod tests {
     #[test]
     fn the_prior_is_held_until_observed_and_the_last_good_after() {
         let prior = Vector3::new(0.0, 0.0, 1.0);
-        let mut est = NormalEstimator::new(NormalConfig { forget_time_s: 0.01, ..NormalConfig::default() }, Some(prior));
+        let mut est = NormalEstimator::new(
+            NormalConfig {
+                forget_time_s: 0.01,
+                ..NormalConfig::default()
+            },
+            Some(prior),
+        );
         let q = UnitQuaternion::identity();
         let e = est.update(0.0, &q, &[Vector3::x()], &Vector3::z()).unwrap();
         assert!(!e.observed && e.normal_in_world == prior);
-        let e = est.update(0.001, &q, &[Vector3::new(0.0, 1.0, 0.3)], &Vector3::z()).unwrap();
+        let e = est
+            .update(0.001, &q, &[Vector3::new(0.0, 1.0, 0.3)], &Vector3::z())
+            .unwrap();
         assert!(e.observed);
         let good = e.normal_in_world;
         // Much later, only one direction remains in memory: hold the last good one.
-        let e = est.update(10.0, &q, &[Vector3::x()], &Vector3::z()).unwrap();
+        let e = est
+            .update(10.0, &q, &[Vector3::x()], &Vector3::z())
+            .unwrap();
         assert!(!e.observed && e.normal_in_world == good);
     }
 }

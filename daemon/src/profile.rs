@@ -98,7 +98,11 @@ pub struct LineFit {
 /// Fits a line by total least squares to `points` where `mask` is true.
 /// The scatter is accumulated about a provisional origin (the first point)
 /// so large pixel coordinates do not cancel.
-pub fn tls_fit(points: &[Vector2<f64>], mask: &[bool], noise_floor_px: f64) -> Result<LineFit, ProfileError> {
+pub fn tls_fit(
+    points: &[Vector2<f64>],
+    mask: &[bool],
+    noise_floor_px: f64,
+) -> Result<LineFit, ProfileError> {
     let origin = match points.iter().zip(mask).find(|(_, m)| **m) {
         Some((p, _)) => *p,
         None => return Err(ProfileError::TooFewPoints),
@@ -275,9 +279,17 @@ impl ProfileProcessor {
                 .then(|| distance_to_chord(p, &self.points[i - 2], &self.points[i + 2]));
             // At the ends, compare with the line through the next two inward points.
             let end = if i < 2 && i + 2 < n {
-                Some(distance_to_chord(p, &self.points[i + 1], &self.points[i + 2]))
+                Some(distance_to_chord(
+                    p,
+                    &self.points[i + 1],
+                    &self.points[i + 2],
+                ))
             } else if i + 2 >= n && i >= 2 {
-                Some(distance_to_chord(p, &self.points[i - 1], &self.points[i - 2]))
+                Some(distance_to_chord(
+                    p,
+                    &self.points[i - 1],
+                    &self.points[i - 2],
+                ))
             } else {
                 None
             };
@@ -295,8 +307,12 @@ impl ProfileProcessor {
         let mut stack = [(0usize, 0usize); MAX_RANGES];
         let mut depth = 0;
         // Skip leading and trailing outliers for the first chord.
-        let Some(first) = (0..n).find(|&i| self.mask[i]) else { return };
-        let Some(last) = (0..n).rev().find(|&i| self.mask[i]) else { return };
+        let Some(first) = (0..n).find(|&i| self.mask[i]) else {
+            return;
+        };
+        let Some(last) = (0..n).rev().find(|&i| self.mask[i]) else {
+            return;
+        };
         stack[0] = (first, last);
         depth += 1;
         // Leaves come out left to right: push the right half first.
@@ -319,10 +335,10 @@ impl ProfileProcessor {
                 stack[depth] = (k, b);
                 stack[depth + 1] = (a, k);
                 depth += 2;
-            } else if let Ok(fit) = self.fit_range(a, b) {
-                if self.segments.push(fit).is_err() {
-                    return;
-                }
+            } else if let Ok(fit) = self.fit_range(a, b)
+                && self.segments.push(fit).is_err()
+            {
+                return;
             }
         }
     }
@@ -335,7 +351,8 @@ impl ProfileProcessor {
         let mut count = 0;
         for i in a..=b {
             let ok = self.mask[i]
-                && distance_to_line(&self.points[i], &coarse.line) <= self.config.inlier_threshold_px;
+                && distance_to_line(&self.points[i], &coarse.line)
+                    <= self.config.inlier_threshold_px;
             inlier[i - a] = ok;
             count += usize::from(ok);
         }
@@ -354,10 +371,13 @@ impl ProfileProcessor {
             let (left, right) = (self.segments[i], self.segments[i + 1]);
             let similar = wrap_angle(left.line.theta - right.line.theta).abs()
                 < 0.5 * self.config.gate_theta_rad;
-            let merged = similar.then(|| self.fit_range(left.first, right.last)).and_then(Result::ok);
+            let merged = similar
+                .then(|| self.fit_range(left.first, right.last))
+                .and_then(Result::ok);
             match merged {
-                Some(m) if m.rms_px <= 0.5 * self.config.inlier_threshold_px
-                    && m.inliers + 2 >= left.inliers + right.inliers =>
+                Some(m)
+                    if m.rms_px <= 0.5 * self.config.inlier_threshold_px
+                        && m.inliers + 2 >= left.inliers + right.inliers =>
                 {
                     self.segments[i] = m;
                     self.segments.remove(i + 1);
@@ -389,7 +409,9 @@ impl ProfileProcessor {
                 best.map(|(_, i)| i)
             }
         };
-        let Some(index) = chosen else { return Err(ProfileError::TrackLost) };
+        let Some(index) = chosen else {
+            return Err(ProfileError::TrackLost);
+        };
         self.tracked_index = index;
         let fit = self.segments[index];
         self.tracked = Some(fit.line);
@@ -417,11 +439,21 @@ mod tests {
     }
 
     fn peak(u: f64, v: f64) -> StripePoint {
-        StripePoint { u, v, intensity: 1.0, flags: 0 }
+        StripePoint {
+            u,
+            v,
+            intensity: 1.0,
+            flags: 0,
+        }
     }
 
     /// One peak per row on the line x cos θ + y sin θ = ρ.
-    fn profile_on(line: ImageLine, rows: core::ops::Range<i32>, noise: &mut Noise, sigma: f64) -> Vec<StripePoint> {
+    fn profile_on(
+        line: ImageLine,
+        rows: core::ops::Range<i32>,
+        noise: &mut Noise,
+        sigma: f64,
+    ) -> Vec<StripePoint> {
         rows.map(|v| {
             let v = f64::from(v);
             let u = (line.rho - v * line.theta.sin()) / line.theta.cos();
@@ -432,7 +464,10 @@ mod tests {
 
     #[test]
     fn tls_recovers_a_known_line_despite_ten_percent_outliers() {
-        let truth = ImageLine { theta: 0.35, rho: 300.0 };
+        let truth = ImageLine {
+            theta: 0.35,
+            rho: 300.0,
+        };
         let mut noise = Noise(0x9e37_79b9_7f4a_7c15);
         let mut profile = profile_on(truth, 0..480, &mut noise, 0.1);
         for (i, p) in profile.iter_mut().enumerate() {
@@ -442,7 +477,11 @@ mod tests {
         }
         let mut proc = ProfileProcessor::new(ProfileConfig::default());
         let fit = proc.process(&profile).unwrap();
-        assert!((fit.line.theta - truth.theta).abs() < 2e-4, "θ {}", fit.line.theta);
+        assert!(
+            (fit.line.theta - truth.theta).abs() < 2e-4,
+            "θ {}",
+            fit.line.theta
+        );
         assert!((fit.line.rho - truth.rho).abs() < 0.1, "ρ {}", fit.line.rho);
         assert!(fit.inliers >= 420, "inliers {}", fit.inliers);
         // The covariance is consistent with 0.1 px noise over 480 rows.
@@ -460,9 +499,15 @@ mod tests {
             let (nx, ny) = (-dv / len, du / len);
             let rho = nx * a.0 + ny * a.1;
             if rho < 0.0 {
-                ImageLine { theta: wrap_angle((ny).atan2(nx) + core::f64::consts::PI), rho: -rho }
+                ImageLine {
+                    theta: wrap_angle((ny).atan2(nx) + core::f64::consts::PI),
+                    rho: -rho,
+                }
             } else {
-                ImageLine { theta: ny.atan2(nx), rho }
+                ImageLine {
+                    theta: ny.atan2(nx),
+                    rho,
+                }
             }
         };
         let faces = [
@@ -484,8 +529,14 @@ mod tests {
         let segs = proc.segments();
         assert_eq!(segs.len(), 3, "{segs:?}");
         for (seg, truth) in segs.iter().zip(faces) {
-            assert!(wrap_angle(seg.line.theta - truth.theta).abs() < 2e-3, "{seg:?} vs {truth:?}");
-            assert!((seg.line.rho - truth.rho).abs() < 0.5, "{seg:?} vs {truth:?}");
+            assert!(
+                wrap_angle(seg.line.theta - truth.theta).abs() < 2e-3,
+                "{seg:?} vs {truth:?}"
+            );
+            assert!(
+                (seg.line.rho - truth.rho).abs() < 0.5,
+                "{seg:?} vs {truth:?}"
+            );
         }
     }
 
@@ -493,13 +544,27 @@ mod tests {
     fn tracking_follows_the_nearest_segment_and_reports_loss() {
         let mut proc = ProfileProcessor::new(ProfileConfig::default());
         let mut noise = Noise(3);
-        let a = ImageLine { theta: 0.2, rho: 200.0 };
-        proc.seed_tracking(ImageLine { theta: 0.21, rho: 205.0 });
-        let fit = proc.process(&profile_on(a, 0..200, &mut noise, 0.0)).unwrap();
+        let a = ImageLine {
+            theta: 0.2,
+            rho: 200.0,
+        };
+        proc.seed_tracking(ImageLine {
+            theta: 0.21,
+            rho: 205.0,
+        });
+        let fit = proc
+            .process(&profile_on(a, 0..200, &mut noise, 0.0))
+            .unwrap();
         assert!((fit.line.theta - 0.2).abs() < 1e-9);
         // A line far outside the gate is not silently accepted.
-        let far = ImageLine { theta: 1.2, rho: 50.0 };
-        assert_eq!(proc.process(&profile_on(far, 0..200, &mut noise, 0.0)), Err(ProfileError::TrackLost));
+        let far = ImageLine {
+            theta: 1.2,
+            rho: 50.0,
+        };
+        assert_eq!(
+            proc.process(&profile_on(far, 0..200, &mut noise, 0.0)),
+            Err(ProfileError::TrackLost)
+        );
     }
 
     #[test]

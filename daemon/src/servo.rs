@@ -20,7 +20,10 @@ use crate::jacobian::stripe_jacobian;
 use crate::normal::{NormalConfig, NormalEstimator};
 use crate::profile::{ProfileConfig, ProfileError, ProfileProcessor};
 use crate::sheet::LightSheet;
-use ipc_types::{Counters, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState, ServoStatus, StripeSample};
+use ipc_types::{
+    Counters, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState, ServoStatus,
+    StripeSample,
+};
 use nalgebra::{Vector2, Vector3, Vector6};
 
 /// One light sheet of the head, by calibration or by plane.
@@ -48,15 +51,24 @@ impl SheetConfig {
     /// The sheet `n_sᵀP = z0`.
     #[must_use]
     pub const fn plane(normal: [f64; 3], z0_m: f64) -> Self {
-        Self { normal: Some(normal), z0_m: Some(z0_m), alpha_rad: None, beta_rad: None, baseline_m: None }
+        Self {
+            normal: Some(normal),
+            z0_m: Some(z0_m),
+            alpha_rad: None,
+            beta_rad: None,
+            baseline_m: None,
+        }
     }
 
     /// Validates and builds the sheet; `key` is this entry's dotted key.
     pub fn build(&self, key: &str) -> Result<LightSheet, ConfigError> {
         let sheet = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
-            (Some(n), Some(z0), None, None) => LightSheet { normal: Vector3::from(n), z0 },
+            (Some(n), Some(z0), None, None) => LightSheet {
+                normal: Vector3::from(n),
+                z0,
+            },
             (None, None, Some(alpha), Some(y0)) => {
-                in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.5707)?;
+                in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.57)?;
                 in_range_open_low(&format!("{key}.baseline_m"), y0, 0.0, 10.0)?;
                 let beta = self.beta_rad.unwrap_or(0.0);
                 in_range(&format!("{key}.beta_rad"), beta, -1.5, 1.5)?;
@@ -70,7 +82,10 @@ impl SheetConfig {
             }
         };
         if !sheet.is_valid() {
-            return Err(ConfigError::new(key, "the sheet needs a finite non-zero normal and z0_m > 0"));
+            return Err(ConfigError::new(
+                key,
+                "the sheet needs a finite non-zero normal and z0_m > 0",
+            ));
         }
         Ok(sheet)
     }
@@ -115,7 +130,10 @@ pub struct AcquireConfig {
 
 impl Default for AcquireConfig {
     fn default() -> Self {
-        Self { amplitude_rad: 5f64.to_radians(), rate_hz: 0.5 }
+        Self {
+            amplitude_rad: 5f64.to_radians(),
+            rate_hz: 0.5,
+        }
     }
 }
 
@@ -135,8 +153,29 @@ pub struct ToleranceConfig {
 
 impl Default for ToleranceConfig {
     fn default() -> Self {
-        Self { tau_fraction: 0.02, theta_rad: 0.5f64.to_radians(), rho_px: 1.0, hold_samples: 50 }
+        Self {
+            tau_fraction: 0.02,
+            theta_rad: 0.5f64.to_radians(),
+            rho_px: 1.0,
+            hold_samples: 50,
+        }
     }
+}
+
+/// What the quaternion law's rotation servoes (method.md §5.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RotationError {
+    /// The paper's literal law: ω = J_ω⁺(−λ_r (L − L*) − J_v v). While τ ≠ τ*
+    /// part of L − L* is caused by the distance alone, and the law turns the
+    /// camera to chase it; on a triangulating head (ρ is mostly range) this
+    /// asks for large rotations and can lose the stripe.
+    Paper,
+    /// The same law on the range-compensated error: the model's distance-only
+    /// offset L(n̂, r) − L(n̂, r*) is removed from L − L*, and J_ω is taken at
+    /// r*; the translation term then cancels exactly. At τ = τ* it is the
+    /// paper's law; before, rotation servoes only the orientation.
+    RangeCompensated,
 }
 
 /// How the servo knows the camera intrinsics.
@@ -171,6 +210,9 @@ pub struct ServoConfig {
     pub v_max_m_s: f64,
     /// |ω| limit, rad/s (`inf`: none).
     pub w_max_rad_s: f64,
+    /// What the quaternion law's rotation servoes.
+    #[serde(default = "range_compensated")]
+    pub rotation_error: RotationError,
     /// Relative damping μ of the pseudo-inverses.
     #[serde(default = "default_damping")]
     pub damping: f64,
@@ -200,6 +242,9 @@ pub struct ServoConfig {
 const fn desired() -> IbvsVariant {
     IbvsVariant::Desired
 }
+const fn range_compensated() -> RotationError {
+    RotationError::RangeCompensated
+}
 const fn known() -> IntrinsicsMode {
     IntrinsicsMode::Known
 }
@@ -214,21 +259,32 @@ impl ServoConfig {
     /// method.md §7 `workcell`, given both sheets' goal features.
     #[must_use]
     pub fn workcell(goal_features: Vec<[f64; 2]>) -> Self {
-        let sheets = [LightSheet::crossing_axis(0.05, 0.3, false), LightSheet::crossing_axis(0.05, 0.3, true)]
-            .iter()
-            .take(goal_features.len())
-            .map(|s| SheetConfig::plane(s.normal.into(), s.z0))
-            .collect();
+        let sheets = [
+            LightSheet::crossing_axis(0.05, 0.3, false),
+            LightSheet::crossing_axis(0.05, 0.3, true),
+        ]
+        .iter()
+        .take(goal_features.len())
+        .map(|s| SheetConfig::plane(s.normal.into(), s.z0))
+        .collect();
         Self {
             controller: ControllerKind::Quaternion,
             ibvs_variant: IbvsVariant::Desired,
             intrinsics_mode: IntrinsicsMode::Known,
             intrinsics: [600.0, 600.0, 320.0, 240.0],
             sheets,
-            goal: GoalConfig { distance_m: 0.25, tau: 1.0, features: goal_features },
-            gains: Gains { translation_per_s: 0.5, rotation_per_s: 0.5 },
+            goal: GoalConfig {
+                distance_m: 0.25,
+                tau: 1.0,
+                features: goal_features,
+            },
+            gains: Gains {
+                translation_per_s: 0.5,
+                rotation_per_s: 0.5,
+            },
             v_max_m_s: 0.25,
             w_max_rad_s: 1.0,
+            rotation_error: RotationError::RangeCompensated,
             damping: default_damping(),
             max_range_m: 5.0,
             normal_prior_in_world: None,
@@ -257,15 +313,34 @@ impl ServoConfig {
         if self.goal.features.len() != self.sheets.len() {
             return Err(ConfigError::new(
                 k("goal.features"),
-                format!("needs one [theta_rad, rho_px] per sheet: {} sheets, {} given", self.sheets.len(), self.goal.features.len()),
+                format!(
+                    "needs one [theta_rad, rho_px] per sheet: {} sheets, {} given",
+                    self.sheets.len(),
+                    self.goal.features.len()
+                ),
             ));
         }
         for (i, f) in self.goal.features.iter().enumerate() {
-            in_range(&k(&format!("goal.features[{i}][0]")), f[0], -core::f64::consts::PI, core::f64::consts::PI)?;
+            in_range(
+                &k(&format!("goal.features[{i}][0]")),
+                f[0],
+                -core::f64::consts::PI,
+                core::f64::consts::PI,
+            )?;
             in_range(&k(&format!("goal.features[{i}][1]")), f[1], 0.0, 1e6)?;
         }
-        in_range_open_low(&k("gains.translation_per_s"), self.gains.translation_per_s, 0.0, 1000.0)?;
-        in_range_open_low(&k("gains.rotation_per_s"), self.gains.rotation_per_s, 0.0, 1000.0)?;
+        in_range_open_low(
+            &k("gains.translation_per_s"),
+            self.gains.translation_per_s,
+            0.0,
+            1000.0,
+        )?;
+        in_range_open_low(
+            &k("gains.rotation_per_s"),
+            self.gains.rotation_per_s,
+            0.0,
+            1000.0,
+        )?;
         positive_or_inf(&k("v_max_m_s"), self.v_max_m_s)?;
         positive_or_inf(&k("w_max_rad_s"), self.w_max_rad_s)?;
         in_range(&k("damping"), self.damping, 0.0, 1.0)?;
@@ -273,24 +348,77 @@ impl ServoConfig {
         if let Some(n) = self.normal_prior_in_world
             && !(n.iter().all(|c| c.is_finite()) && Vector3::from(n).norm() > 1e-9)
         {
-            return Err(ConfigError::new(k("normal_prior_in_world"), "must be a finite non-zero vector"));
+            return Err(ConfigError::new(
+                k("normal_prior_in_world"),
+                "must be a finite non-zero vector",
+            ));
         }
-        in_range(&k("acquire.amplitude_rad"), self.acquire.amplitude_rad, 0.0, 0.5)?;
+        in_range(
+            &k("acquire.amplitude_rad"),
+            self.acquire.amplitude_rad,
+            0.0,
+            0.5,
+        )?;
         in_range_open_low(&k("acquire.rate_hz"), self.acquire.rate_hz, 0.0, 50.0)?;
-        in_range_open_low(&k("tolerance.tau_fraction"), self.tolerance.tau_fraction, 0.0, 1.0)?;
-        in_range_open_low(&k("tolerance.theta_rad"), self.tolerance.theta_rad, 0.0, 1.0)?;
+        in_range_open_low(
+            &k("tolerance.tau_fraction"),
+            self.tolerance.tau_fraction,
+            0.0,
+            1.0,
+        )?;
+        in_range_open_low(
+            &k("tolerance.theta_rad"),
+            self.tolerance.theta_rad,
+            0.0,
+            1.0,
+        )?;
         in_range_open_low(&k("tolerance.rho_px"), self.tolerance.rho_px, 0.0, 1e4)?;
-        count_in_range(&k("tolerance.hold_samples"), self.tolerance.hold_samples, 1, 1_000_000)?;
+        count_in_range(
+            &k("tolerance.hold_samples"),
+            self.tolerance.hold_samples,
+            1,
+            1_000_000,
+        )?;
         let p = &self.profile;
-        in_range_open_low(&k("profile.split_threshold_px"), p.split_threshold_px, 0.0, 1e3)?;
-        in_range_open_low(&k("profile.inlier_threshold_px"), p.inlier_threshold_px, 0.0, 1e3)?;
-        in_range_open_low(&k("profile.outlier_threshold_px"), p.outlier_threshold_px, 0.0, 1e3)?;
-        count_in_range(&k("profile.min_segment_points"), p.min_segment_points, 2, MAX_POINTS)?;
+        in_range_open_low(
+            &k("profile.split_threshold_px"),
+            p.split_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low(
+            &k("profile.inlier_threshold_px"),
+            p.inlier_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low(
+            &k("profile.outlier_threshold_px"),
+            p.outlier_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        count_in_range(
+            &k("profile.min_segment_points"),
+            p.min_segment_points,
+            2,
+            MAX_POINTS,
+        )?;
         in_range_open_low(&k("profile.gate_theta_rad"), p.gate_theta_rad, 0.0, 4.0)?;
         in_range_open_low(&k("profile.gate_rho_px"), p.gate_rho_px, 0.0, 1e6)?;
         in_range(&k("profile.noise_floor_px"), p.noise_floor_px, 0.0, 100.0)?;
-        in_range_open_low(&k("normal.forget_time_s"), self.normal.forget_time_s, 0.0, 1e6)?;
-        in_range_open_low(&k("normal.observability_threshold"), self.normal.observability_threshold, 0.0, 1.0)?;
+        in_range_open_low(
+            &k("normal.forget_time_s"),
+            self.normal.forget_time_s,
+            0.0,
+            1e6,
+        )?;
+        in_range_open_low(
+            &k("normal.observability_threshold"),
+            self.normal.observability_threshold,
+            0.0,
+            1.0,
+        )?;
         let kf = &self.kf;
         in_range_open_low(&k("kf.initial_variance"), kf.initial_variance, 0.0, 1e12)?;
         in_range(&k("kf.process_variance"), kf.process_variance, 0.0, 1e12)?;
@@ -385,7 +513,9 @@ impl Output {
         status.state = self.state as u32;
         status.sheet_count = r.sheets as u32;
         status.features.copy_from_slice(r.features.as_slice());
-        status.features_goal.copy_from_slice(r.features_goal.as_slice());
+        status
+            .features_goal
+            .copy_from_slice(r.features_goal.as_slice());
         status.tau = r.tau;
         status.tau_goal = r.tau_goal;
         status.distance_m = r.distance_m;
@@ -413,6 +543,7 @@ enum Mode {
 pub struct Servo {
     controller: ControllerKind,
     ibvs_variant: IbvsVariant,
+    rotation_error: RotationError,
     intrinsics: Intrinsics,
     sheets: [LightSheet; MAX_SHEETS],
     sheet_count: usize,
@@ -447,24 +578,39 @@ impl Servo {
     pub fn new(config: &ServoConfig) -> Result<Self, ConfigError> {
         config.validate("servo")?;
         let intrinsics = Intrinsics::from_array(config.intrinsics);
-        let mut sheets = [LightSheet { normal: Vector3::z(), z0: 1.0 }; MAX_SHEETS];
+        let mut sheets = [LightSheet {
+            normal: Vector3::z(),
+            z0: 1.0,
+        }; MAX_SHEETS];
         for (i, s) in config.sheets.iter().enumerate() {
             sheets[i] = s.build(&format!("servo.sheets[{i}]"))?;
         }
         let sheet_count = config.sheets.len();
         let mut goal = LineFeatures::zeros();
-        let mut goal_lines_normalised = [ImageLine { theta: 0.0, rho: 0.0 }; MAX_SHEETS];
+        let mut goal_lines_normalised = [ImageLine {
+            theta: 0.0,
+            rho: 0.0,
+        }; MAX_SHEETS];
         for (i, f) in config.goal.features.iter().enumerate() {
             goal[2 * i] = f[0];
             goal[2 * i + 1] = f[1];
             goal_lines_normalised[i] = intrinsics
-                .line_to_normalised(&ImageLine { theta: f[0], rho: f[1] })
-                .ok_or_else(|| ConfigError::new(format!("servo.goal.features[{i}]"), "not a valid image line"))?;
+                .line_to_normalised(&ImageLine {
+                    theta: f[0],
+                    rho: f[1],
+                })
+                .ok_or_else(|| {
+                    ConfigError::new(
+                        format!("servo.goal.features[{i}]"),
+                        "not a valid image line",
+                    )
+                })?;
         }
         let prior = config.normal_prior_in_world.map(Vector3::from);
         let mut servo = Self {
             controller: config.controller,
             ibvs_variant: config.ibvs_variant,
+            rotation_error: config.rotation_error,
             intrinsics,
             sheets,
             sheet_count,
@@ -500,7 +646,10 @@ impl Servo {
         if sheet_count >= 2 {
             // Two sheets fix the goal normal: the pair of roots that agree.
             let n = servo.goal_normal(None).ok_or_else(|| {
-                ConfigError::new("servo.goal.features", "no face normal produces these goal features at this distance")
+                ConfigError::new(
+                    "servo.goal.features",
+                    "no face normal produces these goal features at this distance",
+                )
             })?;
             servo.goal_interaction = Some(servo.interaction_at(&n, servo.goal_distance_m));
         } else if servo.goal_normal(Some(&Vector3::z())).is_none() {
@@ -538,12 +687,16 @@ impl Servo {
     /// The goal face normal in the camera frame implied by the goal features.
     /// With one sheet there are two roots; `hint` picks the nearer.
     fn goal_normal(&self, hint: Option<&Vector3<f64>>) -> Option<Vector3<f64>> {
-        let roots0 = self.sheets[0].normals_for_line(&self.goal_lines_normalised[0], self.goal_distance_m)?;
+        let roots0 = self.sheets[0]
+            .normals_for_line(&self.goal_lines_normalised[0], self.goal_distance_m)?;
         if self.sheet_count == 1 {
             let h = hint?;
-            return roots0.into_iter().min_by(|a, b| (a - h).norm().total_cmp(&(b - h).norm()));
+            return roots0
+                .into_iter()
+                .min_by(|a, b| (a - h).norm().total_cmp(&(b - h).norm()));
         }
-        let roots1 = self.sheets[1].normals_for_line(&self.goal_lines_normalised[1], self.goal_distance_m)?;
+        let roots1 = self.sheets[1]
+            .normals_for_line(&self.goal_lines_normalised[1], self.goal_distance_m)?;
         let mut best: Option<(f64, Vector3<f64>)> = None;
         for a in &roots0 {
             for b in &roots1 {
@@ -566,9 +719,22 @@ impl Servo {
         Some((jv, jw))
     }
 
+    /// The model's pixel (θ, ρ) per sheet at face (n, r).
+    fn model_features(&self, n: &Vector3<f64>, r: f64) -> Option<LineFeatures> {
+        let mut out = LineFeatures::zeros();
+        for s in 0..self.sheet_count {
+            let j = stripe_jacobian(&self.sheets[s], n, r, Some(&self.intrinsics))?;
+            out[2 * s] = j.line.theta;
+            out[2 * s + 1] = j.line.rho;
+        }
+        Some(out)
+    }
+
     fn interaction_at(&self, n: &Vector3<f64>, r: f64) -> Interaction {
         self.stacked_jacobians(n, r)
-            .map_or_else(Interaction::zeros, |(jv, jw)| interaction_matrix(&jv, &jw, n, self.goal_distance_m))
+            .map_or_else(Interaction::zeros, |(jv, jw)| {
+                interaction_matrix(&jv, &jw, n, self.goal_distance_m)
+            })
     }
 
     fn reject(&mut self, why: Rejection) -> Output {
@@ -580,11 +746,19 @@ impl Servo {
             Rejection::RobotState => self.counters.rejected_robot_state += 1,
             Rejection::Profile(_) => self.counters.rejected_profile += 1,
         }
-        Output { twist: CameraTwist::zero(), halt: true, state: ServoState::Halted, rejection: Some(why), report: self.report }
+        Output {
+            twist: CameraTwist::zero(),
+            halt: true,
+            state: ServoState::Halted,
+            rejection: Some(why),
+            report: self.report,
+        }
     }
 
     fn validate(&self, sample: &StripeSample, robot: &RobotState) -> Result<(), Rejection> {
-        if sample.header.layout_version != LAYOUT_VERSION || robot.header.layout_version != LAYOUT_VERSION {
+        if sample.header.layout_version != LAYOUT_VERSION
+            || robot.header.layout_version != LAYOUT_VERSION
+        {
             return Err(Rejection::Layout);
         }
         if sample.sheet_count as usize != self.sheet_count {
@@ -592,19 +766,32 @@ impl Servo {
         }
         for profile in &sample.sheets[..self.sheet_count] {
             let points = profile.points().ok_or(Rejection::Capacity)?;
-            if !points.iter().all(|p| p.u.is_finite() && p.v.is_finite() && p.intensity.is_finite()) {
+            if !points
+                .iter()
+                .all(|p| p.u.is_finite() && p.v.is_finite() && p.intensity.is_finite())
+            {
                 return Err(Rejection::NonFinite);
             }
         }
-        if self.last_time_ns.is_some_and(|t| sample.header.sim_time_ns < t) {
+        if self
+            .last_time_ns
+            .is_some_and(|t| sample.header.sim_time_ns < t)
+        {
             return Err(Rejection::Backwards);
         }
         let pose = &robot.camera_in_world;
-        if quaternion_from_wxyz(&pose.orientation_wxyz).is_none() || !pose.position_m.iter().all(|c| c.is_finite()) {
+        if quaternion_from_wxyz(&pose.orientation_wxyz).is_none()
+            || !pose.position_m.iter().all(|c| c.is_finite())
+        {
             return Err(Rejection::RobotState);
         }
         let t = &robot.twist_in_camera;
-        if !t.linear_m_s.iter().chain(&t.angular_rad_s).all(|c| c.is_finite()) {
+        if !t
+            .linear_m_s
+            .iter()
+            .chain(&t.angular_rad_s)
+            .all(|c| c.is_finite())
+        {
             return Err(Rejection::RobotState);
         }
         Ok(())
@@ -616,7 +803,8 @@ impl Servo {
         if let Err(why) = self.validate(sample, robot) {
             return self.reject(why);
         }
-        let Some(orientation) = quaternion_from_wxyz(&robot.camera_in_world.orientation_wxyz) else {
+        let Some(orientation) = quaternion_from_wxyz(&robot.camera_in_world.orientation_wxyz)
+        else {
             return self.reject(Rejection::RobotState);
         };
         let time_ns = sample.header.sim_time_ns;
@@ -656,8 +844,14 @@ impl Servo {
         self.counters.samples_used += 1;
         self.report.features = features;
 
-        let estimate = self.normal.update(time_s, &orientation, &directions[..self.sheet_count], &mean_points[0]);
-        let usable = estimate.filter(|e| e.observed || self.normal.ever_observed() || self.has_prior);
+        let estimate = self.normal.update(
+            time_s,
+            &orientation,
+            &directions[..self.sheet_count],
+            &mean_points[0],
+        );
+        let usable =
+            estimate.filter(|e| e.observed || self.normal.ever_observed() || self.has_prior);
         let Some(estimate) = usable else {
             // The normal is not observable yet: roll about the optical axis.
             let since_s = match self.mode {
@@ -668,10 +862,19 @@ impl Servo {
             self.report.observability = estimate.map_or(0.0, |e| e.observability);
             let omega = 2.0 * core::f64::consts::PI * self.acquire.rate_hz;
             let roll = self.acquire.amplitude_rad * omega * (omega * (time_s - since_s)).cos();
-            let mut twist = CameraTwist { v: Vector3::zeros(), w: Vector3::new(0.0, 0.0, roll) };
+            let mut twist = CameraTwist {
+                v: Vector3::zeros(),
+                w: Vector3::new(0.0, 0.0, roll),
+            };
             saturate(&mut twist, self.v_max, self.w_max);
             self.previous = None;
-            return Output { twist, halt: false, state: ServoState::Acquiring, rejection: None, report: self.report };
+            return Output {
+                twist,
+                halt: false,
+                state: ServoState::Acquiring,
+                rejection: None,
+                report: self.report,
+            };
         };
 
         let normal_w = estimate.normal_in_world;
@@ -693,10 +896,14 @@ impl Servo {
             line_error[2 * s] = wrap_angle(line_error[2 * s]);
         }
         let mut error = FeatureVector::zeros();
-        error.fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0).copy_from(&line_error);
+        error
+            .fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0)
+            .copy_from(&line_error);
         error[FEATURES - 1] = tau - self.tau_goal;
         let mut s_now = FeatureVector::zeros();
-        s_now.fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0).copy_from(&features);
+        s_now
+            .fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0)
+            .copy_from(&features);
         s_now[FEATURES - 1] = tau;
 
         let Some((j_v, j_w)) = self.stacked_jacobians(&normal_c, distance) else {
@@ -708,27 +915,53 @@ impl Servo {
         }
         let goal_interaction = self.goal_interaction.unwrap_or_else(Interaction::zeros);
         let (mut twist, cond) = match self.controller {
-            ControllerKind::Quaternion => quaternion_law(
-                &normal_c,
-                tau,
-                self.tau_goal,
-                self.goal_distance_m,
-                &line_error,
-                &j_v,
-                &j_w,
-                self.gains,
-                self.sheet_count,
-                self.damping,
-            ),
+            ControllerKind::Quaternion => {
+                let (err, jv, jw) = match self.rotation_error {
+                    RotationError::Paper => (line_error, j_v, j_w),
+                    RotationError::RangeCompensated => {
+                        let r_goal = self.goal_distance_m * self.tau_goal;
+                        let (Some(at_r), Some(at_goal)) = (
+                            self.model_features(&normal_c, distance),
+                            self.model_features(&normal_c, r_goal),
+                        ) else {
+                            return self.reject(Rejection::Profile(ProfileError::Degenerate));
+                        };
+                        let mut err = line_error - (at_r - at_goal);
+                        for s in 0..self.sheet_count {
+                            err[2 * s] = wrap_angle(err[2 * s]);
+                        }
+                        let Some((_, jw_goal)) = self.stacked_jacobians(&normal_c, r_goal) else {
+                            return self.reject(Rejection::Profile(ProfileError::Degenerate));
+                        };
+                        (err, LineJacobian::zeros(), jw_goal)
+                    }
+                };
+                quaternion_law(
+                    &normal_c,
+                    tau,
+                    self.tau_goal,
+                    self.goal_distance_m,
+                    &err,
+                    &jv,
+                    &jw,
+                    self.gains,
+                    self.sheet_count,
+                    self.damping,
+                )
+            }
             ControllerKind::Ibvs => {
                 let l = match self.ibvs_variant {
                     IbvsVariant::Desired => goal_interaction,
-                    IbvsVariant::Current => interaction_matrix(&j_v, &j_w, &normal_c, self.goal_distance_m),
+                    IbvsVariant::Current => {
+                        interaction_matrix(&j_v, &j_w, &normal_c, self.goal_distance_m)
+                    }
                 };
                 ibvs_law(&l, &error, self.gains.0, self.sheet_count, self.damping)
             }
             ControllerKind::IbvsKf => {
-                let kf = self.kf.get_or_insert_with(|| KalmanJacobian::new(self.kf_config, &goal_interaction));
+                let kf = self
+                    .kf
+                    .get_or_insert_with(|| KalmanJacobian::new(self.kf_config, &goal_interaction));
                 if let Some((previous, previous_ns)) = self.previous {
                     let dt = time_ns.saturating_sub(previous_ns) as f64 * 1e-9;
                     let t = &robot.twist_in_camera;
@@ -750,7 +983,13 @@ impl Servo {
                     active[FEATURES - 1] = true;
                     kf.update(&ds, &dx, &active);
                 }
-                ibvs_law(kf.jacobian(), &error, self.gains.0, self.sheet_count, self.damping)
+                ibvs_law(
+                    kf.jacobian(),
+                    &error,
+                    self.gains.0,
+                    self.sheet_count,
+                    self.damping,
+                )
             }
         };
         self.previous = Some((s_now, time_ns));
@@ -768,7 +1007,8 @@ impl Servo {
         for s in 0..self.sheet_count {
             let (dt, dr) = (line_error[2 * s].abs(), line_error[2 * s + 1].abs());
             inside &= dt <= self.tolerance.theta_rad && dr <= self.tolerance.rho_px;
-            outside_twice |= dt > 2.0 * self.tolerance.theta_rad || dr > 2.0 * self.tolerance.rho_px;
+            outside_twice |=
+                dt > 2.0 * self.tolerance.theta_rad || dr > 2.0 * self.tolerance.rho_px;
         }
         self.inside_tolerance = if inside { self.inside_tolerance + 1 } else { 0 };
         self.mode = match self.mode {
@@ -776,6 +1016,12 @@ impl Servo {
             _ if self.inside_tolerance >= self.tolerance.hold_samples => Mode::Converged,
             _ => Mode::Servoing,
         };
-        Output { twist, halt: false, state: self.state(), rejection: None, report: self.report }
+        Output {
+            twist,
+            halt: false,
+            state: self.state(),
+            rejection: None,
+            report: self.report,
+        }
     }
 }

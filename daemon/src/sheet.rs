@@ -32,7 +32,10 @@ impl LightSheet {
     #[must_use]
     pub fn from_calibration(alpha_rad: f64, beta_rad: f64, baseline_m: f64) -> Self {
         let t = alpha_rad.tan();
-        Self { normal: Vector3::new(-t, -t * beta_rad.tan(), 1.0), z0: baseline_m * t }
+        Self {
+            normal: Vector3::new(-t, -t * beta_rad.tan(), 1.0),
+            z0: baseline_m * t,
+        }
     }
 
     /// A sheet whose laser sits `baseline_m` from the camera centre along the
@@ -41,8 +44,15 @@ impl LightSheet {
     #[must_use]
     pub fn crossing_axis(baseline_m: f64, crossing_m: f64, vertical: bool) -> Self {
         let t = crossing_m / baseline_m;
-        let normal = if vertical { Vector3::new(0.0, -t, 1.0) } else { Vector3::new(-t, 0.0, 1.0) };
-        Self { normal, z0: crossing_m }
+        let normal = if vertical {
+            Vector3::new(0.0, -t, 1.0)
+        } else {
+            Vector3::new(-t, 0.0, 1.0)
+        };
+        Self {
+            normal,
+            z0: crossing_m,
+        }
     }
 
     /// Whether the sheet is usable: finite, z0 > 0, a non-zero normal.
@@ -77,13 +87,21 @@ impl LightSheet {
     /// Homogeneous coefficients of the stripe's normalised image line on the
     /// face `nᵀP = r`: ℓ = r n_s − z0 n.
     #[must_use]
-    pub fn stripe_homogeneous(&self, face_normal: &Vector3<f64>, face_distance_m: f64) -> Vector3<f64> {
+    pub fn stripe_homogeneous(
+        &self,
+        face_normal: &Vector3<f64>,
+        face_distance_m: f64,
+    ) -> Vector3<f64> {
         self.normal * face_distance_m - face_normal * self.z0
     }
 
     /// The stripe's normalised image line on the face `nᵀP = r`.
     #[must_use]
-    pub fn stripe_line(&self, face_normal: &Vector3<f64>, face_distance_m: f64) -> Option<ImageLine> {
+    pub fn stripe_line(
+        &self,
+        face_normal: &Vector3<f64>,
+        face_distance_m: f64,
+    ) -> Option<ImageLine> {
         ImageLine::from_homogeneous(&self.stripe_homogeneous(face_normal, face_distance_m))
             .map(|(l, _)| l)
     }
@@ -99,7 +117,11 @@ impl LightSheet {
     /// distance r (method.md §3, seeding from goal features): solves
     /// r n_s − z0 n = k ℓ̂ for |n| = 1. `None` when no real root exists.
     #[must_use]
-    pub fn normals_for_line(&self, line: &ImageLine, face_distance_m: f64) -> Option<[Vector3<f64>; 2]> {
+    pub fn normals_for_line(
+        &self,
+        line: &ImageLine,
+        face_distance_m: f64,
+    ) -> Option<[Vector3<f64>; 2]> {
         let lh = line.homogeneous();
         let a = lh.norm_squared();
         let b = -2.0 * face_distance_m * self.normal.dot(&lh);
@@ -118,12 +140,23 @@ impl LightSheet {
 mod tests {
     use super::*;
 
-    fn brute_force_hit(sheet: &LightSheet, n: &Vector3<f64>, r: f64, fixed: f64) -> Option<Vector3<f64>> {
+    fn brute_force_hit(
+        sheet: &LightSheet,
+        n: &Vector3<f64>,
+        r: f64,
+        fixed: f64,
+    ) -> Option<Vector3<f64>> {
         // Along the image row (or column) `fixed`: find the other coordinate
         // where the pixel ray meets the sheet and the face at the same depth,
         // by bisection on the depth gap.
         let rows = sheet.normal.x.abs() >= sheet.normal.y.abs();
-        let ray = |t: f64| if rows { Vector3::new(t, fixed, 1.0) } else { Vector3::new(fixed, t, 1.0) };
+        let ray = |t: f64| {
+            if rows {
+                Vector3::new(t, fixed, 1.0)
+            } else {
+                Vector3::new(fixed, t, 1.0)
+            }
+        };
         let depth_gap = |y: f64| {
             let m = ray(y);
             sheet.z0 / sheet.normal.dot(&m) - r / n.dot(&m)
@@ -133,7 +166,9 @@ mod tests {
         let steps = 4000;
         let at = |i: i32| -2.0 + 4.0 * f64::from(i) / f64::from(steps);
         let i = (0..steps).find(|&i| {
-            front(at(i)) && front(at(i + 1)) && depth_gap(at(i)).signum() != depth_gap(at(i + 1)).signum()
+            front(at(i))
+                && front(at(i + 1))
+                && depth_gap(at(i)).signum() != depth_gap(at(i + 1)).signum()
         })?;
         let (mut lo, mut hi) = (at(i), at(i + 1));
         for _ in 0..200 {
@@ -155,9 +190,14 @@ mod tests {
         let n = Vector3::new(0.2, -0.1, 1.0).normalize();
         let r = 0.3;
         let mut hits = 0;
-        for (s, xs) in [(sheet_v, [-0.3, -0.1, 0.0, 0.15, 0.3]), (sheet, [-0.3, -0.1, 0.0, 0.15, 0.3])] {
+        for (s, xs) in [
+            (sheet_v, [-0.3, -0.1, 0.0, 0.15, 0.3]),
+            (sheet, [-0.3, -0.1, 0.0, 0.15, 0.3]),
+        ] {
             for x in xs {
-                let Some(p) = brute_force_hit(&s, &n, r, x) else { continue };
+                let Some(p) = brute_force_hit(&s, &n, r, x) else {
+                    continue;
+                };
                 hits += 1;
                 let (mx, my) = (p.x / p.z, p.y / p.z);
                 let q = s.reverse_project(mx, my, 10.0).unwrap();
@@ -177,8 +217,14 @@ mod tests {
     fn rays_behind_or_beyond_are_refused() {
         let s = LightSheet::crossing_axis(0.05, 0.3, false);
         // n_sᵀm = -6x + 1 ≤ 0 for x ≥ 1/6.
-        assert_eq!(s.reverse_project(0.2, 0.0, 10.0), Err(ReverseProjectionError::RayMissesSheet));
-        assert_eq!(s.reverse_project(0.16, 0.0, 1.0), Err(ReverseProjectionError::OutOfRange));
+        assert_eq!(
+            s.reverse_project(0.2, 0.0, 10.0),
+            Err(ReverseProjectionError::RayMissesSheet)
+        );
+        assert_eq!(
+            s.reverse_project(0.16, 0.0, 1.0),
+            Err(ReverseProjectionError::OutOfRange)
+        );
     }
 
     #[test]
@@ -187,7 +233,10 @@ mod tests {
         let n = Vector3::new(0.569, 0.176, 0.803).normalize();
         let line = s.stripe_line(&n, 2.0).unwrap();
         let roots = s.normals_for_line(&line, 2.0).unwrap();
-        let best = roots.iter().map(|c| (c - n).norm()).fold(f64::INFINITY, f64::min);
+        let best = roots
+            .iter()
+            .map(|c| (c - n).norm())
+            .fold(f64::INFINITY, f64::min);
         assert!(best < 1e-9, "{roots:?}");
         for c in roots {
             assert!((c.norm() - 1.0).abs() < 1e-9);

@@ -109,7 +109,13 @@ impl Header {
     /// A header of the current layout.
     #[must_use]
     pub const fn new(seq: u64, stamp_ns: u64, sim_time_ns: u64) -> Self {
-        Self { seq, stamp_ns, sim_time_ns, layout_version: LAYOUT_VERSION, reserved: 0 }
+        Self {
+            seq,
+            stamp_ns,
+            sim_time_ns,
+            layout_version: LAYOUT_VERSION,
+            reserved: 0,
+        }
     }
 }
 
@@ -141,9 +147,16 @@ pub struct SheetProfile {
     pub points: [StripePoint; MAX_POINTS],
 }
 
+// Default is the zeroed profile; the array is built in place by the caller
+// (shared memory or a Box), large on the stack by design.
+#[allow(clippy::large_stack_arrays)]
 impl Default for SheetProfile {
     fn default() -> Self {
-        Self { sheet_id: 0, point_count: 0, points: [StripePoint::default(); MAX_POINTS] }
+        Self {
+            sheet_id: 0,
+            point_count: 0,
+            points: [StripePoint::default(); MAX_POINTS],
+        }
     }
 }
 
@@ -170,6 +183,7 @@ pub struct StripeSample {
     pub sheets: [SheetProfile; MAX_SHEETS],
 }
 
+#[allow(clippy::large_stack_arrays)]
 impl Default for StripeSample {
     fn default() -> Self {
         Self {
@@ -194,7 +208,10 @@ pub struct Pose {
 
 impl Default for Pose {
     fn default() -> Self {
-        Self { orientation_wxyz: [1.0, 0.0, 0.0, 0.0], position_m: [0.0; 3] }
+        Self {
+            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            position_m: [0.0; 3],
+        }
     }
 }
 
@@ -432,10 +449,19 @@ mod tests {
     #[test]
     fn service_names_are_namespaced() {
         let mut buf = [0u8; MAX_SERVICE_NAME];
-        assert_eq!(service_name("reach", service::STRIPE, &mut buf), Ok("reach/stripe"));
-        assert_eq!(service_name("", service::STRIPE, &mut buf), Err(ServiceNameError::EmptyNamespace));
+        assert_eq!(
+            service_name("reach", service::STRIPE, &mut buf),
+            Ok("reach/stripe")
+        );
+        assert_eq!(
+            service_name("", service::STRIPE, &mut buf),
+            Err(ServiceNameError::EmptyNamespace)
+        );
         let long = core::str::from_utf8(&[b'a'; MAX_SERVICE_NAME]).unwrap();
-        assert_eq!(service_name(long, service::STRIPE, &mut buf), Err(ServiceNameError::TooLong));
+        assert_eq!(
+            service_name(long, service::STRIPE, &mut buf),
+            Err(ServiceNameError::TooLong)
+        );
     }
 
     #[test]
@@ -453,7 +479,10 @@ mod tests {
             ]
         };
         for name in names {
-            assert!(name.as_bytes().ends_with(&suffix), "{name} lacks the layout version");
+            assert!(
+                name.as_bytes().ends_with(&suffix),
+                "{name} lacks the layout version"
+            );
             assert!(name.starts_with("reach."), "{name}");
         }
     }

@@ -1,1 +1,275 @@
-//! wip
+//! reach-sim's library: scenarios, the scene renderer, the robot, and the
+//! `Simulator` that ties them into one frame-by-frame emulator of the
+//! camera-laser head on a robot (architecture.md, reach-sim).
+//!
+//! The binary publishes what `Simulator` produces over iceoryx2; the
+//! in-process closed-loop tests and the benchmarks drive it directly.
+
+pub mod rng;
+pub mod robot;
+pub mod scenario;
+pub mod scene;
+
+use ipc_types::{Header, MAX_POINTS, Pose, RobotState, SimTruth, StripePoint, StripeSample, Twist};
+use nalgebra::{UnitQuaternion, Vector3};
+use reach::geometry::quaternion_to_wxyz;
+use rng::Rng;
+use robot::{Command, Robot};
+use scenario::{Scenario, World};
+use scene::{Peak, Renderer};
+
+/// Why a simulator could not start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SimError {
+    /// The scenario is invalid.
+    #[error(transparent)]
+    Config(#[from] reach::config::ConfigError),
+    /// The stripe is not on the grasping face at the start pose.
+    #[error(
+        "at the start pose sheet {sheet} shows {points} stripe points on the grasping face (need at least {needed}): move the start so the stripe is visible"
+    )]
+    StripeNotVisible {
+        /// Sheet index.
+        sheet: usize,
+        /// Points seen.
+        points: usize,
+        /// Points needed.
+        needed: usize,
+    },
+}
+
+/// Fewest grasping-face stripe points a start pose must show per sheet.
+pub const MIN_START_POINTS: usize = 8;
+
+/// The emulator state: robot pose, renderer, noise stream, clock.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    scenario: Scenario,
+    world: World,
+    robot: Robot,
+    renderer: Renderer,
+    rng: Rng,
+    encoder_rng: Rng,
+    peaks: Vec<Peak>,
+    tick: u64,
+    dt_ns: u64,
+    goal_features: Vec<[f64; 2]>,
+}
+
+fn pose_of(q: &UnitQuaternion<f64>, c: &Vector3<f64>) -> Pose {
+    Pose {
+        orientation_wxyz: quaternion_to_wxyz(q),
+        position_m: (*c).into(),
+    }
+}
+
+impl Simulator {
+    /// Builds the scene and places the robot at the start pose.
+    pub fn new(scenario: Scenario) -> Result<Self, SimError> {
+        scenario.validate()?;
+        let world = scenario.world()?;
+        let (q0, c0) = world.start;
+        let robot = Robot::new(scenario.robot, q0, c0);
+        let goal_features = scenario.goal_features(&world);
+        let dt_ns = (1e9 / scenario.control.rate_hz).round() as u64;
+        let mut sim = Self {
+            rng: Rng::new(scenario.seed),
+            encoder_rng: Rng::new(scenario.seed ^ 0xe4c0_de00),
+            scenario,
+            world,
+            robot,
+            renderer: Renderer::default(),
+            peaks: Vec::with_capacity(MAX_POINTS),
+            tick: 0,
+            dt_ns,
+            goal_features,
+        };
+        for sheet in 0..sim.world.sheets.len() {
+            let points = sim
+                .render_sheet_noise_free(sheet)
+                .iter()
+                .filter(|p| p.face == 0)
+                .count();
+            if points < MIN_START_POINTS {
+                return Err(SimError::StripeNotVisible {
+                    sheet,
+                    points,
+                    needed: MIN_START_POINTS,
+                });
+            }
+        }
+        Ok(sim)
+    }
+
+    /// The scenario.
+    #[must_use]
+    pub const fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// The built scene.
+    #[must_use]
+    pub const fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The robot.
+    #[must_use]
+    pub const fn robot(&self) -> &Robot {
+        &self.robot
+    }
+
+    /// Ticks advanced so far.
+    #[must_use]
+    pub const fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Sim time now, ns.
+    #[must_use]
+    pub const fn time_ns(&self) -> u64 {
+        self.tick * self.dt_ns
+    }
+
+    /// Control period, ns.
+    #[must_use]
+    pub const fn period_ns(&self) -> u64 {
+        self.dt_ns
+    }
+
+    /// Goal features per sheet.
+    #[must_use]
+    pub fn goal_features(&self) -> &[[f64; 2]] {
+        &self.goal_features
+    }
+
+    /// Renders one sheet without noise at the current pose (for tests and checks).
+    pub fn render_sheet_noise_free(&mut self, sheet: usize) -> Vec<Peak> {
+        let mut out = Vec::new();
+        let mut rng = Rng::new(0);
+        self.renderer.render(
+            &self.world.faces,
+            (&self.robot.orientation, &self.robot.position),
+            &self.world.intrinsics,
+            (
+                self.scenario.camera.image_size[0],
+                self.scenario.camera.image_size[1],
+            ),
+            &self.world.sheets[sheet],
+            &scene::NoiseConfig::default(),
+            &mut rng,
+            &mut out,
+        );
+        out
+    }
+
+    /// Renders the frame at the current pose into `out` (seq = tick + 1).
+    pub fn sample(&mut self, stamp_ns: u64, out: &mut StripeSample) {
+        out.header = Header::new(self.tick + 1, stamp_ns, self.time_ns());
+        out.sheet_count = self.world.sheets.len() as u32;
+        for (s, sheet) in self.world.sheets.iter().enumerate() {
+            self.renderer.render(
+                &self.world.faces,
+                (&self.robot.orientation, &self.robot.position),
+                &self.world.intrinsics,
+                (
+                    self.scenario.camera.image_size[0],
+                    self.scenario.camera.image_size[1],
+                ),
+                sheet,
+                &self.scenario.noise,
+                &mut self.rng,
+                &mut self.peaks,
+            );
+            let profile = &mut out.sheets[s];
+            profile.sheet_id = s as u32;
+            let n = self.peaks.len().min(MAX_POINTS);
+            profile.point_count = n as u32;
+            for (dst, p) in profile.points.iter_mut().zip(&self.peaks[..n]) {
+                *dst = StripePoint {
+                    u: p.u,
+                    v: p.v,
+                    intensity: 1.0,
+                    flags: 0,
+                };
+            }
+        }
+    }
+
+    /// The robot's report at the current pose (with encoder noise if configured).
+    pub fn robot_state(&mut self, stamp_ns: u64, out: &mut RobotState) {
+        let cfg = &self.scenario.robot;
+        let mut q = self.robot.orientation;
+        let mut c = self.robot.position;
+        if cfg.rotation_noise_rad > 0.0 {
+            let e = Vector3::new(
+                self.encoder_rng.gauss(),
+                self.encoder_rng.gauss(),
+                self.encoder_rng.gauss(),
+            );
+            q *= UnitQuaternion::from_scaled_axis(e * cfg.rotation_noise_rad);
+        }
+        if cfg.position_noise_m > 0.0 {
+            c += Vector3::new(
+                self.encoder_rng.gauss(),
+                self.encoder_rng.gauss(),
+                self.encoder_rng.gauss(),
+            ) * cfg.position_noise_m;
+        }
+        *out = RobotState {
+            header: Header::new(self.tick + 1, stamp_ns, self.time_ns()),
+            camera_in_world: pose_of(&q, &c),
+            twist_in_camera: Twist {
+                linear_m_s: self.robot.v.into(),
+                angular_rad_s: self.robot.w.into(),
+            },
+            applied_command_seq: self.robot.applied_seq,
+        };
+    }
+
+    /// Ground truth at the current pose.
+    pub fn truth(&self, stamp_ns: u64, out: &mut SimTruth) {
+        let (q, c) = (&self.robot.orientation, &self.robot.position);
+        let n_c = q.inverse() * self.world.face_normal;
+        let r = self.world.face_offset - self.world.face_normal.dot(c);
+        let features = self.scenario.model_features(&self.world, q, c);
+        *out = SimTruth {
+            header: Header::new(self.tick + 1, stamp_ns, self.time_ns()),
+            camera_in_world: pose_of(q, c),
+            goal_in_world: Pose::default(),
+            start_in_world: pose_of(&self.world.start.0, &self.world.start.1),
+            normal_in_camera: n_c.into(),
+            distance_m: r,
+            tau: r / self.scenario.goal.distance_m,
+            sheet_count: self.world.sheets.len() as u32,
+            face_id: 0,
+            features: [0.0; ipc_types::MAX_FEATURES],
+            features_goal: [0.0; ipc_types::MAX_FEATURES],
+        };
+        for (i, (f, g)) in features.iter().zip(&self.goal_features).enumerate() {
+            out.features[2 * i] = f[0];
+            out.features[2 * i + 1] = f[1];
+            out.features_goal[2 * i] = g[0];
+            out.features_goal[2 * i + 1] = g[1];
+        }
+    }
+
+    /// Hands the robot a command (it applies after its delay).
+    pub fn command(&mut self, v: [f64; 3], w: [f64; 3], halt: bool, seq: u64) {
+        let received_s = self.time_ns() as f64 * 1e-9;
+        self.robot.command(Command {
+            v: Vector3::from(v),
+            w: Vector3::from(w),
+            halt,
+            received_s,
+            seq,
+        });
+    }
+
+    /// Advances the robot by one control period.
+    pub fn advance(&mut self) {
+        let now = self.time_ns() as f64 * 1e-9;
+        self.robot.step(now, self.dt_ns as f64 * 1e-9);
+        self.tick += 1;
+    }
+}

@@ -1,0 +1,477 @@
+//! Scenario files (method.md §7): the scene, the head, the start and goal,
+//! the noise and the robot, as TOML in `config/scenarios/`, plus a seeded
+//! generator of workcell-like cases. Every key is validated; the error
+//! names the key and the allowed range.
+//!
+//! The world frame is the goal camera frame: the goal pose is the identity,
+//! the grasping face is `n*ᵀX = r*`, and the start camera centre lies on the
+//! face normal through the goal centre at τ0 · r* from the face, rotated by
+//! `start.angle_rad` about `start.axis` (an axis of the goal camera frame).
+
+use crate::rng::Rng;
+use crate::robot::RobotConfig;
+use crate::scene::{Face, NoiseConfig, box_faces};
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use reach::camera::Intrinsics;
+use reach::config::{
+    ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low, positive_or_inf,
+};
+use reach::control::ControllerKind;
+use reach::servo::{Gains, GoalConfig, ServoConfig, SheetConfig};
+use reach::sheet::LightSheet;
+
+/// The camera.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Image width and height, pixels.
+    pub image_size: [u32; 2],
+    /// True intrinsics (α_u, α_v, u0, v0): what renders the image.
+    pub intrinsics: [f64; 4],
+    /// What the daemon is told (the initial guess when they are estimated).
+    pub nominal_intrinsics: [f64; 4],
+}
+
+/// The object.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectConfig {
+    /// `box` (a box whose front face is the grasping face) or `plane` (unbounded).
+    pub kind: String,
+    /// Edge of the grasping face, metres (box).
+    #[serde(default = "default_face")]
+    pub face_size_m: f64,
+    /// Depth of the box, metres.
+    #[serde(default = "default_depth")]
+    pub depth_m: f64,
+}
+
+const fn default_face() -> f64 {
+    0.4
+}
+const fn default_depth() -> f64 {
+    0.2
+}
+
+/// The goal.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioGoal {
+    /// r*, metres.
+    pub distance_m: f64,
+    /// Face normal in the goal camera frame (normalised on load).
+    pub normal_in_goal: [f64; 3],
+}
+
+/// The start.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioStart {
+    /// τ0.
+    pub tau: f64,
+    /// Rotation axis from the goal orientation, goal camera frame.
+    pub axis: [f64; 3],
+    /// Rotation angle, radians.
+    pub angle_rad: f64,
+}
+
+/// The control settings the launcher hands to the daemon for this scenario.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioControl {
+    /// Control rate, Hz (one sample per tick in lockstep).
+    pub rate_hz: f64,
+    /// λ_t and λ_r.
+    pub gains: Gains,
+    /// |v| limit of the daemon, m/s.
+    pub v_max_m_s: f64,
+    /// |ω| limit of the daemon, rad/s.
+    pub w_max_rad_s: f64,
+    /// Convergence tolerance on ρ, pixels.
+    #[serde(default = "default_rho_tol")]
+    pub tolerance_rho_px: f64,
+    /// Convergence tolerance on θ, radians.
+    #[serde(default = "default_theta_tol")]
+    pub tolerance_theta_rad: f64,
+    /// Profile split threshold, pixels (small images need small thresholds).
+    #[serde(default = "default_split")]
+    pub split_threshold_px: f64,
+    /// Inlier threshold, pixels.
+    #[serde(default = "default_inlier")]
+    pub inlier_threshold_px: f64,
+    /// Tracking gate on ρ, pixels.
+    #[serde(default = "default_gate_rho")]
+    pub gate_rho_px: f64,
+}
+
+const fn default_rho_tol() -> f64 {
+    1.0
+}
+fn default_theta_tol() -> f64 {
+    0.5f64.to_radians()
+}
+const fn default_split() -> f64 {
+    2.0
+}
+const fn default_inlier() -> f64 {
+    1.0
+}
+const fn default_gate_rho() -> f64 {
+    40.0
+}
+
+/// A whole scenario.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Name used in reports.
+    pub name: String,
+    /// Simulated time limit, seconds.
+    pub duration_s: f64,
+    /// Seed of the noise.
+    #[serde(default)]
+    pub seed: u64,
+    /// The camera.
+    pub camera: CameraConfig,
+    /// The light sheets.
+    pub sheets: Vec<SheetConfig>,
+    /// The object.
+    pub object: ObjectConfig,
+    /// The goal.
+    pub goal: ScenarioGoal,
+    /// The start.
+    pub start: ScenarioStart,
+    /// Peak noise.
+    #[serde(default)]
+    pub noise: NoiseConfig,
+    /// Robot behaviour.
+    #[serde(default)]
+    pub robot: RobotConfig,
+    /// What the daemon is configured with.
+    pub control: ScenarioControl,
+}
+
+/// The built scene of a scenario.
+#[derive(Debug, Clone)]
+pub struct World {
+    /// Faces; index 0 is the grasping face.
+    pub faces: Vec<Face>,
+    /// Light sheets (camera frame).
+    pub sheets: Vec<LightSheet>,
+    /// Grasping face normal in the world (away from the goal camera).
+    pub face_normal: Vector3<f64>,
+    /// Grasping face offset: n*ᵀX = r*.
+    pub face_offset: f64,
+    /// Start orientation R_WC0 and centre.
+    pub start: (UnitQuaternion<f64>, Vector3<f64>),
+    /// True intrinsics.
+    pub intrinsics: Intrinsics,
+}
+
+impl Scenario {
+    /// Parses and validates TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let s: Self = toml::from_str(text).map_err(|e| from_toml_error(&e, text))?;
+        s.validate()?;
+        Ok(s)
+    }
+
+    /// A bundled scenario by name (`paper`, `workcell`).
+    #[must_use]
+    pub fn bundled(name: &str) -> Option<&'static str> {
+        match name {
+            "paper" => Some(include_str!("../../config/scenarios/paper.toml")),
+            "workcell" => Some(include_str!("../../config/scenarios/workcell.toml")),
+            _ => None,
+        }
+    }
+
+    /// Checks every key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range_open_low("duration_s", self.duration_s, 0.0, 3600.0)?;
+        let c = &self.camera;
+        count_in_range("camera.image_size[0]", c.image_size[0] as usize, 2, 8192)?;
+        count_in_range("camera.image_size[1]", c.image_size[1] as usize, 2, 8192)?;
+        for (key, k) in [
+            ("camera.intrinsics", c.intrinsics),
+            ("camera.nominal_intrinsics", c.nominal_intrinsics),
+        ] {
+            in_range_open_low(&format!("{key}[0]"), k[0], 0.0, 1e6)?;
+            in_range_open_low(&format!("{key}[1]"), k[1], 0.0, 1e6)?;
+            in_range(&format!("{key}[2]"), k[2], -1e6, 1e6)?;
+            in_range(&format!("{key}[3]"), k[3], -1e6, 1e6)?;
+        }
+        count_in_range(
+            "sheets (count)",
+            self.sheets.len(),
+            1,
+            ipc_types::MAX_SHEETS,
+        )?;
+        for (i, s) in self.sheets.iter().enumerate() {
+            s.build(&format!("sheets[{i}]"))?;
+        }
+        if !matches!(self.object.kind.as_str(), "box" | "plane") {
+            return Err(ConfigError::new(
+                "object.kind",
+                format!("`{}` is not one of: box, plane", self.object.kind),
+            ));
+        }
+        in_range_open_low("object.face_size_m", self.object.face_size_m, 0.0, 100.0)?;
+        in_range_open_low("object.depth_m", self.object.depth_m, 0.0, 100.0)?;
+        in_range_open_low("goal.distance_m", self.goal.distance_m, 0.0, 100.0)?;
+        let n = Vector3::from(self.goal.normal_in_goal);
+        if !(n.iter().all(|x| x.is_finite()) && n.norm() > 1e-9 && n.z > 0.0) {
+            return Err(ConfigError::new(
+                "goal.normal_in_goal",
+                "must be finite, non-zero, with z > 0 (facing away from the camera)",
+            ));
+        }
+        in_range_open_low("start.tau", self.start.tau, 0.0, 1000.0)?;
+        let axis = Vector3::from(self.start.axis);
+        if !(axis.iter().all(|x| x.is_finite()) && axis.norm() > 1e-9) {
+            return Err(ConfigError::new(
+                "start.axis",
+                "must be a finite non-zero vector",
+            ));
+        }
+        in_range(
+            "start.angle_rad",
+            self.start.angle_rad,
+            -core::f64::consts::PI,
+            core::f64::consts::PI,
+        )?;
+        in_range("noise.peak_sigma_px", self.noise.peak_sigma_px, 0.0, 100.0)?;
+        in_range(
+            "noise.outlier_fraction",
+            self.noise.outlier_fraction,
+            0.0,
+            0.5,
+        )?;
+        in_range(
+            "noise.dropout_fraction",
+            self.noise.dropout_fraction,
+            0.0,
+            0.9,
+        )?;
+        let r = &self.robot;
+        positive_or_inf("robot.v_max_m_s", r.v_max_m_s)?;
+        positive_or_inf("robot.w_max_rad_s", r.w_max_rad_s)?;
+        positive_or_inf("robot.a_max_m_s2", r.a_max_m_s2)?;
+        positive_or_inf("robot.alpha_max_rad_s2", r.alpha_max_rad_s2)?;
+        count_in_range("robot.delay_ticks", r.delay_ticks, 0, 1000)?;
+        in_range_open_low("robot.command_timeout_s", r.command_timeout_s, 0.0, 60.0)?;
+        in_range("robot.position_noise_m", r.position_noise_m, 0.0, 1.0)?;
+        in_range("robot.rotation_noise_rad", r.rotation_noise_rad, 0.0, 1.0)?;
+        let ctl = &self.control;
+        in_range("control.rate_hz", ctl.rate_hz, 1.0, 20_000.0)?;
+        in_range_open_low(
+            "control.gains.translation_per_s",
+            ctl.gains.translation_per_s,
+            0.0,
+            1000.0,
+        )?;
+        in_range_open_low(
+            "control.gains.rotation_per_s",
+            ctl.gains.rotation_per_s,
+            0.0,
+            1000.0,
+        )?;
+        positive_or_inf("control.v_max_m_s", ctl.v_max_m_s)?;
+        positive_or_inf("control.w_max_rad_s", ctl.w_max_rad_s)?;
+        in_range_open_low("control.tolerance_rho_px", ctl.tolerance_rho_px, 0.0, 1e4)?;
+        in_range_open_low(
+            "control.tolerance_theta_rad",
+            ctl.tolerance_theta_rad,
+            0.0,
+            1.0,
+        )?;
+        in_range_open_low(
+            "control.split_threshold_px",
+            ctl.split_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low(
+            "control.inlier_threshold_px",
+            ctl.inlier_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low("control.gate_rho_px", ctl.gate_rho_px, 0.0, 1e6)?;
+        Ok(())
+    }
+
+    /// Builds the scene.
+    pub fn world(&self) -> Result<World, ConfigError> {
+        let n = Vector3::from(self.goal.normal_in_goal).normalize();
+        let r = self.goal.distance_m;
+        let faces = if self.object.kind == "plane" {
+            vec![Face {
+                normal: -n,
+                offset: -r,
+                vertices: Vec::new(),
+            }]
+        } else {
+            box_faces(&(n * r), &n, self.object.face_size_m, self.object.depth_m)
+        };
+        let sheets = self
+            .sheets
+            .iter()
+            .enumerate()
+            .map(|(i, s)| s.build(&format!("sheets[{i}]")))
+            .collect::<Result<Vec<_>, _>>()?;
+        let axis = Unit::new_normalize(Vector3::from(self.start.axis));
+        let orientation = UnitQuaternion::from_axis_angle(&axis, self.start.angle_rad);
+        let centre = -n * ((self.start.tau - 1.0) * r);
+        Ok(World {
+            faces,
+            sheets,
+            face_normal: n,
+            face_offset: r,
+            start: (orientation, centre),
+            intrinsics: Intrinsics::from_array(self.camera.intrinsics),
+        })
+    }
+
+    /// True pixel (θ, ρ) per sheet at a camera pose, from the model of method.md.
+    #[must_use]
+    pub fn model_features(
+        &self,
+        world: &World,
+        orientation: &UnitQuaternion<f64>,
+        centre: &Vector3<f64>,
+    ) -> Vec<[f64; 2]> {
+        let n_c = orientation.inverse() * world.face_normal;
+        let r = world.face_offset - world.face_normal.dot(centre);
+        world
+            .sheets
+            .iter()
+            .map(|s| {
+                s.stripe_line(&n_c, r)
+                    .and_then(|l| world.intrinsics.line_to_pixel(&l))
+                    .map_or([f64::NAN, f64::NAN], |l| [l.theta, l.rho])
+            })
+            .collect()
+    }
+
+    /// The goal features (θ*, ρ*) per sheet, as a user would teach them by
+    /// showing the goal pose to the (true) camera.
+    #[must_use]
+    pub fn goal_features(&self, world: &World) -> Vec<[f64; 2]> {
+        self.model_features(world, &UnitQuaternion::identity(), &Vector3::zeros())
+    }
+
+    /// The daemon's servo config for this scenario and controller.
+    pub fn servo_config(&self, controller: ControllerKind) -> Result<ServoConfig, ConfigError> {
+        let world = self.world()?;
+        let goal = self.goal_features(&world);
+        let mut cfg = ServoConfig::workcell(goal.clone());
+        cfg.controller = controller;
+        cfg.intrinsics = self.camera.nominal_intrinsics;
+        cfg.sheets.clone_from(&self.sheets);
+        cfg.goal = GoalConfig {
+            distance_m: self.goal.distance_m,
+            tau: 1.0,
+            features: goal,
+        };
+        cfg.gains = self.control.gains;
+        cfg.v_max_m_s = self.control.v_max_m_s;
+        cfg.w_max_rad_s = self.control.w_max_rad_s;
+        cfg.tolerance.rho_px = self.control.tolerance_rho_px;
+        cfg.tolerance.theta_rad = self.control.tolerance_theta_rad;
+        cfg.profile.split_threshold_px = self.control.split_threshold_px;
+        cfg.profile.inlier_threshold_px = self.control.inlier_threshold_px;
+        cfg.profile.outlier_threshold_px = 1.5 * self.control.split_threshold_px;
+        cfg.profile.gate_rho_px = self.control.gate_rho_px;
+        cfg.max_range_m = 10.0 * self.goal.distance_m * self.start.tau.max(1.0);
+        cfg.validate("servo")?;
+        Ok(cfg)
+    }
+
+    /// A seeded workcell-like case: random face tilt, start distance and
+    /// rotation, the workcell noise. The start stripe visibility is checked
+    /// by the simulator when it starts.
+    #[must_use]
+    pub fn random_workcell(seed: u64) -> Self {
+        let base = Self::from_toml(Self::bundled("workcell").expect("bundled"))
+            .expect("bundled workcell is valid");
+        let mut rng = Rng::new(seed ^ 0x5eed_0000_0000_0000);
+        let tilt = rng.range(0.0, 25f64.to_radians());
+        let azimuth = rng.range(0.0, 2.0 * core::f64::consts::PI);
+        let normal = [
+            tilt.sin() * azimuth.cos(),
+            tilt.sin() * azimuth.sin(),
+            tilt.cos(),
+        ];
+        let axis = [
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(0.2, 1.0),
+        ];
+        Self {
+            name: format!("workcell-seed{seed}"),
+            seed,
+            goal: ScenarioGoal {
+                distance_m: rng.range(0.2, 0.3),
+                normal_in_goal: normal,
+            },
+            start: ScenarioStart {
+                tau: rng.range(1.5, 3.0),
+                axis,
+                angle_rad: rng.range(5f64.to_radians(), 25f64.to_radians()),
+            },
+            ..base
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bundled_scenarios_load() {
+        for name in ["paper", "workcell"] {
+            let s = Scenario::from_toml(Scenario::bundled(name).unwrap()).unwrap();
+            let w = s.world().unwrap();
+            assert_eq!(w.faces.len(), if name == "paper" { 1 } else { 6 });
+        }
+    }
+
+    #[test]
+    fn paper_start_features_come_out_as_method_md_says() {
+        let s = Scenario::from_toml(Scenario::bundled("paper").unwrap()).unwrap();
+        let w = s.world().unwrap();
+        let goal = s.goal_features(&w);
+        assert!(
+            (goal[0][0].to_degrees() - 20.0).abs() < 0.5,
+            "θ* {}",
+            goal[0][0].to_degrees()
+        );
+        assert!((goal[0][1] - 12.0).abs() < 0.2, "ρ* {}", goal[0][1]);
+        let start = s.model_features(&w, &w.start.0, &w.start.1);
+        assert!(
+            (start[0][0].to_degrees() - 19.9).abs() < 1.0,
+            "θ0 {}",
+            start[0][0].to_degrees()
+        );
+        assert!((start[0][1] - 14.2).abs() < 0.5, "ρ0 {}", start[0][1]);
+    }
+
+    #[test]
+    fn a_bad_key_is_named_with_its_range() {
+        let text = Scenario::bundled("workcell")
+            .unwrap()
+            .replace("tau = 3.0", "tau = -3.0");
+        let err = Scenario::from_toml(&text).unwrap_err();
+        assert_eq!(err.key, "start.tau");
+        assert!(err.reason.contains("(0, 1000]"), "{err}");
+        let text = Scenario::bundled("workcell")
+            .unwrap()
+            .replace("kind = \"box\"", "kind = \"sphere\"");
+        assert_eq!(Scenario::from_toml(&text).unwrap_err().key, "object.kind");
+        let text = format!("{}\nbogus = 1\n", Scenario::bundled("workcell").unwrap());
+        let err = Scenario::from_toml(&text).unwrap_err();
+        assert!(err.key.contains("bogus"), "{err}");
+    }
+}

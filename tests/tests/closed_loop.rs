@@ -1,0 +1,104 @@
+//! In-process closed loop (method.md §5 and §7): the simulator's renderer and
+//! exact SE(3) robot around the servo core's `Servo::step`.
+
+use ipc_types::ServoState;
+use reach::control::{ControllerKind, IbvsVariant};
+use reach_tests::{Run, run_in_process, scenario, servo_config};
+
+/// After Acquiring, τ must follow τ* + (τ0 − τ*) e^{−λ t} within 1 % of τ0 − τ*.
+fn assert_exponential_tau(run: &Run, lambda: f64, label: &str) {
+    let k0 = run.servo_start();
+    let (t0, tau0) = (run.ticks[k0].time_s, run.ticks[k0].tau);
+    let span = (tau0 - 1.0).abs();
+    let mut worst: f64 = 0.0;
+    for t in &run.ticks[k0..] {
+        let expected = 1.0 + (tau0 - 1.0) * (-lambda * (t.time_s - t0)).exp();
+        worst = worst.max((t.tau - expected).abs() / span);
+    }
+    println!(
+        "{label}: servo from t = {t0:.3} s at τ0 = {tau0:.4}; worst deviation from the exponential {:.4} %",
+        worst * 100.0
+    );
+    assert!(
+        worst <= 0.01,
+        "{label}: τ left the exponential by {:.3} % of τ0 − τ*",
+        worst * 100.0
+    );
+}
+
+fn summary(run: &Run, label: &str) {
+    let last = run.last();
+    println!(
+        "{label}: converged at {:?} s, final τ {:.5}, θ err {:.3e} rad, ρ err {:.3e} px, max path deviation {:.3} mm, mean {:.3} mm, rejected {}",
+        run.converged_at(),
+        last.tau,
+        last.feature_error[0],
+        last.feature_error[1],
+        run.max_path_deviation() * 1e3,
+        run.mean_path_deviation() * 1e3,
+        run.rejected,
+    );
+}
+
+#[test]
+fn paper_quaternion_law_follows_the_exponential() {
+    let s = scenario("paper");
+    let run = run_in_process(&s, &servo_config(&s, ControllerKind::Quaternion), 80.0);
+    summary(&run, "paper/quaternion");
+    assert!(
+        run.ticks[0].state == ServoState::Acquiring,
+        "one sheet starts by acquiring the normal"
+    );
+    assert_exponential_tau(&run, s.control.gains.translation_per_s, "paper/quaternion");
+    assert!((run.last().tau - 1.0).abs() < 0.02 * 24.0);
+    // Noise-free: the path is straight up to integration error (straightness,
+    // deviation over path length, method.md §8).
+    let straightness = run.max_path_deviation() / (run.goal - run.start).norm();
+    assert!(
+        straightness < 1e-4,
+        "paper path bent: straightness {straightness:.2e}"
+    );
+}
+
+#[test]
+fn workcell_quaternion_law_is_straight_and_exponential() {
+    let s = scenario("workcell");
+    let run = run_in_process(&s, &servo_config(&s, ControllerKind::Quaternion), 10.0);
+    summary(&run, "workcell/quaternion");
+    assert_exponential_tau(
+        &run,
+        s.control.gains.translation_per_s,
+        "workcell/quaternion",
+    );
+    let deviation = run.max_path_deviation();
+    assert!(
+        deviation <= 1e-3,
+        "camera centre left the straight line by {:.3} mm",
+        deviation * 1e3
+    );
+    assert!(
+        run.converged_at().is_some(),
+        "workcell must converge within 10 s"
+    );
+}
+
+#[test]
+fn baselines_run_both_scenarios_and_report() {
+    for name in ["workcell", "paper"] {
+        let s = scenario(name);
+        let duration = if name == "paper" { 80.0 } else { 10.0 };
+        for (label, controller, variant) in [
+            ("ibvs", ControllerKind::Ibvs, IbvsVariant::Desired),
+            ("ibvs-current", ControllerKind::Ibvs, IbvsVariant::Current),
+            ("ibvs-kf", ControllerKind::IbvsKf, IbvsVariant::Desired),
+        ] {
+            let mut cfg = servo_config(&s, controller);
+            cfg.ibvs_variant = variant;
+            let run = run_in_process(&s, &cfg, duration);
+            summary(&run, &format!("{name}/{label}"));
+            // Whatever the result, the commands stayed finite and the run completed.
+            assert_eq!(run.ticks.len(), (duration * 1000.0) as usize);
+            assert!(run.ticks.iter().all(|t| t.speed.is_finite()));
+        }
+    }
+}

@@ -1,0 +1,91 @@
+//! `Servo::step` allocates nothing once built (style.md §3): a counting
+//! global allocator armed only around the calls, on this thread.
+
+use ipc_types::{RobotState, StripeSample};
+use reach::control::ControllerKind;
+use reach::servo::{Inputs, Servo};
+use reach_sim::Simulator;
+use reach_tests::{scenario, servo_config};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ARMED.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if ARMED.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn count_step_allocations(name: &str, controller: ControllerKind) -> u64 {
+    let s = scenario(name);
+    let mut sim = Simulator::new(s.clone()).expect("sim");
+    let mut servo = Servo::new(&servo_config(&s, controller)).expect("servo");
+    let mut sample = Box::new(StripeSample::default());
+    let mut robot = RobotState::default();
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    for k in 0..11_000u64 {
+        sim.sample(0, &mut sample);
+        sim.robot_state(0, &mut robot);
+        let warm = k >= 1_000;
+        ARMED.with(|a| a.set(warm));
+        let out = servo.step(&Inputs {
+            sample: &sample,
+            robot: &robot,
+        });
+        ARMED.with(|a| a.set(false));
+        sim.command(out.twist.v.into(), out.twist.w.into(), out.halt, k + 1);
+        sim.advance();
+    }
+    ALLOCATIONS.load(Ordering::Relaxed) - before
+}
+
+#[test]
+fn step_allocates_nothing_over_ten_thousand_warm_calls() {
+    // The counter must see allocations at all, or the test proves nothing.
+    ARMED.with(|a| a.set(true));
+    let probe = std::hint::black_box(vec![1u8; 16]);
+    ARMED.with(|a| a.set(false));
+    assert!(ALLOCATIONS.load(Ordering::Relaxed) >= 1 && probe.len() == 16);
+    let base = ALLOCATIONS.load(Ordering::Relaxed);
+    assert_eq!(base, ALLOCATIONS.load(Ordering::Relaxed));
+
+    for (name, controller) in [
+        ("workcell", ControllerKind::Quaternion),
+        ("workcell", ControllerKind::IbvsKf),
+        ("paper", ControllerKind::Quaternion),
+    ] {
+        let n = count_step_allocations(name, controller);
+        assert_eq!(
+            n,
+            0,
+            "{name}/{}: {n} allocations in step",
+            controller.name()
+        );
+    }
+}
