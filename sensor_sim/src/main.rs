@@ -1,1 +1,346 @@
-fn main() {}
+//! reach-sim: publishes laser profiles, robot states and ground truth over
+//! iceoryx2 and integrates the daemon's twist commands (architecture.md,
+//! reach-sim). Lockstep by default: publish sample k, wait for the command
+//! answering k, apply it, advance.
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{RobotState, SimTruth, StripeSample, TwistCommand, service as leaf};
+use reach::ipc::{monotonic_ns, service};
+use reach_sim::Simulator;
+use reach_sim::scenario::Scenario;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "reach-sim",
+    version,
+    about = "reach's camera-laser head and robot emulator"
+)]
+struct Args {
+    /// `paper`, `workcell`, `random` (seeded workcell-like case) or a TOML file.
+    #[arg(long, default_value = "workcell")]
+    scenario: String,
+    /// Noise seed; with `--scenario random`, also the case.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Service namespace (else $REACH_NAMESPACE, else `reach`).
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Run on the wall clock instead of lockstep.
+    #[arg(long)]
+    realtime: bool,
+    /// Realtime publishing rate, Hz (default: the scenario's control rate).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Realtime: simulated seconds per wall second.
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
+    /// Stop after this much sim time, s (default: the scenario's duration).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Print the effective scenario as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Print the goal features and the daemon's servo config for the scenario, and exit.
+    #[arg(long)]
+    print_goal: bool,
+    /// Controller written into --print-goal's servo config.
+    #[arg(long, default_value = "quaternion")]
+    controller: String,
+    /// Fault: stop publishing samples at this sim time, s ...
+    #[arg(long)]
+    stall_at: Option<f64>,
+    /// ... for this long, s (sim time).
+    #[arg(long, default_value_t = 0.5)]
+    stall_for: f64,
+    /// Fault: exit (code 3) at this sim time, s.
+    #[arg(long)]
+    exit_at: Option<f64>,
+    /// Fault: NaN points in samples from this sim time on, for `--fault-samples` samples.
+    #[arg(long)]
+    nan_at: Option<f64>,
+    /// Fault: empty profiles from this sim time on.
+    #[arg(long)]
+    empty_at: Option<f64>,
+    /// Fault: a point count over capacity from this sim time on.
+    #[arg(long)]
+    overcapacity_at: Option<f64>,
+    /// Fault: the sample timestamp jumps back 1 s at this sim time (once).
+    #[arg(long)]
+    time_jump_at: Option<f64>,
+    /// Samples each NaN / empty / over-capacity fault lasts.
+    #[arg(long, default_value_t = 5)]
+    fault_samples: u64,
+}
+
+fn load_scenario(args: &Args) -> Result<Scenario, String> {
+    let mut scenario = if args.scenario == "random" {
+        Scenario::random_workcell(args.seed.unwrap_or(0))
+    } else if let Some(text) = Scenario::bundled(&args.scenario) {
+        Scenario::from_toml(text).map_err(|e| format!("bundled scenario {}: {e}", args.scenario))?
+    } else {
+        let path = PathBuf::from(&args.scenario);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| format!("scenario `{}`: {e}", path.display()))?;
+        Scenario::from_toml(&text).map_err(|e| format!("scenario {}: {e}", path.display()))?
+    };
+    if let Some(seed) = args.seed {
+        scenario.seed = seed;
+    }
+    if let Some(d) = args.duration {
+        scenario.duration_s = d;
+    }
+    scenario.validate().map_err(|e| e.to_string())?;
+    Ok(scenario)
+}
+
+fn main() -> ExitCode {
+    let args = match Args::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .without_time()
+        .with_target(false)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let scenario = match load_scenario(&args) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("reach-sim: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if args.time_scale.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+        || args.rate.is_some_and(|r| !(1.0..=20_000.0).contains(&r))
+    {
+        eprintln!("reach-sim: --time-scale must be > 0 and --rate within [1, 20000]");
+        return ExitCode::from(2);
+    }
+    if args.print_config {
+        match toml::to_string(&scenario) {
+            Ok(t) => print!("{t}"),
+            Err(e) => eprintln!("reach-sim: {e}"),
+        }
+        return ExitCode::SUCCESS;
+    }
+    if args.print_goal {
+        let controller = match args.controller.as_str() {
+            "quaternion" => reach::control::ControllerKind::Quaternion,
+            "ibvs" => reach::control::ControllerKind::Ibvs,
+            "ibvs-kf" => reach::control::ControllerKind::IbvsKf,
+            other => {
+                eprintln!(
+                    "reach-sim: --controller `{other}` is not one of: quaternion, ibvs, ibvs-kf"
+                );
+                return ExitCode::from(2);
+            }
+        };
+        return match scenario.servo_config(controller) {
+            Ok(servo) => {
+                #[derive(serde::Serialize)]
+                struct Out {
+                    servo: reach::servo::ServoConfig,
+                }
+                print!("{}", toml::to_string(&Out { servo }).unwrap_or_default());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("reach-sim: {e}");
+                ExitCode::from(2)
+            }
+        };
+    }
+    let sim = match Simulator::new(scenario) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("reach-sim: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(&args, sim) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("reach-sim: {e:#}");
+            ExitCode::from(3)
+        }
+    }
+}
+
+fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
+    let namespace = reach::ipc::namespace(args.namespace.as_deref());
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
+    let _ = reach::ipc::cleanup_dead_nodes();
+    let node = reach::ipc::node("reach-sim")?;
+    let stripe_pub = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
+        .publisher_builder()
+        .create()
+        .context("stripe publisher")?;
+    let robot_pub = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?
+        .publisher_builder()
+        .create()
+        .context("robot publisher")?;
+    let truth_pub = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?
+        .publisher_builder()
+        .create()
+        .context("truth publisher")?;
+    let command_sub = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?
+        .subscriber_builder()
+        .buffer_size(64)
+        .create()
+        .context("command subscriber")?;
+    let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
+    let real_period =
+        Duration::from_secs_f64(1.0 / args.rate.unwrap_or(sim.scenario().control.rate_hz));
+    let sim_steps_per_tick = if args.realtime {
+        (args.time_scale * real_period.as_secs_f64() / (sim.period_ns() as f64 * 1e-9))
+            .max(1.0)
+            .round() as u64
+    } else {
+        1
+    };
+    tracing::info!(
+        scenario = %sim.scenario().name,
+        namespace = %namespace,
+        mode = if args.realtime { "realtime" } else { "lockstep" },
+        "reach-sim running"
+    );
+    let at = |t: Option<f64>| t.map(|s| (s * 1e9) as u64);
+    let (stall_at, exit_at, nan_at, empty_at, over_at, jump_at) = (
+        at(args.stall_at),
+        at(args.exit_at),
+        at(args.nan_at),
+        at(args.empty_at),
+        at(args.overcapacity_at),
+        at(args.time_jump_at),
+    );
+    let stall_until = stall_at.map(|s| s + (args.stall_for * 1e9) as u64);
+    let fault_span = args.fault_samples * sim.period_ns();
+    let in_fault = |t: u64, start: Option<u64>| start.is_some_and(|s| t >= s && t < s + fault_span);
+    let mut jumped = false;
+    let mut next_tick = Instant::now();
+    let mut newest_command: Option<TwistCommand> = None;
+
+    while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
+        let t = sim.time_ns();
+        if exit_at.is_some_and(|e| t >= e) {
+            tracing::warn!(
+                "fault injection: exiting at sim time {:.3} s",
+                t as f64 * 1e-9
+            );
+            return Ok(ExitCode::from(3));
+        }
+        let stalled = stall_at.is_some_and(|s| t >= s) && stall_until.is_some_and(|u| t < u);
+        let stamp = monotonic_ns();
+        let seq = sim.tick() + 1;
+        if !stalled {
+            let mut sample = stripe_pub.loan().context("loan stripe")?;
+            sim.sample(stamp, sample.payload_mut());
+            let payload = sample.payload_mut();
+            if in_fault(t, nan_at) {
+                payload.sheets[0].points[0].u = f64::NAN;
+            }
+            if in_fault(t, empty_at) {
+                for s in &mut payload.sheets {
+                    s.point_count = 0;
+                }
+            }
+            if in_fault(t, over_at) {
+                payload.sheets[0].point_count = ipc_types::MAX_POINTS as u32 + 7;
+            }
+            if !jumped && jump_at.is_some_and(|j| t >= j) {
+                jumped = true;
+                payload.header.sim_time_ns =
+                    payload.header.sim_time_ns.saturating_sub(1_000_000_000);
+            }
+            let mut robot = robot_pub.loan().context("loan robot state")?;
+            sim.robot_state(stamp, robot.payload_mut());
+            robot.send().context("send robot state")?;
+            sample.send().context("send stripe")?;
+        }
+        let mut truth = truth_pub.loan().context("loan truth")?;
+        sim.truth(stamp, truth.payload_mut());
+        truth.send().context("send truth")?;
+
+        if args.realtime || stalled {
+            let _ = command_sub.update_connections();
+            while let Ok(Some(c)) = command_sub.receive() {
+                newest_command = Some(*c.payload());
+            }
+            if let Some(c) = newest_command.take() {
+                sim.command(
+                    c.twist_in_camera.linear_m_s,
+                    c.twist_in_camera.angular_rad_s,
+                    c.is_halt(),
+                    c.header.seq,
+                );
+            }
+            for _ in 0..sim_steps_per_tick {
+                sim.advance();
+            }
+            next_tick += real_period;
+            let now = Instant::now();
+            if next_tick > now {
+                std::thread::sleep(next_tick - now);
+            } else {
+                next_tick = now;
+            }
+        } else {
+            // Lockstep: wait for the command answering this sample.
+            let waited = Instant::now();
+            let mut warned = false;
+            let answer = loop {
+                if stop.load(Ordering::Acquire) {
+                    break None;
+                }
+                match command_sub.receive() {
+                    Ok(Some(c)) if c.source_seq == seq => break Some(*c.payload()),
+                    Ok(Some(_)) => {}
+                    Ok(None) => std::thread::sleep(Duration::from_micros(20)),
+                    Err(e) => anyhow::bail!("receive command: {e:?}"),
+                }
+                if !warned && waited.elapsed() > Duration::from_secs(5) {
+                    tracing::warn!(
+                        seq,
+                        "lockstep: no command answers sample {seq} after 5 s; still waiting"
+                    );
+                    warned = true;
+                }
+            };
+            let Some(c) = answer else { break };
+            sim.command(
+                c.twist_in_camera.linear_m_s,
+                c.twist_in_camera.angular_rad_s,
+                c.is_halt(),
+                c.header.seq,
+            );
+            sim.advance();
+        }
+    }
+    tracing::info!(
+        sim_time_s = sim.time_ns() as f64 * 1e-9,
+        ticks = sim.tick(),
+        "reach-sim done"
+    );
+    Ok(ExitCode::SUCCESS)
+}

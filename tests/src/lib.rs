@@ -161,3 +161,126 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
 pub fn servo_config(scenario: &Scenario, controller: ControllerKind) -> ServoConfig {
     scenario.servo_config(controller).expect("servo config")
 }
+
+/// Path of a workspace binary next to the test executable (target/<profile>/).
+#[must_use]
+pub fn binary(name: &str) -> std::path::PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .expect("target/<profile>");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run the tests with `cargo test --workspace --release`",
+        path.display()
+    );
+    path
+}
+
+/// A namespace no other test run uses.
+#[must_use]
+pub fn unique_namespace(tag: &str) -> String {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!(
+        "t{}{}{}",
+        std::process::id(),
+        tag,
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// A child process killed when dropped (a watchdog for failed tests). Its
+/// stderr goes to a file, so a chatty child never blocks on a full pipe.
+#[derive(Debug)]
+pub struct Child(pub std::process::Child, std::path::PathBuf);
+
+impl Child {
+    /// Starts `binary(name)` with `args`, stderr captured to a file in /tmp.
+    #[must_use]
+    pub fn start(name: &str, args: &[&str], env: &[(&str, &str)]) -> Self {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static N: AtomicU32 = AtomicU32::new(0);
+        let log = std::env::temp_dir().join(format!(
+            "reach-test-{}-{name}-{}.log",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        let file = std::fs::File::create(&log).expect("log file");
+        let mut cmd = std::process::Command::new(binary(name));
+        cmd.args(args)
+            .stdout(std::process::Stdio::null())
+            .stderr(file);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        Self(cmd.spawn().expect("spawn"), log)
+    }
+
+    /// Sends a signal.
+    pub fn signal(&self, signal: i32) {
+        let pid = i32::try_from(self.0.id()).expect("pid");
+        // SAFETY: kill(2) with a pid we own.
+        #[allow(unsafe_code)]
+        unsafe {
+            libc::kill(pid, signal);
+        }
+    }
+
+    /// Waits up to `timeout` for the exit; kills on timeout.
+    pub fn wait_timeout(
+        &mut self,
+        timeout: std::time::Duration,
+    ) -> Option<std::process::ExitStatus> {
+        let start = std::time::Instant::now();
+        loop {
+            if let Ok(Some(status)) = self.0.try_wait() {
+                return Some(status);
+            }
+            if start.elapsed() > timeout {
+                let _ = self.0.kill();
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+    }
+
+    /// Everything the child wrote to stderr so far.
+    #[must_use]
+    pub fn stderr(&mut self) -> String {
+        std::fs::read_to_string(&self.1).unwrap_or_default()
+    }
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+        let _ = std::fs::remove_file(&self.1);
+    }
+}
+
+/// Writes a reachd config for `scenario` with `controller` at `rate_hz` into a temp file.
+#[must_use]
+pub fn daemon_config_file(
+    scenario: &Scenario,
+    controller: ControllerKind,
+    rate_hz: f64,
+    tag: &str,
+) -> std::path::PathBuf {
+    let mut cfg = reach::runtime::config::DaemonConfig::defaults();
+    cfg.rate_hz = rate_hz;
+    cfg.servo = servo_config(scenario, controller);
+    let path = std::env::temp_dir().join(format!("reachd-{}-{tag}.toml", std::process::id()));
+    std::fs::write(&path, toml_string(&cfg)).expect("write config");
+    path
+}
+
+fn toml_string(cfg: &reach::runtime::config::DaemonConfig) -> String {
+    // The daemon's own serializer, as `reachd --print-config` uses it.
+    reach::runtime::config::to_toml(cfg)
+}

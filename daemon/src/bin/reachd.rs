@@ -1,1 +1,153 @@
-fn main() {}
+//! reachd: the fixed-rate, allocation-free visual-servoing daemon
+//! (architecture.md, reachd). init → loop → stop; exit 0 on SIGTERM/SIGINT
+//! after a final zero twist with halt, 2 on a bad config, 3 on a runtime failure.
+
+use clap::Parser;
+use crossbeam_queue::ArrayQueue;
+use reach::runtime::config::DaemonConfig;
+use reach::runtime::control_loop::{self, ControlLoop, EVENT_QUEUE, Ports, Shared};
+use reach::runtime::{helper, realtime};
+use reach::servo::Servo;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "reachd",
+    version,
+    about = "reach's fixed-rate visual-servoing daemon"
+)]
+struct Args {
+    /// Config file (else $REACH_CONFIG, else /etc/reach/reachd.toml, else built-in defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print the effective config as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Service namespace (else $REACH_NAMESPACE, else the config's).
+    #[arg(long)]
+    namespace: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let args = match Args::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .without_time()
+        .with_target(false)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+
+    let (mut config, source) = match DaemonConfig::load(args.config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(ns) = args.namespace.clone().or_else(|| {
+        std::env::var("REACH_NAMESPACE")
+            .ok()
+            .filter(|s| !s.is_empty())
+    }) {
+        config.namespace = ns;
+    }
+    if let Err(e) = config.validate() {
+        eprintln!("reachd: {e}");
+        return ExitCode::from(2);
+    }
+    if args.print_config {
+        match toml::to_string(&config) {
+            Ok(text) => {
+                print!("{text}");
+                return ExitCode::SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("reachd: cannot print config: {e}");
+                return ExitCode::from(3);
+            }
+        }
+    }
+    let servo = match Servo::new(&config.servo) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    tracing::info!(
+        config = source.as_ref().map_or_else(|| "built-in defaults".to_string(), |p| p.display().to_string()),
+        namespace = %config.namespace,
+        rate_hz = config.rate_hz,
+        controller = config.servo.controller.name(),
+        "reachd starting"
+    );
+
+    let cleaned = reach::ipc::cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed stale iceoryx2 resources of dead nodes");
+    }
+    let ports = match Ports::open(&config.namespace) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(3);
+        }
+    };
+
+    let shared = Arc::new(Shared::default());
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&shared.stop)) {
+            eprintln!("reachd: cannot install signal handler: {e}");
+            return ExitCode::from(3);
+        }
+    }
+    let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
+    let done = Arc::new(AtomicBool::new(false));
+    let helper = {
+        let (shared, events, done) = (Arc::clone(&shared), Arc::clone(&events), Arc::clone(&done));
+        std::thread::Builder::new()
+            .name("reachd-helper".into())
+            .spawn(move || helper::run(&shared, &events, &done))
+    };
+    let Ok(helper) = helper else {
+        eprintln!("reachd: cannot start the helper thread");
+        return ExitCode::from(3);
+    };
+
+    for warning in realtime::apply(&config.realtime) {
+        tracing::warn!("{warning}");
+    }
+    let freeze = std::env::var("REACHD_TEST_FREEZE_AFTER_TICKS")
+        .ok()
+        .and_then(|s| s.parse().ok());
+    let period_ns = (1e9 / config.rate_hz).round() as u64;
+    let mut control = ControlLoop::new(
+        servo,
+        config.stale_after_s,
+        config.max_consecutive_misses,
+        Arc::clone(&shared),
+        Arc::clone(&events),
+    );
+    control_loop::run(&ports, &mut control, period_ns, freeze);
+    tracing::info!("final zero twist with halt published; exiting");
+    done.store(true, std::sync::atomic::Ordering::Release);
+    let _ = helper.join();
+    ExitCode::SUCCESS
+}

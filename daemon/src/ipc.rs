@@ -1,0 +1,106 @@
+//! The iceoryx2 services of reach (architecture.md, "Services"), opened the
+//! same way by every process so their settings always agree.
+
+use core::fmt::Debug;
+use iceoryx2::config::Config;
+use iceoryx2::node::NodeState;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+/// Largest subscriber buffer any process may ask for. The recorder uses it
+/// all so a 128 ms stall of its receive thread loses nothing at 1 kHz.
+pub const SUBSCRIBER_MAX_BUFFER: usize = 128;
+/// Subscribers per service: daemon or simulator, recorder, a test probe, spare.
+pub const MAX_SUBSCRIBERS: usize = 4;
+/// Publishers per service.
+pub const MAX_PUBLISHERS: usize = 2;
+/// Nodes per service.
+pub const MAX_NODES: usize = 8;
+
+/// An iceoryx2 failure, with what was being done.
+#[derive(Debug, thiserror::Error)]
+#[error("iceoryx2: {what}: {detail}")]
+pub struct IpcError {
+    /// What failed.
+    pub what: String,
+    /// iceoryx2's message.
+    pub detail: String,
+}
+
+impl IpcError {
+    fn new(what: impl Into<String>, detail: impl Debug) -> Self {
+        Self {
+            what: what.into(),
+            detail: format!("{detail:?}"),
+        }
+    }
+}
+
+/// A node named `name` for this process.
+pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    let node_name =
+        NodeName::new(name).map_err(|e| IpcError::new(format!("node name `{name}`"), e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .create::<ipc::Service>()
+        .map_err(|e| IpcError::new("create node", e))
+}
+
+/// Opens (or creates) `{namespace}/{leaf}` with payload `T`. A payload of
+/// another layout version has another type name, so this fails with a
+/// type mismatch instead of misreading.
+pub fn service<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    namespace: &str,
+    leaf: &str,
+) -> Result<PortFactory<ipc::Service, T, ()>, IpcError> {
+    let full = format!("{namespace}/{leaf}");
+    let name: ServiceName = full
+        .as_str()
+        .try_into()
+        .map_err(|e| IpcError::new(format!("service name `{full}`"), e))?;
+    node.service_builder(&name)
+        .publish_subscribe::<T>()
+        .subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER)
+        .history_size(0)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| IpcError::new(format!("open service `{full}`"), e))
+}
+
+/// Removes the shared-memory resources of nodes whose process died.
+/// Returns how many dead nodes were cleaned.
+#[must_use]
+pub fn cleanup_dead_nodes() -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// The namespace from `--namespace`, else `REACH_NAMESPACE`, else `reach`.
+#[must_use]
+pub fn namespace(flag: Option<&str>) -> String {
+    flag.map(str::to_string)
+        .or_else(|| {
+            std::env::var("REACH_NAMESPACE")
+                .ok()
+                .filter(|s| !s.is_empty())
+        })
+        .unwrap_or_else(|| ipc_types::DEFAULT_NAMESPACE.to_string())
+}
+
+/// CLOCK_MONOTONIC now, ns (comparable across processes on the host).
+#[must_use]
+pub fn monotonic_ns() -> u64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}

@@ -1,0 +1,414 @@
+//! reachd's fixed-rate loop (architecture.md, reachd and Time).
+//!
+//! `ControlLoop::tick` is the loop body the binary runs, and the one the
+//! allocation test drives against real iceoryx2 ports: drain both
+//! subscribers keeping the newest sample, call `Servo::step` once per new
+//! stripe sample, apply the safety rules (stale input, deadline misses),
+//! publish one `TwistCommand` and one `ServoStatus`. It allocates nothing,
+//! takes no lock and logs nothing: events go to a bounded lock-free queue
+//! that a helper thread drains, liveness to an atomic heartbeat.
+
+use crate::ipc::{IpcError, monotonic_ns, service};
+use crate::servo::{Inputs, Output, Rejection, Servo};
+use crossbeam_queue::ArrayQueue;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use ipc_types::{
+    COMMAND_HALT, COMMAND_VALID, Counters, Header, RobotState, ServoState, ServoStatus,
+    StripeSample, Twist, TwistCommand, service as leaf,
+};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+
+/// Capacity of the loop → helper event queue.
+pub const EVENT_QUEUE: usize = 1024;
+
+/// Something the helper thread should log. Plain data: it crosses a lock-free queue.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Event {
+    /// The state changed.
+    State {
+        /// From.
+        from: ServoState,
+        /// To.
+        to: ServoState,
+    },
+    /// A sample was refused.
+    Rejected(Rejection),
+    /// Input went stale.
+    Stale {
+        /// Age of the newest sample, ns.
+        age_ns: u64,
+    },
+    /// Too many deadline misses in a row.
+    MissedDeadlines {
+        /// Misses in a row.
+        count: u32,
+    },
+    /// A publish failed.
+    PublishFailed,
+}
+
+/// The daemon's four ports.
+#[derive(Debug)]
+pub struct Ports {
+    /// The iceoryx2 node (kept alive with the ports).
+    pub node: Node<ipc::Service>,
+    /// `{ns}/stripe`.
+    pub stripe: Subscriber<ipc::Service, StripeSample, ()>,
+    /// `{ns}/robot_state`.
+    pub robot: Subscriber<ipc::Service, RobotState, ()>,
+    /// `{ns}/command`.
+    pub command: Publisher<ipc::Service, TwistCommand, ()>,
+    /// `{ns}/status`.
+    pub status: Publisher<ipc::Service, ServoStatus, ()>,
+}
+
+fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
+    IpcError {
+        what: what.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+impl Ports {
+    /// Creates the node and every port of reachd under `namespace`.
+    pub fn open(namespace: &str) -> Result<Self, IpcError> {
+        let node = crate::ipc::node("reachd")?;
+        let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)?
+            .subscriber_builder()
+            .buffer_size(8)
+            .create()
+            .map_err(|e| ipc_err("stripe subscriber", e))?;
+        let robot = service::<RobotState>(&node, namespace, leaf::ROBOT_STATE)?
+            .subscriber_builder()
+            .buffer_size(8)
+            .create()
+            .map_err(|e| ipc_err("robot_state subscriber", e))?;
+        let command = service::<TwistCommand>(&node, namespace, leaf::COMMAND)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc_err("command publisher", e))?;
+        let status = service::<ServoStatus>(&node, namespace, leaf::STATUS)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc_err("status publisher", e))?;
+        let _ = command.update_connections();
+        let _ = status.update_connections();
+        Ok(Self {
+            node,
+            stripe,
+            robot,
+            command,
+            status,
+        })
+    }
+}
+
+/// Values shared with the helper thread; atomics only.
+#[derive(Debug, Default)]
+pub struct Shared {
+    /// +1 per tick.
+    pub heartbeat: AtomicU64,
+    /// Current `ServoState` as u32.
+    pub state: AtomicU32,
+    /// Events dropped because the queue was full.
+    pub events_dropped: AtomicU64,
+    /// Set by the signal handler: stop after this tick.
+    pub stop: Arc<AtomicBool>,
+}
+
+/// Timing of one tick, from the loop driver.
+#[derive(Debug, Clone, Copy)]
+pub struct TickTiming {
+    /// When the loop woke, monotonic ns.
+    pub wake_ns: u64,
+    /// The deadline it slept to.
+    pub deadline_ns: u64,
+    /// Period, ns.
+    pub period_ns: u64,
+}
+
+/// The loop's state: the servo plus the safety bookkeeping.
+#[derive(Debug)]
+pub struct ControlLoop {
+    servo: Servo,
+    stale_after_ns: u64,
+    max_consecutive_misses: u32,
+    robot: RobotState,
+    have_robot: bool,
+    last_arrival_ns: Option<u64>,
+    last_output: Option<Output>,
+    source: (u64, u64),
+    counters: Counters,
+    command_seq: u64,
+    status_seq: u64,
+    consecutive_misses: u32,
+    state: ServoState,
+    last_step_ns: u64,
+    last_sim_time_ns: u64,
+    events: Arc<ArrayQueue<Event>>,
+    shared: Arc<Shared>,
+}
+
+impl ControlLoop {
+    /// Wraps a built servo.
+    #[must_use]
+    pub fn new(
+        servo: Servo,
+        stale_after_s: f64,
+        max_consecutive_misses: u32,
+        shared: Arc<Shared>,
+        events: Arc<ArrayQueue<Event>>,
+    ) -> Self {
+        Self {
+            servo,
+            stale_after_ns: (stale_after_s * 1e9) as u64,
+            max_consecutive_misses,
+            robot: RobotState::default(),
+            have_robot: false,
+            last_arrival_ns: None,
+            last_output: None,
+            source: (0, 0),
+            counters: Counters::default(),
+            command_seq: 0,
+            status_seq: 0,
+            consecutive_misses: 0,
+            state: ServoState::WaitingForSensor,
+            last_step_ns: 0,
+            last_sim_time_ns: 0,
+            events,
+            shared,
+        }
+    }
+
+    /// The state after the last tick.
+    #[must_use]
+    pub const fn state(&self) -> ServoState {
+        self.state
+    }
+
+    fn event(&self, e: Event) {
+        if self.events.push(e).is_err() {
+            self.shared.events_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// One loop iteration. Returns the state it published.
+    pub fn tick(&mut self, ports: &Ports, timing: TickTiming) -> ServoState {
+        self.counters.ticks += 1;
+        let late_ns = timing.wake_ns as i64 - timing.deadline_ns as i64;
+        if late_ns > timing.period_ns as i64 {
+            self.counters.deadline_misses += 1;
+            self.consecutive_misses += 1;
+        } else {
+            self.consecutive_misses = 0;
+        }
+
+        while let Ok(Some(sample)) = ports.robot.receive() {
+            self.robot = *sample.payload();
+            self.have_robot = true;
+        }
+        let mut newest = None;
+        while let Ok(Some(sample)) = ports.stripe.receive() {
+            newest = Some(sample);
+        }
+
+        let mut twist = Twist::default();
+        let mut halt = true;
+        let state;
+        if let Some(sample) = newest.as_ref().filter(|_| self.have_robot) {
+            self.last_arrival_ns = Some(timing.wake_ns);
+            let start = monotonic_ns();
+            let out = self.servo.step(&Inputs {
+                sample: sample.payload(),
+                robot: &self.robot,
+            });
+            self.last_step_ns = monotonic_ns().saturating_sub(start);
+            self.source = (sample.header.seq, sample.header.stamp_ns);
+            self.last_sim_time_ns = sample.header.sim_time_ns;
+            if let Some(why) = out.rejection {
+                self.event(Event::Rejected(why));
+            }
+            self.last_output = Some(out);
+        }
+        drop(newest);
+        let age = self
+            .last_arrival_ns
+            .map(|t| timing.wake_ns.saturating_sub(t));
+        match (age, self.last_output) {
+            (Some(a), _) if a > self.stale_after_ns => {
+                self.counters.stale_ticks += 1;
+                if self.state != ServoState::Halted {
+                    self.event(Event::Stale { age_ns: a });
+                }
+                state = ServoState::Halted;
+            }
+            (Some(_), Some(out)) => {
+                twist.linear_m_s = out.twist.v.into();
+                twist.angular_rad_s = out.twist.w.into();
+                halt = out.halt;
+                state = out.state;
+            }
+            _ => state = ServoState::WaitingForSensor,
+        }
+        let state = if self.consecutive_misses >= self.max_consecutive_misses {
+            if self.consecutive_misses == self.max_consecutive_misses {
+                self.event(Event::MissedDeadlines {
+                    count: self.consecutive_misses,
+                });
+            }
+            twist = Twist::default();
+            halt = true;
+            ServoState::Halted
+        } else {
+            state
+        };
+        if state == ServoState::Halted && self.state != ServoState::Halted {
+            self.counters.halts += 1;
+        }
+        if state != self.state {
+            self.event(Event::State {
+                from: self.state,
+                to: state,
+            });
+            self.state = state;
+            self.shared.state.store(state as u32, Ordering::Relaxed);
+        }
+        self.publish(ports, twist, halt, state, timing.wake_ns, late_ns);
+        self.shared.heartbeat.fetch_add(1, Ordering::Release);
+        state
+    }
+
+    fn publish(
+        &mut self,
+        ports: &Ports,
+        twist: Twist,
+        halt: bool,
+        state: ServoState,
+        now_ns: u64,
+        late_ns: i64,
+    ) {
+        self.command_seq += 1;
+        let command = TwistCommand {
+            header: Header::new(self.command_seq, now_ns, self.last_sim_time_ns),
+            source_seq: self.source.0,
+            source_stamp_ns: self.source.1,
+            twist_in_camera: if halt { Twist::default() } else { twist },
+            flags: if halt { COMMAND_HALT } else { COMMAND_VALID },
+            state: state as u32,
+        };
+        let sent = ports
+            .command
+            .loan_uninit()
+            .map(|s| s.write_payload(command))
+            .map(iceoryx2::sample_mut::SampleMut::send);
+        if !matches!(sent, Ok(Ok(_))) {
+            self.counters.publish_failures += 1;
+            self.event(Event::PublishFailed);
+        }
+        self.status_seq += 1;
+        let mut status = ServoStatus {
+            header: Header::new(self.status_seq, now_ns, self.last_sim_time_ns),
+            ..ServoStatus::default()
+        };
+        if let Some(out) = &self.last_output {
+            out.write_status(&mut status);
+        } else {
+            let report = self.servo.report();
+            status.sheet_count = report.sheets as u32;
+            status
+                .features_goal
+                .copy_from_slice(report.features_goal.as_slice());
+            status.tau_goal = report.tau_goal;
+            status.intrinsics = report.intrinsics;
+        }
+        status.state = state as u32;
+        status.twist_in_camera = command.twist_in_camera;
+        status.step_ns = self.last_step_ns;
+        status.late_ns = late_ns;
+        let servo_counters = self.servo.counters();
+        status.counters = Counters {
+            samples_used: servo_counters.samples_used,
+            rejected_non_finite: servo_counters.rejected_non_finite,
+            rejected_capacity: servo_counters.rejected_capacity,
+            rejected_backwards: servo_counters.rejected_backwards,
+            rejected_layout: servo_counters.rejected_layout,
+            rejected_profile: servo_counters.rejected_profile,
+            rejected_robot_state: servo_counters.rejected_robot_state,
+            ..self.counters
+        };
+        let sent = ports
+            .status
+            .loan_uninit()
+            .map(|s| s.write_payload(status))
+            .map(iceoryx2::sample_mut::SampleMut::send);
+        if !matches!(sent, Ok(Ok(_))) {
+            self.counters.publish_failures += 1;
+        }
+    }
+
+    /// The stop path: one zero twist with the halt flag.
+    pub fn publish_final_halt(&mut self, ports: &Ports) {
+        let now = monotonic_ns();
+        self.publish(ports, Twist::default(), true, ServoState::Halted, now, 0);
+    }
+}
+
+/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so it never drifts).
+pub fn sleep_until(deadline_ns: u64) {
+    let ts = rustix::time::Timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as i64,
+        tv_nsec: (deadline_ns % 1_000_000_000) as i64,
+    };
+    while let Err(e) =
+        rustix::thread::clock_nanosleep_absolute(rustix::thread::ClockId::Monotonic, &ts)
+    {
+        if e != rustix::io::Errno::INTR {
+            break;
+        }
+    }
+}
+
+/// Runs the loop until `shared.stop`; `freeze_after_ticks` is a test hook
+/// that stalls the loop (heartbeat stops) while still honouring stop.
+pub fn run(
+    ports: &Ports,
+    control: &mut ControlLoop,
+    period_ns: u64,
+    freeze_after_ticks: Option<u64>,
+) {
+    let shared = Arc::clone(&control.shared);
+    let mut deadline = monotonic_ns() + period_ns;
+    let mut ticks = 0u64;
+    loop {
+        sleep_until(deadline);
+        let wake_ns = monotonic_ns();
+        if shared.stop.load(Ordering::Acquire) {
+            break;
+        }
+        control.tick(
+            ports,
+            TickTiming {
+                wake_ns,
+                deadline_ns: deadline,
+                period_ns,
+            },
+        );
+        ticks += 1;
+        if freeze_after_ticks.is_some_and(|n| ticks >= n) {
+            while !shared.stop.load(Ordering::Acquire) {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            break;
+        }
+        deadline += period_ns;
+        // After an overrun, skip the missed deadlines instead of bursting.
+        while deadline <= wake_ns {
+            deadline += period_ns;
+        }
+    }
+    control.publish_final_halt(ports);
+}
