@@ -273,3 +273,155 @@ impl Simulator {
         self.tick += 1;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use reach::profile::{ProfileConfig, ProfileProcessor};
+
+    fn scenario(name: &str) -> Scenario {
+        Scenario::from_toml(Scenario::bundled(name).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn rendered_noise_free_stripe_fits_the_analytic_line_at_random_poses() {
+        let mut base = scenario("workcell");
+        base.object.kind = "plane".into();
+        base.noise = scene::NoiseConfig::default();
+        let mut rng = Rng::new(99);
+        let mut checked = 0;
+        for trial in 0..40 {
+            let mut s = base.clone();
+            if trial % 2 == 1 {
+                s.sheets.truncate(1);
+            }
+            s.start.angle_rad = rng.range(0.0, 0.4);
+            s.start.axis = [
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+            ];
+            s.start.tau = rng.range(1.0, 3.0);
+            let Ok(mut sim) = Simulator::new(s) else {
+                continue;
+            };
+            let mut sample = Box::new(StripeSample::default());
+            sim.sample(0, &mut sample);
+            let mut truth = SimTruth::default();
+            sim.truth(0, &mut truth);
+            for sheet in 0..sample.sheet_count as usize {
+                let profile = &sample.sheets[sheet];
+                let mut processor = ProfileProcessor::new(ProfileConfig::default());
+                let fit = processor.process(profile.points().unwrap()).unwrap();
+                let (theta, rho) = (truth.features[2 * sheet], truth.features[2 * sheet + 1]);
+                assert!(
+                    reach::geometry::wrap_angle(fit.line.theta - theta).abs() < 1e-6,
+                    "θ {} vs {theta}",
+                    fit.line.theta
+                );
+                // 1e-6 of the image scale: ρ is in pixels.
+                assert!(
+                    (fit.line.rho - rho).abs() < 1e-6 * 640.0,
+                    "ρ {} vs {rho}",
+                    fit.line.rho
+                );
+            }
+            checked += 1;
+        }
+        assert!(checked >= 30, "only {checked} poses showed the stripe");
+    }
+
+    #[test]
+    fn a_face_in_front_hides_the_stripe_behind_it() {
+        let mut s = scenario("workcell");
+        s.noise = scene::NoiseConfig::default();
+        let mut sim = Simulator::new(s).unwrap();
+        let before = sim.render_sheet_noise_free(0);
+        assert!(before.iter().all(|p| p.face == 0 || p.face > 1));
+        // A plate between camera and box covering the upper half of the image.
+        let (q, c) = (sim.robot.orientation, sim.robot.position);
+        let depth = 0.2;
+        let corners = [(-1.0, -1.0), (1.0, -1.0), (1.0, 0.0), (-1.0, 0.0)]
+            .map(|(x, y)| c + q * Vector3::new(x, y, depth));
+        let normal = q * Vector3::new(0.0, 0.0, -1.0);
+        let mut vertices = corners.to_vec();
+        if (vertices[1] - vertices[0])
+            .cross(&(vertices[2] - vertices[0]))
+            .dot(&normal)
+            < 0.0
+        {
+            vertices.reverse();
+        }
+        sim.world.faces.push(scene::Face {
+            normal,
+            offset: normal.dot(&corners[0]),
+            vertices,
+        });
+        let after = sim.render_sheet_noise_free(0);
+        let plate = sim.world.faces.len() - 1;
+        // Rows in the upper half now show the plate; the box behind is hidden there.
+        assert!(
+            after.iter().any(|p| p.face == plate),
+            "the plate catches the laser"
+        );
+        assert!(
+            after
+                .iter()
+                .filter(|p| p.v < 200.0)
+                .all(|p| p.face == plate),
+            "stripe behind the plate still visible"
+        );
+        assert!(
+            after.iter().filter(|p| p.v > 280.0).any(|p| p.face == 0),
+            "the lower half still sees the face"
+        );
+    }
+
+    #[test]
+    fn the_same_seed_gives_byte_identical_samples() {
+        let run = || {
+            let mut sim = Simulator::new(scenario("workcell")).unwrap();
+            let mut out = Vec::new();
+            let mut sample = Box::new(StripeSample::default());
+            for k in 0..50u64 {
+                sim.sample(k, &mut sample);
+                let bytes: Vec<u8> = sample
+                    .sheets
+                    .iter()
+                    .flat_map(|s| {
+                        s.points[..s.point_count as usize].iter().flat_map(|p| {
+                            let mut b = p.u.to_le_bytes().to_vec();
+                            b.extend_from_slice(&p.v.to_le_bytes());
+                            b
+                        })
+                    })
+                    .collect();
+                out.push(bytes);
+                sim.command([0.01, 0.0, 0.02], [0.0, 0.1, 0.0], false, k + 1);
+                sim.advance();
+            }
+            out
+        };
+        let (a, b) = (run(), run());
+        assert_eq!(a, b);
+        let mut other = scenario("workcell");
+        other.seed = 1;
+        let mut sim = Simulator::new(other).unwrap();
+        let mut sample = Box::new(StripeSample::default());
+        sim.sample(0, &mut sample);
+        assert_ne!(
+            sample.sheets[0].points[0].u.to_le_bytes().to_vec(),
+            a[0][..8].to_vec(),
+            "another seed, other noise"
+        );
+    }
+
+    #[test]
+    fn an_invisible_start_is_a_clear_error() {
+        let mut s = scenario("workcell");
+        s.start.angle_rad = 3.0;
+        s.start.axis = [1.0, 0.0, 0.0];
+        let err = Simulator::new(s).unwrap_err();
+        assert!(err.to_string().contains("stripe"), "{err}");
+    }
+}

@@ -59,9 +59,14 @@ fn daemon_defaults_are_the_workcell_goal() {
     let defaults = reach::runtime::config::DaemonConfig::defaults();
     assert_eq!(defaults.servo.goal.features.len(), expected.len());
     for (a, b) in defaults.servo.goal.features.iter().zip(&expected) {
-        assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-9, "{a:?} vs {b:?}");
+        assert!(
+            (a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-9,
+            "{a:?} vs {b:?}"
+        );
     }
     // And the shipped config file is the same as the defaults.
-    let shipped = reach::runtime::config::DaemonConfig::from_toml(include_str!("../../config/reachd.toml")).unwrap();
+    let shipped =
+        reach::runtime::config::DaemonConfig::from_toml(include_str!("../../config/reachd.toml"))
+            .unwrap();
     assert_eq!(shipped.servo.goal, defaults.servo.goal);
 }

@@ -1,1 +1,515 @@
-fn main() {}
+//! reach: the development launcher (architecture.md, "The launcher").
+//!
+//! `reach demo` starts reach-sim and reachd as child processes on a fresh
+//! namespace, watches SimTruth and ServoStatus itself, stops the children
+//! with SIGTERM at convergence or the time limit, prints a summary table and
+//! writes `summary.json` into the run folder. Exit codes: 0 done, 2 bad
+//! usage, 3 a child died or a port could not be created.
+
+use clap::{Parser, Subcommand};
+use ipc_types::{ServoState, ServoStatus, SimTruth, service as leaf};
+use nalgebra::Vector3;
+use reach::control::ControllerKind;
+use reach::ipc::service;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "reach",
+    version,
+    about = "reach launcher: run the whole system"
+)]
+struct Args {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Run reach-sim and reachd on one scenario and summarise the run.
+    Demo {
+        /// `paper`, `workcell` or a scenario TOML file.
+        #[arg(long, default_value = "paper")]
+        scenario: String,
+        /// quaternion, ibvs or ibvs-kf.
+        #[arg(long, default_value = "quaternion")]
+        controller: String,
+        /// Intrinsics mode (only `known` is implemented).
+        #[arg(long, default_value = "known")]
+        intrinsics: String,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Run folder (default runs/<scenario>-<controller>-<time>/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Wall-clock mode instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+    },
+}
+
+fn fail(code: u8, msg: &str) -> ExitCode {
+    eprintln!("reach: {msg}");
+    ExitCode::from(code)
+}
+
+fn main() -> ExitCode {
+    let args = match Args::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
+    let Cmd::Demo {
+        scenario,
+        controller,
+        intrinsics,
+        seed,
+        out,
+        realtime,
+    } = args.command;
+    let controller_kind = match controller.as_str() {
+        "quaternion" => ControllerKind::Quaternion,
+        "ibvs" => ControllerKind::Ibvs,
+        "ibvs-kf" => ControllerKind::IbvsKf,
+        other => {
+            return fail(
+                2,
+                &format!("--controller `{other}` is not one of: quaternion, ibvs, ibvs-kf"),
+            );
+        }
+    };
+    if intrinsics != "known" {
+        return fail(
+            2,
+            &format!("--intrinsics `{intrinsics}`: only `known` is implemented in this build"),
+        );
+    }
+    match demo(&scenario, controller_kind, seed, out, realtime) {
+        Ok(code) => code,
+        Err((code, msg)) => fail(code, &msg),
+    }
+}
+
+/// Finds a sibling binary; under `cargo run` builds the missing ones first.
+fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
+    let exe = std::env::current_exe().map_err(|e| (3, format!("own path: {e}")))?;
+    let dir = exe
+        .parent()
+        .ok_or((3, "own directory".to_string()))?
+        .to_path_buf();
+    let path = dir.join(name);
+    if !path.exists()
+        && let Some(cargo) = std::env::var_os("CARGO")
+    {
+        eprintln!("reach: building {name} (first run)...");
+        let release = dir.ends_with("release");
+        let mut cmd = Command::new(cargo);
+        cmd.args(["build", "--bin", "reachd", "--bin", "reach-sim"]);
+        if release {
+            cmd.arg("--release");
+        }
+        let ok = cmd.status().is_ok_and(|s| s.success());
+        if !ok {
+            return Err((3, format!("could not build {name}")));
+        }
+    }
+    if path.exists() {
+        Ok(path)
+    } else {
+        Err((
+            3,
+            format!("{} not found next to the launcher", path.display()),
+        ))
+    }
+}
+
+fn spawn(path: &Path, args: &[&str], log: &Path) -> Result<Child, (u8, String)> {
+    let file = std::fs::File::create(log).map_err(|e| (3, format!("{}: {e}", log.display())))?;
+    Command::new(path)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(file)
+        .spawn()
+        .map_err(|e| (3, format!("start {}: {e}", path.display())))
+}
+
+fn terminate(child: &mut Child) -> Option<std::process::ExitStatus> {
+    if let Ok(Some(s)) = child.try_wait() {
+        return Some(s);
+    }
+    if let Ok(pid) = i32::try_from(child.id()) {
+        let _ = rustix::process::kill_process(
+            rustix::process::Pid::from_raw(pid)?,
+            rustix::process::Signal::TERM,
+        );
+    }
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(5) {
+        if let Ok(Some(s)) = child.try_wait() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    child.wait().ok()
+}
+
+fn percentile(sorted: &[u64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64
+}
+
+fn demo(
+    name: &str,
+    controller: ControllerKind,
+    seed: u64,
+    out: Option<PathBuf>,
+    realtime: bool,
+) -> Result<ExitCode, (u8, String)> {
+    // The scenario model lives in reach-sim; ask it, as architecture.md says.
+    let sim_bin = sibling("reach-sim")?;
+    let seed_arg = seed.to_string();
+    let scenario_text = run_capture(
+        &sim_bin,
+        &["--scenario", name, "--seed", &seed_arg, "--print-config"],
+    )?;
+    let scenario = Scenario::parse(&scenario_text).map_err(|e| (2, e))?;
+    let servo_text = run_capture(
+        &sim_bin,
+        &[
+            "--scenario",
+            name,
+            "--seed",
+            &seed_arg,
+            "--print-goal",
+            "--controller",
+            controller.name(),
+        ],
+    )?;
+    let servo: ServoOnly =
+        toml::from_str(&servo_text).map_err(|e| (3, format!("reach-sim --print-goal: {e}")))?;
+    let servo = servo.servo;
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let dir = out.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/{}-{}-{stamp}",
+            scenario.name,
+            controller.name()
+        ))
+    });
+    std::fs::create_dir_all(&dir).map_err(|e| (3, format!("{}: {e}", dir.display())))?;
+    let mut config = reach::runtime::config::DaemonConfig::defaults();
+    config.servo = servo;
+    // Lockstep results do not depend on the loop rate (the servo uses sample
+    // time), so the demo runs the loop fast to finish long scenarios quickly.
+    config.rate_hz = if realtime { scenario.rate_hz } else { 10_000.0 };
+    let ns = format!("demo{}x{stamp}", std::process::id());
+    config.namespace.clone_from(&ns);
+    let config_path = dir.join("reachd.toml");
+    std::fs::write(&config_path, reach::runtime::config::to_toml(&config))
+        .map_err(|e| (3, e.to_string()))?;
+    let scenario_path = dir.join("scenario.toml");
+    std::fs::write(&scenario_path, &scenario_text).map_err(|e| (3, e.to_string()))?;
+
+    let reachd = sibling("reachd")?;
+    let node = reach::ipc::node("reach-launcher").map_err(|e| (3, e.to_string()))?;
+    let truth_sub = service::<SimTruth>(&node, &ns, leaf::TRUTH)
+        .map_err(|e| (3, e.to_string()))?
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .map_err(|e| (3, format!("{e:?}")))?;
+    let status_sub = service::<ServoStatus>(&node, &ns, leaf::STATUS)
+        .map_err(|e| (3, e.to_string()))?
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .map_err(|e| (3, format!("{e:?}")))?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let _ = signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop));
+    let _ = signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop));
+    let wall = Instant::now();
+    let mut daemon = spawn(
+        &reachd,
+        &["--config", config_path.to_str().unwrap_or_default()],
+        &dir.join("reachd.log"),
+    )?;
+    std::thread::sleep(Duration::from_millis(300));
+    let scenario_arg = scenario_path.to_str().unwrap_or_default().to_string();
+    let mut sim_args = vec![
+        "--scenario",
+        scenario_arg.as_str(),
+        "--namespace",
+        ns.as_str(),
+    ];
+    if realtime {
+        sim_args.push("--realtime");
+    }
+    let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
+
+    let (mut truth, mut status) = (Vec::new(), Vec::new());
+    let mut converged_since: Option<u64> = None;
+    let mut died = None;
+    loop {
+        let mut any = false;
+        while let Ok(Some(t)) = truth_sub.receive() {
+            truth.push(*t.payload());
+            any = true;
+        }
+        while let Ok(Some(s)) = status_sub.receive() {
+            let s = *s.payload();
+            if s.state == ServoState::Converged as u32 {
+                converged_since.get_or_insert(s.header.sim_time_ns);
+            } else {
+                converged_since = None;
+            }
+            status.push(s);
+            any = true;
+        }
+        let sim_now = truth.last().map_or(0, |t| t.header.sim_time_ns);
+        if converged_since.is_some_and(|c| sim_now.saturating_sub(c) > 500_000_000)
+            || stop.load(Ordering::Acquire)
+        {
+            break;
+        }
+        if let Ok(Some(s)) = sim.try_wait() {
+            if !s.success() {
+                died = Some(format!("reach-sim exited with {s}"));
+            }
+            break;
+        }
+        if let Ok(Some(s)) = daemon.try_wait() {
+            died = Some(format!("reachd exited with {s}"));
+            break;
+        }
+        if !any {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    let _ = terminate(&mut sim);
+    let daemon_exit = terminate(&mut daemon);
+    if died.is_none() && !daemon_exit.is_some_and(|s| s.success()) {
+        died = Some(format!("reachd stopped with {daemon_exit:?}"));
+    }
+    let summary = summarise(
+        &scenario,
+        controller,
+        seed,
+        &truth,
+        &status,
+        wall.elapsed().as_secs_f64(),
+        &dir,
+    );
+    let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
+    std::fs::write(dir.join("summary.json"), &text).map_err(|e| (3, e.to_string()))?;
+    print_table(&summary);
+    if let Some(why) = died {
+        return Err((3, format!("{why}; logs in {}", dir.display())));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs a sibling to completion; its exit 2 (bad usage) is passed on as ours.
+fn run_capture(bin: &Path, args: &[&str]) -> Result<String, (u8, String)> {
+    let out = Command::new(bin)
+        .args(args)
+        .output()
+        .map_err(|e| (3, format!("{}: {e}", bin.display())))?;
+    if out.status.success() {
+        return Ok(String::from_utf8_lossy(&out.stdout).into_owned());
+    }
+    let code = if out.status.code() == Some(2) { 2 } else { 3 };
+    Err((
+        code,
+        String::from_utf8_lossy(&out.stderr).trim().to_string(),
+    ))
+}
+
+#[derive(Debug, serde::Deserialize)]
+struct ServoOnly {
+    servo: reach::servo::ServoConfig,
+}
+
+/// The parts of a scenario the launcher needs for its summary.
+#[derive(Debug)]
+struct Scenario {
+    name: String,
+    rate_hz: f64,
+    tolerance_theta_rad: f64,
+    tolerance_rho_px: f64,
+    goal_normal: Vector3<f64>,
+}
+
+impl Scenario {
+    fn parse(text: &str) -> Result<Self, String> {
+        let v: toml::Value = toml::from_str(text).map_err(|e| e.to_string())?;
+        let f = |path: &[&str]| -> Result<f64, String> {
+            let mut x = &v;
+            for p in path {
+                x = x
+                    .get(p)
+                    .ok_or_else(|| format!("scenario lacks {}", path.join(".")))?;
+            }
+            x.as_float()
+                .or_else(|| x.as_integer().map(|i| i as f64))
+                .ok_or_else(|| format!("{} is not a number", path.join(".")))
+        };
+        let n = v
+            .get("goal")
+            .and_then(|g| g.get("normal_in_goal"))
+            .and_then(toml::Value::as_array)
+            .ok_or("scenario lacks goal.normal_in_goal")?;
+        let n: Vec<f64> = n.iter().filter_map(toml::Value::as_float).collect();
+        if n.len() != 3 {
+            return Err("goal.normal_in_goal needs 3 numbers".into());
+        }
+        Ok(Self {
+            name: v
+                .get("name")
+                .and_then(toml::Value::as_str)
+                .unwrap_or("scenario")
+                .to_string(),
+            rate_hz: f(&["control", "rate_hz"])?,
+            tolerance_theta_rad: f(&["control", "tolerance_theta_rad"])?,
+            tolerance_rho_px: f(&["control", "tolerance_rho_px"])?,
+            goal_normal: Vector3::new(n[0], n[1], n[2]).normalize(),
+        })
+    }
+}
+
+fn summarise(
+    scenario: &Scenario,
+    controller: ControllerKind,
+    seed: u64,
+    truth: &[SimTruth],
+    status: &[ServoStatus],
+    wall_s: f64,
+    dir: &Path,
+) -> serde_json::Value {
+    let Some(first) = truth.first() else {
+        return serde_json::json!({ "scenario": scenario.name, "controller": controller.name(), "error": "no ground truth received" });
+    };
+    let last = truth.last().unwrap_or(first);
+    let start = Vector3::from(first.start_in_world.position_m);
+    let goal = Vector3::from(first.goal_in_world.position_m);
+    let d = goal - start;
+    let dev = |p: &Vector3<f64>| {
+        let t = ((p - start).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
+        (p - (start + d * t)).norm()
+    };
+    let devs: Vec<f64> = truth
+        .iter()
+        .map(|t| dev(&Vector3::from(t.camera_in_world.position_m)))
+        .collect();
+    let tracking = devs.iter().sum::<f64>() / devs.len() as f64;
+    let straightness = devs.iter().copied().fold(0.0, f64::max) / d.norm();
+    let tol_tau = 0.02 * (first.tau - 1.0).abs();
+    let (tol_theta, tol_rho) = (scenario.tolerance_theta_rad, scenario.tolerance_rho_px);
+    let inside = |t: &SimTruth| {
+        (t.tau - 1.0).abs() < tol_tau
+            && (0..t.sheet_count as usize).all(|s| {
+                reach::geometry::wrap_angle(t.features[2 * s] - t.features_goal[2 * s]).abs()
+                    < tol_theta
+                    && (t.features[2 * s + 1] - t.features_goal[2 * s + 1]).abs() < tol_rho
+            })
+    };
+    let converged_at = match truth.iter().rposition(|t| !inside(t)) {
+        None => Some(first.header.sim_time_ns),
+        Some(i) if i + 1 < truth.len() => Some(truth[i + 1].header.sim_time_ns),
+        Some(_) => None,
+    };
+    let n_goal = scenario.goal_normal;
+    let normal_err = Vector3::from(last.normal_in_camera).angle(&n_goal);
+    let mut steps: Vec<u64> = status
+        .iter()
+        .map(|s| s.step_ns)
+        .filter(|&n| n > 0)
+        .collect();
+    steps.sort_unstable();
+    let counters = status.last().map(|s| s.counters).unwrap_or_default();
+    serde_json::json!({
+        "scenario": scenario.name,
+        "controller": controller.name(),
+        "intrinsics": "known",
+        "seed": seed,
+        "converged": converged_at.is_some(),
+        "convergence_time_s": converged_at.map(|t| t as f64 * 1e-9),
+        "tracking_error_m": tracking,
+        "straightness": straightness,
+        "final": {
+            "tau": last.tau,
+            "theta_err_rad": reach::geometry::wrap_angle(last.features[0] - last.features_goal[0]),
+            "rho_err_px": last.features[1] - last.features_goal[1],
+            "normal_angle_err_rad": normal_err,
+        },
+        "sim_time_s": last.header.sim_time_ns as f64 * 1e-9,
+        "wall_time_s": wall_s,
+        "ticks": counters.ticks,
+        "deadline_misses": counters.deadline_misses,
+        "rejected_samples": counters.rejected_samples(),
+        "step_time_us": {
+            "p50": percentile(&steps, 0.5) / 1e3,
+            "p99": percentile(&steps, 0.99) / 1e3,
+            "max": steps.last().map_or(0.0, |&m| m as f64 / 1e3),
+        },
+        "mcap": serde_json::Value::Null,
+        "run_dir": dir.display().to_string(),
+    })
+}
+
+fn print_table(s: &serde_json::Value) {
+    let row = |k: &str, v: String| println!("  {k:<22} {v}");
+    println!("reach demo summary");
+    for key in [
+        "scenario",
+        "controller",
+        "intrinsics",
+        "seed",
+        "converged",
+        "convergence_time_s",
+        "tracking_error_m",
+        "straightness",
+    ] {
+        row(key, s[key].to_string());
+    }
+    for key in ["tau", "theta_err_rad", "rho_err_px", "normal_angle_err_rad"] {
+        row(&format!("final.{key}"), s["final"][key].to_string());
+    }
+    for key in [
+        "sim_time_s",
+        "wall_time_s",
+        "ticks",
+        "deadline_misses",
+        "rejected_samples",
+    ] {
+        row(key, s[key].to_string());
+    }
+    row(
+        "step_time_us p50/p99",
+        format!(
+            "{} / {}",
+            s["step_time_us"]["p50"], s["step_time_us"]["p99"]
+        ),
+    );
+    row(
+        "mcap",
+        "not recorded (reach-rec is not built yet)".to_string(),
+    );
+    row("run folder", s["run_dir"].to_string());
+}

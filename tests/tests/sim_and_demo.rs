@@ -1,0 +1,98 @@
+//! reach-sim publishes to a subscriber in another process at its configured
+//! rate (realtime), and `reach demo` runs the workcell end to end.
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{StripeSample, service as leaf};
+use reach::ipc::service;
+use reach_tests::{Child, binary, unique_namespace};
+use std::time::{Duration, Instant};
+
+#[test]
+fn reach_sim_publishes_at_its_rate_in_realtime() {
+    let ns = unique_namespace("rate");
+    let node = reach::ipc::node("rate-probe").unwrap();
+    let sub = service::<StripeSample>(&node, &ns, leaf::STRIPE)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
+    let mut sim = Child::start(
+        "reach-sim",
+        &[
+            "--scenario",
+            "workcell",
+            "--namespace",
+            &ns,
+            "--realtime",
+            "--rate",
+            "200",
+            "--duration",
+            "3",
+        ],
+        &[],
+    );
+    let mut stamps = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(20) && sim.0.try_wait().unwrap().is_none() {
+        let _ = sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            stamps.push(s.header.stamp_ns);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert!(stamps.len() > 100, "received {} samples", stamps.len());
+    let span_s = (stamps[stamps.len() - 1] - stamps[0]) as f64 * 1e-9;
+    let rate = (stamps.len() - 1) as f64 / span_s;
+    println!(
+        "reach-sim realtime: {} samples at {rate:.1} Hz (configured 200 Hz)",
+        stamps.len()
+    );
+    assert!((rate - 200.0).abs() < 10.0, "published at {rate} Hz");
+}
+
+#[test]
+fn demo_runs_the_workcell_and_writes_its_summary() {
+    let out = std::env::temp_dir().join(format!("reach-demo-{}", std::process::id()));
+    let status = std::process::Command::new(binary("reach"))
+        .args([
+            "demo",
+            "--scenario",
+            "workcell",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .expect("run reach demo");
+    let stdout = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        status.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    assert!(stdout.contains("reach demo summary"));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["scenario"], "workcell");
+    assert_eq!(summary["converged"], true, "{summary}");
+    assert!(summary["convergence_time_s"].as_f64().unwrap() <= 10.0);
+    assert!(summary["tracking_error_m"].as_f64().unwrap() < 1e-3);
+    assert!((summary["final"]["tau"].as_f64().unwrap() - 1.0).abs() < 0.04 + 0.01);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn demo_bad_arguments_exit_2_naming_them() {
+    let run = |args: &[&str]| {
+        std::process::Command::new(binary("reach"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = run(&["demo", "--controller", "pid"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("pid"));
+    let out = run(&["demo", "--scenario", "/nonexistent/scene.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/scene.toml"));
+}
