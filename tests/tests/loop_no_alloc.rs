@@ -1,60 +1,33 @@
 //! The real loop body, `ControlLoop::tick`, against real iceoryx2 ports,
-//! over 10 000 ticks (counting allocator, armed on this thread around each
-//! tick only; the test itself publishes the samples).
+//! never reaches the system heap over 10 000 ticks.
 //!
-//! iceoryx2 0.10's `Publisher::loan_uninit` boxes one small `Rc` per loaned
-//! sample (`ChunkMutInnerSharedState`), and the tick publishes two samples
-//! (command, status). Those two are the only allocations allowed: the test
-//! fails on any allocation of reach's own code (servo, safety rules,
-//! draining, status), and on any further one iceoryx2 might add.
+//! The test installs reachd's own global allocator (`LoopAllocator`) and
+//! runs each tick inside a `LoopScope`, exactly as `control_loop::run` does.
+//! reach's code allocates nothing; iceoryx2 0.10's `loan_uninit` boxes one
+//! small `Rc` per published sample, which the allocator serves from its
+//! static lock-free pool. The test asserts zero heap allocations inside the
+//! loop, and that the pool really served the two loans per tick (so the
+//! check is not vacuous).
 
 use crossbeam_queue::ArrayQueue;
 use ipc_types::{RobotState, StripeSample, service as leaf};
 use reach::control::ControllerKind;
 use reach::ipc::{monotonic_ns, service};
 use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
+use reach::runtime::pool_alloc::{
+    LoopAllocator, LoopScope, heap_allocations_in_loop, pool_allocations,
+};
 use reach::servo::Servo;
 use reach_sim::Simulator;
 use reach_tests::{scenario, servo_config, unique_namespace};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use std::sync::atomic::Ordering;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: LoopAllocator = LoopAllocator;
 
 #[test]
-fn the_loop_body_allocates_nothing_over_ten_thousand_ticks() {
+fn the_loop_body_never_touches_the_heap_over_ten_thousand_ticks() {
     let ns = unique_namespace("alloc");
     let s = scenario("workcell");
     let ports = Ports::open(&ns).expect("ports");
@@ -75,7 +48,17 @@ fn the_loop_body_allocates_nothing_over_ten_thousand_ticks() {
     let mut control = ControlLoop::new(servo, 0.05, 10, Arc::clone(&shared), Arc::clone(&events));
     let mut sim = Simulator::new(s).unwrap();
     let period_ns = 1_000_000;
-    let mut counted = 0u64;
+
+    // The scope really diverts allocations: a Vec made inside it comes from the pool.
+    let before = pool_allocations();
+    {
+        let _scope = LoopScope::enter();
+        let v = std::hint::black_box(vec![0u8; 32]);
+        assert_eq!(v.len(), 32);
+    }
+    assert_eq!(pool_allocations(), before + 1);
+
+    let (mut heap, mut pooled) = (0u64, 0u64);
     for k in 0..11_000u64 {
         let now = monotonic_ns();
         let mut sample = stripe.loan().unwrap();
@@ -89,23 +72,29 @@ fn the_loop_body_allocates_nothing_over_ten_thousand_ticks() {
             deadline_ns: monotonic_ns(),
             period_ns,
         };
-        let before = ALLOCATIONS.load(Ordering::Relaxed);
-        ARMED.with(|a| a.set(k >= 1_000));
-        control.tick(&ports, timing);
-        ARMED.with(|a| a.set(false));
-        counted += ALLOCATIONS.load(Ordering::Relaxed) - before;
-        // Answer like the robot would, so the servo keeps moving.
+        let (h0, p0) = (heap_allocations_in_loop(), pool_allocations());
+        {
+            let _scope = LoopScope::enter();
+            control.tick(&ports, timing);
+        }
+        if k >= 1_000 {
+            heap += heap_allocations_in_loop() - h0;
+            pooled += pool_allocations() - p0;
+        }
         sim.advance();
         while events.pop().is_some() {}
     }
-    assert!(shared.heartbeat.load(Ordering::Relaxed) == 11_000);
+    assert_eq!(shared.heartbeat.load(Ordering::Relaxed), 11_000);
     assert!(
         control.state() != ipc_types::ServoState::WaitingForSensor,
         "the loop never saw a sample"
     );
-    let loans = 2 * 10_000;
     assert_eq!(
-        counted, loans,
-        "{counted} allocations in 10 000 ticks; only iceoryx2's {loans} per-loan boxes are allowed"
+        heap, 0,
+        "{heap} heap allocations in 10 000 ticks of the loop body"
+    );
+    assert_eq!(
+        pooled, 20_000,
+        "the two iceoryx2 loans per tick were served by the pool"
     );
 }

@@ -13,6 +13,11 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+/// Keeps the loop thread off the system heap (see `pool_alloc`).
+#[global_allocator]
+static ALLOCATOR: reach::runtime::pool_alloc::LoopAllocator =
+    reach::runtime::pool_alloc::LoopAllocator;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "reachd",

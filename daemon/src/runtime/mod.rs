@@ -4,4 +4,5 @@
 pub mod config;
 pub mod control_loop;
 pub mod helper;
+pub mod pool_alloc;
 pub mod realtime;

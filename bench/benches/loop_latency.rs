@@ -1,0 +1,173 @@
+//! reachd's loop on the wall clock: a realtime run at 1 kHz against
+//! reach-sim, read back from the status stream (step time and wake-up
+//! lateness, as the daemon measures them in process), with the floor in
+//! the same run: a cyclictest-style thread sleeping to absolute 1 kHz
+//! deadlines on CLOCK_MONOTONIC in this process. Ends with reachd's RSS.
+//!
+//! `REACH_BENCH_SECONDS` sets the length (default 60). Needs the release
+//! binaries: `cargo build --release` first.
+
+use ipc_types::{ServoStatus, service as leaf};
+use reach::ipc::{monotonic_ns, service};
+use reach::runtime::control_loop::sleep_until;
+use reach_bench::percentile;
+use std::fmt::Write as _;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+fn release_bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("bench path");
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/release");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} missing: run `cargo build --release` first",
+        p.display()
+    );
+    p
+}
+
+fn rss_kib(pid: u32, key: &str) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+fn summary(label: &str, mut v: Vec<i64>) -> String {
+    v.sort_unstable();
+    let as_u: Vec<u64> = v.iter().map(|x| (*x).max(0) as u64).collect();
+    format!(
+        "| {label} | {} | {:.1} | {:.1} | {:.1} |",
+        v.len(),
+        percentile(&as_u, 0.5) as f64 / 1e3,
+        percentile(&as_u, 0.99) as f64 / 1e3,
+        *as_u.last().unwrap_or(&0) as f64 / 1e3
+    )
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return;
+    }
+    let seconds: u64 = std::env::var("REACH_BENCH_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60);
+    let ns = format!("bench{}", std::process::id());
+    let config = std::env::temp_dir().join(format!("{ns}.toml"));
+    std::fs::write(
+        &config,
+        reach::runtime::config::to_toml(&reach::runtime::config::DaemonConfig::defaults()),
+    )
+    .unwrap();
+    let mut daemon = Command::new(release_bin("reachd"))
+        .args(["--config", config.to_str().unwrap(), "--namespace", &ns])
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("reachd");
+    std::thread::sleep(Duration::from_millis(300));
+    let duration = (seconds + 10).to_string();
+    let mut sim = Command::new(release_bin("reach-sim"))
+        .args([
+            "--scenario",
+            "workcell",
+            "--namespace",
+            &ns,
+            "--realtime",
+            "--duration",
+            &duration,
+        ])
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("reach-sim");
+
+    // The floor: timer wake-up lateness at 1 kHz in this process, same run.
+    let stop = Arc::new(AtomicBool::new(false));
+    let floor = {
+        let stop = Arc::clone(&stop);
+        std::thread::spawn(move || {
+            let mut late = Vec::with_capacity(100_000);
+            let mut deadline = monotonic_ns() + 1_000_000;
+            while !stop.load(Ordering::Relaxed) {
+                sleep_until(deadline);
+                late.push(monotonic_ns() as i64 - deadline as i64);
+                deadline += 1_000_000;
+            }
+            late
+        })
+    };
+
+    let node = reach::ipc::node("bench-probe").unwrap();
+    let sub = service::<ServoStatus>(&node, &ns, leaf::STATUS)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(1)); // let the loop settle before measuring
+    while sub.receive().ok().flatten().is_some() {}
+    let (mut step, mut late) = (Vec::new(), Vec::new());
+    let mut last = None;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(seconds) {
+        while let Ok(Some(s)) = sub.receive() {
+            late.push(s.late_ns);
+            if s.step_ns > 0 {
+                step.push(s.step_ns as i64);
+            }
+            last = Some(*s.payload());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let rss = rss_kib(daemon.id(), "VmRSS:");
+    let hwm = rss_kib(daemon.id(), "VmHWM:");
+    stop.store(true, Ordering::Relaxed);
+    let floor = floor.join().unwrap();
+    let _ = sim.kill();
+    let _ = Command::new("kill").arg(daemon.id().to_string()).status();
+    let _ = daemon.wait();
+    let _ = sim.wait();
+    let last = last.expect("status received");
+
+    let mut report = String::new();
+    let _ = write!(
+        report,
+        "# reachd loop latency ({seconds} s realtime run at 1 kHz, workcell, 2 cores)\n\n"
+    );
+    report.push_str("| measure | n | p50 µs | p99 µs | max µs |\n|---|---|---|---|---|\n");
+    report.push_str(&summary("reachd Servo::step time", step));
+    report.push('\n');
+    report.push_str(&summary("reachd wake-up lateness", late));
+    report.push('\n');
+    report.push_str(&summary(
+        "floor: clock_nanosleep lateness (bench thread)",
+        floor,
+    ));
+    report.push('\n');
+    let _ = write!(
+        report,
+        "\nreachd RSS {rss} KiB (peak {hwm} KiB); counters at the end: ticks {}, deadline misses {}, rejected samples {}, stale ticks {}.\n",
+        last.counters.ticks,
+        last.counters.deadline_misses,
+        last.counters.rejected_samples(),
+        last.counters.stale_ticks
+    );
+    print!("{report}");
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("reports");
+    let _ = std::fs::create_dir_all(&dir);
+    if let Ok(mut f) = std::fs::File::create(dir.join("loop_latency.md")) {
+        let _ = f.write_all(report.as_bytes());
+    }
+}
