@@ -252,7 +252,7 @@ impl ProfileProcessor {
                 return Err(ProfileError::NonFinite);
             }
             if p.intensity > 0.0 {
-                self.points[self.kept] = Vector2::new(p.u, p.v);
+                self.points[self.kept] = Vector2::new(f64::from(p.u), f64::from(p.v));
                 self.kept += 1;
             }
         }
@@ -440,8 +440,8 @@ mod tests {
 
     fn peak(u: f64, v: f64) -> StripePoint {
         StripePoint {
-            u,
-            v,
+            u: u as f32,
+            v: v as f32,
             intensity: 1.0,
             flags: 0,
         }
@@ -472,7 +472,7 @@ mod tests {
         let mut profile = profile_on(truth, 0..480, &mut noise, 0.1);
         for (i, p) in profile.iter_mut().enumerate() {
             if i % 10 == 3 {
-                p.u += 15.0 + 60.0 * noise.uniform();
+                p.u += (15.0 + 60.0 * noise.uniform()) as f32;
             }
         }
         let mut proc = ProfileProcessor::new(ProfileConfig::default());
@@ -572,7 +572,7 @@ mod tests {
         let mut proc = ProfileProcessor::new(ProfileConfig::default());
         assert_eq!(proc.process(&[]), Err(ProfileError::TooFewPoints));
         let mut p: Vec<_> = (0..50).map(|v| peak(10.0, f64::from(v))).collect();
-        p[7].u = f64::NAN;
+        p[7].u = f32::NAN;
         assert_eq!(proc.process(&p), Err(ProfileError::NonFinite));
         let same: Vec<_> = (0..50).map(|_| peak(10.0, 10.0)).collect();
         assert_eq!(proc.process(&same), Err(ProfileError::Degenerate));

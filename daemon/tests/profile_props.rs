@@ -25,8 +25,8 @@ fn any_point() -> impl Strategy<Value = StripePoint> {
         prop_oneof![Just(1.0f32), Just(0.0f32), any::<f32>()],
     )
         .prop_map(|(u, v, intensity)| StripePoint {
-            u,
-            v,
+            u: u as f32,
+            v: v as f32,
             intensity,
             flags: 0,
         })
@@ -51,7 +51,7 @@ proptest! {
 
     #[test]
     fn duplicated_points_never_panic(u in -1e6..1e6f64, v in -1e6..1e6f64, n in 0usize..1024) {
-        let points = vec![StripePoint { u, v, intensity: 1.0, flags: 0 }; n];
+        let points = vec![StripePoint { u: u as f32, v: v as f32, intensity: 1.0, flags: 0 }; n];
         let mut processor = ProfileProcessor::new(ProfileConfig::default());
         let result = processor.process(&points);
         prop_assert!(result.is_err(), "coincident points are not a line: {result:?}");

@@ -124,10 +124,11 @@ impl Header {
 #[repr(C)]
 #[type_name("reach.StripePoint.v1")]
 pub struct StripePoint {
-    /// Column, pixels (sub-pixel).
-    pub u: f64,
+        /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
+    /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
+    pub u: f32,
     /// Row, pixels (sub-pixel).
-    pub v: f64,
+    pub v: f32,
     /// Peak intensity, 0..1; 0 marks a row without a valid peak.
     pub intensity: f32,
     /// Reserved for sensor flags, zero.
@@ -245,6 +246,9 @@ pub struct RobotState {
 pub const COMMAND_VALID: u32 = 1;
 /// [`TwistCommand::flags`]: stop; the twist is zero.
 pub const COMMAND_HALT: u32 = 2;
+/// [`TwistCommand::flags`]: a safety rule (stale input, deadline misses)
+/// replaced the servo's output in this command.
+pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -257,6 +261,8 @@ pub struct TwistCommand {
     pub source_seq: u64,
     /// stamp_ns of that sample.
     pub source_stamp_ns: u64,
+    /// seq of the `RobotState` paired with that sample (for replay).
+    pub source_robot_seq: u64,
     /// The camera twist to execute, camera frame.
     pub twist_in_camera: Twist,
     /// [`COMMAND_VALID`] | [`COMMAND_HALT`].
@@ -353,6 +359,8 @@ pub struct Counters {
     pub publish_failures: u64,
     /// Robot states rejected (NaN, non-unit quaternion, backwards time).
     pub rejected_robot_state: u64,
+    /// Allocations that reached the system heap from inside the loop (0 in a healthy daemon).
+    pub loop_heap_allocations: u64,
 }
 
 impl Counters {

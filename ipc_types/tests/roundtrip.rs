@@ -45,8 +45,8 @@ fn every_message_round_trips_through_shared_memory() {
         profile.point_count = MAX_POINTS as u32;
         for (i, p) in profile.points.iter_mut().enumerate() {
             *p = StripePoint {
-                u: i as f64 * 0.5 + 0.25,
-                v: sheet as f64 + 0.125,
+                u: i as f32 * 0.5 + 0.25,
+                v: sheet as f32 + 0.125,
                 intensity: 0.5,
                 flags: 0,
             };
@@ -79,6 +79,7 @@ fn every_message_round_trips_through_shared_memory() {
             header,
             source_seq: 41,
             source_stamp_ns: 99,
+            source_robot_seq: 40,
             twist_in_camera: twist,
             flags: COMMAND_VALID | COMMAND_HALT,
             state: 3,

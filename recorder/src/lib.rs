@@ -1,1 +1,7 @@
-//! wip
+//! reach-rec's library: the MCAP encodings of every stream, the Foxglove
+//! scene, the recorder, and the replay reader (architecture.md, reach-rec).
+
+pub mod encode;
+pub mod recorder;
+pub mod replay;
+pub mod scene;

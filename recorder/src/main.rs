@@ -1,1 +1,170 @@
-fn main() {}
+//! reach-rec: records every stream of a namespace into one MCAP file for
+//! Foxglove (architecture.md, reach-rec), and replays recordings
+//! (`reach-rec replay RUN.mcap`, also reached as `reach replay`).
+//!
+//! Exit codes: 0 done, 1 replay found differing commands, 2 bad usage or an
+//! unreadable file, 3 a runtime failure.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf};
+use reach::ipc::service;
+use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "reach-rec", version, about = "reach's MCAP recorder and replay")]
+struct Args {
+    #[command(subcommand)]
+    command: Option<Cmd>,
+    /// Output file.
+    #[arg(long, default_value = "run.mcap")]
+    out: PathBuf,
+    /// Service namespace (else $REACH_NAMESPACE, else `reach`).
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Start a new numbered file (run.1.mcap, ...) past this many bytes.
+    #[arg(long)]
+    max_bytes: Option<u64>,
+    /// The scenario TOML (for the 3D scene), stored in the file.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// reachd's effective config TOML, stored in the file for replay.
+    #[arg(long)]
+    daemon_config: Option<PathBuf>,
+    /// Test hook: sleep this many µs after each message (a slow disk).
+    #[arg(long, hide = true)]
+    throttle_us: Option<u64>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Replay a recording through the servo and compare every command.
+    Replay {
+        /// The recording.
+        file: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let args = match Args::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+        }
+    };
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .without_time()
+        .with_target(false)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("REACH_LOG").unwrap_or_else(|_| "info".into()))
+        .init();
+    if let Some(Cmd::Replay { file }) = &args.command {
+        return replay(file);
+    }
+    match record(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("reach-rec: {e:#}");
+            ExitCode::from(3)
+        }
+    }
+}
+
+fn replay(file: &PathBuf) -> ExitCode {
+    let bytes = match std::fs::read(file) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("reach replay: {}: {e}", file.display());
+            return ExitCode::from(2);
+        }
+    };
+    let result = reach_rec::replay::read(&bytes).and_then(|r| reach_rec::replay::replay(&r));
+    match result {
+        Ok(r) => {
+            println!("replayed {} ticks: {} commands differ", r.ticks, r.differ);
+            if r.overridden > 0 {
+                println!("({} commands were safety overrides and not compared)", r.overridden);
+            }
+            if r.differ == 0 && r.ticks > 0 { ExitCode::SUCCESS } else { ExitCode::from(1) }
+        }
+        Err(e) => {
+            eprintln!("reach replay: {}: {e}", file.display());
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn record(args: &Args) -> anyhow::Result<()> {
+    let namespace = reach::ipc::namespace(args.namespace.as_deref());
+    let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<String>> {
+        p.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| p.display().to_string())).transpose()
+    };
+    let info = RecordingInfo { namespace: namespace.clone(), reachd_config: read(&args.daemon_config)?, scenario: read(&args.scenario)? };
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
+    let _ = reach::ipc::cleanup_dead_nodes();
+    let node = reach::ipc::node("reach-rec")?;
+    let buffer = reach::ipc::SUBSCRIBER_MAX_BUFFER;
+    let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?.subscriber_builder().buffer_size(buffer).create().context("stripe")?;
+    let robot = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?.subscriber_builder().buffer_size(buffer).create().context("robot_state")?;
+    let command = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?.subscriber_builder().buffer_size(buffer).create().context("command")?;
+    let status = service::<ServoStatus>(&node, &namespace, leaf::STATUS)?.subscriber_builder().buffer_size(buffer).create().context("status")?;
+    let truth = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?.subscriber_builder().buffer_size(buffer).create().context("truth")?;
+    let mut rec = Recorder::create(&args.out, args.max_bytes, info)?;
+    tracing::info!(out = %args.out.display(), namespace = %namespace, "recording");
+    let throttle = args.throttle_us.map(Duration::from_micros);
+    let pause = |n: &mut u64| {
+        *n += 1;
+        if let Some(t) = throttle {
+            std::thread::sleep(t);
+        }
+    };
+    loop {
+        let stopping = stop.load(Ordering::Acquire);
+        let mut n = 0u64;
+        let _ = stripe.update_connections();
+        while let Ok(Some(s)) = stripe.receive() {
+            rec.stripe(&s)?;
+            pause(&mut n);
+        }
+        while let Ok(Some(s)) = robot.receive() {
+            rec.robot(&s)?;
+            pause(&mut n);
+        }
+        while let Ok(Some(s)) = command.receive() {
+            rec.command(&s)?;
+            pause(&mut n);
+        }
+        while let Ok(Some(s)) = status.receive() {
+            rec.status(&s)?;
+            pause(&mut n);
+        }
+        while let Ok(Some(s)) = truth.receive() {
+            rec.truth(&s)?;
+            pause(&mut n);
+        }
+        rec.maintain()?;
+        if stopping && n == 0 {
+            break;
+        }
+        if n == 0 {
+            std::thread::sleep(Duration::from_micros(300));
+        }
+    }
+    let files = rec.files().to_vec();
+    let stats = rec.finish()?;
+    for (name, s) in STREAMS.iter().zip(stats) {
+        tracing::info!(stream = name, count = s.count, gaps = s.gaps, "recorded");
+    }
+    tracing::info!(files = ?files, "recording finished");
+    Ok(())
+}

@@ -187,8 +187,8 @@ impl Simulator {
             profile.point_count = n as u32;
             for (dst, p) in profile.points.iter_mut().zip(&self.peaks[..n]) {
                 *dst = StripePoint {
-                    u: p.u,
-                    v: p.v,
+                    u: p.u as f32,
+                    v: p.v as f32,
                     intensity: 1.0,
                     flags: 0,
                 };

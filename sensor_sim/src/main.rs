@@ -258,7 +258,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             sim.sample(stamp, sample.payload_mut());
             let payload = sample.payload_mut();
             if in_fault(t, nan_at) {
-                payload.sheets[0].points[0].u = f64::NAN;
+                payload.sheets[0].points[0].u = f32::NAN;
             }
             if in_fault(t, empty_at) {
                 for s in &mut payload.sheets {

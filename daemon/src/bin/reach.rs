@@ -51,6 +51,11 @@ enum Cmd {
         #[arg(long)]
         realtime: bool,
     },
+    /// Replay a recording through the servo and compare every command bit for bit.
+    Replay {
+        /// The recording (`run.mcap` of a demo).
+        file: PathBuf,
+    },
 }
 
 fn fail(code: u8, msg: &str) -> ExitCode {
@@ -70,14 +75,10 @@ fn main() -> ExitCode {
             };
         }
     };
-    let Cmd::Demo {
-        scenario,
-        controller,
-        intrinsics,
-        seed,
-        out,
-        realtime,
-    } = args.command;
+        let (scenario, controller, intrinsics, seed, out, realtime) = match args.command {
+        Cmd::Demo { scenario, controller, intrinsics, seed, out, realtime } => (scenario, controller, intrinsics, seed, out, realtime),
+        Cmd::Replay { file } => return replay(&file),
+    };
     let controller_kind = match controller.as_str() {
         "quaternion" => ControllerKind::Quaternion,
         "ibvs" => ControllerKind::Ibvs,
@@ -101,6 +102,18 @@ fn main() -> ExitCode {
     }
 }
 
+/// `reach replay`: the replay reader lives in reach-rec; run it and pass its exit code on.
+fn replay(file: &Path) -> ExitCode {
+    let rec = match sibling("reach-rec") {
+        Ok(p) => p,
+        Err((code, msg)) => return fail(code, &msg),
+    };
+    match Command::new(rec).arg("replay").arg(file).status() {
+        Ok(s) => ExitCode::from(s.code().and_then(|c| u8::try_from(c).ok()).unwrap_or(3)),
+        Err(e) => fail(3, &format!("reach-rec: {e}")),
+    }
+}
+
 /// Finds a sibling binary; under `cargo run` builds the missing ones first.
 fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
     let exe = std::env::current_exe().map_err(|e| (3, format!("own path: {e}")))?;
@@ -115,7 +128,7 @@ fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
         eprintln!("reach: building {name} (first run)...");
         let release = dir.ends_with("release");
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--bin", "reachd", "--bin", "reach-sim"]);
+        cmd.args(["build", "--bin", "reachd", "--bin", "reach-sim", "--bin", "reach-rec"]);
         if release {
             cmd.arg("--release");
         }
@@ -226,7 +239,23 @@ fn demo(
     let scenario_path = dir.join("scenario.toml");
     std::fs::write(&scenario_path, &scenario_text).map_err(|e| (3, e.to_string()))?;
 
-    let reachd = sibling("reachd")?;
+        let reachd = sibling("reachd")?;
+    let rec_bin = sibling("reach-rec")?;
+    let mcap_path = dir.join("run.mcap");
+    let mut recorder = spawn(
+        &rec_bin,
+        &[
+            "--out",
+            mcap_path.to_str().unwrap_or_default(),
+            "--namespace",
+            &ns,
+            "--scenario",
+            scenario_path.to_str().unwrap_or_default(),
+            "--daemon-config",
+            config_path.to_str().unwrap_or_default(),
+        ],
+        &dir.join("reach-rec.log"),
+    )?;
     let node = reach::ipc::node("reach-launcher").map_err(|e| (3, e.to_string()))?;
     let truth_sub = service::<SimTruth>(&node, &ns, leaf::TRUTH)
         .map_err(|e| (3, e.to_string()))?
@@ -294,20 +323,30 @@ fn demo(
             }
             break;
         }
-        if let Ok(Some(s)) = daemon.try_wait() {
+                if let Ok(Some(s)) = daemon.try_wait() {
             died = Some(format!("reachd exited with {s}"));
+            break;
+        }
+        if let Ok(Some(s)) = recorder.try_wait() {
+            died = Some(format!("reach-rec exited with {s}"));
             break;
         }
         if !any {
             std::thread::sleep(Duration::from_micros(200));
         }
     }
-    let _ = terminate(&mut sim);
+        let _ = terminate(&mut sim);
     let daemon_exit = terminate(&mut daemon);
+    // The recorder goes last so it sees the daemon's final halt.
+    std::thread::sleep(Duration::from_millis(200));
+    let recorder_exit = terminate(&mut recorder);
+    if died.is_none() && !recorder_exit.is_some_and(|s| s.success()) {
+        died = Some(format!("reach-rec stopped with {recorder_exit:?}"));
+    }
     if died.is_none() && !daemon_exit.is_some_and(|s| s.success()) {
         died = Some(format!("reachd stopped with {daemon_exit:?}"));
     }
-    let summary = summarise(
+        let mut summary = summarise(
         &scenario,
         controller,
         seed,
@@ -316,6 +355,7 @@ fn demo(
         wall.elapsed().as_secs_f64(),
         &dir,
     );
+        summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     std::fs::write(dir.join("summary.json"), &text).map_err(|e| (3, e.to_string()))?;
     print_table(&summary);
@@ -509,7 +549,7 @@ fn print_table(s: &serde_json::Value) {
     );
     row(
         "mcap",
-        "not recorded (reach-rec is not built yet)".to_string(),
+        s["mcap"].to_string(),
     );
     row("run folder", s["run_dir"].to_string());
 }

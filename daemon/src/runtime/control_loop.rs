@@ -16,7 +16,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    COMMAND_HALT, COMMAND_VALID, Counters, Header, RobotState, ServoState, ServoStatus,
+    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, RobotState, ServoState, ServoStatus,
     StripeSample, Twist, TwistCommand, service as leaf,
 };
 use std::sync::Arc;
@@ -141,7 +141,7 @@ pub struct ControlLoop {
     have_robot: bool,
     last_arrival_ns: Option<u64>,
     last_output: Option<Output>,
-    source: (u64, u64),
+    source: (u64, u64, u64),
     counters: Counters,
     command_seq: u64,
     status_seq: u64,
@@ -171,7 +171,7 @@ impl ControlLoop {
             have_robot: false,
             last_arrival_ns: None,
             last_output: None,
-            source: (0, 0),
+            source: (0, 0, 0),
             counters: Counters::default(),
             command_seq: 0,
             status_seq: 0,
@@ -218,6 +218,7 @@ impl ControlLoop {
 
         let mut twist = Twist::default();
         let mut halt = true;
+        let mut overridden = false;
         let state;
         if let Some(sample) = newest.as_ref().filter(|_| self.have_robot) {
             self.last_arrival_ns = Some(timing.wake_ns);
@@ -227,7 +228,7 @@ impl ControlLoop {
                 robot: &self.robot,
             });
             self.last_step_ns = monotonic_ns().saturating_sub(start);
-            self.source = (sample.header.seq, sample.header.stamp_ns);
+            self.source = (sample.header.seq, sample.header.stamp_ns, self.robot.header.seq);
             self.last_sim_time_ns = sample.header.sim_time_ns;
             if let Some(why) = out.rejection {
                 self.event(Event::Rejected(why));
@@ -241,6 +242,7 @@ impl ControlLoop {
         match (age, self.last_output) {
             (Some(a), _) if a > self.stale_after_ns => {
                 self.counters.stale_ticks += 1;
+                overridden = true;
                 if self.state != ServoState::Halted {
                     self.event(Event::Stale { age_ns: a });
                 }
@@ -262,6 +264,7 @@ impl ControlLoop {
             }
             twist = Twist::default();
             halt = true;
+            overridden = true;
             ServoState::Halted
         } else {
             state
@@ -277,7 +280,7 @@ impl ControlLoop {
             self.state = state;
             self.shared.state.store(state as u32, Ordering::Relaxed);
         }
-        self.publish(ports, twist, halt, state, timing.wake_ns, late_ns);
+        self.publish(ports, twist, halt, overridden, state, timing.wake_ns, late_ns);
         self.shared.heartbeat.fetch_add(1, Ordering::Release);
         state
     }
@@ -287,6 +290,7 @@ impl ControlLoop {
         ports: &Ports,
         twist: Twist,
         halt: bool,
+        overridden: bool,
         state: ServoState,
         now_ns: u64,
         late_ns: i64,
@@ -296,8 +300,9 @@ impl ControlLoop {
             header: Header::new(self.command_seq, now_ns, self.last_sim_time_ns),
             source_seq: self.source.0,
             source_stamp_ns: self.source.1,
+            source_robot_seq: self.source.2,
             twist_in_camera: if halt { Twist::default() } else { twist },
-            flags: if halt { COMMAND_HALT } else { COMMAND_VALID },
+            flags: if halt { COMMAND_HALT } else { COMMAND_VALID } | if overridden { COMMAND_SAFETY_OVERRIDE } else { 0 },
             state: state as u32,
         };
         let sent = ports
@@ -338,6 +343,7 @@ impl ControlLoop {
             rejected_layout: servo_counters.rejected_layout,
             rejected_profile: servo_counters.rejected_profile,
             rejected_robot_state: servo_counters.rejected_robot_state,
+            loop_heap_allocations: super::pool_alloc::heap_allocations_in_loop(),
             ..self.counters
         };
         let sent = ports
@@ -353,7 +359,7 @@ impl ControlLoop {
     /// The stop path: one zero twist with the halt flag.
     pub fn publish_final_halt(&mut self, ports: &Ports) {
         let now = monotonic_ns();
-        self.publish(ports, Twist::default(), true, ServoState::Halted, now, 0);
+        self.publish(ports, Twist::default(), true, true, ServoState::Halted, now, 0);
     }
 }
 

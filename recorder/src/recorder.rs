@@ -1,0 +1,350 @@
+//! The MCAP writer of reach-rec (architecture.md, reach-rec): one chunked,
+//! zstd-compressed file, flushed at least once a second so a crash loses at
+//! most the open chunk, finished with summary and indexes on stop. Log time
+//! is the sample's (simulated) time, publish time its monotonic stamp.
+//! Gaps in each stream's seq are counted and written to the file's metadata.
+
+use crate::encode::{self, JSON_CHANNELS, Projection};
+use foxglove::Encode;
+use foxglove::messages::{FrameTransform, PointCloud, Quaternion, SceneUpdate, Vector3};
+use ipc_types::{RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand};
+use mcap::records::MessageHeader;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Per-stream bookkeeping.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StreamStats {
+    /// Messages recorded.
+    pub count: u64,
+    /// First seq seen.
+    pub first_seq: u64,
+    /// Last seq seen.
+    pub last_seq: u64,
+    /// Messages missing between first and last.
+    pub gaps: u64,
+}
+
+impl StreamStats {
+    /// Accounts one message; returns the gap before it (0 if none).
+    pub fn see(&mut self, seq: u64) -> u64 {
+        let gap = if self.count == 0 {
+            self.first_seq = seq;
+            0
+        } else {
+            seq.saturating_sub(self.last_seq + 1)
+        };
+        self.gaps += gap;
+        self.count += 1;
+        self.last_seq = seq;
+        gap
+    }
+}
+
+/// The streams, in the order of the services.
+pub const STREAMS: [&str; 5] = ["stripe", "robot_state", "command", "status", "truth"];
+
+/// Channel ids of one open file.
+#[derive(Debug, Clone, Copy)]
+struct Channels {
+    json: [u16; 5],
+    cloud: u16,
+    tf: u16,
+    scene: u16,
+}
+
+/// What the recorder stores besides the streams.
+#[derive(Debug, Clone, Default)]
+pub struct RecordingInfo {
+    /// The namespace recorded.
+    pub namespace: String,
+    /// The effective reachd config (TOML), for replay.
+    pub reachd_config: Option<String>,
+    /// The scenario (TOML), for the scene.
+    pub scenario: Option<String>,
+}
+
+/// Writes one recording (possibly rotated into numbered files).
+pub struct Recorder {
+    base: PathBuf,
+    index: u32,
+    max_bytes: Option<u64>,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    channels: Channels,
+    info: RecordingInfo,
+    /// Per stream stats, indexed like [`STREAMS`].
+    pub stats: [StreamStats; 5],
+    last_flush: Instant,
+    projection: Option<Projection>,
+    scenario: Option<(reach_sim::scenario::Scenario, reach_sim::scenario::World)>,
+    path: Vec<nalgebra::Vector3<f64>>,
+    last_path_ns: u64,
+    last_scene_ns: Option<u64>,
+    last_static_ns: Option<u64>,
+    last_stripe: Option<Box<StripeSample>>,
+    files: Vec<PathBuf>,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder").field("base", &self.base).field("stats", &self.stats).finish_non_exhaustive()
+    }
+}
+
+fn numbered(base: &Path, index: u32) -> PathBuf {
+    if index == 0 {
+        return base.to_path_buf();
+    }
+    let stem = base.file_stem().map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+    base.with_file_name(format!("{stem}.{index}.mcap"))
+}
+
+fn err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
+impl Recorder {
+    /// Creates the first file and writes the recording's metadata.
+    pub fn create(base: &Path, max_bytes: Option<u64>, info: RecordingInfo) -> anyhow::Result<Self> {
+        let scenario = info
+            .scenario
+            .as_deref()
+            .map(reach_sim::scenario::Scenario::from_toml)
+            .transpose()
+            .map_err(err)?
+            .map(|s| s.world().map(|w| (s, w)))
+            .transpose()
+            .map_err(err)?;
+        let projection = scenario.as_ref().map(|(s, w)| Projection {
+            intrinsics: reach::camera::Intrinsics::from_array(s.camera.nominal_intrinsics),
+            sheets: w.sheets.clone(),
+        });
+        let mut r = Self {
+            base: base.to_path_buf(),
+            index: 0,
+            max_bytes,
+            writer: None,
+            channels: Channels { json: [0; 5], cloud: 0, tf: 0, scene: 0 },
+            info,
+            stats: [StreamStats::default(); 5],
+            last_flush: Instant::now(),
+            projection,
+            scenario,
+            path: Vec::new(),
+            last_path_ns: 0,
+            last_scene_ns: None,
+            last_static_ns: None,
+            last_stripe: None,
+            files: Vec::new(),
+        };
+        r.open()?;
+        Ok(r)
+    }
+
+    /// The files written so far.
+    #[must_use]
+    pub fn files(&self) -> &[PathBuf] {
+        &self.files
+    }
+
+    fn open(&mut self) -> anyhow::Result<()> {
+        let path = numbered(&self.base, self.index);
+        let file = File::create(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(1)
+            .chunk_size(Some(1 << 20))
+            .profile("")
+            .library(concat!("reach-rec ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(err)?;
+        let mut json = [0u16; 5];
+        for (slot, c) in json.iter_mut().zip(JSON_CHANNELS) {
+            let schema = w.add_schema(c.schema, "jsonschema", c.jsonschema().as_bytes()).map_err(err)?;
+            *slot = w.add_channel(schema, c.topic, "json", &BTreeMap::new()).map_err(err)?;
+        }
+        let add_proto = |w: &mut mcap::Writer<BufWriter<File>>, schema: Option<foxglove::Schema>, topic: &str| -> anyhow::Result<u16> {
+            let s = schema.ok_or_else(|| anyhow::anyhow!("foxglove schema missing"))?;
+            let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?;
+            w.add_channel(id, topic, "protobuf", &BTreeMap::new()).map_err(err)
+        };
+        let cloud = add_proto(&mut w, PointCloud::get_schema(), "/sensor/stripe")?;
+        let tf = add_proto(&mut w, FrameTransform::get_schema(), "/tf")?;
+        let scene = add_proto(&mut w, SceneUpdate::get_schema(), "/scene")?;
+        let mut meta = BTreeMap::new();
+        meta.insert("namespace".to_string(), self.info.namespace.clone());
+        meta.insert("layout_version".to_string(), ipc_types::LAYOUT_VERSION.to_string());
+        meta.insert("file_index".to_string(), self.index.to_string());
+        w.write_metadata(&mcap::records::Metadata { name: "reach.recording".into(), metadata: meta }).map_err(err)?;
+        if let Some(cfg) = &self.info.reachd_config {
+            let m = BTreeMap::from([("toml".to_string(), cfg.clone())]);
+            w.write_metadata(&mcap::records::Metadata { name: "reach.reachd_config".into(), metadata: m }).map_err(err)?;
+        }
+        if let Some(s) = &self.info.scenario {
+            let m = BTreeMap::from([("toml".to_string(), s.clone())]);
+            w.write_metadata(&mcap::records::Metadata { name: "reach.scenario".into(), metadata: m }).map_err(err)?;
+        }
+        self.writer = Some(w);
+        self.channels = Channels { json, cloud, tf, scene };
+        self.files.push(path);
+        self.last_static_ns = None;
+        Ok(())
+    }
+
+    fn write(&mut self, channel: u16, seq: u64, log_ns: u64, publish_ns: u64, data: &[u8]) -> anyhow::Result<()> {
+        let Some(w) = self.writer.as_mut() else { return Ok(()) };
+        let header = MessageHeader { channel_id: channel, sequence: seq as u32, log_time: log_ns, publish_time: publish_ns };
+        w.write_to_known_channel(&header, data).map_err(err)
+    }
+
+    fn stream(&mut self, index: usize, seq: u64) {
+        let gap = self.stats[index].see(seq);
+        if gap > 0 {
+            tracing::warn!(stream = STREAMS[index], missing = gap, before_seq = seq, "gap in stream");
+        }
+    }
+
+    /// Records a stripe sample.
+    pub fn stripe(&mut self, s: &StripeSample) -> anyhow::Result<()> {
+        self.stream(0, s.header.seq);
+        let (log, publish) = (s.header.sim_time_ns, s.header.stamp_ns);
+        self.write(self.channels.json[4], s.header.seq, log, publish, &encode::stripe_meta_json(s))?;
+        self.write(self.channels.cloud, s.header.seq, log, publish, &encode::stripe_cloud(s))?;
+        match &mut self.last_stripe {
+            Some(b) => **b = *s,
+            None => self.last_stripe = Some(Box::new(*s)),
+        }
+        Ok(())
+    }
+
+    /// Records a robot state.
+    pub fn robot(&mut self, r: &RobotState) -> anyhow::Result<()> {
+        self.stream(1, r.header.seq);
+        self.write(self.channels.json[3], r.header.seq, r.header.sim_time_ns, r.header.stamp_ns, &encode::robot_json(r))
+    }
+
+    /// Records a command.
+    pub fn command(&mut self, c: &TwistCommand) -> anyhow::Result<()> {
+        self.stream(2, c.header.seq);
+        self.write(self.channels.json[2], c.header.seq, c.header.sim_time_ns, c.header.stamp_ns, &encode::command_json(c))
+    }
+
+    /// Records a status.
+    pub fn status(&mut self, s: &ServoStatus) -> anyhow::Result<()> {
+        self.stream(3, s.header.seq);
+        self.write(self.channels.json[1], s.header.seq, s.header.sim_time_ns, s.header.stamp_ns, &encode::status_json(s))
+    }
+
+    /// Records ground truth, `/tf` and (decimated) `/scene`.
+    pub fn truth(&mut self, t: &SimTruth) -> anyhow::Result<()> {
+        self.stream(4, t.header.seq);
+        let (log, publish) = (t.header.sim_time_ns, t.header.stamp_ns);
+        self.write(self.channels.json[0], t.header.seq, log, publish, &encode::truth_json(t))?;
+        let tf = |child: &str, pose: &ipc_types::Pose| {
+            let q = pose.orientation_wxyz;
+            let p = pose.position_m;
+            let msg = FrameTransform {
+                timestamp: Some(encode::timestamp(log)),
+                parent_frame_id: "world".into(),
+                child_frame_id: child.into(),
+                translation: Some(Vector3 { x: p[0], y: p[1], z: p[2] }),
+                rotation: Some(Quaternion { x: q[1], y: q[2], z: q[3], w: q[0] }),
+            };
+            let mut buf = Vec::with_capacity(128);
+            let _ = msg.encode(&mut buf);
+            buf
+        };
+        let camera = tf("camera", &t.camera_in_world);
+        self.write(self.channels.tf, t.header.seq, log, publish, &camera)?;
+        let position = nalgebra::Vector3::from(t.camera_in_world.position_m);
+        if self.path.is_empty() || log.saturating_sub(self.last_path_ns) >= 10_000_000 {
+            self.path.push(position);
+            self.last_path_ns = log;
+        }
+        if self.last_static_ns.is_none_or(|s| log.saturating_sub(s) >= 5_000_000_000) {
+            let goal = tf("camera_goal", &t.goal_in_world);
+            self.write(self.channels.tf, t.header.seq, log, publish, &goal)?;
+            if let Some((s, w)) = &self.scenario {
+                let mut buf = Vec::new();
+                let _ = crate::scene::static_scene(s, w, log).encode(&mut buf);
+                self.write(self.channels.scene, t.header.seq, log, publish, &buf)?;
+            }
+            self.last_static_ns = Some(log);
+        }
+        if self.last_scene_ns.is_none_or(|s| log.saturating_sub(s) >= 100_000_000) {
+            let stripe = self.stripe_points();
+            let mut buf = Vec::new();
+            let _ = crate::scene::dynamic_scene(&stripe, &self.path, log).encode(&mut buf);
+            self.write(self.channels.scene, t.header.seq, log, publish, &buf)?;
+            self.last_scene_ns = Some(log);
+        }
+        Ok(())
+    }
+
+    fn stripe_points(&self) -> Vec<Vec<nalgebra::Vector3<f64>>> {
+        let (Some(s), Some(p)) = (&self.last_stripe, &self.projection) else { return Vec::new() };
+        s.sheets
+            .iter()
+            .take(s.sheet_count as usize)
+            .enumerate()
+            .map(|(i, profile)| {
+                profile
+                    .points()
+                    .unwrap_or(&[])
+                    .iter()
+                    .filter_map(|pt| {
+                        let m = p.intrinsics.pixel_to_normalised(nalgebra::Vector2::new(f64::from(pt.u), f64::from(pt.v)));
+                        p.sheets.get(i)?.reverse_project(m.x, m.y, 1e3).ok()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Flushes (closing the open chunk) if a second has passed; rotates if the file is full.
+    pub fn maintain(&mut self) -> anyhow::Result<()> {
+        if self.last_flush.elapsed() >= Duration::from_secs(1) {
+            if let Some(w) = self.writer.as_mut() {
+                w.flush().map_err(err)?;
+            }
+            self.last_flush = Instant::now();
+            if let (Some(max), Some(path)) = (self.max_bytes, self.files.last())
+                && std::fs::metadata(path).map(|m| m.len()).unwrap_or(0) >= max
+            {
+                self.finish_file()?;
+                self.index += 1;
+                self.open()?;
+            }
+        }
+        Ok(())
+    }
+
+    fn totals(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        for (name, s) in STREAMS.iter().zip(&self.stats) {
+            m.insert(format!("{name}.count"), s.count.to_string());
+            m.insert(format!("{name}.first_seq"), s.first_seq.to_string());
+            m.insert(format!("{name}.last_seq"), s.last_seq.to_string());
+            m.insert(format!("{name}.gaps"), s.gaps.to_string());
+        }
+        m
+    }
+
+    fn finish_file(&mut self) -> anyhow::Result<()> {
+        let totals = self.totals();
+        if let Some(mut w) = self.writer.take() {
+            w.write_metadata(&mcap::records::Metadata { name: "reach.totals".into(), metadata: totals }).map_err(err)?;
+            w.finish().map_err(err)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the totals and the summary; the file then reads with an indexed reader.
+    pub fn finish(mut self) -> anyhow::Result<[StreamStats; 5]> {
+        self.finish_file()?;
+        Ok(self.stats)
+    }
+}
