@@ -124,7 +124,7 @@ impl Header {
 #[repr(C)]
 #[type_name("reach.StripePoint.v1")]
 pub struct StripePoint {
-        /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
+    /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
     pub u: f32,
     /// Row, pixels (sub-pixel).

@@ -5,10 +5,13 @@
 //! back exactly what the encoders wrote; replay depends on that.
 
 use foxglove::Encode;
-use foxglove::messages::{PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3, packed_element_field::NumericType};
+use foxglove::messages::{
+    PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3,
+    packed_element_field::NumericType,
+};
 use ipc_types::{
-    COMMAND_HALT, COMMAND_VALID, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState, ServoStatus, SimTruth,
-    StripePoint, StripeSample, TwistCommand,
+    COMMAND_HALT, COMMAND_VALID, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState,
+    ServoStatus, SimTruth, StripePoint, StripeSample, TwistCommand,
 };
 use reach::camera::Intrinsics;
 use reach::sheet::LightSheet;
@@ -45,7 +48,11 @@ impl JsonChannel {
             .properties
             .iter()
             .map(|(name, ty)| {
-                let t = if *ty == "array" { json!({"type": "array", "items": {"type": "number"}}) } else { json!({ "type": ty }) };
+                let t = if *ty == "array" {
+                    json!({"type": "array", "items": {"type": "number"}})
+                } else {
+                    json!({ "type": ty })
+                };
                 ((*name).to_string(), t)
             })
             .collect();
@@ -58,8 +65,16 @@ pub const TRUTH: JsonChannel = JsonChannel {
     topic: "/sim/truth",
     schema: "reach.SimTruth",
     properties: &[
-        ("t", "number"), ("seq", "integer"), ("position", "array"), ("orientation", "array"), ("tau", "number"),
-        ("theta", "number"), ("rho", "number"), ("features", "array"), ("features_goal", "array"), ("normal", "array"),
+        ("t", "number"),
+        ("seq", "integer"),
+        ("position", "array"),
+        ("orientation", "array"),
+        ("tau", "number"),
+        ("theta", "number"),
+        ("rho", "number"),
+        ("features", "array"),
+        ("features_goal", "array"),
+        ("normal", "array"),
         ("distance_m", "number"),
     ],
 };
@@ -68,10 +83,26 @@ pub const STATUS: JsonChannel = JsonChannel {
     topic: "/servo/status",
     schema: "reach.ServoStatus",
     properties: &[
-        ("t", "number"), ("seq", "integer"), ("state", "string"), ("tau", "number"), ("theta", "number"), ("rho", "number"),
-        ("tau_goal", "number"), ("theta_goal", "number"), ("rho_goal", "number"), ("v", "array"), ("w", "array"),
-        ("v_norm", "number"), ("w_norm", "number"), ("normal", "array"), ("observability", "number"), ("intrinsics", "array"),
-        ("cond", "number"), ("step_ns", "integer"), ("late_ns", "integer"), ("counters", "object"),
+        ("t", "number"),
+        ("seq", "integer"),
+        ("state", "string"),
+        ("tau", "number"),
+        ("theta", "number"),
+        ("rho", "number"),
+        ("tau_goal", "number"),
+        ("theta_goal", "number"),
+        ("rho_goal", "number"),
+        ("v", "array"),
+        ("w", "array"),
+        ("v_norm", "number"),
+        ("w_norm", "number"),
+        ("normal", "array"),
+        ("observability", "number"),
+        ("intrinsics", "array"),
+        ("cond", "number"),
+        ("step_ns", "integer"),
+        ("late_ns", "integer"),
+        ("counters", "object"),
     ],
 };
 /// `/servo/command`.
@@ -79,21 +110,37 @@ pub const COMMAND: JsonChannel = JsonChannel {
     topic: "/servo/command",
     schema: "reach.TwistCommand",
     properties: &[
-        ("t", "number"), ("seq", "integer"), ("source_seq", "integer"), ("source_robot_seq", "integer"), ("v", "array"),
-        ("w", "array"), ("halt", "boolean"),
+        ("t", "number"),
+        ("seq", "integer"),
+        ("source_seq", "integer"),
+        ("source_robot_seq", "integer"),
+        ("v", "array"),
+        ("w", "array"),
+        ("halt", "boolean"),
     ],
 };
 /// `/robot/state`.
 pub const ROBOT: JsonChannel = JsonChannel {
     topic: "/robot/state",
     schema: "reach.RobotState",
-    properties: &[("t", "number"), ("seq", "integer"), ("position", "array"), ("orientation", "array"), ("twist", "object")],
+    properties: &[
+        ("t", "number"),
+        ("seq", "integer"),
+        ("position", "array"),
+        ("orientation", "array"),
+        ("twist", "object"),
+    ],
 };
 /// `/sensor/stripe_meta`: the profile's header, sheet and point counts.
 pub const STRIPE_META: JsonChannel = JsonChannel {
     topic: "/sensor/stripe_meta",
     schema: "reach.StripeSampleHeader",
-    properties: &[("t", "number"), ("seq", "integer"), ("sheet_count", "integer"), ("point_counts", "array")],
+    properties: &[
+        ("t", "number"),
+        ("seq", "integer"),
+        ("sheet_count", "integer"),
+        ("point_counts", "array"),
+    ],
 };
 
 /// Every JSON channel.
@@ -200,13 +247,26 @@ pub fn stripe_cloud(s: &StripeSample) -> Vec<u8> {
             data.push(sheet as u8);
         }
     }
-    let field = |name: &str, offset: u32, ty: NumericType| PackedElementField { name: name.into(), offset, r#type: ty as i32 };
+    let field = |name: &str, offset: u32, ty: NumericType| PackedElementField {
+        name: name.into(),
+        offset,
+        r#type: ty as i32,
+    };
     let cloud = PointCloud {
         timestamp: Some(timestamp(s.header.sim_time_ns)),
         frame_id: "camera".into(),
         pose: Some(Pose {
-            position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
-            orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+            position: Some(Vector3 {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            }),
+            orientation: Some(Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            }),
         }),
         point_stride: POINT_STRIDE as u32,
         fields: vec![
@@ -237,13 +297,18 @@ pub struct Projection {
 pub struct DecodeError(pub String);
 
 fn field<'a>(v: &'a serde_json::Value, key: &str) -> Result<&'a serde_json::Value, DecodeError> {
-    v.get(key).ok_or_else(|| DecodeError(format!("missing `{key}`")))
+    v.get(key)
+        .ok_or_else(|| DecodeError(format!("missing `{key}`")))
 }
 fn u64_of(v: &serde_json::Value, key: &str) -> Result<u64, DecodeError> {
-    field(v, key)?.as_u64().ok_or_else(|| DecodeError(format!("`{key}` is not an integer")))
+    field(v, key)?
+        .as_u64()
+        .ok_or_else(|| DecodeError(format!("`{key}` is not an integer")))
 }
 fn f64s<const N: usize>(v: &serde_json::Value) -> Result<[f64; N], DecodeError> {
-    let a = v.as_array().ok_or_else(|| DecodeError("not an array".into()))?;
+    let a = v
+        .as_array()
+        .ok_or_else(|| DecodeError("not an array".into()))?;
     let mut out = [0.0; N];
     if a.len() != N {
         return Err(DecodeError(format!("expected {N} numbers")));
@@ -258,7 +323,8 @@ fn f64s<const N: usize>(v: &serde_json::Value) -> Result<[f64; N], DecodeError> 
 /// Rebuilds a `StripeSample` from its meta JSON and point cloud.
 pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeError> {
     use foxglove::Decode;
-    let m: serde_json::Value = serde_json::from_slice(meta).map_err(|e| DecodeError(e.to_string()))?;
+    let m: serde_json::Value =
+        serde_json::from_slice(meta).map_err(|e| DecodeError(e.to_string()))?;
     let cloud = PointCloud::decode(cloud).map_err(|e| DecodeError(e.to_string()))?;
     let mut s = StripeSample::default();
     s.header.seq = u64_of(&m, "seq")?;
@@ -266,7 +332,9 @@ pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeEr
     s.header.sim_time_ns = u64_of(&m, "sim_time_ns")?;
     s.header.layout_version = u64_of(&m, "layout_version")? as u32;
     s.sheet_count = u64_of(&m, "sheet_count")? as u32;
-    let counts = field(&m, "point_counts")?.as_array().ok_or_else(|| DecodeError("point_counts".into()))?;
+    let counts = field(&m, "point_counts")?
+        .as_array()
+        .ok_or_else(|| DecodeError("point_counts".into()))?;
     for (i, c) in counts.iter().enumerate().take(MAX_SHEETS) {
         s.sheets[i].sheet_id = i as u32;
         s.sheets[i].point_count = c.as_u64().unwrap_or(0) as u32;
@@ -278,7 +346,12 @@ pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeEr
             return Err(DecodeError("point cloud does not match its meta".into()));
         }
         let f4 = |o: usize| f32::from_le_bytes(chunk[o..o + 4].try_into().unwrap_or([0; 4]));
-        s.sheets[sheet].points[filled[sheet]] = StripePoint { u: f4(0), v: f4(4), intensity: f4(8), flags: 0 };
+        s.sheets[sheet].points[filled[sheet]] = StripePoint {
+            u: f4(0),
+            v: f4(4),
+            intensity: f4(8),
+            flags: 0,
+        };
         filled[sheet] += 1;
     }
     Ok(s)
@@ -286,12 +359,16 @@ pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeEr
 
 /// Rebuilds a `RobotState` from its JSON.
 pub fn decode_robot(bytes: &[u8]) -> Result<RobotState, DecodeError> {
-    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
     let mut r = RobotState::default();
     r.header.seq = u64_of(&v, "seq")?;
     r.header.stamp_ns = u64_of(&v, "stamp_ns")?;
     r.header.sim_time_ns = u64_of(&v, "sim_time_ns")?;
-    r.header.layout_version = v.get("layout_version").and_then(serde_json::Value::as_u64).unwrap_or(u64::from(LAYOUT_VERSION)) as u32;
+    r.header.layout_version = v
+        .get("layout_version")
+        .and_then(serde_json::Value::as_u64)
+        .unwrap_or(u64::from(LAYOUT_VERSION)) as u32;
     r.camera_in_world.position_m = f64s(field(&v, "position")?)?;
     r.camera_in_world.orientation_wxyz = f64s(field(&v, "orientation")?)?;
     let twist = field(&v, "twist")?;
@@ -322,7 +399,8 @@ pub struct RecordedCommand {
 
 /// Reads a recorded command.
 pub fn decode_command(bytes: &[u8]) -> Result<RecordedCommand, DecodeError> {
-    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
     Ok(RecordedCommand {
         seq: u64_of(&v, "seq")?,
         source_seq: u64_of(&v, "source_seq")?,
@@ -330,7 +408,10 @@ pub fn decode_command(bytes: &[u8]) -> Result<RecordedCommand, DecodeError> {
         v: f64s(field(&v, "v")?)?,
         w: f64s(field(&v, "w")?)?,
         halt: field(&v, "halt")?.as_bool().unwrap_or(true),
-        safety_override: v.get("safety_override").and_then(serde_json::Value::as_bool).unwrap_or(false),
+        safety_override: v
+            .get("safety_override")
+            .and_then(serde_json::Value::as_bool)
+            .unwrap_or(false),
     })
 }
 

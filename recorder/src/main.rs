@@ -18,7 +18,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
-#[command(name = "reach-rec", version, about = "reach's MCAP recorder and replay")]
+#[command(
+    name = "reach-rec",
+    version,
+    about = "reach's MCAP recorder and replay"
+)]
 struct Args {
     #[command(subcommand)]
     command: Option<Cmd>,
@@ -56,7 +60,11 @@ fn main() -> ExitCode {
         Ok(a) => a,
         Err(e) => {
             let _ = e.print();
-            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
         }
     };
     tracing_subscriber::fmt()
@@ -64,7 +72,10 @@ fn main() -> ExitCode {
         .with_ansi(false)
         .without_time()
         .with_target(false)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("REACH_LOG").unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
         .init();
     if let Some(Cmd::Replay { file }) = &args.command {
         return replay(file);
@@ -91,9 +102,16 @@ fn replay(file: &PathBuf) -> ExitCode {
         Ok(r) => {
             println!("replayed {} ticks: {} commands differ", r.ticks, r.differ);
             if r.overridden > 0 {
-                println!("({} commands were safety overrides and not compared)", r.overridden);
+                println!(
+                    "({} commands were safety overrides and not compared)",
+                    r.overridden
+                );
             }
-            if r.differ == 0 && r.ticks > 0 { ExitCode::SUCCESS } else { ExitCode::from(1) }
+            if r.differ == 0 && r.ticks > 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
         }
         Err(e) => {
             eprintln!("reach replay: {}: {e}", file.display());
@@ -105,20 +123,46 @@ fn replay(file: &PathBuf) -> ExitCode {
 fn record(args: &Args) -> anyhow::Result<()> {
     let namespace = reach::ipc::namespace(args.namespace.as_deref());
     let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<String>> {
-        p.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| p.display().to_string())).transpose()
+        p.as_ref()
+            .map(|p| std::fs::read_to_string(p).with_context(|| p.display().to_string()))
+            .transpose()
     };
-    let info = RecordingInfo { namespace: namespace.clone(), reachd_config: read(&args.daemon_config)?, scenario: read(&args.scenario)? };
+    let info = RecordingInfo {
+        namespace: namespace.clone(),
+        reachd_config: read(&args.daemon_config)?,
+        scenario: read(&args.scenario)?,
+    };
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
     let _ = reach::ipc::cleanup_dead_nodes();
     let node = reach::ipc::node("reach-rec")?;
     let buffer = reach::ipc::SUBSCRIBER_MAX_BUFFER;
-    let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?.subscriber_builder().buffer_size(buffer).create().context("stripe")?;
-    let robot = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?.subscriber_builder().buffer_size(buffer).create().context("robot_state")?;
-    let command = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?.subscriber_builder().buffer_size(buffer).create().context("command")?;
-    let status = service::<ServoStatus>(&node, &namespace, leaf::STATUS)?.subscriber_builder().buffer_size(buffer).create().context("status")?;
-    let truth = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?.subscriber_builder().buffer_size(buffer).create().context("truth")?;
+    let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .context("stripe")?;
+    let robot = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .context("robot_state")?;
+    let command = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .context("command")?;
+    let status = service::<ServoStatus>(&node, &namespace, leaf::STATUS)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .context("status")?;
+    let truth = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .context("truth")?;
     let mut rec = Recorder::create(&args.out, args.max_bytes, info)?;
     tracing::info!(out = %args.out.display(), namespace = %namespace, "recording");
     let throttle = args.throttle_us.map(Duration::from_micros);

@@ -90,7 +90,10 @@ pub struct Recorder {
 
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Recorder").field("base", &self.base).field("stats", &self.stats).finish_non_exhaustive()
+        f.debug_struct("Recorder")
+            .field("base", &self.base)
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
     }
 }
 
@@ -98,7 +101,9 @@ fn numbered(base: &Path, index: u32) -> PathBuf {
     if index == 0 {
         return base.to_path_buf();
     }
-    let stem = base.file_stem().map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+    let stem = base
+        .file_stem()
+        .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
     base.with_file_name(format!("{stem}.{index}.mcap"))
 }
 
@@ -108,7 +113,11 @@ fn err(e: impl std::fmt::Display) -> anyhow::Error {
 
 impl Recorder {
     /// Creates the first file and writes the recording's metadata.
-    pub fn create(base: &Path, max_bytes: Option<u64>, info: RecordingInfo) -> anyhow::Result<Self> {
+    pub fn create(
+        base: &Path,
+        max_bytes: Option<u64>,
+        info: RecordingInfo,
+    ) -> anyhow::Result<Self> {
         let scenario = info
             .scenario
             .as_deref()
@@ -127,7 +136,12 @@ impl Recorder {
             index: 0,
             max_bytes,
             writer: None,
-            channels: Channels { json: [0; 5], cloud: 0, tf: 0, scene: 0 },
+            channels: Channels {
+                json: [0; 5],
+                cloud: 0,
+                tf: 0,
+                scene: 0,
+            },
             info,
             stats: [StreamStats::default(); 5],
             last_flush: Instant::now(),
@@ -163,47 +177,94 @@ impl Recorder {
             .map_err(err)?;
         let mut json = [0u16; 5];
         for (slot, c) in json.iter_mut().zip(JSON_CHANNELS) {
-            let schema = w.add_schema(c.schema, "jsonschema", c.jsonschema().as_bytes()).map_err(err)?;
-            *slot = w.add_channel(schema, c.topic, "json", &BTreeMap::new()).map_err(err)?;
+            let schema = w
+                .add_schema(c.schema, "jsonschema", c.jsonschema().as_bytes())
+                .map_err(err)?;
+            *slot = w
+                .add_channel(schema, c.topic, "json", &BTreeMap::new())
+                .map_err(err)?;
         }
-        let add_proto = |w: &mut mcap::Writer<BufWriter<File>>, schema: Option<foxglove::Schema>, topic: &str| -> anyhow::Result<u16> {
+        let add_proto = |w: &mut mcap::Writer<BufWriter<File>>,
+                         schema: Option<foxglove::Schema>,
+                         topic: &str|
+         -> anyhow::Result<u16> {
             let s = schema.ok_or_else(|| anyhow::anyhow!("foxglove schema missing"))?;
             let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?;
-            w.add_channel(id, topic, "protobuf", &BTreeMap::new()).map_err(err)
+            w.add_channel(id, topic, "protobuf", &BTreeMap::new())
+                .map_err(err)
         };
         let cloud = add_proto(&mut w, PointCloud::get_schema(), "/sensor/stripe")?;
         let tf = add_proto(&mut w, FrameTransform::get_schema(), "/tf")?;
         let scene = add_proto(&mut w, SceneUpdate::get_schema(), "/scene")?;
         let mut meta = BTreeMap::new();
         meta.insert("namespace".to_string(), self.info.namespace.clone());
-        meta.insert("layout_version".to_string(), ipc_types::LAYOUT_VERSION.to_string());
+        meta.insert(
+            "layout_version".to_string(),
+            ipc_types::LAYOUT_VERSION.to_string(),
+        );
         meta.insert("file_index".to_string(), self.index.to_string());
-        w.write_metadata(&mcap::records::Metadata { name: "reach.recording".into(), metadata: meta }).map_err(err)?;
+        w.write_metadata(&mcap::records::Metadata {
+            name: "reach.recording".into(),
+            metadata: meta,
+        })
+        .map_err(err)?;
         if let Some(cfg) = &self.info.reachd_config {
             let m = BTreeMap::from([("toml".to_string(), cfg.clone())]);
-            w.write_metadata(&mcap::records::Metadata { name: "reach.reachd_config".into(), metadata: m }).map_err(err)?;
+            w.write_metadata(&mcap::records::Metadata {
+                name: "reach.reachd_config".into(),
+                metadata: m,
+            })
+            .map_err(err)?;
         }
         if let Some(s) = &self.info.scenario {
             let m = BTreeMap::from([("toml".to_string(), s.clone())]);
-            w.write_metadata(&mcap::records::Metadata { name: "reach.scenario".into(), metadata: m }).map_err(err)?;
+            w.write_metadata(&mcap::records::Metadata {
+                name: "reach.scenario".into(),
+                metadata: m,
+            })
+            .map_err(err)?;
         }
         self.writer = Some(w);
-        self.channels = Channels { json, cloud, tf, scene };
+        self.channels = Channels {
+            json,
+            cloud,
+            tf,
+            scene,
+        };
         self.files.push(path);
         self.last_static_ns = None;
         Ok(())
     }
 
-    fn write(&mut self, channel: u16, seq: u64, log_ns: u64, publish_ns: u64, data: &[u8]) -> anyhow::Result<()> {
-        let Some(w) = self.writer.as_mut() else { return Ok(()) };
-        let header = MessageHeader { channel_id: channel, sequence: seq as u32, log_time: log_ns, publish_time: publish_ns };
+    fn write(
+        &mut self,
+        channel: u16,
+        seq: u64,
+        log_ns: u64,
+        publish_ns: u64,
+        data: &[u8],
+    ) -> anyhow::Result<()> {
+        let Some(w) = self.writer.as_mut() else {
+            return Ok(());
+        };
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence: seq as u32,
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
         w.write_to_known_channel(&header, data).map_err(err)
     }
 
     fn stream(&mut self, index: usize, seq: u64) {
         let gap = self.stats[index].see(seq);
         if gap > 0 {
-            tracing::warn!(stream = STREAMS[index], missing = gap, before_seq = seq, "gap in stream");
+            tracing::warn!(
+                stream = STREAMS[index],
+                missing = gap,
+                before_seq = seq,
+                "gap in stream"
+            );
         }
     }
 
@@ -211,8 +272,20 @@ impl Recorder {
     pub fn stripe(&mut self, s: &StripeSample) -> anyhow::Result<()> {
         self.stream(0, s.header.seq);
         let (log, publish) = (s.header.sim_time_ns, s.header.stamp_ns);
-        self.write(self.channels.json[4], s.header.seq, log, publish, &encode::stripe_meta_json(s))?;
-        self.write(self.channels.cloud, s.header.seq, log, publish, &encode::stripe_cloud(s))?;
+        self.write(
+            self.channels.json[4],
+            s.header.seq,
+            log,
+            publish,
+            &encode::stripe_meta_json(s),
+        )?;
+        self.write(
+            self.channels.cloud,
+            s.header.seq,
+            log,
+            publish,
+            &encode::stripe_cloud(s),
+        )?;
         match &mut self.last_stripe {
             Some(b) => **b = *s,
             None => self.last_stripe = Some(Box::new(*s)),
@@ -223,26 +296,50 @@ impl Recorder {
     /// Records a robot state.
     pub fn robot(&mut self, r: &RobotState) -> anyhow::Result<()> {
         self.stream(1, r.header.seq);
-        self.write(self.channels.json[3], r.header.seq, r.header.sim_time_ns, r.header.stamp_ns, &encode::robot_json(r))
+        self.write(
+            self.channels.json[3],
+            r.header.seq,
+            r.header.sim_time_ns,
+            r.header.stamp_ns,
+            &encode::robot_json(r),
+        )
     }
 
     /// Records a command.
     pub fn command(&mut self, c: &TwistCommand) -> anyhow::Result<()> {
         self.stream(2, c.header.seq);
-        self.write(self.channels.json[2], c.header.seq, c.header.sim_time_ns, c.header.stamp_ns, &encode::command_json(c))
+        self.write(
+            self.channels.json[2],
+            c.header.seq,
+            c.header.sim_time_ns,
+            c.header.stamp_ns,
+            &encode::command_json(c),
+        )
     }
 
     /// Records a status.
     pub fn status(&mut self, s: &ServoStatus) -> anyhow::Result<()> {
         self.stream(3, s.header.seq);
-        self.write(self.channels.json[1], s.header.seq, s.header.sim_time_ns, s.header.stamp_ns, &encode::status_json(s))
+        self.write(
+            self.channels.json[1],
+            s.header.seq,
+            s.header.sim_time_ns,
+            s.header.stamp_ns,
+            &encode::status_json(s),
+        )
     }
 
     /// Records ground truth, `/tf` and (decimated) `/scene`.
     pub fn truth(&mut self, t: &SimTruth) -> anyhow::Result<()> {
         self.stream(4, t.header.seq);
         let (log, publish) = (t.header.sim_time_ns, t.header.stamp_ns);
-        self.write(self.channels.json[0], t.header.seq, log, publish, &encode::truth_json(t))?;
+        self.write(
+            self.channels.json[0],
+            t.header.seq,
+            log,
+            publish,
+            &encode::truth_json(t),
+        )?;
         let tf = |child: &str, pose: &ipc_types::Pose| {
             let q = pose.orientation_wxyz;
             let p = pose.position_m;
@@ -250,8 +347,17 @@ impl Recorder {
                 timestamp: Some(encode::timestamp(log)),
                 parent_frame_id: "world".into(),
                 child_frame_id: child.into(),
-                translation: Some(Vector3 { x: p[0], y: p[1], z: p[2] }),
-                rotation: Some(Quaternion { x: q[1], y: q[2], z: q[3], w: q[0] }),
+                translation: Some(Vector3 {
+                    x: p[0],
+                    y: p[1],
+                    z: p[2],
+                }),
+                rotation: Some(Quaternion {
+                    x: q[1],
+                    y: q[2],
+                    z: q[3],
+                    w: q[0],
+                }),
             };
             let mut buf = Vec::with_capacity(128);
             let _ = msg.encode(&mut buf);
@@ -264,7 +370,10 @@ impl Recorder {
             self.path.push(position);
             self.last_path_ns = log;
         }
-        if self.last_static_ns.is_none_or(|s| log.saturating_sub(s) >= 5_000_000_000) {
+        if self
+            .last_static_ns
+            .is_none_or(|s| log.saturating_sub(s) >= 5_000_000_000)
+        {
             let goal = tf("camera_goal", &t.goal_in_world);
             self.write(self.channels.tf, t.header.seq, log, publish, &goal)?;
             if let Some((s, w)) = &self.scenario {
@@ -274,7 +383,10 @@ impl Recorder {
             }
             self.last_static_ns = Some(log);
         }
-        if self.last_scene_ns.is_none_or(|s| log.saturating_sub(s) >= 100_000_000) {
+        if self
+            .last_scene_ns
+            .is_none_or(|s| log.saturating_sub(s) >= 100_000_000)
+        {
             let stripe = self.stripe_points();
             let mut buf = Vec::new();
             let _ = crate::scene::dynamic_scene(&stripe, &self.path, log).encode(&mut buf);
@@ -285,7 +397,9 @@ impl Recorder {
     }
 
     fn stripe_points(&self) -> Vec<Vec<nalgebra::Vector3<f64>>> {
-        let (Some(s), Some(p)) = (&self.last_stripe, &self.projection) else { return Vec::new() };
+        let (Some(s), Some(p)) = (&self.last_stripe, &self.projection) else {
+            return Vec::new();
+        };
         s.sheets
             .iter()
             .take(s.sheet_count as usize)
@@ -296,7 +410,10 @@ impl Recorder {
                     .unwrap_or(&[])
                     .iter()
                     .filter_map(|pt| {
-                        let m = p.intrinsics.pixel_to_normalised(nalgebra::Vector2::new(f64::from(pt.u), f64::from(pt.v)));
+                        let m = p.intrinsics.pixel_to_normalised(nalgebra::Vector2::new(
+                            f64::from(pt.u),
+                            f64::from(pt.v),
+                        ));
                         p.sheets.get(i)?.reverse_project(m.x, m.y, 1e3).ok()
                     })
                     .collect()
@@ -312,7 +429,7 @@ impl Recorder {
             }
             self.last_flush = Instant::now();
             if let (Some(max), Some(path)) = (self.max_bytes, self.files.last())
-                && std::fs::metadata(path).map(|m| m.len()).unwrap_or(0) >= max
+                && std::fs::metadata(path).map_or(0, |m| m.len()) >= max
             {
                 self.finish_file()?;
                 self.index += 1;
@@ -336,7 +453,11 @@ impl Recorder {
     fn finish_file(&mut self) -> anyhow::Result<()> {
         let totals = self.totals();
         if let Some(mut w) = self.writer.take() {
-            w.write_metadata(&mcap::records::Metadata { name: "reach.totals".into(), metadata: totals }).map_err(err)?;
+            w.write_metadata(&mcap::records::Metadata {
+                name: "reach.totals".into(),
+                metadata: totals,
+            })
+            .map_err(err)?;
             w.finish().map_err(err)?;
         }
         Ok(())

@@ -50,14 +50,18 @@ pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
     let mut rec = Recording::default();
     for record in mcap::read::LinearReader::new_with_options(bytes, options).map_err(|e| bad(&e))? {
         match record {
-            Ok(mcap::records::Record::Metadata(m)) if m.name == "reach.reachd_config" => rec.config = m.metadata.get("toml").cloned(),
+            Ok(mcap::records::Record::Metadata(m)) if m.name == "reach.reachd_config" => {
+                rec.config = m.metadata.get("toml").cloned();
+            }
             Ok(_) => {}
             Err(_) => break,
         }
     }
     let mut metas: HashMap<u32, Vec<u8>> = HashMap::new();
     let mut clouds: HashMap<u32, Vec<u8>> = HashMap::new();
-    for message in mcap::read::MessageStream::new_with_options(bytes, options).map_err(|e| bad(&e))? {
+    for message in
+        mcap::read::MessageStream::new_with_options(bytes, options).map_err(|e| bad(&e))?
+    {
         let Ok(m) = message else { break };
         match m.channel.topic.as_str() {
             "/sensor/stripe_meta" => {
@@ -70,7 +74,9 @@ pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
                 let r = decode_robot(&m.data).map_err(|e| bad(&e))?;
                 rec.robots.insert(r.header.seq, r);
             }
-            "/servo/command" => rec.commands.push(decode_command(&m.data).map_err(|e| bad(&e))?),
+            "/servo/command" => rec
+                .commands
+                .push(decode_command(&m.data).map_err(|e| bad(&e))?),
             _ => {}
         }
     }
@@ -86,17 +92,29 @@ pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
 
 /// Replays a recording.
 pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
-    let text = rec.config.as_deref().ok_or_else(|| ReplayError::Unreadable("the file holds no reachd config".into()))?;
-    let config = DaemonConfig::from_toml(text).map_err(|e| ReplayError::Unreadable(format!("stored config: {e}")))?;
-    let mut servo = Servo::new(&config.servo).map_err(|e| ReplayError::Unreadable(format!("stored config: {e}")))?;
-    let mut result = ReplayResult { ticks: 0, differ: 0, overridden: 0 };
+    let text = rec
+        .config
+        .as_deref()
+        .ok_or_else(|| ReplayError::Unreadable("the file holds no reachd config".into()))?;
+    let config = DaemonConfig::from_toml(text)
+        .map_err(|e| ReplayError::Unreadable(format!("stored config: {e}")))?;
+    let mut servo = Servo::new(&config.servo)
+        .map_err(|e| ReplayError::Unreadable(format!("stored config: {e}")))?;
+    let mut result = ReplayResult {
+        ticks: 0,
+        differ: 0,
+        overridden: 0,
+    };
     let mut last_source = 0;
     for c in &rec.commands {
         if c.source_seq == 0 || c.source_seq == last_source {
             continue; // a held or waiting command, not a step result
         }
         last_source = c.source_seq;
-        let (Some(sample), Some(robot)) = (rec.stripes.get(&c.source_seq), rec.robots.get(&c.source_robot_seq)) else {
+        let (Some(sample), Some(robot)) = (
+            rec.stripes.get(&c.source_seq),
+            rec.robots.get(&c.source_robot_seq),
+        ) else {
             result.differ += 1;
             continue;
         };
@@ -106,7 +124,11 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
             result.overridden += 1;
             continue;
         }
-        let (v, w): ([f64; 3], [f64; 3]) = if out.halt { ([0.0; 3], [0.0; 3]) } else { (out.twist.v.into(), out.twist.w.into()) };
+        let (v, w): ([f64; 3], [f64; 3]) = if out.halt {
+            ([0.0; 3], [0.0; 3])
+        } else {
+            (out.twist.v.into(), out.twist.w.into())
+        };
         let same = out.halt == c.halt
             && v.iter().zip(&c.v).all(|(a, b)| a.to_bits() == b.to_bits())
             && w.iter().zip(&c.w).all(|(a, b)| a.to_bits() == b.to_bits());

@@ -2,18 +2,37 @@
 //! faces, the light sheets fixed to the camera frame, the stripe in 3D, and
 //! the camera's path so far.
 
-use foxglove::messages::{Color, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate, TriangleListPrimitive, Vector3, line_primitive};
+use foxglove::messages::{
+    Color, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate,
+    TriangleListPrimitive, Vector3, line_primitive,
+};
 use nalgebra::Vector3 as V3;
 use reach::camera::Intrinsics;
 use reach_sim::scenario::{Scenario, World};
 use reach_sim::scene::emitter_of;
 
 fn identity() -> Pose {
-    Pose { position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }), orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }) }
+    Pose {
+        position: Some(Vector3 {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+        }),
+        orientation: Some(Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }),
+    }
 }
 
 fn p3(v: &V3<f64>) -> Point3 {
-    Point3 { x: v.x, y: v.y, z: v.z }
+    Point3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
 }
 
 fn color(r: f64, g: f64, b: f64, a: f64) -> Color {
@@ -21,7 +40,12 @@ fn color(r: f64, g: f64, b: f64, a: f64) -> Color {
 }
 
 fn entity(id: &str, frame: &str, stamp: foxglove::messages::Timestamp) -> SceneEntity {
-    SceneEntity { timestamp: Some(stamp), frame_id: frame.into(), id: id.into(), ..SceneEntity::default() }
+    SceneEntity {
+        timestamp: Some(stamp),
+        frame_id: frame.into(),
+        id: id.into(),
+        ..SceneEntity::default()
+    }
 }
 
 /// The static part: faces (world) and light sheets (camera frame).
@@ -37,7 +61,10 @@ pub fn static_scene(scenario: &Scenario, world: &World, stamp_ns: u64) -> SceneU
             let helper = if n.x.abs() < 0.9 { V3::x() } else { V3::y() };
             let e1 = (helper - n * helper.dot(&n)).normalize();
             let e2 = n.cross(&e1);
-            [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].iter().map(|(a, b)| foot + e1 * *a + e2 * *b).collect()
+            [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+                .iter()
+                .map(|(a, b)| foot + e1 * *a + e2 * *b)
+                .collect()
         } else {
             face.vertices.clone()
         };
@@ -45,13 +72,25 @@ pub fn static_scene(scenario: &Scenario, world: &World, stamp_ns: u64) -> SceneU
         for k in 1..vertices.len().saturating_sub(1) {
             points.extend([p3(&vertices[0]), p3(&vertices[k]), p3(&vertices[k + 1])]);
         }
-        let c = if i == 0 { color(0.2, 0.8, 0.3, 0.7) } else { color(0.6, 0.6, 0.65, 0.5) };
-        faces.triangles.push(TriangleListPrimitive { pose: Some(identity()), points, color: Some(c), ..TriangleListPrimitive::default() });
+        let c = if i == 0 {
+            color(0.2, 0.8, 0.3, 0.7)
+        } else {
+            color(0.6, 0.6, 0.65, 0.5)
+        };
+        faces.triangles.push(TriangleListPrimitive {
+            pose: Some(identity()),
+            points,
+            color: Some(c),
+            ..TriangleListPrimitive::default()
+        });
     }
     let mut sheets = entity("light_sheets", "camera", stamp);
     sheets.frame_locked = true;
     let k = Intrinsics::from_array(scenario.camera.nominal_intrinsics);
-    let (w, h) = (f64::from(scenario.camera.image_size[0]), f64::from(scenario.camera.image_size[1]));
+    let (w, h) = (
+        f64::from(scenario.camera.image_size[0]),
+        f64::from(scenario.camera.image_size[1]),
+    );
     let far = scenario.goal.distance_m * scenario.start.tau.max(1.0) * 1.3;
     for sheet in &world.sheets {
         let e = emitter_of(sheet);
@@ -80,7 +119,10 @@ pub fn static_scene(scenario: &Scenario, world: &World, stamp_ns: u64) -> SceneU
             ..TriangleListPrimitive::default()
         });
     }
-    SceneUpdate { deletions: Vec::new(), entities: vec![faces, sheets] }
+    SceneUpdate {
+        deletions: Vec::new(),
+        entities: vec![faces, sheets],
+    }
 }
 
 /// The moving part: the stripe (camera frame) and the camera path (world).
@@ -110,5 +152,8 @@ pub fn dynamic_scene(stripe: &[Vec<V3<f64>>], path: &[V3<f64>], stamp_ns: u64) -
         color: Some(color(0.2, 0.5, 1.0, 1.0)),
         ..LinePrimitive::default()
     });
-    SceneUpdate { deletions: Vec::new(), entities: vec![s, p] }
+    SceneUpdate {
+        deletions: Vec::new(),
+        entities: vec![s, p],
+    }
 }

@@ -75,8 +75,15 @@ fn main() -> ExitCode {
             };
         }
     };
-        let (scenario, controller, intrinsics, seed, out, realtime) = match args.command {
-        Cmd::Demo { scenario, controller, intrinsics, seed, out, realtime } => (scenario, controller, intrinsics, seed, out, realtime),
+    let (scenario, controller, intrinsics, seed, out, realtime) = match args.command {
+        Cmd::Demo {
+            scenario,
+            controller,
+            intrinsics,
+            seed,
+            out,
+            realtime,
+        } => (scenario, controller, intrinsics, seed, out, realtime),
         Cmd::Replay { file } => return replay(&file),
     };
     let controller_kind = match controller.as_str() {
@@ -128,7 +135,15 @@ fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
         eprintln!("reach: building {name} (first run)...");
         let release = dir.ends_with("release");
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--bin", "reachd", "--bin", "reach-sim", "--bin", "reach-rec"]);
+        cmd.args([
+            "build",
+            "--bin",
+            "reachd",
+            "--bin",
+            "reach-sim",
+            "--bin",
+            "reach-rec",
+        ]);
         if release {
             cmd.arg("--release");
         }
@@ -239,7 +254,7 @@ fn demo(
     let scenario_path = dir.join("scenario.toml");
     std::fs::write(&scenario_path, &scenario_text).map_err(|e| (3, e.to_string()))?;
 
-        let reachd = sibling("reachd")?;
+    let reachd = sibling("reachd")?;
     let rec_bin = sibling("reach-rec")?;
     let mcap_path = dir.join("run.mcap");
     let mut recorder = spawn(
@@ -323,7 +338,7 @@ fn demo(
             }
             break;
         }
-                if let Ok(Some(s)) = daemon.try_wait() {
+        if let Ok(Some(s)) = daemon.try_wait() {
             died = Some(format!("reachd exited with {s}"));
             break;
         }
@@ -335,7 +350,7 @@ fn demo(
             std::thread::sleep(Duration::from_micros(200));
         }
     }
-        let _ = terminate(&mut sim);
+    let _ = terminate(&mut sim);
     let daemon_exit = terminate(&mut daemon);
     // The recorder goes last so it sees the daemon's final halt.
     std::thread::sleep(Duration::from_millis(200));
@@ -346,7 +361,7 @@ fn demo(
     if died.is_none() && !daemon_exit.is_some_and(|s| s.success()) {
         died = Some(format!("reachd stopped with {daemon_exit:?}"));
     }
-        let mut summary = summarise(
+    let mut summary = summarise(
         &scenario,
         controller,
         seed,
@@ -355,7 +370,7 @@ fn demo(
         wall.elapsed().as_secs_f64(),
         &dir,
     );
-        summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
+    summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     std::fs::write(dir.join("summary.json"), &text).map_err(|e| (3, e.to_string()))?;
     print_table(&summary);
@@ -547,9 +562,6 @@ fn print_table(s: &serde_json::Value) {
             s["step_time_us"]["p50"], s["step_time_us"]["p99"]
         ),
     );
-    row(
-        "mcap",
-        s["mcap"].to_string(),
-    );
+    row("mcap", s["mcap"].to_string());
     row("run folder", s["run_dir"].to_string());
 }

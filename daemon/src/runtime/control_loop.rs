@@ -16,8 +16,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, RobotState, ServoState, ServoStatus,
-    StripeSample, Twist, TwistCommand, service as leaf,
+    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, RobotState, ServoState,
+    ServoStatus, StripeSample, Twist, TwistCommand, service as leaf,
 };
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -228,7 +228,11 @@ impl ControlLoop {
                 robot: &self.robot,
             });
             self.last_step_ns = monotonic_ns().saturating_sub(start);
-            self.source = (sample.header.seq, sample.header.stamp_ns, self.robot.header.seq);
+            self.source = (
+                sample.header.seq,
+                sample.header.stamp_ns,
+                self.robot.header.seq,
+            );
             self.last_sim_time_ns = sample.header.sim_time_ns;
             if let Some(why) = out.rejection {
                 self.event(Event::Rejected(why));
@@ -280,7 +284,15 @@ impl ControlLoop {
             self.state = state;
             self.shared.state.store(state as u32, Ordering::Relaxed);
         }
-        self.publish(ports, twist, halt, overridden, state, timing.wake_ns, late_ns);
+        self.publish(
+            ports,
+            twist,
+            halt,
+            overridden,
+            state,
+            timing.wake_ns,
+            late_ns,
+        );
         self.shared.heartbeat.fetch_add(1, Ordering::Release);
         state
     }
@@ -302,7 +314,12 @@ impl ControlLoop {
             source_stamp_ns: self.source.1,
             source_robot_seq: self.source.2,
             twist_in_camera: if halt { Twist::default() } else { twist },
-            flags: if halt { COMMAND_HALT } else { COMMAND_VALID } | if overridden { COMMAND_SAFETY_OVERRIDE } else { 0 },
+            flags: if halt { COMMAND_HALT } else { COMMAND_VALID }
+                | if overridden {
+                    COMMAND_SAFETY_OVERRIDE
+                } else {
+                    0
+                },
             state: state as u32,
         };
         let sent = ports
@@ -359,7 +376,15 @@ impl ControlLoop {
     /// The stop path: one zero twist with the halt flag.
     pub fn publish_final_halt(&mut self, ports: &Ports) {
         let now = monotonic_ns();
-        self.publish(ports, Twist::default(), true, true, ServoState::Halted, now, 0);
+        self.publish(
+            ports,
+            Twist::default(),
+            true,
+            true,
+            ServoState::Halted,
+            now,
+            0,
+        );
     }
 }
 
