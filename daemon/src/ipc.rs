@@ -36,8 +36,31 @@ impl IpcError {
     }
 }
 
+/// Loads the iceoryx2 config named by `REACH_ICEORYX2_CONFIG` (the systemd
+/// units set it to the installed `deploy/iceoryx2.toml`); else iceoryx2
+/// searches its usual places. Must run before the first node is created.
+pub fn setup_config() -> Result<(), IpcError> {
+    let Some(path) = std::env::var_os("REACH_ICEORYX2_CONFIG") else {
+        return Ok(());
+    };
+    let text = path.to_string_lossy().into_owned();
+    let file = iceoryx2::prelude::FilePath::new(text.as_bytes())
+        .map_err(|e| IpcError::new(format!("iceoryx2 config path `{text}`"), e))?;
+    Config::setup_global_config_from_file(&file)
+        .map(|_| ())
+        .map_err(|e| IpcError::new(format!("iceoryx2 config `{text}`"), e))
+}
+
 /// A node named `name` for this process.
 pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    static SETUP: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    SETUP
+        .get_or_init(|| setup_config().map_err(|e| e.to_string()))
+        .clone()
+        .map_err(|detail| IpcError {
+            what: "iceoryx2 config".into(),
+            detail,
+        })?;
     let node_name =
         NodeName::new(name).map_err(|e| IpcError::new(format!("node name `{name}`"), e))?;
     NodeBuilder::new()

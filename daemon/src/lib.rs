@@ -13,6 +13,7 @@ pub mod ipc;
 pub mod jacobian;
 pub mod linalg;
 pub mod normal;
+pub mod notify;
 pub mod profile;
 pub mod runtime;
 pub mod servo;

@@ -172,7 +172,9 @@ fn record(args: &Args) -> anyhow::Result<()> {
             std::thread::sleep(t);
         }
     };
+    let mut notifier = reach::notify::Notifier::ready("recording");
     loop {
+        notifier.tick();
         let stopping = stop.load(Ordering::Acquire);
         let mut n = 0u64;
         let _ = stripe.update_connections();
@@ -204,6 +206,7 @@ fn record(args: &Args) -> anyhow::Result<()> {
             std::thread::sleep(Duration::from_micros(300));
         }
     }
+    notifier.stopping();
     let files = rec.files().to_vec();
     let stats = rec.finish()?;
     for (name, s) in STREAMS.iter().zip(stats) {

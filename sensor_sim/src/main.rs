@@ -240,8 +240,10 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
     let mut jumped = false;
     let mut next_tick = Instant::now();
     let mut newest_command: Option<TwistCommand> = None;
+    let mut notifier = reach::notify::Notifier::ready("publishing");
 
     while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
+        notifier.tick();
         let t = sim.time_ns();
         if exit_at.is_some_and(|e| t >= e) {
             tracing::warn!(
@@ -313,6 +315,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                 if stop.load(Ordering::Acquire) {
                     break None;
                 }
+                notifier.tick();
                 match command_sub.receive() {
                     Ok(Some(c)) if c.source_seq == seq => break Some(*c.payload()),
                     Ok(Some(_)) => {}
@@ -337,6 +340,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             sim.advance();
         }
     }
+    notifier.stopping();
     tracing::info!(
         sim_time_s = sim.time_ns() as f64 * 1e-9,
         ticks = sim.tick(),

@@ -78,6 +78,62 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
     assert!(summary["convergence_time_s"].as_f64().unwrap() <= 10.0);
     assert!(summary["tracking_error_m"].as_f64().unwrap() < 1e-3);
     assert!((summary["final"]["tau"].as_f64().unwrap() - 1.0).abs() < 0.04 + 0.01);
+    // The summary agrees with the ground truth recorded in run.mcap.
+    let mcap = std::path::PathBuf::from(summary["mcap"].as_str().unwrap());
+    let bytes = std::fs::read(&mcap).unwrap();
+    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let truth: Vec<serde_json::Value> =
+        mcap::read::MessageStream::new_with_options(&bytes, options)
+            .unwrap()
+            .filter_map(Result::ok)
+            .filter(|m| m.channel.topic == "/sim/truth")
+            .map(|m| serde_json::from_slice(&m.data).unwrap())
+            .collect();
+    let last = truth.last().expect("truth recorded");
+    assert_eq!(
+        last["tau"].as_f64(),
+        summary["final"]["tau"].as_f64(),
+        "final τ differs from the recording"
+    );
+    assert!((last["t"].as_f64().unwrap() - summary["sim_time_s"].as_f64().unwrap()).abs() < 1e-9);
+    let start: Vec<f64> = truth[0]["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let mean_dev: f64 = truth
+        .iter()
+        .map(|t| {
+            let p: Vec<f64> = t["position"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            // Goal = origin: distance from the segment start → 0.
+            let d: f64 = start.iter().map(|s| s * s).sum::<f64>().sqrt();
+            let along = (-p.iter().zip(&start).map(|(a, b)| (a - b) * b).sum::<f64>() / (d * d))
+                .clamp(0.0, 1.0);
+            p.iter()
+                .zip(&start)
+                .map(|(a, b)| (a - b * (1.0 - along)).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .sum::<f64>()
+        / truth.len() as f64;
+    let reported = summary["tracking_error_m"].as_f64().unwrap();
+    assert!(
+        (mean_dev - reported).abs() <= 1e-9 + 1e-6 * reported,
+        "tracking error {reported} vs recording {mean_dev}"
+    );
+    // Plots for people without Foxglove.
+    for png in ["tau.png", "theta.png", "rho.png", "speed.png", "path.png"] {
+        let data = std::fs::read(out.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
+        assert_eq!(&data[..8], b"\x89PNG\r\n\x1a\n", "{png} is not a PNG");
+        assert!(data.len() > 5_000, "{png} is nearly empty");
+    }
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -95,4 +151,40 @@ fn demo_bad_arguments_exit_2_naming_them() {
     let out = run(&["demo", "--scenario", "/nonexistent/scene.toml"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/scene.toml"));
+}
+
+#[test]
+fn demo_baselines_run_to_the_end_and_report() {
+    for controller in ["ibvs", "ibvs-kf"] {
+        let out =
+            std::env::temp_dir().join(format!("reach-demo-{}-{controller}", std::process::id()));
+        let status = std::process::Command::new(binary("reach"))
+            .args([
+                "demo",
+                "--scenario",
+                "workcell",
+                "--controller",
+                controller,
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .output()
+            .expect("run reach demo");
+        let stdout = String::from_utf8_lossy(&status.stdout);
+        assert!(
+            status.status.success(),
+            "{controller}: {stdout}\n{}",
+            String::from_utf8_lossy(&status.stderr)
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        println!(
+            "demo {controller}: converged {} at {}, final τ {}",
+            summary["converged"], summary["convergence_time_s"], summary["final"]["tau"]
+        );
+        assert_eq!(summary["controller"], controller);
+        assert!(summary["converged"].is_boolean());
+        let _ = std::fs::remove_dir_all(&out);
+    }
 }

@@ -6,6 +6,8 @@
 //! writes `summary.json` into the run folder. Exit codes: 0 done, 2 bad
 //! usage, 3 a child died or a port could not be created.
 
+mod plots;
+
 use clap::{Parser, Subcommand};
 use ipc_types::{ServoState, ServoStatus, SimTruth, service as leaf};
 use nalgebra::Vector3;
@@ -352,6 +354,13 @@ fn demo(
     }
     let _ = terminate(&mut sim);
     let daemon_exit = terminate(&mut daemon);
+    // What the children published while stopping belongs to the run too.
+    while let Ok(Some(t)) = truth_sub.receive() {
+        truth.push(*t.payload());
+    }
+    while let Ok(Some(s)) = status_sub.receive() {
+        status.push(*s.payload());
+    }
     // The recorder goes last so it sees the daemon's final halt.
     std::thread::sleep(Duration::from_millis(200));
     let recorder_exit = terminate(&mut recorder);
@@ -371,6 +380,17 @@ fn demo(
         &dir,
     );
     summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
+    match plots::write_all(&dir, &truth, &status) {
+        Ok(files) => {
+            summary["plots"] = serde_json::json!(
+                files
+                    .iter()
+                    .map(|f| f.display().to_string())
+                    .collect::<Vec<_>>()
+            );
+        }
+        Err(e) => eprintln!("reach: plots not written: {e}"),
+    }
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     std::fs::write(dir.join("summary.json"), &text).map_err(|e| (3, e.to_string()))?;
     print_table(&summary);
