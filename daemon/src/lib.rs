@@ -9,6 +9,7 @@ pub mod camera;
 pub mod config;
 pub mod control;
 pub mod geometry;
+pub mod intrinsics;
 pub mod ipc;
 pub mod jacobian;
 pub mod linalg;

@@ -126,6 +126,8 @@ pub struct AcquireConfig {
     pub amplitude_rad: f64,
     /// Roll frequency, Hz.
     pub rate_hz: f64,
+    /// Tilt amplitude about x and y while self-calibrating (`ekf`), radians.
+    pub tilt_amplitude_rad: f64,
 }
 
 impl Default for AcquireConfig {
@@ -133,6 +135,7 @@ impl Default for AcquireConfig {
         Self {
             amplitude_rad: 5f64.to_radians(),
             rate_hz: 0.5,
+            tilt_amplitude_rad: 3f64.to_radians(),
         }
     }
 }
@@ -184,6 +187,24 @@ pub enum RotationError {
 pub enum IntrinsicsMode {
     /// The configured intrinsics are the truth.
     Known,
+    /// The paper's adaptive law (method.md §6.1): σ̂ integrated from the σ̇
+    /// solved jointly with ω; quaternion controller only.
+    Paper,
+    /// Self-calibration of σ and the face in the world from the robot poses
+    /// and the pixel lines (method.md §6.2; a sliding-window Gauss–Newton).
+    Ekf,
+}
+
+impl IntrinsicsMode {
+    /// Name as used on the command line and in reports.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Known => "known",
+            Self::Paper => "paper",
+            Self::Ekf => "ekf",
+        }
+    }
 }
 
 /// Everything `Servo` needs; the `[servo]` table of reachd's config.
@@ -237,6 +258,16 @@ pub struct ServoConfig {
     /// Kalman-filter Jacobian (ibvs-kf).
     #[serde(default)]
     pub kf: KfConfig,
+    /// σ̂ stays within nominal × (1 ± this) (u0, v0: ± this × focal length).
+    #[serde(default = "default_bounds")]
+    pub intrinsics_bound_fraction: f64,
+    /// Self-calibration (`intrinsics_mode = "ekf"`).
+    #[serde(default)]
+    pub ekf: crate::intrinsics::EkfConfig,
+}
+
+const fn default_bounds() -> f64 {
+    0.5
 }
 
 const fn desired() -> IbvsVariant {
@@ -293,6 +324,8 @@ impl ServoConfig {
             profile: ProfileConfig::default(),
             normal: NormalConfig::default(),
             kf: KfConfig::default(),
+            intrinsics_bound_fraction: default_bounds(),
+            ekf: crate::intrinsics::EkfConfig::default(),
         }
     }
 
@@ -360,6 +393,12 @@ impl ServoConfig {
             0.5,
         )?;
         in_range_open_low(&k("acquire.rate_hz"), self.acquire.rate_hz, 0.0, 50.0)?;
+        in_range(
+            &k("acquire.tilt_amplitude_rad"),
+            self.acquire.tilt_amplitude_rad,
+            0.0,
+            0.3,
+        )?;
         in_range_open_low(
             &k("tolerance.tau_fraction"),
             self.tolerance.tau_fraction,
@@ -426,6 +465,37 @@ impl ServoConfig {
         in_range_open_low(&k("kf.rho_variance"), kf.rho_variance, 0.0, 1e12)?;
         in_range_open_low(&k("kf.tau_variance"), kf.tau_variance, 0.0, 1e12)?;
         in_range(&k("kf.min_motion"), kf.min_motion, 0.0, 1.0)?;
+        in_range_open_low(
+            &k("intrinsics_bound_fraction"),
+            self.intrinsics_bound_fraction,
+            0.0,
+            0.95,
+        )?;
+        if self.intrinsics_mode == IntrinsicsMode::Paper
+            && self.controller != ControllerKind::Quaternion
+        {
+            return Err(ConfigError::new(
+                k("intrinsics_mode"),
+                "`paper` (the adaptive law) exists for the quaternion controller only; use `known` or `ekf`",
+            ));
+        }
+        let e = &self.ekf;
+        in_range_open_low(&k("ekf.initial_fraction"), e.initial_fraction, 0.0, 1.0)?;
+        in_range_open_low(&k("ekf.initial_angle_rad"), e.initial_angle_rad, 0.0, 3.0)?;
+        in_range_open_low(
+            &k("ekf.initial_offset_fraction"),
+            e.initial_offset_fraction,
+            0.0,
+            10.0,
+        )?;
+        in_range_open_low(&k("ekf.min_theta_rad"), e.min_theta_rad, 0.0, 1.0)?;
+        in_range_open_low(&k("ekf.min_rho_px"), e.min_rho_px, 0.0, 1e3)?;
+        in_range_open_low(&k("ekf.gate_chi2"), e.gate_chi2, 0.0, 1e6)?;
+        in_range_open_low(&k("ekf.keyframe_m"), e.keyframe_m, 0.0, 10.0)?;
+        in_range_open_low(&k("ekf.keyframe_rad"), e.keyframe_rad, 0.0, 3.0)?;
+        in_range_open_low(&k("ekf.converged_fraction"), e.converged_fraction, 0.0, 1.0)?;
+        in_range(&k("ekf.max_acquire_s"), e.max_acquire_s, 0.0, 3600.0)?;
+        count_in_range(&k("ekf.iterations"), e.iterations, 1, 20)?;
         Ok(())
     }
 }
@@ -544,7 +614,14 @@ pub struct Servo {
     controller: ControllerKind,
     ibvs_variant: IbvsVariant,
     rotation_error: RotationError,
+    intrinsics_mode: IntrinsicsMode,
     intrinsics: Intrinsics,
+    nominal: Intrinsics,
+    bound: f64,
+    calibration: Option<crate::intrinsics::IntrinsicsEkf>,
+    calibration_done: bool,
+    ekf_config: crate::intrinsics::EkfConfig,
+    goal_pixel_lines: [ImageLine; MAX_SHEETS],
     sheets: [LightSheet; MAX_SHEETS],
     sheet_count: usize,
     goal: LineFeatures,
@@ -611,7 +688,25 @@ impl Servo {
             controller: config.controller,
             ibvs_variant: config.ibvs_variant,
             rotation_error: config.rotation_error,
+            intrinsics_mode: config.intrinsics_mode,
             intrinsics,
+            nominal: intrinsics,
+            bound: config.intrinsics_bound_fraction,
+            calibration: None,
+            calibration_done: false,
+            ekf_config: config.ekf,
+            goal_pixel_lines: core::array::from_fn(|i| {
+                config.goal.features.get(i).map_or(
+                    ImageLine {
+                        theta: 0.0,
+                        rho: 0.0,
+                    },
+                    |f| ImageLine {
+                        theta: f[0],
+                        rho: f[1],
+                    },
+                )
+            }),
             sheets,
             sheet_count,
             goal,
@@ -643,16 +738,24 @@ impl Servo {
         servo.report.features_goal = goal;
         servo.report.tau_goal = config.goal.tau;
         servo.report.intrinsics = config.intrinsics;
+        // With estimated intrinsics the nominal ones need not explain the
+        // goal features; the goal normal is then found once σ̂ is known.
+        let estimated = config.intrinsics_mode != IntrinsicsMode::Known;
         if sheet_count >= 2 {
             // Two sheets fix the goal normal: the pair of roots that agree.
-            let n = servo.goal_normal(None).ok_or_else(|| {
-                ConfigError::new(
-                    "servo.goal.features",
-                    "no face normal produces these goal features at this distance",
-                )
-            })?;
-            servo.goal_interaction = Some(servo.interaction_at(&n, servo.goal_distance_m));
-        } else if servo.goal_normal(Some(&Vector3::z())).is_none() {
+            match servo.goal_normal(None) {
+                Some(n) => {
+                    servo.goal_interaction = Some(servo.interaction_at(&n, servo.goal_distance_m));
+                }
+                None if estimated => {}
+                None => {
+                    return Err(ConfigError::new(
+                        "servo.goal.features",
+                        "no face normal produces these goal features at this distance",
+                    ));
+                }
+            }
+        } else if servo.goal_normal(Some(&Vector3::z())).is_none() && !estimated {
             return Err(ConfigError::new(
                 "servo.goal.features",
                 "no face normal produces these goal features at this distance",
@@ -717,6 +820,101 @@ impl Servo {
             jw.fixed_view_mut::<2, 3>(2 * s, 0).copy_from(&j.j_w);
         }
         Some((jv, jw))
+    }
+
+    /// The paper's adaptive law (eq. 38–42): (ω, σ̇) = N⁺ (−λ_r e − J_v v)
+    /// with N = (J_ω, μ); integrates σ̂ over `dt` within the plausible range.
+    fn adapt(
+        &mut self,
+        twist: &CameraTwist,
+        error: &LineFeatures,
+        j_v: &LineJacobian,
+        j_w: &LineJacobian,
+        lines_n: &[ImageLine; MAX_SHEETS],
+        dt: f64,
+    ) -> Option<(CameraTwist, f64)> {
+        let mut n = nalgebra::SMatrix::<f64, { 2 * MAX_SHEETS }, 7>::zeros();
+        n.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 0)
+            .copy_from(j_w);
+        for s in 0..self.sheet_count {
+            let (_, _, mu) =
+                crate::intrinsics::pixel_line_jacobians(&self.intrinsics, &lines_n[s])?;
+            n.fixed_view_mut::<2, 4>(2 * s, 3).copy_from(&mu);
+        }
+        let rhs = -error * self.gains.1 - j_v * twist.v;
+        let (pinv, cond) =
+            crate::linalg::damped_pinv(&n, (2 * self.sheet_count).min(7), self.damping);
+        let solution = pinv * rhs;
+        let w = Vector3::new(solution[0], solution[1], solution[2]);
+        let mut sigma = self.intrinsics.to_array();
+        for i in 0..4 {
+            sigma[i] += solution[3 + i] * dt;
+        }
+        self.set_intrinsics(Intrinsics::from_array(sigma));
+        Some((CameraTwist { v: twist.v, w }, cond))
+    }
+
+    /// Keeps σ̂ inside nominal × (1 ± bound) and refreshes what depends on it.
+    fn set_intrinsics(&mut self, k: Intrinsics) {
+        if !k.is_valid() {
+            return;
+        }
+        let (n, b) = (&self.nominal, self.bound);
+        let f = 0.5 * (n.alpha_u + n.alpha_v);
+        self.intrinsics = Intrinsics {
+            alpha_u: k
+                .alpha_u
+                .clamp(n.alpha_u * (1.0 - b), n.alpha_u * (1.0 + b)),
+            alpha_v: k
+                .alpha_v
+                .clamp(n.alpha_v * (1.0 - b), n.alpha_v * (1.0 + b)),
+            u0: k.u0.clamp(n.u0 - b * f, n.u0 + b * f),
+            v0: k.v0.clamp(n.v0 - b * f, n.v0 + b * f),
+        };
+        for s in 0..self.sheet_count {
+            if let Some(l) = self
+                .intrinsics
+                .line_to_normalised(&self.goal_pixel_lines[s])
+            {
+                self.goal_lines_normalised[s] = l;
+            }
+        }
+    }
+
+    /// Self-calibration on a keyframe: adds each sheet's pixel line, solves,
+    /// and adopts the new σ̂.
+    fn calibrate(
+        &mut self,
+        orientation: &nalgebra::UnitQuaternion<f64>,
+        robot: &RobotState,
+        fits: &[Option<crate::profile::LineFit>; MAX_SHEETS],
+    ) {
+        let centre = Vector3::from(robot.camera_in_world.position_m);
+        let Some(cal) = self.calibration.as_mut() else {
+            return;
+        };
+        if !cal.is_keyframe(orientation, &centre) {
+            return;
+        }
+        for (s, fit) in fits.iter().enumerate().take(self.sheet_count) {
+            if let Some(fit) = fit {
+                let _ = cal.add(
+                    &self.sheets[s],
+                    (orientation, &centre),
+                    &fit.line,
+                    &fit.covariance,
+                );
+            }
+        }
+        // While acquiring, the loop has time to spare: iterate more.
+        if self.calibration_done {
+            cal.solve();
+        } else {
+            cal.solve_n(3 * self.ekf_config.iterations);
+        }
+        let k = cal.intrinsics();
+        self.report.intrinsics_std = cal.intrinsics_std();
+        self.set_intrinsics(k);
     }
 
     /// The model's pixel (θ, ρ) per sheet at face (n, r).
@@ -810,22 +1008,40 @@ impl Servo {
         let time_ns = sample.header.sim_time_ns;
         let time_s = time_ns as f64 * 1e-9;
 
-        // Features per sheet: pixel line, its 3D direction, the mean stripe point.
-        let mut features = LineFeatures::zeros();
-        let mut directions = [Vector3::zeros(); MAX_SHEETS];
-        let mut mean_points = [Vector3::zeros(); MAX_SHEETS];
+        // Pixel lines per sheet.
+        let mut fits = [None; MAX_SHEETS];
         for s in 0..self.sheet_count {
             let profile = &sample.sheets[s];
             let points = &profile.points[..profile.point_count as usize];
-            let fit = match self.processors[s].process(points) {
-                Ok(fit) => fit,
+            match self.processors[s].process(points) {
+                Ok(fit) => fits[s] = Some(fit),
                 Err(e) => return self.reject(Rejection::Profile(e)),
+            }
+        }
+        let previous_time_ns = self.last_time_ns;
+        if self.intrinsics_mode == IntrinsicsMode::Ekf {
+            self.calibrate(&orientation, robot, &fits);
+        }
+
+        // Features per sheet: the line in normalised coordinates, its 3D
+        // direction, the mean stripe point.
+        let mut features = LineFeatures::zeros();
+        let mut lines_n = [ImageLine {
+            theta: 0.0,
+            rho: 0.0,
+        }; MAX_SHEETS];
+        let mut directions = [Vector3::zeros(); MAX_SHEETS];
+        let mut mean_points = [Vector3::zeros(); MAX_SHEETS];
+        for s in 0..self.sheet_count {
+            let Some(fit) = fits[s] else {
+                return self.reject(Rejection::Profile(ProfileError::Degenerate));
             };
             features[2 * s] = fit.line.theta;
             features[2 * s + 1] = fit.line.rho;
             let Some(line_n) = self.intrinsics.line_to_normalised(&fit.line) else {
                 return self.reject(Rejection::Profile(ProfileError::Degenerate));
             };
+            lines_n[s] = line_n;
             directions[s] = self.sheets[s].stripe_direction(&line_n);
             let (mut sum, mut count) = (Vector3::zeros(), 0usize);
             for p in self.processors[s].tracked_points() {
@@ -835,11 +1051,19 @@ impl Servo {
                     count += 1;
                 }
             }
-            if count == 0 {
-                return self.reject(Rejection::Profile(ProfileError::TooFewPoints));
-            }
-            mean_points[s] = sum / count as f64;
+            // No pixel reverse-projects only when the intrinsics in use are far
+            // off on a grazing sheet; the distance then comes from the line.
+            mean_points[s] = if count == 0 {
+                Vector3::from_element(f64::NAN)
+            } else {
+                sum / count as f64
+            };
         }
+        let towards_face = if mean_points[0].iter().all(|c| c.is_finite()) {
+            mean_points[0]
+        } else {
+            Vector3::z()
+        };
         self.last_time_ns = Some(time_ns);
         self.counters.samples_used += 1;
         self.report.features = features;
@@ -848,10 +1072,50 @@ impl Servo {
             time_s,
             &orientation,
             &directions[..self.sheet_count],
-            &mean_points[0],
+            &towards_face,
         );
-        let usable =
+        let mut usable =
             estimate.filter(|e| e.observed || self.normal.ever_observed() || self.has_prior);
+        if self.intrinsics_mode == IntrinsicsMode::Ekf
+            && let Some(e) = usable
+        {
+            // Self-calibration: seed it with the face seen through the nominal
+            // intrinsics, and keep acquiring until σ̂ has converged.
+            if self.calibration.is_none() {
+                let n_c = orientation.inverse() * e.normal_in_world;
+                let r = if mean_points[0].iter().all(|c| c.is_finite()) {
+                    n_c.dot(&mean_points[0])
+                } else {
+                    self.sheets[0]
+                        .distance_from_line(&n_c, &lines_n[0])
+                        .unwrap_or(self.goal_distance_m)
+                };
+                let centre = Vector3::from(robot.camera_in_world.position_m);
+                let offset = r.abs().max(1e-3) + e.normal_in_world.dot(&centre);
+                self.calibration = Some(crate::intrinsics::IntrinsicsEkf::new(
+                    self.ekf_config,
+                    &self.nominal,
+                    &e.normal_in_world,
+                    offset,
+                ));
+            }
+            let since = match self.mode {
+                Mode::Acquiring { since_s } => since_s,
+                _ => time_s,
+            };
+            let converged = self
+                .calibration
+                .as_ref()
+                .is_some_and(crate::intrinsics::IntrinsicsEkf::converged);
+            if !self.calibration_done
+                && !converged
+                && time_s - since < self.ekf_config.max_acquire_s
+            {
+                usable = None;
+            } else {
+                self.calibration_done = true;
+            }
+        }
         let Some(estimate) = usable else {
             // The normal is not observable yet: roll about the optical axis.
             let since_s = match self.mode {
@@ -861,10 +1125,23 @@ impl Servo {
             self.mode = Mode::Acquiring { since_s };
             self.report.observability = estimate.map_or(0.0, |e| e.observability);
             let omega = 2.0 * core::f64::consts::PI * self.acquire.rate_hz;
-            let roll = self.acquire.amplitude_rad * omega * (omega * (time_s - since_s)).cos();
+            let phase = omega * (time_s - since_s);
+            let roll = self.acquire.amplitude_rad * omega * phase.cos();
+            // Self-calibration needs more than a roll: add small tilts at
+            // other frequencies so the stripe sweeps the face both ways.
+            let (tilt_x, tilt_y) = if self.intrinsics_mode == IntrinsicsMode::Ekf {
+                let a = self.acquire.tilt_amplitude_rad;
+                (
+                    a * 1.3 * omega * (1.3 * phase).sin(),
+                    a * 0.7 * omega * (0.7 * phase).sin(),
+                )
+            } else {
+                (0.0, 0.0)
+            };
+            self.report.intrinsics = self.intrinsics.to_array();
             let mut twist = CameraTwist {
                 v: Vector3::zeros(),
-                w: Vector3::new(0.0, 0.0, roll),
+                w: Vector3::new(tilt_x, tilt_y, roll),
             };
             saturate(&mut twist, self.v_max, self.w_max);
             self.previous = None;
@@ -881,9 +1158,17 @@ impl Servo {
         let normal_c = orientation.inverse() * normal_w;
         let mut distance = 0.0;
         for s in 0..self.sheet_count {
-            distance += normal_c.dot(&mean_points[s]);
+            distance += if mean_points[s].iter().all(|c| c.is_finite()) {
+                normal_c.dot(&mean_points[s])
+            } else {
+                match self.sheets[s].distance_from_line(&normal_c, &lines_n[s]) {
+                    Some(r) => r,
+                    None => return self.reject(Rejection::Profile(ProfileError::TooFewPoints)),
+                }
+            };
         }
         distance /= self.sheet_count as f64;
+
         let tau = distance / self.goal_distance_m;
         self.report.tau = tau;
         self.report.distance_m = distance;
@@ -936,7 +1221,7 @@ impl Servo {
                         (err, LineJacobian::zeros(), jw_goal)
                     }
                 };
-                quaternion_law(
+                let (twist, cond) = quaternion_law(
                     &normal_c,
                     tau,
                     self.tau_goal,
@@ -947,7 +1232,17 @@ impl Servo {
                     self.gains,
                     self.sheet_count,
                     self.damping,
-                )
+                );
+                if self.intrinsics_mode == IntrinsicsMode::Paper {
+                    let dt =
+                        previous_time_ns.map_or(0.0, |p| time_ns.saturating_sub(p) as f64 * 1e-9);
+                    match self.adapt(&twist, &err, &jv, &jw, &lines_n, dt) {
+                        Some(adapted) => adapted,
+                        None => return self.reject(Rejection::Profile(ProfileError::Degenerate)),
+                    }
+                } else {
+                    (twist, cond)
+                }
             }
             ControllerKind::Ibvs => {
                 let l = match self.ibvs_variant {
@@ -994,6 +1289,7 @@ impl Servo {
         };
         self.previous = Some((s_now, time_ns));
         self.report.cond = cond;
+        self.report.intrinsics = self.intrinsics.to_array();
         if !twist.is_finite() {
             return self.reject(Rejection::Profile(ProfileError::Degenerate));
         }

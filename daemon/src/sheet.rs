@@ -113,6 +113,18 @@ impl LightSheet {
         self.normal.cross(&line.homogeneous()).normalize()
     }
 
+    /// The face distance r that best explains `line` on a face of normal n:
+    /// least squares of r n_s − z0 n = k ℓ̂ in (r, k). Used when no stripe
+    /// pixel reverse-projects (intrinsics far off on a grazing sheet).
+    #[must_use]
+    pub fn distance_from_line(&self, face_normal: &Vector3<f64>, line: &ImageLine) -> Option<f64> {
+        let l = line.homogeneous();
+        let a = nalgebra::Matrix3x2::from_columns(&[self.normal, -l]);
+        let ata = a.transpose() * a;
+        let solution = ata.try_inverse()? * a.transpose() * (face_normal * self.z0);
+        (solution[0] > 0.0 && solution[0].is_finite()).then_some(solution[0])
+    }
+
     /// The two unit face normals n that make this sheet show `line` at face
     /// distance r (method.md §3, seeding from goal features): solves
     /// r n_s − z0 n = k ℓ̂ for |n| = 1. `None` when no real root exists.

@@ -53,6 +53,9 @@ struct Args {
     /// Controller written into --print-goal's servo config.
     #[arg(long, default_value = "quaternion")]
     controller: String,
+    /// Intrinsics mode written into --print-goal's servo config: known, paper or ekf.
+    #[arg(long, default_value = "known")]
+    intrinsics: String,
     /// Fault: stop publishing samples at this sim time, s ...
     #[arg(long)]
     stall_at: Option<f64>,
@@ -154,7 +157,16 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
         };
-        return match scenario.servo_config(controller) {
+        let mode = match args.intrinsics.as_str() {
+            "known" => reach::servo::IntrinsicsMode::Known,
+            "paper" => reach::servo::IntrinsicsMode::Paper,
+            "ekf" => reach::servo::IntrinsicsMode::Ekf,
+            other => {
+                eprintln!("reach-sim: --intrinsics `{other}` is not one of: known, paper, ekf");
+                return ExitCode::from(2);
+            }
+        };
+        return match scenario.servo_config_with(controller, mode) {
             Ok(servo) => {
                 #[derive(serde::Serialize)]
                 struct Out {

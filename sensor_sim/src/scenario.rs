@@ -28,7 +28,8 @@ pub struct CameraConfig {
     pub image_size: [u32; 2],
     /// True intrinsics (α_u, α_v, u0, v0): what renders the image.
     pub intrinsics: [f64; 4],
-    /// What the daemon is told (the initial guess when they are estimated).
+    /// The initial guess the daemon starts from when intrinsics are estimated
+    /// (`paper`, `ekf`); with `known` it is told `intrinsics`.
     pub nominal_intrinsics: [f64; 4],
 }
 
@@ -361,13 +362,30 @@ impl Scenario {
         self.model_features(world, &UnitQuaternion::identity(), &Vector3::zeros())
     }
 
-    /// The daemon's servo config for this scenario and controller.
+    /// The daemon's servo config for this scenario and controller, with
+    /// known intrinsics (the truth).
     pub fn servo_config(&self, controller: ControllerKind) -> Result<ServoConfig, ConfigError> {
+        self.servo_config_with(controller, reach::servo::IntrinsicsMode::Known)
+    }
+
+    /// As [`Self::servo_config`], with an intrinsics mode: `known` tells the
+    /// daemon the true intrinsics, `paper` and `ekf` start it from the
+    /// scenario's nominal (initial-guess) intrinsics.
+    pub fn servo_config_with(
+        &self,
+        controller: ControllerKind,
+        mode: reach::servo::IntrinsicsMode,
+    ) -> Result<ServoConfig, ConfigError> {
         let world = self.world()?;
         let goal = self.goal_features(&world);
         let mut cfg = ServoConfig::workcell(goal.clone());
         cfg.controller = controller;
-        cfg.intrinsics = self.camera.nominal_intrinsics;
+        cfg.intrinsics_mode = mode;
+        cfg.intrinsics = if mode == reach::servo::IntrinsicsMode::Known {
+            self.camera.intrinsics
+        } else {
+            self.camera.nominal_intrinsics
+        };
         cfg.sheets.clone_from(&self.sheets);
         cfg.goal = GoalConfig {
             distance_m: self.goal.distance_m,

@@ -41,6 +41,12 @@ pub struct Run {
     pub goal: Vector3<f64>,
     /// Samples the servo refused.
     pub rejected: u64,
+    /// σ̂ at the end.
+    pub final_intrinsics: [f64; 4],
+    /// Its one-sigma.
+    pub final_intrinsics_std: [f64; 4],
+    /// σ̂ over time: (t, σ̂) every 100 ms.
+    pub intrinsics_history: Vec<(f64, [f64; 4])>,
 }
 
 impl Run {
@@ -118,6 +124,7 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
     let steps = (duration_s * scenario.control.rate_hz).round() as usize;
     let mut ticks = Vec::with_capacity(steps);
     let start = sim.robot().position;
+    let mut intrinsics_history = Vec::new();
     for k in 0..steps {
         sim.sample(0, &mut sample);
         sim.robot_state(0, &mut robot);
@@ -140,6 +147,9 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
             feature_error,
             rejection: out.rejection,
         });
+        if k % 100 == 0 {
+            intrinsics_history.push((sim.time_ns() as f64 * 1e-9, out.report.intrinsics));
+        }
         sim.command(
             out.twist.v.into(),
             out.twist.w.into(),
@@ -153,6 +163,9 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
         start,
         goal: Vector3::zeros(),
         rejected: servo.counters().rejected_samples(),
+        final_intrinsics: servo.report().intrinsics,
+        final_intrinsics_std: servo.report().intrinsics_std,
+        intrinsics_history,
     }
 }
 

@@ -99,13 +99,25 @@ fn main() -> ExitCode {
             );
         }
     };
-    if intrinsics != "known" {
-        return fail(
-            2,
-            &format!("--intrinsics `{intrinsics}`: only `known` is implemented in this build"),
-        );
-    }
-    match demo(&scenario, controller_kind, seed, out, realtime) {
+    let intrinsics_mode = match intrinsics.as_str() {
+        "known" => reach::servo::IntrinsicsMode::Known,
+        "paper" => reach::servo::IntrinsicsMode::Paper,
+        "ekf" => reach::servo::IntrinsicsMode::Ekf,
+        other => {
+            return fail(
+                2,
+                &format!("--intrinsics `{other}` is not one of: known, paper, ekf"),
+            );
+        }
+    };
+    match demo(
+        &scenario,
+        controller_kind,
+        intrinsics_mode,
+        seed,
+        out,
+        realtime,
+    ) {
         Ok(code) => code,
         Err((code, msg)) => fail(code, &msg),
     }
@@ -205,6 +217,7 @@ fn percentile(sorted: &[u64], p: f64) -> f64 {
 fn demo(
     name: &str,
     controller: ControllerKind,
+    intrinsics: reach::servo::IntrinsicsMode,
     seed: u64,
     out: Option<PathBuf>,
     realtime: bool,
@@ -227,6 +240,8 @@ fn demo(
             "--print-goal",
             "--controller",
             controller.name(),
+            "--intrinsics",
+            intrinsics.name(),
         ],
     )?;
     let servo: ServoOnly =
@@ -380,6 +395,23 @@ fn demo(
         &dir,
     );
     summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
+    summary["intrinsics"] = serde_json::Value::String(intrinsics.name().to_string());
+    if intrinsics != reach::servo::IntrinsicsMode::Known
+        && let Some(last) = status.last()
+    {
+        let worst = last
+            .intrinsics
+            .iter()
+            .zip(scenario.true_intrinsics)
+            .map(|(e, t)| ((e - t) / t).abs())
+            .fold(0.0, f64::max);
+        summary["intrinsics_final"] = serde_json::json!({
+            "estimate": last.intrinsics,
+            "std": last.intrinsics_std,
+            "truth": scenario.true_intrinsics,
+            "worst_relative_error": worst,
+        });
+    }
     match plots::write_all(&dir, &truth, &status) {
         Ok(files) => {
             summary["plots"] = serde_json::json!(
@@ -429,6 +461,7 @@ struct Scenario {
     tolerance_theta_rad: f64,
     tolerance_rho_px: f64,
     goal_normal: Vector3<f64>,
+    true_intrinsics: [f64; 4],
 }
 
 impl Scenario {
@@ -454,7 +487,20 @@ impl Scenario {
         if n.len() != 3 {
             return Err("goal.normal_in_goal needs 3 numbers".into());
         }
+        let k = v
+            .get("camera")
+            .and_then(|c| c.get("intrinsics"))
+            .and_then(toml::Value::as_array)
+            .ok_or("scenario lacks camera.intrinsics")?;
+        let k: Vec<f64> = k
+            .iter()
+            .filter_map(|x| x.as_float().or_else(|| x.as_integer().map(|i| i as f64)))
+            .collect();
+        if k.len() != 4 {
+            return Err("camera.intrinsics needs 4 numbers".into());
+        }
         Ok(Self {
+            true_intrinsics: [k[0], k[1], k[2], k[3]],
             name: v
                 .get("name")
                 .and_then(toml::Value::as_str)
