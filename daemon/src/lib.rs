@@ -6,6 +6,7 @@
 //! The `runtime` module holds the daemon's real-time loop and its helpers.
 
 pub mod camera;
+pub mod cli;
 pub mod config;
 pub mod control;
 pub mod geometry;

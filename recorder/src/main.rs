@@ -56,27 +56,11 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    let args = match Args::try_parse() {
+    let args = match reach::cli::parse_args::<Args>() {
         Ok(a) => a,
-        Err(e) => {
-            let _ = e.print();
-            return if e.use_stderr() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::SUCCESS
-            };
-        }
+        Err(code) => return code,
     };
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(false)
-        .without_time()
-        .with_target(false)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
-                .unwrap_or_else(|_| "info".into()),
-        )
-        .init();
+    reach::cli::init_logging();
     if let Some(Cmd::Replay { file }) = &args.command {
         return replay(file);
     }

@@ -1,0 +1,184 @@
+//! Safety rules of the servo and the loop (architecture.md, reachd): bad
+//! samples are rejected and counted, never panic; consecutive deadline
+//! misses halt; everything recovers by itself when good input returns.
+
+use crossbeam_queue::ArrayQueue;
+use ipc_types::{
+    LAYOUT_VERSION, RobotState, ServoState, StripeSample, TwistCommand, service as leaf,
+};
+use reach::control::ControllerKind;
+use reach::ipc::{monotonic_ns, service};
+use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
+use reach::servo::{Inputs, Rejection, Servo};
+use reach_sim::Simulator;
+use reach_tests::{scenario, servo_config, unique_namespace};
+use std::sync::Arc;
+
+#[test]
+fn layout_backwards_time_and_bad_robot_states_are_rejected_and_counted() {
+    let s = scenario("workcell");
+    let mut sim = Simulator::new(s.clone()).unwrap();
+    let mut servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
+    let mut sample = Box::new(StripeSample::default());
+    let mut robot = RobotState::default();
+    for _ in 0..5 {
+        sim.sample(0, &mut sample);
+        sim.robot_state(0, &mut robot);
+        assert!(
+            servo
+                .step(&Inputs {
+                    sample: &sample,
+                    robot: &robot
+                })
+                .rejection
+                .is_none()
+        );
+        sim.advance();
+    }
+    sim.sample(0, &mut sample);
+    sim.robot_state(0, &mut robot);
+
+    let mut other_layout = sample.clone();
+    other_layout.header.layout_version = LAYOUT_VERSION + 1;
+    let out = servo.step(&Inputs {
+        sample: &other_layout,
+        robot: &robot,
+    });
+    assert_eq!(out.rejection, Some(Rejection::Layout));
+    assert!(out.halt && out.state == ServoState::Halted && out.twist.v.norm() == 0.0);
+
+    let mut older = sample.clone();
+    older.header.sim_time_ns = 1;
+    assert_eq!(
+        servo
+            .step(&Inputs {
+                sample: &older,
+                robot: &robot
+            })
+            .rejection,
+        Some(Rejection::Backwards)
+    );
+
+    let mut bad_robot = robot;
+    bad_robot.camera_in_world.orientation_wxyz = [2.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        servo
+            .step(&Inputs {
+                sample: &sample,
+                robot: &bad_robot
+            })
+            .rejection,
+        Some(Rejection::RobotState)
+    );
+
+    let mut wrong_sheets = sample.clone();
+    wrong_sheets.sheet_count = 3;
+    assert_eq!(
+        servo
+            .step(&Inputs {
+                sample: &wrong_sheets,
+                robot: &robot
+            })
+            .rejection,
+        Some(Rejection::Capacity)
+    );
+
+    let c = servo.counters();
+    assert_eq!(
+        (
+            c.rejected_layout,
+            c.rejected_backwards,
+            c.rejected_robot_state,
+            c.rejected_capacity
+        ),
+        (1, 1, 1, 1)
+    );
+    // Good input again: servoing resumes by itself.
+    let out = servo.step(&Inputs {
+        sample: &sample,
+        robot: &robot,
+    });
+    assert!(out.rejection.is_none() && !out.halt, "{out:?}");
+}
+
+#[test]
+fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
+    let ns = unique_namespace("miss");
+    let s = scenario("workcell");
+    let ports = Ports::open(&ns).unwrap();
+    let node = reach::ipc::node("miss-feeder").unwrap();
+    let stripe = service::<StripeSample>(&node, &ns, leaf::STRIPE)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let robot = service::<RobotState>(&node, &ns, leaf::ROBOT_STATE)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(64)
+        .create()
+        .unwrap();
+    let shared = Arc::new(Shared::default());
+    let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
+    let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
+    let max_misses = 5;
+    let mut control = ControlLoop::new(servo, 0.05, max_misses, Arc::clone(&shared), events);
+    let mut sim = Simulator::new(s).unwrap();
+    let period = 1_000_000u64;
+    let mut tick = |late_ns: u64, sim: &mut Simulator| {
+        let now = monotonic_ns();
+        let mut sample = stripe.loan().unwrap();
+        sim.sample(now, sample.payload_mut());
+        sample.send().unwrap();
+        let mut state = robot.loan().unwrap();
+        sim.robot_state(now, state.payload_mut());
+        state.send().unwrap();
+        sim.advance();
+        let wake = monotonic_ns();
+        let state = control.tick(
+            &ports,
+            TickTiming {
+                wake_ns: wake,
+                deadline_ns: wake - late_ns,
+                period_ns: period,
+            },
+        );
+        let mut last = None;
+        while let Ok(Some(c)) = commands.receive() {
+            last = Some(*c.payload());
+        }
+        (state, last.expect("one command per tick"))
+    };
+    for _ in 0..10 {
+        let (state, c) = tick(0, &mut sim);
+        assert_eq!(state, ServoState::Servoing);
+        assert!(!c.is_halt());
+    }
+    // Late by two periods, again and again.
+    let mut halted_after = None;
+    for k in 1..=8 {
+        let (state, c) = tick(2 * period, &mut sim);
+        if state == ServoState::Halted && halted_after.is_none() {
+            assert!(c.is_halt() && c.twist_in_camera.linear_m_s == [0.0; 3]);
+            assert!(c.flags & ipc_types::COMMAND_SAFETY_OVERRIDE != 0);
+            halted_after = Some(k);
+        }
+    }
+    assert_eq!(
+        halted_after,
+        Some(max_misses as usize),
+        "halt after exactly {max_misses} misses in a row"
+    );
+    let (state, c) = tick(0, &mut sim);
+    assert_eq!(
+        state,
+        ServoState::Servoing,
+        "on time again: servoing resumes"
+    );
+    assert!(!c.is_halt());
+}
