@@ -75,6 +75,10 @@ pub struct EkfConfig {
     pub converged_fraction: f64,
     /// ... or this long has passed, seconds.
     pub max_acquire_s: f64,
+    /// No solve before this many keyframe measurements: with a handful of
+    /// near-identical poses the problem is underdetermined and the first
+    /// step would jump to the edge of the prior.
+    pub min_measurements: u64,
 }
 
 impl Default for EkfConfig {
@@ -91,6 +95,7 @@ impl Default for EkfConfig {
             iterations: 1,
             converged_fraction: 0.01,
             max_acquire_s: 3.0,
+            min_measurements: 24,
         }
     }
 }
@@ -212,7 +217,7 @@ impl IntrinsicsEkf {
     /// the focal length (and enough keyframes are in).
     #[must_use]
     pub fn converged(&self) -> bool {
-        self.used >= 20
+        self.used >= self.config.min_measurements.max(20)
             && self
                 .intrinsics_std()
                 .iter()
@@ -358,6 +363,9 @@ impl IntrinsicsEkf {
 
     /// `n` Levenberg–Marquardt iterations over the window.
     pub fn solve_n(&mut self, n: usize) {
+        if self.used < self.config.min_measurements {
+            return;
+        }
         for _ in 0..n {
             let mut h = self.prior_info;
             let mut g = self.prior_info * (self.prior - self.x);

@@ -495,6 +495,12 @@ impl ServoConfig {
         in_range_open_low(&k("ekf.keyframe_rad"), e.keyframe_rad, 0.0, 3.0)?;
         in_range_open_low(&k("ekf.converged_fraction"), e.converged_fraction, 0.0, 1.0)?;
         in_range(&k("ekf.max_acquire_s"), e.max_acquire_s, 0.0, 3600.0)?;
+        count_in_range(
+            &k("ekf.min_measurements"),
+            e.min_measurements as usize,
+            1,
+            2 * crate::intrinsics::WINDOW,
+        )?;
         count_in_range(&k("ekf.iterations"), e.iterations, 1, 20)?;
         Ok(())
     }
