@@ -55,7 +55,12 @@ pub fn setup_config() -> Result<(), IpcError> {
 pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
     static SETUP: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     SETUP
-        .get_or_init(|| setup_config().map_err(|e| e.to_string()))
+        .get_or_init(|| {
+            // iceoryx2 logs to stdout on its own; keep it to errors unless
+            // IOX2_LOG_LEVEL asks for more (reach logs through tracing).
+            iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+            setup_config().map_err(|e| e.to_string())
+        })
         .clone()
         .map_err(|detail| IpcError {
             what: "iceoryx2 config".into(),
