@@ -6,8 +6,7 @@
 
 use foxglove::Encode;
 use foxglove::messages::{
-    PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3,
-    packed_element_field::NumericType,
+    PackedElementField, PointCloud, Timestamp, packed_element_field::NumericType,
 };
 use ipc_types::{
     COMMAND_HALT, COMMAND_VALID, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState,
@@ -255,19 +254,7 @@ pub fn stripe_cloud(s: &StripeSample) -> Vec<u8> {
     let cloud = PointCloud {
         timestamp: Some(timestamp(s.header.sim_time_ns)),
         frame_id: "camera".into(),
-        pose: Some(Pose {
-            position: Some(Vector3 {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-            }),
-            orientation: Some(Quaternion {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-                w: 1.0,
-            }),
-        }),
+        pose: Some(crate::scene::identity()),
         point_stride: POINT_STRIDE as u32,
         fields: vec![
             field("u", 0, NumericType::Float32),

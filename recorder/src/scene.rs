@@ -11,7 +11,9 @@ use reach::camera::Intrinsics;
 use reach_sim::scenario::{Scenario, World};
 use reach_sim::scene::emitter_of;
 
-fn identity() -> Pose {
+/// The identity pose.
+#[must_use]
+pub fn identity() -> Pose {
     Pose {
         position: Some(Vector3 {
             x: 0.0,

@@ -297,3 +297,57 @@ fn toml_string(cfg: &reach::runtime::config::DaemonConfig) -> String {
     // The daemon's own serializer, as `reachd --print-config` uses it.
     reach::runtime::config::to_toml(cfg)
 }
+
+impl Child {
+    /// SIGTERM, then whether it exited with status 0 within 10 s.
+    pub fn terminate_cleanly(&mut self) -> bool {
+        self.signal(libc::SIGTERM);
+        self.wait_timeout(std::time::Duration::from_secs(10))
+            .is_some_and(|s| s.success())
+    }
+}
+
+/// Publishes simulator frames (stripe sample and robot state) on a
+/// namespace, as reach-sim would, from inside a test.
+#[derive(Debug)]
+pub struct Feeder {
+    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    stripe: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, StripeSample, ()>,
+    robot: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, RobotState, ()>,
+}
+
+impl Feeder {
+    /// Opens the two publishers under `namespace`.
+    #[must_use]
+    pub fn new(namespace: &str) -> Self {
+        use ipc_types::service as leaf;
+        use reach::ipc::service;
+        let node = reach::ipc::node("test-feeder").expect("node");
+        let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        let robot = service::<RobotState>(&node, namespace, leaf::ROBOT_STATE)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        Self {
+            _node: node,
+            stripe,
+            robot,
+        }
+    }
+
+    /// Publishes the simulator's current frame, stamped now.
+    pub fn publish(&self, sim: &mut Simulator) {
+        let now = reach::ipc::monotonic_ns();
+        let mut sample = self.stripe.loan().unwrap();
+        sim.sample(now, sample.payload_mut());
+        sample.send().unwrap();
+        let mut state = self.robot.loan().unwrap();
+        sim.robot_state(now, state.payload_mut());
+        state.send().unwrap();
+    }
+}

@@ -161,12 +161,7 @@ fn workcell_converges_straight_in_lockstep_and_all_controllers_run() {
         "camera centre left the straight line by {:.3} mm",
         dev * 1e3
     );
-    daemon.signal(libc::SIGTERM);
-    assert!(
-        daemon
-            .wait_timeout(Duration::from_secs(10))
-            .is_some_and(|e| e.success())
-    );
+    assert!(daemon.terminate_cleanly());
 
     for controller in [ControllerKind::Ibvs, ControllerKind::IbvsKf] {
         let (truth, status, mut daemon) = lockstep("workcell", controller, 4000.0, 2.0, &[]);
@@ -185,12 +180,7 @@ fn workcell_converges_straight_in_lockstep_and_all_controllers_run() {
             "{} handled only {handled} samples",
             controller.name()
         );
-        daemon.signal(libc::SIGTERM);
-        assert!(
-            daemon
-                .wait_timeout(Duration::from_secs(10))
-                .is_some_and(|e| e.success())
-        );
+        assert!(daemon.terminate_cleanly());
     }
 }
 
@@ -207,12 +197,7 @@ fn paper_converges_in_lockstep() {
         truth.last().unwrap().tau
     );
     assert!(converged.is_some(), "paper did not converge in 75 s");
-    daemon.signal(libc::SIGTERM);
-    assert!(
-        daemon
-            .wait_timeout(Duration::from_secs(10))
-            .is_some_and(|e| e.success())
-    );
+    assert!(daemon.terminate_cleanly());
 }
 
 #[test]
@@ -237,12 +222,7 @@ fn nan_and_over_capacity_samples_are_rejected_and_counted() {
     assert_eq!(last.rejected_capacity, 5);
     // The daemon kept running: it still publishes and exits cleanly.
     assert!(daemon.0.try_wait().unwrap().is_none(), "daemon died");
-    daemon.signal(libc::SIGTERM);
-    assert!(
-        daemon
-            .wait_timeout(Duration::from_secs(10))
-            .is_some_and(|e| e.success())
-    );
+    assert!(daemon.terminate_cleanly());
 }
 
 #[test]
@@ -316,12 +296,7 @@ fn a_stalled_sensor_halts_within_stale_after_and_servoing_resumes() {
             .iter()
             .all(|(_, c)| c.twist_in_camera.linear_m_s == [0.0; 3])
     );
-    daemon.signal(libc::SIGTERM);
-    assert!(
-        daemon
-            .wait_timeout(Duration::from_secs(10))
-            .is_some_and(|e| e.success())
-    );
+    assert!(daemon.terminate_cleanly());
 }
 
 fn sim_done(sim: &mut Child) -> bool {

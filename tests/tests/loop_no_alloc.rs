@@ -10,16 +10,15 @@
 //! check is not vacuous).
 
 use crossbeam_queue::ArrayQueue;
-use ipc_types::{RobotState, StripeSample, service as leaf};
 use reach::control::ControllerKind;
-use reach::ipc::{monotonic_ns, service};
+use reach::ipc::monotonic_ns;
 use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
 use reach::runtime::pool_alloc::{
     LoopAllocator, LoopScope, heap_allocations_in_loop, pool_allocations,
 };
 use reach::servo::Servo;
 use reach_sim::Simulator;
-use reach_tests::{scenario, servo_config, unique_namespace};
+use reach_tests::{Feeder, scenario, servo_config, unique_namespace};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
@@ -31,17 +30,7 @@ fn the_loop_body_never_touches_the_heap_over_ten_thousand_ticks() {
     let ns = unique_namespace("alloc");
     let s = scenario("workcell");
     let ports = Ports::open(&ns).expect("ports");
-    let node = reach::ipc::node("alloc-feeder").expect("node");
-    let stripe = service::<StripeSample>(&node, &ns, leaf::STRIPE)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let robot = service::<RobotState>(&node, &ns, leaf::ROBOT_STATE)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
+    let feeder = Feeder::new(&ns);
     let shared = Arc::new(Shared::default());
     let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
     let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
@@ -60,13 +49,7 @@ fn the_loop_body_never_touches_the_heap_over_ten_thousand_ticks() {
 
     let (mut heap, mut pooled) = (0u64, 0u64);
     for k in 0..11_000u64 {
-        let now = monotonic_ns();
-        let mut sample = stripe.loan().unwrap();
-        sim.sample(now, sample.payload_mut());
-        sample.send().unwrap();
-        let mut state = robot.loan().unwrap();
-        sim.robot_state(now, state.payload_mut());
-        state.send().unwrap();
+        feeder.publish(&mut sim);
         let timing = TickTiming {
             wake_ns: monotonic_ns(),
             deadline_ns: monotonic_ns(),

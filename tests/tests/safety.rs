@@ -11,7 +11,7 @@ use reach::ipc::{monotonic_ns, service};
 use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
 use reach::servo::{Inputs, Rejection, Servo};
 use reach_sim::Simulator;
-use reach_tests::{scenario, servo_config, unique_namespace};
+use reach_tests::{Feeder, scenario, servo_config, unique_namespace};
 use std::sync::Arc;
 
 #[test]
@@ -106,17 +106,8 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let ns = unique_namespace("miss");
     let s = scenario("workcell");
     let ports = Ports::open(&ns).unwrap();
-    let node = reach::ipc::node("miss-feeder").unwrap();
-    let stripe = service::<StripeSample>(&node, &ns, leaf::STRIPE)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let robot = service::<RobotState>(&node, &ns, leaf::ROBOT_STATE)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
+    let feeder = Feeder::new(&ns);
+    let node = reach::ipc::node("miss-probe").unwrap();
     let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
         .unwrap()
         .subscriber_builder()
@@ -131,13 +122,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let mut sim = Simulator::new(s).unwrap();
     let period = 1_000_000u64;
     let mut tick = |late_ns: u64, sim: &mut Simulator| {
-        let now = monotonic_ns();
-        let mut sample = stripe.loan().unwrap();
-        sim.sample(now, sample.payload_mut());
-        sample.send().unwrap();
-        let mut state = robot.loan().unwrap();
-        sim.robot_state(now, state.payload_mut());
-        state.send().unwrap();
+        feeder.publish(sim);
         sim.advance();
         let wake = monotonic_ns();
         let state = control.tick(
