@@ -818,14 +818,25 @@ impl Servo {
         best.filter(|(d, _)| *d < 0.05).map(|(_, n)| n)
     }
 
-    fn stacked_jacobians(&self, n: &Vector3<f64>, r: f64) -> Option<(LineJacobian, LineJacobian)> {
-        let (mut jv, mut jw) = (LineJacobian::zeros(), LineJacobian::zeros());
+    /// Per sheet at face (n, r): J_v and J_ω stacked, and the model's pixel (θ, ρ).
+    fn stacked_jacobians(
+        &self,
+        n: &Vector3<f64>,
+        r: f64,
+    ) -> Option<(LineJacobian, LineJacobian, LineFeatures)> {
+        let (mut jv, mut jw, mut lines) = (
+            LineJacobian::zeros(),
+            LineJacobian::zeros(),
+            LineFeatures::zeros(),
+        );
         for s in 0..self.sheet_count {
             let j = stripe_jacobian(&self.sheets[s], n, r, Some(&self.intrinsics))?;
             jv.fixed_view_mut::<2, 3>(2 * s, 0).copy_from(&j.j_v);
             jw.fixed_view_mut::<2, 3>(2 * s, 0).copy_from(&j.j_w);
+            lines[2 * s] = j.line.theta;
+            lines[2 * s + 1] = j.line.rho;
         }
-        Some((jv, jw))
+        Some((jv, jw, lines))
     }
 
     /// The paper's adaptive law (eq. 38–42): (ω, σ̇) = N⁺ (−λ_r e − J_v v)
@@ -923,20 +934,9 @@ impl Servo {
         self.set_intrinsics(k);
     }
 
-    /// The model's pixel (θ, ρ) per sheet at face (n, r).
-    fn model_features(&self, n: &Vector3<f64>, r: f64) -> Option<LineFeatures> {
-        let mut out = LineFeatures::zeros();
-        for s in 0..self.sheet_count {
-            let j = stripe_jacobian(&self.sheets[s], n, r, Some(&self.intrinsics))?;
-            out[2 * s] = j.line.theta;
-            out[2 * s + 1] = j.line.rho;
-        }
-        Some(out)
-    }
-
     fn interaction_at(&self, n: &Vector3<f64>, r: f64) -> Interaction {
         self.stacked_jacobians(n, r)
-            .map_or_else(Interaction::zeros, |(jv, jw)| {
+            .map_or_else(Interaction::zeros, |(jv, jw, _)| {
                 interaction_matrix(&jv, &jw, n, self.goal_distance_m)
             })
     }
@@ -1197,7 +1197,7 @@ impl Servo {
             .copy_from(&features);
         s_now[FEATURES - 1] = tau;
 
-        let Some((j_v, j_w)) = self.stacked_jacobians(&normal_c, distance) else {
+        let Some((j_v, j_w, at_r)) = self.stacked_jacobians(&normal_c, distance) else {
             return self.reject(Rejection::Profile(ProfileError::Degenerate));
         };
         if self.goal_interaction.is_none() {
@@ -1211,19 +1211,16 @@ impl Servo {
                     RotationError::Paper => (line_error, j_v, j_w),
                     RotationError::RangeCompensated => {
                         let r_goal = self.goal_distance_m * self.tau_goal;
-                        let (Some(at_r), Some(at_goal)) = (
-                            self.model_features(&normal_c, distance),
-                            self.model_features(&normal_c, r_goal),
-                        ) else {
+                        // One model evaluation at r* gives both the goal-distance
+                        // features and J_ω there; the ones at r come from above.
+                        let Some((_, jw_goal, at_goal)) = self.stacked_jacobians(&normal_c, r_goal)
+                        else {
                             return self.reject(Rejection::Profile(ProfileError::Degenerate));
                         };
                         let mut err = line_error - (at_r - at_goal);
                         for s in 0..self.sheet_count {
                             err[2 * s] = wrap_angle(err[2 * s]);
                         }
-                        let Some((_, jw_goal)) = self.stacked_jacobians(&normal_c, r_goal) else {
-                            return self.reject(Rejection::Profile(ProfileError::Degenerate));
-                        };
                         (err, LineJacobian::zeros(), jw_goal)
                     }
                 };

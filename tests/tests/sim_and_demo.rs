@@ -54,25 +54,8 @@ fn reach_sim_publishes_at_its_rate_in_realtime() {
 #[test]
 fn demo_runs_the_workcell_and_writes_its_summary() {
     let out = std::env::temp_dir().join(format!("reach-demo-{}", std::process::id()));
-    let status = std::process::Command::new(binary("reach"))
-        .args([
-            "demo",
-            "--scenario",
-            "workcell",
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .expect("run reach demo");
-    let stdout = String::from_utf8_lossy(&status.stdout);
-    assert!(
-        status.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&status.stderr)
-    );
+    let (stdout, summary) = run_demo(&[], &out);
     assert!(stdout.contains("reach demo summary"));
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["scenario"], "workcell");
     assert_eq!(summary["converged"], true, "{summary}");
     assert!(summary["convergence_time_s"].as_f64().unwrap() <= 10.0);
@@ -158,27 +141,7 @@ fn demo_baselines_run_to_the_end_and_report() {
     for controller in ["ibvs", "ibvs-kf"] {
         let out =
             std::env::temp_dir().join(format!("reach-demo-{}-{controller}", std::process::id()));
-        let status = std::process::Command::new(binary("reach"))
-            .args([
-                "demo",
-                "--scenario",
-                "workcell",
-                "--controller",
-                controller,
-                "--out",
-                out.to_str().unwrap(),
-            ])
-            .output()
-            .expect("run reach demo");
-        let stdout = String::from_utf8_lossy(&status.stdout);
-        assert!(
-            status.status.success(),
-            "{controller}: {stdout}\n{}",
-            String::from_utf8_lossy(&status.stderr)
-        );
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
-                .unwrap();
+        let (_, summary) = run_demo(&["--controller", controller], &out);
         println!(
             "demo {controller}: converged {} at {}, final τ {}",
             summary["converged"], summary["convergence_time_s"], summary["final"]["tau"]
@@ -187,4 +150,24 @@ fn demo_baselines_run_to_the_end_and_report() {
         assert!(summary["converged"].is_boolean());
         let _ = std::fs::remove_dir_all(&out);
     }
+}
+
+/// Runs `reach demo --scenario workcell ARGS --out OUT`; asserts success and
+/// returns its stdout and summary.json.
+fn run_demo(args: &[&str], out: &std::path::Path) -> (String, serde_json::Value) {
+    let status = std::process::Command::new(binary("reach"))
+        .args(["demo", "--scenario", "workcell"])
+        .args(args)
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .expect("run reach demo");
+    let stdout = String::from_utf8_lossy(&status.stdout).into_owned();
+    assert!(
+        status.status.success(),
+        "{args:?}: {stdout}\n{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let summary =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    (stdout, summary)
 }
