@@ -12,8 +12,12 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 pub const SUBSCRIBER_MAX_BUFFER: usize = 128;
 /// Subscribers per service: daemon or simulator, recorder, a test probe, spare.
 pub const MAX_SUBSCRIBERS: usize = 4;
-/// Publishers per service.
-pub const MAX_PUBLISHERS: usize = 2;
+/// Publishers per service: one. Every stream has exactly one producer, so a
+/// second reachd (or reach-sim) on a namespace in use cannot publish next to
+/// the first: one controller drives one robot.
+pub const MAX_PUBLISHERS: usize = 1;
+/// Notifiers and listeners per event service.
+pub const MAX_EVENT_PORTS: usize = 4;
 /// Nodes per service.
 pub const MAX_NODES: usize = 8;
 
@@ -96,6 +100,26 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(|e| IpcError::new(format!("open service `{full}`"), e))
+}
+
+/// Opens (or creates) the event service `{namespace}/{leaf}`.
+pub fn event_service(
+    node: &Node<ipc::Service>,
+    namespace: &str,
+    leaf: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    let full = format!("{namespace}/{leaf}");
+    let name: ServiceName = full
+        .as_str()
+        .try_into()
+        .map_err(|e| IpcError::new(format!("service name `{full}`"), e))?;
+    node.service_builder(&name)
+        .event()
+        .max_notifiers(MAX_EVENT_PORTS)
+        .max_listeners(MAX_EVENT_PORTS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| IpcError::new(format!("open event service `{full}`"), e))
 }
 
 /// Removes the shared-memory resources of nodes whose process died.

@@ -20,7 +20,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -43,8 +43,14 @@ pub mod service {
     pub const STATUS: &str = "status";
     /// `SimTruth`, reach-sim → reach-rec, tests.
     pub const TRUTH: &str = "truth";
-    /// All leaves, in a fixed order.
+    /// All publish-subscribe leaves, in a fixed order.
     pub const ALL: [&str; 5] = [STRIPE, ROBOT_STATE, COMMAND, STATUS, TRUTH];
+    /// Event, reach-sim → reachd: notified after each `STRIPE` publish
+    /// (reachd waits on it with `trigger = "sample"`).
+    pub const SAMPLE_READY: &str = "sample_ready";
+    /// Event, reachd → reach-sim: notified after each `COMMAND` publish, so
+    /// the robot side takes a command the moment it exists.
+    pub const COMMAND_READY: &str = "command_ready";
 }
 
 /// Longest service name [`service_name`] builds.
@@ -91,7 +97,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v1")]
+#[type_name("reach.Header.v2")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -122,7 +128,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v1")]
+#[type_name("reach.StripePoint.v2")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -138,7 +144,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v1")]
+#[type_name("reach.SheetProfile.v2")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -172,7 +178,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v1")]
+#[type_name("reach.StripeSample.v2")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -199,7 +205,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v1")]
+#[type_name("reach.Pose.v2")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -219,7 +225,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v1")]
+#[type_name("reach.Twist.v2")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -230,7 +236,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v1")]
+#[type_name("reach.RobotState.v2")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -253,7 +259,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v1")]
+#[type_name("reach.TwistCommand.v2")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -333,7 +339,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v1")]
+#[type_name("reach.Counters.v2")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -359,8 +365,13 @@ pub struct Counters {
     pub publish_failures: u64,
     /// Robot states rejected (NaN, non-unit quaternion, backwards time).
     pub rejected_robot_state: u64,
-    /// Allocations that reached the system heap from inside the loop (0 in a healthy daemon).
+    /// Allocations made by the loop thread since the loop started that
+    /// reached the system heap (0 in a healthy daemon).
     pub loop_heap_allocations: u64,
+    /// Allocations made by the loop thread since the loop started that the
+    /// loop allocator's static pool served (iceoryx2's per-loan `Rc`: two a
+    /// tick). Proves the counter above is watching the right thread.
+    pub loop_pool_allocations: u64,
 }
 
 impl Counters {
@@ -381,7 +392,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v1")]
+#[type_name("reach.ServoStatus.v2")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -424,7 +435,7 @@ pub struct ServoStatus {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v1")]
+#[type_name("reach.SimTruth.v2")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,

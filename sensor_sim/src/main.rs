@@ -80,6 +80,43 @@ struct Args {
     /// Samples each NaN / empty / over-capacity fault lasts.
     #[arg(long, default_value_t = 5)]
     fault_samples: u64,
+    /// Write one CSV line per command received (command seq, source seq,
+    /// source stamp, command stamp, receive time; CLOCK_MONOTONIC ns) to
+    /// this file at exit: the robot side of `reach-bench latency`.
+    #[arg(long)]
+    latency_log: Option<PathBuf>,
+}
+
+/// When each command reached the robot side, kept in memory during the run
+/// (preallocated) and written once at exit.
+struct LatencyLog {
+    path: PathBuf,
+    rows: Vec<[u64; 5]>,
+}
+
+impl LatencyLog {
+    fn record(&mut self, c: &TwistCommand, received_ns: u64) {
+        self.rows.push([
+            c.header.seq,
+            c.source_seq,
+            c.source_stamp_ns,
+            c.header.stamp_ns,
+            received_ns,
+        ]);
+    }
+
+    fn write(&self) -> std::io::Result<()> {
+        use std::io::Write;
+        let mut out = std::io::BufWriter::new(std::fs::File::create(&self.path)?);
+        writeln!(
+            out,
+            "command_seq,source_seq,source_stamp_ns,command_stamp_ns,received_ns"
+        )?;
+        for r in &self.rows {
+            writeln!(out, "{},{},{},{},{}", r[0], r[1], r[2], r[3], r[4])?;
+        }
+        out.flush()
+    }
 }
 
 fn load_scenario(args: &Args) -> Result<Scenario, String> {
@@ -205,6 +242,18 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         .buffer_size(64)
         .create()
         .context("command subscriber")?;
+    let sample_ready = reach::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)?
+        .notifier_builder()
+        .create()
+        .context("sample_ready notifier")?;
+    let command_ready = reach::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)?
+        .listener_builder()
+        .create()
+        .context("command_ready listener")?;
+    let mut latency = args.latency_log.clone().map(|path| LatencyLog {
+        path,
+        rows: Vec::with_capacity(1 << 20),
+    });
     let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
     let real_period =
         Duration::from_secs_f64(1.0 / args.rate.unwrap_or(sim.scenario().control.rate_hz));
@@ -274,17 +323,19 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             let mut robot = robot_pub.loan().context("loan robot state")?;
             sim.robot_state(stamp, robot.payload_mut());
             robot.send().context("send robot state")?;
+            // The stamp says when the sample left the sensor (after
+            // rendering): latency is measured from here.
+            sample.payload_mut().header.stamp_ns = monotonic_ns();
             sample.send().context("send stripe")?;
+            let _ = sample_ready.notify();
         }
         let mut truth = truth_pub.loan().context("loan truth")?;
         sim.truth(stamp, truth.payload_mut());
         truth.send().context("send truth")?;
 
         if args.realtime || stalled {
+            // The robot applies the newest command it has at its cycle.
             let _ = command_sub.update_connections();
-            while let Ok(Some(c)) = command_sub.receive() {
-                newest_command = Some(*c.payload());
-            }
             if let Some(c) = newest_command.take() {
                 sim.command(
                     c.twist_in_camera.linear_m_s,
@@ -296,11 +347,30 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             for _ in 0..sim_steps_per_tick {
                 sim.advance();
             }
+            // Until the next cycle, take each command the moment it is published.
             next_tick += real_period;
+            loop {
+                while let Ok(Some(c)) = command_sub.receive() {
+                    let received = monotonic_ns();
+                    if let Some(log) = latency.as_mut() {
+                        log.record(c.payload(), received);
+                    }
+                    newest_command = Some(*c.payload());
+                }
+                let now = Instant::now();
+                if next_tick <= now || stop.load(Ordering::Acquire) {
+                    break;
+                }
+                if command_ready
+                    .timed_wait(|_| {}, next_tick - now)
+                    .is_err()
+                {
+                    std::thread::sleep(next_tick - now);
+                }
+            }
             let now = Instant::now();
-            if next_tick > now {
-                std::thread::sleep(next_tick - now);
-            } else {
+            if next_tick + real_period < now {
+                // Far behind (the machine stalled): do not burst to catch up.
                 next_tick = now;
             }
         } else {
@@ -313,9 +383,18 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                 }
                 notifier.tick();
                 match command_sub.receive() {
-                    Ok(Some(c)) if c.source_seq == seq => break Some(*c.payload()),
+                    Ok(Some(c)) if c.source_seq == seq => {
+                        if let Some(log) = latency.as_mut() {
+                            log.record(c.payload(), monotonic_ns());
+                        }
+                        break Some(*c.payload());
+                    }
                     Ok(Some(_)) => {}
-                    Ok(None) => std::thread::sleep(Duration::from_micros(20)),
+                    Ok(None) => {
+                        // Woken by the daemon's command_ready; the timeout
+                        // only bounds how late a stop is seen.
+                        let _ = command_ready.timed_wait(|_| {}, Duration::from_millis(20));
+                    }
                     Err(e) => anyhow::bail!("receive command: {e:?}"),
                 }
                 if !warned && waited.elapsed() > Duration::from_secs(5) {
@@ -337,6 +416,10 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         }
     }
     notifier.stopping();
+    if let Some(log) = &latency {
+        log.write()
+            .with_context(|| format!("latency log {}", log.path.display()))?;
+    }
     tracing::info!(
         sim_time_s = sim.time_ns() as f64 * 1e-9,
         ticks = sim.tick(),

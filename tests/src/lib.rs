@@ -351,3 +351,72 @@ impl Feeder {
         state.send().unwrap();
     }
 }
+
+/// A simulated sensor and robot on a thread of the test process, in
+/// lockstep over real iceoryx2 ports as reach-sim runs it: publish frame k
+/// and notify `{ns}/sample_ready`, wait (woken by `{ns}/command_ready`) for
+/// the command answering k, apply it, advance. Stops on `stop` or when no
+/// answer comes within 10 s; returns the simulator and the frames served.
+#[must_use]
+pub fn spawn_lockstep_feeder(
+    namespace: &str,
+    mut sim: Simulator,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<(Simulator, u64)> {
+    use ipc_types::{TwistCommand, service as leaf};
+    use std::sync::atomic::Ordering;
+    let namespace = namespace.to_string();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let handle = std::thread::spawn(move || {
+        let feeder = Feeder::new(&namespace);
+        let node = reach::ipc::node("test-robot").expect("node");
+        let commands = reach::ipc::service::<TwistCommand>(&node, &namespace, leaf::COMMAND)
+            .unwrap()
+            .subscriber_builder()
+            .buffer_size(16)
+            .create()
+            .unwrap();
+        let sample_ready = reach::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)
+            .unwrap()
+            .notifier_builder()
+            .create()
+            .unwrap();
+        let command_ready = reach::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)
+            .unwrap()
+            .listener_builder()
+            .create()
+            .unwrap();
+        ready_tx.send(()).unwrap();
+        let mut frames = 0u64;
+        'run: while !stop.load(Ordering::Acquire) {
+            feeder.publish(&mut sim);
+            let seq = sim.tick() + 1;
+            let _ = sample_ready.notify();
+            frames += 1;
+            let asked = std::time::Instant::now();
+            let answer = loop {
+                if stop.load(Ordering::Acquire) || asked.elapsed().as_secs() >= 10 {
+                    break 'run;
+                }
+                match commands.receive() {
+                    Ok(Some(c)) if c.source_seq == seq => break *c.payload(),
+                    Ok(Some(_)) => {}
+                    _ => {
+                        let _ = command_ready
+                            .timed_wait(|_| {}, std::time::Duration::from_millis(5));
+                    }
+                }
+            };
+            sim.command(
+                answer.twist_in_camera.linear_m_s,
+                answer.twist_in_camera.angular_rad_s,
+                answer.is_halt(),
+                answer.header.seq,
+            );
+            sim.advance();
+        }
+        (sim, frames)
+    });
+    ready_rx.recv().expect("feeder started");
+    handle
+}

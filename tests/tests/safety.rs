@@ -131,6 +131,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
                 wake_ns: wake,
                 deadline_ns: wake - late_ns,
                 period_ns: period,
+                by_deadline: true,
             },
         );
         let mut last = None;

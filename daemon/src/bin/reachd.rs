@@ -5,7 +5,9 @@
 use clap::Parser;
 use crossbeam_queue::ArrayQueue;
 use reach::runtime::config::DaemonConfig;
-use reach::runtime::control_loop::{self, ControlLoop, EVENT_QUEUE, Ports, Shared};
+use reach::runtime::control_loop::{
+    self, ControlLoop, EVENT_QUEUE, LoopOptions, Ports, Shared, Trigger,
+};
 use reach::runtime::{helper, realtime};
 use reach::servo::Servo;
 use std::path::PathBuf;
@@ -34,6 +36,9 @@ struct Args {
     /// Service namespace (else $REACH_NAMESPACE, else the config's).
     #[arg(long)]
     namespace: Option<String>,
+    /// What wakes the loop (overrides the config's `trigger`).
+    #[arg(long, value_parser = ["timer", "sample", "spin"])]
+    trigger: Option<String>,
 }
 
 fn main() -> ExitCode {
@@ -56,6 +61,13 @@ fn main() -> ExitCode {
             .filter(|s| !s.is_empty())
     }) {
         config.namespace = ns;
+    }
+    if let Some(t) = args.trigger.as_deref() {
+        config.trigger = match t {
+            "sample" => Trigger::Sample,
+            "spin" => Trigger::Spin,
+            _ => Trigger::Timer,
+        };
     }
     if let Err(e) = config.validate() {
         eprintln!("reachd: {e}");
@@ -85,6 +97,7 @@ fn main() -> ExitCode {
         namespace = %config.namespace,
         rate_hz = config.rate_hz,
         controller = config.servo.controller.name(),
+        trigger = config.trigger.name(),
         "reachd starting"
     );
 
@@ -134,7 +147,16 @@ fn main() -> ExitCode {
         Arc::clone(&shared),
         Arc::clone(&events),
     );
-    control_loop::run(&ports, &mut control, period_ns, freeze);
+    control_loop::run(
+        &ports,
+        &mut control,
+        LoopOptions {
+            period_ns,
+            trigger: config.trigger,
+            max_ticks: None,
+            freeze_after_ticks: freeze,
+        },
+    );
     tracing::info!("final zero twist with halt published; exiting");
     done.store(true, std::sync::atomic::Ordering::Release);
     let _ = helper.join();

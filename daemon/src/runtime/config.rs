@@ -37,6 +37,10 @@ pub struct DaemonConfig {
     /// This many deadline misses in a row → zero twist with halt.
     #[serde(default = "default_misses")]
     pub max_consecutive_misses: u32,
+    /// What wakes the loop: `timer` (fixed rate), `sample` (each new
+    /// sample, the deadline as a timeout) or `spin` (busy poll).
+    #[serde(default)]
+    pub trigger: crate::runtime::control_loop::Trigger,
     /// Real-time options.
     #[serde(default)]
     pub realtime: RealtimeConfig,
@@ -75,6 +79,7 @@ impl DaemonConfig {
             rate_hz: default_rate(),
             stale_after_s: default_stale(),
             max_consecutive_misses: default_misses(),
+            trigger: crate::runtime::control_loop::Trigger::Timer,
             realtime: RealtimeConfig::default(),
             servo: ServoConfig::workcell(goal),
         }

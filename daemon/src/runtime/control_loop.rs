@@ -1,16 +1,21 @@
-//! reachd's fixed-rate loop (architecture.md, reachd and Time).
+//! reachd's loop (architecture.md, reachd and Time).
 //!
-//! `ControlLoop::tick` is the loop body the binary runs, and the one the
-//! allocation test drives against real iceoryx2 ports: drain both
-//! subscribers keeping the newest sample, call `Servo::step` once per new
-//! stripe sample, apply the safety rules (stale input, deadline misses),
-//! publish one `TwistCommand` and one `ServoStatus`. It allocates nothing,
+//! [`run`] is the loop driver the binary runs, and the one the tests run
+//! (bounded by a tick count): it registers its thread with the loop
+//! allocator, waits for the next tick as the configured [`Trigger`] says
+//! (an absolute deadline; a new sample or the deadline; or a busy poll), and
+//! calls [`ControlLoop::tick`]: drain both subscribers keeping the newest
+//! sample, call `Servo::step` once per new stripe sample, apply the safety
+//! rules (stale input, deadline misses), publish one `TwistCommand` (and
+//! notify `{ns}/command_ready`) and one `ServoStatus`. It allocates nothing,
 //! takes no lock and logs nothing: events go to a bounded lock-free queue
 //! that a helper thread drains, liveness to an atomic heartbeat.
 
-use crate::ipc::{IpcError, monotonic_ns, service};
+use crate::ipc::{IpcError, event_service, monotonic_ns, service};
 use crate::servo::{Inputs, Output, Rejection, Servo};
 use crossbeam_queue::ArrayQueue;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -51,7 +56,34 @@ pub enum Event {
     PublishFailed,
 }
 
-/// The daemon's four ports.
+/// What wakes the loop (`trigger` in reachd.toml).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Trigger {
+    /// A fixed-rate loop on absolute CLOCK_MONOTONIC deadlines.
+    #[default]
+    Timer,
+    /// Wake on `{ns}/sample_ready` (with the next deadline as the timeout,
+    /// so stale input still halts on time), step at once and publish.
+    Sample,
+    /// Busy-poll the stripe subscriber until a sample or the deadline: for a
+    /// core isolated for the loop.
+    Spin,
+}
+
+impl Trigger {
+    /// The config spelling.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Timer => "timer",
+            Self::Sample => "sample",
+            Self::Spin => "spin",
+        }
+    }
+}
+
+/// The daemon's ports.
 #[derive(Debug)]
 pub struct Ports {
     /// The iceoryx2 node (kept alive with the ports).
@@ -64,6 +96,10 @@ pub struct Ports {
     pub command: Publisher<ipc::Service, TwistCommand, ()>,
     /// `{ns}/status`.
     pub status: Publisher<ipc::Service, ServoStatus, ()>,
+    /// `{ns}/sample_ready`: woken by reach-sim after each stripe publish.
+    pub sample_ready: Listener<ipc::Service>,
+    /// `{ns}/command_ready`: notified after each command publish.
+    pub command_ready: Notifier<ipc::Service>,
 }
 
 fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
@@ -95,14 +131,25 @@ impl Ports {
             .publisher_builder()
             .create()
             .map_err(|e| ipc_err("status publisher", e))?;
+        let sample_ready = event_service(&node, namespace, leaf::SAMPLE_READY)?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err("sample_ready listener", e))?;
+        let command_ready = event_service(&node, namespace, leaf::COMMAND_READY)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_err("command_ready notifier", e))?;
         let _ = command.update_connections();
         let _ = status.update_connections();
+        let _ = command_ready.update_connections();
         Ok(Self {
             node,
             stripe,
             robot,
             command,
             status,
+            sample_ready,
+            command_ready,
         })
     }
 }
@@ -129,6 +176,11 @@ pub struct TickTiming {
     pub deadline_ns: u64,
     /// Period, ns.
     pub period_ns: u64,
+    /// The deadline woke it (always in timer mode; in sample and spin mode
+    /// when no sample came in time). Only such ticks can miss a deadline;
+    /// a tick woken by a sample reports its lateness from the sample's
+    /// publish stamp instead.
+    pub by_deadline: bool,
 }
 
 /// The loop's state: the servo plus the safety bookkeeping.
@@ -199,8 +251,8 @@ impl ControlLoop {
     /// One loop iteration. Returns the state it published.
     pub fn tick(&mut self, ports: &Ports, timing: TickTiming) -> ServoState {
         self.counters.ticks += 1;
-        let late_ns = timing.wake_ns as i64 - timing.deadline_ns as i64;
-        if late_ns > timing.period_ns as i64 {
+        let mut late_ns = timing.wake_ns as i64 - timing.deadline_ns as i64;
+        if timing.by_deadline && late_ns > timing.period_ns as i64 {
             self.counters.deadline_misses += 1;
             self.consecutive_misses += 1;
         } else {
@@ -222,6 +274,9 @@ impl ControlLoop {
         let state;
         if let Some(sample) = newest.as_ref().filter(|_| self.have_robot) {
             self.last_arrival_ns = Some(timing.wake_ns);
+            if !timing.by_deadline {
+                late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
+            }
             let start = monotonic_ns();
             let out = self.servo.step(&Inputs {
                 sample: sample.payload(),
@@ -309,7 +364,8 @@ impl ControlLoop {
     ) {
         self.command_seq += 1;
         let command = TwistCommand {
-            header: Header::new(self.command_seq, now_ns, self.last_sim_time_ns),
+            // Stamped as it leaves: the robot side measures transport from here.
+            header: Header::new(self.command_seq, monotonic_ns(), self.last_sim_time_ns),
             source_seq: self.source.0,
             source_stamp_ns: self.source.1,
             source_robot_seq: self.source.2,
@@ -327,7 +383,10 @@ impl ControlLoop {
             .loan_uninit()
             .map(|s| s.write_payload(command))
             .map(iceoryx2::sample_mut::SampleMut::send);
-        if !matches!(sent, Ok(Ok(_))) {
+        if matches!(sent, Ok(Ok(_))) {
+            // A listener that is gone or full is not the loop's problem.
+            let _ = ports.command_ready.notify();
+        } else {
             self.counters.publish_failures += 1;
             self.event(Event::PublishFailed);
         }
@@ -361,6 +420,7 @@ impl ControlLoop {
             rejected_profile: servo_counters.rejected_profile,
             rejected_robot_state: servo_counters.rejected_robot_state,
             loop_heap_allocations: super::pool_alloc::heap_allocations_in_loop(),
+            loop_pool_allocations: super::pool_alloc::pool_allocations(),
             ..self.counters
         };
         let sent = ports
@@ -403,20 +463,70 @@ pub fn sleep_until(deadline_ns: u64) {
     }
 }
 
-/// Runs the loop until `shared.stop`; `freeze_after_ticks` is a test hook
-/// that stalls the loop (heartbeat stops) while still honouring stop.
-pub fn run(
-    ports: &Ports,
-    control: &mut ControlLoop,
-    period_ns: u64,
-    freeze_after_ticks: Option<u64>,
-) {
+/// How [`run`] drives the loop.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopOptions {
+    /// The tick period (the deadline spacing in every trigger mode), ns.
+    pub period_ns: u64,
+    /// What wakes the loop.
+    pub trigger: Trigger,
+    /// Return after this many ticks (tests and benches); `None`: until stop.
+    pub max_ticks: Option<u64>,
+    /// Test hook: stall the loop (heartbeat stops) after this many ticks,
+    /// still honouring stop.
+    pub freeze_after_ticks: Option<u64>,
+}
+
+/// Waits for the next tick. Returns the wake time and whether the deadline
+/// (rather than a sample) woke the loop.
+fn wait(ports: &Ports, trigger: Trigger, deadline_ns: u64) -> (u64, bool) {
+    match trigger {
+        Trigger::Timer => {
+            sleep_until(deadline_ns);
+            (monotonic_ns(), true)
+        }
+        Trigger::Sample => loop {
+            // A notification may belong to a sample an earlier tick already
+            // took; wake only for a sample that is really there.
+            if ports.stripe.has_samples().unwrap_or(false) {
+                return (monotonic_ns(), false);
+            }
+            let now = monotonic_ns();
+            if now >= deadline_ns {
+                return (now, true);
+            }
+            let timeout = core::time::Duration::from_nanos(deadline_ns - now);
+            if ports.sample_ready.timed_wait(|_| {}, timeout).is_err() {
+                // The event channel failed: keep the deadline's timing.
+                sleep_until(deadline_ns);
+            }
+        },
+        Trigger::Spin => loop {
+            if ports.stripe.has_samples().unwrap_or(false) {
+                return (monotonic_ns(), false);
+            }
+            let now = monotonic_ns();
+            if now >= deadline_ns {
+                return (now, true);
+            }
+            core::hint::spin_loop();
+        },
+    }
+}
+
+/// The loop driver the binary runs: until `shared.stop` (or `max_ticks`),
+/// then the final halt. Its thread is the loop thread for the allocator's
+/// accounting from the first wait on.
+pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
     let shared = Arc::clone(&control.shared);
+    let period_ns = options.period_ns;
+    // Drain notifications that predate the loop, so the first wait is real.
+    let _ = ports.sample_ready.try_wait(|_| {});
+    super::pool_alloc::register_loop_thread();
     let mut deadline = monotonic_ns() + period_ns;
     let mut ticks = 0u64;
     loop {
-        sleep_until(deadline);
-        let wake_ns = monotonic_ns();
+        let (wake_ns, by_deadline) = wait(ports, options.trigger, deadline);
         if shared.stop.load(Ordering::Acquire) {
             break;
         }
@@ -426,20 +536,30 @@ pub fn run(
                 wake_ns,
                 deadline_ns: deadline,
                 period_ns,
+                by_deadline,
             },
         );
         ticks += 1;
-        if freeze_after_ticks.is_some_and(|n| ticks >= n) {
+        if options.max_ticks.is_some_and(|n| ticks >= n) {
+            break;
+        }
+        if options.freeze_after_ticks.is_some_and(|n| ticks >= n) {
             while !shared.stop.load(Ordering::Acquire) {
-                std::thread::sleep(std::time::Duration::from_millis(5));
+                sleep_until(monotonic_ns() + 5_000_000);
             }
             break;
         }
-        deadline += period_ns;
-        // After an overrun, skip the missed deadlines instead of bursting.
-        while deadline <= wake_ns {
+        if by_deadline {
             deadline += period_ns;
+            // After an overrun, skip the missed deadlines instead of bursting.
+            while deadline <= wake_ns {
+                deadline += period_ns;
+            }
+        } else {
+            // A sample started this tick: the next deadline is one period on.
+            deadline = wake_ns + period_ns;
         }
     }
     control.publish_final_halt(ports);
+    super::pool_alloc::unregister_loop_thread();
 }

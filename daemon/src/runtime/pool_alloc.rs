@@ -1,94 +1,184 @@
-//! A global allocator that keeps the loop thread off the system heap.
+//! A global allocator that keeps the loop thread off the system heap, and
+//! counts every allocation that thread makes.
 //!
 //! reach's own loop code allocates nothing. iceoryx2 0.10's
-//! `Publisher::loan_uninit` however boxes one small `Rc` per loaned sample,
-//! so each tick's two publishes would call malloc, which may take the
-//! allocator's arena lock. While a thread is inside the loop (see
-//! [`LoopScope`]), this allocator serves small requests from a fixed static
-//! pool of blocks claimed and released with atomic bit operations: no
-//! system call, no lock, bounded time. Anything else, and any request the
-//! pool cannot serve, goes to the system allocator and, inside the loop, is
-//! counted, so a test can prove that the loop never touched the heap.
+//! `Publisher::loan_uninit` however boxes one small `Rc` per loaned sample
+//! (`../shared/notes/iceoryx2-0.10-hot-path.md`), so each tick's two
+//! publishes would call malloc, which may take the allocator's arena lock.
+//!
+//! The loop thread is identified by its pthread handle, registered once by
+//! the loop driver (`control_loop::run`) when the loop starts: every
+//! allocation that thread makes from then on, by reach or by a library, is
+//! seen here, with no scope anyone has to remember to enter. Small requests
+//! are served from a fixed static pool of blocks claimed and released with
+//! atomic bit operations (no system call, no lock, bounded time) and counted
+//! as pool allocations; anything the pool cannot serve goes to the system
+//! allocator and is counted as a loop heap allocation. Both counts go into
+//! every `ServoStatus`, so an operator can read them off a running daemon.
 
 use core::alloc::{GlobalAlloc, Layout};
-use core::cell::{Cell, UnsafeCell};
-use core::sync::atomic::{AtomicU64, Ordering};
+use core::cell::UnsafeCell;
+use core::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::alloc::System;
 
-/// Size of one pool block, bytes.
-pub const BLOCK: usize = 256;
-/// Blocks in the pool (one 64-bit occupancy word).
-pub const BLOCKS: usize = 64;
-
+/// A class of equal blocks: `WORDS` × 64 blocks of `SIZE` bytes, claimed
+/// and released through an atomic occupancy bitmap.
 #[repr(C, align(64))]
-struct Pool(UnsafeCell<[[u8; BLOCK]; BLOCKS]>);
+struct Class<const SIZE: usize, const BLOCKS: usize, const WORDS: usize> {
+    blocks: UnsafeCell<[[u8; SIZE]; BLOCKS]>,
+    occupied: [AtomicU64; WORDS],
+}
 
-// SAFETY: blocks are handed out exclusively through the atomic occupancy bitmap.
+// SAFETY: a block is handed out to exactly one allocation at a time, through
+// the atomic occupancy bitmap; the bytes are never touched by the pool itself.
 #[allow(unsafe_code)]
-unsafe impl Sync for Pool {}
+unsafe impl<const SIZE: usize, const BLOCKS: usize, const WORDS: usize> Sync
+    for Class<SIZE, BLOCKS, WORDS>
+{
+}
 
-static POOL: Pool = Pool(UnsafeCell::new([[0; BLOCK]; BLOCKS]));
-static OCCUPIED: AtomicU64 = AtomicU64::new(0);
+impl<const SIZE: usize, const BLOCKS: usize, const WORDS: usize> Class<SIZE, BLOCKS, WORDS> {
+    const fn new() -> Self {
+        Self {
+            blocks: UnsafeCell::new([[0; SIZE]; BLOCKS]),
+            occupied: [const { AtomicU64::new(0) }; WORDS],
+        }
+    }
+
+    fn start(&self) -> usize {
+        self.blocks.get() as usize
+    }
+
+    fn contains(&self, addr: usize) -> bool {
+        (self.start()..self.start() + SIZE * BLOCKS).contains(&addr)
+    }
+
+    /// A free block, or `None` when the class is full.
+    fn claim(&self) -> Option<*mut u8> {
+        for (w, word) in self.occupied.iter().enumerate() {
+            let mut current = word.load(Ordering::Relaxed);
+            while current != u64::MAX {
+                let free = (!current).trailing_zeros() as usize;
+                match word.compare_exchange_weak(
+                    current,
+                    current | (1u64 << free),
+                    Ordering::Acquire,
+                    Ordering::Relaxed,
+                ) {
+                    Ok(_) => {
+                        let i = w * 64 + free;
+                        // SAFETY: i < BLOCKS, so the offset stays inside the array.
+                        #[allow(unsafe_code)]
+                        return Some(unsafe { self.blocks.get().cast::<u8>().add(i * SIZE) });
+                    }
+                    Err(now) => current = now,
+                }
+            }
+        }
+        None
+    }
+
+    /// Returns the block holding `addr` (which [`Self::contains`]).
+    fn release(&self, addr: usize) {
+        let i = (addr - self.start()) / SIZE;
+        self.occupied[i / 64].fetch_and(!(1u64 << (i % 64)), Ordering::Release);
+    }
+}
+
+/// Small blocks: iceoryx2's per-loan `Rc` (~48 B), two live per tick.
+static SMALL: Class<256, 128, 2> = Class::new();
+/// Larger blocks: the connection bookkeeping iceoryx2 allocates when a peer
+/// joins (up to a few hundred bytes), so a connecting process never sends the
+/// loop thread to the heap either.
+static LARGE: Class<4096, 64, 1> = Class::new();
+
+/// Largest request the pool serves, bytes.
+pub const MAX_POOLED: usize = 4096;
+
 static POOL_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 static HEAP_ALLOCATIONS_IN_LOOP: AtomicU64 = AtomicU64::new(0);
+/// `pthread_self()` of the loop thread; 0 until the loop starts.
+static LOOP_THREAD: AtomicUsize = AtomicUsize::new(0);
 
-thread_local! {
-    static IN_LOOP: Cell<bool> = const { Cell::new(false) };
+fn current_thread() -> usize {
+    // SAFETY: pthread_self has no preconditions and never fails.
+    #[allow(unsafe_code)]
+    let id = unsafe { libc::pthread_self() };
+    id as usize
 }
 
-/// Marks the current thread as inside the loop for the scope's lifetime.
-#[derive(Debug)]
-pub struct LoopScope(());
-
-impl LoopScope {
-    /// Enters the loop scope on this thread.
-    #[must_use]
-    pub fn enter() -> Self {
-        IN_LOOP.with(|f| f.set(true));
-        Self(())
-    }
+fn on_loop_thread() -> bool {
+    let loop_thread = LOOP_THREAD.load(Ordering::Relaxed);
+    loop_thread != 0 && loop_thread == current_thread()
 }
 
-impl Drop for LoopScope {
-    fn drop(&mut self) {
-        IN_LOOP.with(|f| f.set(false));
-    }
+/// Registers the calling thread as the loop thread: from now on every
+/// allocation it makes is served by the pool or counted as a heap
+/// allocation. Called by the loop driver when the loop starts; a later call
+/// (a second loop in the same process, as in tests) moves the registration.
+pub fn register_loop_thread() {
+    LOOP_THREAD.store(current_thread(), Ordering::Relaxed);
 }
 
-/// Allocations the pool served (in the loop).
+/// Ends the registration (the loop has returned); allocations of the former
+/// loop thread go to the heap uncounted again.
+pub fn unregister_loop_thread() {
+    let _ = LOOP_THREAD.compare_exchange(
+        current_thread(),
+        0,
+        Ordering::Relaxed,
+        Ordering::Relaxed,
+    );
+}
+
+/// Allocations of the loop thread the pool served.
 #[must_use]
 pub fn pool_allocations() -> u64 {
     POOL_ALLOCATIONS.load(Ordering::Relaxed)
 }
 
-/// Allocations that reached the system heap while a thread was in the loop.
+/// Allocations of the loop thread that reached the system heap.
 #[must_use]
 pub fn heap_allocations_in_loop() -> u64 {
     HEAP_ALLOCATIONS_IN_LOOP.load(Ordering::Relaxed)
 }
 
-fn pool_range() -> (usize, usize) {
-    let start = POOL.0.get() as usize;
-    (start, start + BLOCK * BLOCKS)
+/// A pool block for `layout`, if one is free.
+fn pooled(layout: Layout) -> Option<*mut u8> {
+    if layout.align() > 64 {
+        return None;
+    }
+    if layout.size() <= 256 {
+        SMALL.claim().or_else(|| LARGE.claim())
+    } else if layout.size() <= MAX_POOLED {
+        LARGE.claim()
+    } else {
+        None
+    }
 }
 
-fn claim() -> Option<usize> {
-    let mut current = OCCUPIED.load(Ordering::Relaxed);
-    loop {
-        let free = (!current).trailing_zeros() as usize;
-        if free >= BLOCKS {
-            return None;
-        }
-        let bit = 1u64 << free;
-        match OCCUPIED.compare_exchange_weak(
-            current,
-            current | bit,
-            Ordering::Acquire,
-            Ordering::Relaxed,
-        ) {
-            Ok(_) => return Some(free),
-            Err(now) => current = now,
-        }
+/// Whether `ptr` is a pool block; if so, releases it.
+fn release_if_pooled(ptr: *mut u8) -> bool {
+    let addr = ptr as usize;
+    if SMALL.contains(addr) {
+        SMALL.release(addr);
+        true
+    } else if LARGE.contains(addr) {
+        LARGE.release(addr);
+        true
+    } else {
+        false
+    }
+}
+
+fn pooled_size(ptr: *mut u8) -> Option<usize> {
+    let addr = ptr as usize;
+    if SMALL.contains(addr) {
+        Some(256)
+    } else if LARGE.contains(addr) {
+        Some(MAX_POOLED)
+    } else {
+        None
     }
 }
 
@@ -96,21 +186,16 @@ fn claim() -> Option<usize> {
 #[derive(Debug)]
 pub struct LoopAllocator;
 
-// SAFETY: pool blocks are 64-byte aligned, BLOCK bytes long, and owned by
-// exactly one allocation between claim and release; everything else is
-// forwarded to the system allocator with the caller's contract.
+// SAFETY: pool blocks are 64-byte aligned, as long as their class says, and
+// owned by exactly one allocation between claim and release; everything else
+// is forwarded to the system allocator with the caller's contract.
 #[allow(unsafe_code)]
 unsafe impl GlobalAlloc for LoopAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        // `try_with`: during thread teardown the flag may be gone; use the heap.
-        let in_loop = IN_LOOP.try_with(Cell::get).unwrap_or(false);
-        if in_loop {
-            if layout.size() <= BLOCK
-                && layout.align() <= 64
-                && let Some(i) = claim()
-            {
+        if on_loop_thread() {
+            if let Some(block) = pooled(layout) {
                 POOL_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-                return unsafe { POOL.0.get().cast::<u8>().add(i * BLOCK) };
+                return block;
             }
             HEAP_ALLOCATIONS_IN_LOOP.fetch_add(1, Ordering::Relaxed);
         }
@@ -118,31 +203,28 @@ unsafe impl GlobalAlloc for LoopAllocator {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        let (start, end) = pool_range();
-        let addr = ptr as usize;
-        if (start..end).contains(&addr) {
-            let i = (addr - start) / BLOCK;
-            OCCUPIED.fetch_and(!(1u64 << i), Ordering::Release);
-        } else {
+        if !release_if_pooled(ptr) {
             unsafe { System.dealloc(ptr, layout) }
         }
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let (start, end) = pool_range();
-        if (start..end).contains(&(ptr as usize)) {
-            // Move out of the pool: allocate anew (pool or heap) and copy.
+        if let Some(capacity) = pooled_size(ptr) {
+            if new_size <= capacity {
+                return ptr;
+            }
+            // Move out of the block: allocate anew (pool or heap) and copy.
             let Ok(new_layout) = Layout::from_size_align(new_size, layout.align()) else {
                 return core::ptr::null_mut();
             };
             let fresh = unsafe { self.alloc(new_layout) };
             if !fresh.is_null() {
                 unsafe { core::ptr::copy_nonoverlapping(ptr, fresh, layout.size().min(new_size)) };
-                unsafe { self.dealloc(ptr, layout) };
+                release_if_pooled(ptr);
             }
             return fresh;
         }
-        if IN_LOOP.try_with(Cell::get).unwrap_or(false) {
+        if on_loop_thread() {
             HEAP_ALLOCATIONS_IN_LOOP.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.realloc(ptr, layout, new_size) }
