@@ -4,6 +4,8 @@
 use core::fmt::Debug;
 use iceoryx2::config::Config;
 use iceoryx2::node::NodeState;
+#[allow(unused_imports)]
+use iceoryx2::prelude::FileDescriptorBased;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
@@ -120,6 +122,39 @@ pub fn event_service(
         .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(|e| IpcError::new(format!("open event service `{full}`"), e))
+}
+
+/// Waits up to `timeout` for a notification on `listener` and drains what
+/// arrived; true when something did. Allocation-free.
+///
+/// `Listener::timed_wait` rests on the socket's `SO_RCVTIMEO`, which Linux
+/// rounds up to scheduler ticks (4–10 ms): useless for a 1 ms loop. This
+/// waits on the listener's file descriptor with `ppoll`, which has
+/// high-resolution timers, then takes the notifications without blocking.
+pub fn wait_for_event(
+    listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    timeout: core::time::Duration,
+) -> bool {
+    // SAFETY: the descriptor is owned by `listener`, which outlives this call;
+    // it is only polled here, never closed or read.
+    #[allow(unsafe_code)]
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut pfd = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs() as libc::time_t,
+        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+    };
+    // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+    #[allow(unsafe_code)]
+    let ready = unsafe { libc::ppoll(&raw mut pfd, 1, &raw const ts, core::ptr::null()) };
+    if ready <= 0 {
+        return false;
+    }
+    listener.try_wait(|_| {}).is_ok_and(|n| n > 0)
 }
 
 /// Removes the shared-memory resources of nodes whose process died.

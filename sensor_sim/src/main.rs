@@ -361,12 +361,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                 if next_tick <= now || stop.load(Ordering::Acquire) {
                     break;
                 }
-                if command_ready
-                    .timed_wait(|_| {}, next_tick - now)
-                    .is_err()
-                {
-                    std::thread::sleep(next_tick - now);
-                }
+                let _ = reach::ipc::wait_for_event(&command_ready, next_tick - now);
             }
             let now = Instant::now();
             if next_tick + real_period < now {
@@ -393,7 +388,8 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                     Ok(None) => {
                         // Woken by the daemon's command_ready; the timeout
                         // only bounds how late a stop is seen.
-                        let _ = command_ready.timed_wait(|_| {}, Duration::from_millis(20));
+                        let _ =
+                            reach::ipc::wait_for_event(&command_ready, Duration::from_millis(20));
                     }
                     Err(e) => anyhow::bail!("receive command: {e:?}"),
                 }

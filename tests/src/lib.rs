@@ -402,8 +402,10 @@ pub fn spawn_lockstep_feeder(
                     Ok(Some(c)) if c.source_seq == seq => break *c.payload(),
                     Ok(Some(_)) => {}
                     _ => {
-                        let _ = command_ready
-                            .timed_wait(|_| {}, std::time::Duration::from_millis(5));
+                        let _ = reach::ipc::wait_for_event(
+                            &command_ready,
+                            std::time::Duration::from_millis(5),
+                        );
                     }
                 }
             };

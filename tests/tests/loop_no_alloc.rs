@@ -45,7 +45,9 @@ fn run_shipped_loop(
     trigger: Trigger,
     ticks: u64,
 ) -> Outcome {
-    let _one = ONE_LOOP.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let _one = ONE_LOOP
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let ns = unique_namespace("alloc");
     let s = scenario("workcell");
     let config = s.servo_config_with(controller, mode).expect("servo config");
@@ -67,10 +69,7 @@ fn run_shipped_loop(
             freeze_after_ticks: None,
         },
     );
-    let (heap, pooled) = (
-        heap_allocations_in_loop() - h0,
-        pool_allocations() - p0,
-    );
+    let (heap, pooled) = (heap_allocations_in_loop() - h0, pool_allocations() - p0);
     stop.store(true, Ordering::Release);
     let _ = feeder.join();
     Outcome {
@@ -83,7 +82,11 @@ fn run_shipped_loop(
 
 fn check(controller: ControllerKind, mode: IntrinsicsMode, trigger: Trigger) {
     // Long enough for self-calibration to finish acquiring and servo.
-    let ticks = if mode == IntrinsicsMode::Ekf { 6_000 } else { 3_000 };
+    let ticks = if mode == IntrinsicsMode::Ekf {
+        6_000
+    } else {
+        3_000
+    };
     let o = run_shipped_loop(controller, mode, trigger, ticks);
     println!(
         "{controller:?}/{mode:?}/{trigger:?}: {} ticks, {} heap, {} pool allocations, state {:?}",
@@ -110,27 +113,47 @@ fn check(controller: ControllerKind, mode: IntrinsicsMode, trigger: Trigger) {
 
 #[test]
 fn quaternion_known_intrinsics_sample_trigger() {
-    check(ControllerKind::Quaternion, IntrinsicsMode::Known, Trigger::Sample);
+    check(
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Known,
+        Trigger::Sample,
+    );
 }
 
 #[test]
 fn quaternion_known_intrinsics_timer_trigger() {
-    check(ControllerKind::Quaternion, IntrinsicsMode::Known, Trigger::Timer);
+    check(
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Known,
+        Trigger::Timer,
+    );
 }
 
 #[test]
 fn quaternion_known_intrinsics_spin_trigger() {
-    check(ControllerKind::Quaternion, IntrinsicsMode::Known, Trigger::Spin);
+    check(
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Known,
+        Trigger::Spin,
+    );
 }
 
 #[test]
 fn quaternion_paper_adaptive_intrinsics() {
-    check(ControllerKind::Quaternion, IntrinsicsMode::Paper, Trigger::Sample);
+    check(
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Paper,
+        Trigger::Sample,
+    );
 }
 
 #[test]
 fn quaternion_self_calibrated_intrinsics() {
-    check(ControllerKind::Quaternion, IntrinsicsMode::Ekf, Trigger::Sample);
+    check(
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Ekf,
+        Trigger::Sample,
+    );
 }
 
 #[test]
@@ -140,20 +163,33 @@ fn ibvs() {
 
 #[test]
 fn ibvs_kf() {
-    check(ControllerKind::IbvsKf, IntrinsicsMode::Known, Trigger::Sample);
+    check(
+        ControllerKind::IbvsKf,
+        IntrinsicsMode::Known,
+        Trigger::Sample,
+    );
 }
 
 #[test]
 fn the_counter_counts_a_heap_allocation_on_the_loop_thread() {
-    let _one = ONE_LOOP.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let _one = ONE_LOOP
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (h0, p0) = (heap_allocations_in_loop(), pool_allocations());
     register_loop_thread();
     let small = std::hint::black_box(vec![0u8; 32]);
     let large = std::hint::black_box(vec![0u8; 64 * 1024]);
     unregister_loop_thread();
     let after_unregister = std::hint::black_box(vec![0u8; 64 * 1024]);
-    assert_eq!(small.len() + large.len() + after_unregister.len(), 32 + 128 * 1024);
-    assert_eq!(pool_allocations() - p0, 1, "the small block came from the pool");
+    assert_eq!(
+        small.len() + large.len() + after_unregister.len(),
+        32 + 128 * 1024
+    );
+    assert_eq!(
+        pool_allocations() - p0,
+        1,
+        "the small block came from the pool"
+    );
     assert_eq!(
         heap_allocations_in_loop() - h0,
         1,

@@ -496,10 +496,7 @@ fn wait(ports: &Ports, trigger: Trigger, deadline_ns: u64) -> (u64, bool) {
                 return (now, true);
             }
             let timeout = core::time::Duration::from_nanos(deadline_ns - now);
-            if ports.sample_ready.timed_wait(|_| {}, timeout).is_err() {
-                // The event channel failed: keep the deadline's timing.
-                sleep_until(deadline_ns);
-            }
+            let _ = crate::ipc::wait_for_event(&ports.sample_ready, timeout);
         },
         Trigger::Spin => loop {
             if ports.stripe.has_samples().unwrap_or(false) {
@@ -522,6 +519,8 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
     let period_ns = options.period_ns;
     // Drain notifications that predate the loop, so the first wait is real.
     let _ = ports.sample_ready.try_wait(|_| {});
+    let _ = ports.stripe.update_connections();
+    let _ = ports.robot.update_connections();
     super::pool_alloc::register_loop_thread();
     let mut deadline = monotonic_ns() + period_ns;
     let mut ticks = 0u64;
@@ -556,8 +555,11 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
                 deadline += period_ns;
             }
         } else {
-            // A sample started this tick: the next deadline is one period on.
-            deadline = wake_ns + period_ns;
+            // A sample started this tick. The next deadline is one and a half
+            // periods on, so a sensor at the loop rate with some jitter
+            // wakes the loop itself, and the deadline only fires when
+            // samples really stop (the stale-input halt keeps its timing).
+            deadline = wake_ns + period_ns + period_ns / 2;
         }
     }
     control.publish_final_halt(ports);

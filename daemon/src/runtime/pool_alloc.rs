@@ -123,12 +123,7 @@ pub fn register_loop_thread() {
 /// Ends the registration (the loop has returned); allocations of the former
 /// loop thread go to the heap uncounted again.
 pub fn unregister_loop_thread() {
-    let _ = LOOP_THREAD.compare_exchange(
-        current_thread(),
-        0,
-        Ordering::Relaxed,
-        Ordering::Relaxed,
-    );
+    let _ = LOOP_THREAD.compare_exchange(current_thread(), 0, Ordering::Relaxed, Ordering::Relaxed);
 }
 
 /// Allocations of the loop thread the pool served.

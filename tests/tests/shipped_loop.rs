@@ -1,0 +1,126 @@
+//! The real `reachd` binary, servoing the real `reach-sim` in realtime for
+//! more than two seconds, reports in its own status that its loop thread
+//! never reached the system heap, and that the allocator did see that
+//! thread's allocations (iceoryx2's two loans a tick, served by the pool).
+//! Started on readiness (the first status), never on a sleep.
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{ServoState, ServoStatus, service as leaf};
+use reach::control::ControllerKind;
+use reach::ipc::service;
+use reach_tests::{Child, daemon_config_file, scenario, unique_namespace};
+use std::time::{Duration, Instant};
+
+fn servo_in_realtime(trigger: &str) {
+    let ns = unique_namespace(&format!("ship{trigger}"));
+    let s = scenario("workcell");
+    let cfg = daemon_config_file(&s, ControllerKind::Quaternion, 1000.0, &ns);
+    let node = reach::ipc::node("test-probe").expect("node");
+    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
+    let mut daemon = Child::start(
+        "reachd",
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--namespace",
+            &ns,
+            "--trigger",
+            trigger,
+        ],
+        &[],
+    );
+    // Readiness: the first status.
+    let watchdog = Instant::now();
+    let first = loop {
+        let _ = status.update_connections();
+        if let Ok(Some(x)) = status.receive() {
+            break *x.payload();
+        }
+        assert!(
+            watchdog.elapsed() < Duration::from_secs(30),
+            "no status from reachd: {}",
+            daemon.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert_eq!(first.counters.loop_heap_allocations, 0);
+    let mut sim = Child::start(
+        "reach-sim",
+        &[
+            "--scenario",
+            "workcell",
+            "--namespace",
+            &ns,
+            "--realtime",
+            "--rate",
+            "1000",
+            "--duration",
+            "4.5",
+        ],
+        &[],
+    );
+    let mut servoing = 0u64;
+    let mut last = first;
+    let watchdog = Instant::now();
+    loop {
+        let mut any = false;
+        while let Ok(Some(x)) = status.receive() {
+            let x = *x.payload();
+            if matches!(
+                ServoState::from_u32(x.state),
+                ServoState::Servoing | ServoState::Converged
+            ) {
+                servoing += 1;
+            }
+            last = x;
+            any = true;
+        }
+        if let Ok(Some(_)) = sim.0.try_wait() {
+            break;
+        }
+        assert!(
+            watchdog.elapsed() < Duration::from_secs(120),
+            "reach-sim did not finish"
+        );
+        if !any {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    let c = last.counters;
+    println!(
+        "trigger {trigger}: {} ticks, {servoing} servoing statuses, {} used samples, loop heap {}, pool {}",
+        c.ticks, c.samples_used, c.loop_heap_allocations, c.loop_pool_allocations
+    );
+    assert!(
+        c.samples_used >= 2_000 && servoing >= 1_000,
+        "too little servoing to judge: {} samples used, {servoing} servoing statuses",
+        c.samples_used
+    );
+    assert_eq!(
+        c.loop_heap_allocations, 0,
+        "reachd's loop thread reached the heap {} times in {} ticks",
+        c.loop_heap_allocations, c.ticks
+    );
+    assert!(
+        c.loop_pool_allocations >= 2 * c.ticks,
+        "{} pool allocations in {} ticks: the counter does not see the loop thread",
+        c.loop_pool_allocations,
+        c.ticks
+    );
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+}
+
+#[test]
+fn timer_triggered_reachd_never_reaches_the_heap() {
+    servo_in_realtime("timer");
+}
+
+#[test]
+fn sample_triggered_reachd_never_reaches_the_heap() {
+    servo_in_realtime("sample");
+}
