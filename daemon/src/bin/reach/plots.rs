@@ -9,26 +9,6 @@ use ipc_types::{ServoStatus, SimTruth};
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
-const FONTS: [&str; 4] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-];
-
-/// Registers a system font for the plots; false when none is found.
-fn register_font() -> bool {
-    for path in FONTS {
-        if let Ok(bytes) = std::fs::read(path) {
-            let leaked: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            if plotters::style::register_font("sans-serif", FontStyle::Normal, leaked).is_ok() {
-                return true;
-            }
-        }
-    }
-    false
-}
-
 type Series<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
 
 fn time_plot(path: &Path, title: &str, series: &[Series<'_>], text: bool) -> Result<(), String> {
@@ -169,11 +149,11 @@ pub fn write_all(
     if truth.is_empty() || status.is_empty() {
         return Ok(Vec::new());
     }
-    let text = register_font();
+    let text = reach::cli::register_plot_font();
     if !text {
         println!(
             "reach: no TrueType font found ({}); plots are drawn without labels",
-            FONTS[0]
+            reach::cli::PLOT_FONTS[0]
         );
     }
     // Decimate to at most ~4000 points per series.

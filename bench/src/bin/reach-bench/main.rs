@@ -1,0 +1,100 @@
+//! `reach-bench`: benchmarks that run reach's real processes.
+//!
+//! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
+//! measures sample-to-command latency of reachd between real processes,
+//! beside the floors (raw iceoryx2 ping-pong, an absolute-deadline sleep
+//! loop, cyclictest when installed) and the alternative (a Unix datagram
+//! socket) in the same run. The hidden `peer-*` and `sleep-floor`
+//! subcommands are the other ends it spawns.
+
+mod latency;
+mod peers;
+mod plot;
+mod stats;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "reach-bench", about = "reach's process-level benchmarks")]
+struct Args {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Sample-to-command latency of reachd against its floors.
+    Latency {
+        /// Seconds of realtime servoing per trigger mode (floors: half).
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Sensor and loop rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Measure only this trigger mode (default: timer and sample).
+        #[arg(long, value_parser = ["timer", "sample", "spin"])]
+        trigger: Option<String>,
+        /// Where latency.json, latency.md and latency.png go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// The far end of the iceoryx2 ping-pong floor.
+    #[command(hide = true)]
+    PeerIpc {
+        #[arg(long)]
+        namespace: String,
+        #[arg(long)]
+        spin: bool,
+    },
+    /// The far end of the Unix datagram socket alternative.
+    #[command(hide = true)]
+    PeerUds {
+        #[arg(long)]
+        socket: PathBuf,
+        #[arg(long)]
+        reply: PathBuf,
+    },
+    /// An absolute-deadline sleep loop that does nothing: the wake-up floor.
+    #[command(hide = true)]
+    SleepFloor {
+        #[arg(long)]
+        rate: f64,
+        #[arg(long)]
+        seconds: f64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let args = match reach::cli::parse_args::<Args>() {
+        Ok(a) => a,
+        Err(code) => return code,
+    };
+    let result = match args.command {
+        Cmd::Latency {
+            seconds,
+            rate,
+            trigger,
+            out,
+        } => {
+            if !(seconds > 0.5 && (10.0..=5000.0).contains(&rate)) {
+                eprintln!("reach-bench: --seconds must be > 0.5 and --rate within [10, 5000]");
+                return ExitCode::from(2);
+            }
+            latency::run(seconds, rate, trigger.as_deref(), &out)
+        }
+        Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
+        Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),
+        Cmd::SleepFloor { rate, seconds, out } => peers::sleep_floor(rate, seconds, &out),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("reach-bench: {e}");
+            ExitCode::from(3)
+        }
+    }
+}
