@@ -107,24 +107,27 @@ pub fn tls_fit(
         Some((p, _)) => *p,
         None => return Err(ProfileError::TooFewPoints),
     };
-    let (mut n, mut sx, mut sy) = (0usize, 0.0, 0.0);
-    for (p, _) in points.iter().zip(mask).filter(|(_, m)| **m) {
-        n += 1;
-        sx += p.x - origin.x;
-        sy += p.y - origin.y;
+    // One pass: raw moments about the first point (small numbers, so the
+    // central moments below lose nothing to cancellation at pixel scale).
+    let (mut n, mut sx, mut sy, mut rxx, mut rxy, mut ryy) = (0usize, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for (p, m) in points.iter().zip(mask) {
+        let w = f64::from(u8::from(*m));
+        let (dx, dy) = (p.x - origin.x, p.y - origin.y);
+        n += usize::from(*m);
+        sx += w * dx;
+        sy += w * dy;
+        rxx += w * dx * dx;
+        rxy += w * dx * dy;
+        ryy += w * dy * dy;
     }
     if n < 2 {
         return Err(ProfileError::TooFewPoints);
     }
     let nf = n as f64;
     let (mx, my) = (sx / nf, sy / nf);
-    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
-    for (p, _) in points.iter().zip(mask).filter(|(_, m)| **m) {
-        let (dx, dy) = (p.x - origin.x - mx, p.y - origin.y - my);
-        sxx += dx * dx;
-        sxy += dx * dy;
-        syy += dy * dy;
-    }
+    let sxx = (rxx - nf * mx * mx).max(0.0);
+    let syy = (ryy - nf * my * my).max(0.0);
+    let sxy = rxy - nf * mx * my;
     let half_trace = 0.5 * (sxx + syy);
     let root = (0.25 * (sxx - syy) * (sxx - syy) + sxy * sxy).sqrt();
     let lambda_max = half_trace + root;
@@ -167,17 +170,86 @@ pub fn tls_fit(
     })
 }
 
-fn distance_to_chord(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
-    let d = b - a;
-    let len = d.norm();
-    if len < 1e-12 {
-        return (p - a).norm();
-    }
-    (d.x * (p.y - a.y) - d.y * (p.x - a.x)).abs() / len
+/// Whether every coordinate of every point is finite. Not short-circuiting,
+/// so it runs as straight-line code over the whole profile.
+#[must_use]
+pub fn all_finite(points: &[StripePoint]) -> bool {
+    const EXP: u32 = 0x7f80_0000;
+    let bad = points.iter().fold(0u32, |acc, p| {
+        let nonfinite = |x: f32| u32::from(x.to_bits() & EXP == EXP);
+        acc | nonfinite(p.u) | nonfinite(p.v) | nonfinite(p.intensity)
+    });
+    bad == 0
 }
 
-fn distance_to_line(p: &Vector2<f64>, line: &ImageLine) -> f64 {
-    (p.x * line.theta.cos() + p.y * line.theta.sin() - line.rho).abs()
+/// The chord from `a` to `b`, ready to measure many points against: the
+/// length is taken once, not per point (the profile loops are the step's
+/// hottest code).
+#[derive(Clone, Copy)]
+struct Chord {
+    a: Vector2<f64>,
+    d: Vector2<f64>,
+    len: f64,
+    inv_len: f64,
+}
+
+impl Chord {
+    fn new(a: &Vector2<f64>, b: &Vector2<f64>) -> Self {
+        let d = b - a;
+        let len = d.norm();
+        Self {
+            a: *a,
+            d,
+            len,
+            inv_len: if len < 1e-12 { 0.0 } else { 1.0 / len },
+        }
+    }
+
+    /// |cross(d, p − a)|: the distance times the chord's length.
+    fn scaled_distance(&self, p: &Vector2<f64>) -> f64 {
+        (self.d.x * (p.y - self.a.y) - self.d.y * (p.x - self.a.x)).abs()
+    }
+
+    /// Distance of `p` from the chord's line (from `a` for a degenerate chord).
+    fn distance(&self, p: &Vector2<f64>) -> f64 {
+        if self.len < 1e-12 {
+            (p - self.a).norm()
+        } else {
+            self.scaled_distance(p) * self.inv_len
+        }
+    }
+
+    /// Whether `p` lies farther than `threshold` from the chord, without a division.
+    fn farther_than(&self, p: &Vector2<f64>, threshold: f64) -> bool {
+        if self.len < 1e-12 {
+            (p - self.a).norm_squared() > threshold * threshold
+        } else {
+            self.scaled_distance(p) > threshold * self.len
+        }
+    }
+}
+
+/// A line with its direction cosines taken once, to measure many points.
+#[derive(Clone, Copy)]
+struct LineEval {
+    c: f64,
+    s: f64,
+    rho: f64,
+}
+
+impl LineEval {
+    fn new(line: &ImageLine) -> Self {
+        let (s, c) = line.theta.sin_cos();
+        Self {
+            c,
+            s,
+            rho: line.rho,
+        }
+    }
+
+    fn distance(&self, p: &Vector2<f64>) -> f64 {
+        (p.x * self.c + p.y * self.s - self.rho).abs()
+    }
 }
 
 /// Segments a profile and tracks the grasping face's line. All buffers are
@@ -229,12 +301,12 @@ impl ProfileProcessor {
     pub fn tracked_points(&self) -> impl Iterator<Item = Vector2<f64>> + '_ {
         let seg = self.segments.get(self.tracked_index).copied();
         let (first, last) = seg.map_or((1, 0), |s| (s.first, s.last));
-        let line = seg.map(|s| s.line);
+        let line = seg.map(|s| LineEval::new(&s.line));
         let threshold = self.config.inlier_threshold_px;
         (first..=last).filter_map(move |i| {
             let p = self.points[i];
             match line {
-                Some(l) if self.mask[i] && distance_to_line(&p, &l) <= threshold => Some(p),
+                Some(l) if self.mask[i] && l.distance(&p) <= threshold => Some(p),
                 _ => None,
             }
         })
@@ -246,15 +318,14 @@ impl ProfileProcessor {
         if profile.len() > MAX_POINTS {
             return Err(ProfileError::OverCapacity);
         }
+        if !all_finite(profile) {
+            return Err(ProfileError::NonFinite);
+        }
         self.kept = 0;
         for p in profile {
-            if !(p.u.is_finite() && p.v.is_finite() && p.intensity.is_finite()) {
-                return Err(ProfileError::NonFinite);
-            }
-            if p.intensity > 0.0 {
-                self.points[self.kept] = Vector2::new(f64::from(p.u), f64::from(p.v));
-                self.kept += 1;
-            }
+            // Branch-free copy: write every point, advance only past valid ones.
+            self.points[self.kept] = Vector2::new(f64::from(p.u), f64::from(p.v));
+            self.kept += usize::from(p.intensity > 0.0);
         }
         if self.kept < self.config.min_segment_points.max(2) {
             return Err(ProfileError::TooFewPoints);
@@ -271,32 +342,24 @@ impl ProfileProcessor {
     fn flag_outliers(&mut self) {
         let n = self.kept;
         let thr = self.config.outlier_threshold_px;
+        let pts = &self.points;
+        let beyond =
+            |i: usize, a: usize, b: usize| Chord::new(&pts[a], &pts[b]).farther_than(&pts[i], thr);
         for i in 0..n {
-            let p = &self.points[i];
-            let near = (i >= 1 && i + 1 < n)
-                .then(|| distance_to_chord(p, &self.points[i - 1], &self.points[i + 1]));
-            let wide = (i >= 2 && i + 2 < n)
-                .then(|| distance_to_chord(p, &self.points[i - 2], &self.points[i + 2]));
+            let near = (i >= 1 && i + 1 < n).then(|| beyond(i, i - 1, i + 1));
+            let wide = (i >= 2 && i + 2 < n).then(|| beyond(i, i - 2, i + 2));
             // At the ends, compare with the line through the next two inward points.
             let end = if i < 2 && i + 2 < n {
-                Some(distance_to_chord(
-                    p,
-                    &self.points[i + 1],
-                    &self.points[i + 2],
-                ))
+                Some(beyond(i, i + 1, i + 2))
             } else if i + 2 >= n && i >= 2 {
-                Some(distance_to_chord(
-                    p,
-                    &self.points[i - 1],
-                    &self.points[i - 2],
-                ))
+                Some(beyond(i, i - 1, i - 2))
             } else {
                 None
             };
             let outlier = match (near, wide) {
-                (Some(a), Some(b)) => a > thr && b > thr,
-                (Some(a), None) => a > thr && end.is_none_or(|e| e > thr),
-                (None, _) => end.is_some_and(|e| e > thr),
+                (Some(a), Some(b)) => a && b,
+                (Some(a), None) => a && end.is_none_or(|e| e),
+                (None, _) => end.is_some_and(|e| e),
             };
             self.mask[i] = !outlier;
         }
@@ -319,17 +382,30 @@ impl ProfileProcessor {
         while depth > 0 {
             depth -= 1;
             let (a, b) = stack[depth];
-            let (pa, pb) = (self.points[a], self.points[b]);
+            let chord = Chord::new(&self.points[a], &self.points[b]);
+            // The farthest point by |cross| (the distance times the chord's
+            // constant length: the same point, one division fewer per point).
+            let degenerate = chord.len < 1e-12;
             let mut worst = (0.0, a);
             for i in a + 1..b {
                 if self.mask[i] {
-                    let d = distance_to_chord(&self.points[i], &pa, &pb);
+                    let p = &self.points[i];
+                    let d = if degenerate {
+                        chord.distance(p)
+                    } else {
+                        chord.scaled_distance(p)
+                    };
                     if d > worst.0 {
                         worst = (d, i);
                     }
                 }
             }
-            let splittable = worst.0 > self.config.split_threshold_px && depth + 2 <= MAX_RANGES;
+            let worst_px = if degenerate {
+                worst.0
+            } else {
+                worst.0 * chord.inv_len
+            };
+            let splittable = worst_px > self.config.split_threshold_px && depth + 2 <= MAX_RANGES;
             if splittable {
                 let k = worst.1;
                 stack[depth] = (k, b);
@@ -349,10 +425,10 @@ impl ProfileProcessor {
         let coarse = tls_fit(&self.points[a..=b], &self.mask[a..=b], floor)?;
         let mut inlier = [false; MAX_POINTS];
         let mut count = 0;
+        let line = LineEval::new(&coarse.line);
         for i in a..=b {
-            let ok = self.mask[i]
-                && distance_to_line(&self.points[i], &coarse.line)
-                    <= self.config.inlier_threshold_px;
+            let ok =
+                self.mask[i] && line.distance(&self.points[i]) <= self.config.inlier_threshold_px;
             inlier[i - a] = ok;
             count += usize::from(ok);
         }

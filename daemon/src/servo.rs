@@ -970,10 +970,7 @@ impl Servo {
         }
         for profile in &sample.sheets[..self.sheet_count] {
             let points = profile.points().ok_or(Rejection::Capacity)?;
-            if !points
-                .iter()
-                .all(|p| p.u.is_finite() && p.v.is_finite() && p.intensity.is_finite())
-            {
+            if !crate::profile::all_finite(points) {
                 return Err(Rejection::NonFinite);
             }
         }
@@ -1050,9 +1047,12 @@ impl Servo {
             lines_n[s] = line_n;
             directions[s] = self.sheets[s].stripe_direction(&line_n);
             let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+            // pixel_to_normalised with the divisions taken once per sample.
+            let k = &self.intrinsics;
+            let (iu, iv) = (1.0 / k.alpha_u, 1.0 / k.alpha_v);
             for p in self.processors[s].tracked_points() {
-                let m = self.intrinsics.pixel_to_normalised(Vector2::new(p.x, p.y));
-                if let Ok(point) = self.sheets[s].reverse_project(m.x, m.y, self.max_range_m) {
+                let (mx, my) = ((p.x - k.u0) * iu, (p.y - k.v0) * iv);
+                if let Ok(point) = self.sheets[s].reverse_project(mx, my, self.max_range_m) {
                     sum += point;
                     count += 1;
                 }

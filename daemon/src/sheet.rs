@@ -78,7 +78,7 @@ impl LightSheet {
             return Err(ReverseProjectionError::RayMissesSheet);
         }
         let p = m * (self.z0 / d);
-        if p.norm() > max_range_m {
+        if p.norm_squared() > max_range_m * max_range_m {
             return Err(ReverseProjectionError::OutOfRange);
         }
         Ok(p)

@@ -208,29 +208,34 @@ fn servo_phase(
         .env("NOTIFY_SOCKET", &ready.path)
         .stderr(log("reachd"));
     if let Some(lib) = counter {
-        daemon.env("LD_PRELOAD", lib).env("MALLOC_COUNT_OUT", &counts);
+        daemon
+            .env("LD_PRELOAD", lib)
+            .env("MALLOC_COUNT_OUT", &counts);
     }
     let mut daemon = daemon.spawn().map_err(|e| err("reachd", e))?;
     ready.wait(&mut daemon, "reachd")?;
 
     let latency_log = dir.join("latency.csv");
     let mut floor = match floor_out {
-        Some(out) => Some(
-            peers::spawn_self(&[
-                "sleep-floor",
-                "--rate",
-                &rate.to_string(),
-                "--seconds",
-                &seconds.to_string(),
-                "--out",
-                out.to_str().unwrap_or_default(),
-            ])?,
-        ),
+        Some(out) => Some(peers::spawn_self(&[
+            "sleep-floor",
+            "--rate",
+            &rate.to_string(),
+            "--seconds",
+            &seconds.to_string(),
+            "--out",
+            out.to_str().unwrap_or_default(),
+        ])?),
         None => None,
     };
     let mut sim = Command::new(sibling("reach-sim")?)
         .args(["--scenario", "workcell", "--namespace", &ns, "--realtime"])
-        .args(["--rate", &rate.to_string(), "--duration", &seconds.to_string()])
+        .args([
+            "--rate",
+            &rate.to_string(),
+            "--duration",
+            &seconds.to_string(),
+        ])
         .arg("--latency-log")
         .arg(&latency_log)
         .stderr(log("reach-sim"))
@@ -248,8 +253,7 @@ fn servo_phase(
         while let Ok(Some(s)) = status.receive() {
             let s = *s.payload();
             statuses.insert(s.header.seq, (s.header.stamp_ns, s.step_ns, s.late_ns));
-            if first_servo_ticks.is_none()
-                && ServoState::from_u32(s.state) == ServoState::Servoing
+            if first_servo_ticks.is_none() && ServoState::from_u32(s.state) == ServoState::Servoing
             {
                 first_servo_ticks = Some(s.counters.ticks);
                 signal(&daemon, libc::SIGUSR2);
@@ -291,7 +295,9 @@ fn servo_phase(
         wake: Series::new(&format!("{trigger}: sample publish → daemon wake")),
         step: Series::new(&format!("{trigger}: Servo::step in reachd")),
         to_robot: Series::new(&format!("{trigger}: command publish → reach-sim receive")),
-        end_to_end: Series::new(&format!("{trigger}: end to end (sample publish → command at reach-sim)")),
+        end_to_end: Series::new(&format!(
+            "{trigger}: end to end (sample publish → command at reach-sim)"
+        )),
         lateness: Series::new(&format!("{trigger}: wake-up lateness (deadline ticks)")),
         ticks: last.counters.ticks,
         deadline_misses: last.counters.deadline_misses,
@@ -309,7 +315,14 @@ fn servo_phase(
     let mut answered = std::collections::HashSet::new();
     for line in csv.lines().skip(1) {
         let f: Vec<u64> = line.split(',').filter_map(|x| x.parse().ok()).collect();
-        let [command_seq, source_seq, source_stamp, command_stamp, received] = f[..] else {
+        let [
+            command_seq,
+            source_seq,
+            source_stamp,
+            command_stamp,
+            received,
+        ] = f[..]
+        else {
             continue;
         };
         // The first command carrying a sample's seq is the one that answers it.
@@ -419,12 +432,17 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
         targets.push((name.to_string(), value, goal.to_string(), met));
     };
     for p in &phases {
-        let outside = p.outside_heap.map_or("not measured (no C compiler)".to_string(), |(n, t)| {
-            format!("{n} in {t} ticks (malloc_count)")
-        });
+        let outside = p
+            .outside_heap
+            .map_or("not measured (no C compiler)".to_string(), |(n, t)| {
+                format!("{n} in {t} ticks (malloc_count)")
+            });
         target(
             &format!("{}: loop-thread heap allocations", p.trigger),
-            format!("status {} (pool {} in {} ticks); outside {outside}", p.loop_heap, p.loop_pool, p.ticks),
+            format!(
+                "status {} (pool {} in {} ticks); outside {outside}",
+                p.loop_heap, p.loop_pool, p.ticks
+            ),
             "0",
             p.loop_heap == 0 && p.outside_heap.is_none_or(|(n, _)| n == 0),
         );
@@ -437,7 +455,12 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
             "≤ 40 µs",
             e.p50 - st.p50 <= 40.0,
         );
-        target("sample: end-to-end p99", format!("{:.1} µs", e.p99), "≤ 300 µs", e.p99 <= 300.0);
+        target(
+            "sample: end-to-end p99",
+            format!("{:.1} µs", e.p99),
+            "≤ 300 µs",
+            e.p99 <= 300.0,
+        );
         if let Some(t) = phase("timer") {
             let ratio = t.end_to_end.summary().p99 / e.p99;
             target(
@@ -466,7 +489,11 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
         let ratio = t.lateness.summary().p99 / f.summary().p99;
         target(
             "timer wake-up lateness p99 / sleep floor p99",
-            format!("{ratio:.2}× ({:.1} vs {:.1} µs)", t.lateness.summary().p99, f.summary().p99),
+            format!(
+                "{ratio:.2}× ({:.1} vs {:.1} µs)",
+                t.lateness.summary().p99,
+                f.summary().p99
+            ),
             "≤ 1.2×",
             ratio <= 1.2,
         );
@@ -481,8 +508,16 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
     for p in &phases {
         let d = p.step.summary();
         target(
-            &format!("{}: Servo::step median in reachd / in this process", p.trigger),
-            format!("{:.2}× ({:.1} vs {:.1} µs)", d.p50 / here.p50, d.p50, here.p50),
+            &format!(
+                "{}: Servo::step median in reachd / in this process",
+                p.trigger
+            ),
+            format!(
+                "{:.2}× ({:.1} vs {:.1} µs)",
+                d.p50 / here.p50,
+                d.p50,
+                here.p50
+            ),
             "≤ 1.5×",
             d.p50 <= 1.5 * here.p50,
         );
@@ -518,9 +553,16 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
          no real-time priority. Every figure is from this one run.\n",
         kernel.trim()
     );
-    let _ = writeln!(md, "## Targets\n\n| target | measured | goal | met |\n|---|---|---|---|");
+    let _ = writeln!(
+        md,
+        "## Targets\n\n| target | measured | goal | met |\n|---|---|---|---|"
+    );
     for (n, v, g, m) in &targets {
-        let _ = writeln!(md, "| {n} | {v} | {g} | {} |", if *m { "yes" } else { "**no**" });
+        let _ = writeln!(
+            md,
+            "| {n} | {v} | {g} | {} |",
+            if *m { "yes" } else { "**no**" }
+        );
     }
     let _ = writeln!(md, "\n## Distributions\n\n{TABLE_HEADER}");
     for s in &all {
@@ -537,7 +579,9 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
     let _ = writeln!(
         md,
         "- cyclictest: {}",
-        cyclic.as_deref().unwrap_or("not installed (apt-get install rt-tests)")
+        cyclic
+            .as_deref()
+            .unwrap_or("not installed (apt-get install rt-tests)")
     );
     let _ = writeln!(
         md,

@@ -27,19 +27,27 @@ pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
     let mut chart = ChartBuilder::on(&root);
     chart.margin(16).x_label_area_size(44).y_label_area_size(56);
     if text {
-        chart.caption("reachd latency: CDF per series (log time axis)", ("sans-serif", 24));
+        chart.caption(
+            "reachd latency: CDF per series (log time axis)",
+            ("sans-serif", 24),
+        );
     }
     let mut chart = chart
         .build_cartesian_2d((0.5f64..20_000f64).log_scale(), 0f64..1f64)
         .map_err(|x| e(&x))?;
     let mut mesh = chart.configure_mesh();
-    mesh.x_desc("latency (µs)").y_desc("fraction of samples ≤ x");
+    mesh.x_desc("latency (µs)")
+        .y_desc("fraction of samples ≤ x");
     if !text {
         mesh.x_labels(0).y_labels(0);
     }
     mesh.draw().map_err(|x| e(&x))?;
     for (i, s) in series.iter().enumerate() {
-        let mut v: Vec<f64> = s.values_ns.iter().map(|x| (*x as f64 / 1e3).max(0.5)).collect();
+        let mut v: Vec<f64> = s
+            .values_ns
+            .iter()
+            .map(|x| (*x as f64 / 1e3).max(0.5))
+            .collect();
         v.sort_by(f64::total_cmp);
         if v.is_empty() {
             continue;
@@ -60,8 +68,13 @@ pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
         if text {
             let s = s.summary();
             drawn
-                .label(format!("{} (p50 {:.0}, p99 {:.0} µs)", series[i].name, s.p50, s.p99))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+                .label(format!(
+                    "{} (p50 {:.0}, p99 {:.0} µs)",
+                    series[i].name, s.p50, s.p99
+                ))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
+                });
         }
     }
     if text {

@@ -36,7 +36,8 @@ impl Series {
     }
 
     pub fn summary(&self) -> Summary {
-        let mut h = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).expect("histogram bounds");
+        let mut h =
+            Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).expect("histogram bounds");
         for v in &self.values_ns {
             h.saturating_record((*v).max(1));
         }
