@@ -42,6 +42,7 @@ pub const PLOT_FONTS: [&str; 4] = [
 /// Registers the first of a few usual system TrueType fonts as plotters'
 /// `sans-serif`, for the PNG plots of the demo and the benchmarks; false
 /// when none is found (the plots are then drawn without text).
+#[must_use]
 pub fn register_plot_font() -> bool {
     use plotters::style::FontStyle;
     for path in PLOT_FONTS {

@@ -24,7 +24,7 @@ use ipc_types::{
     Counters, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState, ServoStatus,
     StripeSample,
 };
-use nalgebra::{Vector2, Vector3, Vector6};
+use nalgebra::{Vector3, Vector6};
 
 /// One light sheet of the head, by calibration or by plane.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, Default)]

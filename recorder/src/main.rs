@@ -120,76 +120,48 @@ fn record(args: &Args) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
     let _ = reach::ipc::cleanup_dead_nodes();
-    let node = reach::ipc::node("reach-rec")?;
-    let buffer = reach::ipc::SUBSCRIBER_MAX_BUFFER;
-    let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .context("stripe")?;
-    let robot = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .context("robot_state")?;
-    let command = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .context("command")?;
-    let status = service::<ServoStatus>(&node, &namespace, leaf::STATUS)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .context("status")?;
-    let truth = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .context("truth")?;
     let mut rec = Recorder::create(&args.out, args.max_bytes, info)?;
+    // A receive thread drains the subscribers into a bounded queue, so that
+    // compressing and writing a chunk (milliseconds) never lets the
+    // shared-memory buffers overflow; only a writer that stays behind for
+    // longer than the queue lasts shows up, as counted gaps.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Message>(QUEUE);
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+    let receiver = {
+        let (stop, namespace) = (Arc::clone(&stop), namespace.clone());
+        std::thread::Builder::new()
+            .name("reach-rec-rx".into())
+            .spawn(move || receive(&namespace, &stop, &tx, &ready_tx))?
+    };
+    ready_rx
+        .recv()
+        .unwrap_or_else(|_| Err(anyhow::anyhow!("the receive thread ended at start")))?;
     tracing::info!(out = %args.out.display(), namespace = %namespace, "recording");
     let throttle = args.throttle_us.map(Duration::from_micros);
-    let pause = |n: &mut u64| {
-        *n += 1;
-        if let Some(t) = throttle {
-            std::thread::sleep(t);
-        }
-    };
     let mut notifier = reach::notify::Notifier::ready("recording");
     loop {
         notifier.tick();
-        let stopping = stop.load(Ordering::Acquire);
-        let mut n = 0u64;
-        let _ = stripe.update_connections();
-        while let Ok(Some(s)) = stripe.receive() {
-            rec.stripe(&s)?;
-            pause(&mut n);
-        }
-        while let Ok(Some(s)) = robot.receive() {
-            rec.robot(&s)?;
-            pause(&mut n);
-        }
-        while let Ok(Some(s)) = command.receive() {
-            rec.command(&s)?;
-            pause(&mut n);
-        }
-        while let Ok(Some(s)) = status.receive() {
-            rec.status(&s)?;
-            pause(&mut n);
-        }
-        while let Ok(Some(s)) = truth.receive() {
-            rec.truth(&s)?;
-            pause(&mut n);
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(m) => {
+                match m {
+                    Message::Stripe(s) => rec.stripe(&s)?,
+                    Message::Robot(r) => rec.robot(&r)?,
+                    Message::Command(c) => rec.command(&c)?,
+                    Message::Status(s) => rec.status(&s)?,
+                    Message::Truth(t) => rec.truth(&t)?,
+                }
+                if let Some(t) = throttle {
+                    std::thread::sleep(t);
+                }
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         }
         rec.maintain()?;
-        if stopping && n == 0 {
-            break;
-        }
-        if n == 0 {
-            std::thread::sleep(Duration::from_micros(300));
-        }
     }
+    receiver
+        .join()
+        .map_err(|_| anyhow::anyhow!("the receive thread panicked"))??;
     notifier.stopping();
     let files = rec.files().to_vec();
     let stats = rec.finish()?;
@@ -198,4 +170,91 @@ fn record(args: &Args) -> anyhow::Result<()> {
     }
     tracing::info!(files = ?files, "recording finished");
     Ok(())
+}
+
+/// Messages queued between the receive thread and the writer: at most
+/// this many (stripe samples are boxed: ~32 KiB each at full capacity).
+const QUEUE: usize = 4096;
+
+/// One received message, copied out of shared memory.
+enum Message {
+    Stripe(Box<StripeSample>),
+    Robot(RobotState),
+    Command(TwistCommand),
+    Status(ServoStatus),
+    Truth(SimTruth),
+}
+
+/// The receive thread: subscribes to every stream and queues what arrives
+/// until stop, then drains what is left and ends.
+fn receive(
+    namespace: &str,
+    stop: &AtomicBool,
+    tx: &std::sync::mpsc::SyncSender<Message>,
+    ready: &std::sync::mpsc::Sender<anyhow::Result<()>>,
+) -> anyhow::Result<()> {
+    let ports = (|| -> anyhow::Result<_> {
+        let node = reach::ipc::node("reach-rec")?;
+        let buffer = reach::ipc::SUBSCRIBER_MAX_BUFFER;
+        macro_rules! sub {
+            ($t:ty, $leaf:expr, $what:literal) => {
+                service::<$t>(&node, namespace, $leaf)?
+                    .subscriber_builder()
+                    .buffer_size(buffer)
+                    .create()
+                    .context($what)?
+            };
+        }
+        let stripe = sub!(StripeSample, leaf::STRIPE, "stripe");
+        let robot = sub!(RobotState, leaf::ROBOT_STATE, "robot_state");
+        let command = sub!(TwistCommand, leaf::COMMAND, "command");
+        let status = sub!(ServoStatus, leaf::STATUS, "status");
+        let truth = sub!(SimTruth, leaf::TRUTH, "truth");
+        Ok((node, stripe, robot, command, status, truth))
+    })();
+    let (_node, stripe, robot, command, status, truth) = match ports {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return Ok(());
+        }
+    };
+    let send = |m: Message| {
+        tx.send(m)
+            .map_err(|_| anyhow::anyhow!("the writer stopped"))
+    };
+    loop {
+        let stopping = stop.load(Ordering::Acquire);
+        let mut n = 0u64;
+        let _ = stripe.update_connections();
+        while let Ok(Some(s)) = stripe.receive() {
+            send(Message::Stripe(Box::new(*s.payload())))?;
+            n += 1;
+        }
+        while let Ok(Some(s)) = robot.receive() {
+            send(Message::Robot(*s.payload()))?;
+            n += 1;
+        }
+        while let Ok(Some(s)) = command.receive() {
+            send(Message::Command(*s.payload()))?;
+            n += 1;
+        }
+        while let Ok(Some(s)) = status.receive() {
+            send(Message::Status(*s.payload()))?;
+            n += 1;
+        }
+        while let Ok(Some(s)) = truth.receive() {
+            send(Message::Truth(*s.payload()))?;
+            n += 1;
+        }
+        if stopping && n == 0 {
+            return Ok(());
+        }
+        if n == 0 {
+            std::thread::sleep(Duration::from_micros(300));
+        }
+    }
 }

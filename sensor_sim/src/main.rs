@@ -38,6 +38,11 @@ struct Args {
     /// Realtime publishing rate, Hz (default: the scenario's control rate).
     #[arg(long)]
     rate: Option<f64>,
+    /// Lockstep: at most this many frames per wall-clock second (0: no
+    /// limit), so that a recorder on the same machine keeps every message
+    /// and the recording replays bit for bit. Results do not depend on it.
+    #[arg(long, default_value_t = 5000.0)]
+    lockstep_max_rate: f64,
     /// Realtime: simulated seconds per wall second.
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
@@ -155,8 +160,11 @@ fn main() -> ExitCode {
     };
     if args.time_scale.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
         || args.rate.is_some_and(|r| !(1.0..=20_000.0).contains(&r))
+        || !(0.0..=1e6).contains(&args.lockstep_max_rate)
     {
-        eprintln!("reach-sim: --time-scale must be > 0 and --rate within [1, 20000]");
+        eprintln!(
+            "reach-sim: --time-scale must be > 0, --rate within [1, 20000], --lockstep-max-rate within [0, 1e6]"
+        );
         return ExitCode::from(2);
     }
     if args.print_config {
@@ -284,6 +292,8 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
     let in_fault = |t: u64, start: Option<u64>| start.is_some_and(|s| t >= s && t < s + fault_span);
     let mut jumped = false;
     let mut next_tick = Instant::now();
+    let lockstep_period = (args.lockstep_max_rate > 0.0)
+        .then(|| Duration::from_secs_f64(1.0 / args.lockstep_max_rate));
     let mut newest_command: Option<TwistCommand> = None;
     let mut notifier = reach::notify::Notifier::ready("publishing");
 
@@ -370,6 +380,15 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             }
         } else {
             // Lockstep: wait for the command answering this sample.
+            if let Some(period) = lockstep_period {
+                next_tick += period;
+                let now = Instant::now();
+                if next_tick > now {
+                    std::thread::sleep(next_tick - now);
+                } else {
+                    next_tick = now;
+                }
+            }
             let waited = Instant::now();
             let mut warned = false;
             let answer = loop {

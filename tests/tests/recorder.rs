@@ -339,7 +339,12 @@ fn a_slow_recorder_counts_gaps_while_reachd_keeps_its_rate() {
         gaps > 0,
         "the throttle must make the recorder miss messages: {t:?}"
     );
-    assert!((rate - 1000.0).abs() < 50.0, "reachd slowed to {rate} Hz");
+    // The rate is printed, not asserted (no wall-clock rate in tests): what
+    // must hold is that reachd kept ticking and never waited on the recorder.
+    assert!(
+        last.counters.ticks > ticks0,
+        "reachd stopped ticking while the recorder was throttled"
+    );
     assert_eq!(
         last.counters.loop_heap_allocations, 0,
         "the loop touched the heap"

@@ -126,10 +126,10 @@ fn snapshots(path: &Path) -> Vec<HashMap<u64, u64>> {
     for line in text.lines() {
         if line.starts_with("snapshot") {
             out.push(HashMap::new());
-        } else if let (Some(map), Some((tid, n))) = (out.last_mut(), line.split_once(' ')) {
-            if let (Ok(tid), Ok(n)) = (tid.parse(), n.parse()) {
-                map.insert(tid, n);
-            }
+        } else if let (Some(map), Some((tid, n))) = (out.last_mut(), line.split_once(' '))
+            && let (Ok(tid), Ok(n)) = (tid.parse(), n.parse())
+        {
+            map.insert(tid, n);
         }
     }
     out
@@ -185,8 +185,7 @@ fn servo_phase(
 
     let log = |name: &str| {
         std::fs::File::create(dir.join(format!("{name}.log")))
-            .map(Stdio::from)
-            .unwrap_or_else(|_| Stdio::null())
+            .map_or_else(|_| Stdio::null(), Stdio::from)
     };
     let ready = Readiness::new(&dir, "rec")?;
     let mut recorder = Command::new(sibling("reach-rec")?)

@@ -19,6 +19,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{Header, StripeSample, TwistCommand, service as leaf};
 use reach::ipc::{event_service, monotonic_ns, service, wait_for_event};
 use reach::runtime::control_loop::sleep_until;
+use std::fmt::Write as _;
 use std::io::{BufRead, Write};
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
@@ -297,7 +298,10 @@ pub fn sleep_floor(rate_hz: f64, seconds: f64, out: &Path) -> Result<(), String>
         late.push(monotonic_ns().saturating_sub(deadline));
         deadline += period;
     }
-    let text: String = late.iter().map(|l| format!("{l}\n")).collect();
+    let mut text = String::with_capacity(late.len() * 8);
+    for l in &late {
+        let _ = writeln!(text, "{l}");
+    }
     std::fs::write(out, text).map_err(|e| err("write", e))
 }
 

@@ -9,10 +9,12 @@
 mod plots;
 
 use clap::{Parser, Subcommand};
+use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus, SimTruth, service as leaf};
 use nalgebra::Vector3;
 use reach::control::ControllerKind;
 use reach::ipc::service;
+use reach::runtime::control_loop::Trigger;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::sync::Arc;
@@ -52,6 +54,10 @@ enum Cmd {
         /// Wall-clock mode instead of lockstep.
         #[arg(long)]
         realtime: bool,
+        /// What wakes reachd's loop (default: `timer` in realtime, `sample`
+        /// in lockstep, where the sensor sets the pace).
+        #[arg(long, value_parser = ["timer", "sample", "spin"])]
+        trigger: Option<String>,
     },
     /// Replay a recording through the servo and compare every command bit for bit.
     Replay {
@@ -70,7 +76,7 @@ fn main() -> ExitCode {
         Ok(a) => a,
         Err(code) => return code,
     };
-    let (scenario, controller, intrinsics, seed, out, realtime) = match args.command {
+    let (scenario, controller, intrinsics, seed, out, realtime, trigger) = match args.command {
         Cmd::Demo {
             scenario,
             controller,
@@ -78,7 +84,10 @@ fn main() -> ExitCode {
             seed,
             out,
             realtime,
-        } => (scenario, controller, intrinsics, seed, out, realtime),
+            trigger,
+        } => (
+            scenario, controller, intrinsics, seed, out, realtime, trigger,
+        ),
         Cmd::Replay { file } => return replay(&file),
     };
     let controller_kind = match controller.as_str() {
@@ -110,6 +119,7 @@ fn main() -> ExitCode {
         seed,
         out,
         realtime,
+        trigger.as_deref(),
     ) {
         Ok(code) => code,
         Err((code, msg)) => fail(code, &msg),
@@ -214,6 +224,7 @@ fn demo(
     seed: u64,
     out: Option<PathBuf>,
     realtime: bool,
+    trigger: Option<&str>,
 ) -> Result<ExitCode, (u8, String)> {
     // The scenario model lives in reach-sim; ask it, as architecture.md says.
     let sim_bin = sibling("reach-sim")?;
@@ -253,9 +264,20 @@ fn demo(
     std::fs::create_dir_all(&dir).map_err(|e| (3, format!("{}: {e}", dir.display())))?;
     let mut config = reach::runtime::config::DaemonConfig::defaults();
     config.servo = servo;
-    // Lockstep results do not depend on the loop rate (the servo uses sample
-    // time), so the demo runs the loop fast to finish long scenarios quickly.
-    config.rate_hz = if realtime { scenario.rate_hz } else { 10_000.0 };
+    // Lockstep results do not depend on the loop rate or the trigger (the
+    // servo uses sample time); by default lockstep wakes on each sample, so
+    // long scenarios finish quickly, and realtime runs the fixed-rate timer.
+    config.trigger = match trigger {
+        Some("timer") => Trigger::Timer,
+        Some("spin") => Trigger::Spin,
+        None if realtime => Trigger::Timer,
+        _ => Trigger::Sample,
+    };
+    config.rate_hz = if realtime || config.trigger != Trigger::Timer {
+        scenario.rate_hz
+    } else {
+        10_000.0
+    };
     let ns = format!("demo{}x{stamp}", std::process::id());
     config.namespace.clone_from(&ns);
     let config_path = dir.join("reachd.toml");
@@ -304,7 +326,20 @@ fn demo(
         &["--config", config_path.to_str().unwrap_or_default()],
         &dir.join("reachd.log"),
     )?;
-    std::thread::sleep(Duration::from_millis(300));
+    // Start the sensor once the daemon runs: its first status.
+    let mut first_status = None;
+    while first_status.is_none() {
+        let _ = status_sub.update_connections();
+        if let Ok(Some(s)) = status_sub.receive() {
+            first_status = Some(*s.payload());
+        } else if let Ok(Some(e)) = daemon.try_wait() {
+            return Err((3, format!("reachd exited before its first status: {e}")));
+        } else if wall.elapsed() > Duration::from_secs(60) {
+            return Err((3, "reachd published no status in 60 s".into()));
+        } else {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
     let scenario_arg = scenario_path.to_str().unwrap_or_default().to_string();
     let mut sim_args = vec![
         "--scenario",
@@ -388,6 +423,16 @@ fn demo(
         &dir,
     );
     summary["mcap"] = serde_json::Value::String(mcap_path.display().to_string());
+    summary["trigger"] = serde_json::Value::String(config.trigger.name().to_string());
+    if !realtime {
+        // A lockstep loop waits for the simulator by design: a late tick is
+        // not a real-time deadline miss, so it is not reported as one.
+        let overruns = summary
+            .as_object_mut()
+            .and_then(|m| m.remove("deadline_misses"))
+            .unwrap_or_default();
+        summary["loop_overruns_not_realtime"] = overruns;
+    }
     summary["intrinsics"] = serde_json::Value::String(intrinsics.name().to_string());
     if intrinsics != reach::servo::IntrinsicsMode::Known
         && let Some(last) = status.last()
@@ -608,11 +653,14 @@ fn print_table(s: &serde_json::Value) {
     for key in [
         "sim_time_s",
         "wall_time_s",
+        "trigger",
         "ticks",
         "deadline_misses",
         "rejected_samples",
     ] {
-        row(key, s[key].to_string());
+        if !s[key].is_null() {
+            row(key, s[key].to_string());
+        }
     }
     row(
         "step_time_us p50/p99",
