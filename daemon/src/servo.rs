@@ -536,6 +536,10 @@ pub enum Rejection {
     /// The profile gave no usable line.
     #[error("profile: {0}")]
     Profile(ProfileError),
+    /// The sample's seq or stamp did not advance: an old sample republished
+    /// (judged by the loop, which owns the transport's seq and stamps).
+    #[error("sample repeated (seq or stamp did not advance)")]
+    Repeated,
 }
 
 /// What the servo knows after a step (for the status stream).
@@ -949,6 +953,7 @@ impl Servo {
             Rejection::Layout => self.counters.rejected_layout += 1,
             Rejection::RobotState => self.counters.rejected_robot_state += 1,
             Rejection::Profile(_) => self.counters.rejected_profile += 1,
+            Rejection::Repeated => self.counters.rejected_repeated += 1,
         }
         Output {
             twist: CameraTwist::zero(),
@@ -1018,7 +1023,15 @@ impl Servo {
             let points = &profile.points[..profile.point_count as usize];
             match self.processors[s].process(points) {
                 Ok(fit) => fits[s] = Some(fit),
-                Err(e) => return self.reject(Rejection::Profile(e)),
+                Err(e) => {
+                    if e == ProfileError::TrackLost {
+                        // The gate stays on a line that is gone: forget it, so
+                        // the next valid profile is acquired afresh and
+                        // Halted leaves by itself when the stripe returns.
+                        self.processors[s].reset_tracking();
+                    }
+                    return self.reject(Rejection::Profile(e));
+                }
             }
         }
         let previous_time_ns = self.last_time_ns;

@@ -365,6 +365,10 @@ pub struct Counters {
     pub publish_failures: u64,
     /// Robot states rejected (NaN, non-unit quaternion, backwards time).
     pub rejected_robot_state: u64,
+    /// Stripe samples ignored because their seq or stamp did not advance (a
+    /// frozen sensor or driver republishing an old sample); they do not
+    /// count as fresh input, so a frozen sensor goes stale and halts.
+    pub rejected_repeated: u64,
     /// Allocations made by the loop thread since the loop started that
     /// reached the system heap (0 in a healthy daemon).
     pub loop_heap_allocations: u64,
@@ -383,6 +387,7 @@ impl Counters {
             + self.rejected_backwards
             + self.rejected_layout
             + self.rejected_profile
+            + self.rejected_repeated
     }
 }
 

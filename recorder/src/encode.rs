@@ -187,7 +187,9 @@ pub fn status_json(s: &ServoStatus) -> Vec<u8> {
             "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
             "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
             "deadline_misses": c.deadline_misses, "halts": c.halts,
+            "rejected_repeated": c.rejected_repeated,
             "loop_heap_allocations": c.loop_heap_allocations,
+            "loop_pool_allocations": c.loop_pool_allocations,
         },
     }))
 }

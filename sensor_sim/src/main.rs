@@ -67,6 +67,10 @@ struct Args {
     /// ... for this long, s (sim time).
     #[arg(long, default_value_t = 0.5)]
     stall_for: f64,
+    /// Fault: from this sim time on, keep publishing the last stripe sample
+    /// unchanged (same seq and stamp): a frozen sensor driver.
+    #[arg(long)]
+    freeze_at: Option<f64>,
     /// Fault: exit (code 3) at this sim time, s.
     #[arg(long)]
     exit_at: Option<f64>,
@@ -288,6 +292,8 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         at(args.time_jump_at),
     );
     let stall_until = stall_at.map(|s| s + (args.stall_for * 1e9) as u64);
+    let freeze_at = at(args.freeze_at);
+    let mut frozen: Option<Box<StripeSample>> = None;
     let fault_span = args.fault_samples * sim.period_ns();
     let in_fault = |t: u64, start: Option<u64>| start.is_some_and(|s| t >= s && t < s + fault_span);
     let mut jumped = false;
@@ -310,7 +316,13 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         let stalled = stall_at.is_some_and(|s| t >= s) && stall_until.is_some_and(|u| t < u);
         let stamp = monotonic_ns();
         let seq = sim.tick() + 1;
-        if !stalled {
+        let frozen_now = freeze_at.is_some_and(|f| t >= f);
+        if frozen_now && let Some(old) = frozen.as_deref() {
+            // The frozen driver republishes its last sample byte for byte.
+            let sample = stripe_pub.loan_uninit().context("loan stripe")?;
+            sample.write_payload(*old).send().context("send stripe")?;
+            let _ = sample_ready.notify();
+        } else if !stalled {
             let mut sample = stripe_pub.loan().context("loan stripe")?;
             sim.sample(stamp, sample.payload_mut());
             let payload = sample.payload_mut();
@@ -336,6 +348,9 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             // The stamp says when the sample left the sensor (after
             // rendering): latency is measured from here.
             sample.payload_mut().header.stamp_ns = monotonic_ns();
+            if freeze_at.is_some() {
+                frozen = Some(Box::new(*sample.payload()));
+            }
             sample.send().context("send stripe")?;
             let _ = sample_ready.notify();
         }
@@ -343,7 +358,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         sim.truth(stamp, truth.payload_mut());
         truth.send().context("send truth")?;
 
-        if args.realtime || stalled {
+        if args.realtime || stalled || frozen_now {
             // The robot applies the newest command it has at its cycle.
             let _ = command_sub.update_connections();
             if let Some(c) = newest_command.take() {

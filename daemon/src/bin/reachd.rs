@@ -1,6 +1,7 @@
 //! reachd: the fixed-rate, allocation-free visual-servoing daemon
 //! (architecture.md, reachd). init → loop → stop; exit 0 on SIGTERM/SIGINT
-//! after a final zero twist with halt, 2 on a bad config, 3 on a runtime failure.
+//! after a final zero twist with halt, 2 on a bad config, 3 on a runtime
+//! failure, 4 when another controller already runs on the namespace.
 
 use clap::Parser;
 use crossbeam_queue::ArrayQueue;
@@ -19,6 +20,9 @@ use std::sync::atomic::AtomicBool;
 #[global_allocator]
 static ALLOCATOR: reach::runtime::pool_alloc::LoopAllocator =
     reach::runtime::pool_alloc::LoopAllocator;
+
+/// Exit code when another controller already runs on the namespace.
+const EXIT_NAMESPACE_IN_USE: u8 = 4;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -107,6 +111,10 @@ fn main() -> ExitCode {
     }
     let ports = match Ports::open(&config.namespace) {
         Ok(p) => p,
+        Err(e @ control_loop::OpenError::NamespaceInUse(_)) => {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(EXIT_NAMESPACE_IN_USE);
+        }
         Err(e) => {
             eprintln!("reachd: {e}");
             return ExitCode::from(3);

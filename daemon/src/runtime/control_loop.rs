@@ -109,10 +109,36 @@ fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
     }
 }
 
+/// Why reachd's ports could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// Another controller already publishes `{ns}/command`: one controller
+    /// drives one robot, so this daemon must not start.
+    #[error(
+        "namespace `{0}` already has a controller: another reachd publishes `{0}/command` \
+         (one controller per namespace); stop it, or start this one with another --namespace"
+    )]
+    NamespaceInUse(String),
+    /// Any other iceoryx2 failure.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+}
+
 impl Ports {
-    /// Creates the node and every port of reachd under `namespace`.
-    pub fn open(namespace: &str) -> Result<Self, IpcError> {
+    /// Creates the node and every port of reachd under `namespace`. The
+    /// command publisher comes first: on a namespace that already has a
+    /// controller nothing else is opened.
+    pub fn open(namespace: &str) -> Result<Self, OpenError> {
         let node = crate::ipc::node("reachd")?;
+        let command = service::<TwistCommand>(&node, namespace, leaf::COMMAND)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| match e {
+                iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                    OpenError::NamespaceInUse(namespace.to_string())
+                }
+                other => OpenError::Ipc(ipc_err("command publisher", other)),
+            })?;
         let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)?
             .subscriber_builder()
             .buffer_size(8)
@@ -123,10 +149,6 @@ impl Ports {
             .buffer_size(8)
             .create()
             .map_err(|e| ipc_err("robot_state subscriber", e))?;
-        let command = service::<TwistCommand>(&node, namespace, leaf::COMMAND)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| ipc_err("command publisher", e))?;
         let status = service::<ServoStatus>(&node, namespace, leaf::STATUS)?
             .publisher_builder()
             .create()
@@ -192,6 +214,7 @@ pub struct ControlLoop {
     robot: RobotState,
     have_robot: bool,
     last_arrival_ns: Option<u64>,
+    last_sample: Option<(u64, u64)>,
     last_output: Option<Output>,
     source: (u64, u64, u64),
     counters: Counters,
@@ -222,6 +245,7 @@ impl ControlLoop {
             robot: RobotState::default(),
             have_robot: false,
             last_arrival_ns: None,
+            last_sample: None,
             last_output: None,
             source: (0, 0, 0),
             counters: Counters::default(),
@@ -272,8 +296,21 @@ impl ControlLoop {
         let mut halt = true;
         let mut overridden = false;
         let state;
-        if let Some(sample) = newest.as_ref().filter(|_| self.have_robot) {
+        // A sample whose seq or stamp does not advance is an old one
+        // republished (a frozen sensor): not fresh input, not stepped on.
+        let repeated = newest.as_ref().is_some_and(|s| {
+            self.last_sample
+                .is_some_and(|(seq, stamp)| s.header.seq <= seq || s.header.stamp_ns <= stamp)
+        });
+        if repeated {
+            self.counters.rejected_repeated += 1;
+            if self.counters.rejected_repeated.is_power_of_two() {
+                self.event(Event::Rejected(Rejection::Repeated));
+            }
+        }
+        if let Some(sample) = newest.as_ref().filter(|_| self.have_robot && !repeated) {
             self.last_arrival_ns = Some(timing.wake_ns);
+            self.last_sample = Some((sample.header.seq, sample.header.stamp_ns));
             if !timing.by_deadline {
                 late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
             }
@@ -419,6 +456,7 @@ impl ControlLoop {
             rejected_layout: servo_counters.rejected_layout,
             rejected_profile: servo_counters.rejected_profile,
             rejected_robot_state: servo_counters.rejected_robot_state,
+            rejected_repeated: self.counters.rejected_repeated,
             loop_heap_allocations: super::pool_alloc::heap_allocations_in_loop(),
             loop_pool_allocations: super::pool_alloc::pool_allocations(),
             ..self.counters
