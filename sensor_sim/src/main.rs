@@ -41,7 +41,7 @@ struct Args {
     /// Lockstep: at most this many frames per wall-clock second (0: no
     /// limit), so that a recorder on the same machine keeps every message
     /// and the recording replays bit for bit. Results do not depend on it.
-    #[arg(long, default_value_t = 5000.0)]
+    #[arg(long, default_value_t = 3000.0)]
     lockstep_max_rate: f64,
     /// Realtime: simulated seconds per wall second.
     #[arg(long, default_value_t = 1.0)]
