@@ -422,3 +422,46 @@ pub fn spawn_lockstep_feeder(
     ready_rx.recv().expect("feeder started");
     handle
 }
+
+/// A subscriber to `{ns}/status` for a test process (with its node).
+pub type StatusProbe = (
+    iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    iceoryx2::port::subscriber::Subscriber<
+        iceoryx2::prelude::ipc::Service,
+        ipc_types::ServoStatus,
+        (),
+    >,
+);
+
+/// Subscribes to reachd's status on `namespace` (128 deep).
+#[must_use]
+pub fn status_probe(namespace: &str) -> StatusProbe {
+    let node = reach::ipc::node("test-probe").expect("node");
+    let status =
+        reach::ipc::service::<ipc_types::ServoStatus>(&node, namespace, ipc_types::service::STATUS)
+            .unwrap()
+            .subscriber_builder()
+            .buffer_size(128)
+            .create()
+            .unwrap();
+    (node, status)
+}
+
+/// The next status `daemon` publishes: its readiness. Fails the test (with
+/// the daemon's stderr) when none comes within 30 s.
+pub fn next_status(probe: &StatusProbe, daemon: &mut Child) -> ipc_types::ServoStatus {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let watchdog = std::time::Instant::now();
+    loop {
+        let _ = probe.1.update_connections();
+        if let Ok(Some(s)) = probe.1.receive() {
+            return *s.payload();
+        }
+        assert!(
+            watchdog.elapsed() < std::time::Duration::from_secs(30),
+            "no status from reachd: {}",
+            daemon.stderr()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}

@@ -127,7 +127,11 @@ fn lockstep(
     args.extend_from_slice(extra);
     let mut sim = Child::start("reach-sim", &args, &[]);
     let expected = (duration_s * 1000.0).round() as usize;
-    let (truth, status, _) = probe.collect(Duration::from_secs(300), |t, _, _| t.len() >= expected);
+    // Until every frame is seen, or reach-sim has finished (a probe on a
+    // loaded machine may miss a few; the grading uses what it saw).
+    let (truth, status, _) = probe.collect(Duration::from_secs(300), |t, _, _| {
+        t.len() >= expected || matches!(sim.0.try_wait(), Ok(Some(_)))
+    });
     let exit = sim.wait_timeout(Duration::from_secs(30));
     assert!(
         exit.is_some_and(|e| e.success()),

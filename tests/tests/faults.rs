@@ -3,41 +3,19 @@
 //! untouched); a frozen sensor that keeps republishing its last sample goes
 //! stale by the sample's own seq and stamp and halts within `stale_after`.
 
-use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::ServoState;
-use ipc_types::{ServoStatus, service as leaf};
 use reach::control::ControllerKind;
-use reach::ipc::service;
-use reach_tests::{Child, daemon_config_file, scenario, unique_namespace};
+use reach_tests::{
+    Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
+};
 use std::time::{Duration, Instant};
 
 #[test]
 fn a_second_reachd_on_a_namespace_in_use_refuses_to_start() {
     let ns = unique_namespace("two");
-    let node = reach::ipc::node("test-probe").expect("node");
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(16)
-        .create()
-        .unwrap();
+    let probe = status_probe(&ns);
     let mut first = Child::start("reachd", &["--namespace", &ns], &[]);
-    let next_status = |what: &str, first: &mut Child| -> ServoStatus {
-        let watchdog = Instant::now();
-        loop {
-            let _ = status.update_connections();
-            if let Ok(Some(s)) = status.receive() {
-                return *s.payload();
-            }
-            assert!(
-                watchdog.elapsed() < Duration::from_secs(30),
-                "{what}: no status: {}",
-                first.stderr()
-            );
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    };
-    let before = next_status("first reachd", &mut first);
+    let before = next_status(&probe, &mut first);
 
     let mut second = Child::start("reachd", &["--namespace", &ns], &[]);
     let exit = second
@@ -51,8 +29,8 @@ fn a_second_reachd_on_a_namespace_in_use_refuses_to_start() {
     );
 
     // The first daemon still runs and still publishes.
-    while status.receive().ok().flatten().is_some() {}
-    let after = next_status("first reachd after the refusal", &mut first);
+    while probe.1.receive().ok().flatten().is_some() {}
+    let after = next_status(&probe, &mut first);
     assert!(after.header.seq > before.header.seq);
     assert!(first.terminate_cleanly(), "{}", first.stderr());
 }
@@ -66,31 +44,13 @@ fn a_frozen_sensor_is_stale_by_its_own_stamp_and_halts_within_stale_after() {
         1000.0,
         &ns,
     );
-    let node = reach::ipc::node("test-probe").expect("node");
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(128)
-        .create()
-        .unwrap();
+    let probe = status_probe(&ns);
     let mut daemon = Child::start(
         "reachd",
         &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
         &[],
     );
-    let watchdog = Instant::now();
-    loop {
-        let _ = status.update_connections();
-        if let Ok(Some(_)) = status.receive() {
-            break;
-        }
-        assert!(
-            watchdog.elapsed() < Duration::from_secs(30),
-            "{}",
-            daemon.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    next_status(&probe, &mut daemon);
     let mut sim = Child::start(
         "reach-sim",
         &[
@@ -113,7 +73,7 @@ fn a_frozen_sensor_is_stale_by_its_own_stamp_and_halts_within_stale_after() {
     let mut servoed = false;
     let watchdog = Instant::now();
     loop {
-        while let Ok(Some(s)) = status.receive() {
+        while let Ok(Some(s)) = probe.1.receive() {
             let s = *s.payload();
             let state = ServoState::from_u32(s.state);
             servoed |= matches!(state, ServoState::Servoing | ServoState::Acquiring);

@@ -4,24 +4,18 @@
 //! thread's allocations (iceoryx2's two loans a tick, served by the pool).
 //! Started on readiness (the first status), never on a sleep.
 
-use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::{ServoState, ServoStatus, service as leaf};
+use ipc_types::ServoState;
 use reach::control::ControllerKind;
-use reach::ipc::service;
-use reach_tests::{Child, daemon_config_file, scenario, unique_namespace};
+use reach_tests::{
+    Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
+};
 use std::time::{Duration, Instant};
 
 fn servo_in_realtime(trigger: &str) {
     let ns = unique_namespace(&format!("ship{trigger}"));
     let s = scenario("workcell");
     let cfg = daemon_config_file(&s, ControllerKind::Quaternion, 1000.0, &ns);
-    let node = reach::ipc::node("test-probe").expect("node");
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(128)
-        .create()
-        .unwrap();
+    let probe = status_probe(&ns);
     let mut daemon = Child::start(
         "reachd",
         &[
@@ -35,19 +29,7 @@ fn servo_in_realtime(trigger: &str) {
         &[],
     );
     // Readiness: the first status.
-    let watchdog = Instant::now();
-    let first = loop {
-        let _ = status.update_connections();
-        if let Ok(Some(x)) = status.receive() {
-            break *x.payload();
-        }
-        assert!(
-            watchdog.elapsed() < Duration::from_secs(30),
-            "no status from reachd: {}",
-            daemon.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let first = next_status(&probe, &mut daemon);
     assert_eq!(first.counters.loop_heap_allocations, 0);
     let mut sim = Child::start(
         "reach-sim",
@@ -69,7 +51,7 @@ fn servo_in_realtime(trigger: &str) {
     let watchdog = Instant::now();
     loop {
         let mut any = false;
-        while let Ok(Some(x)) = status.receive() {
+        while let Ok(Some(x)) = probe.1.receive() {
             let x = *x.payload();
             if matches!(
                 ServoState::from_u32(x.state),
