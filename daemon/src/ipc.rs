@@ -80,6 +80,16 @@ pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
         .map_err(|e| IpcError::new("create node", e))
 }
 
+/// `{namespace}/{leaf}` as text and as an iceoryx2 service name.
+fn service_name(namespace: &str, leaf: &str) -> Result<(String, ServiceName), IpcError> {
+    let full = format!("{namespace}/{leaf}");
+    let name: ServiceName = full
+        .as_str()
+        .try_into()
+        .map_err(|e| IpcError::new(format!("service name `{full}`"), e))?;
+    Ok((full, name))
+}
+
 /// Opens (or creates) `{namespace}/{leaf}` with payload `T`. A payload of
 /// another layout version has another type name, so this fails with a
 /// type mismatch instead of misreading.
@@ -88,11 +98,7 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
     namespace: &str,
     leaf: &str,
 ) -> Result<PortFactory<ipc::Service, T, ()>, IpcError> {
-    let full = format!("{namespace}/{leaf}");
-    let name: ServiceName = full
-        .as_str()
-        .try_into()
-        .map_err(|e| IpcError::new(format!("service name `{full}`"), e))?;
+    let (full, name) = service_name(namespace, leaf)?;
     node.service_builder(&name)
         .publish_subscribe::<T>()
         .subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER)
@@ -110,11 +116,7 @@ pub fn event_service(
     namespace: &str,
     leaf: &str,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-    let full = format!("{namespace}/{leaf}");
-    let name: ServiceName = full
-        .as_str()
-        .try_into()
-        .map_err(|e| IpcError::new(format!("service name `{full}`"), e))?;
+    let (full, name) = service_name(namespace, leaf)?;
     node.service_builder(&name)
         .event()
         .max_notifiers(MAX_EVENT_PORTS)
