@@ -523,7 +523,7 @@ fn wait(ports: &Ports, trigger: Trigger, deadline_ns: u64) -> (u64, bool) {
             sleep_until(deadline_ns);
             (monotonic_ns(), true)
         }
-        Trigger::Sample => loop {
+        Trigger::Sample | Trigger::Spin => loop {
             // A notification may belong to a sample an earlier tick already
             // took; wake only for a sample that is really there.
             if ports.stripe.has_samples().unwrap_or(false) {
@@ -533,18 +533,12 @@ fn wait(ports: &Ports, trigger: Trigger, deadline_ns: u64) -> (u64, bool) {
             if now >= deadline_ns {
                 return (now, true);
             }
-            let timeout = core::time::Duration::from_nanos(deadline_ns - now);
-            let _ = crate::ipc::wait_for_event(&ports.sample_ready, timeout);
-        },
-        Trigger::Spin => loop {
-            if ports.stripe.has_samples().unwrap_or(false) {
-                return (monotonic_ns(), false);
+            if trigger == Trigger::Sample {
+                let timeout = core::time::Duration::from_nanos(deadline_ns - now);
+                let _ = crate::ipc::wait_for_event(&ports.sample_ready, timeout);
+            } else {
+                core::hint::spin_loop();
             }
-            let now = monotonic_ns();
-            if now >= deadline_ns {
-                return (now, true);
-            }
-            core::hint::spin_loop();
         },
     }
 }
