@@ -3,8 +3,8 @@
 //! the `paper` scenario and on 20 seeded workcell-like cases with 30 %
 //! initial intrinsics error. Writes `reports/intrinsics.md`.
 
-use reach::control::ControllerKind;
-use reach::servo::{Inputs, IntrinsicsMode, Servo};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Inputs, IntrinsicsMode, Servo};
 use reach_sim::Simulator;
 use reach_sim::rng::Rng;
 use reach_sim::scenario::Scenario;
@@ -18,8 +18,7 @@ struct Outcome {
 }
 
 fn run(s: &Scenario, mode: IntrinsicsMode, duration: f64) -> Outcome {
-    let cfg = s
-        .servo_config_with(ControllerKind::Quaternion, mode)
+    let cfg = reach_launcher::daemon_config::servo_config(s, ControllerKind::Quaternion, mode)
         .expect("config");
     let mut servo = Servo::new(&cfg).expect("servo");
     let mut sim = Simulator::new(s.clone()).expect("sim");

@@ -8,9 +8,9 @@
 //! binaries: `cargo build --release` first.
 
 use ipc_types::{ServoStatus, service as leaf};
-use reach::ipc::{monotonic_ns, service};
-use reach::runtime::control_loop::sleep_until;
 use reach_bench::percentile;
+use reach_rt::control_loop::sleep_until;
+use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::PathBuf;
@@ -69,7 +69,7 @@ fn main() {
     let config = std::env::temp_dir().join(format!("{ns}.toml"));
     std::fs::write(
         &config,
-        reach::runtime::config::to_toml(&reach::runtime::config::DaemonConfig::defaults()),
+        reach_rt::config::to_toml(&reach_rt::config::DaemonConfig::defaults()),
     )
     .unwrap();
     let mut daemon = Command::new(release_bin("reachd"))
@@ -109,7 +109,7 @@ fn main() {
         })
     };
 
-    let node = reach::ipc::node("bench-probe").unwrap();
+    let node = reach_rt::ipc::node("bench-probe").unwrap();
     let sub = service::<ServoStatus>(&node, &ns, leaf::STATUS)
         .unwrap()
         .subscriber_builder()

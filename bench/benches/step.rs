@@ -3,8 +3,8 @@
 //! 100 000 single calls for p50/p99/max.
 
 use criterion::Criterion;
-use reach::servo::Inputs;
 use reach_bench::{percentile, workcell_inputs};
+use reach_core::servo::Inputs;
 use std::hint::black_box;
 use std::time::Instant;
 

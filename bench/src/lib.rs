@@ -2,8 +2,8 @@
 //! simulator, so every benchmark measures the same work.
 
 use ipc_types::{RobotState, StripeSample};
-use reach::control::ControllerKind;
-use reach::servo::{Servo, ServoConfig};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Servo, ServoConfig};
 use reach_sim::Simulator;
 use reach_sim::scenario::Scenario;
 
@@ -16,9 +16,12 @@ pub fn workcell_inputs(
     let mut scenario =
         Scenario::from_toml(Scenario::bundled("workcell").expect("bundled")).expect("valid");
     scenario.sheets.truncate(sheets);
-    let config = scenario
-        .servo_config(ControllerKind::Quaternion)
-        .expect("config");
+    let config = reach_launcher::daemon_config::servo_config(
+        &scenario,
+        ControllerKind::Quaternion,
+        reach_core::servo::IntrinsicsMode::Known,
+    )
+    .expect("config");
     let servo = Servo::new(&config).expect("servo");
     let mut sim = Simulator::new(scenario).expect("sim");
     let mut inputs = Vec::with_capacity(n);

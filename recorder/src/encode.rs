@@ -12,8 +12,8 @@ use ipc_types::{
     COMMAND_HALT, COMMAND_VALID, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState,
     ServoStatus, SimTruth, StripePoint, StripeSample, TwistCommand,
 };
-use reach::camera::Intrinsics;
-use reach::sheet::LightSheet;
+use reach_core::camera::Intrinsics;
+use reach_core::sheet::LightSheet;
 use serde_json::json;
 
 /// Seconds of a nanosecond count.

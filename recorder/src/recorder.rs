@@ -128,7 +128,7 @@ impl Recorder {
             .transpose()
             .map_err(err)?;
         let projection = scenario.as_ref().map(|(s, w)| Projection {
-            intrinsics: reach::camera::Intrinsics::from_array(s.camera.nominal_intrinsics),
+            intrinsics: reach_core::camera::Intrinsics::from_array(s.camera.nominal_intrinsics),
             sheets: w.sheets.clone(),
         });
         let mut r = Self {

@@ -5,8 +5,8 @@
 
 use crate::encode::{RecordedCommand, decode_command, decode_robot, decode_stripe};
 use ipc_types::{RobotState, StripeSample};
-use reach::runtime::config::DaemonConfig;
-use reach::servo::{Inputs, Servo};
+use reach_core::servo::{Inputs, Servo};
+use reach_rt::config::DaemonConfig;
 use std::collections::HashMap;
 
 /// The outcome of a replay.

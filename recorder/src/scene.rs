@@ -7,7 +7,7 @@ use foxglove::messages::{
     TriangleListPrimitive, Vector3, line_primitive,
 };
 use nalgebra::Vector3 as V3;
-use reach::camera::Intrinsics;
+use reach_core::camera::Intrinsics;
 use reach_sim::scenario::{Scenario, World};
 use reach_sim::scene::emitter_of;
 

@@ -12,7 +12,7 @@ pub mod scene;
 
 use ipc_types::{Header, MAX_POINTS, Pose, RobotState, SimTruth, StripePoint, StripeSample, Twist};
 use nalgebra::{UnitQuaternion, Vector3};
-use reach::geometry::quaternion_to_wxyz;
+use reach_core::geometry::quaternion_to_wxyz;
 use rng::Rng;
 use robot::{Command, Robot};
 use scenario::{Scenario, World};
@@ -23,7 +23,7 @@ use scene::{Peak, Renderer};
 pub enum SimError {
     /// The scenario is invalid.
     #[error(transparent)]
-    Config(#[from] reach::config::ConfigError),
+    Config(#[from] reach_config::ConfigError),
     /// The stripe is not on the grasping face at the start pose.
     #[error(
         "at the start pose sheet {sheet} shows {points} stripe points on the grasping face (need at least {needed}): move the start so the stripe is visible"
@@ -277,7 +277,7 @@ impl Simulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use reach::profile::{ProfileConfig, ProfileProcessor};
+    use reach_core::profile::{ProfileConfig, ProfileProcessor};
 
     fn scenario(name: &str) -> Scenario {
         Scenario::from_toml(Scenario::bundled(name).unwrap()).unwrap()
@@ -315,7 +315,7 @@ mod tests {
                 let fit = processor.process(profile.points().unwrap()).unwrap();
                 let (theta, rho) = (truth.features[2 * sheet], truth.features[2 * sheet + 1]);
                 assert!(
-                    reach::geometry::wrap_angle(fit.line.theta - theta).abs() < 1e-6,
+                    reach_core::geometry::wrap_angle(fit.line.theta - theta).abs() < 1e-6,
                     "θ {} vs {theta}",
                     fit.line.theta
                 );

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{RobotState, SimTruth, StripeSample, TwistCommand, service as leaf};
-use reach::ipc::{monotonic_ns, service};
+use reach_rt::ipc::{monotonic_ns, service};
 use reach_sim::Simulator;
 use reach_sim::scenario::Scenario;
 use std::path::PathBuf;
@@ -52,15 +52,6 @@ struct Args {
     /// Print the effective scenario as TOML and exit.
     #[arg(long)]
     print_config: bool,
-    /// Print the goal features and the daemon's servo config for the scenario, and exit.
-    #[arg(long)]
-    print_goal: bool,
-    /// Controller written into --print-goal's servo config.
-    #[arg(long, default_value = "quaternion")]
-    controller: String,
-    /// Intrinsics mode written into --print-goal's servo config: known, paper or ekf.
-    #[arg(long, default_value = "known")]
-    intrinsics: String,
     /// Fault: stop publishing samples at this sim time, s ...
     #[arg(long)]
     stall_at: Option<f64>,
@@ -129,19 +120,7 @@ impl LatencyLog {
 }
 
 fn load_scenario(args: &Args) -> Result<Scenario, String> {
-    let mut scenario = if args.scenario == "random" {
-        Scenario::random_workcell(args.seed.unwrap_or(0))
-    } else if let Some(text) = Scenario::bundled(&args.scenario) {
-        Scenario::from_toml(text).map_err(|e| format!("bundled scenario {}: {e}", args.scenario))?
-    } else {
-        let path = PathBuf::from(&args.scenario);
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| format!("scenario `{}`: {e}", path.display()))?;
-        Scenario::from_toml(&text).map_err(|e| format!("scenario {}: {e}", path.display()))?
-    };
-    if let Some(seed) = args.seed {
-        scenario.seed = seed;
-    }
+    let mut scenario = Scenario::load(&args.scenario, args.seed)?;
     if let Some(d) = args.duration {
         scenario.duration_s = d;
     }
@@ -150,11 +129,11 @@ fn load_scenario(args: &Args) -> Result<Scenario, String> {
 }
 
 fn main() -> ExitCode {
-    let args = match reach::cli::parse_args::<Args>() {
+    let args = match reach_rt::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach::cli::init_logging();
+    reach_rt::cli::init_logging();
     let scenario = match load_scenario(&args) {
         Ok(s) => s,
         Err(e) => {
@@ -178,42 +157,6 @@ fn main() -> ExitCode {
         }
         return ExitCode::SUCCESS;
     }
-    if args.print_goal {
-        let controller = match args.controller.as_str() {
-            "quaternion" => reach::control::ControllerKind::Quaternion,
-            "ibvs" => reach::control::ControllerKind::Ibvs,
-            "ibvs-kf" => reach::control::ControllerKind::IbvsKf,
-            other => {
-                eprintln!(
-                    "reach-sim: --controller `{other}` is not one of: quaternion, ibvs, ibvs-kf"
-                );
-                return ExitCode::from(2);
-            }
-        };
-        let mode = match args.intrinsics.as_str() {
-            "known" => reach::servo::IntrinsicsMode::Known,
-            "paper" => reach::servo::IntrinsicsMode::Paper,
-            "ekf" => reach::servo::IntrinsicsMode::Ekf,
-            other => {
-                eprintln!("reach-sim: --intrinsics `{other}` is not one of: known, paper, ekf");
-                return ExitCode::from(2);
-            }
-        };
-        return match scenario.servo_config_with(controller, mode) {
-            Ok(servo) => {
-                #[derive(serde::Serialize)]
-                struct Out {
-                    servo: reach::servo::ServoConfig,
-                }
-                print!("{}", toml::to_string(&Out { servo }).unwrap_or_default());
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("reach-sim: {e}");
-                ExitCode::from(2)
-            }
-        };
-    }
     let sim = match Simulator::new(scenario) {
         Ok(s) => s,
         Err(e) => {
@@ -231,12 +174,12 @@ fn main() -> ExitCode {
 }
 
 fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
-    let namespace = reach::ipc::namespace(args.namespace.as_deref());
+    let namespace = reach_rt::ipc::namespace(args.namespace.as_deref());
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
-    let _ = reach::ipc::cleanup_dead_nodes();
-    let node = reach::ipc::node("reach-sim")?;
+    let _ = reach_rt::ipc::cleanup_dead_nodes();
+    let node = reach_rt::ipc::node("reach-sim")?;
     let stripe_pub = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
         .publisher_builder()
         .create()
@@ -254,11 +197,11 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         .buffer_size(64)
         .create()
         .context("command subscriber")?;
-    let sample_ready = reach::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)?
+    let sample_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)?
         .notifier_builder()
         .create()
         .context("sample_ready notifier")?;
-    let command_ready = reach::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)?
+    let command_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)?
         .listener_builder()
         .create()
         .context("command_ready listener")?;
@@ -301,7 +244,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
     let lockstep_period = (args.lockstep_max_rate > 0.0)
         .then(|| Duration::from_secs_f64(1.0 / args.lockstep_max_rate));
     let mut newest_command: Option<TwistCommand> = None;
-    let mut notifier = reach::notify::Notifier::ready("publishing");
+    let mut notifier = reach_rt::notify::Notifier::ready("publishing");
 
     while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
         notifier.tick();
@@ -386,7 +329,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                 if next_tick <= now || stop.load(Ordering::Acquire) {
                     break;
                 }
-                let _ = reach::ipc::wait_for_event(&command_ready, next_tick - now);
+                let _ = reach_rt::ipc::wait_for_event(&command_ready, next_tick - now);
             }
             let now = Instant::now();
             if next_tick + real_period < now {
@@ -422,8 +365,10 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                     Ok(None) => {
                         // Woken by the daemon's command_ready; the timeout
                         // only bounds how late a stop is seen.
-                        let _ =
-                            reach::ipc::wait_for_event(&command_ready, Duration::from_millis(20));
+                        let _ = reach_rt::ipc::wait_for_event(
+                            &command_ready,
+                            Duration::from_millis(20),
+                        );
                     }
                     Err(e) => anyhow::bail!("receive command: {e:?}"),
                 }

@@ -12,13 +12,12 @@ use crate::rng::Rng;
 use crate::robot::RobotConfig;
 use crate::scene::{Face, NoiseConfig, box_faces};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
-use reach::camera::Intrinsics;
-use reach::config::{
+use reach_config::{
     ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low, positive_or_inf,
 };
-use reach::control::ControllerKind;
-use reach::servo::{Gains, GoalConfig, ServoConfig, SheetConfig};
-use reach::sheet::LightSheet;
+use reach_core::camera::Intrinsics;
+use reach_core::servo::{Gains, SheetConfig};
+use reach_core::sheet::LightSheet;
 
 /// The camera.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -362,48 +361,22 @@ impl Scenario {
         self.model_features(world, &UnitQuaternion::identity(), &Vector3::zeros())
     }
 
-    /// The daemon's servo config for this scenario and controller, with
-    /// known intrinsics (the truth).
-    pub fn servo_config(&self, controller: ControllerKind) -> Result<ServoConfig, ConfigError> {
-        self.servo_config_with(controller, reach::servo::IntrinsicsMode::Known)
-    }
-
-    /// As [`Self::servo_config`], with an intrinsics mode: `known` tells the
-    /// daemon the true intrinsics, `paper` and `ekf` start it from the
-    /// scenario's nominal (initial-guess) intrinsics.
-    pub fn servo_config_with(
-        &self,
-        controller: ControllerKind,
-        mode: reach::servo::IntrinsicsMode,
-    ) -> Result<ServoConfig, ConfigError> {
-        let world = self.world()?;
-        let goal = self.goal_features(&world);
-        let mut cfg = ServoConfig::workcell(goal.clone());
-        cfg.controller = controller;
-        cfg.intrinsics_mode = mode;
-        cfg.intrinsics = if mode == reach::servo::IntrinsicsMode::Known {
-            self.camera.intrinsics
+    /// A scenario by name (`paper`, `workcell`, `random`: a seeded
+    /// workcell-like case) or TOML file, with an optional seed override.
+    pub fn load(spec: &str, seed: Option<u64>) -> Result<Self, String> {
+        let mut scenario = if spec == "random" {
+            Self::random_workcell(seed.unwrap_or(0))
+        } else if let Some(text) = Self::bundled(spec) {
+            Self::from_toml(text).map_err(|e| format!("bundled scenario {spec}: {e}"))?
         } else {
-            self.camera.nominal_intrinsics
+            let text =
+                std::fs::read_to_string(spec).map_err(|e| format!("scenario `{spec}`: {e}"))?;
+            Self::from_toml(&text).map_err(|e| format!("scenario {spec}: {e}"))?
         };
-        cfg.sheets.clone_from(&self.sheets);
-        cfg.goal = GoalConfig {
-            distance_m: self.goal.distance_m,
-            tau: 1.0,
-            features: goal,
-        };
-        cfg.gains = self.control.gains;
-        cfg.v_max_m_s = self.control.v_max_m_s;
-        cfg.w_max_rad_s = self.control.w_max_rad_s;
-        cfg.tolerance.rho_px = self.control.tolerance_rho_px;
-        cfg.tolerance.theta_rad = self.control.tolerance_theta_rad;
-        cfg.profile.split_threshold_px = self.control.split_threshold_px;
-        cfg.profile.inlier_threshold_px = self.control.inlier_threshold_px;
-        cfg.profile.outlier_threshold_px = 1.5 * self.control.split_threshold_px;
-        cfg.profile.gate_rho_px = self.control.gate_rho_px;
-        cfg.max_range_m = 10.0 * self.goal.distance_m * self.start.tau.max(1.0);
-        cfg.validate("servo")?;
-        Ok(cfg)
+        if let Some(seed) = seed {
+            scenario.seed = seed;
+        }
+        Ok(scenario)
     }
 
     /// A seeded workcell-like case: random face tilt, start distance and

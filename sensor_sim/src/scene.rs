@@ -14,8 +14,8 @@
 
 use crate::rng::Rng;
 use nalgebra::{UnitQuaternion, Vector3};
-use reach::camera::Intrinsics;
-use reach::sheet::LightSheet;
+use reach_core::camera::Intrinsics;
+use reach_core::sheet::LightSheet;
 
 /// A planar face: `normal · X = offset` (normal outward from the object),
 /// bounded by a convex polygon whose vertices run counter-clockwise seen

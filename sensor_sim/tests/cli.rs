@@ -1,6 +1,5 @@
 //! reach-sim's command line (issue 3): a bad scenario exits 2 naming the key
-//! and its range, an invisible start is a clear error, and `--print-goal`
-//! derives the daemon's goal from the scenario with the model.
+//! and its range, an invisible start is a clear error.
 //! (Being an integration test of this package also makes `cargo test
 //! --workspace` build the `reach-sim` binary the process tests start.)
 
@@ -51,22 +50,4 @@ fn a_start_without_a_visible_stripe_is_a_clear_error() {
         err.contains("stripe") && err.contains("start pose"),
         "{err}"
     );
-}
-
-#[test]
-fn print_goal_derives_the_goal_features_with_the_model() {
-    let out = sim(&["--scenario", "paper", "--print-goal"]);
-    assert!(out.status.success());
-    let value: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
-    let features = value["servo"]["goal"]["features"].as_array().unwrap();
-    let s = reach_sim::scenario::Scenario::from_toml(
-        reach_sim::scenario::Scenario::bundled("paper").unwrap(),
-    )
-    .unwrap();
-    let expected = s.goal_features(&s.world().unwrap());
-    let theta = features[0][0].as_float().unwrap();
-    let rho = features[0][1].as_float().unwrap();
-    assert_eq!((theta, rho), (expected[0][0], expected[0][1]));
-    // method.md §7: θ* = 20°, ρ* = 12 in the paper's units.
-    assert!((theta.to_degrees() - 20.0).abs() < 0.1 && (rho - 12.0).abs() < 0.01);
 }

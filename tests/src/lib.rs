@@ -4,8 +4,8 @@
 
 use ipc_types::{RobotState, ServoState, SimTruth, StripeSample};
 use nalgebra::Vector3;
-use reach::control::ControllerKind;
-use reach::servo::{Inputs, Servo, ServoConfig};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Inputs, Servo, ServoConfig};
 use reach_sim::Simulator;
 use reach_sim::scenario::Scenario;
 
@@ -27,7 +27,7 @@ pub struct Tick {
     /// True features minus goal, per sheet (θ, ρ).
     pub feature_error: [f64; 4],
     /// Why the sample was refused, if it was.
-    pub rejection: Option<reach::servo::Rejection>,
+    pub rejection: Option<reach_core::servo::Rejection>,
 }
 
 /// A whole in-process run.
@@ -172,7 +172,12 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
 /// The servo config of a bundled scenario with a controller.
 #[must_use]
 pub fn servo_config(scenario: &Scenario, controller: ControllerKind) -> ServoConfig {
-    scenario.servo_config(controller).expect("servo config")
+    reach_launcher::daemon_config::servo_config(
+        scenario,
+        controller,
+        reach_core::servo::IntrinsicsMode::Known,
+    )
+    .expect("servo config")
 }
 
 /// Path of a workspace binary next to the test executable (target/<profile>/).
@@ -285,7 +290,7 @@ pub fn daemon_config_file(
     rate_hz: f64,
     tag: &str,
 ) -> std::path::PathBuf {
-    let mut cfg = reach::runtime::config::DaemonConfig::defaults();
+    let mut cfg = reach_rt::config::DaemonConfig::defaults();
     cfg.rate_hz = rate_hz;
     cfg.servo = servo_config(scenario, controller);
     let path = std::env::temp_dir().join(format!("reachd-{}-{tag}.toml", std::process::id()));
@@ -293,9 +298,9 @@ pub fn daemon_config_file(
     path
 }
 
-fn toml_string(cfg: &reach::runtime::config::DaemonConfig) -> String {
+fn toml_string(cfg: &reach_rt::config::DaemonConfig) -> String {
     // The daemon's own serializer, as `reachd --print-config` uses it.
-    reach::runtime::config::to_toml(cfg)
+    reach_rt::config::to_toml(cfg)
 }
 
 impl Child {
@@ -321,8 +326,8 @@ impl Feeder {
     #[must_use]
     pub fn new(namespace: &str) -> Self {
         use ipc_types::service as leaf;
-        use reach::ipc::service;
-        let node = reach::ipc::node("test-feeder").expect("node");
+        use reach_rt::ipc::service;
+        let node = reach_rt::ipc::node("test-feeder").expect("node");
         let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)
             .unwrap()
             .publisher_builder()
@@ -342,7 +347,7 @@ impl Feeder {
 
     /// Publishes the simulator's current frame, stamped now.
     pub fn publish(&self, sim: &mut Simulator) {
-        let now = reach::ipc::monotonic_ns();
+        let now = reach_rt::ipc::monotonic_ns();
         let mut sample = self.stripe.loan().unwrap();
         sim.sample(now, sample.payload_mut());
         sample.send().unwrap();
@@ -369,19 +374,19 @@ pub fn spawn_lockstep_feeder(
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let handle = std::thread::spawn(move || {
         let feeder = Feeder::new(&namespace);
-        let node = reach::ipc::node("test-robot").expect("node");
-        let commands = reach::ipc::service::<TwistCommand>(&node, &namespace, leaf::COMMAND)
+        let node = reach_rt::ipc::node("test-robot").expect("node");
+        let commands = reach_rt::ipc::service::<TwistCommand>(&node, &namespace, leaf::COMMAND)
             .unwrap()
             .subscriber_builder()
             .buffer_size(16)
             .create()
             .unwrap();
-        let sample_ready = reach::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)
+        let sample_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)
             .unwrap()
             .notifier_builder()
             .create()
             .unwrap();
-        let command_ready = reach::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)
+        let command_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)
             .unwrap()
             .listener_builder()
             .create()
@@ -402,7 +407,7 @@ pub fn spawn_lockstep_feeder(
                     Ok(Some(c)) if c.source_seq == seq => break *c.payload(),
                     Ok(Some(_)) => {}
                     _ => {
-                        let _ = reach::ipc::wait_for_event(
+                        let _ = reach_rt::ipc::wait_for_event(
                             &command_ready,
                             std::time::Duration::from_millis(5),
                         );
@@ -436,14 +441,17 @@ pub type StatusProbe = (
 /// Subscribes to reachd's status on `namespace` (128 deep).
 #[must_use]
 pub fn status_probe(namespace: &str) -> StatusProbe {
-    let node = reach::ipc::node("test-probe").expect("node");
-    let status =
-        reach::ipc::service::<ipc_types::ServoStatus>(&node, namespace, ipc_types::service::STATUS)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(128)
-            .create()
-            .unwrap();
+    let node = reach_rt::ipc::node("test-probe").expect("node");
+    let status = reach_rt::ipc::service::<ipc_types::ServoStatus>(
+        &node,
+        namespace,
+        ipc_types::service::STATUS,
+    )
+    .unwrap()
+    .subscriber_builder()
+    .buffer_size(128)
+    .create()
+    .unwrap();
     (node, status)
 }
 

@@ -2,7 +2,7 @@
 //! exact SE(3) robot around the servo core's `Servo::step`.
 
 use ipc_types::ServoState;
-use reach::control::{ControllerKind, IbvsVariant};
+use reach_core::control::{ControllerKind, IbvsVariant};
 use reach_tests::{Run, run_in_process, scenario, servo_config};
 
 /// After Acquiring, τ must follow τ* + (τ0 − τ*) e^{−λ t} within 1 % of τ0 − τ*.

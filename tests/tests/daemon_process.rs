@@ -6,8 +6,8 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use ipc_types::{ServoState, ServoStatus, SimTruth, TwistCommand, service as leaf};
 use nalgebra::Vector3;
-use reach::control::ControllerKind;
-use reach::ipc::service;
+use reach_core::control::ControllerKind;
+use reach_rt::ipc::service;
 use reach_tests::{Child, daemon_config_file, scenario, unique_namespace};
 use std::time::{Duration, Instant};
 
@@ -20,7 +20,7 @@ struct Probe {
 
 impl Probe {
     fn new(ns: &str) -> Self {
-        let node = reach::ipc::node("test-probe").expect("node");
+        let node = reach_rt::ipc::node("test-probe").expect("node");
         let truth = service::<SimTruth>(&node, ns, leaf::TRUTH)
             .unwrap()
             .subscriber_builder()
@@ -310,9 +310,9 @@ fn sim_done(sim: &mut Child) -> bool {
 #[test]
 fn a_bad_config_exits_2_naming_the_key() {
     let path = std::env::temp_dir().join(format!("reachd-bad-{}.toml", std::process::id()));
-    let mut cfg = reach::runtime::config::DaemonConfig::defaults();
+    let mut cfg = reach_rt::config::DaemonConfig::defaults();
     cfg.servo.gains.translation_per_s = 5000.0;
-    std::fs::write(&path, reach::runtime::config::to_toml(&cfg)).unwrap();
+    std::fs::write(&path, reach_rt::config::to_toml(&cfg)).unwrap();
     let mut daemon = Child::start("reachd", &["--config", path.to_str().unwrap()], &[]);
     let status = daemon.wait_timeout(Duration::from_secs(10)).expect("exits");
     let err = daemon.stderr();

@@ -98,12 +98,12 @@ fn the_iceoryx2_config_loads_and_matches_reach() {
     let config =
         iceoryx2::config::Config::from_file(&file).expect("iceoryx2 reads deploy/iceoryx2.toml");
     let ps = &config.defaults.publish_subscribe;
-    assert_eq!(ps.max_subscribers, reach::ipc::MAX_SUBSCRIBERS);
-    assert_eq!(ps.max_publishers, reach::ipc::MAX_PUBLISHERS);
-    assert_eq!(ps.max_nodes, reach::ipc::MAX_NODES);
+    assert_eq!(ps.max_subscribers, reach_rt::ipc::MAX_SUBSCRIBERS);
+    assert_eq!(ps.max_publishers, reach_rt::ipc::MAX_PUBLISHERS);
+    assert_eq!(ps.max_nodes, reach_rt::ipc::MAX_NODES);
     assert_eq!(
         ps.subscriber_max_buffer_size,
-        reach::ipc::SUBSCRIBER_MAX_BUFFER
+        reach_rt::ipc::SUBSCRIBER_MAX_BUFFER
     );
     assert!(
         ps.enable_safe_overflow,

@@ -4,7 +4,7 @@
 //! stale by the sample's own seq and stamp and halts within `stale_after`.
 
 use ipc_types::ServoState;
-use reach::control::ControllerKind;
+use reach_core::control::ControllerKind;
 use reach_tests::{
     Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
 };

@@ -3,15 +3,14 @@
 //! (`cargo bench -p reach-bench --bench intrinsics`); these tests pin what
 //! holds on a single case.
 
-use reach::control::ControllerKind;
-use reach::servo::IntrinsicsMode;
+use reach_core::control::ControllerKind;
+use reach_core::servo::IntrinsicsMode;
 use reach_sim::scenario::Scenario;
 use reach_tests::{Run, run_in_process, scenario};
 
 fn run_mode(s: &Scenario, mode: IntrinsicsMode, duration: f64) -> Run {
-    let cfg = s
-        .servo_config_with(ControllerKind::Quaternion, mode)
-        .unwrap();
+    let cfg =
+        reach_launcher::daemon_config::servo_config(s, ControllerKind::Quaternion, mode).unwrap();
     run_in_process(s, &cfg, duration)
 }
 

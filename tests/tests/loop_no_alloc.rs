@@ -13,13 +13,13 @@
 
 use crossbeam_queue::ArrayQueue;
 use ipc_types::ServoState;
-use reach::control::ControllerKind;
-use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, LoopOptions, Ports, Shared, Trigger};
-use reach::runtime::pool_alloc::{
+use reach_core::control::ControllerKind;
+use reach_core::servo::{IntrinsicsMode, Servo};
+use reach_rt::control_loop::{ControlLoop, EVENT_QUEUE, LoopOptions, Ports, Shared, Trigger};
+use reach_rt::pool_alloc::{
     LoopAllocator, heap_allocations_in_loop, pool_allocations, register_loop_thread,
     unregister_loop_thread,
 };
-use reach::servo::{IntrinsicsMode, Servo};
 use reach_sim::Simulator;
 use reach_tests::{scenario, spawn_lockstep_feeder, unique_namespace};
 use std::sync::Arc;
@@ -50,7 +50,8 @@ fn run_shipped_loop(
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let ns = unique_namespace("alloc");
     let s = scenario("workcell");
-    let config = s.servo_config_with(controller, mode).expect("servo config");
+    let config =
+        reach_launcher::daemon_config::servo_config(&s, controller, mode).expect("servo config");
     let ports = Ports::open(&ns).expect("ports");
     let shared = Arc::new(Shared::default());
     let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
@@ -59,7 +60,7 @@ fn run_shipped_loop(
     let stop = Arc::new(AtomicBool::new(false));
     let feeder = spawn_lockstep_feeder(&ns, Simulator::new(s).unwrap(), Arc::clone(&stop));
     let (h0, p0) = (heap_allocations_in_loop(), pool_allocations());
-    reach::runtime::control_loop::run(
+    reach_rt::control_loop::run(
         &ports,
         &mut control,
         LoopOptions {

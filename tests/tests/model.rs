@@ -2,7 +2,7 @@
 //! and bit-for-bit determinism of the closed loop.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use reach::control::ControllerKind;
+use reach_core::control::ControllerKind;
 use reach_sim::rng::Rng;
 use reach_tests::{run_in_process, scenario, servo_config};
 
@@ -56,7 +56,7 @@ fn same_inputs_same_bits() {
 fn daemon_defaults_are_the_workcell_goal() {
     let s = scenario("workcell");
     let expected = s.goal_features(&s.world().unwrap());
-    let defaults = reach::runtime::config::DaemonConfig::defaults();
+    let defaults = reach_rt::config::DaemonConfig::defaults();
     assert_eq!(defaults.servo.goal.features.len(), expected.len());
     for (a, b) in defaults.servo.goal.features.iter().zip(&expected) {
         assert!(
@@ -66,7 +66,7 @@ fn daemon_defaults_are_the_workcell_goal() {
     }
     // And the shipped config file is the same as the defaults.
     let shipped =
-        reach::runtime::config::DaemonConfig::from_toml(include_str!("../../config/reachd.toml"))
+        reach_rt::config::DaemonConfig::from_toml(include_str!("../../config/reachd.toml"))
             .unwrap();
     assert_eq!(shipped.servo.goal, defaults.servo.goal);
 }

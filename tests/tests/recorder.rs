@@ -6,8 +6,8 @@
 
 use foxglove::Decode;
 use ipc_types::{ServoStatus, service as leaf};
-use reach::control::ControllerKind;
-use reach::ipc::service;
+use reach_core::control::ControllerKind;
+use reach_rt::ipc::service;
 use reach_tests::{Child, binary, daemon_config_file, scenario, unique_namespace};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -303,7 +303,7 @@ fn sigkill_loses_at_most_the_last_second() {
 #[test]
 fn a_slow_recorder_counts_gaps_while_reachd_keeps_its_rate() {
     let (mut run, ns) = start("slow", &["--throttle-us", "800"], 1000.0);
-    let node = reach::ipc::node("slow-probe").unwrap();
+    let node = reach_rt::ipc::node("slow-probe").unwrap();
     let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
         .unwrap()
         .subscriber_builder()

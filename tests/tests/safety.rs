@@ -6,10 +6,10 @@ use crossbeam_queue::ArrayQueue;
 use ipc_types::{
     LAYOUT_VERSION, RobotState, ServoState, StripeSample, TwistCommand, service as leaf,
 };
-use reach::control::ControllerKind;
-use reach::ipc::{monotonic_ns, service};
-use reach::runtime::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
-use reach::servo::{Inputs, Rejection, Servo};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Inputs, Rejection, Servo};
+use reach_rt::control_loop::{ControlLoop, EVENT_QUEUE, Ports, Shared, TickTiming};
+use reach_rt::ipc::{monotonic_ns, service};
 use reach_sim::Simulator;
 use reach_tests::{Feeder, scenario, servo_config, unique_namespace};
 use std::sync::Arc;
@@ -107,7 +107,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let s = scenario("workcell");
     let ports = Ports::open(&ns).unwrap();
     let feeder = Feeder::new(&ns);
-    let node = reach::ipc::node("miss-probe").unwrap();
+    let node = reach_rt::ipc::node("miss-probe").unwrap();
     let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
         .unwrap()
         .subscriber_builder()

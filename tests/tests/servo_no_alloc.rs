@@ -2,8 +2,8 @@
 //! global allocator armed only around the calls, on this thread.
 
 use ipc_types::{RobotState, StripeSample};
-use reach::control::ControllerKind;
-use reach::servo::{Inputs, Servo};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Inputs, Servo};
 use reach_sim::Simulator;
 use reach_tests::{scenario, servo_config};
 use std::alloc::{GlobalAlloc, Layout, System};

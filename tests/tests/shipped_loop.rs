@@ -5,7 +5,7 @@
 //! Started on readiness (the first status), never on a sleep.
 
 use ipc_types::ServoState;
-use reach::control::ControllerKind;
+use reach_core::control::ControllerKind;
 use reach_tests::{
     Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
 };

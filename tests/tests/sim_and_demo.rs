@@ -3,14 +3,14 @@
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{StripeSample, service as leaf};
-use reach::ipc::service;
+use reach_rt::ipc::service;
 use reach_tests::{Child, binary, unique_namespace};
 use std::time::{Duration, Instant};
 
 #[test]
 fn reach_sim_publishes_at_its_rate_in_realtime() {
     let ns = unique_namespace("rate");
-    let node = reach::ipc::node("rate-probe").unwrap();
+    let node = reach_rt::ipc::node("rate-probe").unwrap();
     let sub = service::<StripeSample>(&node, &ns, leaf::STRIPE)
         .unwrap()
         .subscriber_builder()

@@ -16,7 +16,7 @@ use crate::plot;
 use crate::stats::{Series, TABLE_HEADER};
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus, service as leaf};
-use reach::ipc::service;
+use reach_rt::ipc::service;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::os::unix::net::UnixDatagram;
@@ -164,22 +164,22 @@ fn servo_phase(
     let dir = dir.join(trigger);
     std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
     let ns = format!("bench{}{trigger}", std::process::id());
-    let mut config = reach::runtime::config::DaemonConfig::defaults();
+    let mut config = reach_rt::config::DaemonConfig::defaults();
     config.rate_hz = rate;
     config.trigger = match trigger {
-        "sample" => reach::runtime::control_loop::Trigger::Sample,
-        "spin" => reach::runtime::control_loop::Trigger::Spin,
-        _ => reach::runtime::control_loop::Trigger::Timer,
+        "sample" => reach_rt::control_loop::Trigger::Sample,
+        "spin" => reach_rt::control_loop::Trigger::Spin,
+        _ => reach_rt::control_loop::Trigger::Timer,
     };
     let config_path = dir.join("reachd.toml");
-    std::fs::write(&config_path, reach::runtime::config::to_toml(&config))
+    std::fs::write(&config_path, reach_rt::config::to_toml(&config))
         .map_err(|e| err("config", e))?;
 
-    let node = reach::ipc::node("bench-probe").map_err(|e| e.to_string())?;
+    let node = reach_rt::ipc::node("bench-probe").map_err(|e| e.to_string())?;
     let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
         .map_err(|e| e.to_string())?
         .subscriber_builder()
-        .buffer_size(reach::ipc::SUBSCRIBER_MAX_BUFFER)
+        .buffer_size(reach_rt::ipc::SUBSCRIBER_MAX_BUFFER)
         .create()
         .map_err(|e| err("status subscriber", format!("{e:?}")))?;
 
@@ -370,9 +370,9 @@ fn in_process_step(n: usize) -> Series {
         // Time must advance, or the servo would reject the sample.
         inputs[i].0.header.sim_time_ns = (k as u64 + 1) * 1_000_000;
         let (sample, robot) = &inputs[i];
-        let t = reach::ipc::monotonic_ns();
-        std::hint::black_box(servo.step(&reach::servo::Inputs { sample, robot }));
-        s.push((reach::ipc::monotonic_ns() - t) as i64);
+        let t = reach_rt::ipc::monotonic_ns();
+        std::hint::black_box(servo.step(&reach_core::servo::Inputs { sample, robot }));
+        s.push((reach_rt::ipc::monotonic_ns() - t) as i64);
     }
     s
 }

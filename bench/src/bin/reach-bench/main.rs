@@ -69,7 +69,7 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    let args = match reach::cli::parse_args::<Args>() {
+    let args = match reach_rt::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };

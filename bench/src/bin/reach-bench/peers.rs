@@ -17,8 +17,8 @@
 use crate::stats::Series;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{Header, StripeSample, TwistCommand, service as leaf};
-use reach::ipc::{event_service, monotonic_ns, service, wait_for_event};
-use reach::runtime::control_loop::sleep_until;
+use reach_rt::control_loop::sleep_until;
+use reach_rt::ipc::{event_service, monotonic_ns, service, wait_for_event};
 use std::fmt::Write as _;
 use std::io::{BufRead, Write};
 use std::os::unix::net::UnixDatagram;
@@ -34,7 +34,7 @@ fn err(what: &str, e: impl std::fmt::Debug) -> String {
 
 /// The far end of the iceoryx2 ping-pong: answers every sample at once.
 pub fn ipc_peer(namespace: &str, spin: bool) -> Result<(), String> {
-    let node = reach::ipc::node("bench-peer").map_err(|e| e.to_string())?;
+    let node = reach_rt::ipc::node("bench-peer").map_err(|e| e.to_string())?;
     let samples = service::<StripeSample>(&node, namespace, leaf::STRIPE)
         .map_err(|e| e.to_string())?
         .subscriber_builder()
@@ -96,7 +96,7 @@ pub fn ipc_ping(
 ) -> Result<(Series, Series, Series), String> {
     let tag = if spin { "spin" } else { "event" };
     let namespace = format!("bench{}ipc{tag}", std::process::id());
-    let node = reach::ipc::node("bench-ping").map_err(|e| e.to_string())?;
+    let node = reach_rt::ipc::node("bench-ping").map_err(|e| e.to_string())?;
     let samples = service::<StripeSample>(&node, &namespace, leaf::STRIPE)
         .map_err(|e| e.to_string())?
         .publisher_builder()

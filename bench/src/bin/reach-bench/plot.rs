@@ -20,7 +20,7 @@ const COLORS: [RGBColor; 10] = [
 
 /// Writes a PNG with the empirical CDF of each series (x: µs, log scale).
 pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
-    let text = reach::cli::register_plot_font();
+    let text = reach_launcher::fonts::register_plot_font();
     let e = |e: &dyn std::fmt::Display| e.to_string();
     let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;

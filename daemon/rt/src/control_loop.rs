@@ -12,7 +12,6 @@
 //! that a helper thread drains, liveness to an atomic heartbeat.
 
 use crate::ipc::{IpcError, event_service, monotonic_ns, service};
-use crate::servo::{Inputs, Output, Rejection, Servo};
 use crossbeam_queue::ArrayQueue;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -24,6 +23,7 @@ use ipc_types::{
     COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, RobotState, ServoState,
     ServoStatus, StripeSample, Twist, TwistCommand, service as leaf,
 };
+use reach_core::servo::{Inputs, Output, Rejection, Servo};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 
@@ -80,6 +80,17 @@ impl Trigger {
             Self::Sample => "sample",
             Self::Spin => "spin",
         }
+    }
+}
+
+impl core::str::FromStr for Trigger {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Self::Timer, Self::Sample, Self::Spin]
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("`{s}` is not one of: timer, sample, spin"))
     }
 }
 
@@ -283,13 +294,17 @@ impl ControlLoop {
             self.consecutive_misses = 0;
         }
 
-        while let Ok(Some(sample)) = ports.robot.receive() {
-            self.robot = *sample.payload();
-            self.have_robot = true;
-        }
+        // The stripe first, then the robot state: the robot side publishes
+        // its state before the sample, so a sample seen here always has the
+        // state that preceded it seen too (the other order could take a
+        // sample whose state arrives a tick later, and drop it unanswered).
         let mut newest = None;
         while let Ok(Some(sample)) = ports.stripe.receive() {
             newest = Some(sample);
+        }
+        while let Ok(Some(sample)) = ports.robot.receive() {
+            self.robot = *sample.payload();
+            self.have_robot = true;
         }
 
         let mut twist = Twist::default();
@@ -457,8 +472,8 @@ impl ControlLoop {
             rejected_profile: servo_counters.rejected_profile,
             rejected_robot_state: servo_counters.rejected_robot_state,
             rejected_repeated: self.counters.rejected_repeated,
-            loop_heap_allocations: super::pool_alloc::heap_allocations_in_loop(),
-            loop_pool_allocations: super::pool_alloc::pool_allocations(),
+            loop_heap_allocations: crate::pool_alloc::heap_allocations_in_loop(),
+            loop_pool_allocations: crate::pool_alloc::pool_allocations(),
             ..self.counters
         };
         let sent = ports
@@ -553,7 +568,7 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
     let _ = ports.sample_ready.try_wait(|_| {});
     let _ = ports.stripe.update_connections();
     let _ = ports.robot.update_connections();
-    super::pool_alloc::register_loop_thread();
+    crate::pool_alloc::register_loop_thread();
     let mut deadline = monotonic_ns() + period_ns;
     let mut ticks = 0u64;
     loop {
@@ -595,5 +610,5 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
         }
     }
     control.publish_final_halt(ports);
-    super::pool_alloc::unregister_loop_thread();
+    crate::pool_alloc::unregister_loop_thread();
 }

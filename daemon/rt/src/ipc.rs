@@ -178,13 +178,20 @@ pub fn cleanup_dead_nodes() -> usize {
 /// The namespace from `--namespace`, else `REACH_NAMESPACE`, else `reach`.
 #[must_use]
 pub fn namespace(flag: Option<&str>) -> String {
+    resolve_namespace(flag, ipc_types::DEFAULT_NAMESPACE)
+}
+
+/// The namespace from `--namespace`, else `REACH_NAMESPACE`, else `fallback`
+/// (reachd's is its config's `namespace`).
+#[must_use]
+pub fn resolve_namespace(flag: Option<&str>, fallback: &str) -> String {
     flag.map(str::to_string)
         .or_else(|| {
             std::env::var("REACH_NAMESPACE")
                 .ok()
                 .filter(|s| !s.is_empty())
         })
-        .unwrap_or_else(|| ipc_types::DEFAULT_NAMESPACE.to_string())
+        .unwrap_or_else(|| fallback.to_string())
 }
 
 /// CLOCK_MONOTONIC now, ns (comparable across processes on the host).

@@ -5,8 +5,8 @@
 //! `workcell`). Every key is validated at start; a bad one is named with
 //! its allowed range and reachd exits with code 2.
 
-use crate::config::{ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low};
-use crate::servo::ServoConfig;
+use reach_config::{ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low};
+use reach_core::servo::ServoConfig;
 use std::path::{Path, PathBuf};
 
 /// Real-time options; each refused one is a logged warning, not a failure.
@@ -40,7 +40,7 @@ pub struct DaemonConfig {
     /// What wakes the loop: `timer` (fixed rate), `sample` (each new
     /// sample, the deadline as a timeout) or `spin` (busy poll).
     #[serde(default)]
-    pub trigger: crate::runtime::control_loop::Trigger,
+    pub trigger: crate::control_loop::Trigger,
     /// Real-time options.
     #[serde(default)]
     pub realtime: RealtimeConfig,
@@ -69,7 +69,7 @@ impl DaemonConfig {
     #[must_use]
     pub fn defaults() -> Self {
         // Goal features of the workcell scenario (pixel θ*, ρ* per sheet), as
-        // `reach-sim --scenario workcell --print-goal` derives them.
+        // `reach config --scenario workcell` derives them.
         let goal = vec![
             [-0.018_782_512_006_697_904, 298.973_652_414_109_44],
             [1.531_004_267_894_307_9, 235.105_357_165_470_74],
@@ -79,7 +79,7 @@ impl DaemonConfig {
             rate_hz: default_rate(),
             stale_after_s: default_stale(),
             max_consecutive_misses: default_misses(),
-            trigger: crate::runtime::control_loop::Trigger::Timer,
+            trigger: crate::control_loop::Trigger::Timer,
             realtime: RealtimeConfig::default(),
             servo: ServoConfig::workcell(goal),
         }

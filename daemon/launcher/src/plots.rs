@@ -149,11 +149,11 @@ pub fn write_all(
     if truth.is_empty() || status.is_empty() {
         return Ok(Vec::new());
     }
-    let text = reach::cli::register_plot_font();
+    let text = reach_launcher::fonts::register_plot_font();
     if !text {
         println!(
             "reach: no TrueType font found ({}); plots are drawn without labels",
-            reach::cli::PLOT_FONTS[0]
+            reach_launcher::fonts::PLOT_FONTS[0]
         );
     }
     // Decimate to at most ~4000 points per series.

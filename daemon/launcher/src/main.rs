@@ -12,9 +12,12 @@ use clap::{Parser, Subcommand};
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus, SimTruth, service as leaf};
 use nalgebra::Vector3;
-use reach::control::ControllerKind;
-use reach::ipc::service;
-use reach::runtime::control_loop::Trigger;
+use reach_core::control::ControllerKind;
+use reach_core::servo::IntrinsicsMode;
+use reach_launcher::daemon_config;
+use reach_rt::control_loop::Trigger;
+use reach_rt::ipc::service;
+use reach_sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::sync::Arc;
@@ -41,10 +44,10 @@ enum Cmd {
         scenario: String,
         /// quaternion, ibvs or ibvs-kf.
         #[arg(long, default_value = "quaternion")]
-        controller: String,
-        /// Intrinsics mode (only `known` is implemented).
+        controller: ControllerKind,
+        /// How the daemon knows the intrinsics: known, paper or ekf.
         #[arg(long, default_value = "known")]
-        intrinsics: String,
+        intrinsics: IntrinsicsMode,
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -56,8 +59,27 @@ enum Cmd {
         realtime: bool,
         /// What wakes reachd's loop (default: `timer` in realtime, `sample`
         /// in lockstep, where the sensor sets the pace).
-        #[arg(long, value_parser = ["timer", "sample", "spin"])]
-        trigger: Option<String>,
+        #[arg(long)]
+        trigger: Option<Trigger>,
+    },
+    /// Print the reachd config for a scenario (the goal taught at its goal
+    /// pose, its sheets, gains and limits) as TOML.
+    Config {
+        /// `paper`, `workcell`, `random` or a scenario TOML file.
+        #[arg(long, default_value = "workcell")]
+        scenario: String,
+        /// quaternion, ibvs or ibvs-kf.
+        #[arg(long, default_value = "quaternion")]
+        controller: ControllerKind,
+        /// known, paper or ekf.
+        #[arg(long, default_value = "known")]
+        intrinsics: IntrinsicsMode,
+        /// Seed (with `--scenario random`, the case).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Namespace written into the config.
+        #[arg(long, default_value = ipc_types::DEFAULT_NAMESPACE)]
+        namespace: String,
     },
     /// Replay a recording through the servo and compare every command bit for bit.
     Replay {
@@ -72,7 +94,7 @@ fn fail(code: u8, msg: &str) -> ExitCode {
 }
 
 fn main() -> ExitCode {
-    let args = match reach::cli::parse_args::<Args>() {
+    let args = match reach_rt::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
@@ -89,40 +111,40 @@ fn main() -> ExitCode {
             scenario, controller, intrinsics, seed, out, realtime, trigger,
         ),
         Cmd::Replay { file } => return replay(&file),
-    };
-    let controller_kind = match controller.as_str() {
-        "quaternion" => ControllerKind::Quaternion,
-        "ibvs" => ControllerKind::Ibvs,
-        "ibvs-kf" => ControllerKind::IbvsKf,
-        other => {
-            return fail(
-                2,
-                &format!("--controller `{other}` is not one of: quaternion, ibvs, ibvs-kf"),
-            );
-        }
-    };
-    let intrinsics_mode = match intrinsics.as_str() {
-        "known" => reach::servo::IntrinsicsMode::Known,
-        "paper" => reach::servo::IntrinsicsMode::Paper,
-        "ekf" => reach::servo::IntrinsicsMode::Ekf,
-        other => {
-            return fail(
-                2,
-                &format!("--intrinsics `{other}` is not one of: known, paper, ekf"),
-            );
-        }
+        Cmd::Config {
+            scenario,
+            controller,
+            intrinsics,
+            seed,
+            namespace,
+        } => return print_config(&scenario, controller, intrinsics, seed, &namespace),
     };
     match demo(
-        &scenario,
-        controller_kind,
-        intrinsics_mode,
-        seed,
-        out,
-        realtime,
-        trigger.as_deref(),
+        &scenario, controller, intrinsics, seed, out, realtime, trigger,
     ) {
         Ok(code) => code,
         Err((code, msg)) => fail(code, &msg),
+    }
+}
+
+/// `reach config`: the daemon config of a scenario, on stdout.
+fn print_config(
+    scenario: &str,
+    controller: ControllerKind,
+    intrinsics: IntrinsicsMode,
+    seed: Option<u64>,
+    namespace: &str,
+) -> ExitCode {
+    let config = Scenario::load(scenario, seed).and_then(|s| {
+        daemon_config::daemon_config(&s, controller, intrinsics, namespace)
+            .map_err(|e| e.to_string())
+    });
+    match config {
+        Ok(c) => {
+            print!("{}", reach_rt::config::to_toml(&c));
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(2, &e),
     }
 }
 
@@ -220,37 +242,17 @@ fn percentile(sorted: &[u64], p: f64) -> f64 {
 fn demo(
     name: &str,
     controller: ControllerKind,
-    intrinsics: reach::servo::IntrinsicsMode,
+    intrinsics: IntrinsicsMode,
     seed: u64,
     out: Option<PathBuf>,
     realtime: bool,
-    trigger: Option<&str>,
+    trigger: Option<Trigger>,
 ) -> Result<ExitCode, (u8, String)> {
-    // The scenario model lives in reach-sim; ask it, as architecture.md says.
+    let scenario = Scenario::load(name, Some(seed)).map_err(|e| (2, e))?;
+    let servo = daemon_config::servo_config(&scenario, controller, intrinsics)
+        .map_err(|e| (2, e.to_string()))?;
+    let scenario_text = toml::to_string(&scenario).map_err(|e| (3, e.to_string()))?;
     let sim_bin = sibling("reach-sim")?;
-    let seed_arg = seed.to_string();
-    let scenario_text = run_capture(
-        &sim_bin,
-        &["--scenario", name, "--seed", &seed_arg, "--print-config"],
-    )?;
-    let scenario = Scenario::parse(&scenario_text).map_err(|e| (2, e))?;
-    let servo_text = run_capture(
-        &sim_bin,
-        &[
-            "--scenario",
-            name,
-            "--seed",
-            &seed_arg,
-            "--print-goal",
-            "--controller",
-            controller.name(),
-            "--intrinsics",
-            intrinsics.name(),
-        ],
-    )?;
-    let servo: ServoOnly =
-        toml::from_str(&servo_text).map_err(|e| (3, format!("reach-sim --print-goal: {e}")))?;
-    let servo = servo.servo;
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -262,26 +264,25 @@ fn demo(
         ))
     });
     std::fs::create_dir_all(&dir).map_err(|e| (3, format!("{}: {e}", dir.display())))?;
-    let mut config = reach::runtime::config::DaemonConfig::defaults();
+    let mut config = reach_rt::config::DaemonConfig::defaults();
     config.servo = servo;
     // Lockstep results do not depend on the loop rate or the trigger (the
     // servo uses sample time); by default lockstep wakes on each sample, so
     // long scenarios finish quickly, and realtime runs the fixed-rate timer.
     config.trigger = match trigger {
-        Some("timer") => Trigger::Timer,
-        Some("spin") => Trigger::Spin,
+        Some(t) => t,
         None if realtime => Trigger::Timer,
-        _ => Trigger::Sample,
+        None => Trigger::Sample,
     };
     config.rate_hz = if realtime || config.trigger != Trigger::Timer {
-        scenario.rate_hz
+        scenario.control.rate_hz
     } else {
         10_000.0
     };
     let ns = format!("demo{}x{stamp}", std::process::id());
     config.namespace.clone_from(&ns);
     let config_path = dir.join("reachd.toml");
-    std::fs::write(&config_path, reach::runtime::config::to_toml(&config))
+    std::fs::write(&config_path, reach_rt::config::to_toml(&config))
         .map_err(|e| (3, e.to_string()))?;
     let scenario_path = dir.join("scenario.toml");
     std::fs::write(&scenario_path, &scenario_text).map_err(|e| (3, e.to_string()))?;
@@ -303,7 +304,7 @@ fn demo(
         ],
         &dir.join("reach-rec.log"),
     )?;
-    let node = reach::ipc::node("reach-launcher").map_err(|e| (3, e.to_string()))?;
+    let node = reach_rt::ipc::node("reach-launcher").map_err(|e| (3, e.to_string()))?;
     let truth_sub = service::<SimTruth>(&node, &ns, leaf::TRUTH)
         .map_err(|e| (3, e.to_string()))?
         .subscriber_builder()
@@ -434,19 +435,19 @@ fn demo(
         summary["loop_overruns_not_realtime"] = overruns;
     }
     summary["intrinsics"] = serde_json::Value::String(intrinsics.name().to_string());
-    if intrinsics != reach::servo::IntrinsicsMode::Known
+    if intrinsics != IntrinsicsMode::Known
         && let Some(last) = status.last()
     {
         let worst = last
             .intrinsics
             .iter()
-            .zip(scenario.true_intrinsics)
+            .zip(scenario.camera.intrinsics)
             .map(|(e, t)| ((e - t) / t).abs())
             .fold(0.0, f64::max);
         summary["intrinsics_final"] = serde_json::json!({
             "estimate": last.intrinsics,
             "std": last.intrinsics_std,
-            "truth": scenario.true_intrinsics,
+            "truth": scenario.camera.intrinsics,
             "worst_relative_error": worst,
         });
     }
@@ -468,88 +469,6 @@ fn demo(
         return Err((3, format!("{why}; logs in {}", dir.display())));
     }
     Ok(ExitCode::SUCCESS)
-}
-
-/// Runs a sibling to completion; its exit 2 (bad usage) is passed on as ours.
-fn run_capture(bin: &Path, args: &[&str]) -> Result<String, (u8, String)> {
-    let out = Command::new(bin)
-        .args(args)
-        .output()
-        .map_err(|e| (3, format!("{}: {e}", bin.display())))?;
-    if out.status.success() {
-        return Ok(String::from_utf8_lossy(&out.stdout).into_owned());
-    }
-    let code = if out.status.code() == Some(2) { 2 } else { 3 };
-    Err((
-        code,
-        String::from_utf8_lossy(&out.stderr).trim().to_string(),
-    ))
-}
-
-#[derive(Debug, serde::Deserialize)]
-struct ServoOnly {
-    servo: reach::servo::ServoConfig,
-}
-
-/// The parts of a scenario the launcher needs for its summary.
-#[derive(Debug)]
-struct Scenario {
-    name: String,
-    rate_hz: f64,
-    tolerance_theta_rad: f64,
-    tolerance_rho_px: f64,
-    goal_normal: Vector3<f64>,
-    true_intrinsics: [f64; 4],
-}
-
-impl Scenario {
-    fn parse(text: &str) -> Result<Self, String> {
-        let v: toml::Value = toml::from_str(text).map_err(|e| e.to_string())?;
-        let f = |path: &[&str]| -> Result<f64, String> {
-            let mut x = &v;
-            for p in path {
-                x = x
-                    .get(p)
-                    .ok_or_else(|| format!("scenario lacks {}", path.join(".")))?;
-            }
-            x.as_float()
-                .or_else(|| x.as_integer().map(|i| i as f64))
-                .ok_or_else(|| format!("{} is not a number", path.join(".")))
-        };
-        let n = v
-            .get("goal")
-            .and_then(|g| g.get("normal_in_goal"))
-            .and_then(toml::Value::as_array)
-            .ok_or("scenario lacks goal.normal_in_goal")?;
-        let n: Vec<f64> = n.iter().filter_map(toml::Value::as_float).collect();
-        if n.len() != 3 {
-            return Err("goal.normal_in_goal needs 3 numbers".into());
-        }
-        let k = v
-            .get("camera")
-            .and_then(|c| c.get("intrinsics"))
-            .and_then(toml::Value::as_array)
-            .ok_or("scenario lacks camera.intrinsics")?;
-        let k: Vec<f64> = k
-            .iter()
-            .filter_map(|x| x.as_float().or_else(|| x.as_integer().map(|i| i as f64)))
-            .collect();
-        if k.len() != 4 {
-            return Err("camera.intrinsics needs 4 numbers".into());
-        }
-        Ok(Self {
-            true_intrinsics: [k[0], k[1], k[2], k[3]],
-            name: v
-                .get("name")
-                .and_then(toml::Value::as_str)
-                .unwrap_or("scenario")
-                .to_string(),
-            rate_hz: f(&["control", "rate_hz"])?,
-            tolerance_theta_rad: f(&["control", "tolerance_theta_rad"])?,
-            tolerance_rho_px: f(&["control", "tolerance_rho_px"])?,
-            goal_normal: Vector3::new(n[0], n[1], n[2]).normalize(),
-        })
-    }
 }
 
 fn summarise(
@@ -579,11 +498,14 @@ fn summarise(
     let tracking = devs.iter().sum::<f64>() / devs.len() as f64;
     let straightness = devs.iter().copied().fold(0.0, f64::max) / d.norm();
     let tol_tau = 0.02 * (first.tau - 1.0).abs();
-    let (tol_theta, tol_rho) = (scenario.tolerance_theta_rad, scenario.tolerance_rho_px);
+    let (tol_theta, tol_rho) = (
+        scenario.control.tolerance_theta_rad,
+        scenario.control.tolerance_rho_px,
+    );
     let inside = |t: &SimTruth| {
         (t.tau - 1.0).abs() < tol_tau
             && (0..t.sheet_count as usize).all(|s| {
-                reach::geometry::wrap_angle(t.features[2 * s] - t.features_goal[2 * s]).abs()
+                reach_core::geometry::wrap_angle(t.features[2 * s] - t.features_goal[2 * s]).abs()
                     < tol_theta
                     && (t.features[2 * s + 1] - t.features_goal[2 * s + 1]).abs() < tol_rho
             })
@@ -593,7 +515,7 @@ fn summarise(
         Some(i) if i + 1 < truth.len() => Some(truth[i + 1].header.sim_time_ns),
         Some(_) => None,
     };
-    let n_goal = scenario.goal_normal;
+    let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
     let normal_err = Vector3::from(last.normal_in_camera).angle(&n_goal);
     let mut steps: Vec<u64> = status
         .iter()
@@ -613,7 +535,7 @@ fn summarise(
         "straightness": straightness,
         "final": {
             "tau": last.tau,
-            "theta_err_rad": reach::geometry::wrap_angle(last.features[0] - last.features_goal[0]),
+            "theta_err_rad": reach_core::geometry::wrap_angle(last.features[0] - last.features_goal[0]),
             "rho_err_px": last.features[1] - last.features_goal[1],
             "normal_angle_err_rad": normal_err,
         },

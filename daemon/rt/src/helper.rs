@@ -3,7 +3,7 @@
 //! and the systemd notify protocol. `WATCHDOG=1` is sent only while the
 //! loop's heartbeat advances, so a frozen loop is caught by systemd.
 
-use super::control_loop::{Event, Shared};
+use crate::control_loop::{Event, Shared};
 use crossbeam_queue::ArrayQueue;
 use ipc_types::ServoState;
 use sd_notify::NotifyState;
@@ -75,7 +75,7 @@ pub fn run(shared: &Arc<Shared>, events: &Arc<ArrayQueue<Event>>, done: &Arc<Ato
 #[derive(Debug, Default)]
 struct Rejections {
     pending: u64,
-    last_reason: Option<crate::servo::Rejection>,
+    last_reason: Option<reach_core::servo::Rejection>,
     since: Option<Instant>,
 }
 

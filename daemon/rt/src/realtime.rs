@@ -2,7 +2,7 @@
 //! CPU affinity. Each one the system refuses is one logged warning; the
 //! daemon carries on (architecture.md, reachd).
 
-use super::config::RealtimeConfig;
+use crate::config::RealtimeConfig;
 
 /// Applies the options to the calling thread; returns the warnings.
 #[must_use]

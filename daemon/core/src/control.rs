@@ -43,6 +43,20 @@ impl ControllerKind {
             Self::IbvsKf => "ibvs-kf",
         }
     }
+
+    /// Every controller, in the order reports list them.
+    pub const ALL: [Self; 3] = [Self::Quaternion, Self::Ibvs, Self::IbvsKf];
+}
+
+impl core::str::FromStr for ControllerKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| format!("`{s}` is not one of: quaternion, ibvs, ibvs-kf"))
+    }
 }
 
 /// Where IBVS evaluates its interaction matrix.

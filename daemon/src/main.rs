@@ -5,12 +5,10 @@
 
 use clap::Parser;
 use crossbeam_queue::ArrayQueue;
-use reach::runtime::config::DaemonConfig;
-use reach::runtime::control_loop::{
-    self, ControlLoop, EVENT_QUEUE, LoopOptions, Ports, Shared, Trigger,
-};
-use reach::runtime::{helper, realtime};
-use reach::servo::Servo;
+use reach_core::servo::Servo;
+use reach_rt::config::DaemonConfig;
+use reach_rt::control_loop::{self, ControlLoop, EVENT_QUEUE, LoopOptions, Ports, Shared, Trigger};
+use reach_rt::{helper, realtime};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -18,8 +16,7 @@ use std::sync::atomic::AtomicBool;
 
 /// Keeps the loop thread off the system heap (see `pool_alloc`).
 #[global_allocator]
-static ALLOCATOR: reach::runtime::pool_alloc::LoopAllocator =
-    reach::runtime::pool_alloc::LoopAllocator;
+static ALLOCATOR: reach_rt::pool_alloc::LoopAllocator = reach_rt::pool_alloc::LoopAllocator;
 
 /// Exit code when another controller already runs on the namespace.
 const EXIT_NAMESPACE_IN_USE: u8 = 4;
@@ -41,16 +38,16 @@ struct Args {
     #[arg(long)]
     namespace: Option<String>,
     /// What wakes the loop (overrides the config's `trigger`).
-    #[arg(long, value_parser = ["timer", "sample", "spin"])]
-    trigger: Option<String>,
+    #[arg(long)]
+    trigger: Option<Trigger>,
 }
 
 fn main() -> ExitCode {
-    let args = match reach::cli::parse_args::<Args>() {
+    let args = match reach_rt::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach::cli::init_logging();
+    reach_rt::cli::init_logging();
 
     let (mut config, source) = match DaemonConfig::load(args.config.as_deref()) {
         Ok(c) => c,
@@ -59,35 +56,18 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if let Some(ns) = args.namespace.clone().or_else(|| {
-        std::env::var("REACH_NAMESPACE")
-            .ok()
-            .filter(|s| !s.is_empty())
-    }) {
-        config.namespace = ns;
-    }
-    if let Some(t) = args.trigger.as_deref() {
-        config.trigger = match t {
-            "sample" => Trigger::Sample,
-            "spin" => Trigger::Spin,
-            _ => Trigger::Timer,
-        };
+    config.namespace =
+        reach_rt::ipc::resolve_namespace(args.namespace.as_deref(), &config.namespace);
+    if let Some(t) = args.trigger {
+        config.trigger = t;
     }
     if let Err(e) = config.validate() {
         eprintln!("reachd: {e}");
         return ExitCode::from(2);
     }
     if args.print_config {
-        match toml::to_string(&config) {
-            Ok(text) => {
-                print!("{text}");
-                return ExitCode::SUCCESS;
-            }
-            Err(e) => {
-                eprintln!("reachd: cannot print config: {e}");
-                return ExitCode::from(3);
-            }
-        }
+        print!("{}", reach_rt::config::to_toml(&config));
+        return ExitCode::SUCCESS;
     }
     let servo = match Servo::new(&config.servo) {
         Ok(s) => s,
@@ -105,7 +85,7 @@ fn main() -> ExitCode {
         "reachd starting"
     );
 
-    let cleaned = reach::ipc::cleanup_dead_nodes();
+    let cleaned = reach_rt::ipc::cleanup_dead_nodes();
     if cleaned > 0 {
         tracing::info!(cleaned, "removed stale iceoryx2 resources of dead nodes");
     }

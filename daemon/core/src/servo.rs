@@ -10,7 +10,6 @@
 //! for bit.
 
 use crate::camera::Intrinsics;
-use crate::config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
 use crate::control::{
     CameraTwist, ControllerKind, FEATURES, FeatureVector, IbvsVariant, Interaction, KalmanJacobian,
     KfConfig, LineFeatures, LineJacobian, ibvs_law, interaction_matrix, quaternion_law, saturate,
@@ -25,6 +24,7 @@ use ipc_types::{
     StripeSample,
 };
 use nalgebra::{Vector3, Vector6};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
 
 /// One light sheet of the head, by calibration or by plane.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, Default)]
@@ -204,6 +204,20 @@ impl IntrinsicsMode {
             Self::Paper => "paper",
             Self::Ekf => "ekf",
         }
+    }
+
+    /// Every mode.
+    pub const ALL: [Self; 3] = [Self::Known, Self::Paper, Self::Ekf];
+}
+
+impl core::str::FromStr for IntrinsicsMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("`{s}` is not one of: known, paper, ekf"))
     }
 }
 

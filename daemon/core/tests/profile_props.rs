@@ -3,7 +3,7 @@
 
 use ipc_types::StripePoint;
 use proptest::prelude::*;
-use reach::profile::{ProfileConfig, ProfileError, ProfileProcessor};
+use reach_core::profile::{ProfileConfig, ProfileError, ProfileProcessor};
 
 fn any_coordinate() -> impl Strategy<Value = f64> {
     prop_oneof![
