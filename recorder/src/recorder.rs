@@ -129,7 +129,14 @@ impl Recorder {
             .map_err(err)?;
         let projection = scenario.as_ref().map(|(s, w)| Projection {
             intrinsics: reach_core::camera::Intrinsics::from_array(s.camera.nominal_intrinsics),
-            sheets: w.sheets.clone(),
+            sheets: w
+                .sheets
+                .iter()
+                .map(|s| reach_core::sheet::LightSheet {
+                    normal: s.normal,
+                    z0: s.z0,
+                })
+                .collect(),
         });
         let mut r = Self {
             base: base.to_path_buf(),

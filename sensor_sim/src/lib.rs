@@ -5,6 +5,8 @@
 //! The binary publishes what `Simulator` produces over iceoryx2; the
 //! in-process closed-loop tests and the benchmarks drive it directly.
 
+pub mod head;
+pub mod metrics;
 pub mod rng;
 pub mod robot;
 pub mod scenario;
@@ -12,7 +14,6 @@ pub mod scene;
 
 use ipc_types::{Header, MAX_POINTS, Pose, RobotState, SimTruth, StripePoint, StripeSample, Twist};
 use nalgebra::{UnitQuaternion, Vector3};
-use reach_core::geometry::quaternion_to_wxyz;
 use rng::Rng;
 use robot::{Command, Robot};
 use scenario::{Scenario, World};
@@ -57,8 +58,9 @@ pub struct Simulator {
 }
 
 fn pose_of(q: &UnitQuaternion<f64>, c: &Vector3<f64>) -> Pose {
+    let q = q.quaternion();
     Pose {
-        orientation_wxyz: quaternion_to_wxyz(q),
+        orientation_wxyz: [q.w, q.i, q.j, q.k],
         position_m: (*c).into(),
     }
 }
@@ -277,14 +279,13 @@ impl Simulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use reach_core::profile::{ProfileConfig, ProfileProcessor};
 
     fn scenario(name: &str) -> Scenario {
         Scenario::from_toml(Scenario::bundled(name).unwrap()).unwrap()
     }
 
     #[test]
-    fn rendered_noise_free_stripe_fits_the_analytic_line_at_random_poses() {
+    fn rendered_noise_free_stripe_fits_the_projected_truth_line_at_random_poses() {
         let mut base = scenario("workcell");
         base.object.kind = "plane".into();
         base.noise = scene::NoiseConfig::default();
@@ -310,20 +311,24 @@ mod tests {
             let mut truth = SimTruth::default();
             sim.truth(0, &mut truth);
             for sheet in 0..sample.sheet_count as usize {
-                let profile = &sample.sheets[sheet];
-                let mut processor = ProfileProcessor::new(ProfileConfig::default());
-                let fit = processor.process(profile.points().unwrap()).unwrap();
+                let points: Vec<(f64, f64)> = sample.sheets[sheet]
+                    .points()
+                    .unwrap()
+                    .iter()
+                    .map(|p| (f64::from(p.u), f64::from(p.v)))
+                    .collect();
+                let fit = head::fit_line(&points).unwrap();
                 let (theta, rho) = (truth.features[2 * sheet], truth.features[2 * sheet + 1]);
                 assert!(
-                    reach_core::geometry::wrap_angle(fit.line.theta - theta).abs() < 1e-6,
+                    metrics::wrap_angle(fit.theta - theta).abs() < 1e-6,
                     "θ {} vs {theta}",
-                    fit.line.theta
+                    fit.theta
                 );
                 // 1e-6 of the image scale: ρ is in pixels.
                 assert!(
-                    (fit.line.rho - rho).abs() < 1e-6 * 640.0,
+                    (fit.rho - rho).abs() < 1e-6 * 640.0,
                     "ρ {} vs {rho}",
-                    fit.line.rho
+                    fit.rho
                 );
             }
             checked += 1;

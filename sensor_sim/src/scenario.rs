@@ -8,16 +8,15 @@
 //! face normal through the goal centre at τ0 · r* from the face, rotated by
 //! `start.angle_rad` about `start.axis` (an axis of the goal camera frame).
 
+use crate::head::{Camera, Sheet, SheetSpec, fit_line};
 use crate::rng::Rng;
 use crate::robot::RobotConfig;
+use crate::scene::Renderer;
 use crate::scene::{Face, NoiseConfig, box_faces};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use reach_config::{
     ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low, positive_or_inf,
 };
-use reach_core::camera::Intrinsics;
-use reach_core::servo::{Gains, SheetConfig};
-use reach_core::sheet::LightSheet;
 
 /// The camera.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -75,6 +74,16 @@ pub struct ScenarioStart {
     pub angle_rad: f64,
 }
 
+/// The gains the launcher hands to the daemon, per second.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlGains {
+    /// λ_t (also IBVS's λ).
+    pub translation_per_s: f64,
+    /// λ_r.
+    pub rotation_per_s: f64,
+}
+
 /// The control settings the launcher hands to the daemon for this scenario.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,7 +91,7 @@ pub struct ScenarioControl {
     /// Control rate, Hz (one sample per tick in lockstep).
     pub rate_hz: f64,
     /// λ_t and λ_r.
-    pub gains: Gains,
+    pub gains: ControlGains,
     /// |v| limit of the daemon, m/s.
     pub v_max_m_s: f64,
     /// |ω| limit of the daemon, rad/s.
@@ -134,7 +143,7 @@ pub struct Scenario {
     /// The camera.
     pub camera: CameraConfig,
     /// The light sheets.
-    pub sheets: Vec<SheetConfig>,
+    pub sheets: Vec<SheetSpec>,
     /// The object.
     pub object: ObjectConfig,
     /// The goal.
@@ -157,15 +166,15 @@ pub struct World {
     /// Faces; index 0 is the grasping face.
     pub faces: Vec<Face>,
     /// Light sheets (camera frame).
-    pub sheets: Vec<LightSheet>,
+    pub sheets: Vec<Sheet>,
     /// Grasping face normal in the world (away from the goal camera).
     pub face_normal: Vector3<f64>,
     /// Grasping face offset: n*ᵀX = r*.
     pub face_offset: f64,
     /// Start orientation R_WC0 and centre.
     pub start: (UnitQuaternion<f64>, Vector3<f64>),
-    /// True intrinsics.
-    pub intrinsics: Intrinsics,
+    /// The true camera.
+    pub intrinsics: Camera,
 }
 
 impl Scenario {
@@ -329,11 +338,13 @@ impl Scenario {
             face_normal: n,
             face_offset: r,
             start: (orientation, centre),
-            intrinsics: Intrinsics::from_array(self.camera.intrinsics),
+            intrinsics: Camera::from_array(self.camera.intrinsics),
         })
     }
 
-    /// True pixel (θ, ρ) per sheet at a camera pose, from the model of method.md.
+    /// True pixel (θ, ρ) per sheet at a camera pose: the image of the 3D
+    /// line where the sheet meets the grasping face's plane (NaN where the
+    /// sheet is parallel to it).
     #[must_use]
     pub fn model_features(
         &self,
@@ -347,18 +358,45 @@ impl Scenario {
             .sheets
             .iter()
             .map(|s| {
-                s.stripe_line(&n_c, r)
-                    .and_then(|l| world.intrinsics.line_to_pixel(&l))
+                s.meet(&n_c, r)
+                    .and_then(|(p, d)| world.intrinsics.image_of_line(&p, &d))
                     .map_or([f64::NAN, f64::NAN], |l| [l.theta, l.rho])
             })
             .collect()
     }
 
-    /// The goal features (θ*, ρ*) per sheet, as a user would teach them by
-    /// showing the goal pose to the (true) camera.
+    /// The goal features (θ*, ρ*) per sheet, taught as a user teaches them:
+    /// the camera shown the goal pose, the stripe it renders on the grasping
+    /// face (noise-free) fitted with a line. NaN for a sheet whose stripe is
+    /// not on the face there (fewer than two points).
     #[must_use]
     pub fn goal_features(&self, world: &World) -> Vec<[f64; 2]> {
-        self.model_features(world, &UnitQuaternion::identity(), &Vector3::zeros())
+        let mut renderer = Renderer::default();
+        let mut peaks = Vec::new();
+        let mut rng = Rng::new(0);
+        let size = (self.camera.image_size[0], self.camera.image_size[1]);
+        world
+            .sheets
+            .iter()
+            .map(|sheet| {
+                renderer.render(
+                    &world.faces,
+                    (&UnitQuaternion::identity(), &Vector3::zeros()),
+                    &world.intrinsics,
+                    size,
+                    sheet,
+                    &NoiseConfig::default(),
+                    &mut rng,
+                    &mut peaks,
+                );
+                let on_face: Vec<(f64, f64)> = peaks
+                    .iter()
+                    .filter(|p| p.face == 0)
+                    .map(|p| (p.u, p.v))
+                    .collect();
+                fit_line(&on_face).map_or([f64::NAN, f64::NAN], |l| [l.theta, l.rho])
+            })
+            .collect()
     }
 
     /// A scenario by name (`paper`, `workcell`, `random`: a seeded

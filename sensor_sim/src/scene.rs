@@ -12,10 +12,9 @@
 //! This deliberately does not use the servo's line formula ℓ = r n_s − z0 n:
 //! the renderer is the physics the servo's model is tested against.
 
+use crate::head::{Camera, Sheet};
 use crate::rng::Rng;
 use nalgebra::{UnitQuaternion, Vector3};
-use reach_core::camera::Intrinsics;
-use reach_core::sheet::LightSheet;
 
 /// A planar face: `normal · X = offset` (normal outward from the object),
 /// bounded by a convex polygon whose vertices run counter-clockwise seen
@@ -164,15 +163,10 @@ pub struct Renderer {
     segments: Vec<Option<ClippedLine>>,
 }
 
-/// Where the laser of `sheet` sits: the point of the sheet on the camera's
-/// x (or y) axis, as for a laser mounted beside the lens.
+/// Where the laser of `sheet` sits (see [`Sheet::emitter`]).
 #[must_use]
-pub fn emitter_of(sheet: &LightSheet) -> Vector3<f64> {
-    if sheet.normal.x.abs() >= sheet.normal.y.abs() {
-        Vector3::new(sheet.z0 / sheet.normal.x, 0.0, 0.0)
-    } else {
-        Vector3::new(0.0, sheet.z0 / sheet.normal.y, 0.0)
-    }
+pub fn emitter_of(sheet: &Sheet) -> Vector3<f64> {
+    sheet.emitter()
 }
 
 /// Clips the line `p + s d` to a convex polygon on its plane: the s-interval inside.
@@ -223,9 +217,9 @@ impl Renderer {
         &mut self,
         faces: &[Face],
         camera_in_world: (&UnitQuaternion<f64>, &Vector3<f64>),
-        intrinsics: &Intrinsics,
+        intrinsics: &Camera,
         image_size: (u32, u32),
-        sheet: &LightSheet,
+        sheet: &Sheet,
         noise: &NoiseConfig,
         rng: &mut Rng,
         out: &mut Vec<Peak>,
@@ -241,24 +235,19 @@ impl Renderer {
         for (f, c) in faces.iter().zip(self.faces_in_camera.iter_mut()) {
             f.transformed(&to_camera, centre, c);
         }
-        let emitter = emitter_of(sheet);
+        let emitter = sheet.emitter();
         // Per face: the sheet ∩ plane line, clipped to the polygon.
         self.segments.clear();
         for face in &self.faces_in_camera {
-            let d = sheet.normal.cross(&face.normal);
-            if d.norm() < 1e-12 || face.offset >= 0.0 {
-                // Parallel to the sheet, or the camera is behind the face (n points
-                // out of the object, so a visible face has n·c < offset, i.e. offset < 0 here).
+            // The camera must be in front of the face (n points out of the
+            // object, so a visible face has n·c < offset: offset < 0 here).
+            let meet = (face.offset < 0.0)
+                .then(|| sheet.meet(&face.normal, face.offset))
+                .flatten();
+            let Some((p, d)) = meet else {
                 self.segments.push(None);
                 continue;
-            }
-            let (n1, n2) = (sheet.normal, face.normal);
-            let (a11, a12, a22) = (n1.dot(&n1), n1.dot(&n2), n2.dot(&n2));
-            let det = a11 * a22 - a12 * a12;
-            let (h1, h2) = (sheet.z0, face.offset);
-            let a = (h1 * a22 - h2 * a12) / det;
-            let b = (h2 * a11 - h1 * a12) / det;
-            let p = n1 * a + n2 * b;
+            };
             let clip = if face.vertices.is_empty() {
                 Some((f64::NEG_INFINITY, f64::INFINITY))
             } else {
@@ -266,7 +255,7 @@ impl Renderer {
             };
             self.segments.push(clip.map(|(lo, hi)| (p, d, lo, hi)));
         }
-        let rows = sheet.normal.x.abs() >= sheet.normal.y.abs();
+        let rows = sheet.scans_rows();
         let (width, height) = (f64::from(image_size.0), f64::from(image_size.1));
         let scans = if rows { image_size.1 } else { image_size.0 };
         for i in 0..scans {

@@ -7,6 +7,7 @@ use nalgebra::Vector3;
 use reach_core::control::ControllerKind;
 use reach_core::servo::{Inputs, Servo, ServoConfig};
 use reach_sim::Simulator;
+use reach_sim::metrics::{self, PathMetrics, Tolerance};
 use reach_sim::scenario::Scenario;
 
 /// One tick of an in-process run.
@@ -47,34 +48,30 @@ pub struct Run {
     pub final_intrinsics_std: [f64; 4],
     /// σ̂ over time: (t, σ̂) every 100 ms.
     pub intrinsics_history: Vec<(f64, [f64; 4])>,
+    /// The emulator's truth at every tick: what the run is graded by.
+    pub truth: Vec<SimTruth>,
+    /// The scenario's convergence tolerance (method.md §8).
+    pub tolerance: Tolerance,
 }
 
 impl Run {
-    /// Distance of `p` from the segment start → goal.
+    /// Path metrics over the whole run, by the truth (method.md §8).
     #[must_use]
-    pub fn distance_from_path(&self, p: &Vector3<f64>) -> f64 {
-        let d = self.goal - self.start;
-        let t = ((p - self.start).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
-        (p - (self.start + d * t)).norm()
+    pub fn path(&self) -> PathMetrics {
+        metrics::path(&self.truth)
     }
 
     /// Largest distance of the camera centre from the straight path, metres.
     #[must_use]
     pub fn max_path_deviation(&self) -> f64 {
-        self.ticks
-            .iter()
-            .map(|t| self.distance_from_path(&t.position))
-            .fold(0.0, f64::max)
+        self.path().max_deviation_m
     }
 
-    /// Mean distance from the straight path (method.md §8 tracking error).
+    /// Mean distance from the straight path over path length (method.md §8
+    /// tracking error), over the servo phase.
     #[must_use]
     pub fn mean_path_deviation(&self) -> f64 {
-        self.ticks
-            .iter()
-            .map(|t| self.distance_from_path(&t.position))
-            .sum::<f64>()
-            / self.ticks.len() as f64
+        metrics::path(&self.truth[self.servo_start()..]).mean_deviation_m
     }
 
     /// The first tick at which the servo left Acquiring (or the first tick).
@@ -86,18 +83,11 @@ impl Run {
             .unwrap_or(0)
     }
 
-    /// First time the servo reported Converged and stayed there.
+    /// First time (s) after which the truth stays within the scenario's
+    /// tolerance until the end (method.md §8), or `None`.
     #[must_use]
     pub fn converged_at(&self) -> Option<f64> {
-        let last_not = self
-            .ticks
-            .iter()
-            .rposition(|t| t.state != ServoState::Converged);
-        match last_not {
-            None => self.ticks.first().map(|t| t.time_s),
-            Some(i) if i + 1 < self.ticks.len() => Some(self.ticks[i + 1].time_s),
-            Some(_) => None,
-        }
+        metrics::converged_at(&self.truth, &self.tolerance).map(|ns| ns as f64 * 1e-9)
     }
 
     /// The last tick.
@@ -105,6 +95,17 @@ impl Run {
     pub fn last(&self) -> &Tick {
         self.ticks.last().expect("a run has ticks")
     }
+}
+
+/// First sim time (s) after which the truth stays within the scenario's
+/// tolerance (method.md §8) until the end of `truth`.
+#[must_use]
+pub fn converged_by_truth(scenario: &Scenario, truth: &[SimTruth]) -> Option<f64> {
+    let tolerance = Tolerance::with_features(
+        scenario.control.tolerance_theta_rad,
+        scenario.control.tolerance_rho_px,
+    );
+    metrics::converged_at(truth, &tolerance).map(|ns| ns as f64 * 1e-9)
 }
 
 /// Loads a bundled scenario.
@@ -125,10 +126,12 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
     let mut ticks = Vec::with_capacity(steps);
     let start = sim.robot().position;
     let mut intrinsics_history = Vec::new();
+    let mut truths = Vec::with_capacity(steps);
     for k in 0..steps {
         sim.sample(0, &mut sample);
         sim.robot_state(0, &mut robot);
         sim.truth(0, &mut truth);
+        truths.push(truth);
         let out = servo.step(&Inputs {
             sample: &sample,
             robot: &robot,
@@ -166,6 +169,11 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
         final_intrinsics: servo.report().intrinsics,
         final_intrinsics_std: servo.report().intrinsics_std,
         intrinsics_history,
+        truth: truths,
+        tolerance: Tolerance::with_features(
+            scenario.control.tolerance_theta_rad,
+            scenario.control.tolerance_rho_px,
+        ),
     }
 }
 

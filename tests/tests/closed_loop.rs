@@ -83,7 +83,7 @@ fn workcell_quaternion_law_is_straight_and_exponential() {
 }
 
 #[test]
-fn baselines_run_both_scenarios_and_report() {
+fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell() {
     for name in ["workcell", "paper"] {
         let s = scenario(name);
         let duration = if name == "paper" { 80.0 } else { 10.0 };
@@ -95,10 +95,27 @@ fn baselines_run_both_scenarios_and_report() {
             let mut cfg = servo_config(&s, controller);
             cfg.ibvs_variant = variant;
             let run = run_in_process(&s, &cfg, duration);
-            summary(&run, &format!("{name}/{label}"));
-            // Whatever the result, the commands stayed finite and the run completed.
+            let label = format!("{name}/{label}");
+            summary(&run, &label);
+            // Graded by the truth: commands stayed finite, every sample was
+            // stepped, and no baseline drove the camera away from the face.
             assert_eq!(run.ticks.len(), (duration * 1000.0) as usize);
             assert!(run.ticks.iter().all(|t| t.speed.is_finite()));
+            let tau0 = run.ticks[0].tau;
+            assert!(
+                run.ticks.iter().all(|t| t.tau <= tau0 * 1.01),
+                "{label}: moved away from the face"
+            );
+            // IBVS with the current interaction matrix is straight as well: the
+            // features depend on (n, r) only, so its pseudo-inverse gives v ∥ n.
+            if name == "workcell" && variant == IbvsVariant::Current {
+                assert!(run.converged_at().is_some(), "{label} converges");
+                assert!(
+                    run.max_path_deviation() < 1e-3,
+                    "{label}: {:.3} mm off the line",
+                    run.max_path_deviation() * 1e3
+                );
+            }
         }
     }
 }

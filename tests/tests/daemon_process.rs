@@ -5,10 +5,9 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use ipc_types::{ServoState, ServoStatus, SimTruth, TwistCommand, service as leaf};
-use nalgebra::Vector3;
 use reach_core::control::ControllerKind;
 use reach_rt::ipc::service;
-use reach_tests::{Child, daemon_config_file, scenario, unique_namespace};
+use reach_tests::{Child, converged_by_truth, daemon_config_file, scenario, unique_namespace};
 use std::time::{Duration, Instant};
 
 struct Probe {
@@ -86,17 +85,7 @@ impl Probe {
 }
 
 fn deviation(truth: &[SimTruth]) -> f64 {
-    let start = Vector3::from(truth[0].start_in_world.position_m);
-    let goal = Vector3::from(truth[0].goal_in_world.position_m);
-    let d = goal - start;
-    truth
-        .iter()
-        .map(|x| {
-            let p = Vector3::from(x.camera_in_world.position_m);
-            let t = ((p - start).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
-            (p - (start + d * t)).norm()
-        })
-        .fold(0.0, f64::max)
+    reach_sim::metrics::path(truth).max_deviation_m
 }
 
 fn lockstep(
@@ -143,13 +132,10 @@ fn lockstep(
 
 #[test]
 fn workcell_converges_straight_in_lockstep_and_all_controllers_run() {
-    let (truth, status, mut daemon) =
+    let (truth, _, mut daemon) =
         lockstep("workcell", ControllerKind::Quaternion, 4000.0, 10.0, &[]);
     assert_eq!(truth.len(), 10_000, "every frame's truth arrived");
-    let converged = status
-        .iter()
-        .find(|s| s.state == ServoState::Converged as u32)
-        .map(|s| s.header.sim_time_ns as f64 * 1e-9);
+    let converged = converged_by_truth(&scenario("workcell"), &truth);
     let dev = deviation(&truth);
     println!(
         "workcell/quaternion via processes: converged at {converged:?} s, max deviation {:.4} mm, final τ {:.4}",
@@ -190,12 +176,8 @@ fn workcell_converges_straight_in_lockstep_and_all_controllers_run() {
 
 #[test]
 fn paper_converges_in_lockstep() {
-    let (truth, status, mut daemon) =
-        lockstep("paper", ControllerKind::Quaternion, 10_000.0, 75.0, &[]);
-    let converged = status
-        .iter()
-        .find(|s| s.state == ServoState::Converged as u32)
-        .map(|s| s.header.sim_time_ns as f64 * 1e-9);
+    let (truth, _, mut daemon) = lockstep("paper", ControllerKind::Quaternion, 10_000.0, 75.0, &[]);
+    let converged = converged_by_truth(&scenario("paper"), &truth);
     println!(
         "paper/quaternion via processes: converged at {converged:?} s, final τ {:.4}",
         truth.last().unwrap().tau
@@ -257,9 +239,8 @@ fn a_stalled_sensor_halts_within_stale_after_and_servoing_resumes() {
         ],
         &[],
     );
-    let (_, status, commands) = probe.collect(Duration::from_secs(30), |_, _, _| {
-        false.then_some(()).is_some() || sim_done(&mut sim)
-    });
+    let (_, status, commands) =
+        probe.collect(Duration::from_secs(30), |_, _, _| sim_done(&mut sim));
     assert!(!commands.is_empty());
     // Find the stall: the first halt after servoing started, and the resumption.
     let servo_idx = commands

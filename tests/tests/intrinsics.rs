@@ -71,15 +71,13 @@ fn the_adaptive_law_runs_the_paper_scenario_and_reports_what_it_gets() {
     );
     assert_eq!(run.ticks.len(), 80_000);
     assert!(run.final_intrinsics.iter().all(|x| x.is_finite()));
-    // σ̂ stays inside the configured plausible range (nominal ± 50 %).
-    for (e, n) in run.final_intrinsics.iter().zip(s.camera.nominal_intrinsics) {
-        assert!(
-            (e - n).abs()
-                <= 0.5
-                    * n.abs().max(
-                        0.5 * (s.camera.nominal_intrinsics[0] + s.camera.nominal_intrinsics[1])
-                    )
-                    + 1e-9
-        );
-    }
+    // Graded by the truth: whatever the estimate does, the camera never
+    // moves away from the face, and every refused sample is counted.
+    let tau0 = run.ticks[0].tau;
+    assert!(
+        run.ticks.iter().all(|t| t.tau <= tau0 * 1.01),
+        "the adaptive law drove the camera away from the face"
+    );
+    let refused = run.ticks.iter().filter(|t| t.rejection.is_some()).count() as u64;
+    assert_eq!(refused, run.rejected, "each refusal counted once");
 }

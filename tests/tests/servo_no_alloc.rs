@@ -72,8 +72,6 @@ fn step_allocates_nothing_over_ten_thousand_warm_calls() {
     let probe = std::hint::black_box(vec![1u8; 16]);
     ARMED.with(|a| a.set(false));
     assert!(ALLOCATIONS.load(Ordering::Relaxed) >= 1 && probe.len() == 16);
-    let base = ALLOCATIONS.load(Ordering::Relaxed);
-    assert_eq!(base, ALLOCATIONS.load(Ordering::Relaxed));
 
     for (name, controller) in [
         ("workcell", ControllerKind::Quaternion),

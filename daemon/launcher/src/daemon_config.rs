@@ -5,7 +5,7 @@
 
 use reach_config::ConfigError;
 use reach_core::control::ControllerKind;
-use reach_core::servo::{GoalConfig, IntrinsicsMode, ServoConfig};
+use reach_core::servo::{Gains, GoalConfig, IntrinsicsMode, ServoConfig, SheetConfig};
 use reach_rt::config::DaemonConfig;
 use reach_sim::scenario::Scenario;
 
@@ -27,14 +27,28 @@ pub fn servo_config(
     } else {
         scenario.camera.nominal_intrinsics
     };
-    cfg.sheets.clone_from(&scenario.sheets);
+    // The head is described once, with the same keys on both sides.
+    cfg.sheets = scenario
+        .sheets
+        .iter()
+        .map(|s| SheetConfig {
+            normal: s.normal,
+            z0_m: s.z0_m,
+            alpha_rad: s.alpha_rad,
+            beta_rad: s.beta_rad,
+            baseline_m: s.baseline_m,
+        })
+        .collect();
     cfg.goal = GoalConfig {
         distance_m: scenario.goal.distance_m,
         tau: 1.0,
         features: goal,
     };
     let control = &scenario.control;
-    cfg.gains = control.gains;
+    cfg.gains = Gains {
+        translation_per_s: control.gains.translation_per_s,
+        rotation_per_s: control.gains.rotation_per_s,
+    };
     cfg.v_max_m_s = control.v_max_m_s;
     cfg.w_max_rad_s = control.w_max_rad_s;
     cfg.tolerance.rho_px = control.tolerance_rho_px;

@@ -17,6 +17,7 @@ use reach_core::servo::IntrinsicsMode;
 use reach_launcher::daemon_config;
 use reach_rt::control_loop::Trigger;
 use reach_rt::ipc::service;
+use reach_sim::metrics;
 use reach_sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
@@ -230,13 +231,6 @@ fn terminate(child: &mut Child) -> Option<std::process::ExitStatus> {
     }
     let _ = child.kill();
     child.wait().ok()
-}
-
-fn percentile(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64
 }
 
 fn demo(
@@ -484,45 +478,33 @@ fn summarise(
         return serde_json::json!({ "scenario": scenario.name, "controller": controller.name(), "error": "no ground truth received" });
     };
     let last = truth.last().unwrap_or(first);
-    let start = Vector3::from(first.start_in_world.position_m);
-    let goal = Vector3::from(first.goal_in_world.position_m);
-    let d = goal - start;
-    let dev = |p: &Vector3<f64>| {
-        let t = ((p - start).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
-        (p - (start + d * t)).norm()
-    };
-    let devs: Vec<f64> = truth
+    // The servo phase (method.md §8) begins when the servo first servoes.
+    let servo_start_ns = status
         .iter()
-        .map(|t| dev(&Vector3::from(t.camera_in_world.position_m)))
-        .collect();
-    let tracking = devs.iter().sum::<f64>() / devs.len() as f64;
-    let straightness = devs.iter().copied().fold(0.0, f64::max) / d.norm();
-    let tol_tau = 0.02 * (first.tau - 1.0).abs();
-    let (tol_theta, tol_rho) = (
+        .find(|s| {
+            matches!(
+                ServoState::from_u32(s.state),
+                ServoState::Servoing | ServoState::Converged
+            )
+        })
+        .map(|s| s.header.sim_time_ns);
+    let servo_truth = servo_start_ns.map_or(&truth[..0], |t0| {
+        &truth[truth.partition_point(|t| t.header.sim_time_ns < t0)..]
+    });
+    let path = metrics::path(servo_truth);
+    let tolerance = metrics::Tolerance::with_features(
         scenario.control.tolerance_theta_rad,
         scenario.control.tolerance_rho_px,
     );
-    let inside = |t: &SimTruth| {
-        (t.tau - 1.0).abs() < tol_tau
-            && (0..t.sheet_count as usize).all(|s| {
-                reach_core::geometry::wrap_angle(t.features[2 * s] - t.features_goal[2 * s]).abs()
-                    < tol_theta
-                    && (t.features[2 * s + 1] - t.features_goal[2 * s + 1]).abs() < tol_rho
-            })
-    };
-    let converged_at = match truth.iter().rposition(|t| !inside(t)) {
-        None => Some(first.header.sim_time_ns),
-        Some(i) if i + 1 < truth.len() => Some(truth[i + 1].header.sim_time_ns),
-        Some(_) => None,
-    };
+    let converged_at = metrics::converged_at(servo_truth, &tolerance);
     let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
-    let normal_err = Vector3::from(last.normal_in_camera).angle(&n_goal);
-    let mut steps: Vec<u64> = status
+    let final_error = metrics::final_error(last, &n_goal);
+    let mut steps: Vec<f64> = status
         .iter()
-        .map(|s| s.step_ns)
-        .filter(|&n| n > 0)
+        .filter(|s| s.step_ns > 0)
+        .map(|s| s.step_ns as f64)
         .collect();
-    steps.sort_unstable();
+    steps.sort_unstable_by(f64::total_cmp);
     let counters = status.last().map(|s| s.counters).unwrap_or_default();
     serde_json::json!({
         "scenario": scenario.name,
@@ -531,13 +513,17 @@ fn summarise(
         "seed": seed,
         "converged": converged_at.is_some(),
         "convergence_time_s": converged_at.map(|t| t as f64 * 1e-9),
-        "tracking_error_m": tracking,
-        "straightness": straightness,
+        "servo_phase_start_s": servo_start_ns.map(|t| t as f64 * 1e-9),
+        "tracking_error_m": path.mean_deviation_m,
+        "straightness": path.straightness,
+        "max_path_deviation_m": path.max_deviation_m,
         "final": {
             "tau": last.tau,
-            "theta_err_rad": reach_core::geometry::wrap_angle(last.features[0] - last.features_goal[0]),
-            "rho_err_px": last.features[1] - last.features_goal[1],
-            "normal_angle_err_rad": normal_err,
+            "theta_err_rad": final_error.theta_rad,
+            "rho_err_px": final_error.rho_px,
+            "normal_angle_err_rad": final_error.normal_angle_rad,
+            "position_err_m": final_error.position_m,
+            "orientation_err_rad": final_error.orientation_rad,
         },
         "sim_time_s": last.header.sim_time_ns as f64 * 1e-9,
         "wall_time_s": wall_s,
@@ -545,9 +531,9 @@ fn summarise(
         "deadline_misses": counters.deadline_misses,
         "rejected_samples": counters.rejected_samples(),
         "step_time_us": {
-            "p50": percentile(&steps, 0.5) / 1e3,
-            "p99": percentile(&steps, 0.99) / 1e3,
-            "max": steps.last().map_or(0.0, |&m| m as f64 / 1e3),
+            "p50": metrics::percentile(&steps, 0.5) / 1e3,
+            "p99": metrics::percentile(&steps, 0.99) / 1e3,
+            "max": steps.last().map_or(0.0, |&m| m / 1e3),
         },
         "mcap": serde_json::Value::Null,
         "run_dir": dir.display().to_string(),
