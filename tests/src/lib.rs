@@ -196,6 +196,7 @@ pub fn binary(name: &str) -> std::path::PathBuf {
         .parent()
         .and_then(std::path::Path::parent)
         .expect("target/<profile>");
+    ensure_built(dir);
     let path = dir.join(name);
     assert!(
         path.exists(),
@@ -203,6 +204,30 @@ pub fn binary(name: &str) -> std::path::PathBuf {
         path.display()
     );
     path
+}
+
+/// The binaries the process tests start, built once per test process with
+/// the test's own profile, so `cargo test -p reach-tests` alone tests the
+/// current sources (a no-op when `cargo test --workspace` built them).
+fn ensure_built(dir: &std::path::Path) {
+    static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    BUILT.get_or_init(|| {
+        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        let mut cmd = std::process::Command::new(cargo);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["build", "--quiet", "--bins"])
+            .args(["-p", "reachd", "-p", "reach-sim", "-p", "reach-rec"])
+            .args(["-p", "reach-launcher"]);
+        if dir.ends_with("release") {
+            cmd.arg("--release");
+        }
+        match cmd.status() {
+            Ok(s) if s.success() => {}
+            other => eprintln!(
+                "building the binaries under test failed ({other:?}); using what is there"
+            ),
+        }
+    });
 }
 
 /// A namespace no other test run uses.
