@@ -20,7 +20,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -97,7 +97,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v2")]
+#[type_name("reach.Header.v3")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -128,7 +128,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v2")]
+#[type_name("reach.StripePoint.v3")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -144,7 +144,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v2")]
+#[type_name("reach.SheetProfile.v3")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -178,7 +178,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v2")]
+#[type_name("reach.StripeSample.v3")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -205,7 +205,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v2")]
+#[type_name("reach.Pose.v3")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -225,7 +225,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v2")]
+#[type_name("reach.Twist.v3")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -236,7 +236,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v2")]
+#[type_name("reach.RobotState.v3")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -259,7 +259,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v2")]
+#[type_name("reach.TwistCommand.v3")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -339,7 +339,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v2")]
+#[type_name("reach.Counters.v3")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -347,13 +347,14 @@ pub struct Counters {
     pub samples_used: u64,
     /// Samples rejected for NaN/Inf coordinates.
     pub rejected_non_finite: u64,
-    /// Samples rejected for a point count over capacity or a bad sheet count.
+    /// Samples rejected for a point count over capacity.
     pub rejected_capacity: u64,
     /// Samples rejected for a timestamp going backwards.
     pub rejected_backwards: u64,
     /// Samples rejected for a layout version mismatch.
     pub rejected_layout: u64,
-    /// Samples rejected by the profile processing (no line found).
+    /// Samples rejected by the profile processing (too few points, or
+    /// points that do not form a line).
     pub rejected_profile: u64,
     /// Ticks on which input was stale.
     pub stale_ticks: u64,
@@ -376,6 +377,21 @@ pub struct Counters {
     /// loop allocator's static pool served (iceoryx2's per-loan `Rc`: two a
     /// tick). Proves the counter above is watching the right thread.
     pub loop_pool_allocations: u64,
+    /// Samples with a sheet count other than the configured head's.
+    pub rejected_sheet_count: u64,
+    /// Samples whose stripe left the tracking gate (the track is reset and
+    /// re-acquired on the next valid profile).
+    pub rejected_track_lost: u64,
+    /// Samples whose fitted line has no image under the intrinsics in use.
+    pub rejected_line: u64,
+    /// Samples that gave no face distance.
+    pub rejected_distance: u64,
+    /// Samples at which the stripe Jacobian was degenerate.
+    pub rejected_jacobian: u64,
+    /// Samples at which the adaptive law could not be solved.
+    pub rejected_adaptation: u64,
+    /// Samples for which the law produced a non-finite twist.
+    pub rejected_twist: u64,
 }
 
 impl Counters {
@@ -384,9 +400,17 @@ impl Counters {
     pub const fn rejected_samples(&self) -> u64 {
         self.rejected_non_finite
             + self.rejected_capacity
+            + self.rejected_sheet_count
             + self.rejected_backwards
             + self.rejected_layout
+            + self.rejected_robot_state
             + self.rejected_profile
+            + self.rejected_track_lost
+            + self.rejected_line
+            + self.rejected_distance
+            + self.rejected_jacobian
+            + self.rejected_adaptation
+            + self.rejected_twist
             + self.rejected_repeated
     }
 }
@@ -397,7 +421,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v2")]
+#[type_name("reach.ServoStatus.v3")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -440,7 +464,7 @@ pub struct ServoStatus {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v2")]
+#[type_name("reach.SimTruth.v3")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,

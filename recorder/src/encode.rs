@@ -165,6 +165,29 @@ fn norm(v: &[f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
+/// The status counters as JSON, one field per cause.
+fn counters_json(c: &ipc_types::Counters) -> serde_json::Value {
+    json!({
+            "ticks": c.ticks, "samples_used": c.samples_used, "rejected": c.rejected_samples(),
+        "rejected_non_finite": c.rejected_non_finite, "rejected_capacity": c.rejected_capacity,
+        "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
+        "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
+        "deadline_misses": c.deadline_misses, "halts": c.halts,
+        "rejected_repeated": c.rejected_repeated,
+        "rejected_robot_state": c.rejected_robot_state,
+        "rejected_sheet_count": c.rejected_sheet_count,
+        "rejected_track_lost": c.rejected_track_lost,
+        "rejected_line": c.rejected_line,
+        "rejected_distance": c.rejected_distance,
+        "rejected_jacobian": c.rejected_jacobian,
+        "rejected_adaptation": c.rejected_adaptation,
+        "rejected_twist": c.rejected_twist,
+        "publish_failures": c.publish_failures,
+        "loop_heap_allocations": c.loop_heap_allocations,
+        "loop_pool_allocations": c.loop_pool_allocations,
+    })
+}
+
 /// `/servo/status` JSON.
 #[must_use]
 pub fn status_json(s: &ServoStatus) -> Vec<u8> {
@@ -181,16 +204,7 @@ pub fn status_json(s: &ServoStatus) -> Vec<u8> {
         "normal": s.normal_in_camera, "normal_world": s.normal_in_world, "observability": s.observability,
         "distance_m": s.distance_m, "intrinsics": s.intrinsics, "intrinsics_std": s.intrinsics_std,
         "cond": if s.cond.is_finite() { s.cond } else { -1.0 }, "step_ns": s.step_ns, "late_ns": s.late_ns,
-        "counters": {
-            "ticks": c.ticks, "samples_used": c.samples_used, "rejected": c.rejected_samples(),
-            "rejected_non_finite": c.rejected_non_finite, "rejected_capacity": c.rejected_capacity,
-            "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
-            "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
-            "deadline_misses": c.deadline_misses, "halts": c.halts,
-            "rejected_repeated": c.rejected_repeated,
-            "loop_heap_allocations": c.loop_heap_allocations,
-            "loop_pool_allocations": c.loop_pool_allocations,
-        },
+        "counters": counters_json(c),
     }))
 }
 

@@ -380,9 +380,16 @@ impl Feeder {
 
     /// Publishes the simulator's current frame, stamped now.
     pub fn publish(&self, sim: &mut Simulator) {
+        self.publish_with(sim, |_| {});
+    }
+
+    /// As [`Self::publish`], with the stripe sample edited before it is sent
+    /// (fault injection).
+    pub fn publish_with(&self, sim: &mut Simulator, edit: impl FnOnce(&mut StripeSample)) {
         let now = reach_rt::ipc::monotonic_ns();
         let mut sample = self.stripe.loan().unwrap();
         sim.sample(now, sample.payload_mut());
+        edit(sample.payload_mut());
         sample.send().unwrap();
         let mut state = self.robot.loan().unwrap();
         sim.robot_state(now, state.payload_mut());

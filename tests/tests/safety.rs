@@ -4,7 +4,8 @@
 
 use crossbeam_queue::ArrayQueue;
 use ipc_types::{
-    LAYOUT_VERSION, RobotState, ServoState, StripeSample, TwistCommand, service as leaf,
+    LAYOUT_VERSION, RobotState, ServoState, ServoStatus, StripeSample, TwistCommand,
+    service as leaf,
 };
 use reach_core::control::ControllerKind;
 use reach_core::servo::{Inputs, Rejection, Servo};
@@ -15,7 +16,7 @@ use reach_tests::{Feeder, scenario, servo_config, unique_namespace};
 use std::sync::Arc;
 
 #[test]
-fn layout_backwards_time_and_bad_robot_states_are_rejected_and_counted() {
+fn backwards_time_bad_robot_states_and_bad_counts_are_rejected_and_counted_by_cause() {
     let s = scenario("workcell");
     let mut sim = Simulator::new(s.clone()).unwrap();
     let mut servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
@@ -38,15 +39,6 @@ fn layout_backwards_time_and_bad_robot_states_are_rejected_and_counted() {
     sim.sample(0, &mut sample);
     sim.robot_state(0, &mut robot);
 
-    let mut other_layout = sample.clone();
-    other_layout.header.layout_version = LAYOUT_VERSION + 1;
-    let out = servo.step(&Inputs {
-        sample: &other_layout,
-        robot: &robot,
-    });
-    assert_eq!(out.rejection, Some(Rejection::Layout));
-    assert!(out.halt && out.state == ServoState::Halted && out.twist.v.norm() == 0.0);
-
     let mut older = sample.clone();
     older.header.sim_time_ns = 1;
     assert_eq!(
@@ -58,6 +50,12 @@ fn layout_backwards_time_and_bad_robot_states_are_rejected_and_counted() {
             .rejection,
         Some(Rejection::Backwards)
     );
+
+    let out = servo.step(&Inputs {
+        sample: &older,
+        robot: &robot,
+    });
+    assert!(out.halt && out.state == ServoState::Halted && out.twist.v.norm() == 0.0);
 
     let mut bad_robot = robot;
     bad_robot.camera_in_world.orientation_wxyz = [2.0, 0.0, 0.0, 0.0];
@@ -80,18 +78,32 @@ fn layout_backwards_time_and_bad_robot_states_are_rejected_and_counted() {
                 robot: &robot
             })
             .rejection,
+        Some(Rejection::SheetCount)
+    );
+
+    let mut over = sample.clone();
+    over.sheets[0].point_count = ipc_types::MAX_POINTS as u32 + 1;
+    assert_eq!(
+        servo
+            .step(&Inputs {
+                sample: &over,
+                robot: &robot
+            })
+            .rejection,
         Some(Rejection::Capacity)
     );
 
     let c = servo.counters();
     assert_eq!(
         (
-            c.rejected_layout,
             c.rejected_backwards,
             c.rejected_robot_state,
-            c.rejected_capacity
+            c.rejected_sheet_count,
+            c.rejected_capacity,
+            c.rejected_samples(),
         ),
-        (1, 1, 1, 1)
+        (2, 1, 1, 1, 5),
+        "each cause under its own counter"
     );
     // Good input again: servoing resumes by itself.
     let out = servo.step(&Inputs {
@@ -167,4 +179,63 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
         "on time again: servoing resumes"
     );
     assert!(!c.is_halt());
+}
+
+#[test]
+fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
+    let ns = unique_namespace("layout");
+    let s = scenario("workcell");
+    let ports = Ports::open(&ns).unwrap();
+    let feeder = Feeder::new(&ns);
+    let node = reach_rt::ipc::node("layout-probe").unwrap();
+    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(64)
+        .create()
+        .unwrap();
+    let shared = Arc::new(Shared::default());
+    let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
+    let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
+    let mut control = ControlLoop::new(servo, 0.05, 5, Arc::clone(&shared), events);
+    let mut sim = Simulator::new(s).unwrap();
+    let mut tick = |foreign: bool, sim: &mut Simulator| {
+        feeder.publish_with(sim, |x| {
+            if foreign {
+                x.header.layout_version = LAYOUT_VERSION + 1;
+            }
+        });
+        sim.advance();
+        let wake = monotonic_ns();
+        let state = control.tick(
+            &ports,
+            TickTiming {
+                wake_ns: wake,
+                deadline_ns: wake,
+                period_ns: 1_000_000,
+                by_deadline: true,
+            },
+        );
+        let mut last = None;
+        while let Ok(Some(x)) = status.receive() {
+            last = Some(*x.payload());
+        }
+        (state, last.expect("one status per tick"))
+    };
+    for _ in 0..5 {
+        assert_eq!(tick(false, &mut sim).0, ServoState::Servoing);
+    }
+    let (state, st) = tick(true, &mut sim);
+    assert_eq!(state, ServoState::Halted, "a foreign layout halts");
+    assert_eq!(st.twist_in_camera.linear_m_s, [0.0; 3]);
+    assert_eq!(
+        (st.counters.rejected_layout, st.counters.samples_used),
+        (1, 5),
+        "counted under its own cause, never stepped"
+    );
+    assert_eq!(
+        tick(false, &mut sim).0,
+        ServoState::Servoing,
+        "and it resumes"
+    );
 }

@@ -9,6 +9,7 @@
 use crate::linalg::damped_pinv;
 use ipc_types::MAX_SHEETS;
 use nalgebra::{SMatrix, SVector, Vector3, Vector6};
+use reach_config::{ConfigError, in_range, in_range_open_low};
 
 /// Features: (θ, ρ) per sheet, then τ.
 pub const FEATURES: usize = 2 * MAX_SHEETS + 1;
@@ -197,6 +198,35 @@ pub struct KfConfig {
     pub tau_variance: f64,
     /// Updates are skipped when |Δx| is below this (no information).
     pub min_motion: f64,
+}
+
+impl KfConfig {
+    /// Checks every key under `key` (e.g. `servo.kfconfig`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        let kf = self;
+        in_range_open_low(
+            &format!("{key}.initial_variance"),
+            kf.initial_variance,
+            0.0,
+            1e12,
+        )?;
+        in_range(
+            &format!("{key}.process_variance"),
+            kf.process_variance,
+            0.0,
+            1e12,
+        )?;
+        in_range_open_low(
+            &format!("{key}.theta_variance"),
+            kf.theta_variance,
+            0.0,
+            1e12,
+        )?;
+        in_range_open_low(&format!("{key}.rho_variance"), kf.rho_variance, 0.0, 1e12)?;
+        in_range_open_low(&format!("{key}.tau_variance"), kf.tau_variance, 0.0, 1e12)?;
+        in_range(&format!("{key}.min_motion"), kf.min_motion, 0.0, 1.0)?;
+        Ok(())
+    }
 }
 
 impl Default for KfConfig {

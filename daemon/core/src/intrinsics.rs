@@ -16,6 +16,7 @@ use crate::camera::Intrinsics;
 use crate::geometry::{ImageLine, line_gradient, wrap_angle};
 use crate::sheet::LightSheet;
 use nalgebra::{Matrix2, Matrix2x4, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
 
 /// ∂ℓ_p/∂σ at fixed ℓ_n, one column per (α_u, α_v, u0, v0).
 fn dlp_dsigma(k: &Intrinsics, ln: &Vector3<f64>) -> SMatrix<f64, 3, 4> {
@@ -79,6 +80,56 @@ pub struct EkfConfig {
     /// near-identical poses the problem is underdetermined and the first
     /// step would jump to the edge of the prior.
     pub min_measurements: u64,
+}
+
+impl EkfConfig {
+    /// Checks every key under `key` (e.g. `servo.ekfconfig`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        let e = self;
+        in_range_open_low(
+            &format!("{key}.initial_fraction"),
+            e.initial_fraction,
+            0.0,
+            1.0,
+        )?;
+        in_range_open_low(
+            &format!("{key}.initial_angle_rad"),
+            e.initial_angle_rad,
+            0.0,
+            3.0,
+        )?;
+        in_range_open_low(
+            &format!("{key}.initial_offset_fraction"),
+            e.initial_offset_fraction,
+            0.0,
+            10.0,
+        )?;
+        in_range_open_low(&format!("{key}.min_theta_rad"), e.min_theta_rad, 0.0, 1.0)?;
+        in_range_open_low(&format!("{key}.min_rho_px"), e.min_rho_px, 0.0, 1e3)?;
+        in_range_open_low(&format!("{key}.gate_chi2"), e.gate_chi2, 0.0, 1e6)?;
+        in_range_open_low(&format!("{key}.keyframe_m"), e.keyframe_m, 0.0, 10.0)?;
+        in_range_open_low(&format!("{key}.keyframe_rad"), e.keyframe_rad, 0.0, 3.0)?;
+        in_range_open_low(
+            &format!("{key}.converged_fraction"),
+            e.converged_fraction,
+            0.0,
+            1.0,
+        )?;
+        in_range(
+            &format!("{key}.max_acquire_s"),
+            e.max_acquire_s,
+            0.0,
+            3600.0,
+        )?;
+        count_in_range(
+            &format!("{key}.min_measurements"),
+            e.min_measurements as usize,
+            1,
+            2 * crate::intrinsics::WINDOW,
+        )?;
+        count_in_range(&format!("{key}.iterations"), e.iterations, 1, 20)?;
+        Ok(())
+    }
 }
 
 impl Default for EkfConfig {

@@ -10,6 +10,7 @@
 //! the prior) is kept.
 
 use nalgebra::{Matrix3, SymmetricEigen, UnitQuaternion, Vector3};
+use reach_config::{ConfigError, in_range_open_low};
 
 /// Tuning of the normal estimator.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -19,6 +20,25 @@ pub struct NormalConfig {
     pub forget_time_s: f64,
     /// λ₂/λ₃ at or above which the normal counts as observed.
     pub observability_threshold: f64,
+}
+
+impl NormalConfig {
+    /// Checks every key under `key` (e.g. `servo.normalconfig`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        in_range_open_low(
+            &format!("{key}.forget_time_s"),
+            self.forget_time_s,
+            0.0,
+            1e6,
+        )?;
+        in_range_open_low(
+            &format!("{key}.observability_threshold"),
+            self.observability_threshold,
+            0.0,
+            1.0,
+        )?;
+        Ok(())
+    }
 }
 
 impl Default for NormalConfig {

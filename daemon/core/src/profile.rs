@@ -19,6 +19,7 @@
 use crate::geometry::{ImageLine, wrap_angle};
 use ipc_types::{MAX_POINTS, StripePoint};
 use nalgebra::{Matrix2, Vector2};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
 
 /// Most segments one profile may split into.
 pub const MAX_SEGMENTS: usize = 16;
@@ -42,6 +43,46 @@ pub struct ProfileConfig {
     pub gate_rho_px: f64,
     /// Assumed peak noise, a floor for the covariance.
     pub noise_floor_px: f64,
+}
+
+impl ProfileConfig {
+    /// Checks every key under `key` (e.g. `servo.profileconfig`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        let p = self;
+        in_range_open_low(
+            &format!("{key}.split_threshold_px"),
+            p.split_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low(
+            &format!("{key}.inlier_threshold_px"),
+            p.inlier_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        in_range_open_low(
+            &format!("{key}.outlier_threshold_px"),
+            p.outlier_threshold_px,
+            0.0,
+            1e3,
+        )?;
+        count_in_range(
+            &format!("{key}.min_segment_points"),
+            p.min_segment_points,
+            2,
+            MAX_POINTS,
+        )?;
+        in_range_open_low(&format!("{key}.gate_theta_rad"), p.gate_theta_rad, 0.0, 4.0)?;
+        in_range_open_low(&format!("{key}.gate_rho_px"), p.gate_rho_px, 0.0, 1e6)?;
+        in_range(
+            &format!("{key}.noise_floor_px"),
+            p.noise_floor_px,
+            0.0,
+            100.0,
+        )?;
+        Ok(())
+    }
 }
 
 impl Default for ProfileConfig {

@@ -20,8 +20,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, RobotState, ServoState,
-    ServoStatus, StripeSample, Twist, TwistCommand, service as leaf,
+    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, LAYOUT_VERSION,
+    RobotState, ServoState, ServoStatus, StripeSample, Twist, TwistCommand, service as leaf,
 };
 use reach_core::servo::{Inputs, Output, Rejection, Servo};
 use std::sync::Arc;
@@ -323,7 +323,22 @@ impl ControlLoop {
                 self.event(Event::Rejected(Rejection::Repeated));
             }
         }
-        if let Some(sample) = newest.as_ref().filter(|_| self.have_robot && !repeated) {
+        // Another layout cannot open the typed services at all; a header
+        // that says otherwise is refused here, before the servo sees it.
+        let foreign = newest.as_ref().is_some_and(|s| {
+            s.header.layout_version != LAYOUT_VERSION
+                || (self.have_robot && self.robot.header.layout_version != LAYOUT_VERSION)
+        });
+        if foreign && !repeated {
+            Rejection::Layout.count(&mut self.counters);
+            self.event(Event::Rejected(Rejection::Layout));
+            self.last_arrival_ns = Some(timing.wake_ns);
+            self.last_output = Some(Output::refused(Rejection::Layout, *self.servo.report()));
+        }
+        if let Some(sample) = newest
+            .as_ref()
+            .filter(|_| self.have_robot && !repeated && !foreign)
+        {
             self.last_arrival_ns = Some(timing.wake_ns);
             self.last_sample = Some((sample.header.seq, sample.header.stamp_ns));
             if !timing.by_deadline {
@@ -462,19 +477,20 @@ impl ControlLoop {
         status.twist_in_camera = command.twist_in_camera;
         status.step_ns = self.last_step_ns;
         status.late_ns = late_ns;
-        let servo_counters = self.servo.counters();
+        // The servo counts what it judges; the loop what the transport
+        // shows (layout, repeats) and its own timing.
+        let l = &self.counters;
         status.counters = Counters {
-            samples_used: servo_counters.samples_used,
-            rejected_non_finite: servo_counters.rejected_non_finite,
-            rejected_capacity: servo_counters.rejected_capacity,
-            rejected_backwards: servo_counters.rejected_backwards,
-            rejected_layout: servo_counters.rejected_layout,
-            rejected_profile: servo_counters.rejected_profile,
-            rejected_robot_state: servo_counters.rejected_robot_state,
-            rejected_repeated: self.counters.rejected_repeated,
+            ticks: l.ticks,
+            stale_ticks: l.stale_ticks,
+            deadline_misses: l.deadline_misses,
+            halts: l.halts,
+            publish_failures: l.publish_failures,
+            rejected_layout: l.rejected_layout,
+            rejected_repeated: l.rejected_repeated,
             loop_heap_allocations: crate::pool_alloc::heap_allocations_in_loop(),
             loop_pool_allocations: crate::pool_alloc::pool_allocations(),
-            ..self.counters
+            ..*self.servo.counters()
         };
         let sent = ports
             .status

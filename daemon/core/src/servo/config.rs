@@ -1,0 +1,463 @@
+//! The `[servo]` table of reachd's config (method.md §2–8 name what each
+//! key sets): the head, the goal, the gains and limits, and the settings of
+//! every stage. Each sub-config validates itself next to its type; a bad
+//! value is reported with its full key and range.
+
+use crate::camera::Intrinsics;
+use crate::control::{ControllerKind, IbvsVariant, KfConfig};
+use crate::normal::NormalConfig;
+use crate::profile::ProfileConfig;
+use crate::sheet::LightSheet;
+use ipc_types::MAX_SHEETS;
+use nalgebra::Vector3;
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
+
+/// One light sheet of the head, by calibration or by plane.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct SheetConfig {
+    /// Plane normal n_s in the camera frame (with `z0_m`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normal: Option<[f64; 3]>,
+    /// Plane offset z0, metres (with `normal`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub z0_m: Option<f64>,
+    /// The paper's calibration (eq. 5): disparity angle α, radians.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha_rad: Option<f64>,
+    /// Tilt β, radians.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub beta_rad: Option<f64>,
+    /// Baseline y0, metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baseline_m: Option<f64>,
+}
+
+impl SheetConfig {
+    /// The sheet `n_sᵀP = z0`.
+    #[must_use]
+    pub const fn plane(normal: [f64; 3], z0_m: f64) -> Self {
+        Self {
+            normal: Some(normal),
+            z0_m: Some(z0_m),
+            alpha_rad: None,
+            beta_rad: None,
+            baseline_m: None,
+        }
+    }
+
+    /// Validates and builds the sheet; `key` is this entry's dotted key.
+    pub fn build(&self, key: &str) -> Result<LightSheet, ConfigError> {
+        let sheet = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
+            (Some(n), Some(z0), None, None) => LightSheet {
+                normal: Vector3::from(n),
+                z0,
+            },
+            (None, None, Some(alpha), Some(y0)) => {
+                in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.57)?;
+                in_range_open_low(&format!("{key}.baseline_m"), y0, 0.0, 10.0)?;
+                let beta = self.beta_rad.unwrap_or(0.0);
+                in_range(&format!("{key}.beta_rad"), beta, -1.5, 1.5)?;
+                LightSheet::from_calibration(alpha, beta, y0)
+            }
+            _ => {
+                return Err(ConfigError::new(
+                    key,
+                    "give either `normal` and `z0_m`, or `alpha_rad`, `baseline_m` (and optionally `beta_rad`)",
+                ));
+            }
+        };
+        if !sheet.is_valid() {
+            return Err(ConfigError::new(
+                key,
+                "the sheet needs a finite non-zero normal and z0_m > 0",
+            ));
+        }
+        Ok(sheet)
+    }
+}
+
+/// The goal as a user teaches it: desired stripe features and distance.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GoalConfig {
+    /// Goal face distance r*, metres.
+    pub distance_m: f64,
+    /// τ*, normally 1.
+    #[serde(default = "one")]
+    pub tau: f64,
+    /// (θ*, ρ*) per sheet, radians and pixels.
+    pub features: Vec<[f64; 2]>,
+}
+
+impl GoalConfig {
+    /// Checks every key under `key`; `sheets` features are needed.
+    pub fn validate(&self, key: &str, sheets: usize) -> Result<(), ConfigError> {
+        in_range_open_low(&format!("{key}.distance_m"), self.distance_m, 0.0, 100.0)?;
+        in_range_open_low(&format!("{key}.tau"), self.tau, 0.0, 100.0)?;
+        if self.features.len() != sheets {
+            return Err(ConfigError::new(
+                format!("{key}.features"),
+                format!(
+                    "needs one [theta_rad, rho_px] per sheet: {} sheets, {} given",
+                    sheets,
+                    self.features.len()
+                ),
+            ));
+        }
+        for (i, f) in self.features.iter().enumerate() {
+            in_range(
+                &format!("{key}.features[{i}][0]"),
+                f[0],
+                -core::f64::consts::PI,
+                core::f64::consts::PI,
+            )?;
+            in_range(&format!("{key}.features[{i}][1]"), f[1], 0.0, 1e6)?;
+        }
+        Ok(())
+    }
+}
+
+const fn one() -> f64 {
+    1.0
+}
+
+/// Gains, per second.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gains {
+    /// λ_t (also IBVS's λ).
+    pub translation_per_s: f64,
+    /// λ_r.
+    pub rotation_per_s: f64,
+}
+
+impl Gains {
+    /// Checks every key under `key`.
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        in_range_open_low(
+            &format!("{key}.translation_per_s"),
+            self.translation_per_s,
+            0.0,
+            1000.0,
+        )?;
+        in_range_open_low(
+            &format!("{key}.rotation_per_s"),
+            self.rotation_per_s,
+            0.0,
+            1000.0,
+        )?;
+        Ok(())
+    }
+}
+
+/// The roll excitation while the normal is not yet observable (one sheet).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AcquireConfig {
+    /// Roll amplitude about the optical axis, radians.
+    pub amplitude_rad: f64,
+    /// Roll frequency, Hz.
+    pub rate_hz: f64,
+    /// Tilt amplitude about x and y while self-calibrating (`ekf`), radians.
+    pub tilt_amplitude_rad: f64,
+}
+
+impl AcquireConfig {
+    /// Checks every key under `key` (e.g. `servo.acquire`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        in_range(
+            &format!("{key}.amplitude_rad"),
+            self.amplitude_rad,
+            0.0,
+            0.5,
+        )?;
+        in_range_open_low(&format!("{key}.rate_hz"), self.rate_hz, 0.0, 50.0)?;
+        in_range(
+            &format!("{key}.tilt_amplitude_rad"),
+            self.tilt_amplitude_rad,
+            0.0,
+            0.3,
+        )?;
+        Ok(())
+    }
+}
+
+impl Default for AcquireConfig {
+    fn default() -> Self {
+        Self {
+            amplitude_rad: 5f64.to_radians(),
+            rate_hz: 0.5,
+            tilt_amplitude_rad: 3f64.to_radians(),
+        }
+    }
+}
+
+/// When the daemon calls the task converged.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ToleranceConfig {
+    /// |τ − τ*| below this fraction of |τ0 − τ*| (method.md §8).
+    pub tau_fraction: f64,
+    /// |θ − θ*| per sheet, radians.
+    pub theta_rad: f64,
+    /// |ρ − ρ*| per sheet, pixels.
+    pub rho_px: f64,
+    /// Consecutive samples inside the tolerance before Converged.
+    pub hold_samples: usize,
+}
+
+impl ToleranceConfig {
+    /// Checks every key under `key` (e.g. `servo.tolerance`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        in_range_open_low(&format!("{key}.tau_fraction"), self.tau_fraction, 0.0, 1.0)?;
+        in_range_open_low(&format!("{key}.theta_rad"), self.theta_rad, 0.0, 1.0)?;
+        in_range_open_low(&format!("{key}.rho_px"), self.rho_px, 0.0, 1e4)?;
+        count_in_range(
+            &format!("{key}.hold_samples"),
+            self.hold_samples,
+            1,
+            1_000_000,
+        )?;
+        Ok(())
+    }
+}
+
+impl Default for ToleranceConfig {
+    fn default() -> Self {
+        Self {
+            tau_fraction: 0.02,
+            theta_rad: 0.5f64.to_radians(),
+            rho_px: 1.0,
+            hold_samples: 50,
+        }
+    }
+}
+
+/// What the quaternion law's rotation servoes (method.md §5.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RotationError {
+    /// The paper's literal law: ω = J_ω⁺(−λ_r (L − L*) − J_v v). While τ ≠ τ*
+    /// part of L − L* is caused by the distance alone, and the law turns the
+    /// camera to chase it; on a triangulating head (ρ is mostly range) this
+    /// asks for large rotations and can lose the stripe.
+    Paper,
+    /// The same law on the range-compensated error: the model's distance-only
+    /// offset L(n̂, r) − L(n̂, r*) is removed from L − L*, and J_ω is taken at
+    /// r*; the translation term then cancels exactly. At τ = τ* it is the
+    /// paper's law; before, rotation servoes only the orientation.
+    RangeCompensated,
+}
+
+/// How the servo knows the camera intrinsics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum IntrinsicsMode {
+    /// The configured intrinsics are the truth.
+    Known,
+    /// The paper's adaptive law (method.md §6.1): σ̂ integrated from the σ̇
+    /// solved jointly with ω; quaternion controller only.
+    Paper,
+    /// Self-calibration of σ and the face in the world from the robot poses
+    /// and the pixel lines (method.md §6.2; a sliding-window Gauss–Newton).
+    Ekf,
+}
+
+impl IntrinsicsMode {
+    /// Name as used on the command line and in reports.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Known => "known",
+            Self::Paper => "paper",
+            Self::Ekf => "ekf",
+        }
+    }
+
+    /// Every mode.
+    pub const ALL: [Self; 3] = [Self::Known, Self::Paper, Self::Ekf];
+}
+
+impl core::str::FromStr for IntrinsicsMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("`{s}` is not one of: known, paper, ekf"))
+    }
+}
+
+/// Everything `Servo` needs; the `[servo]` table of reachd's config.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServoConfig {
+    /// The control law.
+    pub controller: ControllerKind,
+    /// Where IBVS evaluates its interaction matrix.
+    #[serde(default = "desired")]
+    pub ibvs_variant: IbvsVariant,
+    /// How intrinsics are obtained.
+    #[serde(default = "known")]
+    pub intrinsics_mode: IntrinsicsMode,
+    /// The intrinsics (α_u, α_v, u0, v0) the servo is told, pixels.
+    pub intrinsics: [f64; 4],
+    /// The light sheets, in sensor order.
+    pub sheets: Vec<SheetConfig>,
+    /// The goal.
+    pub goal: GoalConfig,
+    /// Gains.
+    pub gains: Gains,
+    /// |v| limit, m/s (`inf`: none).
+    pub v_max_m_s: f64,
+    /// |ω| limit, rad/s (`inf`: none).
+    pub w_max_rad_s: f64,
+    /// What the quaternion law's rotation servoes.
+    #[serde(default = "range_compensated")]
+    pub rotation_error: RotationError,
+    /// Relative damping μ of the pseudo-inverses.
+    #[serde(default = "default_damping")]
+    pub damping: f64,
+    /// Stripe points farther than this are ignored, metres.
+    #[serde(default = "default_range")]
+    pub max_range_m: f64,
+    /// Seed for the face normal in the world frame (e.g. the previous run's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normal_prior_in_world: Option<[f64; 3]>,
+    /// Roll excitation.
+    #[serde(default)]
+    pub acquire: AcquireConfig,
+    /// Convergence tolerance.
+    #[serde(default)]
+    pub tolerance: ToleranceConfig,
+    /// Profile processing.
+    #[serde(default)]
+    pub profile: ProfileConfig,
+    /// Normal estimation.
+    #[serde(default)]
+    pub normal: NormalConfig,
+    /// Kalman-filter Jacobian (ibvs-kf).
+    #[serde(default)]
+    pub kf: KfConfig,
+    /// σ̂ stays within nominal × (1 ± this) (u0, v0: ± this × focal length).
+    #[serde(default = "default_bounds")]
+    pub intrinsics_bound_fraction: f64,
+    /// Self-calibration (`intrinsics_mode = "ekf"`).
+    #[serde(default)]
+    pub ekf: crate::intrinsics::EkfConfig,
+}
+
+const fn default_bounds() -> f64 {
+    0.5
+}
+
+const fn desired() -> IbvsVariant {
+    IbvsVariant::Desired
+}
+const fn range_compensated() -> RotationError {
+    RotationError::RangeCompensated
+}
+const fn known() -> IntrinsicsMode {
+    IntrinsicsMode::Known
+}
+const fn default_damping() -> f64 {
+    1e-4
+}
+const fn default_range() -> f64 {
+    100.0
+}
+
+impl ServoConfig {
+    /// method.md §7 `workcell`, given both sheets' goal features.
+    #[must_use]
+    pub fn workcell(goal_features: Vec<[f64; 2]>) -> Self {
+        let sheets = [
+            LightSheet::crossing_axis(0.05, 0.3, false),
+            LightSheet::crossing_axis(0.05, 0.3, true),
+        ]
+        .iter()
+        .take(goal_features.len())
+        .map(|s| SheetConfig::plane(s.normal.into(), s.z0))
+        .collect();
+        Self {
+            controller: ControllerKind::Quaternion,
+            ibvs_variant: IbvsVariant::Desired,
+            intrinsics_mode: IntrinsicsMode::Known,
+            intrinsics: [600.0, 600.0, 320.0, 240.0],
+            sheets,
+            goal: GoalConfig {
+                distance_m: 0.25,
+                tau: 1.0,
+                features: goal_features,
+            },
+            gains: Gains {
+                translation_per_s: 0.5,
+                rotation_per_s: 0.5,
+            },
+            v_max_m_s: 0.25,
+            w_max_rad_s: 1.0,
+            rotation_error: RotationError::RangeCompensated,
+            damping: default_damping(),
+            max_range_m: 5.0,
+            normal_prior_in_world: None,
+            acquire: AcquireConfig::default(),
+            tolerance: ToleranceConfig::default(),
+            profile: ProfileConfig::default(),
+            normal: NormalConfig::default(),
+            kf: KfConfig::default(),
+            intrinsics_bound_fraction: default_bounds(),
+            ekf: crate::intrinsics::EkfConfig::default(),
+        }
+    }
+
+    /// Checks every key; the error names the first bad one (under `prefix`).
+    pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        let k = |name: &str| format!("{prefix}.{name}");
+        let intr = Intrinsics::from_array(self.intrinsics);
+        in_range_open_low(&k("intrinsics[0]"), intr.alpha_u, 0.0, 1e6)?;
+        in_range_open_low(&k("intrinsics[1]"), intr.alpha_v, 0.0, 1e6)?;
+        in_range(&k("intrinsics[2]"), intr.u0, -1e6, 1e6)?;
+        in_range(&k("intrinsics[3]"), intr.v0, -1e6, 1e6)?;
+        count_in_range(&k("sheets (count)"), self.sheets.len(), 1, MAX_SHEETS)?;
+        for (i, s) in self.sheets.iter().enumerate() {
+            s.build(&format!("{prefix}.sheets[{i}]"))?;
+        }
+        self.goal.validate(&k("goal"), self.sheets.len())?;
+        self.gains.validate(&k("gains"))?;
+        positive_or_inf(&k("v_max_m_s"), self.v_max_m_s)?;
+        positive_or_inf(&k("w_max_rad_s"), self.w_max_rad_s)?;
+        in_range(&k("damping"), self.damping, 0.0, 1.0)?;
+        in_range_open_low(&k("max_range_m"), self.max_range_m, 0.0, 1e4)?;
+        if let Some(n) = self.normal_prior_in_world
+            && !(n.iter().all(|c| c.is_finite()) && Vector3::from(n).norm() > 1e-9)
+        {
+            return Err(ConfigError::new(
+                k("normal_prior_in_world"),
+                "must be a finite non-zero vector",
+            ));
+        }
+        self.acquire.validate(&k("acquire"))?;
+        self.tolerance.validate(&k("tolerance"))?;
+        self.profile.validate(&k("profile"))?;
+        self.normal.validate(&k("normal"))?;
+        self.kf.validate(&k("kf"))?;
+        in_range_open_low(
+            &k("intrinsics_bound_fraction"),
+            self.intrinsics_bound_fraction,
+            0.0,
+            0.95,
+        )?;
+        if self.intrinsics_mode == IntrinsicsMode::Paper
+            && self.controller != ControllerKind::Quaternion
+        {
+            return Err(ConfigError::new(
+                k("intrinsics_mode"),
+                "`paper` (the adaptive law) exists for the quaternion controller only; use `known` or `ekf`",
+            ));
+        }
+        self.ekf.validate(&k("ekf"))?;
+        Ok(())
+    }
+}

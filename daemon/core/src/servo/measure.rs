@@ -1,0 +1,181 @@
+//! Stage 1, measure (method.md §2–3): check the sample and the robot state,
+//! fit each sheet's grasping-face stripe line, and turn the lines into
+//! features, normalised lines, 3D stripe directions and the mean stripe
+//! point per sheet.
+
+use super::Rejection;
+use crate::camera::Intrinsics;
+use crate::control::LineFeatures;
+use crate::geometry::{ImageLine, quaternion_from_wxyz};
+use crate::profile::{LineFit, ProfileConfig, ProfileError, ProfileProcessor, all_finite};
+use crate::sheet::LightSheet;
+use ipc_types::{MAX_SHEETS, RobotState, StripeSample};
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// What one sample shows, per sheet (first `sheet_count` entries valid).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Measurement {
+    /// Pixel (θ, ρ) per sheet.
+    pub features: LineFeatures,
+    /// The lines in normalised coordinates, under the intrinsics in use.
+    pub lines_n: [ImageLine; MAX_SHEETS],
+    /// Unit 3D stripe directions (camera frame).
+    pub directions: [Vector3<f64>; MAX_SHEETS],
+    /// Mean reverse-projected stripe point; NaN when no pixel reverse-projects.
+    pub mean_points: [Vector3<f64>; MAX_SHEETS],
+}
+
+impl Measurement {
+    /// Whether sheet `s` has a reverse-projected mean point.
+    pub fn has_point(&self, s: usize) -> bool {
+        self.mean_points[s].iter().all(|c| c.is_finite())
+    }
+}
+
+/// The head and the per-sheet profile processors.
+#[derive(Debug, Clone)]
+pub(super) struct Measurer {
+    pub sheets: [LightSheet; MAX_SHEETS],
+    pub sheet_count: usize,
+    max_range_m: f64,
+    processors: [ProfileProcessor; MAX_SHEETS],
+    /// Sim time of the last sample used, ns.
+    pub last_time_ns: Option<u64>,
+}
+
+impl Measurer {
+    pub fn new(
+        sheets: [LightSheet; MAX_SHEETS],
+        sheet_count: usize,
+        max_range_m: f64,
+        profile: ProfileConfig,
+    ) -> Self {
+        Self {
+            sheets,
+            sheet_count,
+            max_range_m,
+            processors: core::array::from_fn(|_| ProfileProcessor::new(profile)),
+            last_time_ns: None,
+        }
+    }
+
+    /// Checks what the transport cannot: counts, finiteness, time order and
+    /// a usable robot pose. Returns the camera orientation R_WC.
+    pub fn check(
+        &self,
+        sample: &StripeSample,
+        robot: &RobotState,
+    ) -> Result<UnitQuaternion<f64>, Rejection> {
+        if sample.sheet_count as usize != self.sheet_count {
+            return Err(Rejection::SheetCount);
+        }
+        for profile in &sample.sheets[..self.sheet_count] {
+            let points = profile.points().ok_or(Rejection::Capacity)?;
+            if !all_finite(points) {
+                return Err(Rejection::NonFinite);
+            }
+        }
+        if self
+            .last_time_ns
+            .is_some_and(|t| sample.header.sim_time_ns < t)
+        {
+            return Err(Rejection::Backwards);
+        }
+        let pose = &robot.camera_in_world;
+        let t = &robot.twist_in_camera;
+        let finite = pose
+            .position_m
+            .iter()
+            .chain(&t.linear_m_s)
+            .chain(&t.angular_rad_s)
+            .all(|c| c.is_finite());
+        match quaternion_from_wxyz(&pose.orientation_wxyz) {
+            Some(q) if finite => Ok(q),
+            _ => Err(Rejection::RobotState),
+        }
+    }
+
+    /// The grasping face's pixel line per sheet. A lost track is forgotten
+    /// so the next valid profile is acquired afresh, and Halted leaves by
+    /// itself when the stripe returns.
+    pub fn fit_lines(
+        &mut self,
+        sample: &StripeSample,
+    ) -> Result<[Option<LineFit>; MAX_SHEETS], Rejection> {
+        let mut fits = [None; MAX_SHEETS];
+        for s in 0..self.sheet_count {
+            let profile = &sample.sheets[s];
+            let points = &profile.points[..profile.point_count as usize];
+            match self.processors[s].process(points) {
+                Ok(fit) => fits[s] = Some(fit),
+                Err(e) => {
+                    if e == ProfileError::TrackLost {
+                        self.processors[s].reset_tracking();
+                    }
+                    return Err(Rejection::Profile(e));
+                }
+            }
+        }
+        Ok(fits)
+    }
+
+    /// Features, normalised lines, stripe directions and mean points under
+    /// the intrinsics `k`.
+    pub fn measure(
+        &self,
+        fits: &[Option<LineFit>; MAX_SHEETS],
+        k: &Intrinsics,
+    ) -> Result<Measurement, Rejection> {
+        let mut m = Measurement {
+            features: LineFeatures::zeros(),
+            lines_n: [ImageLine {
+                theta: 0.0,
+                rho: 0.0,
+            }; MAX_SHEETS],
+            directions: [Vector3::zeros(); MAX_SHEETS],
+            mean_points: [Vector3::zeros(); MAX_SHEETS],
+        };
+        // pixel_to_normalised with the divisions taken once per sample.
+        let (iu, iv) = (1.0 / k.alpha_u, 1.0 / k.alpha_v);
+        for s in 0..self.sheet_count {
+            let fit = fits[s].ok_or(Rejection::Profile(ProfileError::Degenerate))?;
+            m.features[2 * s] = fit.line.theta;
+            m.features[2 * s + 1] = fit.line.rho;
+            let line_n = k.line_to_normalised(&fit.line).ok_or(Rejection::Line)?;
+            m.lines_n[s] = line_n;
+            m.directions[s] = self.sheets[s].stripe_direction(&line_n);
+            let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+            for p in self.processors[s].tracked_points() {
+                let (mx, my) = ((p.x - k.u0) * iu, (p.y - k.v0) * iv);
+                if let Ok(point) = self.sheets[s].reverse_project(mx, my, self.max_range_m) {
+                    sum += point;
+                    count += 1;
+                }
+            }
+            // No pixel reverse-projects only when the intrinsics in use are far
+            // off on a grazing sheet; the distance then comes from the line.
+            m.mean_points[s] = if count == 0 {
+                Vector3::from_element(f64::NAN)
+            } else {
+                sum / count as f64
+            };
+        }
+        Ok(m)
+    }
+
+    /// The face distance r along `normal_c` (method.md §3): the mean over
+    /// sheets of n̂ᵀ P̄, or from the line where no point reverse-projects.
+    pub fn distance(&self, m: &Measurement, normal_c: &Vector3<f64>) -> Result<f64, Rejection> {
+        let mut distance = 0.0;
+        for s in 0..self.sheet_count {
+            distance += if m.has_point(s) {
+                normal_c.dot(&m.mean_points[s])
+            } else {
+                self.sheets[s]
+                    .distance_from_line(normal_c, &m.lines_n[s])
+                    .ok_or(Rejection::Distance)?
+            };
+        }
+        Ok(distance / self.sheet_count as f64)
+    }
+}

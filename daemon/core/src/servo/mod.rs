@@ -1,0 +1,552 @@
+//! The servo core's one entry point: `Servo::step` (method.md §2–5).
+//!
+//! One call per stripe sample, paired with the robot state the sample was
+//! taken at, as a pipeline of typed stages: measure (profiles → lines →
+//! features, points; `measure`) → estimate (normal, σ, distance; `sigma`)
+//! → mode (acquiring / servoing / converged; `mode`) → law (one type per
+//! controller; `law`, with the adaptive law as a wrapper) → guard
+//! (finite check, saturation) → bookkeeping. It is a pure function of its
+//! inputs and its own state: no clock, no I/O, no allocation after
+//! `Servo::new`. The daemon, the replay and the benchmarks all call exactly
+//! this function, so a recording replays bit for bit.
+
+mod config;
+mod law;
+mod measure;
+mod mode;
+mod sigma;
+
+pub use config::{
+    AcquireConfig, Gains, GoalConfig, IntrinsicsMode, RotationError, ServoConfig, SheetConfig,
+    ToleranceConfig,
+};
+
+use crate::camera::Intrinsics;
+use crate::control::{CameraTwist, ControllerKind, Interaction, LineFeatures, saturate};
+use crate::geometry::ImageLine;
+use crate::normal::NormalEstimator;
+use crate::profile::ProfileError;
+use crate::sheet::LightSheet;
+use ipc_types::{Counters, MAX_SHEETS, RobotState, ServoState, ServoStatus, StripeSample};
+use law::{IbvsLaw, KalmanIbvsLaw, Law, LawInputs, Model, QuaternionLaw};
+use measure::{Measurement, Measurer};
+use mode::{Convergence, Mode, acquisition_twist};
+use nalgebra::{UnitQuaternion, Vector3};
+use reach_config::ConfigError;
+use sigma::Sigma;
+
+/// One step's input: the newest stripe sample and the robot state it was taken at.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs<'a> {
+    /// The stripe sample.
+    pub sample: &'a StripeSample,
+    /// The robot's report for the same instant.
+    pub robot: &'a RobotState,
+}
+
+/// Why a sample was refused: one variant, and one counter, per cause.
+/// `Copy`: it reaches the hot path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Rejection {
+    /// NaN/Inf in a point.
+    #[error("non-finite point")]
+    NonFinite,
+    /// More points than a profile holds.
+    #[error("point count over capacity")]
+    Capacity,
+    /// A sheet count other than the configured head's.
+    #[error("sheet count not as configured")]
+    SheetCount,
+    /// The sample's time is older than the last accepted one.
+    #[error("timestamp went backwards")]
+    Backwards,
+    /// Written by another layout version (judged by the loop: a transport matter).
+    #[error("layout version mismatch")]
+    Layout,
+    /// The robot state is unusable (NaN, non-unit rotation).
+    #[error("robot state invalid")]
+    RobotState,
+    /// The profile gave no usable line.
+    #[error("profile: {0}")]
+    Profile(ProfileError),
+    /// A fitted line has no image in normalised coordinates under the
+    /// intrinsics in use.
+    #[error("stripe line not representable under the intrinsics in use")]
+    Line,
+    /// Neither the stripe points nor the line give a face distance.
+    #[error("no face distance from the stripe")]
+    Distance,
+    /// The stripe model (Jacobian) cannot be evaluated at the estimate.
+    #[error("degenerate stripe Jacobian")]
+    Jacobian,
+    /// The adaptive law could not be solved.
+    #[error("adaptive law failed")]
+    Adaptation,
+    /// The law produced a non-finite twist.
+    #[error("non-finite twist")]
+    Twist,
+    /// The sample's seq or stamp did not advance: an old sample republished
+    /// (judged by the loop, which owns the transport's seq and stamps).
+    #[error("sample repeated (seq or stamp did not advance)")]
+    Repeated,
+}
+
+impl Rejection {
+    /// Counts one rejection under its own cause.
+    pub const fn count(self, c: &mut Counters) {
+        let n = match self {
+            Self::NonFinite => &mut c.rejected_non_finite,
+            Self::Capacity => &mut c.rejected_capacity,
+            Self::SheetCount => &mut c.rejected_sheet_count,
+            Self::Backwards => &mut c.rejected_backwards,
+            Self::Layout => &mut c.rejected_layout,
+            Self::RobotState => &mut c.rejected_robot_state,
+            Self::Profile(ProfileError::TrackLost) => &mut c.rejected_track_lost,
+            Self::Profile(_) => &mut c.rejected_profile,
+            Self::Line => &mut c.rejected_line,
+            Self::Distance => &mut c.rejected_distance,
+            Self::Jacobian => &mut c.rejected_jacobian,
+            Self::Adaptation => &mut c.rejected_adaptation,
+            Self::Twist => &mut c.rejected_twist,
+            Self::Repeated => &mut c.rejected_repeated,
+        };
+        *n += 1;
+    }
+}
+
+/// What the servo knows after a step (for the status stream).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Report {
+    /// Sheets in use.
+    pub sheets: usize,
+    /// Measured pixel (θ, ρ) per sheet.
+    pub features: LineFeatures,
+    /// Goal (θ*, ρ*) per sheet.
+    pub features_goal: LineFeatures,
+    /// τ.
+    pub tau: f64,
+    /// τ*.
+    pub tau_goal: f64,
+    /// r, metres.
+    pub distance_m: f64,
+    /// Normal estimate, camera frame.
+    pub normal_in_camera: Vector3<f64>,
+    /// Normal estimate, world frame.
+    pub normal_in_world: Vector3<f64>,
+    /// λ₂/λ₃.
+    pub observability: f64,
+    /// cond of the Jacobian inverted this step.
+    pub cond: f64,
+    /// Intrinsics in use.
+    pub intrinsics: [f64; 4],
+    /// One-sigma of the intrinsics.
+    pub intrinsics_std: [f64; 4],
+}
+
+/// One step's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Output {
+    /// The twist to command (zero when halted).
+    pub twist: CameraTwist,
+    /// Stop: the twist is zero and must be held at rest.
+    pub halt: bool,
+    /// The state after this step.
+    pub state: ServoState,
+    /// Set when the sample was refused.
+    pub rejection: Option<Rejection>,
+    /// The servo's view after this step.
+    pub report: Report,
+}
+
+impl Output {
+    /// A refusal: zero twist, halt, Halted, with the servo's last report.
+    #[must_use]
+    pub fn refused(why: Rejection, report: Report) -> Self {
+        Self {
+            twist: CameraTwist::zero(),
+            halt: true,
+            state: ServoState::Halted,
+            rejection: Some(why),
+            report,
+        }
+    }
+
+    /// Copies the servo's part of the status (not counters or timing).
+    pub fn write_status(&self, status: &mut ServoStatus) {
+        let r = &self.report;
+        status.state = self.state as u32;
+        status.sheet_count = r.sheets as u32;
+        status.features.copy_from_slice(r.features.as_slice());
+        status
+            .features_goal
+            .copy_from_slice(r.features_goal.as_slice());
+        status.tau = r.tau;
+        status.tau_goal = r.tau_goal;
+        status.distance_m = r.distance_m;
+        status.normal_in_camera = r.normal_in_camera.into();
+        status.normal_in_world = r.normal_in_world.into();
+        status.observability = r.observability;
+        status.intrinsics = r.intrinsics;
+        status.intrinsics_std = r.intrinsics_std;
+        status.cond = r.cond;
+        status.twist_in_camera.linear_m_s = self.twist.v.into();
+        status.twist_in_camera.angular_rad_s = self.twist.w.into();
+    }
+}
+
+/// The servo: every stage's state, sized at construction.
+#[derive(Debug, Clone)]
+pub struct Servo {
+    measure: Measurer,
+    sigma: Sigma,
+    normal: NormalEstimator,
+    has_prior: bool,
+    law: Law,
+    goal: LineFeatures,
+    tau_goal: f64,
+    goal_distance_m: f64,
+    goal_interaction: Option<Interaction>,
+    gains: (f64, f64),
+    v_max: f64,
+    w_max: f64,
+    damping: f64,
+    acquire: AcquireConfig,
+    convergence: Convergence,
+    mode: Mode,
+    counters: Counters,
+    report: Report,
+}
+
+fn pixel_line(f: &[f64; 2]) -> ImageLine {
+    ImageLine {
+        theta: f[0],
+        rho: f[1],
+    }
+}
+
+impl Servo {
+    /// Builds the servo; every buffer is allocated here.
+    pub fn new(config: &ServoConfig) -> Result<Self, ConfigError> {
+        config.validate("servo")?;
+        let intrinsics = Intrinsics::from_array(config.intrinsics);
+        let mut sheets = [LightSheet {
+            normal: Vector3::z(),
+            z0: 1.0,
+        }; MAX_SHEETS];
+        for (i, s) in config.sheets.iter().enumerate() {
+            sheets[i] = s.build(&format!("servo.sheets[{i}]"))?;
+        }
+        let sheet_count = config.sheets.len();
+        let mut goal = LineFeatures::zeros();
+        let mut goal_pixel = [pixel_line(&[0.0, 0.0]); MAX_SHEETS];
+        let mut goal_normalised = goal_pixel;
+        for (i, f) in config.goal.features.iter().enumerate() {
+            goal[2 * i] = f[0];
+            goal[2 * i + 1] = f[1];
+            goal_pixel[i] = pixel_line(f);
+            goal_normalised[i] =
+                intrinsics
+                    .line_to_normalised(&goal_pixel[i])
+                    .ok_or_else(|| {
+                        ConfigError::new(
+                            format!("servo.goal.features[{i}]"),
+                            "not a valid image line",
+                        )
+                    })?;
+        }
+        let prior = config.normal_prior_in_world.map(Vector3::from);
+        let law = match config.controller {
+            ControllerKind::Quaternion => Law::Quaternion(QuaternionLaw {
+                rotation_error: config.rotation_error,
+            }),
+            ControllerKind::Ibvs => Law::Ibvs(IbvsLaw {
+                variant: config.ibvs_variant,
+            }),
+            ControllerKind::IbvsKf => Law::IbvsKf(KalmanIbvsLaw::new(config.kf)),
+        };
+        let mut servo = Self {
+            measure: Measurer::new(sheets, sheet_count, config.max_range_m, config.profile),
+            sigma: Sigma::new(
+                config.intrinsics_mode,
+                intrinsics,
+                config.intrinsics_bound_fraction,
+                config.ekf,
+                goal_pixel,
+                goal_normalised,
+                sheet_count,
+            ),
+            normal: NormalEstimator::new(config.normal, prior),
+            has_prior: prior.is_some(),
+            law,
+            goal,
+            tau_goal: config.goal.tau,
+            goal_distance_m: config.goal.distance_m,
+            goal_interaction: None,
+            gains: (config.gains.translation_per_s, config.gains.rotation_per_s),
+            v_max: config.v_max_m_s,
+            w_max: config.w_max_rad_s,
+            damping: config.damping,
+            acquire: config.acquire,
+            convergence: Convergence::new(config.tolerance),
+            mode: Mode::Waiting,
+            counters: Counters::default(),
+            report: Report::default(),
+        };
+        servo.report.sheets = sheet_count;
+        servo.report.features_goal = goal;
+        servo.report.tau_goal = config.goal.tau;
+        servo.report.intrinsics = config.intrinsics;
+        // With estimated intrinsics the nominal ones need not explain the
+        // goal features; the goal normal is then found once σ̂ is known.
+        let estimated = config.intrinsics_mode != IntrinsicsMode::Known;
+        let unexplained = || {
+            ConfigError::new(
+                "servo.goal.features",
+                "no face normal produces these goal features at this distance",
+            )
+        };
+        if sheet_count >= 2 {
+            // Two sheets fix the goal normal: the pair of roots that agree.
+            match servo.goal_normal(None) {
+                Some(n) => {
+                    servo.goal_interaction = Some(servo.model().interaction(
+                        &n,
+                        servo.goal_distance_m,
+                        servo.goal_distance_m,
+                    ));
+                }
+                None if estimated => {}
+                None => return Err(unexplained()),
+            }
+        } else if servo.goal_normal(Some(&Vector3::z())).is_none() && !estimated {
+            return Err(unexplained());
+        }
+        Ok(servo)
+    }
+
+    /// Rejection counters and samples used.
+    #[must_use]
+    pub const fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// The last report.
+    #[must_use]
+    pub const fn report(&self) -> &Report {
+        &self.report
+    }
+
+    /// The state a halt-free output would have now.
+    #[must_use]
+    pub const fn state(&self) -> ServoState {
+        match self.mode {
+            Mode::Waiting => ServoState::WaitingForSensor,
+            Mode::Acquiring { .. } => ServoState::Acquiring,
+            Mode::Servoing => ServoState::Servoing,
+            Mode::Converged => ServoState::Converged,
+        }
+    }
+
+    fn model(&self) -> Model<'_> {
+        Model {
+            sheets: &self.measure.sheets[..self.measure.sheet_count],
+            intrinsics: &self.sigma.intrinsics,
+        }
+    }
+
+    /// The goal face normal in the camera frame implied by the goal features.
+    /// With one sheet there are two roots; `hint` picks the nearer.
+    fn goal_normal(&self, hint: Option<&Vector3<f64>>) -> Option<Vector3<f64>> {
+        let (sheets, goal_lines) = (&self.measure.sheets, &self.sigma.goal_lines_normalised);
+        let roots0 = sheets[0].normals_for_line(&goal_lines[0], self.goal_distance_m)?;
+        if self.measure.sheet_count == 1 {
+            let h = hint?;
+            return roots0
+                .into_iter()
+                .min_by(|a, b| (a - h).norm().total_cmp(&(b - h).norm()));
+        }
+        let roots1 = sheets[1].normals_for_line(&goal_lines[1], self.goal_distance_m)?;
+        let mut best: Option<(f64, Vector3<f64>)> = None;
+        for a in &roots0 {
+            for b in &roots1 {
+                let d = (a - b).norm();
+                if best.is_none_or(|(bd, _)| d < bd) {
+                    best = Some((d, (a + b).normalize()));
+                }
+            }
+        }
+        best.filter(|(d, _)| *d < 0.05).map(|(_, n)| n)
+    }
+
+    fn reject(&mut self, why: Rejection) -> Output {
+        why.count(&mut self.counters);
+        Output::refused(why, self.report)
+    }
+
+    /// One control step for one stripe sample.
+    pub fn step(&mut self, inputs: &Inputs<'_>) -> Output {
+        match self.try_step(inputs) {
+            Ok(out) => out,
+            Err(why) => self.reject(why),
+        }
+    }
+
+    fn try_step(&mut self, inputs: &Inputs<'_>) -> Result<Output, Rejection> {
+        let (sample, robot) = (inputs.sample, inputs.robot);
+        // Measure.
+        let orientation = self.measure.check(sample, robot)?;
+        let fits = self.measure.fit_lines(sample)?;
+        let time_ns = sample.header.sim_time_ns;
+        let time_s = time_ns as f64 * 1e-9;
+        let previous_time_ns = self.measure.last_time_ns;
+        if self.sigma.mode == IntrinsicsMode::Ekf {
+            let sheets = &self.measure.sheets[..self.measure.sheet_count];
+            self.sigma.calibrate(sheets, &orientation, robot, &fits);
+            self.report.intrinsics_std = self.sigma.std;
+        }
+        let m = self.measure.measure(&fits, &self.sigma.intrinsics)?;
+        self.measure.last_time_ns = Some(time_ns);
+        self.counters.samples_used += 1;
+        self.report.features = m.features;
+
+        // Estimate the normal; acquire while it is not observable.
+        let Some((normal_w, observability)) = self.estimate_normal(&m, &orientation, robot, time_s)
+        else {
+            return Ok(self.acquiring(time_s));
+        };
+        let normal_c = orientation.inverse() * normal_w;
+        let distance = self.measure.distance(&m, &normal_c)?;
+        let tau = distance / self.goal_distance_m;
+        self.report.tau = tau;
+        self.report.distance_m = distance;
+        self.report.normal_in_camera = normal_c;
+        self.report.normal_in_world = normal_w;
+        self.report.observability = observability;
+
+        // The law, then the adaptive law around it.
+        self.ensure_goal_interaction(&normal_c);
+        let sheets = self.measure.sheet_count;
+        let x = LawInputs::at(
+            Model {
+                sheets: &self.measure.sheets[..sheets],
+                intrinsics: &self.sigma.intrinsics,
+            },
+            &m,
+            robot,
+            (normal_c, distance, tau),
+            self,
+            time_ns,
+        )?;
+        let line_error = x.line_error;
+        let out = self.law.twist(&x, sheets)?;
+        let (mut twist, cond) = if self.sigma.mode == IntrinsicsMode::Paper {
+            let dt = previous_time_ns.map_or(0.0, |p| time_ns.saturating_sub(p) as f64 * 1e-9);
+            self.sigma
+                .adapt(
+                    &out.twist,
+                    &out.error,
+                    &out.j_v,
+                    &out.j_w,
+                    &m.lines_n,
+                    self.gains.1,
+                    self.damping,
+                    dt,
+                )
+                .ok_or(Rejection::Adaptation)?
+        } else {
+            (out.twist, out.cond)
+        };
+        self.report.cond = cond;
+        self.report.intrinsics = self.sigma.intrinsics.to_array();
+
+        // Guard, then bookkeeping (method.md §8).
+        if !twist.is_finite() {
+            return Err(Rejection::Twist);
+        }
+        saturate(&mut twist, self.v_max, self.w_max);
+        self.mode = self
+            .convergence
+            .update(self.mode, tau, self.tau_goal, &line_error, sheets);
+        Ok(Output {
+            twist,
+            halt: false,
+            state: self.state(),
+            rejection: None,
+            report: self.report,
+        })
+    }
+
+    /// The face normal in the world and its observability, once usable
+    /// (observed, observed before, or given as a prior; and, when
+    /// self-calibrating, σ̂ accepted).
+    fn estimate_normal(
+        &mut self,
+        m: &Measurement,
+        orientation: &UnitQuaternion<f64>,
+        robot: &RobotState,
+        time_s: f64,
+    ) -> Option<(Vector3<f64>, f64)> {
+        let towards_face = if m.has_point(0) {
+            m.mean_points[0]
+        } else {
+            Vector3::z()
+        };
+        let sheets = self.measure.sheet_count;
+        let estimate =
+            self.normal
+                .update(time_s, orientation, &m.directions[..sheets], &towards_face);
+        self.report.observability = estimate.map_or(0.0, |e| e.observability);
+        let e = estimate.filter(|e| e.observed || self.normal.ever_observed() || self.has_prior)?;
+        if self.sigma.mode == IntrinsicsMode::Ekf {
+            // Self-calibration: seed it with the face seen through the nominal
+            // intrinsics, and keep acquiring until σ̂ has converged.
+            if self.sigma.calibration.is_none() {
+                let n_c = orientation.inverse() * e.normal_in_world;
+                let r = if m.has_point(0) {
+                    n_c.dot(&m.mean_points[0])
+                } else {
+                    self.measure.sheets[0]
+                        .distance_from_line(&n_c, &m.lines_n[0])
+                        .unwrap_or(self.goal_distance_m)
+                };
+                let centre = Vector3::from(robot.camera_in_world.position_m);
+                let offset = r.abs().max(1e-3) + e.normal_in_world.dot(&centre);
+                self.sigma.start_calibration(&e.normal_in_world, offset);
+            }
+            let since = self.mode.acquiring_since(time_s);
+            if self.sigma.calibrating(time_s - since) {
+                return None;
+            }
+        }
+        Some((e.normal_in_world, e.observability))
+    }
+
+    /// The acquisition output: roll (and tilt while self-calibrating).
+    fn acquiring(&mut self, time_s: f64) -> Output {
+        let since_s = self.mode.acquiring_since(time_s);
+        self.mode = Mode::Acquiring { since_s };
+        self.report.intrinsics = self.sigma.intrinsics.to_array();
+        let tilts = self.sigma.mode == IntrinsicsMode::Ekf;
+        let mut twist = acquisition_twist(&self.acquire, since_s, time_s, tilts);
+        saturate(&mut twist, self.v_max, self.w_max);
+        self.law.interrupt();
+        Output {
+            twist,
+            halt: false,
+            state: ServoState::Acquiring,
+            rejection: None,
+            report: self.report,
+        }
+    }
+
+    /// The interaction matrix at the goal, once (IBVS and its Kalman filter).
+    fn ensure_goal_interaction(&mut self, normal_c: &Vector3<f64>) {
+        if self.goal_interaction.is_none() {
+            let n_goal = self.goal_normal(Some(normal_c)).unwrap_or(*normal_c);
+            let l = self
+                .model()
+                .interaction(&n_goal, self.goal_distance_m, self.goal_distance_m);
+            self.goal_interaction = Some(l);
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! Stage 2b, the intrinsics σ = (α_u, α_v, u0, v0) in use (method.md §6):
+//! known, integrated by the paper's adaptive law (§6.1), or self-calibrated
+//! from keyframes of robot poses and pixel lines (§6.2). Owns what depends
+//! on σ̂: the goal lines in normalised coordinates.
+
+use super::config::IntrinsicsMode;
+use crate::camera::Intrinsics;
+use crate::control::{CameraTwist, LineFeatures, LineJacobian};
+use crate::geometry::ImageLine;
+use crate::intrinsics::{EkfConfig, IntrinsicsEkf, pixel_line_jacobians};
+use crate::linalg::damped_pinv;
+use crate::profile::LineFit;
+use crate::sheet::LightSheet;
+use ipc_types::{MAX_SHEETS, RobotState};
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// σ̂ and its estimator.
+#[derive(Debug, Clone)]
+pub(super) struct Sigma {
+    pub mode: IntrinsicsMode,
+    /// σ̂ in use.
+    pub intrinsics: Intrinsics,
+    nominal: Intrinsics,
+    bound: f64,
+    pub calibration: Option<IntrinsicsEkf>,
+    /// Self-calibration has been accepted (converged or timed out).
+    pub calibration_done: bool,
+    pub ekf_config: EkfConfig,
+    /// The goal lines as configured (pixels) and under σ̂ (normalised).
+    goal_pixel_lines: [ImageLine; MAX_SHEETS],
+    pub goal_lines_normalised: [ImageLine; MAX_SHEETS],
+    sheet_count: usize,
+    /// One-sigma of σ̂ (self-calibration).
+    pub std: [f64; 4],
+}
+
+impl Sigma {
+    pub fn new(
+        mode: IntrinsicsMode,
+        intrinsics: Intrinsics,
+        bound: f64,
+        ekf_config: EkfConfig,
+        goal_pixel_lines: [ImageLine; MAX_SHEETS],
+        goal_lines_normalised: [ImageLine; MAX_SHEETS],
+        sheet_count: usize,
+    ) -> Self {
+        Self {
+            mode,
+            intrinsics,
+            nominal: intrinsics,
+            bound,
+            calibration: None,
+            calibration_done: false,
+            ekf_config,
+            goal_pixel_lines,
+            goal_lines_normalised,
+            sheet_count,
+            std: [0.0; 4],
+        }
+    }
+
+    /// Keeps σ̂ inside nominal × (1 ± bound) (u0, v0: ± bound × focal
+    /// length) and refreshes the goal lines under it.
+    pub fn set(&mut self, k: Intrinsics) {
+        if !k.is_valid() {
+            return;
+        }
+        let (n, b) = (&self.nominal, self.bound);
+        let f = 0.5 * (n.alpha_u + n.alpha_v);
+        self.intrinsics = Intrinsics {
+            alpha_u: k
+                .alpha_u
+                .clamp(n.alpha_u * (1.0 - b), n.alpha_u * (1.0 + b)),
+            alpha_v: k
+                .alpha_v
+                .clamp(n.alpha_v * (1.0 - b), n.alpha_v * (1.0 + b)),
+            u0: k.u0.clamp(n.u0 - b * f, n.u0 + b * f),
+            v0: k.v0.clamp(n.v0 - b * f, n.v0 + b * f),
+        };
+        for s in 0..self.sheet_count {
+            if let Some(l) = self
+                .intrinsics
+                .line_to_normalised(&self.goal_pixel_lines[s])
+            {
+                self.goal_lines_normalised[s] = l;
+            }
+        }
+    }
+
+    /// Self-calibration on a keyframe: adds each sheet's pixel line, solves,
+    /// and adopts the new σ̂.
+    pub fn calibrate(
+        &mut self,
+        sheets: &[LightSheet],
+        orientation: &UnitQuaternion<f64>,
+        robot: &RobotState,
+        fits: &[Option<LineFit>; MAX_SHEETS],
+    ) {
+        let centre = Vector3::from(robot.camera_in_world.position_m);
+        let Some(cal) = self.calibration.as_mut() else {
+            return;
+        };
+        if !cal.is_keyframe(orientation, &centre) {
+            return;
+        }
+        for (sheet, fit) in sheets.iter().zip(fits) {
+            if let Some(fit) = fit {
+                let _ = cal.add(sheet, (orientation, &centre), &fit.line, &fit.covariance);
+            }
+        }
+        // While acquiring, the loop has time to spare: iterate more.
+        if self.calibration_done {
+            cal.solve();
+        } else {
+            cal.solve_n(3 * self.ekf_config.iterations);
+        }
+        let k = cal.intrinsics();
+        self.std = cal.intrinsics_std();
+        self.set(k);
+    }
+
+    /// Seeds self-calibration with the face seen through the nominal σ.
+    pub fn start_calibration(&mut self, normal_in_world: &Vector3<f64>, offset: f64) {
+        if self.calibration.is_none() {
+            self.calibration = Some(IntrinsicsEkf::new(
+                self.ekf_config,
+                &self.nominal,
+                normal_in_world,
+                offset,
+            ));
+        }
+    }
+
+    /// Whether self-calibration still holds the servo in Acquiring.
+    pub fn calibrating(&mut self, acquiring_for_s: f64) -> bool {
+        let converged = self
+            .calibration
+            .as_ref()
+            .is_some_and(IntrinsicsEkf::converged);
+        if !self.calibration_done && !converged && acquiring_for_s < self.ekf_config.max_acquire_s {
+            true
+        } else {
+            self.calibration_done = true;
+            false
+        }
+    }
+
+    /// The paper's adaptive law (eq. 38–42): (ω, σ̇) = N⁺ (−λ_r e − J_v v)
+    /// with N = (J_ω, μ); integrates σ̂ over `dt` within the plausible range.
+    pub fn adapt(
+        &mut self,
+        twist: &CameraTwist,
+        error: &LineFeatures,
+        j_v: &LineJacobian,
+        j_w: &LineJacobian,
+        lines_n: &[ImageLine; MAX_SHEETS],
+        lambda_r: f64,
+        damping: f64,
+        dt: f64,
+    ) -> Option<(CameraTwist, f64)> {
+        let mut n = nalgebra::SMatrix::<f64, { 2 * MAX_SHEETS }, 7>::zeros();
+        n.fixed_view_mut::<{ 2 * MAX_SHEETS }, 3>(0, 0)
+            .copy_from(j_w);
+        for s in 0..self.sheet_count {
+            let (_, _, mu) = pixel_line_jacobians(&self.intrinsics, &lines_n[s])?;
+            n.fixed_view_mut::<2, 4>(2 * s, 3).copy_from(&mu);
+        }
+        let rhs = -error * lambda_r - j_v * twist.v;
+        let (pinv, cond) = damped_pinv(&n, (2 * self.sheet_count).min(7), damping);
+        let solution = pinv * rhs;
+        let w = Vector3::new(solution[0], solution[1], solution[2]);
+        let mut sigma = self.intrinsics.to_array();
+        for i in 0..4 {
+            sigma[i] += solution[3 + i] * dt;
+        }
+        self.set(Intrinsics::from_array(sigma));
+        Some((CameraTwist { v: twist.v, w }, cond))
+    }
+}
