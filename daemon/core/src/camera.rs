@@ -1,5 +1,5 @@
-//! The pinhole camera: intrinsics σ = (α_u, α_v, u0, v0) and the conversions
-//! of points and lines between pixels and normalised coordinates (method.md §1–2).
+//! The pinhole camera (method.md §1–2): intrinsics σ = (α_u, α_v, u0, v0)
+//! and the conversions of points and lines between pixels and normalised coordinates.
 //!
 //! Points map by m = K⁻¹(u, v, 1)ᵀ; homogeneous lines map the other way,
 //! ℓ_p = K⁻ᵀ ℓ_n, because ℓᵀm is preserved.

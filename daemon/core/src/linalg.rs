@@ -1,6 +1,6 @@
-//! Small dense linear algebra the control laws need, on fixed sizes only:
+//! Small dense linear algebra the control laws need (method.md §5), on fixed sizes only:
 //! a cyclic Jacobi eigen-solver for symmetric matrices and the damped,
-//! truncated pseudo-inverse built on it (method.md §5).
+//! truncated pseudo-inverse built on it.
 //!
 //! Written out rather than taken from nalgebra's decompositions because
 //! those need dimension trait bounds that do not compose with const

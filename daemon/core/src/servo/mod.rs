@@ -225,7 +225,9 @@ fn pixel_line(f: &[f64; 2]) -> ImageLine {
 }
 
 impl Servo {
-    /// Builds the servo; every buffer is allocated here.
+    /// Builds the servo; every buffer is allocated here. (Longer than the
+    /// stages: it is the one place every stage is built, and the goal checks
+    /// need them built.)
     pub fn new(config: &ServoConfig) -> Result<Self, ConfigError> {
         config.validate("servo")?;
         let intrinsics = Intrinsics::from_array(config.intrinsics);
@@ -391,6 +393,7 @@ impl Servo {
         }
     }
 
+    /// The pipeline, in method.md's order; each stage is one call.
     fn try_step(&mut self, inputs: &Inputs<'_>) -> Result<Output, Rejection> {
         let (sample, robot) = (inputs.sample, inputs.robot);
         // Measure.
