@@ -36,12 +36,6 @@ pub fn workcell_inputs(
     (servo, config, inputs)
 }
 
-/// Percentile of sorted nanoseconds.
-#[must_use]
-pub fn percentile(sorted_ns: &[u64], p: f64) -> u64 {
-    if sorted_ns.is_empty() {
-        return 0;
-    }
-    let i = ((sorted_ns.len() - 1) as f64 * p).round() as usize;
-    sorted_ns[i]
-}
+/// Percentile of a sorted slice (nanoseconds here): the one definition
+/// every report uses.
+pub use reach_sim::metrics::percentile;

@@ -17,11 +17,12 @@ pub fn wrap_angle(a: f64) -> f64 {
     }
 }
 
-/// The value at fraction `p` of an ascending slice (nearest rank); 0 when empty.
+/// The value at fraction `p` of an ascending slice (nearest rank); the
+/// default (0) when empty. Every report's percentiles come from here.
 #[must_use]
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+pub fn percentile<T: Copy + Default>(sorted: &[T], p: f64) -> T {
     if sorted.is_empty() {
-        return 0.0;
+        return T::default();
     }
     sorted[((sorted.len() - 1) as f64 * p.clamp(0.0, 1.0)).round() as usize]
 }
