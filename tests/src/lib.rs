@@ -270,6 +270,54 @@ impl Child {
         Self(cmd.spawn().expect("spawn"), log)
     }
 
+    /// Starts `binary(name)` as systemd would, with a notify socket, and
+    /// returns once it has said READY=1 (its ports exist). Panics with its
+    /// stderr if it exits first; 60 s is only a watchdog.
+    #[must_use]
+    pub fn start_ready(name: &str, args: &[&str], env: &[(&str, &str)]) -> Self {
+        use std::os::unix::net::UnixDatagram;
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static N: AtomicU32 = AtomicU32::new(0);
+        let path = std::env::temp_dir().join(format!(
+            "reach-ready-{}-{}.sock",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        let _ = std::fs::remove_file(&path);
+        let socket = UnixDatagram::bind(&path).expect("bind notify socket");
+        socket
+            .set_read_timeout(Some(std::time::Duration::from_millis(100)))
+            .expect("socket timeout");
+        let socket_path = path.to_str().expect("utf-8 temp path").to_string();
+        let mut all_env = env.to_vec();
+        all_env.push(("NOTIFY_SOCKET", &socket_path));
+        let mut child = Self::start(name, args, &all_env);
+        let watchdog = std::time::Instant::now();
+        let mut buf = [0u8; 4096];
+        loop {
+            if let Ok(n) = socket.recv(&mut buf)
+                && String::from_utf8_lossy(&buf[..n])
+                    .lines()
+                    .any(|l| l == "READY=1")
+            {
+                break;
+            }
+            if let Ok(Some(status)) = child.0.try_wait() {
+                panic!(
+                    "{name} exited ({status}) before READY=1: {}",
+                    child.stderr()
+                );
+            }
+            assert!(
+                watchdog.elapsed() < std::time::Duration::from_secs(60),
+                "{name} sent no READY=1 in 60 s: {}",
+                child.stderr()
+            );
+        }
+        let _ = std::fs::remove_file(&path);
+        child
+    }
+
     /// Sends a signal.
     pub fn signal(&self, signal: i32) {
         let pid = i32::try_from(self.0.id()).expect("pid");

@@ -98,12 +98,14 @@ fn lockstep(
     let ns = unique_namespace(name);
     let s = scenario(name);
     let cfg = daemon_config_file(&s, controller, rate_hz, &ns);
-    let daemon = Child::start(
+    let probe = Probe::new(&ns);
+    // The sensor starts once the daemon's ports exist (READY=1): a lockstep
+    // sample published before would have no subscriber and no answer.
+    let daemon = Child::start_ready(
         "reachd",
         &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
         &[],
     );
-    let probe = Probe::new(&ns);
     let duration = format!("{duration_s}");
     let mut args = vec![
         "--scenario",
@@ -216,12 +218,12 @@ fn a_stalled_sensor_halts_within_stale_after_and_servoing_resumes() {
     let ns = unique_namespace("stall");
     let s = scenario("workcell");
     let cfg = daemon_config_file(&s, ControllerKind::Quaternion, 1000.0, &ns);
-    let mut daemon = Child::start(
+    let probe = Probe::new(&ns);
+    let mut daemon = Child::start_ready(
         "reachd",
         &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
         &[],
     );
-    let probe = Probe::new(&ns);
     let mut sim = Child::start(
         "reach-sim",
         &[

@@ -5,7 +5,7 @@
 //! throttled recorder that shows gaps while reachd keeps its rate.
 
 use foxglove::Decode;
-use ipc_types::{ServoStatus, service as leaf};
+use ipc_types::{ServoStatus, SimTruth, service as leaf};
 use reach_core::control::ControllerKind;
 use reach_rt::ipc::service;
 use reach_tests::{Child, binary, daemon_config_file, scenario, unique_namespace};
@@ -44,14 +44,14 @@ fn start(tag: &str, extra_rec: &[&str], rate_hz: f64) -> (Run, String) {
         cfg.to_str().unwrap(),
     ];
     args.extend_from_slice(extra_rec);
-    let recorder = Child::start("reach-rec", &args, &[]);
-    std::thread::sleep(Duration::from_millis(300));
-    let daemon = Child::start(
+    // Each on its readiness: the recorder's subscribers exist before the
+    // daemon publishes, the daemon's before the sensor starts.
+    let recorder = Child::start_ready("reach-rec", &args, &[]);
+    let daemon = Child::start_ready(
         "reachd",
         &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
         &[],
     );
-    std::thread::sleep(Duration::from_millis(200));
     (
         Run {
             dir,
@@ -267,12 +267,26 @@ fn alter_one_stripe(src: &[u8], dst: &Path, seq: u32) {
 #[test]
 fn sigkill_loses_at_most_the_last_second() {
     let (mut run, ns) = start("kill", &[], 1000.0);
+    let node = reach_rt::ipc::node("kill-probe").unwrap();
+    let truth_probe = service::<SimTruth>(&node, &ns, leaf::TRUTH)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
     let mut s = sim(&ns, &["--realtime", "--duration", "30"]);
-    std::thread::sleep(Duration::from_millis(3500));
+    // Kill once 3.5 s of sim time has been published (60 s is a watchdog).
+    let watchdog = Instant::now();
+    let mut seen_ns = 0;
+    while seen_ns < 3_500_000_000 {
+        while let Ok(Some(t)) = truth_probe.receive() {
+            seen_ns = seen_ns.max(t.header.sim_time_ns);
+        }
+        assert!(watchdog.elapsed() < Duration::from_secs(60), "no truth");
+        std::thread::sleep(Duration::from_millis(1));
+    }
     run.recorder.0.kill().unwrap();
     let _ = run.recorder.0.wait();
-    let killed_at = Instant::now();
-    std::thread::sleep(Duration::from_millis(100));
     let _ = s.0.kill();
     let bytes = std::fs::read(&run.mcap).unwrap();
     assert!(
@@ -281,20 +295,18 @@ fn sigkill_loses_at_most_the_last_second() {
     );
     let (messages, max_log) = stream(&bytes);
     let truth = &messages["/sim/truth"];
-    // Realtime at scale 1: sim time ≈ wall time since the sim started (~3.5 s).
-    let recorded_s = max_log as f64 * 1e-9;
+    let (recorded_s, seen_s) = (max_log as f64 * 1e-9, seen_ns as f64 * 1e-9);
     println!(
-        "SIGKILL after 3.5 s: {} truth messages readable, last at {recorded_s:.2} s of sim time",
+        "SIGKILL at {seen_s:.2} s of sim time: {} truth messages readable, last at {recorded_s:.2} s",
         truth.len()
     );
     assert!(
-        recorded_s >= 3.5 - 1.0 - 0.6,
-        "lost more than the last second: last readable message at {recorded_s} s"
+        recorded_s >= seen_s - 1.0,
+        "lost more than the last second: last readable message at {recorded_s} s, killed at {seen_s} s"
     );
     // What is readable has no holes.
     let seqs: Vec<u32> = truth.iter().map(|(s, _)| *s).collect();
     assert_eq!(seqs.len() as u32, seqs.last().unwrap() - seqs[0] + 1);
-    let _ = killed_at;
     run.daemon.signal(libc::SIGTERM);
     let _ = run.daemon.wait_timeout(Duration::from_secs(10));
     let _ = std::fs::remove_dir_all(&run.dir);
