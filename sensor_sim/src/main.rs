@@ -62,6 +62,13 @@ struct Args {
     /// unchanged (same seq and stamp): a frozen sensor driver.
     #[arg(long)]
     freeze_at: Option<f64>,
+    /// Fault: from this sim time on the stripe is hidden (something passes
+    /// between the head and the face: no peaks at all) ...
+    #[arg(long)]
+    occlude_at: Option<f64>,
+    /// ... for this long, s (sim time).
+    #[arg(long, default_value_t = 0.5)]
+    occlude_for: f64,
     /// Fault: exit (code 3) at this sim time, s.
     #[arg(long)]
     exit_at: Option<f64>,
@@ -235,6 +242,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         at(args.time_jump_at),
     );
     let stall_until = stall_at.map(|s| s + (args.stall_for * 1e9) as u64);
+    let occlusion = at(args.occlude_at).map(|s| (s, s + (args.occlude_for * 1e9) as u64));
     let freeze_at = at(args.freeze_at);
     let mut frozen: Option<Box<StripeSample>> = None;
     let fault_span = args.fault_samples * sim.period_ns();
@@ -272,7 +280,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             if in_fault(t, nan_at) {
                 payload.sheets[0].points[0].u = f32::NAN;
             }
-            if in_fault(t, empty_at) {
+            if in_fault(t, empty_at) || occlusion.is_some_and(|(a, b)| t >= a && t < b) {
                 for s in &mut payload.sheets {
                     s.point_count = 0;
                 }

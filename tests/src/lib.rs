@@ -561,3 +561,95 @@ pub fn next_status(probe: &StatusProbe, daemon: &mut Child) -> ipc_types::ServoS
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
 }
+
+mod probe {
+    use iceoryx2::port::subscriber::Subscriber;
+    use iceoryx2::port::update_connections::UpdateConnections;
+    use iceoryx2::prelude::*;
+    use ipc_types::{ServoStatus, SimTruth, TwistCommand, service as leaf};
+    use reach_rt::ipc::service;
+    use std::time::{Duration, Instant};
+
+    /// A subscriber to `{ns}/truth`, `{ns}/status` and `{ns}/command`, as any
+    /// other node on the namespace.
+    #[derive(Debug)]
+    pub struct Probe {
+        _node: Node<ipc::Service>,
+        /// `{ns}/truth`.
+        pub truth: Subscriber<ipc::Service, SimTruth, ()>,
+        /// `{ns}/status`.
+        pub status: Subscriber<ipc::Service, ServoStatus, ()>,
+        /// `{ns}/command`.
+        pub command: Subscriber<ipc::Service, TwistCommand, ()>,
+    }
+
+    impl Probe {
+        /// Subscribes to truth, status and command on `ns`.
+        #[must_use]
+        pub fn new(ns: &str) -> Self {
+            let node = reach_rt::ipc::node("test-probe").expect("node");
+            let truth = service::<SimTruth>(&node, ns, leaf::TRUTH)
+                .unwrap()
+                .subscriber_builder()
+                .buffer_size(128)
+                .create()
+                .unwrap();
+            let status = service::<ServoStatus>(&node, ns, leaf::STATUS)
+                .unwrap()
+                .subscriber_builder()
+                .buffer_size(128)
+                .create()
+                .unwrap();
+            let command = service::<TwistCommand>(&node, ns, leaf::COMMAND)
+                .unwrap()
+                .subscriber_builder()
+                .buffer_size(128)
+                .create()
+                .unwrap();
+            Self {
+                _node: node,
+                truth,
+                status,
+                command,
+            }
+        }
+
+        /// Collects until `until` returns true or the timeout passes.
+        pub fn collect(
+            &self,
+            timeout: Duration,
+            mut until: impl FnMut(&[SimTruth], &[ServoStatus], &[(Instant, TwistCommand)]) -> bool,
+        ) -> (
+            Vec<SimTruth>,
+            Vec<ServoStatus>,
+            Vec<(Instant, TwistCommand)>,
+        ) {
+            let (mut t, mut s, mut c) = (Vec::new(), Vec::new(), Vec::new());
+            let start = Instant::now();
+            while start.elapsed() < timeout {
+                let _ = self.truth.update_connections();
+                let mut any = false;
+                while let Ok(Some(x)) = self.truth.receive() {
+                    t.push(*x.payload());
+                    any = true;
+                }
+                while let Ok(Some(x)) = self.status.receive() {
+                    s.push(*x.payload());
+                    any = true;
+                }
+                while let Ok(Some(x)) = self.command.receive() {
+                    c.push((Instant::now(), *x.payload()));
+                    any = true;
+                }
+                if until(&t, &s, &c) {
+                    break;
+                }
+                if !any {
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+            }
+            (t, s, c)
+        }
+    }
+}
+pub use probe::Probe;

@@ -1,88 +1,12 @@
 //! reachd and reach-sim as real processes on real iceoryx2 shared memory
 //! (issue 4). The test process subscribes like any other node.
 
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::prelude::*;
-use ipc_types::{ServoState, ServoStatus, SimTruth, TwistCommand, service as leaf};
+use ipc_types::{ServoState, ServoStatus, SimTruth};
 use reach_core::control::ControllerKind;
-use reach_rt::ipc::service;
-use reach_tests::{Child, converged_by_truth, daemon_config_file, scenario, unique_namespace};
-use std::time::{Duration, Instant};
-
-struct Probe {
-    _node: Node<ipc::Service>,
-    truth: Subscriber<ipc::Service, SimTruth, ()>,
-    status: Subscriber<ipc::Service, ServoStatus, ()>,
-    command: Subscriber<ipc::Service, TwistCommand, ()>,
-}
-
-impl Probe {
-    fn new(ns: &str) -> Self {
-        let node = reach_rt::ipc::node("test-probe").expect("node");
-        let truth = service::<SimTruth>(&node, ns, leaf::TRUTH)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(128)
-            .create()
-            .unwrap();
-        let status = service::<ServoStatus>(&node, ns, leaf::STATUS)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(128)
-            .create()
-            .unwrap();
-        let command = service::<TwistCommand>(&node, ns, leaf::COMMAND)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(128)
-            .create()
-            .unwrap();
-        Self {
-            _node: node,
-            truth,
-            status,
-            command,
-        }
-    }
-
-    /// Collects until `until` returns true or the timeout passes.
-    fn collect(
-        &self,
-        timeout: Duration,
-        mut until: impl FnMut(&[SimTruth], &[ServoStatus], &[(Instant, TwistCommand)]) -> bool,
-    ) -> (
-        Vec<SimTruth>,
-        Vec<ServoStatus>,
-        Vec<(Instant, TwistCommand)>,
-    ) {
-        let (mut t, mut s, mut c) = (Vec::new(), Vec::new(), Vec::new());
-        let start = Instant::now();
-        while start.elapsed() < timeout {
-            let _ = self.truth.update_connections();
-            let mut any = false;
-            while let Ok(Some(x)) = self.truth.receive() {
-                t.push(*x.payload());
-                any = true;
-            }
-            while let Ok(Some(x)) = self.status.receive() {
-                s.push(*x.payload());
-                any = true;
-            }
-            while let Ok(Some(x)) = self.command.receive() {
-                c.push((Instant::now(), *x.payload()));
-                any = true;
-            }
-            if until(&t, &s, &c) {
-                break;
-            }
-            if !any {
-                std::thread::sleep(Duration::from_micros(200));
-            }
-        }
-        (t, s, c)
-    }
-}
+use reach_tests::{
+    Child, Probe, converged_by_truth, daemon_config_file, scenario, unique_namespace,
+};
+use std::time::Duration;
 
 fn deviation(truth: &[SimTruth]) -> f64 {
     reach_sim::metrics::path(truth).max_deviation_m

@@ -119,3 +119,26 @@ fn a_frozen_sensor_is_stale_by_its_own_stamp_and_halts_within_stale_after() {
     );
     assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
 }
+
+#[test]
+fn a_build_of_another_layout_cannot_connect_and_says_why() {
+    // Another build's `{ns}/command`: same name, another payload type (as
+    // another LAYOUT_VERSION's type name would be).
+    let ns = unique_namespace("layout");
+    let node = reach_rt::ipc::node("other-build").unwrap();
+    let _foreign = reach_rt::ipc::service::<[u64; 4]>(&node, &ns, ipc_types::service::COMMAND)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let mut daemon = Child::start("reachd", &["--namespace", &ns], &[]);
+    let exit = daemon
+        .wait_timeout(Duration::from_secs(30))
+        .expect("reachd must exit by itself");
+    let message = daemon.stderr();
+    assert_eq!(exit.code(), Some(3), "exit code; stderr: {message}");
+    assert!(
+        message.contains(&format!("{ns}/command")) && message.contains("another layout version"),
+        "the message names the service and the cause: {message}"
+    );
+}

@@ -107,7 +107,20 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .max_publishers(MAX_PUBLISHERS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| IpcError::new(format!("open service `{full}`"), e))
+        .map_err(|e| {
+            let mut err = IpcError::new(format!("open service `{full}`"), e);
+            if err.detail.contains("IncompatibleTypes") {
+                // The type name carries the layout version (ipc_types).
+                err.detail = format!(
+                    "{}: the service carries another payload type, so a reach build of another \
+                     layout version (this one is v{}) is using namespace `{namespace}`; \
+                     run one build per namespace",
+                    err.detail,
+                    ipc_types::LAYOUT_VERSION
+                );
+            }
+            err
+        })
 }
 
 /// Opens (or creates) the event service `{namespace}/{leaf}`.
