@@ -199,11 +199,16 @@ impl SheetSpec {
                 ));
             }
         };
-        let finite = sheet.normal.iter().all(|c| c.is_finite()) && sheet.z0.is_finite();
-        if !(finite && sheet.normal.norm() > 1e-9 && sheet.z0 > 0.0) {
+        if !(sheet.normal.iter().all(|c| c.is_finite()) && sheet.normal.norm() > 1e-9) {
             return Err(ConfigError::new(
-                key,
-                "the sheet needs a finite non-zero normal and z0_m > 0",
+                format!("{key}.normal"),
+                "the sheet needs a finite non-zero normal",
+            ));
+        }
+        if !(sheet.z0.is_finite() && sheet.z0 > 0.0) {
+            return Err(ConfigError::new(
+                format!("{key}.z0_m"),
+                "the sheet needs a finite z0_m > 0",
             ));
         }
         Ok(sheet)

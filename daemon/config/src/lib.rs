@@ -82,21 +82,61 @@ pub fn count_in_range(key: &str, value: usize, lo: usize, hi: usize) -> Result<(
 }
 
 /// Turns a TOML parse error into a `ConfigError` naming the offending key
-/// where the parser knows it.
+/// by its full dotted path (`servo.gains.translation_per_s`,
+/// `servo.sheets[1].z0_m`) where the parser knows where it is.
 #[must_use]
 pub fn from_toml_error(err: &toml::de::Error, source: &str) -> ConfigError {
     let message = err.message().to_string();
-    // serde reports unknown and mistyped fields with the field name in backticks.
-    let key = message
-        .split('`')
-        .nth(1)
-        .map(str::to_string)
-        .or_else(|| {
-            err.span().map(|span| {
-                let line = source[..span.start].rsplit('\n').next().unwrap_or("");
-                line.split('=').next().unwrap_or("").trim().to_string()
-            })
-        })
-        .unwrap_or_else(|| "<file>".to_string());
+    // serde names unknown and missing fields in backticks; a mistyped value
+    // is in backticks too, so only these two forms name a field that way.
+    let field = ["unknown field `", "missing field `"]
+        .iter()
+        .find_map(|p| message.strip_prefix(p))
+        .and_then(|rest| rest.split('`').next())
+        .map(str::to_string);
+    let key = match err.span() {
+        None => field.unwrap_or_else(|| "<file>".to_string()),
+        Some(span) => {
+            let before = &source[..span.start.min(source.len())];
+            let table = table_path(before);
+            let line = before.rsplit('\n').next().unwrap_or("");
+            // The span is on the value or on the whole table: the key is the
+            // line's own (`key = …`), else the named field, else the table.
+            let own = line
+                .split_once('=')
+                .map(|(k, _)| k.trim().trim_matches('"').to_string())
+                .filter(|k| !k.is_empty() && !k.starts_with('['));
+            match own.or(field) {
+                Some(k) if table.is_empty() => k,
+                Some(k) => format!("{table}.{k}"),
+                None if table.is_empty() => "<file>".to_string(),
+                None => table,
+            }
+        }
+    };
     ConfigError::new(key, message)
+}
+
+/// The dotted path of the table that `before` ends in: the last `[a.b]`
+/// header, or `a.b[i]` for the i-th `[[a.b]]`.
+fn table_path(before: &str) -> String {
+    let mut path = String::new();
+    let mut counts: Vec<(String, usize)> = Vec::new();
+    for line in before.lines() {
+        let t = line.trim();
+        if let Some(name) = t.strip_prefix("[[").and_then(|r| r.split_once("]]")) {
+            let name = name.0.trim().to_string();
+            let i = if let Some((_, c)) = counts.iter_mut().find(|(n, _)| *n == name) {
+                *c += 1;
+                *c - 1
+            } else {
+                counts.push((name.clone(), 1));
+                0
+            };
+            path = format!("{name}[{i}]");
+        } else if let Some(name) = t.strip_prefix('[').and_then(|r| r.split_once(']')) {
+            path = name.0.trim().to_string();
+        }
+    }
+    path
 }

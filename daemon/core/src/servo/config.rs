@@ -67,10 +67,16 @@ impl SheetConfig {
                 ));
             }
         };
+        if !(sheet.normal.iter().all(|c| c.is_finite()) && sheet.normal.norm() > 1e-9) {
+            return Err(ConfigError::new(
+                format!("{key}.normal"),
+                "the sheet needs a finite non-zero normal",
+            ));
+        }
         if !sheet.is_valid() {
             return Err(ConfigError::new(
-                key,
-                "the sheet needs a finite non-zero normal and z0_m > 0",
+                format!("{key}.z0_m"),
+                "the sheet needs a finite z0_m > 0",
             ));
         }
         Ok(sheet)
