@@ -252,6 +252,18 @@ impl Child {
     /// Starts `binary(name)` with `args`, stderr captured to a file in /tmp.
     #[must_use]
     pub fn start(name: &str, args: &[&str], env: &[(&str, &str)]) -> Self {
+        Self::start_wrapped(&[], name, args, env)
+    }
+
+    /// As [`Self::start`], run through `wrapper` (e.g. `setpriv … --`,
+    /// `strace … --`): the wrapper's program and arguments, then the binary.
+    #[must_use]
+    pub fn start_wrapped(
+        wrapper: &[&str],
+        name: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         use std::sync::atomic::{AtomicU32, Ordering};
         static N: AtomicU32 = AtomicU32::new(0);
         let log = std::env::temp_dir().join(format!(
@@ -260,7 +272,14 @@ impl Child {
             N.fetch_add(1, Ordering::Relaxed)
         ));
         let file = std::fs::File::create(&log).expect("log file");
-        let mut cmd = std::process::Command::new(binary(name));
+        let mut cmd = match wrapper.split_first() {
+            Some((program, rest)) => {
+                let mut c = std::process::Command::new(program);
+                c.args(rest).arg(binary(name));
+                c
+            }
+            None => std::process::Command::new(binary(name)),
+        };
         cmd.args(args)
             .stdout(std::process::Stdio::null())
             .stderr(file);
@@ -275,6 +294,19 @@ impl Child {
     /// stderr if it exits first; 60 s is only a watchdog.
     #[must_use]
     pub fn start_ready(name: &str, args: &[&str], env: &[(&str, &str)]) -> Self {
+        Self::start_ready_wrapped(&[], name, args, env)
+    }
+
+    /// As [`Self::start_ready`], through `wrapper` (see [`Self::start_wrapped`]);
+    /// the notify socket is open to every user, for a wrapper that drops
+    /// privileges.
+    #[must_use]
+    pub fn start_ready_wrapped(
+        wrapper: &[&str],
+        name: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         use std::os::unix::net::UnixDatagram;
         use std::sync::atomic::{AtomicU32, Ordering};
         static N: AtomicU32 = AtomicU32::new(0);
@@ -288,10 +320,14 @@ impl Child {
         socket
             .set_read_timeout(Some(std::time::Duration::from_millis(100)))
             .expect("socket timeout");
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o777));
+        }
         let socket_path = path.to_str().expect("utf-8 temp path").to_string();
         let mut all_env = env.to_vec();
         all_env.push(("NOTIFY_SOCKET", &socket_path));
-        let mut child = Self::start(name, args, &all_env);
+        let mut child = Self::start_wrapped(wrapper, name, args, &all_env);
         let watchdog = std::time::Instant::now();
         let mut buf = [0u8; 4096];
         loop {

@@ -57,8 +57,9 @@ pub fn setup_config() -> Result<(), IpcError> {
         .map_err(|e| IpcError::new(format!("iceoryx2 config `{text}`"), e))
 }
 
-/// A node named `name` for this process.
-pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+/// Logging and the deployment's iceoryx2 config, once per process, before
+/// anything reads iceoryx2's global config (which would fix the defaults).
+fn ensure_setup() -> Result<(), IpcError> {
     static SETUP: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     SETUP
         .get_or_init(|| {
@@ -71,13 +72,79 @@ pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
         .map_err(|detail| IpcError {
             what: "iceoryx2 config".into(),
             detail,
-        })?;
+        })
+}
+
+/// A node named `name` for this process.
+pub fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    ensure_setup()?;
     let node_name =
         NodeName::new(name).map_err(|e| IpcError::new(format!("node name `{name}`"), e))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&node_name)
         .create::<ipc::Service>()
-        .map_err(|e| IpcError::new("create node", e))
+        .map_err(|e| {
+            let mut err = IpcError::new("create node", e);
+            if let Some(owner) = foreign_domain() {
+                err.detail = format!(
+                    "{}: permission denied: the iceoryx2 domain (root {}, prefix {}) belongs to \
+                     uid {owner}; run as the cell's user",
+                    err.detail,
+                    Config::global_config().global.root_path(),
+                    Config::global_config().global.prefix,
+                );
+            }
+            err
+        })?;
+    close_global_segment();
+    Ok(node)
+}
+
+/// The owner of the configured iceoryx2 domain when it is not this process's
+/// user and this user cannot enter it.
+fn foreign_domain() -> Option<u32> {
+    use std::os::unix::fs::MetadataExt;
+    let root = Config::global_config().global.root_path().to_string();
+    let me = rustix::process::geteuid().as_raw();
+    let meta = std::fs::metadata(&root).ok()?;
+    let denied = std::fs::read_dir(&root)
+        .err()
+        .is_some_and(|e| e.kind() == std::io::ErrorKind::PermissionDenied);
+    (meta.uid() != me && (denied || !others_may_enter(meta.mode()))).then_some(meta.uid())
+}
+
+/// Whether a mode gives other users any access.
+const fn others_may_enter(mode: u32) -> bool {
+    mode & 0o007 != 0
+}
+
+/// iceoryx2 creates its node-id counter (`…node….global_mgmt`, POSIX shared
+/// memory) open to every user (0666) on purpose, so that users can share a
+/// domain. A reach cell shares nothing with other users: its owner closes
+/// it to them (0600), as every other file of the cell already is. The other
+/// processes of the cell run as the same user and still open it.
+fn close_global_segment() {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let global = &Config::global_config().global;
+    let prefix = global.prefix.to_string();
+    let suffix = global.node.global_mgmt_suffix.to_string();
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    let me = rustix::process::geteuid().as_raw();
+    for entry in entries.filter_map(Result::ok) {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if !(name.starts_with(&prefix) && name.ends_with(&suffix)) {
+            continue;
+        }
+        if let Ok(meta) = entry.metadata()
+            && meta.uid() == me
+            && meta.mode() & 0o077 != 0
+        {
+            let _ = std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
 }
 
 /// `{namespace}/{leaf}` as text and as an iceoryx2 service name.
@@ -176,6 +243,10 @@ pub fn wait_for_event(
 /// Returns how many dead nodes were cleaned.
 #[must_use]
 pub fn cleanup_dead_nodes() -> usize {
+    // The deployment's root, not the default one.
+    if ensure_setup().is_err() {
+        return 0;
+    }
     let mut cleaned = 0;
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state
