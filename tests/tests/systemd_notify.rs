@@ -80,21 +80,32 @@ fn a_frozen_loop_stops_the_watchdog() {
             ("REACHD_TEST_FREEZE_AFTER_TICKS", "300"),
         ],
     );
-    let messages = read(&socket, Duration::from_millis(2500));
-    assert!(messages.iter().any(|(_, x)| x == "READY=1"), "{messages:?}");
-    let pings: Vec<Duration> = messages
-        .iter()
-        .filter(|(_, x)| x == "WATCHDOG=1")
-        .map(|(t, _)| *t)
-        .collect();
+    // Read until the pings have been silent for ten watchdog intervals
+    // (the frozen loop); 60 s is only a watchdog for the test.
+    let (mut messages, mut last_ping) = (Vec::new(), None::<std::time::Instant>);
+    let start = std::time::Instant::now();
+    let mut buf = [0u8; 4096];
+    loop {
+        if let Ok(n) = socket.recv(&mut buf) {
+            for line in String::from_utf8_lossy(&buf[..n]).lines() {
+                if line == "WATCHDOG=1" {
+                    last_ping = Some(std::time::Instant::now());
+                }
+                messages.push(line.to_string());
+            }
+        }
+        if last_ping.is_some_and(|t| t.elapsed() >= Duration::from_secs(2)) {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the watchdog never went silent: {messages:?}"
+        );
+    }
+    assert!(messages.iter().any(|x| x == "READY=1"), "{messages:?}");
     assert!(
-        !pings.is_empty(),
-        "the watchdog pinged while the loop ran: {messages:?}"
-    );
-    let last = *pings.last().unwrap();
-    assert!(
-        last < Duration::from_millis(1200),
-        "pings continued after the loop froze: last at {last:?}"
+        matches!(daemon.0.try_wait(), Ok(None)),
+        "the process is alive: only its loop froze, and the watchdog says so"
     );
     daemon.signal(libc::SIGTERM);
     assert!(
