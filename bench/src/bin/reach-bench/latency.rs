@@ -24,12 +24,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn err(what: &str, e: impl std::fmt::Display) -> String {
+pub(crate) fn err(what: &str, e: impl std::fmt::Display) -> String {
     format!("{what}: {e}")
 }
 
 /// A release binary next to this one.
-fn sibling(name: &str) -> Result<PathBuf, String> {
+pub(crate) fn sibling(name: &str) -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| err("own path", e))?;
     let p = exe.with_file_name(name);
     if p.exists() {
@@ -61,13 +61,13 @@ fn malloc_counter(dir: &Path) -> Option<PathBuf> {
 }
 
 /// A NOTIFY_SOCKET for children, to start them on READY=1.
-struct Readiness {
-    socket: UnixDatagram,
-    path: PathBuf,
+pub(crate) struct Readiness {
+    pub(crate) socket: UnixDatagram,
+    pub(crate) path: PathBuf,
 }
 
 impl Readiness {
-    fn new(dir: &Path, tag: &str) -> Result<Self, String> {
+    pub(crate) fn new(dir: &Path, tag: &str) -> Result<Self, String> {
         let path = dir.join(format!("notify-{tag}.sock"));
         let _ = std::fs::remove_file(&path);
         let socket = UnixDatagram::bind(&path).map_err(|e| err("notify socket", e))?;
@@ -77,7 +77,7 @@ impl Readiness {
         Ok(Self { socket, path })
     }
 
-    fn wait(&self, child: &mut Child, name: &str) -> Result<(), String> {
+    pub(crate) fn wait(&self, child: &mut Child, name: &str) -> Result<(), String> {
         let start = Instant::now();
         let mut buf = [0u8; 512];
         while start.elapsed() < Duration::from_secs(60) {
@@ -96,7 +96,7 @@ impl Readiness {
     }
 }
 
-fn signal(child: &Child, sig: i32) {
+pub(crate) fn signal(child: &Child, sig: i32) {
     if let Ok(pid) = i32::try_from(child.id()) {
         // SAFETY: kill(2) on a child this process started and has not reaped.
         #[allow(unsafe_code)]
@@ -106,7 +106,7 @@ fn signal(child: &Child, sig: i32) {
     }
 }
 
-fn stop(child: &mut Child) {
+pub(crate) fn stop(child: &mut Child) {
     signal(child, libc::SIGTERM);
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(10) {

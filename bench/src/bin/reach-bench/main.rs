@@ -1,5 +1,7 @@
 //! `reach-bench`: benchmarks that run reach's real processes.
 //!
+//! `reach-bench soak [--minutes M]` runs the cell with the recorder and
+//! reports RSS growth, misses, rejections, recorder gaps and allocations.
 //! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
 //! measures sample-to-command latency of reachd between real processes,
 //! beside the floors (raw iceoryx2 ping-pong, an absolute-deadline sleep
@@ -10,6 +12,7 @@
 mod latency;
 mod peers;
 mod plot;
+mod soak;
 mod stats;
 
 use clap::{Parser, Subcommand};
@@ -37,6 +40,16 @@ enum Cmd {
         #[arg(long, value_parser = ["timer", "sample", "spin"])]
         trigger: Option<String>,
         /// Where latency.json, latency.md and latency.png go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// The whole cell in realtime with the recorder for a while: RSS,
+    /// deadline misses, rejected samples, recorder gaps, loop allocations.
+    Soak {
+        /// Minutes of soak (after a 15 s warm-up).
+        #[arg(long, default_value_t = 10.0)]
+        minutes: f64,
+        /// Where soak.json and soak.md go.
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -85,6 +98,13 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             latency::run(seconds, rate, trigger.as_deref(), &out)
+        }
+        Cmd::Soak { minutes, out } => {
+            if !(minutes > 0.0 && minutes <= 24.0 * 60.0) {
+                eprintln!("reach-bench: --minutes must be within (0, 1440]");
+                return ExitCode::from(2);
+            }
+            soak::run(minutes, &out)
         }
         Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
         Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),
