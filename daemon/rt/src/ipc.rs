@@ -120,13 +120,24 @@ const fn others_may_enter(mode: u32) -> bool {
 
 /// iceoryx2 creates its node-id counter (`…node….global_mgmt`, POSIX shared
 /// memory) open to every user (0666) on purpose, so that users can share a
-/// domain. A reach cell shares nothing with other users: its owner closes
-/// it to them (0600), as every other file of the cell already is. The other
-/// processes of the cell run as the same user and still open it.
+/// domain. A reach cell's own domain (deploy/iceoryx2.toml's prefix) shares
+/// nothing with other users: its owner closes it to them (0600), as every
+/// other file of the cell already is. The other processes of the cell run
+/// as the same user and still open it.
 fn close_global_segment() {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
     let global = &Config::global_config().global;
     let prefix = global.prefix.to_string();
+    // Only a domain of reach's own (the deployment's prefix): iceoryx2's
+    // default domain may be shared with other users' applications.
+    if prefix
+        == iceoryx2::config::Config::default()
+            .global
+            .prefix
+            .to_string()
+    {
+        return;
+    }
     let suffix = global.node.global_mgmt_suffix.to_string();
     let Ok(entries) = std::fs::read_dir("/dev/shm") else {
         return;

@@ -171,7 +171,8 @@ pub fn run(minutes: f64, out: &Path) -> Result<(), String> {
         let growth = a
             .zip(*b)
             .map_or("?".into(), |(a, b)| (b as i64 - a as i64).to_string());
-        let _ = writeln!(md, "| {n} | {a:?} | {b:?} | {growth} |");
+        let kib = |x: &Option<u64>| x.map_or("?".into(), |v| v.to_string());
+        let _ = writeln!(md, "| {n} | {} | {} | {growth} |", kib(a), kib(b));
     }
     let _ = writeln!(
         md,
