@@ -248,6 +248,17 @@ pub fn unique_namespace(tag: &str) -> String {
 #[derive(Debug)]
 pub struct Child(pub std::process::Child, std::path::PathBuf);
 
+/// A fresh path in the temp directory: `{stem}-{pid}-{n}.{ext}`.
+fn temp_path(stem: &str, ext: &str) -> std::path::PathBuf {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    std::env::temp_dir().join(format!(
+        "{stem}-{}-{}.{ext}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ))
+}
+
 impl Child {
     /// Starts `binary(name)` with `args`, stderr captured to a file in /tmp.
     #[must_use]
@@ -264,13 +275,7 @@ impl Child {
         args: &[&str],
         env: &[(&str, &str)],
     ) -> Self {
-        use std::sync::atomic::{AtomicU32, Ordering};
-        static N: AtomicU32 = AtomicU32::new(0);
-        let log = std::env::temp_dir().join(format!(
-            "reach-test-{}-{name}-{}.log",
-            std::process::id(),
-            N.fetch_add(1, Ordering::Relaxed)
-        ));
+        let log = temp_path(&format!("reach-test-{name}"), "log");
         let file = std::fs::File::create(&log).expect("log file");
         let mut cmd = match wrapper.split_first() {
             Some((program, rest)) => {
@@ -308,13 +313,7 @@ impl Child {
         env: &[(&str, &str)],
     ) -> Self {
         use std::os::unix::net::UnixDatagram;
-        use std::sync::atomic::{AtomicU32, Ordering};
-        static N: AtomicU32 = AtomicU32::new(0);
-        let path = std::env::temp_dir().join(format!(
-            "reach-ready-{}-{}.sock",
-            std::process::id(),
-            N.fetch_add(1, Ordering::Relaxed)
-        ));
+        let path = temp_path("reach-ready", "sock");
         let _ = std::fs::remove_file(&path);
         let socket = UnixDatagram::bind(&path).expect("bind notify socket");
         socket
