@@ -15,6 +15,11 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+/// Most points of the camera path the scene carries: the whole path, at a
+/// density that halves as it grows, in bounded memory (a long recording
+/// otherwise grows the recorder and every scene message without end).
+pub const PATH_POINTS: usize = 2048;
+
 /// Per-stream bookkeeping.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StreamStats {
@@ -80,8 +85,11 @@ pub struct Recorder {
     last_flush: Instant,
     projection: Option<Projection>,
     scenario: Option<(reach_sim::scenario::Scenario, reach_sim::scenario::World)>,
+    /// The camera's path for the 3D panel: at most [`PATH_POINTS`], every
+    /// `path_interval_ns` (10 ms, doubled each time the path fills).
     path: Vec<nalgebra::Vector3<f64>>,
     last_path_ns: u64,
+    path_interval_ns: u64,
     last_scene_ns: Option<u64>,
     last_static_ns: Option<u64>,
     last_stripe: Option<Box<StripeSample>>,
@@ -154,8 +162,9 @@ impl Recorder {
             last_flush: Instant::now(),
             projection,
             scenario,
-            path: Vec::new(),
+            path: Vec::with_capacity(PATH_POINTS + 1),
             last_path_ns: 0,
+            path_interval_ns: 10_000_000,
             last_scene_ns: None,
             last_static_ns: None,
             last_stripe: None,
@@ -373,7 +382,16 @@ impl Recorder {
         let camera = tf("camera", &t.camera_in_world);
         self.write(self.channels.tf, t.header.seq, log, publish, &camera)?;
         let position = nalgebra::Vector3::from(t.camera_in_world.position_m);
-        if self.path.is_empty() || log.saturating_sub(self.last_path_ns) >= 10_000_000 {
+        if self.path.is_empty() || log.saturating_sub(self.last_path_ns) >= self.path_interval_ns {
+            if self.path.len() >= PATH_POINTS {
+                // Keep the whole path in bounded memory: halve its density.
+                let mut i = 0;
+                self.path.retain(|_| {
+                    i += 1;
+                    i % 2 == 1
+                });
+                self.path_interval_ns *= 2;
+            }
             self.path.push(position);
             self.last_path_ns = log;
         }
