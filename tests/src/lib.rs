@@ -398,6 +398,23 @@ impl Drop for Child {
     }
 }
 
+/// reachd on `namespace` with the workcell's quaternion config at 1 kHz,
+/// started on READY=1.
+#[must_use]
+pub fn start_workcell_daemon(namespace: &str) -> Child {
+    let cfg = daemon_config_file(
+        &scenario("workcell"),
+        ControllerKind::Quaternion,
+        1000.0,
+        namespace,
+    );
+    Child::start_ready(
+        "reachd",
+        &["--config", cfg.to_str().unwrap(), "--namespace", namespace],
+        &[],
+    )
+}
+
 /// Writes a reachd config for `scenario` with `controller` at `rate_hz` into a temp file.
 #[must_use]
 pub fn daemon_config_file(

@@ -10,28 +10,13 @@
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use ipc_types::{RobotState, ServoState, SimTruth, service as leaf};
-use reach_core::control::ControllerKind;
 use reach_tests::{
-    Child, Probe, converged_by_truth, daemon_config_file, scenario, unique_namespace,
+    Child, Probe, converged_by_truth, scenario, start_workcell_daemon, unique_namespace,
 };
 use std::time::Duration;
 
 const STALE_AFTER_NS: u64 = 50_000_000;
 const PERIOD_NS: u64 = 1_000_000;
-
-fn start_daemon(ns: &str) -> Child {
-    let cfg = daemon_config_file(
-        &scenario("workcell"),
-        ControllerKind::Quaternion,
-        1000.0,
-        ns,
-    );
-    Child::start_ready(
-        "reachd",
-        &["--config", cfg.to_str().unwrap(), "--namespace", ns],
-        &[],
-    )
-}
 
 fn start_sim(ns: &str, extra: &[&str]) -> Child {
     let mut args = vec!["--scenario", "workcell", "--namespace", ns];
@@ -67,7 +52,7 @@ fn truth_after(truth: &[SimTruth], first_seq_reset: bool) -> Vec<SimTruth> {
 fn sigkill_of_reach_sim_halts_in_time_and_a_new_sim_is_picked_up() {
     let ns = unique_namespace("killsim");
     let probe = Probe::new(&ns);
-    let mut daemon = start_daemon(&ns);
+    let mut daemon = start_workcell_daemon(&ns);
     let mut sim = start_sim(&ns, &["--realtime", "--duration", "30"]);
     // Servoing for a while (300 commands that move), then SIGKILL.
     let (_, _, commands) = probe.collect(Duration::from_secs(60), |_, _, c| {
@@ -122,7 +107,7 @@ fn sigkill_of_reachd_stops_the_robot_and_a_new_reachd_finishes_the_reach() {
     let s = scenario("workcell");
     let probe = Probe::new(&ns);
     let robot = robot_probe(&ns);
-    let mut daemon = start_daemon(&ns);
+    let mut daemon = start_workcell_daemon(&ns);
     let mut sim = start_sim(&ns, &["--realtime", "--duration", "20"]);
     let (_, _, commands) = probe.collect(Duration::from_secs(60), |_, _, c| {
         c.iter().filter(|(_, c)| !c.is_halt()).count() >= 1000
@@ -165,7 +150,7 @@ fn sigkill_of_reachd_stops_the_robot_and_a_new_reachd_finishes_the_reach() {
     // A new reachd: cleans the dead node, takes over, reaches the face from
     // where the robot stands.
     while probe.truth.receive().ok().flatten().is_some() {}
-    let mut daemon = start_daemon(&ns);
+    let mut daemon = start_workcell_daemon(&ns);
     let (truth, status, _) = probe.collect(Duration::from_secs(90), |_, _, _| {
         matches!(sim.0.try_wait(), Ok(Some(_)))
     });
@@ -189,7 +174,7 @@ fn an_occluded_stripe_halts_and_servoing_resumes_and_converges() {
     // Lockstep: the halt and the resumption are judged per sample.
     let ns = unique_namespace("occlude");
     let probe = Probe::new(&ns);
-    let mut daemon = start_daemon(&ns);
+    let mut daemon = start_workcell_daemon(&ns);
     let mut sim = start_sim(
         &ns,
         &[

@@ -5,10 +5,7 @@
 //! while the loop's timing is measured.
 
 use ipc_types::ServoStatus;
-use reach_core::control::ControllerKind;
-use reach_tests::{
-    Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
-};
+use reach_tests::{Child, next_status, start_workcell_daemon, status_probe, unique_namespace};
 
 fn recorder(ns: &str, out: &std::path::Path) -> Child {
     Child::start_ready(
@@ -33,18 +30,8 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
     let ns = unique_namespace("rejoin");
     let dir = std::env::temp_dir().join(format!("reach-rejoin-{ns}"));
     std::fs::create_dir_all(&dir).unwrap();
-    let cfg = daemon_config_file(
-        &scenario("workcell"),
-        ControllerKind::Quaternion,
-        1000.0,
-        &ns,
-    );
     let probe = status_probe(&ns);
-    let mut daemon = Child::start_ready(
-        "reachd",
-        &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
-        &[],
-    );
+    let mut daemon = start_workcell_daemon(&ns);
     let mut sim = Child::start_ready(
         "reach-sim",
         &[
