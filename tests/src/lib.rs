@@ -312,44 +312,16 @@ impl Child {
         args: &[&str],
         env: &[(&str, &str)],
     ) -> Self {
-        use std::os::unix::net::UnixDatagram;
         let path = temp_path("reach-ready", "sock");
-        let _ = std::fs::remove_file(&path);
-        let socket = UnixDatagram::bind(&path).expect("bind notify socket");
-        socket
-            .set_read_timeout(Some(std::time::Duration::from_millis(100)))
-            .expect("socket timeout");
-        {
-            use std::os::unix::fs::PermissionsExt;
-            let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o777));
-        }
+        let socket = reach_rt::notify::ReadySocket::bind(&path).expect("bind notify socket");
+        socket.open_to_all().expect("notify socket mode");
         let socket_path = path.to_str().expect("utf-8 temp path").to_string();
         let mut all_env = env.to_vec();
         all_env.push(("NOTIFY_SOCKET", &socket_path));
         let mut child = Self::start_wrapped(wrapper, name, args, &all_env);
-        let watchdog = std::time::Instant::now();
-        let mut buf = [0u8; 4096];
-        loop {
-            if let Ok(n) = socket.recv(&mut buf)
-                && String::from_utf8_lossy(&buf[..n])
-                    .lines()
-                    .any(|l| l == "READY=1")
-            {
-                break;
-            }
-            if let Ok(Some(status)) = child.0.try_wait() {
-                panic!(
-                    "{name} exited ({status}) before READY=1: {}",
-                    child.stderr()
-                );
-            }
-            assert!(
-                watchdog.elapsed() < std::time::Duration::from_secs(60),
-                "{name} sent no READY=1 in 60 s: {}",
-                child.stderr()
-            );
+        if let Err(e) = socket.wait(&mut child.0, std::time::Duration::from_secs(60)) {
+            panic!("{name} {e}: {}", child.stderr());
         }
-        let _ = std::fs::remove_file(&path);
         child
     }
 

@@ -67,14 +67,23 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
     let mcap = std::path::PathBuf::from(summary["mcap"].as_str().unwrap());
     let bytes = std::fs::read(&mcap).unwrap();
     let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
-    let truth: Vec<serde_json::Value> =
+    let (seqs, truth): (Vec<u32>, Vec<serde_json::Value>) =
         mcap::read::MessageStream::new_with_options(&bytes, options)
             .unwrap()
             .filter_map(Result::ok)
             .filter(|m| m.channel.topic == "/sim/truth")
-            .map(|m| serde_json::from_slice(&m.data).unwrap())
-            .collect();
+            .map(|m| (m.sequence, serde_json::from_slice(&m.data).unwrap()))
+            .unzip();
     let last = truth.last().expect("truth recorded");
+    // Both copies are whole: the recorder was listening before the first
+    // sample (the launcher starts it on READY=1) and lost none since.
+    assert_eq!(summary["truth_gaps"], 0, "the launcher lost ground truth");
+    assert_eq!(seqs[0], 1, "the recording misses the first samples");
+    assert_eq!(
+        seqs.last().copied().map(u64::from),
+        Some(truth.len() as u64),
+        "the recording lost ground truth"
+    );
     assert_eq!(
         last["tau"].as_f64(),
         summary["final"]["tau"].as_f64(),

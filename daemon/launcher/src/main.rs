@@ -9,7 +9,6 @@
 mod plots;
 
 use clap::{Parser, Subcommand};
-use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus, SimTruth, service as leaf};
 use nalgebra::Vector3;
 use reach_core::control::ControllerKind;
@@ -202,14 +201,29 @@ fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
     }
 }
 
+/// Starts a child as systemd would and returns once it says READY=1 (its
+/// ports exist), so nothing it should see is published before it listens.
 fn spawn(path: &Path, args: &[&str], log: &Path) -> Result<Child, (u8, String)> {
     let file = std::fs::File::create(log).map_err(|e| (3, format!("{}: {e}", log.display())))?;
-    Command::new(path)
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let socket_path =
+        std::env::temp_dir().join(format!("reach-{}-{name}.sock", std::process::id()));
+    let socket = reach_rt::notify::ReadySocket::bind(&socket_path)
+        .map_err(|e| (3, format!("notify socket {}: {e}", socket_path.display())))?;
+    let mut child = Command::new(path)
         .args(args)
+        .env("NOTIFY_SOCKET", socket.path())
         .stdout(Stdio::null())
         .stderr(file)
         .spawn()
-        .map_err(|e| (3, format!("start {}: {e}", path.display())))
+        .map_err(|e| (3, format!("start {}: {e}", path.display())))?;
+    if let Err(e) = socket.wait(&mut child, Duration::from_secs(60)) {
+        let _ = terminate(&mut child);
+        return Err((3, format!("{name} {e}; see {}", log.display())));
+    }
+    Ok(child)
 }
 
 fn terminate(child: &mut Child) -> Option<std::process::ExitStatus> {
@@ -321,20 +335,6 @@ fn demo(
         &["--config", config_path.to_str().unwrap_or_default()],
         &dir.join("reachd.log"),
     )?;
-    // Start the sensor once the daemon runs: its first status.
-    let mut first_status = None;
-    while first_status.is_none() {
-        let _ = status_sub.update_connections();
-        if let Ok(Some(s)) = status_sub.receive() {
-            first_status = Some(*s.payload());
-        } else if let Ok(Some(e)) = daemon.try_wait() {
-            return Err((3, format!("reachd exited before its first status: {e}")));
-        } else if wall.elapsed() > Duration::from_secs(60) {
-            return Err((3, "reachd published no status in 60 s".into()));
-        } else {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
     let scenario_arg = scenario_path.to_str().unwrap_or_default().to_string();
     let mut sim_args = vec![
         "--scenario",
@@ -506,6 +506,13 @@ fn summarise(
         .collect();
     steps.sort_unstable_by(f64::total_cmp);
     let counters = status.last().map(|s| s.counters).unwrap_or_default();
+    // Ground-truth samples this launcher missed (its buffer overflowed): the
+    // metrics above are exact only when this is 0.
+    let truth_gaps: u64 = truth
+        .windows(2)
+        .map(|w| w[1].header.seq.saturating_sub(w[0].header.seq + 1))
+        .sum::<u64>()
+        + first.header.seq.saturating_sub(1);
     serde_json::json!({
         "scenario": scenario.name,
         "controller": controller.name(),
@@ -526,6 +533,7 @@ fn summarise(
             "orientation_err_rad": final_error.orientation_rad,
         },
         "sim_time_s": last.header.sim_time_ns as f64 * 1e-9,
+        "truth_gaps": truth_gaps,
         "wall_time_s": wall_s,
         "ticks": counters.ticks,
         "deadline_misses": counters.deadline_misses,
