@@ -52,6 +52,8 @@ pub struct Simulator {
     rng: Rng,
     encoder_rng: Rng,
     peaks: Vec<Peak>,
+    /// Fewest points any sheet put on the grasping face in the last frame.
+    on_face: usize,
     tick: u64,
     dt_ns: u64,
     goal_features: Vec<[f64; 2]>,
@@ -82,6 +84,7 @@ impl Simulator {
             robot,
             renderer: Renderer::default(),
             peaks: Vec::with_capacity(MAX_POINTS),
+            on_face: 0,
             tick: 0,
             dt_ns,
             goal_features,
@@ -169,6 +172,7 @@ impl Simulator {
     pub fn sample(&mut self, stamp_ns: u64, out: &mut StripeSample) {
         out.header = Header::new(self.tick + 1, stamp_ns, self.time_ns());
         out.sheet_count = self.world.sheets.len() as u32;
+        self.on_face = usize::MAX;
         for (s, sheet) in self.world.sheets.iter().enumerate() {
             self.renderer.render(
                 &self.world.faces,
@@ -183,6 +187,9 @@ impl Simulator {
                 &mut self.rng,
                 &mut self.peaks,
             );
+            self.on_face = self
+                .on_face
+                .min(self.peaks.iter().filter(|p| p.face == 0).count());
             let profile = &mut out.sheets[s];
             profile.sheet_id = s as u32;
             let n = self.peaks.len().min(MAX_POINTS);
@@ -196,6 +203,14 @@ impl Simulator {
                 };
             }
         }
+    }
+
+    /// Ground truth about the last frame [`Self::sample`] rendered: the
+    /// fewest stripe points any sheet put on the grasping face (0: some
+    /// sheet's stripe left the face or the image).
+    #[must_use]
+    pub const fn stripe_points_on_face(&self) -> usize {
+        self.on_face
     }
 
     /// The robot's report at the current pose (with encoder noise if configured).

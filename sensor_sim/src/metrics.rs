@@ -182,6 +182,155 @@ pub fn final_error(t: &SimTruth, goal_normal_in_camera: &Vector3<f64>) -> FinalE
     }
 }
 
+/// Why a run failed (method.md §8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FailureCause {
+    /// The servo never left acquisition.
+    NeverServoed,
+    /// A sheet's stripe left the grasping face (or the image).
+    StripeLost,
+    /// The camera went away from the goal instead of towards it.
+    Diverged,
+    /// Not converged within the time limit.
+    TimedOut,
+}
+
+impl FailureCause {
+    /// Name in reports.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::NeverServoed => "never-servoed",
+            Self::StripeLost => "stripe-lost",
+            Self::Diverged => "diverged",
+            Self::TimedOut => "timed-out",
+        }
+    }
+}
+
+/// A failure: its cause and the sim time it happened, seconds.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Failure {
+    /// What went wrong.
+    pub cause: FailureCause,
+    /// When, sim seconds.
+    pub at_s: f64,
+}
+
+/// What a run is judged by, besides the tolerance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Criteria {
+    /// Convergence tolerance.
+    pub tolerance: Tolerance,
+    /// Time after convergence before the final error is taken (5/λ_t).
+    pub settle_s: f64,
+    /// Sim time by which the run must have converged, seconds.
+    pub time_limit_s: f64,
+}
+
+/// Diverged: farther from the goal than twice the distance at the start of
+/// the servo phase, plus 5 cm.
+#[must_use]
+pub fn diverged(t: &SimTruth, start_distance_m: f64) -> bool {
+    distance_to_goal(t) > 2.0 * start_distance_m + 0.05
+}
+
+/// Camera centre to goal centre, metres.
+#[must_use]
+pub fn distance_to_goal(t: &SimTruth) -> f64 {
+    (position(t) - Vector3::from(t.goal_in_world.position_m)).norm()
+}
+
+/// One run judged by method.md §8, from the ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Evaluation {
+    /// Converged, without a failure, within the time limit.
+    pub success: bool,
+    /// Why not, and when.
+    pub failure: Option<Failure>,
+    /// Sim time the servo phase began, seconds.
+    pub servo_start_s: Option<f64>,
+    /// Sim time of convergence, seconds.
+    pub convergence_time_s: Option<f64>,
+    /// The servo phase's path.
+    pub path: PathMetrics,
+    /// The error at `final_at_s`: `settle_s` after convergence, or the end.
+    pub final_error: FinalError,
+    /// Sim time the final error was taken, seconds.
+    pub final_at_s: f64,
+}
+
+fn seconds(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// Judges a run: `truth` is every sample of it, `servo_start_ns` when the
+/// servo phase began, `stripe_lost_ns` when the simulator saw a stripe
+/// leave the grasping face, `goal_normal_in_camera` is n*.
+#[must_use]
+pub fn evaluate(
+    truth: &[SimTruth],
+    servo_start_ns: Option<u64>,
+    stripe_lost_ns: Option<u64>,
+    goal_normal_in_camera: &Vector3<f64>,
+    criteria: &Criteria,
+) -> Option<Evaluation> {
+    let last = truth.last()?;
+    let end_s = seconds(last.header.sim_time_ns);
+    let servo = servo_start_ns.map_or(&truth[..0], |t0| {
+        &truth[truth.partition_point(|t| t.header.sim_time_ns < t0)..]
+    });
+    let converged_ns = converged_at(servo, &criteria.tolerance);
+    let diverged_ns = servo.first().and_then(|first| {
+        let d0 = distance_to_goal(first);
+        servo
+            .iter()
+            .find(|t| diverged(t, d0))
+            .map(|t| t.header.sim_time_ns)
+    });
+    let failure = if servo.is_empty() {
+        Some(Failure {
+            cause: FailureCause::NeverServoed,
+            at_s: end_s,
+        })
+    } else if let Some(t) = stripe_lost_ns {
+        Some(Failure {
+            cause: FailureCause::StripeLost,
+            at_s: seconds(t),
+        })
+    } else if let Some(t) = diverged_ns {
+        Some(Failure {
+            cause: FailureCause::Diverged,
+            at_s: seconds(t),
+        })
+    } else {
+        match converged_ns {
+            Some(t) if seconds(t) <= criteria.time_limit_s => None,
+            _ => Some(Failure {
+                cause: FailureCause::TimedOut,
+                at_s: end_s,
+            }),
+        }
+    };
+    let settled = converged_ns.map_or(truth.len() - 1, |t| {
+        let at = t.saturating_add((criteria.settle_s * 1e9) as u64);
+        truth
+            .partition_point(|s| s.header.sim_time_ns < at)
+            .min(truth.len() - 1)
+    });
+    let final_sample = &truth[settled];
+    Some(Evaluation {
+        success: failure.is_none() && converged_ns.is_some(),
+        failure,
+        servo_start_s: servo.first().map(|t| seconds(t.header.sim_time_ns)),
+        convergence_time_s: converged_ns.map(seconds),
+        path: path(servo),
+        final_error: final_error(final_sample, goal_normal_in_camera),
+        final_at_s: seconds(final_sample.header.sim_time_ns),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,5 +371,71 @@ mod tests {
         assert_eq!(converged_at(&truth[..3], &tol), None);
         assert!((wrap_angle(3.0 * core::f64::consts::PI) - core::f64::consts::PI).abs() < 1e-12);
         assert_eq!(percentile(&[1.0, 2.0, 3.0], 0.5), 2.0);
+    }
+
+    /// A straight approach from x = 0 to the goal at x = 1 along τ 2 → 1,
+    /// one sample per 0.1 s.
+    fn approach(n: usize) -> Vec<SimTruth> {
+        (0..n)
+            .map(|k| {
+                let f = (k as f64 / (n - 1) as f64).min(1.0);
+                let mut t = at(f, 0.0);
+                t.tau = 2.0 - f;
+                t.header.sim_time_ns = k as u64 * 100_000_000;
+                t
+            })
+            .collect()
+    }
+
+    fn criteria() -> Criteria {
+        Criteria {
+            tolerance: Tolerance::with_features(0.01, 1.0),
+            settle_s: 0.3,
+            time_limit_s: 10.0,
+        }
+    }
+
+    #[test]
+    fn a_run_is_judged_by_its_truth_and_a_failure_keeps_its_cause_and_time() {
+        let n = Vector3::z();
+        let mut truth = approach(11);
+        truth.extend(
+            std::iter::repeat_n(truth[10], 5)
+                .enumerate()
+                .map(|(i, mut t)| {
+                    t.header.sim_time_ns = (11 + i as u64) * 100_000_000;
+                    t
+                }),
+        );
+        let ok = evaluate(&truth, Some(0), None, &n, &criteria()).unwrap();
+        assert!(ok.success && ok.failure.is_none());
+        assert_eq!(ok.convergence_time_s, Some(1.0));
+        // Settled: the final error is taken 0.3 s after convergence.
+        assert!((ok.final_at_s - 1.3).abs() < 1e-9);
+        assert!(ok.path.straightness < 1e-12);
+        // The same run with the stripe lost at 0.5 s fails, and says so.
+        let lost = evaluate(&truth, Some(0), Some(500_000_000), &n, &criteria()).unwrap();
+        assert!(!lost.success);
+        assert_eq!(
+            lost.failure.map(|f| f.cause),
+            Some(FailureCause::StripeLost)
+        );
+        assert_eq!(lost.failure.map(|f| f.at_s), Some(0.5));
+        // Converging after the time limit is a time-out.
+        let late = Criteria {
+            time_limit_s: 0.5,
+            ..criteria()
+        };
+        let e = evaluate(&truth, Some(0), None, &n, &late).unwrap();
+        assert_eq!(e.failure.map(|f| f.cause), Some(FailureCause::TimedOut));
+        // Never servoing is its own failure.
+        let e = evaluate(&truth, None, None, &n, &criteria()).unwrap();
+        assert_eq!(e.failure.map(|f| f.cause), Some(FailureCause::NeverServoed));
+        // Driving away: more than twice the start distance (+5 cm) from the goal.
+        let mut away = approach(3);
+        away[2].camera_in_world.position_m = [-1.5, 0.0, 0.0];
+        let e = evaluate(&away, Some(0), None, &n, &criteria()).unwrap();
+        assert_eq!(e.failure.map(|f| f.cause), Some(FailureCause::Diverged));
+        assert_eq!(e.failure.map(|f| f.at_s), Some(0.2));
     }
 }

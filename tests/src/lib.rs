@@ -5,7 +5,7 @@
 use ipc_types::{RobotState, ServoState, SimTruth, StripeSample};
 use nalgebra::Vector3;
 use reach_core::control::ControllerKind;
-use reach_core::servo::{Inputs, Servo, ServoConfig};
+use reach_core::servo::ServoConfig;
 use reach_sim::Simulator;
 use reach_sim::metrics::{self, PathMetrics, Tolerance};
 use reach_sim::scenario::Scenario;
@@ -114,34 +114,35 @@ pub fn scenario(name: &str) -> Scenario {
     Scenario::from_toml(Scenario::bundled(name).expect("bundled scenario")).expect("valid scenario")
 }
 
-/// Runs scenario × controller in process for `duration_s` of sim time.
+/// Runs scenario × controller in process for `duration_s` of sim time,
+/// through the lockstep loop the comparison bench uses
+/// (`reach_launcher::lockstep`), without stopping early.
 #[must_use]
 pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64) -> Run {
-    let mut sim = Simulator::new(scenario.clone()).expect("simulator");
-    let mut servo = Servo::new(config).expect("servo");
-    let mut sample = Box::new(StripeSample::default());
-    let mut robot = RobotState::default();
-    let mut truth = SimTruth::default();
+    let start = Simulator::new(scenario.clone())
+        .expect("simulator")
+        .robot()
+        .position;
     let steps = (duration_s * scenario.control.rate_hz).round() as usize;
     let mut ticks = Vec::with_capacity(steps);
-    let start = sim.robot().position;
-    let mut intrinsics_history = Vec::new();
     let mut truths = Vec::with_capacity(steps);
-    for k in 0..steps {
-        sim.sample(0, &mut sample);
-        sim.robot_state(0, &mut robot);
-        sim.truth(0, &mut truth);
-        truths.push(truth);
-        let out = servo.step(&Inputs {
-            sample: &sample,
-            robot: &robot,
-        });
+    let mut intrinsics_history = Vec::new();
+    let mut last_report = None;
+    let mut rejected = 0;
+    let limits = reach_launcher::lockstep::Limits {
+        time_limit_s: duration_s,
+        ..reach_launcher::lockstep::Limits::for_scenario(scenario)
+    };
+    reach_launcher::lockstep::run_observed(scenario, config, &limits, false, false, |s| {
+        let (truth, out) = (s.truth, s.output);
+        truths.push(*truth);
         let mut feature_error = [0.0; 4];
         for i in 0..4 {
             feature_error[i] = truth.features[i] - truth.features_goal[i];
         }
+        let time_s = truth.header.sim_time_ns as f64 * 1e-9;
         ticks.push(Tick {
-            time_s: sim.time_ns() as f64 * 1e-9,
+            time_s,
             tau: truth.tau,
             tau_estimate: out.report.tau,
             position: Vector3::from(truth.camera_in_world.position_m),
@@ -150,24 +151,21 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
             feature_error,
             rejection: out.rejection,
         });
-        if k % 100 == 0 {
-            intrinsics_history.push((sim.time_ns() as f64 * 1e-9, out.report.intrinsics));
+        rejected += u64::from(out.rejection.is_some());
+        if s.k % 100 == 0 {
+            intrinsics_history.push((time_s, out.report.intrinsics));
         }
-        sim.command(
-            out.twist.v.into(),
-            out.twist.w.into(),
-            out.halt,
-            k as u64 + 1,
-        );
-        sim.advance();
-    }
+        last_report = Some(out.report);
+    })
+    .expect("the run starts");
+    let report = last_report.expect("a run has ticks");
     Run {
         ticks,
         start,
         goal: Vector3::zeros(),
-        rejected: servo.counters().rejected_samples(),
-        final_intrinsics: servo.report().intrinsics,
-        final_intrinsics_std: servo.report().intrinsics_std,
+        rejected,
+        final_intrinsics: report.intrinsics,
+        final_intrinsics_std: report.intrinsics_std,
         intrinsics_history,
         truth: truths,
         tolerance: Tolerance::with_features(

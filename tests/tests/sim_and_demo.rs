@@ -84,11 +84,27 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
         Some(truth.len() as u64),
         "the recording lost ground truth"
     );
-    assert_eq!(
-        last["tau"].as_f64(),
-        summary["final"]["tau"].as_f64(),
+    // The final error is the settled one (5/λ_t after convergence), and it
+    // is the recording's at that time.
+    let final_at = summary["final"]["at_s"].as_f64().unwrap();
+    let conv = summary["convergence_time_s"].as_f64().unwrap();
+    let end = summary["sim_time_s"].as_f64().unwrap();
+    // workcell: λ_t = 0.5/s, so 10 s of settling or the end of the run.
+    assert!(
+        final_at >= (conv + 10.0).min(end) - 0.01,
+        "final at {final_at}, converged {conv}, end {end}"
+    );
+    let at_final = truth
+        .iter()
+        .find(|t| (t["t"].as_f64().unwrap() - final_at).abs() < 1e-7)
+        .expect("the final sample is recorded");
+    assert!(
+        (at_final["tau"].as_f64().unwrap() - summary["final"]["tau"].as_f64().unwrap()).abs()
+            < 1e-12,
         "final τ differs from the recording"
     );
+    assert_eq!(summary["success"], true, "{summary}");
+    assert!(summary["failure"].is_null());
     assert!((last["t"].as_f64().unwrap() - summary["sim_time_s"].as_f64().unwrap()).abs() < 1e-9);
     // Over the servo phase the summary reports, from the recorded positions.
     let servo_start = summary["servo_phase_start_s"].as_f64().unwrap();
@@ -113,6 +129,25 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
     assert!(
         (mean_dev - reported).abs() <= 1e-9 + 1e-6 * reported,
         "tracking error {reported} vs recording {mean_dev}"
+    );
+    // The comparison bench's in-process lockstep loop (reach-bench compare)
+    // flies the very same trajectory as the processes did.
+    let scenario = reach_sim::scenario::Scenario::load("workcell", None).unwrap();
+    let cfg = reach_launcher::daemon_config::servo_config(
+        &scenario,
+        reach_core::control::ControllerKind::Quaternion,
+        reach_core::servo::IntrinsicsMode::Known,
+    )
+    .unwrap();
+    let limits = reach_launcher::lockstep::Limits::for_scenario(&scenario);
+    let lockstep = reach_launcher::lockstep::run(&scenario, &cfg, &limits, false).unwrap();
+    let e = lockstep.evaluation;
+    assert_eq!(e.convergence_time_s, summary["convergence_time_s"].as_f64());
+    assert_eq!(e.servo_start_s, summary["servo_phase_start_s"].as_f64());
+    assert!((e.path.mean_deviation_m - reported).abs() <= 1e-12 + 1e-9 * reported);
+    assert!(
+        (e.final_error.position_m - summary["final"]["position_err_m"].as_f64().unwrap()).abs()
+            < 1e-12
     );
     // Plots for people without Foxglove.
     for png in ["tau.png", "theta.png", "rho.png", "speed.png", "path.png"] {
@@ -151,6 +186,14 @@ fn demo_baselines_run_to_the_end_and_report() {
         );
         assert_eq!(summary["controller"], controller);
         assert!(summary["converged"].is_boolean());
+        // The Kalman-filter baseline, with its fairly tuned defaults
+        // (reach-bench compare --tune), reaches the workcell face.
+        if controller == "ibvs-kf" {
+            assert_eq!(summary["success"], true, "{summary}");
+            assert!(summary["final"]["tau"].as_f64().unwrap() - 1.0 < 0.03);
+        } else {
+            assert_eq!(summary["success"], summary["failure"].is_null());
+        }
         let _ = std::fs::remove_dir_all(&out);
     }
 }

@@ -182,14 +182,20 @@ pub fn interaction_matrix(
     l
 }
 
-/// Noise model of the Kalman-filter Jacobian estimator.
+/// Noise model of the Kalman-filter Jacobian estimator. The rows of the
+/// interaction matrix differ in scale by orders of magnitude (ρ rows in
+/// px/m, θ rows in rad/m, the τ row near 1/r*), so the state noise is given
+/// relative to each row's size at the goal, ‖L*_i‖²; the measurement noise is
+/// the feature's own, in its units. The random walk is per second, so the
+/// filter behaves the same at any loop rate.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct KfConfig {
-    /// Initial variance of every Jacobian entry.
+    /// Initial variance of every Jacobian entry, relative to ‖L*_i‖².
     pub initial_variance: f64,
-    /// Random-walk variance per update (Q = q I).
-    pub process_variance: f64,
+    /// Random-walk variance per second of every entry, relative to
+    /// ‖L*_i‖² (Q = q Δt ‖L*_i‖² I).
+    pub process_variance_per_s: f64,
     /// Measurement variance of Δθ, rad².
     pub theta_variance: f64,
     /// Measurement variance of Δρ, px².
@@ -211,8 +217,8 @@ impl KfConfig {
             1e12,
         )?;
         in_range(
-            &format!("{key}.process_variance"),
-            kf.process_variance,
+            &format!("{key}.process_variance_per_s"),
+            kf.process_variance_per_s,
             0.0,
             1e12,
         )?;
@@ -232,11 +238,13 @@ impl KfConfig {
 impl Default for KfConfig {
     fn default() -> Self {
         Self {
-            initial_variance: 1.0,
-            process_variance: 1e-4,
-            theta_variance: 1e-6,
-            rho_variance: 1e-2,
-            tau_variance: 1e-6,
+            // Chosen by `reach-bench compare --tune` on tuning seeds never
+            // evaluated (bench/results/tuning.md); only P0/R and Q/R matter.
+            initial_variance: 0.1,
+            process_variance_per_s: 0.1,
+            theta_variance: 1e-4,
+            rho_variance: 1.0,
+            tau_variance: 1e-4,
             min_motion: 1e-9,
         }
     }
@@ -253,16 +261,26 @@ pub struct KalmanJacobian {
     config: KfConfig,
     rows: SMatrix<f64, FEATURES, 6>,
     covariances: [SMatrix<f64, 6, 6>; FEATURES],
+    /// ‖L*_i‖² per row: the unit of the state noise.
+    scale: [f64; FEATURES],
 }
 
 impl KalmanJacobian {
     /// Starts from `initial` (the goal interaction matrix).
     #[must_use]
     pub fn new(config: KfConfig, initial: &Interaction) -> Self {
+        let mut scale = [0.0; FEATURES];
+        for (i, s) in scale.iter_mut().enumerate() {
+            // A zero row (an unused sheet) keeps a tiny, finite unit.
+            *s = initial.row(i).norm_squared().max(1e-12);
+        }
         Self {
             config,
             rows: *initial,
-            covariances: [SMatrix::<f64, 6, 6>::identity() * config.initial_variance; FEATURES],
+            covariances: core::array::from_fn(|i| {
+                SMatrix::<f64, 6, 6>::identity() * (config.initial_variance * scale[i])
+            }),
+            scale,
         }
     }
 
@@ -273,15 +291,22 @@ impl KalmanJacobian {
     }
 
     /// One predict/update with the feature change `ds` over the camera
-    /// displacement `dx` (twist × Δt). `active` masks the feature rows in use.
-    pub fn update(&mut self, ds: &FeatureVector, dx: &Vector6<f64>, active: &[bool; FEATURES]) {
+    /// displacement `dx` (twist × Δt) taken in `dt_s` seconds. `active`
+    /// masks the feature rows in use.
+    pub fn update(
+        &mut self,
+        ds: &FeatureVector,
+        dx: &Vector6<f64>,
+        dt_s: f64,
+        active: &[bool; FEATURES],
+    ) {
         if dx.norm().partial_cmp(&self.config.min_motion) != Some(core::cmp::Ordering::Greater)
             || !ds.iter().all(|c| c.is_finite())
+            || !(dt_s.is_finite() && dt_s >= 0.0)
         {
             return;
         }
         let c = &self.config;
-        let q = SMatrix::<f64, 6, 6>::identity() * c.process_variance;
         for i in 0..FEATURES {
             if !active[i] {
                 continue;
@@ -293,7 +318,8 @@ impl KalmanJacobian {
             } else {
                 c.rho_variance
             };
-            let p = self.covariances[i] + q;
+            let q = c.process_variance_per_s * dt_s * self.scale[i];
+            let p = self.covariances[i] + SMatrix::<f64, 6, 6>::identity() * q;
             let pdx = p * dx;
             let s = dx.dot(&pdx) + r;
             let gain = pdx / s;
@@ -354,20 +380,24 @@ mod tests {
     }
 
     #[test]
-    fn kalman_jacobian_converges_to_a_constant_jacobian() {
+    fn kalman_jacobian_converges_to_a_constant_jacobian_whatever_the_row_scale() {
+        // Rows 10⁴ apart in size (θ-like, ρ-like, τ-like), started 40 % off:
+        // relative state noise makes every row learn alike.
         let mut truth = Interaction::zeros();
-        for i in 0..3 {
+        for (i, scale) in [(0, 0.05), (1, 400.0), (4, 4.0)] {
             for j in 0..6 {
-                truth[(i, j)] = ((i * 5 + j * 3) % 7) as f64 * 0.3 - 0.9;
+                truth[(i, j)] = (((i * 5 + j * 3) % 7) as f64 * 0.3 - 0.9) * scale;
             }
         }
         let mut kf = KalmanJacobian::new(
             KfConfig {
-                process_variance: 0.0,
-                rho_variance: 1e-6,
+                process_variance_per_s: 0.0,
+                theta_variance: 1e-12,
+                rho_variance: 1e-12,
+                tau_variance: 1e-12,
                 ..KfConfig::default()
             },
-            &Interaction::zeros(),
+            &(truth * 0.6),
         );
         let active = [true, true, false, false, true];
         let mut seed = 1u64;
@@ -378,11 +408,38 @@ mod tests {
                 dx[k] = ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.2;
             }
             let ds = truth * dx;
-            kf.update(&ds, &dx, &active);
+            kf.update(&ds, &dx, 1e-3, &active);
         }
         for i in [0, 1, 4] {
-            let err = (kf.jacobian().row(i) - truth.row(i)).norm();
-            assert!(err < 1e-3, "row {i} error {err}");
+            let err = (kf.jacobian().row(i) - truth.row(i)).norm() / truth.row(i).norm();
+            assert!(err < 1e-3, "row {i} relative error {err}");
         }
+    }
+
+    #[test]
+    fn kalman_process_noise_is_per_second() {
+        // The same 10 ms without information at 1 kHz and at 100 Hz grows
+        // the covariance alike, so results do not depend on the loop rate.
+        let initial = Interaction::from_element(1.0);
+        let config = KfConfig {
+            initial_variance: 1e-6,
+            process_variance_per_s: 1.0,
+            ..KfConfig::default()
+        };
+        let mut grown = [0.0; 2];
+        for (g, (n, dt)) in grown.iter_mut().zip([(10, 1e-3), (1, 1e-2)]) {
+            let mut kf = KalmanJacobian::new(config, &initial);
+            let dx = Vector6::new(1e-6, 0.0, 0.0, 0.0, 0.0, 0.0);
+            for _ in 0..n {
+                // A measurement with enormous noise: prediction only.
+                kf.config.rho_variance = 1e30;
+                kf.config.theta_variance = 1e30;
+                kf.config.tau_variance = 1e30;
+                kf.update(&(initial * dx), &dx, dt, &[true; FEATURES]);
+            }
+            *g = kf.covariances[1][(1, 1)];
+        }
+        assert!((grown[0] - grown[1]).abs() < 1e-9 * grown[1], "{grown:?}");
+        assert!((grown[0] - (1e-6 + 1e-2) * 6.0).abs() < 1e-6, "{grown:?}");
     }
 }

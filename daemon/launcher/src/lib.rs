@@ -5,3 +5,4 @@
 
 pub mod daemon_config;
 pub mod fonts;
+pub mod lockstep;

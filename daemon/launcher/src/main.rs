@@ -348,26 +348,38 @@ fn demo(
     let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
 
     let (mut truth, mut status) = (Vec::new(), Vec::new());
-    let mut converged_since: Option<u64> = None;
+    // Stop once the ground truth has stayed inside the tolerance for the
+    // settle time (method.md §8: 5/λ_t), so the final error is the settled one.
+    let limits = reach_launcher::lockstep::Limits::for_scenario(&scenario);
+    let criteria = limits.criteria(&scenario);
+    let settle_ns = (limits.settle_s * 1e9) as u64;
+    let mut inside_since: Option<u64> = None;
+    let mut servoing = false;
     let mut died = None;
     loop {
         let mut any = false;
         while let Ok(Some(t)) = truth_sub.receive() {
-            truth.push(*t.payload());
+            let t = *t.payload();
+            let tau0 = truth.first().map_or(t.tau, |f: &SimTruth| f.tau);
+            if servoing && metrics::inside(&t, tau0, &criteria.tolerance) {
+                inside_since.get_or_insert(t.header.sim_time_ns);
+            } else {
+                inside_since = None;
+            }
+            truth.push(t);
             any = true;
         }
         while let Ok(Some(s)) = status_sub.receive() {
             let s = *s.payload();
-            if s.state == ServoState::Converged as u32 {
-                converged_since.get_or_insert(s.header.sim_time_ns);
-            } else {
-                converged_since = None;
-            }
+            servoing |= matches!(
+                ServoState::from_u32(s.state),
+                ServoState::Servoing | ServoState::Converged
+            );
             status.push(s);
             any = true;
         }
         let sim_now = truth.last().map_or(0, |t| t.header.sim_time_ns);
-        if converged_since.is_some_and(|c| sim_now.saturating_sub(c) > 500_000_000)
+        if inside_since.is_some_and(|c| sim_now.saturating_sub(c) > settle_ns)
             || stop.load(Ordering::Acquire)
         {
             break;
@@ -488,17 +500,20 @@ fn summarise(
             )
         })
         .map(|s| s.header.sim_time_ns);
-    let servo_truth = servo_start_ns.map_or(&truth[..0], |t0| {
-        &truth[truth.partition_point(|t| t.header.sim_time_ns < t0)..]
-    });
-    let path = metrics::path(servo_truth);
-    let tolerance = metrics::Tolerance::with_features(
-        scenario.control.tolerance_theta_rad,
-        scenario.control.tolerance_rho_px,
-    );
-    let converged_at = metrics::converged_at(servo_truth, &tolerance);
+    let limits = reach_launcher::lockstep::Limits::for_scenario(scenario);
     let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
-    let final_error = metrics::final_error(last, &n_goal);
+    // Judged from the ground truth; a stripe leaving the face is not seen
+    // from here (the daemon's rejected_track_lost counts what it refused).
+    let Some(eval) = metrics::evaluate(
+        truth,
+        servo_start_ns,
+        None,
+        &n_goal,
+        &limits.criteria(scenario),
+    ) else {
+        return serde_json::json!({ "scenario": scenario.name, "controller": controller.name(), "error": "no ground truth received" });
+    };
+    let (path, final_error) = (eval.path, eval.final_error);
     let mut steps: Vec<f64> = status
         .iter()
         .filter(|s| s.step_ns > 0)
@@ -518,14 +533,17 @@ fn summarise(
         "controller": controller.name(),
         "intrinsics": "known",
         "seed": seed,
-        "converged": converged_at.is_some(),
-        "convergence_time_s": converged_at.map(|t| t as f64 * 1e-9),
-        "servo_phase_start_s": servo_start_ns.map(|t| t as f64 * 1e-9),
+        "converged": eval.convergence_time_s.is_some(),
+        "success": eval.success,
+        "failure": eval.failure,
+        "convergence_time_s": eval.convergence_time_s,
+        "servo_phase_start_s": eval.servo_start_s,
         "tracking_error_m": path.mean_deviation_m,
         "straightness": path.straightness,
         "max_path_deviation_m": path.max_deviation_m,
         "final": {
-            "tau": last.tau,
+            "at_s": eval.final_at_s,
+            "tau": final_error.tau + 1.0,
             "theta_err_rad": final_error.theta_rad,
             "rho_err_px": final_error.rho_px,
             "normal_angle_err_rad": final_error.normal_angle_rad,
@@ -556,14 +574,22 @@ fn print_table(s: &serde_json::Value) {
         "controller",
         "intrinsics",
         "seed",
-        "converged",
+        "success",
+        "failure",
         "convergence_time_s",
         "tracking_error_m",
         "straightness",
     ] {
         row(key, s[key].to_string());
     }
-    for key in ["tau", "theta_err_rad", "rho_err_px", "normal_angle_err_rad"] {
+    for key in [
+        "at_s",
+        "tau",
+        "theta_err_rad",
+        "rho_err_px",
+        "normal_angle_err_rad",
+        "position_err_m",
+    ] {
         row(&format!("final.{key}"), s["final"][key].to_string());
     }
     for key in [

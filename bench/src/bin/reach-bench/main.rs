@@ -1,5 +1,7 @@
 //! `reach-bench`: benchmarks that run reach's real processes.
 //!
+//! `reach-bench compare [--cases N] [--seed S] [--tune]` is the paper's
+//! comparison, fairly (bench/results/compare.md).
 //! `reach-bench soak [--minutes M]` runs the cell with the recorder and
 //! reports RSS growth, misses, rejections, recorder gaps and allocations.
 //! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
@@ -9,6 +11,7 @@
 //! socket) in the same run. The hidden `peer-*` and `sleep-floor`
 //! subcommands are the other ends it spawns.
 
+mod compare;
 mod latency;
 mod peers;
 mod plot;
@@ -50,6 +53,22 @@ enum Cmd {
         #[arg(long, default_value_t = 10.0)]
         minutes: f64,
         /// Where soak.json and soak.md go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// The paper's Table 3, fairly: every controller on `paper`, `workcell`
+    /// and N seeded random workcell cases, in lockstep, on all cores.
+    Compare {
+        /// Random workcell cases (besides `paper` and `workcell`).
+        #[arg(long, default_value_t = 100)]
+        cases: usize,
+        /// First seed of the random cases.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Sweep the baselines' settings on tuning seeds instead (writes tuning.md).
+        #[arg(long)]
+        tune: bool,
+        /// Where compare.md, compare.json and the plots go.
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -105,6 +124,22 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             soak::run(minutes, &out)
+        }
+        Cmd::Compare {
+            cases,
+            seed,
+            tune,
+            out,
+        } => {
+            if !(1..=100_000).contains(&cases) {
+                eprintln!("reach-bench: --cases must be within [1, 100000]");
+                return ExitCode::from(2);
+            }
+            if tune {
+                compare::tune(cases, &out)
+            } else {
+                compare::run(cases, seed, &out)
+            }
         }
         Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
         Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),

@@ -254,7 +254,7 @@ impl KalmanIbvsLaw {
                 active[2 * s + 1] = true;
             }
             active[FEATURES - 1] = true;
-            kf.update(&ds, &(x.robot_twist * dt), &active);
+            kf.update(&ds, &(x.robot_twist * dt), dt, &active);
         }
         self.previous = Some((x.s_now, x.time_ns));
         let (twist, cond) = ibvs_law(kf.jacobian(), &x.error, x.gains.0, sheets, x.damping);
