@@ -17,6 +17,9 @@ use std::path::Path;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// Which cases belong to a set of the report.
+type CaseFilter = dyn Fn(&str) -> bool;
+
 /// One row of the table: a controller with its settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Variant {
@@ -276,7 +279,7 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
     }
     eprintln!("compare: runs done in {wall_s:.0} s; timing the controllers…");
     let times = step_times(&rows)?;
-    let sets: [(&str, &dyn Fn(&str) -> bool); 3] = [
+    let sets: [(&str, &CaseFilter); 3] = [
         ("paper", &|c: &str| c == "paper"),
         ("workcell", &|c: &str| c == "workcell"),
         ("random", &|c: &str| c.starts_with("workcell-seed")),

@@ -90,6 +90,9 @@ pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
     root.present().map_err(|x| e(&x))
 }
 
+/// One signal of a run, for a panel.
+type Pick = fn(&crate::compare::PlotSeries) -> &Vec<f64>;
+
 /// The comparison's plots for one case: `compare-{case}-signals.png` (τ,
 /// θ−θ*, ρ−ρ*, |v|, |ω| over time, one colour per controller) and
 /// `compare-{case}-paths.png` (the camera paths seen from the side and from
@@ -108,7 +111,6 @@ pub fn comparison(
     let root = BitMapBackend::new(&signals, (1400, 1500)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let panels = root.split_evenly((5, 1));
-    type Pick = fn(&PlotSeries) -> &Vec<f64>;
     let picks: [(&str, Pick); 5] = [
         ("τ", |s| &s.tau),
         ("θ − θ* (°), sheet 0", |s| &s.theta_deg),
