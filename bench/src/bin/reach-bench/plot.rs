@@ -18,6 +18,25 @@ const COLORS: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
+/// Draws the series labels of `chart` in one style for every plot.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+    font_px: u32,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font_px))
+        .draw()
+        .map_err(|x| x.to_string())
+}
+
 /// Writes a PNG with the empirical CDF of each series (x: µs, log scale).
 pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
     let text = reach_launcher::fonts::register_plot_font();
@@ -78,14 +97,7 @@ pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
         }
     }
     if text {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|x| e(&x))?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight, 14)?;
     }
     root.present().map_err(|x| e(&x))
 }
@@ -164,14 +176,7 @@ pub fn comparison(
             }
         }
         if text {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 13))
-                .draw()
-                .map_err(|x| e(&x))?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight, 13)?;
         }
     }
     root.present().map_err(|x| e(&x))?;
@@ -239,14 +244,7 @@ pub fn comparison(
                 .map_err(|x| e(&x))?;
         }
         if text {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 13))
-                .draw()
-                .map_err(|x| e(&x))?;
+            legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
         }
     }
     root.present().map_err(|x| e(&x))
