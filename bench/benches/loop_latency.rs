@@ -67,11 +67,9 @@ fn main() {
         .unwrap_or(60);
     let ns = format!("bench{}", std::process::id());
     let config = std::env::temp_dir().join(format!("{ns}.toml"));
-    std::fs::write(
-        &config,
-        reach_rt::config::to_toml(&reach_rt::config::DaemonConfig::defaults()),
-    )
-    .unwrap();
+    let mut cfg = reach_rt::config::DaemonConfig::defaults();
+    cfg.servo.start_armed = true;
+    std::fs::write(&config, reach_rt::config::to_toml(&cfg)).unwrap();
     let mut daemon = Command::new(release_bin("reachd"))
         .args(["--config", config.to_str().unwrap(), "--namespace", &ns])
         .stderr(Stdio::null())

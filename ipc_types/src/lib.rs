@@ -20,7 +20,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 3;
+pub const LAYOUT_VERSION: u32 = 4;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -51,6 +51,9 @@ pub mod service {
     /// Event, reachd → reach-sim: notified after each `COMMAND` publish, so
     /// the robot side takes a command the moment it exists.
     pub const COMMAND_READY: &str = "command_ready";
+    /// Request-response, operator (`reach ctl`, `reach demo`) → reachd:
+    /// [`crate::ControlRequest`] answered by [`crate::ControlResponse`].
+    pub const CONTROL: &str = "control";
 }
 
 /// Longest service name [`service_name`] builds.
@@ -97,7 +100,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v3")]
+#[type_name("reach.Header.v4")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -128,7 +131,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v3")]
+#[type_name("reach.StripePoint.v4")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -144,7 +147,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v3")]
+#[type_name("reach.SheetProfile.v4")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -178,7 +181,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v3")]
+#[type_name("reach.StripeSample.v4")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -205,7 +208,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v3")]
+#[type_name("reach.Pose.v4")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -225,7 +228,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v3")]
+#[type_name("reach.Twist.v4")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -236,7 +239,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v3")]
+#[type_name("reach.RobotState.v4")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -259,7 +262,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v3")]
+#[type_name("reach.TwistCommand.v4")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -304,6 +307,9 @@ pub enum ServoState {
     Halted = 5,
     /// Unsafe to continue.
     Fault = 6,
+    /// Not armed: measuring and reporting, commanding zero twist with halt
+    /// until an operator arms it with a goal.
+    Disarmed = 7,
 }
 
 impl ServoState {
@@ -317,6 +323,7 @@ impl ServoState {
             3 => Self::Servoing,
             4 => Self::Converged,
             5 => Self::Halted,
+            7 => Self::Disarmed,
             _ => Self::Fault,
         }
     }
@@ -332,6 +339,7 @@ impl ServoState {
             Self::Converged => "Converged",
             Self::Halted => "Halted",
             Self::Fault => "Fault",
+            Self::Disarmed => "Disarmed",
         }
     }
 }
@@ -339,7 +347,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v3")]
+#[type_name("reach.Counters.v4")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -421,7 +429,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v3")]
+#[type_name("reach.ServoStatus.v4")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -461,10 +469,126 @@ pub struct ServoStatus {
     pub counters: Counters,
 }
 
+/// A goal as the control service carries it (the `[servo.goal]` of
+/// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.Goal.v4")]
+pub struct Goal {
+    /// Goal face distance r*, metres.
+    pub distance_m: f64,
+    /// τ* (1 for "at r*").
+    pub tau: f64,
+    /// Sheets in `features`.
+    pub sheet_count: u32,
+    /// Explicit padding, zero.
+    pub reserved: u32,
+    /// (θ*, ρ*) per sheet, radians and pixels.
+    pub features: [f64; MAX_FEATURES],
+}
+
+/// What an operator asks of reachd.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ControlKind {
+    /// Arm with [`ControlRequest::goal`] (or, with `use_current_goal`, the
+    /// goal reachd holds: configured or taught).
+    Arm = 1,
+    /// Disarm: halt at once.
+    Disarm = 2,
+    /// Take the current stripe features and distance as the goal.
+    Teach = 3,
+    /// Only the status.
+    GetStatus = 4,
+}
+
+impl ControlKind {
+    /// Decodes the wire value.
+    #[must_use]
+    pub const fn from_u32(value: u32) -> Option<Self> {
+        match value {
+            1 => Some(Self::Arm),
+            2 => Some(Self::Disarm),
+            3 => Some(Self::Teach),
+            4 => Some(Self::GetStatus),
+            _ => None,
+        }
+    }
+}
+
+/// A request on `{ns}/control`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.ControlRequest.v4")]
+pub struct ControlRequest {
+    /// [`LAYOUT_VERSION`] of the sender.
+    pub layout_version: u32,
+    /// [`ControlKind`] as u32.
+    pub kind: u32,
+    /// Arm: 1 to arm with the goal reachd holds, ignoring `goal`.
+    pub use_current_goal: u32,
+    /// Explicit padding, zero.
+    pub reserved: u32,
+    /// Arm: the goal.
+    pub goal: Goal,
+}
+
+/// Why a request was refused (0: accepted).
+pub mod refusal {
+    /// Accepted.
+    pub const NONE: u32 = 0;
+    /// No usable stripe sample recently: nothing to servo on or teach from.
+    pub const NO_SENSOR: u32 = 1;
+    /// The goal is out of range or no face produces its features.
+    pub const GOAL_OUT_OF_RANGE: u32 = 2;
+    /// Armed with another goal: disarm first.
+    pub const ALREADY_ARMED: u32 = 3;
+    /// Unknown kind, another layout version, or malformed fields.
+    pub const BAD_REQUEST: u32 = 4;
+    /// Teach needs the face distance, which is not observed yet.
+    pub const NOT_OBSERVED: u32 = 5;
+
+    /// A human sentence for a code.
+    #[must_use]
+    pub const fn text(code: u32) -> &'static str {
+        match code {
+            NONE => "accepted",
+            NO_SENSOR => "no sensor: no usable stripe sample",
+            GOAL_OUT_OF_RANGE => {
+                "goal out of range: no face produces these features at this distance"
+            }
+            ALREADY_ARMED => "already armed with another goal; disarm first",
+            NOT_OBSERVED => {
+                "the face distance is not observed yet (one sheet: arm once to acquire, or teach with two sheets)"
+            }
+            _ => "bad request",
+        }
+    }
+}
+
+/// The answer to every [`ControlRequest`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.ControlResponse.v4")]
+pub struct ControlResponse {
+    /// [`LAYOUT_VERSION`] of the daemon.
+    pub layout_version: u32,
+    /// 1 accepted, 0 refused.
+    pub accepted: u32,
+    /// A [`refusal`] code.
+    pub refusal: u32,
+    /// 1 when armed after the request.
+    pub armed: u32,
+    /// The goal reachd holds after the request.
+    pub goal: Goal,
+    /// The latest status.
+    pub status: ServoStatus,
+}
+
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v3")]
+#[type_name("reach.SimTruth.v4")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,
@@ -524,6 +648,9 @@ mod tests {
                 TwistCommand::type_name(),
                 ServoStatus::type_name(),
                 SimTruth::type_name(),
+                Goal::type_name(),
+                ControlRequest::type_name(),
+                ControlResponse::type_name(),
             ]
         };
         for name in names {

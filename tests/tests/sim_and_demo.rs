@@ -139,7 +139,13 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
         reach_core::servo::IntrinsicsMode::Known,
     )
     .unwrap();
-    let limits = reach_launcher::lockstep::Limits::for_scenario(&scenario);
+    // The demo armed reachd through `{ns}/control` once it had samples; the
+    // lockstep loop arms at the same sample.
+    let armed_at = summary["armed_at_s"].as_f64().expect("armed");
+    let limits = reach_launcher::lockstep::Limits {
+        arm_at_ns: Some((armed_at * 1e9).round() as u64),
+        ..reach_launcher::lockstep::Limits::for_scenario(&scenario)
+    };
     let lockstep = reach_launcher::lockstep::run(&scenario, &cfg, &limits, false).unwrap();
     let e = lockstep.evaluation;
     assert_eq!(e.convergence_time_s, summary["convergence_time_s"].as_f64());

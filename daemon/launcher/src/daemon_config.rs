@@ -58,6 +58,10 @@ pub fn servo_config(
     cfg.profile.outlier_threshold_px = 1.5 * control.split_threshold_px;
     cfg.profile.gate_rho_px = control.gate_rho_px;
     cfg.max_range_m = 10.0 * scenario.goal.distance_m * scenario.start.tau.max(1.0);
+    // A scenario is one reach from its start pose: armed from the first
+    // sample. (`reach demo` starts the daemon disarmed instead and arms it
+    // through `{ns}/control`, as an operator would.)
+    cfg.start_armed = true;
     cfg.validate("servo")?;
     Ok(cfg)
 }

@@ -3,6 +3,7 @@
 //! and the plots' font. The `reach` binary, the tests and the benchmarks
 //! all use it, so the daemon they start is configured one way.
 
+pub mod control;
 pub mod daemon_config;
 pub mod fonts;
 pub mod lockstep;

@@ -24,6 +24,10 @@ pub struct Limits {
     /// A stripe off the grasping face this long is lost, seconds ("off":
     /// fewer points on the face than the profile stage's smallest segment).
     pub stripe_lost_after_s: f64,
+    /// Start disarmed and arm (with the configured goal) on the first
+    /// sample at or after this sim time, as an operator's Arm does; `None`:
+    /// as configured (`start_armed`).
+    pub arm_at_ns: Option<u64>,
 }
 
 impl Limits {
@@ -34,6 +38,7 @@ impl Limits {
             time_limit_s: scenario.duration_s,
             settle_s: 5.0 / scenario.control.gains.translation_per_s,
             stripe_lost_after_s: 0.1,
+            arm_at_ns: None,
         }
     }
 
@@ -149,7 +154,14 @@ pub fn run_observed(
     time_steps: bool,
     mut observe: impl FnMut(&Step<'_>),
 ) -> Result<Evaluation, String> {
-    let mut servo = Servo::new(config).map_err(|e| e.to_string())?;
+    let mut servo = match limits.arm_at_ns {
+        Some(_) => Servo::new(&ServoConfig {
+            start_armed: false,
+            ..config.clone()
+        }),
+        None => Servo::new(config),
+    }
+    .map_err(|e| e.to_string())?;
     let mut sim = Simulator::new(scenario.clone()).map_err(|e| e.to_string())?;
     let criteria = limits.criteria(scenario);
     let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
@@ -164,11 +176,19 @@ pub fn run_observed(
     let (mut servo_start_ns, mut lost_since, mut stripe_lost_ns) = (None, None, None);
     let mut start_distance = 0.0;
     let mut inside_for = 0usize;
+    let mut armed_once = false;
     for k in 0..steps {
         let mut t = SimTruth::default();
         sim.truth(0, &mut t);
         sim.sample(0, &mut sample);
         sim.robot_state(0, &mut robot);
+        if limits
+            .arm_at_ns
+            .is_some_and(|at| !armed_once && t.header.sim_time_ns >= at)
+        {
+            servo.arm(None, true).map_err(ipc_types::refusal::text)?;
+            armed_once = true;
+        }
         let begin = time_steps.then(Instant::now);
         let out = servo.step(&Inputs {
             sample: &sample,

@@ -6,6 +6,7 @@
 //! writes `summary.json` into the run folder. Exit codes: 0 done, 2 bad
 //! usage, 3 a child died or a port could not be created.
 
+mod ctl;
 mod plots;
 
 use clap::{Parser, Subcommand};
@@ -81,6 +82,17 @@ enum Cmd {
         #[arg(long, default_value = ipc_types::DEFAULT_NAMESPACE)]
         namespace: String,
     },
+    /// Ask a running reachd: status, arm, teach, disarm (over `{ns}/control`).
+    Ctl {
+        #[command(subcommand)]
+        action: ctl::Action,
+        /// Namespace of the daemon (default: $REACH_NAMESPACE or `reach`).
+        #[arg(long, global = true)]
+        namespace: Option<String>,
+        /// Print the answer as JSON.
+        #[arg(long, global = true)]
+        json: bool,
+    },
     /// Replay a recording through the servo and compare every command bit for bit.
     Replay {
         /// The recording (`run.mcap` of a demo).
@@ -111,6 +123,17 @@ fn main() -> ExitCode {
             scenario, controller, intrinsics, seed, out, realtime, trigger,
         ),
         Cmd::Replay { file } => return replay(&file),
+        Cmd::Ctl {
+            action,
+            namespace,
+            json,
+        } => {
+            let ns = reach_rt::ipc::resolve_namespace(
+                namespace.as_deref(),
+                ipc_types::DEFAULT_NAMESPACE,
+            );
+            return ctl::run(&action, &ns, json);
+        }
         Cmd::Config {
             scenario,
             controller,
@@ -289,6 +312,9 @@ fn demo(
     };
     let ns = format!("demo{}x{stamp}", std::process::id());
     config.namespace.clone_from(&ns);
+    // The daemon starts disarmed, as on a cell, and is armed below through
+    // `{ns}/control` as an operator's `reach ctl arm` would.
+    config.servo.start_armed = false;
     let config_path = dir.join("reachd.toml");
     std::fs::write(&config_path, reach_rt::config::to_toml(&config))
         .map_err(|e| (3, e.to_string()))?;
@@ -346,6 +372,9 @@ fn demo(
         sim_args.push("--realtime");
     }
     let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
+    let control =
+        reach_launcher::control::ControlClient::connect(&ns).map_err(|e| (3, e.to_string()))?;
+    let mut armed = false;
 
     let (mut truth, mut status) = (Vec::new(), Vec::new());
     // Stop once the ground truth has stayed inside the tolerance for the
@@ -383,6 +412,27 @@ fn demo(
             || stop.load(Ordering::Acquire)
         {
             break;
+        }
+        if !armed {
+            // Refused with "no sensor" until reachd has its first sample.
+            match control.request(
+                &reach_launcher::control::ControlClient::arm(None),
+                Duration::from_secs(5),
+            ) {
+                Ok(r) if r.accepted == 1 => armed = true,
+                Ok(r) if r.refusal == ipc_types::refusal::NO_SENSOR => {}
+                Ok(r) => {
+                    died = Some(format!(
+                        "reachd refused to arm: {}",
+                        ipc_types::refusal::text(r.refusal)
+                    ));
+                    break;
+                }
+                Err(e) => {
+                    died = Some(e.to_string());
+                    break;
+                }
+            }
         }
         if let Ok(Some(s)) = sim.try_wait() {
             if !s.success() {
@@ -500,6 +550,16 @@ fn summarise(
             )
         })
         .map(|s| s.header.sim_time_ns);
+    // When the operator's Arm took effect: the first status past Disarmed.
+    let armed_at_s = status
+        .iter()
+        .find(|s| {
+            !matches!(
+                ServoState::from_u32(s.state),
+                ServoState::Disarmed | ServoState::WaitingForSensor | ServoState::Starting
+            )
+        })
+        .map(|s| s.header.sim_time_ns as f64 * 1e-9);
     let limits = reach_launcher::lockstep::Limits::for_scenario(scenario);
     let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
     // Judged from the ground truth; a stripe leaving the face is not seen
@@ -537,6 +597,7 @@ fn summarise(
         "success": eval.success,
         "failure": eval.failure,
         "convergence_time_s": eval.convergence_time_s,
+        "armed_at_s": armed_at_s,
         "servo_phase_start_s": eval.servo_start_s,
         "tracking_error_m": path.mean_deviation_m,
         "straightness": path.straightness,

@@ -54,7 +54,20 @@ pub enum Event {
     },
     /// A publish failed.
     PublishFailed,
+    /// An operator's request on `{ns}/control` and its answer.
+    Control {
+        /// `ControlKind` as u32.
+        kind: u32,
+        /// `refusal` code (0: accepted).
+        refusal: u32,
+        /// Armed after it.
+        armed: bool,
+    },
 }
+
+/// Control requests taken per tick at most: a storm of requests costs the
+/// loop a bounded, small amount of work per tick, the rest wait their turn.
+pub const MAX_CONTROL_REQUESTS_PER_TICK: usize = 2;
 
 /// What wakes the loop (`trigger` in reachd.toml).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -111,6 +124,14 @@ pub struct Ports {
     pub sample_ready: Listener<ipc::Service>,
     /// `{ns}/command_ready`: notified after each command publish.
     pub command_ready: Notifier<ipc::Service>,
+    /// `{ns}/control`: operators' requests (arm, disarm, teach, status).
+    pub control: iceoryx2::port::server::Server<
+        ipc::Service,
+        ipc_types::ControlRequest,
+        (),
+        ipc_types::ControlResponse,
+        (),
+    >,
 }
 
 fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
@@ -172,6 +193,10 @@ impl Ports {
             .notifier_builder()
             .create()
             .map_err(|e| ipc_err("command_ready notifier", e))?;
+        let control = crate::ipc::control_service(&node, namespace, true)?
+            .server_builder()
+            .create()
+            .map_err(|e| ipc_err("control server", e))?;
         let _ = command.update_connections();
         let _ = status.update_connections();
         let _ = command_ready.update_connections();
@@ -183,6 +208,7 @@ impl Ports {
             status,
             sample_ready,
             command_ready,
+            control,
         })
     }
 }
@@ -235,6 +261,7 @@ pub struct ControlLoop {
     state: ServoState,
     last_step_ns: u64,
     last_sim_time_ns: u64,
+    last_status: ServoStatus,
     events: Arc<ArrayQueue<Event>>,
     shared: Arc<Shared>,
 }
@@ -266,8 +293,65 @@ impl ControlLoop {
             state: ServoState::WaitingForSensor,
             last_step_ns: 0,
             last_sim_time_ns: 0,
+            last_status: ServoStatus::default(),
             events,
             shared,
+        }
+    }
+
+    /// Answers at most [`MAX_CONTROL_REQUESTS_PER_TICK`] requests on
+    /// `{ns}/control`; never waits. `now_ns` judges whether the sensor is live.
+    fn serve_control(&mut self, ports: &Ports, now_ns: u64) {
+        use ipc_types::{ControlKind, ControlResponse, refusal};
+        for _ in 0..MAX_CONTROL_REQUESTS_PER_TICK {
+            let Ok(Some(active)) = ports.control.receive() else {
+                break;
+            };
+            let req = *active.payload();
+            let sensor_ok = self.have_robot
+                && self
+                    .last_arrival_ns
+                    .is_some_and(|t| now_ns.saturating_sub(t) <= self.stale_after_ns);
+            let code = if req.layout_version == LAYOUT_VERSION {
+                match ControlKind::from_u32(req.kind) {
+                    Some(ControlKind::Arm) => {
+                        let goal = (req.use_current_goal == 0).then_some(&req.goal);
+                        self.servo
+                            .arm(goal, sensor_ok)
+                            .err()
+                            .unwrap_or(refusal::NONE)
+                    }
+                    Some(ControlKind::Disarm) => {
+                        self.servo.disarm();
+                        // Halt at once, even before the next sample.
+                        self.last_output = Some(self.servo.disarmed_output());
+                        refusal::NONE
+                    }
+                    Some(ControlKind::Teach) => {
+                        self.servo.teach(sensor_ok).err().unwrap_or(refusal::NONE)
+                    }
+                    Some(ControlKind::GetStatus) => refusal::NONE,
+                    None => refusal::BAD_REQUEST,
+                }
+            } else {
+                refusal::BAD_REQUEST
+            };
+            let armed = self.servo.armed();
+            let response = ControlResponse {
+                layout_version: LAYOUT_VERSION,
+                accepted: u32::from(code == refusal::NONE),
+                refusal: code,
+                armed: u32::from(armed),
+                goal: self.servo.goal(),
+                status: self.last_status,
+            };
+            // A client that left is not the loop's problem.
+            let _ = active.send_copy(response);
+            self.event(Event::Control {
+                kind: req.kind,
+                refusal: code,
+                armed,
+            });
         }
     }
 
@@ -306,6 +390,7 @@ impl ControlLoop {
             self.robot = *sample.payload();
             self.have_robot = true;
         }
+        self.serve_control(ports, timing.wake_ns);
 
         let mut twist = Twist::default();
         let mut halt = true;
@@ -492,6 +577,7 @@ impl ControlLoop {
             loop_pool_allocations: crate::pool_alloc::pool_allocations(),
             ..*self.servo.counters()
         };
+        self.last_status = status;
         let sent = ports
             .status
             .loan_uninit()

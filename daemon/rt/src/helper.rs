@@ -126,5 +126,28 @@ fn log(event: &Event) {
             tracing::error!(count, "deadline misses in a row: halting");
         }
         Event::PublishFailed => tracing::warn!("command publish failed"),
+        Event::Control {
+            kind,
+            refusal,
+            armed,
+        } => {
+            let what = match ipc_types::ControlKind::from_u32(*kind) {
+                Some(ipc_types::ControlKind::Arm) => "arm",
+                Some(ipc_types::ControlKind::Disarm) => "disarm",
+                Some(ipc_types::ControlKind::Teach) => "teach",
+                Some(ipc_types::ControlKind::GetStatus) => "status",
+                None => "unknown",
+            };
+            if *refusal == ipc_types::refusal::NONE {
+                tracing::info!(request = what, armed, "control request accepted");
+            } else {
+                tracing::warn!(
+                    request = what,
+                    armed,
+                    reason = ipc_types::refusal::text(*refusal),
+                    "control request refused"
+                );
+            }
+        }
     }
 }

@@ -201,6 +201,45 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         })
 }
 
+/// Clients of `{ns}/control` at once (operators' `reach ctl`, the demo, tests).
+pub const MAX_CONTROL_CLIENTS: usize = 8;
+
+/// The request-response service `{namespace}/control`. The daemon creates
+/// it (`create`); clients only open it, so a namespace without a daemon says
+/// so instead of waiting for an answer that never comes.
+pub fn control_service(
+    node: &Node<ipc::Service>,
+    namespace: &str,
+    create: bool,
+) -> Result<
+    iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        ipc_types::ControlRequest,
+        (),
+        ipc_types::ControlResponse,
+        (),
+    >,
+    IpcError,
+> {
+    let (full, name) = service_name(namespace, ipc_types::service::CONTROL)?;
+    let builder = node
+        .service_builder(&name)
+        .request_response::<ipc_types::ControlRequest, ipc_types::ControlResponse>()
+        .max_servers(1)
+        .max_clients(MAX_CONTROL_CLIENTS)
+        .max_active_requests_per_client(2)
+        .max_response_buffer_size(2)
+        .max_nodes(MAX_NODES + MAX_CONTROL_CLIENTS);
+    let result = if create {
+        builder.open_or_create()
+    } else {
+        builder.open().map_err(|e| {
+            iceoryx2::service::builder::request_response::RequestResponseOpenOrCreateError::RequestResponseOpenError(e)
+        })
+    };
+    result.map_err(|e| IpcError::new(format!("open service `{full}`"), e))
+}
+
 /// Opens (or creates) the event service `{namespace}/{leaf}`.
 pub fn event_service(
     node: &Node<ipc::Service>,

@@ -165,6 +165,7 @@ fn servo_phase(
     std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
     let ns = format!("bench{}{trigger}", std::process::id());
     let mut config = reach_rt::config::DaemonConfig::defaults();
+    config.servo.start_armed = true;
     config.rate_hz = rate;
     config.trigger = match trigger {
         "sample" => reach_rt::control_loop::Trigger::Sample,

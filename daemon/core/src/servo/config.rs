@@ -353,6 +353,25 @@ pub struct ServoConfig {
     /// Self-calibration (`intrinsics_mode = "ekf"`).
     #[serde(default)]
     pub ekf: crate::intrinsics::EkfConfig,
+    /// Servo from the first sample toward `goal` (a simulation, a cell
+    /// whose every start is a reach); otherwise start Disarmed and wait for
+    /// an operator's Arm on `{ns}/control`.
+    #[serde(default)]
+    pub start_armed: bool,
+    /// What to do once converged: keep servoing on the goal, or disarm.
+    #[serde(default)]
+    pub on_converged: OnConverged,
+}
+
+/// What the servo does once converged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnConverged {
+    /// Keep servoing on the goal (holds the pose against disturbances).
+    #[default]
+    Hold,
+    /// Disarm: halt and wait for the next Arm.
+    Disarm,
 }
 
 const fn default_bounds() -> f64 {
@@ -415,6 +434,8 @@ impl ServoConfig {
             kf: KfConfig::default(),
             intrinsics_bound_fraction: default_bounds(),
             ekf: crate::intrinsics::EkfConfig::default(),
+            start_armed: false,
+            on_converged: OnConverged::Hold,
         }
     }
 

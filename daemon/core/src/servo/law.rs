@@ -289,6 +289,14 @@ impl Law {
         }
     }
 
+    /// Forget everything learnt for the old goal (a new goal).
+    pub fn reset(&mut self) {
+        if let Self::IbvsKf(l) = self {
+            l.filter = None;
+            l.previous = None;
+        }
+    }
+
     /// Forget what depends on consecutive servo steps (after acquiring).
     pub const fn interrupt(&mut self) {
         if let Self::IbvsKf(l) = self {

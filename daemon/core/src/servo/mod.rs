@@ -17,8 +17,8 @@ mod mode;
 mod sigma;
 
 pub use config::{
-    AcquireConfig, Gains, GoalConfig, IntrinsicsMode, RotationError, ServoConfig, SheetConfig,
-    ToleranceConfig,
+    AcquireConfig, Gains, GoalConfig, IntrinsicsMode, OnConverged, RotationError, ServoConfig,
+    SheetConfig, ToleranceConfig,
 };
 
 use crate::camera::Intrinsics;
@@ -215,6 +215,14 @@ pub struct Servo {
     mode: Mode,
     counters: Counters,
     report: Report,
+    /// Servoing only when armed; disarmed it measures and commands halt.
+    armed: bool,
+    on_converged: OnConverged,
+    /// Whether the face distance was measured on the latest sample (Teach).
+    distance_fresh: bool,
+    /// Intrinsics known (goals must then be explained by a face).
+    estimated_intrinsics: bool,
+    max_range_m: f64,
 }
 
 fn pixel_line(f: &[f64; 2]) -> ImageLine {
@@ -293,6 +301,11 @@ impl Servo {
             mode: Mode::Waiting,
             counters: Counters::default(),
             report: Report::default(),
+            armed: config.start_armed,
+            on_converged: config.on_converged,
+            distance_fresh: false,
+            estimated_intrinsics: config.intrinsics_mode != IntrinsicsMode::Known,
+            max_range_m: config.max_range_m,
         };
         servo.report.sheets = sheet_count;
         servo.report.features_goal = goal;
@@ -338,9 +351,148 @@ impl Servo {
         &self.report
     }
 
+    /// Whether the servo is armed.
+    #[must_use]
+    pub const fn armed(&self) -> bool {
+        self.armed
+    }
+
+    /// The goal in use.
+    #[must_use]
+    pub fn goal(&self) -> ipc_types::Goal {
+        let mut g = ipc_types::Goal {
+            distance_m: self.goal_distance_m,
+            tau: self.tau_goal,
+            sheet_count: self.measure.sheet_count as u32,
+            ..ipc_types::Goal::default()
+        };
+        for i in 0..2 * self.measure.sheet_count {
+            g.features[i] = self.goal[i];
+        }
+        g
+    }
+
+    /// Disarms: the next step commands halt (state Disarmed).
+    pub const fn disarm(&mut self) {
+        self.armed = false;
+    }
+
+    /// Arms toward `goal` (`None`: the goal it holds). `sensor_ok` is the
+    /// loop's judgement that samples are arriving and fresh. Refused with a
+    /// [`ipc_types::refusal`] code, changing nothing: no sensor; goal out of
+    /// range; armed already with another goal (arming again with the same
+    /// goal is accepted).
+    pub fn arm(&mut self, goal: Option<&ipc_types::Goal>, sensor_ok: bool) -> Result<(), u32> {
+        use ipc_types::refusal;
+        if !sensor_ok || self.counters.samples_used == 0 {
+            return Err(refusal::NO_SENSOR);
+        }
+        let Some(goal) = goal else {
+            self.start_servoing();
+            return Ok(());
+        };
+        if self.armed {
+            return if *goal == self.goal() {
+                Ok(())
+            } else {
+                Err(refusal::ALREADY_ARMED)
+            };
+        }
+        self.set_goal(goal)?;
+        self.start_servoing();
+        Ok(())
+    }
+
+    /// Takes the current stripe features and face distance as the goal
+    /// (τ* = 1), as an operator does after jogging the robot to the pose
+    /// they want. Only while disarmed.
+    pub fn teach(&mut self, sensor_ok: bool) -> Result<(), u32> {
+        use ipc_types::refusal;
+        if !sensor_ok || self.counters.samples_used == 0 {
+            return Err(refusal::NO_SENSOR);
+        }
+        if self.armed {
+            return Err(refusal::ALREADY_ARMED);
+        }
+        if !self.distance_fresh {
+            return Err(refusal::NOT_OBSERVED);
+        }
+        let mut goal = ipc_types::Goal {
+            distance_m: self.report.distance_m,
+            tau: 1.0,
+            sheet_count: self.measure.sheet_count as u32,
+            ..ipc_types::Goal::default()
+        };
+        for i in 0..2 * self.measure.sheet_count {
+            goal.features[i] = self.report.features[i];
+        }
+        self.set_goal(&goal)
+    }
+
+    fn start_servoing(&mut self) {
+        if !self.armed {
+            self.armed = true;
+            self.mode = Mode::Waiting;
+            self.convergence = Convergence::new(self.convergence.tolerance());
+            self.law.interrupt();
+        }
+    }
+
+    /// Replaces the goal after checking it (no allocation: the loop calls it).
+    fn set_goal(&mut self, goal: &ipc_types::Goal) -> Result<(), u32> {
+        use ipc_types::refusal;
+        let sheets = self.measure.sheet_count;
+        let finite = goal.features[..2 * sheets].iter().all(|f| f.is_finite());
+        if goal.sheet_count as usize != sheets || !finite {
+            return Err(refusal::BAD_REQUEST);
+        }
+        if !(goal.distance_m > 0.0 && goal.distance_m <= self.max_range_m)
+            || !(goal.tau > 0.0 && goal.tau <= 100.0)
+        {
+            return Err(refusal::GOAL_OUT_OF_RANGE);
+        }
+        let mut pixel = [pixel_line(&[0.0, 0.0]); MAX_SHEETS];
+        for (s, p) in pixel.iter_mut().enumerate().take(sheets) {
+            *p = pixel_line(&[goal.features[2 * s], goal.features[2 * s + 1]]);
+        }
+        let saved = (self.sigma.clone_goal(), self.goal_distance_m);
+        if !self.sigma.set_goal(&pixel) {
+            return Err(refusal::GOAL_OUT_OF_RANGE);
+        }
+        self.goal_distance_m = goal.distance_m;
+        // A face must explain the goal (two sheets fix its normal; one sheet
+        // has two roots, either will do) unless the intrinsics are estimated.
+        let hint = (sheets == 1).then(Vector3::z);
+        let normal = self.goal_normal(hint.as_ref());
+        if normal.is_none() && !self.estimated_intrinsics {
+            let _ = self.sigma.set_goal(&saved.0);
+            self.goal_distance_m = saved.1;
+            return Err(refusal::GOAL_OUT_OF_RANGE);
+        }
+        for i in 0..2 * sheets {
+            self.goal[i] = goal.features[i];
+        }
+        self.tau_goal = goal.tau;
+        self.goal_interaction = match normal {
+            Some(n) if sheets >= 2 => Some(self.model().interaction(
+                &n,
+                self.goal_distance_m,
+                self.goal_distance_m,
+            )),
+            _ => None,
+        };
+        self.law.reset();
+        self.report.features_goal = self.goal;
+        self.report.tau_goal = self.tau_goal;
+        Ok(())
+    }
+
     /// The state a halt-free output would have now.
     #[must_use]
     pub const fn state(&self) -> ServoState {
+        if !self.armed {
+            return ServoState::Disarmed;
+        }
         match self.mode {
             Mode::Waiting => ServoState::WaitingForSensor,
             Mode::Acquiring { .. } => ServoState::Acquiring,
@@ -411,10 +563,14 @@ impl Servo {
         self.measure.last_time_ns = Some(time_ns);
         self.counters.samples_used += 1;
         self.report.features = m.features;
+        self.distance_fresh = false;
 
         // Estimate the normal; acquire while it is not observable.
         let Some((normal_w, observability)) = self.estimate_normal(&m, &orientation, robot, time_s)
         else {
+            if !self.armed {
+                return Ok(self.disarmed_output());
+            }
             return Ok(self.acquiring(time_s));
         };
         let normal_c = orientation.inverse() * normal_w;
@@ -425,6 +581,11 @@ impl Servo {
         self.report.normal_in_camera = normal_c;
         self.report.normal_in_world = normal_w;
         self.report.observability = observability;
+
+        self.distance_fresh = true;
+        if !self.armed {
+            return Ok(self.disarmed_output());
+        }
 
         // The law, then the adaptive law around it.
         self.ensure_goal_interaction(&normal_c);
@@ -470,6 +631,10 @@ impl Servo {
         self.mode = self
             .convergence
             .update(self.mode, tau, self.tau_goal, &line_error, sheets);
+        if self.mode == Mode::Converged && self.on_converged == OnConverged::Disarm {
+            self.armed = false;
+            return Ok(self.disarmed_output());
+        }
         Ok(Output {
             twist,
             halt: false,
@@ -522,6 +687,18 @@ impl Servo {
             }
         }
         Some((e.normal_in_world, e.observability))
+    }
+
+    /// The disarmed output: measured and reported, zero twist with halt.
+    #[must_use]
+    pub fn disarmed_output(&self) -> Output {
+        Output {
+            twist: CameraTwist::zero(),
+            halt: true,
+            state: ServoState::Disarmed,
+            rejection: None,
+            report: self.report,
+        }
     }
 
     /// The acquisition output: roll (and tilt while self-calibrating).

@@ -63,6 +63,11 @@ pub(super) struct Convergence {
 }
 
 impl Convergence {
+    /// The tolerance it judges by.
+    pub const fn tolerance(&self) -> ToleranceConfig {
+        self.tolerance
+    }
+
     pub const fn new(tolerance: ToleranceConfig) -> Self {
         Self {
             tolerance,

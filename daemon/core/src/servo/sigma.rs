@@ -59,6 +59,26 @@ impl Sigma {
         }
     }
 
+    /// The goal lines in pixels (to restore after a refused goal).
+    pub const fn clone_goal(&self) -> [ImageLine; MAX_SHEETS] {
+        self.goal_pixel_lines
+    }
+
+    /// Replaces the goal lines (a new goal at run time); false, and nothing
+    /// changed, when a line has no image under σ̂.
+    pub fn set_goal(&mut self, pixel: &[ImageLine; MAX_SHEETS]) -> bool {
+        let mut normalised = self.goal_lines_normalised;
+        for s in 0..self.sheet_count {
+            match self.intrinsics.line_to_normalised(&pixel[s]) {
+                Some(l) => normalised[s] = l,
+                None => return false,
+            }
+        }
+        self.goal_pixel_lines = *pixel;
+        self.goal_lines_normalised = normalised;
+        true
+    }
+
     /// Keeps σ̂ inside nominal × (1 ± bound) (u0, v0: ± bound × focal
     /// length) and refreshes the goal lines under it.
     pub fn set(&mut self, k: Intrinsics) {
