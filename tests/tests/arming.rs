@@ -1,0 +1,197 @@
+//! The arming state machine of `Servo` (issue 14), on the workcell emulator
+//! in process: disarmed → armed → converged → hold or disarm; Disarm halts on
+//! the very next step; every refusal has its own reason and changes nothing.
+//! Graded by what the servo commands and by the emulator's truth.
+
+use ipc_types::{Goal, RobotState, ServoState, SimTruth, StripeSample, refusal};
+use reach_core::control::ControllerKind;
+use reach_core::servo::{Inputs, OnConverged, Output, Servo, ServoConfig};
+use reach_sim::Simulator;
+use reach_tests::{converged_by_truth, scenario, servo_config};
+
+struct Cell {
+    sim: Simulator,
+    servo: Servo,
+    sample: Box<StripeSample>,
+    robot: RobotState,
+    truth: Vec<SimTruth>,
+    k: u64,
+}
+
+impl Cell {
+    fn new(start_armed: bool, on_converged: OnConverged) -> Self {
+        let s = scenario("workcell");
+        let cfg = ServoConfig {
+            start_armed,
+            on_converged,
+            ..servo_config(&s, ControllerKind::Quaternion)
+        };
+        Self {
+            sim: Simulator::new(s).unwrap(),
+            servo: Servo::new(&cfg).unwrap(),
+            sample: Box::default(),
+            robot: RobotState::default(),
+            truth: Vec::new(),
+            k: 0,
+        }
+    }
+
+    fn step(&mut self) -> Output {
+        let mut t = SimTruth::default();
+        self.sim.truth(0, &mut t);
+        self.truth.push(t);
+        self.sim.sample(0, &mut self.sample);
+        self.sim.robot_state(0, &mut self.robot);
+        let out = self.servo.step(&Inputs {
+            sample: &self.sample,
+            robot: &self.robot,
+        });
+        self.k += 1;
+        self.sim
+            .command(out.twist.v.into(), out.twist.w.into(), out.halt, self.k);
+        self.sim.advance();
+        out
+    }
+}
+
+#[test]
+fn disarmed_it_measures_but_never_moves_armed_it_converges_and_holds() {
+    let mut cell = Cell::new(false, OnConverged::Hold);
+    for _ in 0..200 {
+        let out = cell.step();
+        assert!(out.halt && out.state == ServoState::Disarmed);
+        assert!(out.twist.v.norm() == 0.0 && out.twist.w.norm() == 0.0);
+    }
+    assert!(
+        cell.servo.report().features[1] != 0.0,
+        "measured while disarmed"
+    );
+    let start = cell.truth[0].camera_in_world.position_m;
+    assert_eq!(cell.truth.last().unwrap().camera_in_world.position_m, start);
+    cell.servo.arm(None, true).unwrap();
+    let mut converged = None;
+    for k in 0..15_000 {
+        let out = cell.step();
+        assert!(!out.halt, "armed, yet halted at step {k}");
+        if out.state == ServoState::Converged {
+            converged.get_or_insert(k);
+        }
+        // Hold: once converged it keeps servoing on the goal.
+        if converged.is_some_and(|c| k > c + 2000) {
+            break;
+        }
+    }
+    assert!(converged.is_some(), "never converged");
+    assert!(cell.servo.armed());
+    assert!(converged_by_truth(&scenario("workcell"), &cell.truth).is_some());
+}
+
+#[test]
+fn on_converged_disarm_disarms_by_itself_and_stays_disarmed() {
+    let mut cell = Cell::new(true, OnConverged::Disarm);
+    let mut disarmed_at = None;
+    for k in 0..15_000 {
+        let out = cell.step();
+        if out.state == ServoState::Disarmed {
+            disarmed_at.get_or_insert(k);
+        }
+        if let Some(d) = disarmed_at {
+            assert!(out.halt && out.state == ServoState::Disarmed, "step {k}");
+            if k > d + 500 {
+                break;
+            }
+        }
+    }
+    assert!(disarmed_at.is_some(), "never disarmed");
+    assert!(!cell.servo.armed());
+    assert!(converged_by_truth(&scenario("workcell"), &cell.truth).is_some());
+}
+
+#[test]
+fn disarm_mid_run_halts_on_the_next_step() {
+    let mut cell = Cell::new(true, OnConverged::Hold);
+    for _ in 0..1000 {
+        assert!(!cell.step().halt);
+    }
+    cell.servo.disarm();
+    let out = cell.step();
+    assert!(out.halt && out.state == ServoState::Disarmed);
+    assert_eq!(out.twist.v.norm() + out.twist.w.norm(), 0.0);
+    // The output the loop republishes without a sample is a halt too.
+    assert!(cell.servo.disarmed_output().halt);
+}
+
+#[test]
+fn every_refusal_has_its_reason_and_changes_nothing() {
+    let mut cell = Cell::new(false, OnConverged::Hold);
+    let configured = cell.servo.goal();
+    // No sample yet, or the loop says the sensor is stale.
+    assert_eq!(cell.servo.arm(None, true), Err(refusal::NO_SENSOR));
+    assert_eq!(cell.servo.teach(true), Err(refusal::NO_SENSOR));
+    for _ in 0..10 {
+        cell.step();
+    }
+    assert_eq!(cell.servo.arm(None, false), Err(refusal::NO_SENSOR));
+    let far = Goal {
+        distance_m: 1000.0,
+        ..configured
+    };
+    assert_eq!(
+        cell.servo.arm(Some(&far), true),
+        Err(refusal::GOAL_OUT_OF_RANGE)
+    );
+    // Features no face can produce at this distance.
+    let mut nonsense = configured;
+    nonsense.features[1] = 5.0e4;
+    nonsense.features[3] = -5.0e4;
+    assert_eq!(
+        cell.servo.arm(Some(&nonsense), true),
+        Err(refusal::GOAL_OUT_OF_RANGE)
+    );
+    let one_sheet = Goal {
+        sheet_count: 1,
+        ..configured
+    };
+    assert_eq!(
+        cell.servo.arm(Some(&one_sheet), true),
+        Err(refusal::BAD_REQUEST)
+    );
+    assert_eq!(cell.servo.goal(), configured, "a refusal changed the goal");
+    assert!(!cell.servo.armed());
+    // Armed, the same goal again is fine; another one is refused.
+    cell.servo.arm(Some(&configured), true).unwrap();
+    assert_eq!(cell.servo.arm(Some(&configured), true), Ok(()));
+    let other = Goal {
+        tau: 1.5,
+        ..configured
+    };
+    assert_eq!(
+        cell.servo.arm(Some(&other), true),
+        Err(refusal::ALREADY_ARMED)
+    );
+    assert_eq!(cell.servo.teach(true), Err(refusal::ALREADY_ARMED));
+    assert_eq!(cell.servo.goal(), configured);
+}
+
+#[test]
+fn a_taught_goal_is_where_the_robot_stands() {
+    let mut cell = Cell::new(false, OnConverged::Hold);
+    for _ in 0..20 {
+        cell.step();
+    }
+    cell.servo.teach(true).unwrap();
+    let taught = cell.servo.goal();
+    assert!((taught.distance_m - cell.truth.last().unwrap().distance_m).abs() < 1e-3);
+    cell.servo.arm(None, true).unwrap();
+    let start = cell.truth.last().unwrap().camera_in_world.position_m;
+    for _ in 0..3000 {
+        cell.step();
+    }
+    // Already at the goal: it stays within a millimetre of where it was taught.
+    let end = cell.truth.last().unwrap().camera_in_world.position_m;
+    let moved = (0..3)
+        .map(|i| (end[i] - start[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(moved < 1e-3, "moved {moved} m from the taught pose");
+}
