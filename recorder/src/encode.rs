@@ -85,19 +85,25 @@ pub const STATUS: JsonChannel = JsonChannel {
         ("t", "number"),
         ("seq", "integer"),
         ("state", "string"),
+        ("state_code", "integer"),
         ("tau", "number"),
         ("theta", "number"),
         ("rho", "number"),
         ("tau_goal", "number"),
         ("theta_goal", "number"),
         ("rho_goal", "number"),
+        ("features", "array"),
+        ("features_goal", "array"),
         ("v", "array"),
         ("w", "array"),
         ("v_norm", "number"),
         ("w_norm", "number"),
         ("normal", "array"),
+        ("normal_world", "array"),
         ("observability", "number"),
+        ("distance_m", "number"),
         ("intrinsics", "array"),
+        ("intrinsics_std", "array"),
         ("cond", "number"),
         ("step_ns", "integer"),
         ("late_ns", "integer"),
@@ -111,11 +117,16 @@ pub const COMMAND: JsonChannel = JsonChannel {
     properties: &[
         ("t", "number"),
         ("seq", "integer"),
+        ("stamp_ns", "integer"),
         ("source_seq", "integer"),
+        ("source_stamp_ns", "integer"),
         ("source_robot_seq", "integer"),
         ("v", "array"),
         ("w", "array"),
         ("halt", "boolean"),
+        ("valid", "boolean"),
+        ("safety_override", "boolean"),
+        ("state", "integer"),
     ],
 };
 /// `/robot/state`.
@@ -125,9 +136,13 @@ pub const ROBOT: JsonChannel = JsonChannel {
     properties: &[
         ("t", "number"),
         ("seq", "integer"),
+        ("stamp_ns", "integer"),
+        ("sim_time_ns", "integer"),
+        ("layout_version", "integer"),
         ("position", "array"),
         ("orientation", "array"),
         ("twist", "object"),
+        ("applied_command_seq", "integer"),
     ],
 };
 /// `/sensor/stripe_meta`: the profile's header, sheet and point counts.
@@ -137,6 +152,9 @@ pub const STRIPE_META: JsonChannel = JsonChannel {
     properties: &[
         ("t", "number"),
         ("seq", "integer"),
+        ("stamp_ns", "integer"),
+        ("sim_time_ns", "integer"),
+        ("layout_version", "integer"),
         ("sheet_count", "integer"),
         ("point_counts", "array"),
     ],
@@ -422,4 +440,52 @@ pub fn decode_command(bytes: &[u8]) -> Result<RecordedCommand, DecodeError> {
 #[must_use]
 pub const fn halt_flag(c: &TwistCommand) -> bool {
     c.flags & COMMAND_HALT != 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every field a channel writes is in its published schema, with the
+    /// schema's JSON type (a viewer plots what the schema offers).
+    #[test]
+    fn every_json_message_matches_its_published_schema() {
+        let mut stripe = Box::<StripeSample>::default();
+        stripe.sheet_count = 2;
+        let mut status = ServoStatus {
+            sheet_count: 2,
+            ..ServoStatus::default()
+        };
+        status.cond = 3.0;
+        let encoded = [
+            (TRUTH, truth_json(&ipc_types::SimTruth::default())),
+            (STATUS, status_json(&status)),
+            (COMMAND, command_json(&TwistCommand::default())),
+            (ROBOT, robot_json(&RobotState::default())),
+            (STRIPE_META, stripe_meta_json(&stripe)),
+        ];
+        for (channel, bytes) in encoded {
+            let schema: serde_json::Value = serde_json::from_str(&channel.jsonschema()).unwrap();
+            let props = schema["properties"].as_object().unwrap();
+            let msg: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+            for (key, value) in msg.as_object().unwrap() {
+                let ty =
+                    props.get(key).unwrap_or_else(|| {
+                        panic!("{}: `{key}` is not in the schema", channel.topic)
+                    })["type"]
+                        .as_str()
+                        .unwrap();
+                let ok = match ty {
+                    "number" => value.is_number(),
+                    "integer" => value.is_u64() || value.is_i64(),
+                    "string" => value.is_string(),
+                    "boolean" => value.is_boolean(),
+                    "array" => value.is_array(),
+                    "object" => value.is_object(),
+                    _ => false,
+                };
+                assert!(ok, "{}: `{key}` = {value} is not a {ty}", channel.topic);
+            }
+        }
+    }
 }

@@ -2,6 +2,7 @@
 //! scene, the recorder, and the replay reader (architecture.md, reach-rec).
 
 pub mod encode;
+pub mod live;
 pub mod recorder;
 pub mod replay;
 pub mod scene;

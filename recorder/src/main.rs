@@ -41,6 +41,11 @@ struct Args {
     /// reachd's effective config TOML, stored in the file for replay.
     #[arg(long)]
     daemon_config: Option<PathBuf>,
+    /// Also serve every channel live over the Foxglove WebSocket protocol
+    /// (Foxglove: Open connection → ws://ADDR); ADDR defaults to
+    /// 127.0.0.1:8765, port 0 picks a free one.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    live: Option<String>,
     /// Test hook: sleep this many µs after each message (a slow disk).
     #[arg(long, hide = true)]
     throttle_us: Option<u64>,
@@ -120,7 +125,15 @@ fn record(args: &Args) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
     let _ = reach_rt::ipc::cleanup_dead_nodes();
-    let mut rec = Recorder::create(&args.out, args.max_bytes, info)?;
+    let live = args
+        .live
+        .as_deref()
+        .map(reach_rec::live::Live::start)
+        .transpose()?;
+    if let Some(l) = &live {
+        tracing::info!(address = %l.address(), "serving live: Foxglove → Open connection → ws://{}", l.address());
+    }
+    let mut rec = Recorder::create(&args.out, args.max_bytes, info, live)?;
     // A receive thread drains the subscribers into a bounded queue, so that
     // compressing and writing a chunk (milliseconds) never lets the
     // shared-memory buffers overflow; only a writer that stays behind for

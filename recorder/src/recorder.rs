@@ -94,6 +94,8 @@ pub struct Recorder {
     last_static_ns: Option<u64>,
     last_stripe: Option<Box<StripeSample>>,
     files: Vec<PathBuf>,
+    /// `--live`: every channel also served to Foxglove viewers.
+    live: Option<crate::live::Live>,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -125,6 +127,7 @@ impl Recorder {
         base: &Path,
         max_bytes: Option<u64>,
         info: RecordingInfo,
+        live: Option<crate::live::Live>,
     ) -> anyhow::Result<Self> {
         let scenario = info
             .scenario
@@ -169,6 +172,7 @@ impl Recorder {
             last_static_ns: None,
             last_stripe: None,
             files: Vec::new(),
+            live,
         };
         r.open()?;
         Ok(r)
@@ -191,6 +195,9 @@ impl Recorder {
             .library(concat!("reach-rec ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(err)?;
+        // Every channel as (id, topic, encoding, schema): the file's, and
+        // the same ones live.
+        let mut added: Vec<(u16, &str, &str, foxglove::Schema)> = Vec::new();
         let mut json = [0u16; 5];
         for (slot, c) in json.iter_mut().zip(JSON_CHANNELS) {
             let schema = w
@@ -199,19 +206,33 @@ impl Recorder {
             *slot = w
                 .add_channel(schema, c.topic, "json", &BTreeMap::new())
                 .map_err(err)?;
+            added.push((
+                *slot,
+                c.topic,
+                "json",
+                foxglove::Schema::new(c.schema, "jsonschema", c.jsonschema().into_bytes()),
+            ));
         }
-        let add_proto = |w: &mut mcap::Writer<BufWriter<File>>,
-                         schema: Option<foxglove::Schema>,
-                         topic: &str|
+        let mut add_proto = |w: &mut mcap::Writer<BufWriter<File>>,
+                             schema: Option<foxglove::Schema>,
+                             topic: &'static str|
          -> anyhow::Result<u16> {
             let s = schema.ok_or_else(|| anyhow::anyhow!("foxglove schema missing"))?;
             let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?;
-            w.add_channel(id, topic, "protobuf", &BTreeMap::new())
-                .map_err(err)
+            let channel = w
+                .add_channel(id, topic, "protobuf", &BTreeMap::new())
+                .map_err(err)?;
+            added.push((channel, topic, "protobuf", s));
+            Ok(channel)
         };
         let cloud = add_proto(&mut w, PointCloud::get_schema(), "/sensor/stripe")?;
         let tf = add_proto(&mut w, FrameTransform::get_schema(), "/tf")?;
         let scene = add_proto(&mut w, SceneUpdate::get_schema(), "/scene")?;
+        if let Some(live) = self.live.as_mut() {
+            for (id, topic, encoding, schema) in added {
+                live.mirror(id, topic, encoding, schema)?;
+            }
+        }
         let mut meta = BTreeMap::new();
         meta.insert("namespace".to_string(), self.info.namespace.clone());
         meta.insert(
@@ -269,6 +290,9 @@ impl Recorder {
             log_time: log_ns,
             publish_time: publish_ns,
         };
+        if let Some(live) = &self.live {
+            live.log(channel, data, log_ns);
+        }
         w.write_to_known_channel(&header, data).map_err(err)
     }
 

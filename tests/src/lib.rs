@@ -247,7 +247,7 @@ pub fn unique_namespace(tag: &str) -> String {
 pub struct Child(pub std::process::Child, std::path::PathBuf);
 
 /// A fresh path in the temp directory: `{stem}-{pid}-{n}.{ext}`.
-fn temp_path(stem: &str, ext: &str) -> std::path::PathBuf {
+pub fn temp_path(stem: &str, ext: &str) -> std::path::PathBuf {
     use std::sync::atomic::{AtomicU32, Ordering};
     static N: AtomicU32 = AtomicU32::new(0);
     std::env::temp_dir().join(format!(
