@@ -446,9 +446,11 @@ impl Servo {
         if goal.sheet_count as usize != sheets || !finite {
             return Err(refusal::BAD_REQUEST);
         }
-        if !(goal.distance_m > 0.0 && goal.distance_m <= self.max_range_m)
-            || !(goal.tau > 0.0 && goal.tau <= 100.0)
-        {
+        let in_range = goal.distance_m > 0.0
+            && goal.distance_m <= self.max_range_m
+            && goal.tau > 0.0
+            && goal.tau <= 100.0;
+        if !in_range {
             return Err(refusal::GOAL_OUT_OF_RANGE);
         }
         let mut pixel = [pixel_line(&[0.0, 0.0]); MAX_SHEETS];
