@@ -199,6 +199,13 @@ fn an_operator_arms_teaches_and_disarms_a_real_reachd() {
     println!("armed from the command line: converged by truth at {at:?} s of sim time");
     assert!(at.is_some(), "did not reach the face");
     let last = statuses.last().unwrap();
+    let first = statuses.first().unwrap();
+    println!(
+        "storm of 300 requests answered; over it {} ticks, {} deadline misses, {} loop heap allocations",
+        last.counters.ticks - first.counters.ticks,
+        last.counters.deadline_misses - first.counters.deadline_misses,
+        last.counters.loop_heap_allocations
+    );
     assert_eq!(
         last.counters.loop_heap_allocations, 0,
         "the loop reached the heap"
