@@ -416,6 +416,8 @@ pub struct RecordedCommand {
     pub halt: bool,
     /// A safety rule replaced the servo's output.
     pub safety_override: bool,
+    /// The daemon's `ServoState` after the tick (u32).
+    pub state: u32,
 }
 
 /// Reads a recorded command.
@@ -433,6 +435,11 @@ pub fn decode_command(bytes: &[u8]) -> Result<RecordedCommand, DecodeError> {
             .get("safety_override")
             .and_then(serde_json::Value::as_bool)
             .unwrap_or(false),
+        state: v
+            .get("state")
+            .and_then(serde_json::Value::as_u64)
+            .and_then(|s| u32::try_from(s).ok())
+            .unwrap_or(0),
     })
 }
 

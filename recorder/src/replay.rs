@@ -4,7 +4,7 @@
 //! recomputed command with the recorded one, bit for bit.
 
 use crate::encode::{RecordedCommand, decode_command, decode_robot, decode_stripe};
-use ipc_types::{RobotState, StripeSample};
+use ipc_types::{RobotState, ServoState, StripeSample};
 use reach_core::servo::{Inputs, Servo};
 use reach_rt::config::DaemonConfig;
 use std::collections::HashMap;
@@ -118,6 +118,17 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
             result.differ += 1;
             continue;
         };
+        // The operator's Arm and Disarm are not in the streams, but their
+        // effect is: the state each command was published in.
+        match ServoState::from_u32(c.state) {
+            ServoState::Disarmed if servo.armed() => servo.disarm(),
+            ServoState::Acquiring | ServoState::Servoing | ServoState::Converged
+                if !servo.armed() =>
+            {
+                let _ = servo.arm(None, true);
+            }
+            _ => {}
+        }
         let out = servo.step(&Inputs { sample, robot });
         result.ticks += 1;
         if c.safety_override {

@@ -155,6 +155,14 @@ fn demo_runs_the_workcell_and_writes_its_summary() {
         (e.final_error.position_m - summary["final"]["position_err_m"].as_f64().unwrap()).abs()
             < 1e-12
     );
+    // The recording replays bit for bit, the operator's Arm included.
+    let replay = std::process::Command::new(binary("reach"))
+        .args(["replay", mcap.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&replay.stdout);
+    assert_eq!(replay.status.code(), Some(0), "{said}");
+    assert!(said.contains(" 0 commands differ"), "{said}");
     // Plots for people without Foxglove.
     for png in ["tau.png", "theta.png", "rho.png", "speed.png", "path.png"] {
         let data = std::fs::read(out.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
