@@ -72,6 +72,9 @@ pub struct RecordingInfo {
     pub scenario: Option<String>,
 }
 
+/// Uncompressed bytes per MCAP chunk at most.
+pub const CHUNK_BYTES: u64 = 8 << 20;
+
 /// Writes one recording (possibly rotated into numbered files).
 pub struct Recorder {
     base: PathBuf,
@@ -190,7 +193,12 @@ impl Recorder {
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(1)
-            .chunk_size(Some(1 << 20))
+            // Chunks end at this size or at the flush every second. The
+            // writer keeps one index entry (~350 B) per chunk for the file's
+            // summary: 1 MiB chunks at the workcell's ~10 MB/s made ~10 a
+            // second, and the recorder grew 3.7 MiB in 10 minutes by that
+            // index alone; at 8 MiB about two a second.
+            .chunk_size(Some(CHUNK_BYTES))
             .profile("")
             .library(concat!("reach-rec ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::with_capacity(1 << 20, file))
