@@ -139,12 +139,18 @@ fn record(args: &Args) -> anyhow::Result<()> {
     // shared-memory buffers overflow; only a writer that stays behind for
     // longer than the queue lasts shows up, as counted gaps.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Message>(QUEUE);
+    // Stripe boxes go back to the receive thread once written, so ~32 KiB
+    // blocks are not allocated on one thread and freed on another for ever
+    // (which grew the allocator's arenas in the soak).
+    let spare = Arc::new(crossbeam_queue::ArrayQueue::<Box<StripeSample>>::new(
+        SPARE_STRIPES,
+    ));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
     let receiver = {
-        let (stop, namespace) = (Arc::clone(&stop), namespace.clone());
+        let (stop, namespace, spare) = (Arc::clone(&stop), namespace.clone(), Arc::clone(&spare));
         std::thread::Builder::new()
             .name("reach-rec-rx".into())
-            .spawn(move || receive(&namespace, &stop, &tx, &ready_tx))?
+            .spawn(move || receive(&namespace, &stop, &tx, &ready_tx, &spare))?
     };
     ready_rx
         .recv()
@@ -157,7 +163,10 @@ fn record(args: &Args) -> anyhow::Result<()> {
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(m) => {
                 match m {
-                    Message::Stripe(s) => rec.stripe(&s)?,
+                    Message::Stripe(s) => {
+                        rec.stripe(&s)?;
+                        let _ = spare.push(s);
+                    }
                     Message::Robot(r) => rec.robot(&r)?,
                     Message::Command(c) => rec.command(&c)?,
                     Message::Status(s) => rec.status(&s)?,
@@ -189,6 +198,9 @@ fn record(args: &Args) -> anyhow::Result<()> {
 /// this many (stripe samples are boxed: ~32 KiB each at full capacity).
 const QUEUE: usize = 4096;
 
+/// Written stripe boxes kept for reuse.
+const SPARE_STRIPES: usize = 256;
+
 /// One received message, copied out of shared memory.
 enum Message {
     Stripe(Box<StripeSample>),
@@ -205,6 +217,7 @@ fn receive(
     stop: &AtomicBool,
     tx: &std::sync::mpsc::SyncSender<Message>,
     ready: &std::sync::mpsc::Sender<anyhow::Result<()>>,
+    spare: &crossbeam_queue::ArrayQueue<Box<StripeSample>>,
 ) -> anyhow::Result<()> {
     let ports = (|| -> anyhow::Result<_> {
         let node = reach_rt::ipc::node("reach-rec")?;
@@ -244,7 +257,9 @@ fn receive(
         let mut n = 0u64;
         let _ = stripe.update_connections();
         while let Ok(Some(s)) = stripe.receive() {
-            send(Message::Stripe(Box::new(*s.payload())))?;
+            let mut b = spare.pop().unwrap_or_default();
+            *b = *s.payload();
+            send(Message::Stripe(b))?;
             n += 1;
         }
         while let Ok(Some(s)) = robot.receive() {
