@@ -385,6 +385,23 @@ pub fn start_workcell_daemon(namespace: &str) -> Child {
     )
 }
 
+/// Starts reach-sim on the workcell scenario in realtime for `duration_s`
+/// on `namespace`, with `extra` flags, on its READY=1.
+#[must_use]
+pub fn start_workcell_sim(namespace: &str, duration_s: &str, extra: &[&str]) -> Child {
+    let mut args = vec![
+        "--scenario",
+        "workcell",
+        "--namespace",
+        namespace,
+        "--realtime",
+        "--duration",
+        duration_s,
+    ];
+    args.extend_from_slice(extra);
+    Child::start_ready("reach-sim", &args, &[])
+}
+
 /// Writes a reachd config for `scenario` with `controller` at `rate_hz` into a temp file.
 #[must_use]
 pub fn daemon_config_file(

@@ -70,19 +70,7 @@ fn an_operator_arms_teaches_and_disarms_a_real_reachd() {
 
     // The sensor comes: the daemon reports Disarmed and commands only halts.
     let probe = Probe::new(&ns);
-    let mut sim = Child::start_ready(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            "60",
-        ],
-        &[],
-    );
+    let mut sim = reach_tests::start_workcell_sim(&ns, "60", &[]);
     let (truth, statuses, commands) = probe.collect(Duration::from_secs(60), |t, s, c| {
         c.len() >= 200 && t.len() >= 200 && s.iter().any(|s| s.state == ServoState::Disarmed as u32)
     });

@@ -96,19 +96,7 @@ fn a_foxglove_client_sees_the_cell_live_and_a_stalled_one_costs_nothing() {
     let mut viewer = connect(port);
     let mut stalled = connect(port);
     let mut daemon = start_workcell_daemon(&ns);
-    let mut sim = Child::start_ready(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            "30",
-        ],
-        &[],
-    );
+    let mut sim = reach_tests::start_workcell_sim(&ns, "30", &[]);
     let topics = [
         "/tf",
         "/servo/status",

@@ -32,19 +32,7 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
     std::fs::create_dir_all(&dir).unwrap();
     let probe = status_probe(&ns);
     let mut daemon = start_workcell_daemon(&ns);
-    let mut sim = Child::start_ready(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            "30",
-        ],
-        &[],
-    );
+    let mut sim = reach_tests::start_workcell_sim(&ns, "30", &[]);
     let mut first = recorder(&ns, &dir.join("first.mcap"));
     ticks(&probe, &mut daemon, 1000);
     first.signal(libc::SIGKILL);
