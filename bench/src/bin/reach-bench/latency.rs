@@ -17,9 +17,9 @@ use crate::stats::{Series, TABLE_HEADER};
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus, service as leaf};
 use reach_rt::ipc::service;
+use reach_rt::notify::ReadySocket;
 use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -60,40 +60,16 @@ fn malloc_counter(dir: &Path) -> Option<PathBuf> {
     }
 }
 
-/// A NOTIFY_SOCKET for children, to start them on READY=1.
-pub(crate) struct Readiness {
-    pub(crate) socket: UnixDatagram,
-    pub(crate) path: PathBuf,
+/// A NOTIFY_SOCKET in `dir` for children, to start them on READY=1.
+pub(crate) fn readiness(dir: &Path, tag: &str) -> Result<ReadySocket, String> {
+    ReadySocket::bind(&dir.join(format!("notify-{tag}.sock"))).map_err(|e| err("notify socket", e))
 }
 
-impl Readiness {
-    pub(crate) fn new(dir: &Path, tag: &str) -> Result<Self, String> {
-        let path = dir.join(format!("notify-{tag}.sock"));
-        let _ = std::fs::remove_file(&path);
-        let socket = UnixDatagram::bind(&path).map_err(|e| err("notify socket", e))?;
-        socket
-            .set_read_timeout(Some(Duration::from_millis(200)))
-            .map_err(|e| err("notify socket", e))?;
-        Ok(Self { socket, path })
-    }
-
-    pub(crate) fn wait(&self, child: &mut Child, name: &str) -> Result<(), String> {
-        let start = Instant::now();
-        let mut buf = [0u8; 512];
-        while start.elapsed() < Duration::from_secs(60) {
-            if let Ok(n) = self.socket.recv(&mut buf)
-                && String::from_utf8_lossy(&buf[..n])
-                    .lines()
-                    .any(|l| l == "READY=1")
-            {
-                return Ok(());
-            }
-            if let Ok(Some(status)) = child.try_wait() {
-                return Err(format!("{name} exited before READY=1: {status}"));
-            }
-        }
-        Err(format!("{name} sent no READY=1 in 60 s"))
-    }
+/// Waits (60 s at most) for `child`'s READY=1 on `ready`.
+pub(crate) fn wait_ready(ready: &ReadySocket, child: &mut Child, name: &str) -> Result<(), String> {
+    ready
+        .wait(child, Duration::from_secs(60))
+        .map_err(|e| format!("{name} {e}"))
 }
 
 pub(crate) fn signal(child: &Child, sig: i32) {
@@ -188,24 +164,24 @@ fn servo_phase(
         std::fs::File::create(dir.join(format!("{name}.log")))
             .map_or_else(|_| Stdio::null(), Stdio::from)
     };
-    let ready = Readiness::new(&dir, "rec")?;
+    let ready = readiness(&dir, "rec")?;
     let mut recorder = Command::new(sibling("reach-rec")?)
         .args(["--namespace", &ns, "--out"])
         .arg(dir.join("run.mcap"))
-        .env("NOTIFY_SOCKET", &ready.path)
+        .env("NOTIFY_SOCKET", ready.path())
         .stderr(log("reach-rec"))
         .spawn()
         .map_err(|e| err("reach-rec", e))?;
-    ready.wait(&mut recorder, "reach-rec")?;
+    wait_ready(&ready, &mut recorder, "reach-rec")?;
 
-    let ready = Readiness::new(&dir, "reachd")?;
+    let ready = readiness(&dir, "reachd")?;
     let counts = dir.join("malloc_count.txt");
     let mut daemon = Command::new(sibling("reachd")?);
     daemon
         .arg("--config")
         .arg(&config_path)
         .args(["--namespace", &ns])
-        .env("NOTIFY_SOCKET", &ready.path)
+        .env("NOTIFY_SOCKET", ready.path())
         .stderr(log("reachd"));
     if let Some(lib) = counter {
         daemon
@@ -213,7 +189,7 @@ fn servo_phase(
             .env("MALLOC_COUNT_OUT", &counts);
     }
     let mut daemon = daemon.spawn().map_err(|e| err("reachd", e))?;
-    ready.wait(&mut daemon, "reachd")?;
+    wait_ready(&ready, &mut daemon, "reachd")?;
 
     let latency_log = dir.join("latency.csv");
     let mut floor = match floor_out {

@@ -5,7 +5,7 @@
 //! Targets over 10 minutes: RSS growth ≤ 1 MiB per process, 0 recorder
 //! gaps, 0 loop heap allocations.
 
-use crate::latency::{Readiness, err, sibling, stop};
+use crate::latency::{err, readiness, sibling, stop, wait_ready};
 use ipc_types::{ServoStatus, service as leaf};
 use reach_core::control::ControllerKind;
 use reach_core::servo::IntrinsicsMode;
@@ -74,14 +74,14 @@ pub fn run(minutes: f64, out: &Path) -> Result<(), String> {
             .map_or_else(|_| Stdio::null(), Stdio::from)
     };
     let start = |name: &str, args: &[&str]| -> Result<Child, String> {
-        let ready = Readiness::new(&dir, name)?;
+        let ready = readiness(&dir, name)?;
         let mut child = Command::new(sibling(name)?)
             .args(args)
-            .env("NOTIFY_SOCKET", &ready.path)
+            .env("NOTIFY_SOCKET", ready.path())
             .stderr(log(name))
             .spawn()
             .map_err(|e| err(name, e))?;
-        ready.wait(&mut child, name)?;
+        wait_ready(&ready, &mut child, name)?;
         Ok(child)
     };
     let mcap = dir.join("soak.mcap");
