@@ -101,6 +101,16 @@ fn main() -> ExitCode {
         }
     };
 
+    // Status and control go through the relay thread, so a peer joining
+    // them costs the loop nothing (reach_rt::relay).
+    let relay = match reach_rt::relay::start(&config.namespace) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(3);
+        }
+    };
+
     let shared = Arc::new(Shared::default());
     for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&shared.stop)) {
@@ -134,6 +144,7 @@ fn main() -> ExitCode {
         config.max_consecutive_misses,
         Arc::clone(&shared),
         Arc::clone(&events),
+        relay.relay(),
     );
     control_loop::run(
         &ports,
@@ -145,6 +156,7 @@ fn main() -> ExitCode {
             freeze_after_ticks: freeze,
         },
     );
+    relay.stop();
     tracing::info!("final zero twist with halt published; exiting");
     done.store(true, std::sync::atomic::Ordering::Release);
     let _ = helper.join();

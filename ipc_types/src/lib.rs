@@ -20,7 +20,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 4;
+pub const LAYOUT_VERSION: u32 = 5;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -100,7 +100,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v4")]
+#[type_name("reach.Header.v5")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -131,7 +131,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v4")]
+#[type_name("reach.StripePoint.v5")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -147,7 +147,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v4")]
+#[type_name("reach.SheetProfile.v5")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -181,7 +181,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v4")]
+#[type_name("reach.StripeSample.v5")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -208,7 +208,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v4")]
+#[type_name("reach.Pose.v5")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -228,7 +228,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v4")]
+#[type_name("reach.Twist.v5")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -239,7 +239,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v4")]
+#[type_name("reach.RobotState.v5")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -262,7 +262,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v4")]
+#[type_name("reach.TwistCommand.v5")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -347,7 +347,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v4")]
+#[type_name("reach.Counters.v5")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -400,6 +400,13 @@ pub struct Counters {
     pub rejected_adaptation: u64,
     /// Samples for which the law produced a non-finite twist.
     pub rejected_twist: u64,
+    /// Ticks whose own work (receiving, the step, publishing, and any
+    /// iceoryx2 connection set-up for a peer that joined), measured in the
+    /// loop thread's CPU time, took longer than a period: the deadline misses
+    /// the loop itself can cause. A deadline miss without an overrun is the
+    /// scheduler running something else (waking the loop late or preempting
+    /// it).
+    pub overruns: u64,
 }
 
 impl Counters {
@@ -429,7 +436,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v4")]
+#[type_name("reach.ServoStatus.v5")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -465,6 +472,13 @@ pub struct ServoStatus {
     pub step_ns: u64,
     /// Lateness of this tick's wake-up, ns.
     pub late_ns: i64,
+    /// The previous tick's wall time from wake-up to its last publish
+    /// (status included), ns: its work plus any preemption.
+    pub work_ns: u64,
+    /// The previous tick's work in the loop thread's CPU time, ns.
+    pub work_cpu_ns: u64,
+    /// The longest tick's work in CPU time since the loop started, ns.
+    pub max_work_cpu_ns: u64,
     /// Safety counters.
     pub counters: Counters,
 }
@@ -473,7 +487,7 @@ pub struct ServoStatus {
 /// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Goal.v4")]
+#[type_name("reach.Goal.v5")]
 pub struct Goal {
     /// Goal face distance r*, metres.
     pub distance_m: f64,
@@ -519,7 +533,7 @@ impl ControlKind {
 /// A request on `{ns}/control`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRequest.v4")]
+#[type_name("reach.ControlRequest.v5")]
 pub struct ControlRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -569,7 +583,7 @@ pub mod refusal {
 /// The answer to every [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlResponse.v4")]
+#[type_name("reach.ControlResponse.v5")]
 pub struct ControlResponse {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -588,7 +602,7 @@ pub struct ControlResponse {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v4")]
+#[type_name("reach.SimTruth.v5")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,

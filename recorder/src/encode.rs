@@ -107,6 +107,9 @@ pub const STATUS: JsonChannel = JsonChannel {
         ("cond", "number"),
         ("step_ns", "integer"),
         ("late_ns", "integer"),
+        ("work_ns", "integer"),
+        ("work_cpu_ns", "integer"),
+        ("max_work_cpu_ns", "integer"),
         ("counters", "object"),
     ],
 };
@@ -190,7 +193,7 @@ fn counters_json(c: &ipc_types::Counters) -> serde_json::Value {
         "rejected_non_finite": c.rejected_non_finite, "rejected_capacity": c.rejected_capacity,
         "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
         "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
-        "deadline_misses": c.deadline_misses, "halts": c.halts,
+        "deadline_misses": c.deadline_misses, "overruns": c.overruns, "halts": c.halts,
         "rejected_repeated": c.rejected_repeated,
         "rejected_robot_state": c.rejected_robot_state,
         "rejected_sheet_count": c.rejected_sheet_count,
@@ -222,6 +225,7 @@ pub fn status_json(s: &ServoStatus) -> Vec<u8> {
         "normal": s.normal_in_camera, "normal_world": s.normal_in_world, "observability": s.observability,
         "distance_m": s.distance_m, "intrinsics": s.intrinsics, "intrinsics_std": s.intrinsics_std,
         "cond": if s.cond.is_finite() { s.cond } else { -1.0 }, "step_ns": s.step_ns, "late_ns": s.late_ns,
+        "work_ns": s.work_ns, "work_cpu_ns": s.work_cpu_ns, "max_work_cpu_ns": s.max_work_cpu_ns,
         "counters": counters_json(c),
     }))
 }

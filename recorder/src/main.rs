@@ -201,7 +201,10 @@ const QUEUE: usize = 4096;
 /// Written stripe boxes kept for reuse.
 const SPARE_STRIPES: usize = 256;
 
-/// One received message, copied out of shared memory.
+/// One received message, copied out of shared memory. Statuses stay
+/// inline (half a KiB, one per tick): boxing them would allocate on the
+/// receive thread for every one.
+#[allow(clippy::large_enum_variant)]
 enum Message {
     Stripe(Box<StripeSample>),
     Robot(RobotState),

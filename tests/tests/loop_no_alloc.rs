@@ -53,10 +53,18 @@ fn run_shipped_loop(
     let config =
         reach_launcher::daemon_config::servo_config(&s, controller, mode).expect("servo config");
     let ports = Ports::open(&ns).expect("ports");
+    let relay = reach_rt::relay::start(&ns).expect("relay");
     let shared = Arc::new(Shared::default());
     let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
     let servo = Servo::new(&config).unwrap();
-    let mut control = ControlLoop::new(servo, 0.05, 10, Arc::clone(&shared), Arc::clone(&events));
+    let mut control = ControlLoop::new(
+        servo,
+        0.05,
+        10,
+        Arc::clone(&shared),
+        Arc::clone(&events),
+        relay.relay(),
+    );
     let stop = Arc::new(AtomicBool::new(false));
     let feeder = spawn_lockstep_feeder(&ns, Simulator::new(s).unwrap(), Arc::clone(&stop));
     let (h0, p0) = (heap_allocations_in_loop(), pool_allocations());

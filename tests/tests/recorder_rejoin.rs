@@ -1,8 +1,11 @@
 //! A recorder killed with SIGKILL and a new one that joins (issue 11): what
-//! the first wrote reads back, and connecting the second costs the loop no
-//! allocation; the deadline misses a connection costs are measured and
-//! printed. Alone in its test binary, so no other test loads the machine
-//! while the loop's timing is measured.
+//! the first wrote reads back, and connecting the second causes the loop no
+//! allocation and no deadline miss: no tick's own work (iceoryx2's
+//! connection set-up on the loop thread included) reaches a period, counted
+//! by the daemon as `overruns` over every tick. Deadline misses without an
+//! overrun (the scheduler waking the unprioritised loop late while a process
+//! starts on two cores) are printed. Alone in its test binary, so no other
+//! test loads the machine while the loop's timing is measured.
 
 use ipc_types::ServoStatus;
 use reach_tests::{Child, next_status, start_workcell_daemon, status_probe, unique_namespace};
@@ -15,14 +18,25 @@ fn recorder(ns: &str, out: &std::path::Path) -> Child {
     )
 }
 
-/// Statuses until `n` more ticks have passed.
-fn ticks(probe: &reach_tests::StatusProbe, daemon: &mut Child, n: u64) -> ServoStatus {
+/// Statuses until `n` more ticks have passed: the last one, and the longest
+/// tick among those seen (CPU time, wall time).
+fn ticks_with_work(
+    probe: &reach_tests::StatusProbe,
+    daemon: &mut Child,
+    n: u64,
+) -> (ServoStatus, (u64, u64)) {
     let first = next_status(probe, daemon);
     let mut last = first;
+    let mut work = (first.work_cpu_ns, first.work_ns);
     while last.counters.ticks < first.counters.ticks + n {
         last = next_status(probe, daemon);
+        work = (work.0.max(last.work_cpu_ns), work.1.max(last.work_ns));
     }
-    last
+    (last, work)
+}
+
+fn ticks(probe: &reach_tests::StatusProbe, daemon: &mut Child, n: u64) -> ServoStatus {
+    ticks_with_work(probe, daemon, n).0
 }
 
 #[test]
@@ -49,33 +63,51 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
     // starting beside it (on two cores a starting process alone costs the
     // unprioritised loop a few ticks): new subscribers to every stream the
     // daemon publishes, created by this already running test process.
-    let before = ticks(&probe, &mut daemon, 500);
+    let (before, quiet_work) = ticks_with_work(&probe, &mut daemon, 1000);
+    assert!(
+        before.work_ns > 0 && before.work_cpu_ns > 0,
+        "the daemon measures its ticks' work"
+    );
     let joined = reach_tests::Probe::new(&ns);
-    let after = ticks(&probe, &mut daemon, 1000);
+    let (after, connect_work) = ticks_with_work(&probe, &mut daemon, 1000);
     let connect_misses = after.counters.deadline_misses - before.counters.deadline_misses;
+    let connect_overruns = after.counters.overruns - before.counters.overruns;
     let (_, seen, _) = joined.collect(std::time::Duration::from_secs(10), |_, s, _| !s.is_empty());
     assert!(!seen.is_empty(), "the new subscribers are connected");
 
     // And a real recorder joining.
     let before = ticks(&probe, &mut daemon, 500);
     let second = recorder(&ns, &dir.join("second.mcap"));
-    let after = ticks(&probe, &mut daemon, 1000);
+    let (after, join_work) = ticks_with_work(&probe, &mut daemon, 1000);
     let join_misses = after.counters.deadline_misses - before.counters.deadline_misses;
+    let join_overruns = after.counters.overruns - before.counters.overruns;
     println!(
-        "killed recorder: {readable} messages readable; connecting new subscribers: \
-         {connect_misses} deadline misses; a new reach-rec starting and joining: {join_misses} \
-         deadline misses; loop heap allocations {}",
+        "killed recorder: {readable} messages readable; 1000 quiet ticks: longest {} ns CPU \
+         ({} ns wall); connecting new subscribers: \
+         {connect_overruns} overruns, longest tick seen {} ns CPU ({} ns wall), \
+         {connect_misses} deadline misses; a new reach-rec starting and joining: \
+         {join_overruns} overruns, longest tick seen {} ns CPU ({} ns wall), {join_misses} \
+         deadline misses; longest tick since start {} ns CPU; loop heap allocations {}",
+        quiet_work.0,
+        quiet_work.1,
+        connect_work.0,
+        connect_work.1,
+        join_work.0,
+        join_work.1,
+        after.max_work_cpu_ns,
         after.counters.loop_heap_allocations
     );
     assert_eq!(
         after.counters.loop_heap_allocations, 0,
         "no loop allocation"
     );
-    // Not asserted: connecting a subscriber runs iceoryx2's connection set-up
-    // (shared-memory open and map) on the loop thread at its next send and
-    // costs this unprioritised 1 kHz loop a few ticks (measured 2–8 on the
-    // 2-core CI machine). It is counted in `deadline_misses`, never hidden;
-    // README, "Reliability".
+    // The connection set-up runs on the loop thread at its next send; it must
+    // fit in the tick with room to spare, so it cannot cause a miss.
+    assert_eq!(
+        (connect_overruns, join_overruns),
+        (0, 0),
+        "a tick's own work reached the period while peers connected"
+    );
     drop(second);
     sim.signal(libc::SIGTERM);
     let _ = sim.wait_timeout(std::time::Duration::from_secs(10));

@@ -118,6 +118,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let ns = unique_namespace("miss");
     let s = scenario("workcell");
     let ports = Ports::open(&ns).unwrap();
+    let relay = reach_rt::relay::start(&ns).unwrap();
     let feeder = Feeder::new(&ns);
     let node = reach_rt::ipc::node("miss-probe").unwrap();
     let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
@@ -130,7 +131,14 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
     let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
     let max_misses = 5;
-    let mut control = ControlLoop::new(servo, 0.05, max_misses, Arc::clone(&shared), events);
+    let mut control = ControlLoop::new(
+        servo,
+        0.05,
+        max_misses,
+        Arc::clone(&shared),
+        events,
+        relay.relay(),
+    );
     let mut sim = Simulator::new(s).unwrap();
     let period = 1_000_000u64;
     let mut tick = |late_ns: u64, sim: &mut Simulator| {
@@ -186,6 +194,7 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
     let ns = unique_namespace("layout");
     let s = scenario("workcell");
     let ports = Ports::open(&ns).unwrap();
+    let relay = reach_rt::relay::start(&ns).unwrap();
     let feeder = Feeder::new(&ns);
     let node = reach_rt::ipc::node("layout-probe").unwrap();
     let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
@@ -197,9 +206,11 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
     let shared = Arc::new(Shared::default());
     let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
     let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
-    let mut control = ControlLoop::new(servo, 0.05, 5, Arc::clone(&shared), events);
+    let mut control = ControlLoop::new(servo, 0.05, 5, Arc::clone(&shared), events, relay.relay());
     let mut sim = Simulator::new(s).unwrap();
+    let mut ticks = 0u64;
     let mut tick = |foreign: bool, sim: &mut Simulator| {
+        ticks += 1;
         feeder.publish_with(sim, |x| {
             if foreign {
                 x.header.layout_version = LAYOUT_VERSION + 1;
@@ -216,9 +227,14 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
                 by_deadline: true,
             },
         );
-        let mut last = None;
-        while let Ok(Some(x)) = status.receive() {
-            last = Some(*x.payload());
+        // The relay thread publishes this tick's status.
+        let give_up = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        let mut last: Option<ServoStatus> = None;
+        while last.is_none_or(|x| x.header.seq < ticks) && std::time::Instant::now() < give_up {
+            match status.receive() {
+                Ok(Some(x)) => last = Some(*x.payload()),
+                _ => std::thread::yield_now(),
+            }
         }
         (state, last.expect("one status per tick"))
     };

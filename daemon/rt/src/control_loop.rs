@@ -7,11 +7,14 @@
 //! calls [`ControlLoop::tick`]: drain both subscribers keeping the newest
 //! sample, call `Servo::step` once per new stripe sample, apply the safety
 //! rules (stale input, deadline misses), publish one `TwistCommand` (and
-//! notify `{ns}/command_ready`) and one `ServoStatus`. It allocates nothing,
-//! takes no lock and logs nothing: events go to a bounded lock-free queue
-//! that a helper thread drains, liveness to an atomic heartbeat.
+//! notify `{ns}/command_ready`) and hand one `ServoStatus` to the relay
+//! thread that publishes it (`relay`, which also brings it the control
+//! requests). It allocates nothing, takes no lock and logs nothing: events
+//! go to a bounded lock-free queue that a helper thread drains, liveness to
+//! an atomic heartbeat.
 
 use crate::ipc::{IpcError, event_service, monotonic_ns, service};
+use crate::relay::Relay;
 use crossbeam_queue::ArrayQueue;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -107,7 +110,9 @@ impl core::str::FromStr for Trigger {
     }
 }
 
-/// The daemon's ports.
+/// The loop's ports: those of its fixed peers, the sensor and the robot.
+/// `{ns}/status` and `{ns}/control`, which observers and operators join at
+/// any time, are the relay thread's (`relay`).
 #[derive(Debug)]
 pub struct Ports {
     /// The iceoryx2 node (kept alive with the ports).
@@ -118,20 +123,10 @@ pub struct Ports {
     pub robot: Subscriber<ipc::Service, RobotState, ()>,
     /// `{ns}/command`.
     pub command: Publisher<ipc::Service, TwistCommand, ()>,
-    /// `{ns}/status`.
-    pub status: Publisher<ipc::Service, ServoStatus, ()>,
     /// `{ns}/sample_ready`: woken by reach-sim after each stripe publish.
     pub sample_ready: Listener<ipc::Service>,
     /// `{ns}/command_ready`: notified after each command publish.
     pub command_ready: Notifier<ipc::Service>,
-    /// `{ns}/control`: operators' requests (arm, disarm, teach, status).
-    pub control: iceoryx2::port::server::Server<
-        ipc::Service,
-        ipc_types::ControlRequest,
-        (),
-        ipc_types::ControlResponse,
-        (),
-    >,
 }
 
 fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
@@ -181,10 +176,6 @@ impl Ports {
             .buffer_size(8)
             .create()
             .map_err(|e| ipc_err("robot_state subscriber", e))?;
-        let status = service::<ServoStatus>(&node, namespace, leaf::STATUS)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| ipc_err("status publisher", e))?;
         let sample_ready = event_service(&node, namespace, leaf::SAMPLE_READY)?
             .listener_builder()
             .create()
@@ -193,22 +184,15 @@ impl Ports {
             .notifier_builder()
             .create()
             .map_err(|e| ipc_err("command_ready notifier", e))?;
-        let control = crate::ipc::control_service(&node, namespace, true)?
-            .server_builder()
-            .create()
-            .map_err(|e| ipc_err("control server", e))?;
         let _ = command.update_connections();
-        let _ = status.update_connections();
         let _ = command_ready.update_connections();
         Ok(Self {
             node,
             stripe,
             robot,
             command,
-            status,
             sample_ready,
             command_ready,
-            control,
         })
     }
 }
@@ -260,10 +244,14 @@ pub struct ControlLoop {
     consecutive_misses: u32,
     state: ServoState,
     last_step_ns: u64,
+    last_work_ns: u64,
+    last_work_cpu_ns: u64,
+    max_work_cpu_ns: u64,
     last_sim_time_ns: u64,
     last_status: ServoStatus,
     events: Arc<ArrayQueue<Event>>,
     shared: Arc<Shared>,
+    relay: Arc<Relay>,
 }
 
 impl ControlLoop {
@@ -275,6 +263,7 @@ impl ControlLoop {
         max_consecutive_misses: u32,
         shared: Arc<Shared>,
         events: Arc<ArrayQueue<Event>>,
+        relay: Arc<Relay>,
     ) -> Self {
         Self {
             servo,
@@ -292,22 +281,26 @@ impl ControlLoop {
             consecutive_misses: 0,
             state: ServoState::WaitingForSensor,
             last_step_ns: 0,
+            last_work_ns: 0,
+            last_work_cpu_ns: 0,
+            max_work_cpu_ns: 0,
             last_sim_time_ns: 0,
             last_status: ServoStatus::default(),
             events,
             shared,
+            relay,
         }
     }
 
-    /// Answers at most [`MAX_CONTROL_REQUESTS_PER_TICK`] requests on
-    /// `{ns}/control`; never waits. `now_ns` judges whether the sensor is live.
-    fn serve_control(&mut self, ports: &Ports, now_ns: u64) {
+    /// Answers at most [`MAX_CONTROL_REQUESTS_PER_TICK`] requests of
+    /// `{ns}/control` (handed over by the relay); never waits. `now_ns`
+    /// judges whether the sensor is live.
+    fn serve_control(&mut self, now_ns: u64) {
         use ipc_types::{ControlKind, ControlResponse, refusal};
         for _ in 0..MAX_CONTROL_REQUESTS_PER_TICK {
-            let Ok(Some(active)) = ports.control.receive() else {
+            let Some((slot, req)) = self.relay.next_request() else {
                 break;
             };
-            let req = *active.payload();
             let sensor_ok = self.have_robot
                 && self
                     .last_arrival_ns
@@ -345,13 +338,24 @@ impl ControlLoop {
                 goal: self.servo.goal(),
                 status: self.last_status,
             };
-            // A client that left is not the loop's problem.
-            let _ = active.send_copy(response);
+            self.relay.answer(slot, response);
             self.event(Event::Control {
                 kind: req.kind,
                 refusal: code,
                 armed,
             });
+        }
+    }
+
+    /// Records the work of the tick that just ended (wake-up to its last
+    /// publish), wall and loop-thread CPU time, for the next status: a tick
+    /// whose CPU time exceeds `period_ns` is an overrun, the loop's own doing.
+    pub fn record_work(&mut self, wall_ns: u64, cpu_ns: u64, period_ns: u64) {
+        self.last_work_ns = wall_ns;
+        self.last_work_cpu_ns = cpu_ns;
+        self.max_work_cpu_ns = self.max_work_cpu_ns.max(cpu_ns);
+        if cpu_ns > period_ns {
+            self.counters.overruns += 1;
         }
     }
 
@@ -390,7 +394,7 @@ impl ControlLoop {
             self.robot = *sample.payload();
             self.have_robot = true;
         }
-        self.serve_control(ports, timing.wake_ns);
+        self.serve_control(timing.wake_ns);
 
         let mut twist = Twist::default();
         let mut halt = true;
@@ -562,15 +566,20 @@ impl ControlLoop {
         status.twist_in_camera = command.twist_in_camera;
         status.step_ns = self.last_step_ns;
         status.late_ns = late_ns;
+        status.work_ns = self.last_work_ns;
+        status.work_cpu_ns = self.last_work_cpu_ns;
+        status.max_work_cpu_ns = self.max_work_cpu_ns;
         // The servo counts what it judges; the loop what the transport
         // shows (layout, repeats) and its own timing.
+        let (statuses_dropped, relay_failures) = self.relay.failures();
         let l = &self.counters;
         status.counters = Counters {
             ticks: l.ticks,
             stale_ticks: l.stale_ticks,
             deadline_misses: l.deadline_misses,
             halts: l.halts,
-            publish_failures: l.publish_failures,
+            overruns: l.overruns,
+            publish_failures: l.publish_failures + statuses_dropped + relay_failures,
             rejected_layout: l.rejected_layout,
             rejected_repeated: l.rejected_repeated,
             loop_heap_allocations: crate::pool_alloc::heap_allocations_in_loop(),
@@ -578,14 +587,7 @@ impl ControlLoop {
             ..*self.servo.counters()
         };
         self.last_status = status;
-        let sent = ports
-            .status
-            .loan_uninit()
-            .map(|s| s.write_payload(status))
-            .map(iceoryx2::sample_mut::SampleMut::send);
-        if !matches!(sent, Ok(Ok(_))) {
-            self.counters.publish_failures += 1;
-        }
+        self.relay.push_status(status);
     }
 
     /// The stop path: one zero twist with the halt flag.
@@ -675,6 +677,7 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
     let mut ticks = 0u64;
     loop {
         let (wake_ns, by_deadline) = wait(ports, options.trigger, deadline);
+        let wake_cpu_ns = crate::ipc::thread_cpu_ns();
         if shared.stop.load(Ordering::Acquire) {
             break;
         }
@@ -686,6 +689,11 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
                 period_ns,
                 by_deadline,
             },
+        );
+        control.record_work(
+            monotonic_ns().saturating_sub(wake_ns),
+            crate::ipc::thread_cpu_ns().saturating_sub(wake_cpu_ns),
+            period_ns,
         );
         ticks += 1;
         if options.max_ticks.is_some_and(|n| ticks >= n) {

@@ -34,7 +34,7 @@ pub struct IpcError {
 }
 
 impl IpcError {
-    fn new(what: impl Into<String>, detail: impl Debug) -> Self {
+    pub(crate) fn new(what: impl Into<String>, detail: impl Debug) -> Self {
         Self {
             what: what.into(),
             detail: format!("{detail:?}"),
@@ -332,5 +332,13 @@ pub fn resolve_namespace(flag: Option<&str>, fallback: &str) -> String {
 #[must_use]
 pub fn monotonic_ns() -> u64 {
     let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+/// CPU time the calling thread has used, ns: the loop's own work, without
+/// the time the scheduler gave to others.
+#[must_use]
+pub fn thread_cpu_ns() -> u64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }

@@ -13,3 +13,4 @@ pub mod ipc;
 pub mod notify;
 pub mod pool_alloc;
 pub mod realtime;
+pub mod relay;
