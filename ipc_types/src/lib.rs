@@ -382,8 +382,9 @@ pub struct Counters {
     /// reached the system heap (0 in a healthy daemon).
     pub loop_heap_allocations: u64,
     /// Allocations made by the loop thread since the loop started that the
-    /// loop allocator's static pool served (iceoryx2's per-loan `Rc`: two a
-    /// tick). Proves the counter above is watching the right thread.
+    /// loop allocator's static pool served (iceoryx2's per-loan `Rc`: one a
+    /// tick, the command's). Proves the counter above is watching the right
+    /// thread.
     pub loop_pool_allocations: u64,
     /// Samples with a sheet count other than the configured head's.
     pub rejected_sheet_count: u64,

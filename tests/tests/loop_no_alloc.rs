@@ -7,7 +7,7 @@
 //! The allocator counts by thread: `run` registers its thread when the
 //! loop starts, and every allocation that thread makes afterwards is either
 //! served by the static pool or counted as a heap allocation. The test also
-//! checks that the pool really served iceoryx2's two loans per tick (so the
+//! checks that the pool really served iceoryx2's loan of each tick (so the
 //! counter is watching the right thread and can count), and that a
 //! deliberate allocation on the loop thread after registration is counted.
 
@@ -111,10 +111,10 @@ fn check(controller: ControllerKind, mode: IntrinsicsMode, trigger: Trigger) {
         "{controller:?}/{mode:?}/{trigger:?}: {} heap allocations on the loop thread in {ticks} ticks",
         o.heap
     );
-    // Two loans a tick plus the final halt's two, each served by the pool:
+    // The command's loan each tick plus the final halt's, each served by the pool:
     // the counter sees the loop thread's allocations.
     assert!(
-        o.pooled >= 2 * ticks + 2,
+        o.pooled > ticks,
         "only {} pool allocations in {ticks} ticks: the allocator is not watching the loop thread",
         o.pooled
     );

@@ -1,7 +1,7 @@
 //! The real `reachd` binary, servoing the real `reach-sim` in realtime for
 //! more than two seconds, reports in its own status that its loop thread
 //! never reached the system heap, and that the allocator did see that
-//! thread's allocations (iceoryx2's two loans a tick, served by the pool).
+//! thread's allocations (iceoryx2's loan of the command each tick, served by the pool).
 //! Started on readiness (the first status), never on a sleep.
 
 use ipc_types::ServoState;
@@ -89,7 +89,7 @@ fn servo_in_realtime(trigger: &str) {
         c.loop_heap_allocations, c.ticks
     );
     assert!(
-        c.loop_pool_allocations >= 2 * c.ticks,
+        c.loop_pool_allocations >= c.ticks,
         "{} pool allocations in {} ticks: the counter does not see the loop thread",
         c.loop_pool_allocations,
         c.ticks
