@@ -51,6 +51,9 @@ pub mod service {
     /// Event, reachd → reach-sim: notified after each `COMMAND` publish, so
     /// the robot side takes a command the moment it exists.
     pub const COMMAND_READY: &str = "command_ready";
+    /// Event, reachd's relay thread → reach-bridge: notified after each
+    /// `STATUS` publish, so a forwarder wakes once a tick instead of polling.
+    pub const STATUS_READY: &str = "status_ready";
     /// Request-response, operator (`reach ctl`, `reach demo`) → reachd:
     /// [`crate::ControlRequest`] answered by [`crate::ControlResponse`].
     pub const CONTROL: &str = "control";

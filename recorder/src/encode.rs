@@ -84,6 +84,7 @@ pub const STATUS: JsonChannel = JsonChannel {
     properties: &[
         ("t", "number"),
         ("seq", "integer"),
+        ("stamp_ns", "integer"),
         ("state", "string"),
         ("state_code", "integer"),
         ("tau", "number"),
@@ -215,7 +216,7 @@ pub fn status_json(s: &ServoStatus) -> Vec<u8> {
     let c = &s.counters;
     let n = (2 * s.sheet_count as usize).min(s.features.len());
     to_bytes(&json!({
-        "t": seconds(s.header.sim_time_ns), "seq": s.header.seq,
+        "t": seconds(s.header.sim_time_ns), "seq": s.header.seq, "stamp_ns": s.header.stamp_ns,
         "state": ServoState::from_u32(s.state).name(), "state_code": s.state,
         "tau": s.tau, "theta": s.features[0], "rho": s.features[1],
         "tau_goal": s.tau_goal, "theta_goal": s.features_goal[0], "rho_goal": s.features_goal[1],

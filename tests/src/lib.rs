@@ -212,10 +212,30 @@ fn ensure_built(dir: &std::path::Path) {
     BUILT.get_or_init(|| {
         let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
         let mut cmd = std::process::Command::new(cargo);
+        // Cargo gives this test process the package's CARGO_PKG_* and
+        // CARGO_MANIFEST_DIR; passed on, build scripts that watch them (ring's
+        // does) would rerun, and every binary would be rebuilt and relinked
+        // here and again by the next plain `cargo build`.
+        for (key, _) in std::env::vars_os() {
+            let k = key.to_string_lossy();
+            if k.starts_with("CARGO_PKG_")
+                || k.starts_with("CARGO_MANIFEST_")
+                || matches!(
+                    k.as_ref(),
+                    "CARGO_CRATE_NAME"
+                        | "CARGO_BIN_NAME"
+                        | "CARGO_PRIMARY_PACKAGE"
+                        | "OUT_DIR"
+                        | "CARGO_TARGET_TMPDIR"
+                )
+            {
+                cmd.env_remove(&key);
+            }
+        }
         cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
             .args(["build", "--quiet", "--bins"])
             .args(["-p", "reachd", "-p", "reach-sim", "-p", "reach-rec"])
-            .args(["-p", "reach-launcher"]);
+            .args(["-p", "reach-launcher", "-p", "reach-bridge"]);
         if dir.ends_with("release") {
             cmd.arg("--release");
         }

@@ -1,12 +1,33 @@
 //! `reach ctl`: an operator's requests to a running reachd over
-//! `{ns}/control`. Exit codes: 0 accepted, 1 refused, 2 bad arguments,
-//! 3 no daemon (or no answer).
+//! `{ns}/control`, or from elsewhere through a cell's reach-bridge over
+//! Zenoh (`--remote ENDPOINT --cell NAME`). Exit codes, the same both ways:
+//! 0 accepted, 1 refused, 2 bad arguments, 3 no daemon (or no bridge, or no
+//! answer).
 
 use clap::Subcommand;
-use ipc_types::{ControlKind, ControlResponse, Goal, MAX_FEATURES, ServoState};
+use ipc_types::{ControlKind, Goal, MAX_FEATURES};
 use reach_launcher::control::{ControlClient, ControlError, response_json};
+use reach_launcher::remote::{self, RemoteFailure, ZenohSettings};
+use serde_json::Value;
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
+
+/// Where the requests go.
+#[derive(Debug)]
+pub enum Target {
+    /// The reachd on this namespace of this machine.
+    Local(String),
+    /// A cell's reach-bridge over Zenoh.
+    Remote {
+        /// A Zenoh endpoint of the bridge or of a router, e.g. `tcp/10.0.0.5:7447`.
+        endpoint: String,
+        /// The cell's name (`cell` in its bridge.toml).
+        cell: String,
+        /// A Zenoh JSON5 config (TLS, user/password), read first.
+        zenoh_config: Option<PathBuf>,
+    },
+}
 
 /// What to ask.
 #[derive(Debug, Subcommand)]
@@ -36,16 +57,79 @@ pub enum Action {
 /// guards against a daemon that is gone.
 const TIMEOUT: Duration = Duration::from_secs(2);
 
-fn no_daemon(e: &ControlError) -> ExitCode {
-    eprintln!("reach ctl: {e}");
-    ExitCode::from(3)
+/// One request and its answer (as `response_json` writes it), or why there
+/// is none with its exit code.
+trait Transport {
+    fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)>;
 }
 
-/// Runs `reach ctl ACTION`.
-pub fn run(action: &Action, namespace: &str, json: bool) -> ExitCode {
-    let client = match ControlClient::connect(namespace) {
+impl Transport for ControlClient {
+    fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)> {
+        ControlClient::request(self, request, TIMEOUT)
+            .map(|r| response_json(&r))
+            .map_err(|e| (3, e.to_string()))
+    }
+}
+
+struct Remote {
+    session: zenoh::Session,
+    cell: String,
+}
+
+/// The bridge waits up to its own timeout for reachd; this one also covers
+/// the network.
+const REMOTE_TIMEOUT: Duration = Duration::from_secs(5);
+
+impl Transport for Remote {
+    fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)> {
+        remote::query(
+            &self.session,
+            &self.cell,
+            &remote::request_json(request),
+            REMOTE_TIMEOUT,
+        )
+        .map_err(|RemoteFailure { exit, message }| (exit, message))
+    }
+}
+
+fn connect(target: &Target) -> Result<Box<dyn Transport>, (u8, String)> {
+    match target {
+        Target::Local(namespace) => ControlClient::connect(namespace)
+            .map(|c| Box::new(c) as Box<dyn Transport>)
+            .map_err(|e: ControlError| (3, e.to_string())),
+        Target::Remote {
+            endpoint,
+            cell,
+            zenoh_config,
+        } => {
+            let settings = ZenohSettings {
+                mode: "client".into(),
+                connect: vec![endpoint.clone()],
+                config_file: zenoh_config.clone().unwrap_or_default(),
+                ..ZenohSettings::default()
+            };
+            settings
+                .validate("--remote")
+                .map_err(|e| (2, format!("{}: {}", e.key, e.reason)))?;
+            let session = settings.open().map_err(|e| (3, e))?;
+            Ok(Box::new(Remote {
+                session,
+                cell: cell.clone(),
+            }))
+        }
+    }
+}
+
+fn failed((code, message): (u8, String)) -> ExitCode {
+    eprintln!("reach ctl: {message}");
+    ExitCode::from(code)
+}
+
+/// Runs `reach ctl ACTION` against `target`.
+pub fn run(action: &Action, target: &Target, json: bool) -> ExitCode {
+    let client = match connect(target) {
         Ok(c) => c,
-        Err(e) => return no_daemon(&e),
+        Err(e) => return failed(e),
     };
     let request = match action {
         Action::Status => ControlClient::simple(ControlKind::GetStatus),
@@ -60,31 +144,32 @@ pub fn run(action: &Action, namespace: &str, json: bool) -> ExitCode {
                 ControlClient::arm(None)
             } else {
                 // Parts of the goal the daemon holds, replaced.
-                let current =
-                    match client.request(&ControlClient::simple(ControlKind::GetStatus), TIMEOUT) {
-                        Ok(r) => r.goal,
-                        Err(e) => return no_daemon(&e),
-                    };
+                let current = match client.request(&ControlClient::simple(ControlKind::GetStatus)) {
+                    Ok(answer) => match remote::goal_from_answer(&answer) {
+                        Some(g) => g,
+                        None => {
+                            return failed((3, format!("the answer carries no goal: {answer}")));
+                        }
+                    },
+                    Err(e) => return failed(e),
+                };
                 match goal_from(current, *distance, features.as_deref(), *tau) {
                     Ok(g) => ControlClient::arm(Some(g)),
-                    Err(msg) => {
-                        eprintln!("reach ctl: {msg}");
-                        return ExitCode::from(2);
-                    }
+                    Err(msg) => return failed((2, msg)),
                 }
             }
         }
     };
-    let response = match client.request(&request, TIMEOUT) {
-        Ok(r) => r,
-        Err(e) => return no_daemon(&e),
+    let answer = match client.request(&request) {
+        Ok(a) => a,
+        Err(e) => return failed(e),
     };
     if json {
-        println!("{}", response_json(&response));
+        println!("{answer}");
     } else {
-        print_human(&response);
+        print_human(&answer);
     }
-    if response.accepted == 1 {
+    if answer["accepted"] == true {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)
@@ -131,36 +216,34 @@ fn goal_from(
     Ok(goal)
 }
 
-fn print_human(r: &ControlResponse) {
-    let state = ServoState::from_u32(r.status.state).name();
-    if r.accepted == 1 {
+fn print_human(a: &Value) {
+    if a["accepted"] == true {
         println!("accepted");
     } else {
-        println!("refused: {}", ipc_types::refusal::text(r.refusal));
+        println!("refused: {}", a["refusal"].as_str().unwrap_or("?"));
     }
     println!(
-        "  armed     {}\n  state     {state}",
-        if r.armed == 1 { "yes" } else { "no" }
+        "  armed     {}\n  state     {}",
+        if a["armed"] == true { "yes" } else { "no" },
+        a["state"].as_str().unwrap_or("?")
     );
-    let n = 2 * r.goal.sheet_count as usize;
+    let g = &a["goal"];
     println!(
-        "  goal      r* {:.4} m, τ* {}, features {:?}",
-        r.goal.distance_m,
-        r.goal.tau,
-        &r.goal.features[..n.min(MAX_FEATURES)]
+        "  goal      r* {:.4} m, τ* {}, features {}",
+        g["distance_m"].as_f64().unwrap_or(f64::NAN),
+        g["tau"],
+        g["features"]
     );
-    let s = &r.status;
-    let m = 2 * s.sheet_count as usize;
+    let s = &a["status"];
     println!(
-        "  now       τ {:.4}, r {:.4} m, features {:?}",
-        s.tau,
-        s.distance_m,
-        &s.features[..m.min(MAX_FEATURES)]
+        "  now       τ {:.4}, r {:.4} m, features {}",
+        s["tau"].as_f64().unwrap_or(f64::NAN),
+        s["distance_m"].as_f64().unwrap_or(f64::NAN),
+        s["features"]
     );
+    let c = &s["counters"];
     println!(
         "  counters  ticks {}, halts {}, rejected {}",
-        s.counters.ticks,
-        s.counters.halts,
-        s.counters.rejected_samples()
+        c["ticks"], c["halts"], c["rejected_samples"]
     );
 }

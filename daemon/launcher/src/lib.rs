@@ -7,3 +7,4 @@ pub mod control;
 pub mod daemon_config;
 pub mod fonts;
 pub mod lockstep;
+pub mod remote;

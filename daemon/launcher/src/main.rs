@@ -82,13 +82,23 @@ enum Cmd {
         #[arg(long, default_value = ipc_types::DEFAULT_NAMESPACE)]
         namespace: String,
     },
-    /// Ask a running reachd: status, arm, teach, disarm (over `{ns}/control`).
+    /// Ask a running reachd: status, arm, teach, disarm (over `{ns}/control`,
+    /// or through a cell's reach-bridge with --remote).
     Ctl {
         #[command(subcommand)]
         action: ctl::Action,
         /// Namespace of the daemon (default: $REACH_NAMESPACE or `reach`).
-        #[arg(long, global = true)]
+        #[arg(long, global = true, conflicts_with = "remote")]
         namespace: Option<String>,
+        /// Through Zenoh: an endpoint of the cell's bridge (or of a router), e.g. tcp/10.0.0.5:7447.
+        #[arg(long, global = true, requires = "cell")]
+        remote: Option<String>,
+        /// The cell's name (its bridge.toml `cell`), with --remote.
+        #[arg(long, global = true, requires = "remote")]
+        cell: Option<String>,
+        /// A Zenoh JSON5 config read first (TLS, user/password), with --remote.
+        #[arg(long, global = true, requires = "remote")]
+        zenoh_config: Option<PathBuf>,
         /// Print the answer as JSON.
         #[arg(long, global = true)]
         json: bool,
@@ -126,13 +136,23 @@ fn main() -> ExitCode {
         Cmd::Ctl {
             action,
             namespace,
+            remote,
+            cell,
+            zenoh_config,
             json,
         } => {
-            let ns = reach_rt::ipc::resolve_namespace(
-                namespace.as_deref(),
-                ipc_types::DEFAULT_NAMESPACE,
-            );
-            return ctl::run(&action, &ns, json);
+            let target = match (remote, cell) {
+                (Some(endpoint), Some(cell)) => ctl::Target::Remote {
+                    endpoint,
+                    cell,
+                    zenoh_config,
+                },
+                _ => ctl::Target::Local(reach_rt::ipc::resolve_namespace(
+                    namespace.as_deref(),
+                    ipc_types::DEFAULT_NAMESPACE,
+                )),
+            };
+            return ctl::run(&action, &target, json);
         }
         Cmd::Config {
             scenario,

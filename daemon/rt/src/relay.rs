@@ -14,7 +14,9 @@
 //! one futex wake: no lock, no allocation); the relay hands each control
 //! request to the loop with a slot number and sends the loop's answer back
 //! from that slot. A request is applied by the loop in one tick or not at
-//! all, and every request gets its answer.
+//! all, and every request gets its answer. After publishing, the relay
+//! notifies `{ns}/status_ready`, so a forwarder (reach-bridge) wakes once a
+//! tick instead of polling.
 
 use crate::control_loop::OpenError;
 use crate::ipc::{IpcError, service};
@@ -145,6 +147,7 @@ type Active =
 struct Ports {
     _node: Node<ipc::Service>,
     status: iceoryx2::port::publisher::Publisher<ipc::Service, ServoStatus, ()>,
+    status_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
     control: ControlServer,
 }
 
@@ -154,6 +157,10 @@ fn open(namespace: &str) -> Result<Ports, IpcError> {
         .publisher_builder()
         .create()
         .map_err(|e| IpcError::new("status publisher", e))?;
+    let status_ready = crate::ipc::event_service(&node, namespace, leaf::STATUS_READY)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| IpcError::new("status_ready notifier", e))?;
     let control = crate::ipc::control_service(&node, namespace, true)?
         .server_builder()
         .create()
@@ -162,6 +169,7 @@ fn open(namespace: &str) -> Result<Ports, IpcError> {
     Ok(Ports {
         _node: node,
         status,
+        status_ready,
         control,
     })
 }
@@ -205,15 +213,22 @@ fn serve(relay: &Relay, ports: &Ports) {
     let mut slots: Vec<Option<Active>> = (0..CONTROL_SLOTS).map(|_| None).collect();
     loop {
         let stopping = relay.stop.load(Ordering::Acquire);
+        let mut published = false;
         while let Some(status) = relay.status.pop() {
             let sent = ports
                 .status
                 .loan_uninit()
                 .map(|s| s.write_payload(status))
                 .map(iceoryx2::sample_mut::SampleMut::send);
-            if !matches!(sent, Ok(Ok(_))) {
+            if matches!(sent, Ok(Ok(_))) {
+                published = true;
+            } else {
                 relay.publish_failures.fetch_add(1, Ordering::Relaxed);
             }
+        }
+        if published {
+            // A listener that is gone or full is not the daemon's problem.
+            let _ = ports.status_ready.notify();
         }
         while let Some((slot, response)) = relay.responses.pop() {
             if let Some(active) = slots.get_mut(slot as usize).and_then(Option::take) {
