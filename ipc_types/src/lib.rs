@@ -411,6 +411,12 @@ pub struct Counters {
     /// scheduler running something else (waking the loop late or preempting
     /// it).
     pub overruns: u64,
+    /// Ticks in which the loop thread allocated more than the command's loan:
+    /// iceoryx2 setting up (or tearing down) a connection on the loop's own
+    /// ports (a robot, recorder or viewer subscribing to `command`, a sensor
+    /// publishing). Subscribers of `status` and control clients are the
+    /// relay thread's and never count here.
+    pub connection_ticks: u64,
 }
 
 impl Counters {
@@ -483,6 +489,9 @@ pub struct ServoStatus {
     pub work_cpu_ns: u64,
     /// The longest tick's work in CPU time since the loop started, ns.
     pub max_work_cpu_ns: u64,
+    /// The longest CPU work of a tick that set up a connection
+    /// (`counters.connection_ticks`), ns.
+    pub max_connection_work_cpu_ns: u64,
     /// Safety counters.
     pub counters: Counters,
 }

@@ -111,6 +111,7 @@ pub const STATUS: JsonChannel = JsonChannel {
         ("work_ns", "integer"),
         ("work_cpu_ns", "integer"),
         ("max_work_cpu_ns", "integer"),
+        ("max_connection_work_cpu_ns", "integer"),
         ("counters", "object"),
     ],
 };
@@ -194,7 +195,8 @@ fn counters_json(c: &ipc_types::Counters) -> serde_json::Value {
         "rejected_non_finite": c.rejected_non_finite, "rejected_capacity": c.rejected_capacity,
         "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
         "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
-        "deadline_misses": c.deadline_misses, "overruns": c.overruns, "halts": c.halts,
+        "deadline_misses": c.deadline_misses, "overruns": c.overruns,
+        "connection_ticks": c.connection_ticks, "halts": c.halts,
         "rejected_repeated": c.rejected_repeated,
         "rejected_robot_state": c.rejected_robot_state,
         "rejected_sheet_count": c.rejected_sheet_count,
@@ -227,6 +229,7 @@ pub fn status_json(s: &ServoStatus) -> Vec<u8> {
         "distance_m": s.distance_m, "intrinsics": s.intrinsics, "intrinsics_std": s.intrinsics_std,
         "cond": if s.cond.is_finite() { s.cond } else { -1.0 }, "step_ns": s.step_ns, "late_ns": s.late_ns,
         "work_ns": s.work_ns, "work_cpu_ns": s.work_cpu_ns, "max_work_cpu_ns": s.max_work_cpu_ns,
+        "max_connection_work_cpu_ns": s.max_connection_work_cpu_ns,
         "counters": counters_json(c),
     }))
 }

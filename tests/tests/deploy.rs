@@ -27,10 +27,11 @@ fn systemd_units_pass_systemd_analyze_verify() {
         "reachd.service",
         "reach-sim.service",
         "reach-rec.service",
+        "reach-bridge.service",
         "reach.target",
     ] {
         let mut text = std::fs::read_to_string(src.join(name)).unwrap();
-        for bin in ["reachd", "reach-sim", "reach-rec"] {
+        for bin in ["reachd", "reach-sim", "reach-rec", "reach-bridge"] {
             text = text.replace(
                 &format!("/usr/local/bin/{bin} "),
                 &format!("{} ", binary(bin).display()),
@@ -82,6 +83,10 @@ fn systemd_units_pass_systemd_analyze_verify() {
             &["Type=notify", "RemoveIPC=no", "KillSignal=SIGTERM"][..],
         ),
         ("reach-sim.service", &["Type=notify", "RemoveIPC=no"][..]),
+        (
+            "reach-bridge.service",
+            &["Type=notify", "RemoveIPC=no", "WatchdogSec="][..],
+        ),
     ] {
         let text = std::fs::read_to_string(src.join(name)).unwrap();
         for n in needs {

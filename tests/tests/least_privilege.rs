@@ -1,6 +1,6 @@
 //! Least privilege (issue 16). The units' exposure, measured with
 //! `systemd-analyze security --offline=true`; and, without systemd as PID 1,
-//! what can be applied here: the three binaries run as an unprivileged user
+//! what can be applied here: the four binaries run as an unprivileged user
 //! with the deployment's iceoryx2 config (its root directory owner-only),
 //! the cell servoes and records, every syscall it makes passes the units'
 //! `SystemCallFilter`, none of its files is open to other users, and a
@@ -30,7 +30,12 @@ fn every_unit_exposes_little() {
         println!("SKIPPED: systemd-analyze is not installed (.ci/run installs it where it can)");
         return;
     }
-    for (unit, target) in [("reachd", 2.5), ("reach-sim", 2.5), ("reach-rec", 3.0)] {
+    for (unit, target) in [
+        ("reachd", 2.5),
+        ("reach-sim", 2.5),
+        ("reach-rec", 3.0),
+        ("reach-bridge", 2.5),
+    ] {
         let out = Command::new("systemd-analyze")
             .args(["security", "--offline=true"])
             .arg(deploy(&format!("systemd/{unit}.service")))
@@ -216,11 +221,13 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
             "--".into(),
         ]
     };
-    let traces = ["reach-rec", "reachd", "reach-sim"].map(|n| dir.join(format!("{n}.strace")));
-    let (w_rec, w_d, w_sim) = (
+    let units = ["reach-rec", "reachd", "reach-sim", "reach-bridge"];
+    let traces = units.map(|n| dir.join(format!("{n}.strace")));
+    let (w_rec, w_d, w_sim, w_bridge) = (
         as_user(cell, &traces[0]),
         as_user(cell, &traces[1]),
         as_user(cell, &traces[2]),
+        as_user(cell, &traces[3]),
     );
     let mcap = rec.join("run.mcap");
     let mut recorder = Child::start_ready_wrapped(
@@ -233,6 +240,24 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
         &refs(&w_d),
         "reachd",
         &["--config", daemon_cfg.to_str().unwrap(), "--namespace", &ns],
+        &env,
+    );
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .unwrap()
+        .port();
+    let bridge_cfg = dir.join("bridge.toml");
+    std::fs::write(
+        &bridge_cfg,
+        format!(
+            "cell = \"lp\"\nnamespace = \"{ns}\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n"
+        ),
+    )
+    .unwrap();
+    let mut bridge = Child::start_ready_wrapped(
+        &refs(&w_bridge),
+        "reach-bridge",
+        &["--config", bridge_cfg.to_str().unwrap()],
         &env,
     );
     // Lockstep: reach-sim finishes only if reachd answered every sample.
@@ -250,6 +275,18 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
         &env,
     );
     let sim_exit = sim.wait_timeout(Duration::from_secs(120));
+    // A remote operator asks the bridge, which asks reachd.
+    let remote = Command::new(reach_tests::binary("reach"))
+        .args([
+            "ctl",
+            "--remote",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--cell",
+            "lp",
+        ])
+        .args(["--json", "status"])
+        .output()
+        .unwrap();
 
     // Another unprivileged user, same config and namespace: refused.
     let intruder = |name: &str, args: &[&str]| {
@@ -318,6 +355,8 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
             .args(["-TERM", "-P", &c.0.id().to_string()])
             .status();
     };
+    signal_traced(&bridge);
+    let b_stop = bridge.wait_timeout(Duration::from_secs(10));
     signal_traced(&daemon);
     let d_stop = daemon.wait_timeout(Duration::from_secs(10));
     signal_traced(&recorder);
@@ -332,6 +371,16 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
         d_stop.is_some_and(|e| e.success()),
         "reachd: {}",
         daemon.stderr()
+    );
+    assert!(
+        remote.status.success(),
+        "the bridge, as the cell's user, answers a remote status: {}",
+        String::from_utf8_lossy(&remote.stderr)
+    );
+    assert!(
+        b_stop.is_some_and(|e| e.success()),
+        "reach-bridge: {}",
+        bridge.stderr()
     );
     assert!(
         r_stop.is_some_and(|e| e.success()),
@@ -373,7 +422,7 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
         );
     }
     // Every syscall the cell made passes its unit's filter.
-    for (unit, trace) in ["reach-rec", "reachd", "reach-sim"].iter().zip(&traces) {
+    for (unit, trace) in units.iter().zip(&traces) {
         let used = traced(trace);
         assert!(
             used.len() > 10,

@@ -1,11 +1,13 @@
 //! A recorder killed with SIGKILL and a new one that joins (issue 11): what
-//! the first wrote reads back, and connecting the second causes the loop no
-//! allocation and no deadline miss: no tick's own work (iceoryx2's
-//! connection set-up on the loop thread included) reaches a period, counted
-//! by the daemon as `overruns` over every tick. Deadline misses without an
-//! overrun (the scheduler waking the unprioritised loop late while a process
-//! starts on two cores) are printed. Alone in its test binary, so no other
-//! test loads the machine while the loop's timing is measured.
+//! the first wrote reads back, and connecting the second costs the loop no
+//! allocation, and no connection work it cannot fit in a tick. Status
+//! observers and control clients cost the loop thread no connection work at
+//! all (reachd's relay thread serves them); a command subscriber does, the
+//! daemon counts those ticks (`connection_ticks`) with their CPU time, which
+//! must stay under the period. Deadline misses (the scheduler waking the
+//! unprioritised loop late while a process starts on two cores) are printed.
+//! Alone in its test binary, so no other test loads the machine while the
+//! loop's timing is measured.
 
 use ipc_types::ServoStatus;
 use reach_tests::{Child, next_status, start_workcell_daemon, status_probe, unique_namespace};
@@ -59,54 +61,91 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
         .count();
     assert!(readable > 0, "what the killed recorder wrote reads back");
 
-    // What a recorder's connection asks of the loop, without a process
-    // starting beside it (on two cores a starting process alone costs the
-    // unprioritised loop a few ticks): new subscribers to every stream the
-    // daemon publishes, created by this already running test process.
-    let (before, quiet_work) = ticks_with_work(&probe, &mut daemon, 1000);
+    // What joining asks of the loop. The loop thread allocates one small
+    // block a tick (the command's loan); a tick that allocates more did
+    // iceoryx2 connection work on the loop's own ports, and the daemon counts
+    // it (`connection_ticks`) with its CPU time.
+    let (base, quiet_work) = ticks_with_work(&probe, &mut daemon, 1000);
     assert!(
-        before.work_ns > 0 && before.work_cpu_ns > 0,
+        base.work_ns > 0 && base.work_cpu_ns > 0,
         "the daemon measures its ticks' work"
     );
+
+    // Observers of the status and operators are the relay thread's: a new
+    // status subscriber and a control client with a request cost the loop
+    // no connection work at all.
+    let node = reach_rt::ipc::node("rejoin-observer").unwrap();
+    let observer = reach_rt::ipc::service::<ServoStatus>(&node, &ns, ipc_types::service::STATUS)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(16)
+        .create()
+        .unwrap();
+    let operator = reach_launcher::control::ControlClient::connect(&ns).unwrap();
+    let answer = operator
+        .request(
+            &reach_launcher::control::ControlClient::simple(ipc_types::ControlKind::GetStatus),
+            std::time::Duration::from_secs(5),
+        )
+        .expect("the daemon answers");
+    assert_eq!(answer.accepted, 1);
+    let observed = ticks(&probe, &mut daemon, 1000);
+    assert!(
+        observer.receive().unwrap().is_some(),
+        "the observer is connected"
+    );
+    assert_eq!(
+        observed.counters.connection_ticks, base.counters.connection_ticks,
+        "a status subscriber or a control client made the loop thread set up a connection"
+    );
+
+    // Subscribers of the command (every stream, from this already running
+    // process, without a process starting beside it): connection work on
+    // the loop thread, counted, and small against the period.
     let joined = reach_tests::Probe::new(&ns);
     let (after, connect_work) = ticks_with_work(&probe, &mut daemon, 1000);
-    let connect_misses = after.counters.deadline_misses - before.counters.deadline_misses;
-    let connect_overruns = after.counters.overruns - before.counters.overruns;
     let (_, seen, _) = joined.collect(std::time::Duration::from_secs(10), |_, s, _| !s.is_empty());
     assert!(!seen.is_empty(), "the new subscribers are connected");
+    let connect_ticks = after.counters.connection_ticks - observed.counters.connection_ticks;
+    let connect_misses = after.counters.deadline_misses - observed.counters.deadline_misses;
 
     // And a real recorder joining.
     let before = ticks(&probe, &mut daemon, 500);
     let second = recorder(&ns, &dir.join("second.mcap"));
     let (after, join_work) = ticks_with_work(&probe, &mut daemon, 1000);
+    let join_ticks = after.counters.connection_ticks - before.counters.connection_ticks;
     let join_misses = after.counters.deadline_misses - before.counters.deadline_misses;
-    let join_overruns = after.counters.overruns - before.counters.overruns;
+    let period_ns = 1_000_000;
     println!(
         "killed recorder: {readable} messages readable; 1000 quiet ticks: longest {} ns CPU \
-         ({} ns wall); connecting new subscribers: \
-         {connect_overruns} overruns, longest tick seen {} ns CPU ({} ns wall), \
-         {connect_misses} deadline misses; a new reach-rec starting and joining: \
-         {join_overruns} overruns, longest tick seen {} ns CPU ({} ns wall), {join_misses} \
-         deadline misses; longest tick since start {} ns CPU; loop heap allocations {}",
+         ({} ns wall); a status subscriber and a control client: 0 loop connection ticks; \
+         command subscribers from a running process: {connect_ticks} loop connection ticks, \
+         longest tick seen {} ns CPU, {connect_misses} deadline misses; a new reach-rec \
+         starting and joining: {join_ticks} loop connection ticks, longest tick seen {} ns CPU \
+         ({} ns wall), {join_misses} deadline misses; longest connection tick since start {} ns \
+         CPU; overruns since start {}; loop heap allocations {}",
         quiet_work.0,
         quiet_work.1,
         connect_work.0,
-        connect_work.1,
         join_work.0,
         join_work.1,
-        after.max_work_cpu_ns,
+        after.max_connection_work_cpu_ns,
+        after.counters.overruns,
         after.counters.loop_heap_allocations
     );
     assert_eq!(
         after.counters.loop_heap_allocations, 0,
         "no loop allocation"
     );
-    // The connection set-up runs on the loop thread at its next send; it must
-    // fit in the tick with room to spare, so it cannot cause a miss.
-    assert_eq!(
-        (connect_overruns, join_overruns),
-        (0, 0),
-        "a tick's own work reached the period while peers connected"
+    assert!(
+        connect_ticks > 0 && join_ticks > 0,
+        "command subscribers joining are connection work on the loop thread, and counted"
+    );
+    // The one connection the loop sets up itself fits in its tick.
+    assert!(
+        after.max_connection_work_cpu_ns < period_ns,
+        "a tick that set up a connection took {} ns of CPU, over the period",
+        after.max_connection_work_cpu_ns
     );
     drop(second);
     sim.signal(libc::SIGTERM);

@@ -39,6 +39,13 @@ const POLL: Duration = Duration::from_millis(1);
 /// looks at the streams anyway.
 const IDLE: Duration = Duration::from_millis(5);
 
+/// With every stream rate-limited: wake this long before the next is due,
+/// to catch the tick that brings a fresh one.
+const WAKE_AHEAD_NS: u64 = 1_500_000;
+
+/// The longest such sleep (stop and the watchdog are looked at after it).
+const IDLE_LIMITED: Duration = Duration::from_millis(100);
+
 struct Counts {
     forwarded: [AtomicU64; 4],
     dropped: AtomicU64,
@@ -97,13 +104,16 @@ fn run(config: &BridgeConfig) -> Result<(), String> {
     let queue = Arc::new(ArrayQueue::<(usize, Vec<u8>)>::new(config.telemetry.queue));
 
     // Zenoh side of the telemetry: one publisher per stream, congestion
-    // control Drop so a stalled network drops rather than blocks.
+    // control Drop so a stalled network drops rather than blocks, express
+    // (sent at once, not held back for batching: the documents are small
+    // and their age is what an operator watches).
     let mut publishers = Vec::new();
     for s in STREAMS {
         let p = session
             .declare_publisher(telemetry_key(&config.cell, s))
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .express(true)
             .wait()
             .map_err(|e| format!("zenoh publisher for {s}: {e}"))?;
         publishers.push(p);
@@ -225,10 +235,22 @@ fn forward(
     while !stop.load(Ordering::Acquire) {
         notifier.tick();
         let now = monotonic_ns();
+        // At full rate every message goes, in order; at a limited rate only
+        // the newest, once its turn has come.
         macro_rules! drain {
             ($sub:expr, $i:expr, $encode:path) => {
-                while let Ok(Some(s)) = $sub.receive() {
-                    if limits[$i].admit(now) {
+                if limits[$i].full() {
+                    while let Ok(Some(s)) = $sub.receive() {
+                        push($i, $encode(s.payload()));
+                    }
+                } else {
+                    let mut newest = None;
+                    while let Ok(Some(s)) = $sub.receive() {
+                        newest = Some(s);
+                    }
+                    if let Some(s) = newest
+                        && limits[$i].admit(now)
+                    {
                         push($i, $encode(s.payload()));
                     }
                 }
@@ -238,6 +260,20 @@ fn forward(
         drain!(command, 1, reach_rec::encode::command_json);
         drain!(robot, 2, reach_rec::encode::robot_json);
         drain!(truth, 3, reach_rec::encode::truth_json);
+        // With every stream rate-limited, sleep until just before the next
+        // one is due (the subscribers' buffers hold what comes meanwhile;
+        // only the newest is wanted), then wake with the tick that brings it.
+        let due = limits
+            .iter()
+            .map(Limiter::next_due_ns)
+            .try_fold(u64::MAX, |m, d| d.map(|d| m.min(d)));
+        if let Some(due) = due {
+            let early = due.saturating_sub(WAKE_AHEAD_NS);
+            let now = monotonic_ns();
+            if early > now {
+                std::thread::sleep(Duration::from_nanos(early - now).min(IDLE_LIMITED));
+            }
+        }
         reach_rt::ipc::wait_for_event(&status_ready, IDLE);
         let _ = status_ready.try_wait(|_| {});
     }

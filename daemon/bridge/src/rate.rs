@@ -17,6 +17,21 @@ impl Limiter {
         }
     }
 
+    /// Full rate: every message goes.
+    #[must_use]
+    pub const fn full(&self) -> bool {
+        self.period_ns.is_none()
+    }
+
+    /// When the next message may go (`None`: at full rate, always).
+    #[must_use]
+    pub const fn next_due_ns(&self) -> Option<u64> {
+        match self.period_ns {
+            Some(_) => Some(self.next_ns),
+            None => None,
+        }
+    }
+
     /// Whether a message arriving at `now_ns` is forwarded. The schedule
     /// advances by whole periods, so the average rate is the configured
     /// one even when messages arrive with jitter.

@@ -68,6 +68,10 @@ pub enum Event {
     },
 }
 
+/// Samples the loop loans each tick (the command); each loan allocates one
+/// small `Rc` inside iceoryx2 (served by the loop allocator's pool).
+pub const LOANS_PER_TICK: u64 = 1;
+
 /// Control requests taken per tick at most: a storm of requests costs the
 /// loop a bounded, small amount of work per tick, the rest wait their turn.
 pub const MAX_CONTROL_REQUESTS_PER_TICK: usize = 2;
@@ -247,6 +251,7 @@ pub struct ControlLoop {
     last_work_ns: u64,
     last_work_cpu_ns: u64,
     max_work_cpu_ns: u64,
+    max_connection_work_cpu_ns: u64,
     last_sim_time_ns: u64,
     last_status: ServoStatus,
     events: Arc<ArrayQueue<Event>>,
@@ -284,6 +289,7 @@ impl ControlLoop {
             last_work_ns: 0,
             last_work_cpu_ns: 0,
             max_work_cpu_ns: 0,
+            max_connection_work_cpu_ns: 0,
             last_sim_time_ns: 0,
             last_status: ServoStatus::default(),
             events,
@@ -349,13 +355,19 @@ impl ControlLoop {
 
     /// Records the work of the tick that just ended (wake-up to its last
     /// publish), wall and loop-thread CPU time, for the next status: a tick
-    /// whose CPU time exceeds `period_ns` is an overrun, the loop's own doing.
-    pub fn record_work(&mut self, wall_ns: u64, cpu_ns: u64, period_ns: u64) {
+    /// whose CPU time exceeds `period_ns` is an overrun, the loop's own
+    /// doing. `allocations` are the loop thread's in the tick: beyond the
+    /// command's one loan they are iceoryx2 connection work.
+    pub fn record_work(&mut self, wall_ns: u64, cpu_ns: u64, period_ns: u64, allocations: u64) {
         self.last_work_ns = wall_ns;
         self.last_work_cpu_ns = cpu_ns;
         self.max_work_cpu_ns = self.max_work_cpu_ns.max(cpu_ns);
         if cpu_ns > period_ns {
             self.counters.overruns += 1;
+        }
+        if allocations > LOANS_PER_TICK {
+            self.counters.connection_ticks += 1;
+            self.max_connection_work_cpu_ns = self.max_connection_work_cpu_ns.max(cpu_ns);
         }
     }
 
@@ -569,6 +581,7 @@ impl ControlLoop {
         status.work_ns = self.last_work_ns;
         status.work_cpu_ns = self.last_work_cpu_ns;
         status.max_work_cpu_ns = self.max_work_cpu_ns;
+        status.max_connection_work_cpu_ns = self.max_connection_work_cpu_ns;
         // The servo counts what it judges; the loop what the transport
         // shows (layout, repeats) and its own timing.
         let (statuses_dropped, relay_failures) = self.relay.failures();
@@ -579,6 +592,7 @@ impl ControlLoop {
             deadline_misses: l.deadline_misses,
             halts: l.halts,
             overruns: l.overruns,
+            connection_ticks: l.connection_ticks,
             publish_failures: l.publish_failures + statuses_dropped + relay_failures,
             rejected_layout: l.rejected_layout,
             rejected_repeated: l.rejected_repeated,
@@ -678,6 +692,8 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
     loop {
         let (wake_ns, by_deadline) = wait(ports, options.trigger, deadline);
         let wake_cpu_ns = crate::ipc::thread_cpu_ns();
+        let wake_allocations =
+            crate::pool_alloc::pool_allocations() + crate::pool_alloc::heap_allocations_in_loop();
         if shared.stop.load(Ordering::Acquire) {
             break;
         }
@@ -694,6 +710,8 @@ pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
             monotonic_ns().saturating_sub(wake_ns),
             crate::ipc::thread_cpu_ns().saturating_sub(wake_cpu_ns),
             period_ns,
+            (crate::pool_alloc::pool_allocations() + crate::pool_alloc::heap_allocations_in_loop())
+                .saturating_sub(wake_allocations),
         );
         ticks += 1;
         if options.max_ticks.is_some_and(|n| ticks >= n) {

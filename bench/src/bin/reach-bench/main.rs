@@ -11,6 +11,7 @@
 //! socket) in the same run. The hidden `peer-*` and `sleep-floor`
 //! subcommands are the other ends it spawns.
 
+mod bridge;
 mod compare;
 mod latency;
 mod peers;
@@ -72,6 +73,16 @@ enum Cmd {
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
+    /// Status latency through reach-bridge over Zenoh beside iceoryx2, and
+    /// the bridge's CPU at 50 Hz and at full rate.
+    Bridge {
+        /// Seconds measured per bridge rate.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Where bridge.json and bridge.md go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
     /// The far end of the iceoryx2 ping-pong floor.
     #[command(hide = true)]
     PeerIpc {
@@ -117,6 +128,13 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             latency::run(seconds, rate, trigger.as_deref(), &out)
+        }
+        Cmd::Bridge { seconds, out } => {
+            if !(seconds > 0.5 && seconds <= 3600.0) {
+                eprintln!("reach-bench: --seconds must be within (0.5, 3600]");
+                return ExitCode::from(2);
+            }
+            bridge::run(seconds, &out)
         }
         Cmd::Soak { minutes, out } => {
             if !(minutes > 0.0 && minutes <= 24.0 * 60.0) {
