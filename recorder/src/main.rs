@@ -66,6 +66,14 @@ fn main() -> ExitCode {
         Err(code) => return code,
     };
     reach_rt::cli::init_logging();
+    // MCAP chunks (megabytes, compressed and freed every second) in their
+    // own mappings, so their memory goes back to the system each time
+    // instead of fragmenting the heap (the soak's RSS growth).
+    if !reach_rt::realtime::return_large_blocks(LARGE_BLOCK) {
+        tracing::warn!(
+            "the allocator refused M_MMAP_THRESHOLD; RSS may creep up over long recordings"
+        );
+    }
     if let Some(Cmd::Replay { file }) = &args.command {
         return replay(file);
     }
@@ -197,6 +205,10 @@ fn record(args: &Args) -> anyhow::Result<()> {
 /// Messages queued between the receive thread and the writer: at most
 /// this many (stripe samples are boxed: ~32 KiB each at full capacity).
 const QUEUE: usize = 4096;
+
+/// Allocations from this size up get their own mapping (see
+/// `reach_rt::realtime::return_large_blocks`).
+const LARGE_BLOCK: usize = 128 * 1024;
 
 /// Written stripe boxes kept for reuse.
 const SPARE_STRIPES: usize = 256;

@@ -45,3 +45,21 @@ pub fn apply(config: &RealtimeConfig) -> Vec<String> {
     }
     warnings
 }
+
+/// Serves every allocation of `threshold` bytes or more with its own
+/// mapping, returned to the system when freed (glibc's `M_MMAP_THRESHOLD`;
+/// setting it also stops glibc raising the threshold after each large
+/// free). For a process that allocates and frees multi-megabyte buffers for
+/// ever (reach-rec's MCAP chunks): otherwise they come from the heap and
+/// its fragments stay resident. Returns whether the allocator took it.
+#[must_use]
+pub fn return_large_blocks(threshold: usize) -> bool {
+    let Ok(value) = libc::c_int::try_from(threshold) else {
+        return false;
+    };
+    // SAFETY: mallopt only sets an allocator parameter; it touches no memory
+    // of ours and is safe to call at any time.
+    #[allow(unsafe_code)]
+    let rc = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, value) };
+    rc == 1
+}
