@@ -253,3 +253,59 @@ fn remote_control_is_refused_unless_enabled() {
     let _ = sim.wait_timeout(Duration::from_secs(10));
     assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
 }
+
+#[test]
+fn user_password_authentication_guards_the_bridge() {
+    let ns = unique_namespace("bridgeauth");
+    let cell = "cell-c";
+    let port = free_port();
+    let dir = std::env::temp_dir().join(format!("reach-{ns}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let dictionary = dir.join("users");
+    std::fs::write(&dictionary, "operator:s3cret\n").unwrap();
+    let cfg = dir.join("bridge.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "cell = \"{cell}\"\nnamespace = \"{ns}\"\n[zenoh]\nlisten = [\"{}\"]\n\
+             [zenoh.auth]\ndictionary_file = \"{}\"\n",
+            endpoint(port),
+            dictionary.display()
+        ),
+    )
+    .unwrap();
+    let mut daemon = start_disarmed_daemon(&ns);
+    let bridge = Child::start_ready("reach-bridge", &["--config", cfg.to_str().unwrap()], &[]);
+    let credentials = |user: &str, password: &str| {
+        let path = dir.join(format!("zenoh-{user}-{password}.json5"));
+        std::fs::write(
+            &path,
+            format!(
+                "{{ transport: {{ auth: {{ usrpwd: {{ user: \"{user}\", password: \"{password}\" }} }} }} }}"
+            ),
+        )
+        .unwrap();
+        path
+    };
+    let ask = |extra: &[&str]| {
+        let out = std::process::Command::new(binary("reach"))
+            .args(["ctl", "--remote", &endpoint(port), "--cell", cell])
+            .args(extra)
+            .arg("status")
+            .output()
+            .expect("run reach ctl");
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).to_string())
+    };
+    let (code, err) = ask(&[]);
+    assert_eq!(code, Some(3), "no credentials: {err}");
+    let wrong = credentials("operator", "guess");
+    let (code, err) = ask(&["--zenoh-config", wrong.to_str().unwrap()]);
+    assert_eq!(code, Some(3), "a wrong password: {err}");
+    let right = credentials("operator", "s3cret");
+    let (code, err) = ask(&["--zenoh-config", right.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "the operator's credentials: {err}");
+    println!("user/password: none and a wrong one refused (exit 3), the operator's answered");
+    drop(bridge);
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+    let _ = std::fs::remove_dir_all(&dir);
+}
