@@ -294,7 +294,10 @@ fn user_password_authentication_guards_the_bridge() {
             .arg("status")
             .output()
             .expect("run reach ctl");
-        (out.status.code(), String::from_utf8_lossy(&out.stderr).to_string())
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
     };
     let (code, err) = ask(&[]);
     assert_eq!(code, Some(3), "no credentials: {err}");
