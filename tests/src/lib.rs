@@ -388,6 +388,22 @@ impl Drop for Child {
     }
 }
 
+/// A workcell reachd on `namespace` that starts disarmed (the shipped
+/// default), started on READY=1.
+#[must_use]
+pub fn start_disarmed_daemon(namespace: &str) -> Child {
+    let mut cfg = reach_rt::config::DaemonConfig::defaults();
+    cfg.servo = servo_config(&scenario("workcell"), ControllerKind::Quaternion);
+    cfg.servo.start_armed = false;
+    let path = std::env::temp_dir().join(format!("reachd-{namespace}.toml"));
+    std::fs::write(&path, reach_rt::config::to_toml(&cfg)).expect("write config");
+    Child::start_ready(
+        "reachd",
+        &["--config", path.to_str().unwrap(), "--namespace", namespace],
+        &[],
+    )
+}
+
 /// reachd on `namespace` with the workcell's quaternion config at 1 kHz,
 /// started on READY=1.
 #[must_use]

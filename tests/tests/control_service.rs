@@ -9,7 +9,9 @@
 use ipc_types::{ControlKind, ServoState};
 use reach_launcher::control::ControlClient;
 use reach_rt::ipc::monotonic_ns;
-use reach_tests::{Child, Probe, binary, converged_by_truth, scenario, unique_namespace};
+use reach_tests::{
+    Probe, binary, converged_by_truth, scenario, start_disarmed_daemon, unique_namespace,
+};
 use std::time::Duration;
 
 /// `reach ctl ARGS --namespace NS --json`: exit code and the JSON answer.
@@ -26,23 +28,6 @@ fn ctl(ns: &str, args: &[&str]) -> (Option<i32>, serde_json::Value, String) {
         out.status.code(),
         json,
         String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
-/// A workcell reachd that starts disarmed (the shipped default).
-fn start_disarmed_daemon(ns: &str) -> Child {
-    let mut cfg = reach_rt::config::DaemonConfig::defaults();
-    cfg.servo = reach_tests::servo_config(
-        &scenario("workcell"),
-        reach_core::control::ControllerKind::Quaternion,
-    );
-    cfg.servo.start_armed = false;
-    let path = std::env::temp_dir().join(format!("reachd-{ns}.toml"));
-    std::fs::write(&path, reach_rt::config::to_toml(&cfg)).expect("write config");
-    Child::start_ready(
-        "reachd",
-        &["--config", path.to_str().unwrap(), "--namespace", ns],
-        &[],
     )
 }
 
