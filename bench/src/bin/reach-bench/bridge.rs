@@ -10,8 +10,6 @@
 use crate::latency::{err, readiness, sibling, stop, wait_ready};
 use crate::stats::{Series, TABLE_HEADER};
 use ipc_types::{ServoStatus, service as leaf};
-use reach_core::control::ControllerKind;
-use reach_core::servo::IntrinsicsMode;
 use reach_launcher::remote::{ZenohSettings, telemetry_key};
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
@@ -158,17 +156,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
     std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
     std::fs::create_dir_all(out).map_err(|e| err("out dir", e))?;
     let ns = format!("bbridge{}", std::process::id());
-    let scenario = reach_sim::scenario::Scenario::load("workcell", None)?;
-    let config = reach_launcher::daemon_config::daemon_config(
-        &scenario,
-        ControllerKind::Quaternion,
-        IntrinsicsMode::Known,
-        &ns,
-    )
-    .map_err(|e| e.to_string())?;
-    let config_path = dir.join("reachd.toml");
-    std::fs::write(&config_path, reach_rt::config::to_toml(&config))
-        .map_err(|e| err("config", e))?;
+    let config_path = crate::latency::workcell_config_file(&dir, &ns)?;
     let log = |name: &str| {
         std::fs::File::create(dir.join(format!("{name}.log")))
             .map_or_else(|_| Stdio::null(), Stdio::from)

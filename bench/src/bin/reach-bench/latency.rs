@@ -28,6 +28,23 @@ pub(crate) fn err(what: &str, e: impl std::fmt::Display) -> String {
     format!("{what}: {e}")
 }
 
+/// reachd's config for the workcell (quaternion law, known intrinsics) on
+/// `namespace`, written to `dir/reachd.toml`: the cell the soak and the
+/// bridge bench run.
+pub(crate) fn workcell_config_file(dir: &Path, namespace: &str) -> Result<PathBuf, String> {
+    let scenario = reach_sim::scenario::Scenario::load("workcell", None)?;
+    let config = reach_launcher::daemon_config::daemon_config(
+        &scenario,
+        reach_core::control::ControllerKind::Quaternion,
+        reach_core::servo::IntrinsicsMode::Known,
+        namespace,
+    )
+    .map_err(|e| e.to_string())?;
+    let path = dir.join("reachd.toml");
+    std::fs::write(&path, reach_rt::config::to_toml(&config)).map_err(|e| err("config", e))?;
+    Ok(path)
+}
+
 /// A release binary next to this one.
 pub(crate) fn sibling(name: &str) -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| err("own path", e))?;

@@ -7,8 +7,6 @@
 
 use crate::latency::{err, readiness, sibling, stop, wait_ready};
 use ipc_types::{ServoStatus, service as leaf};
-use reach_core::control::ControllerKind;
-use reach_core::servo::IntrinsicsMode;
 use reach_rt::ipc::service;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -51,17 +49,7 @@ pub fn run(minutes: f64, out: &Path) -> Result<(), String> {
     std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
     std::fs::create_dir_all(out).map_err(|e| err("out dir", e))?;
     let ns = format!("soak{}", std::process::id());
-    let scenario = reach_sim::scenario::Scenario::load("workcell", None)?;
-    let config = reach_launcher::daemon_config::daemon_config(
-        &scenario,
-        ControllerKind::Quaternion,
-        IntrinsicsMode::Known,
-        &ns,
-    )
-    .map_err(|e| e.to_string())?;
-    let config_path = dir.join("reachd.toml");
-    std::fs::write(&config_path, reach_rt::config::to_toml(&config))
-        .map_err(|e| err("config", e))?;
+    let config_path = crate::latency::workcell_config_file(&dir, &ns)?;
     let node = reach_rt::ipc::node("soak-probe").map_err(|e| e.to_string())?;
     let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
         .map_err(|e| e.to_string())?
