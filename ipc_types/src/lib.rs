@@ -20,7 +20,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -103,7 +103,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v5")]
+#[type_name("reach.Header.v6")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -134,7 +134,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v5")]
+#[type_name("reach.StripePoint.v6")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -150,7 +150,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v5")]
+#[type_name("reach.SheetProfile.v6")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -184,7 +184,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v5")]
+#[type_name("reach.StripeSample.v6")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -211,7 +211,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v5")]
+#[type_name("reach.Pose.v6")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -231,7 +231,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v5")]
+#[type_name("reach.Twist.v6")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -242,7 +242,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v5")]
+#[type_name("reach.RobotState.v6")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -265,7 +265,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v5")]
+#[type_name("reach.TwistCommand.v6")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -313,6 +313,11 @@ pub enum ServoState {
     /// Not armed: measuring and reporting, commanding zero twist with halt
     /// until an operator arms it with a goal.
     Disarmed = 7,
+    /// Self-calibration could not identify the intrinsics from the motion
+    /// the rig allows (the Cramér–Rao bound did not reach the tolerance):
+    /// zero twist with halt, never a servo on a guess. `intrinsics_std`
+    /// holds the bound reached; arming again retries.
+    NotIdentifiable = 8,
 }
 
 impl ServoState {
@@ -327,6 +332,7 @@ impl ServoState {
             4 => Self::Converged,
             5 => Self::Halted,
             7 => Self::Disarmed,
+            8 => Self::NotIdentifiable,
             _ => Self::Fault,
         }
     }
@@ -343,6 +349,7 @@ impl ServoState {
             Self::Halted => "Halted",
             Self::Fault => "Fault",
             Self::Disarmed => "Disarmed",
+            Self::NotIdentifiable => "NotIdentifiable",
         }
     }
 }
@@ -350,7 +357,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v5")]
+#[type_name("reach.Counters.v6")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -446,7 +453,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v5")]
+#[type_name("reach.ServoStatus.v6")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -500,7 +507,7 @@ pub struct ServoStatus {
 /// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Goal.v5")]
+#[type_name("reach.Goal.v6")]
 pub struct Goal {
     /// Goal face distance r*, metres.
     pub distance_m: f64,
@@ -546,7 +553,7 @@ impl ControlKind {
 /// A request on `{ns}/control`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRequest.v5")]
+#[type_name("reach.ControlRequest.v6")]
 pub struct ControlRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -596,7 +603,7 @@ pub mod refusal {
 /// The answer to every [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlResponse.v5")]
+#[type_name("reach.ControlResponse.v6")]
 pub struct ControlResponse {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -615,7 +622,7 @@ pub struct ControlResponse {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v5")]
+#[type_name("reach.SimTruth.v6")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,
@@ -699,6 +706,8 @@ mod tests {
             ServoState::Converged,
             ServoState::Halted,
             ServoState::Fault,
+            ServoState::Disarmed,
+            ServoState::NotIdentifiable,
         ] {
             assert_eq!(ServoState::from_u32(s as u32), s);
         }

@@ -111,6 +111,35 @@ pub struct ScenarioControl {
     /// Tracking gate on ρ, pixels.
     #[serde(default = "default_gate_rho")]
     pub gate_rho_px: f64,
+    /// Self-calibration ends once every intrinsic's Cramér–Rao bound is
+    /// below this fraction of its value (the rig's tolerance on σ).
+    #[serde(default = "default_intrinsics_tolerance")]
+    pub intrinsics_tolerance_fraction: f64,
+    /// ... or is declared not identifiable after this long, seconds.
+    #[serde(default = "default_acquire_max")]
+    pub acquire_max_s: f64,
+    /// Largest tilt of the designed acquisition motion, radians (what the
+    /// face's extent around the stripe allows).
+    #[serde(default = "default_excitation_tilt")]
+    pub excitation_max_tilt_rad: f64,
+    /// How far the stripe may sweep across the face during it, as a
+    /// fraction of its distance (the face's extent around the stripe).
+    #[serde(default = "default_excitation_shift")]
+    pub excitation_max_shift_fraction: f64,
+}
+
+const fn default_excitation_shift() -> f64 {
+    0.3
+}
+
+const fn default_intrinsics_tolerance() -> f64 {
+    1e-3
+}
+const fn default_acquire_max() -> f64 {
+    20.0
+}
+fn default_excitation_tilt() -> f64 {
+    8f64.to_radians()
 }
 
 const fn default_rho_tol() -> f64 {
@@ -307,6 +336,25 @@ impl Scenario {
             1e3,
         )?;
         in_range_open_low("control.gate_rho_px", ctl.gate_rho_px, 0.0, 1e6)?;
+        in_range_open_low(
+            "control.intrinsics_tolerance_fraction",
+            ctl.intrinsics_tolerance_fraction,
+            0.0,
+            1.0,
+        )?;
+        in_range_open_low("control.acquire_max_s", ctl.acquire_max_s, 0.0, 3600.0)?;
+        in_range_open_low(
+            "control.excitation_max_shift_fraction",
+            ctl.excitation_max_shift_fraction,
+            0.0,
+            2.0,
+        )?;
+        in_range(
+            "control.excitation_max_tilt_rad",
+            ctl.excitation_max_tilt_rad,
+            0.0,
+            0.6,
+        )?;
         Ok(())
     }
 

@@ -1,9 +1,12 @@
-//! Unknown intrinsics (issue 7, method.md §6) in the in-process closed loop.
-//! The 20-case comparison of both estimators is a benchmark with a report
-//! (`cargo bench -p reach-bench --bench intrinsics`); these tests pin what
-//! holds on a single case.
+//! Unknown intrinsics (issues 7 and 15, method.md §6) in the in-process
+//! closed loop (`Servo::step`, the function reachd runs). The 20-case
+//! comparison with the Cramér–Rao bounds is a benchmark with a report
+//! (`reach-bench intrinsics`); these tests pin what holds on single cases,
+//! graded by the simulator's truth.
 
+use ipc_types::ServoState;
 use reach_core::control::ControllerKind;
+use reach_core::intrinsics::Verdict;
 use reach_core::servo::IntrinsicsMode;
 use reach_sim::scenario::Scenario;
 use reach_tests::{Run, run_in_process, scenario};
@@ -80,4 +83,119 @@ fn the_adaptive_law_runs_the_paper_scenario_and_reports_what_it_gets() {
     );
     let refused = run.ticks.iter().filter(|t| t.rejection.is_some()).count() as u64;
     assert_eq!(refused, run.rejected, "each refusal counted once");
+}
+
+#[test]
+fn a_rig_that_can_only_roll_is_declared_not_identifiable_and_never_servoes_on_a_guess() {
+    // The same case, but the rig may not tilt: a roll about the optical
+    // axis leaves the focal scale in an exact null direction (method.md §6),
+    // so the bound never reaches the tolerance.
+    let mut s = Scenario::random_workcell(3);
+    let truth = s.camera.intrinsics;
+    s.camera.nominal_intrinsics = [
+        truth[0] * 1.3,
+        truth[1] * 0.7,
+        truth[2] * 0.7,
+        truth[3] * 1.3,
+    ];
+    s.control.excitation_max_tilt_rad = 0.0;
+    s.control.acquire_max_s = 3.0;
+    let run = run_mode(&s, IntrinsicsMode::Ekf, 6.0);
+    let at = run
+        .ticks
+        .iter()
+        .position(|t| t.state == ServoState::NotIdentifiable)
+        .expect("declared not identifiable");
+    let t_at = run.ticks[at].time_s;
+    println!(
+        "not identifiable at {t_at:.3} s; σ̂ {:?}, bound (px) {:?}",
+        run.final_intrinsics, run.final_intrinsics_std
+    );
+    assert!(
+        (3.0..3.1).contains(&t_at),
+        "at the time limit, not before: {t_at}"
+    );
+    assert!(
+        run.ticks
+            .iter()
+            .all(|t| !matches!(t.state, ServoState::Servoing | ServoState::Converged)),
+        "it never servoed"
+    );
+    // From then on: zero twist, and the truth says the camera stayed put.
+    assert!(
+        run.ticks[at..]
+            .iter()
+            .all(|t| t.state == ServoState::NotIdentifiable && t.speed == 0.0)
+    );
+    let (p_at, p_end) = (
+        run.truth[at].camera_in_world.position_m,
+        run.truth.last().unwrap().camera_in_world.position_m,
+    );
+    let moved = (0..3)
+        .map(|i| (p_at[i] - p_end[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(moved < 1e-9, "moved {moved} m after the verdict");
+    assert!(
+        (run.last().tau - run.ticks[0].tau).abs() < 1e-6,
+        "no approach"
+    );
+    // The status carries the bound reached: the focal lengths' is wide.
+    let bound_u = run.final_intrinsics_std[0] / run.final_intrinsics[0];
+    assert!(
+        bound_u > 5e-4,
+        "the bound it reports ({bound_u}) is above the tolerance"
+    );
+}
+
+#[test]
+fn the_designed_excitation_tilts_and_the_acquisition_ends_by_the_bound() {
+    let mut s = Scenario::random_workcell(3);
+    let truth = s.camera.intrinsics;
+    s.camera.nominal_intrinsics = [
+        truth[0] * 0.7,
+        truth[1] * 1.3,
+        truth[2] * 1.3,
+        truth[3] * 0.7,
+    ];
+    let cfg = reach_launcher::daemon_config::servo_config(
+        &s,
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Ekf,
+    )
+    .unwrap();
+    let tolerance = cfg.ekf.converged_fraction;
+    let limits = reach_launcher::lockstep::Limits {
+        time_limit_s: 8.0,
+        ..reach_launcher::lockstep::Limits::for_scenario(&s)
+    };
+    let mut verdict_at = None;
+    let mut tilted = false;
+    reach_launcher::lockstep::run_observed(&s, &cfg, &limits, false, false, |step| {
+        if let Some((c, flight)) = step.servo.self_calibration() {
+            tilted |= flight.is_some_and(|f| f.excitation.tilt_rad[0].abs() > 0.0);
+            if verdict_at.is_none() && c.verdict() == Verdict::Identified {
+                verdict_at = Some((
+                    step.truth.header.sim_time_ns as f64 * 1e-9,
+                    c.bound(),
+                    c.intrinsics().to_array(),
+                ));
+            }
+        }
+    })
+    .unwrap();
+    let (at, bound, sigma) = verdict_at.expect("identified within 8 s");
+    println!("identified at {at:.2} s, bound {bound:?}, σ̂ {sigma:?} (truth {truth:?})");
+    assert!(tilted, "the design tilts");
+    assert!(
+        at < 8.0 && bound.iter().all(|b| *b <= tolerance),
+        "ended by the bound"
+    );
+    for (e, t) in sigma.iter().zip(truth) {
+        // Graded by the truth, at 10 bounds: the estimate is as good as it says.
+        assert!(
+            ((e - t) / t).abs() <= 10.0 * tolerance,
+            "σ̂ {sigma:?} vs {truth:?}"
+        );
+    }
 }

@@ -85,6 +85,14 @@ impl NormalEstimator {
         }
     }
 
+    /// Starts over from `normal` (world frame): the scatter of directions
+    /// seen so far is dropped. Self-calibration calls it once σ̂ is known,
+    /// since the directions were reconstructed through the nominal σ.
+    pub fn restart_from(&mut self, normal: &Vector3<f64>) {
+        self.scatter = Matrix3::zeros();
+        self.held = Some(normal.normalize());
+    }
+
     /// Whether the normal has been observed at least once since construction.
     #[must_use]
     pub const fn ever_observed(&self) -> bool {

@@ -57,6 +57,10 @@ pub fn servo_config(
     cfg.profile.inlier_threshold_px = control.inlier_threshold_px;
     cfg.profile.outlier_threshold_px = 1.5 * control.split_threshold_px;
     cfg.profile.gate_rho_px = control.gate_rho_px;
+    cfg.ekf.converged_fraction = control.intrinsics_tolerance_fraction;
+    cfg.ekf.max_acquire_s = control.acquire_max_s;
+    cfg.ekf.excitation.max_tilt_rad = control.excitation_max_tilt_rad;
+    cfg.ekf.excitation.max_shift_fraction = control.excitation_max_shift_fraction;
     cfg.max_range_m = 10.0 * scenario.goal.distance_m * scenario.start.tau.max(1.0);
     // A scenario is one reach from its start pose: armed from the first
     // sample. (`reach demo` starts the daemon disarmed instead and arms it

@@ -94,6 +94,9 @@ pub struct Step<'a> {
     pub output: &'a Output,
     /// `Servo::step` time, when timed.
     pub step_ns: Option<u64>,
+    /// The servo after the step (read-only: diagnostics such as the
+    /// self-calibration's state).
+    pub servo: &'a Servo,
 }
 
 /// Runs `scenario` under `config` until it has settled after converging,
@@ -225,6 +228,7 @@ pub fn run_observed(
             truth: &t,
             output: &out,
             step_ns,
+            servo: &servo,
         });
         truth.push(t);
         if stop_early && (stripe_lost_ns.is_some() || diverged || inside_for > settle_ticks) {

@@ -404,6 +404,7 @@ fn demo(
     let settle_ns = (limits.settle_s * 1e9) as u64;
     let mut inside_since: Option<u64> = None;
     let mut servoing = false;
+    let mut not_identifiable = false;
     let mut died = None;
     loop {
         let mut any = false;
@@ -424,8 +425,13 @@ fn demo(
                 ServoState::from_u32(s.state),
                 ServoState::Servoing | ServoState::Converged
             );
+            not_identifiable |= ServoState::from_u32(s.state) == ServoState::NotIdentifiable;
             status.push(s);
             any = true;
+        }
+        if not_identifiable {
+            // The daemon holds with zero twist and says why; nothing to wait for.
+            break;
         }
         let sim_now = truth.last().map_or(0, |t| t.header.sim_time_ns);
         if inside_since.is_some_and(|c| sim_now.saturating_sub(c) > settle_ns)
@@ -520,12 +526,29 @@ fn demo(
             .zip(scenario.camera.intrinsics)
             .map(|(e, t)| ((e - t) / t).abs())
             .fold(0.0, f64::max);
+        let bound: Vec<f64> = last
+            .intrinsics
+            .iter()
+            .zip(last.intrinsics_std)
+            .map(|(e, s)| s / e.abs().max(1e-12))
+            .collect();
+        let identified = ServoState::from_u32(last.state) != ServoState::NotIdentifiable;
         summary["intrinsics_final"] = serde_json::json!({
             "estimate": last.intrinsics,
             "std": last.intrinsics_std,
+            "bound_relative": bound,
+            "identified": identified,
             "truth": scenario.camera.intrinsics,
             "worst_relative_error": worst,
         });
+        if !identified {
+            eprintln!(
+                "reach: the intrinsics are not identifiable from the motion this rig allows: \
+                 the Cramér–Rao bound reached {:.3} % (worst intrinsic), above the tolerance; \
+                 reachd holds with zero twist (state NotIdentifiable)",
+                100.0 * bound.iter().fold(0.0_f64, |m, b| m.max(*b))
+            );
+        }
     }
     match plots::write_all(&dir, &truth, &status) {
         Ok(files) => {
@@ -692,6 +715,16 @@ fn print_table(s: &serde_json::Value) {
             s["step_time_us"]["p50"], s["step_time_us"]["p99"]
         ),
     );
+    let k = &s["intrinsics_final"];
+    if !k.is_null() {
+        row("intrinsics.identified", k["identified"].to_string());
+        row("intrinsics.estimate", k["estimate"].to_string());
+        row("intrinsics.bound", k["bound_relative"].to_string());
+        row(
+            "intrinsics.worst_err",
+            k["worst_relative_error"].to_string(),
+        );
+    }
     row("mcap", s["mcap"].to_string());
     row("run folder", s["run_dir"].to_string());
 }

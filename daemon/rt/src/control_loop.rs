@@ -57,6 +57,12 @@ pub enum Event {
     },
     /// A publish failed.
     PublishFailed,
+    /// Self-calibration gave up: the Cramér–Rao bound it reached, per
+    /// intrinsic (α_u, α_v, u0, v0) as a fraction of the value.
+    NotIdentifiable {
+        /// The bound reached.
+        bound: [f64; 4],
+    },
     /// An operator's request on `{ns}/control` and its answer.
     Control {
         /// `ControlKind` as u32.
@@ -504,6 +510,14 @@ impl ControlLoop {
                 from: self.state,
                 to: state,
             });
+            if state == ServoState::NotIdentifiable
+                && let Some(out) = self.last_output
+            {
+                let (std, k) = (out.report.intrinsics_std, out.report.intrinsics);
+                self.event(Event::NotIdentifiable {
+                    bound: core::array::from_fn(|i| std[i] / k[i].abs().max(1e-12)),
+                });
+            }
             self.state = state;
             self.shared.state.store(state as u32, Ordering::Relaxed);
         }

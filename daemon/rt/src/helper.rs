@@ -126,6 +126,17 @@ fn log(event: &Event) {
             tracing::error!(count, "deadline misses in a row: halting");
         }
         Event::PublishFailed => tracing::warn!("command publish failed"),
+        Event::NotIdentifiable { bound } => {
+            let worst = bound.iter().fold(0.0_f64, |m, b| m.max(*b));
+            tracing::error!(
+                alpha_u_pct = 100.0 * bound[0],
+                alpha_v_pct = 100.0 * bound[1],
+                u0_pct = 100.0 * bound[2],
+                v0_pct = 100.0 * bound[3],
+                "intrinsics not identifiable from this rig's motion: the Cramér–Rao bound reached {:.3} % (worst intrinsic), above the tolerance; holding with zero twist, not servoing on a guess",
+                100.0 * worst
+            );
+        }
         Event::Control {
             kind,
             refusal,

@@ -2,6 +2,9 @@
 //!
 //! `reach-bench compare [--cases N] [--seed S] [--tune]` is the paper's
 //! comparison, fairly (bench/results/compare.md).
+//! `reach-bench intrinsics [--cases N] [--seed S]` is unknown intrinsics:
+//! the self-calibration's acquisition time, σ̂ error and Cramér–Rao bound
+//! beside the known-intrinsics run and the paper's adaptive law.
 //! `reach-bench soak [--minutes M]` runs the cell with the recorder and
 //! reports RSS growth, misses, rejections, recorder gaps and allocations.
 //! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
@@ -13,6 +16,7 @@
 
 mod bridge;
 mod compare;
+mod intrinsics;
 mod latency;
 mod peers;
 mod plot;
@@ -70,6 +74,19 @@ enum Cmd {
         #[arg(long)]
         tune: bool,
         /// Where compare.md, compare.json and the plots go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// Unknown intrinsics: `paper` and N random workcell cases 30 % off,
+    /// known / self-calibrated / the paper's adaptive law, in lockstep.
+    Intrinsics {
+        /// Random workcell cases (besides `paper`).
+        #[arg(long, default_value_t = 20)]
+        cases: usize,
+        /// First seed of the random cases.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where intrinsics.md and intrinsics.json go.
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -158,6 +175,13 @@ fn main() -> ExitCode {
             } else {
                 compare::run(cases, seed, &out)
             }
+        }
+        Cmd::Intrinsics { cases, seed, out } => {
+            if !(1..=10_000).contains(&cases) {
+                eprintln!("reach-bench: --cases must be within [1, 10000]");
+                return ExitCode::from(2);
+            }
+            intrinsics::run(cases, seed, &out)
         }
         Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
         Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),

@@ -24,6 +24,9 @@ pub use config::{
 use crate::camera::Intrinsics;
 use crate::control::{CameraTwist, ControllerKind, Interaction, LineFeatures, saturate};
 use crate::geometry::ImageLine;
+use crate::intrinsics::Verdict;
+use crate::intrinsics::excitation::DesignInputs;
+use crate::intrinsics::model::{Face, Pose};
 use crate::normal::NormalEstimator;
 use crate::profile::ProfileError;
 use crate::sheet::LightSheet;
@@ -139,8 +142,10 @@ pub struct Report {
     pub cond: f64,
     /// Intrinsics in use.
     pub intrinsics: [f64; 4],
-    /// One-sigma of the intrinsics.
+    /// One-sigma of the intrinsics (self-calibration: its Cramér–Rao bound).
     pub intrinsics_std: [f64; 4],
+    /// Each sheet's fitted (θ, ρ) covariance, pixels.
+    pub line_covariance: [nalgebra::Matrix2<f64>; MAX_SHEETS],
 }
 
 /// One step's result.
@@ -357,6 +362,21 @@ impl Servo {
         self.armed
     }
 
+    /// The self-calibration (`ekf` mode, once started) and the acquisition
+    /// motion it designed with its start time: read-only, for diagnostics.
+    #[must_use]
+    pub fn self_calibration(
+        &self,
+    ) -> Option<(
+        &crate::intrinsics::SelfCalibration,
+        Option<crate::intrinsics::excitation::Flight>,
+    )> {
+        self.sigma
+            .calibration
+            .as_ref()
+            .map(|c| (c, self.sigma.excitation))
+    }
+
     /// The goal in use.
     #[must_use]
     pub fn goal(&self) -> ipc_types::Goal {
@@ -433,6 +453,7 @@ impl Servo {
         if !self.armed {
             self.armed = true;
             self.mode = Mode::Waiting;
+            self.sigma.restart_unless_identified();
             self.convergence = Convergence::new(self.convergence.tolerance());
             self.law.interrupt();
         }
@@ -500,6 +521,7 @@ impl Servo {
             Mode::Acquiring { .. } => ServoState::Acquiring,
             Mode::Servoing => ServoState::Servoing,
             Mode::Converged => ServoState::Converged,
+            Mode::NotIdentifiable => ServoState::NotIdentifiable,
         }
     }
 
@@ -561,6 +583,9 @@ impl Servo {
             self.sigma.calibrate(sheets, &orientation, robot, &fits);
             self.report.intrinsics_std = self.sigma.std;
         }
+        for (c, f) in self.report.line_covariance.iter_mut().zip(&fits) {
+            *c = f.map_or(nalgebra::Matrix2::zeros(), |f| f.covariance);
+        }
         let m = self.measure.measure(&fits, &self.sigma.intrinsics)?;
         self.measure.last_time_ns = Some(time_ns);
         self.counters.samples_used += 1;
@@ -568,12 +593,17 @@ impl Servo {
         self.distance_fresh = false;
 
         // Estimate the normal; acquire while it is not observable.
-        let Some((normal_w, observability)) = self.estimate_normal(&m, &orientation, robot, time_s)
+        let sample_dt = previous_time_ns.map_or(0.0, |p| time_ns.saturating_sub(p) as f64 * 1e-9);
+        let Some((normal_w, observability)) =
+            self.estimate_normal(&m, &orientation, robot, time_s, &fits, sample_dt)
         else {
             if !self.armed {
                 return Ok(self.disarmed_output());
             }
-            return Ok(self.acquiring(time_s));
+            if self.mode == Mode::NotIdentifiable {
+                return Ok(self.not_identifiable_output());
+            }
+            return Ok(self.acquiring(time_s, &orientation, &fits));
         };
         let normal_c = orientation.inverse() * normal_w;
         let distance = self.measure.distance(&m, &normal_c)?;
@@ -655,6 +685,8 @@ impl Servo {
         orientation: &UnitQuaternion<f64>,
         robot: &RobotState,
         time_s: f64,
+        fits: &[Option<crate::profile::LineFit>; MAX_SHEETS],
+        sample_dt: f64,
     ) -> Option<(Vector3<f64>, f64)> {
         let towards_face = if m.has_point(0) {
             m.mean_points[0]
@@ -667,25 +699,37 @@ impl Servo {
                 .update(time_s, orientation, &m.directions[..sheets], &towards_face);
         self.report.observability = estimate.map_or(0.0, |e| e.observability);
         let e = estimate.filter(|e| e.observed || self.normal.ever_observed() || self.has_prior)?;
-        if self.sigma.mode == IntrinsicsMode::Ekf {
+        if self.sigma.mode == IntrinsicsMode::Ekf && self.armed {
             // Self-calibration: seed it with the face seen through the nominal
-            // intrinsics, and keep acquiring until σ̂ has converged.
+            // intrinsics, design the motion, and keep acquiring until the
+            // bound says σ is known (or that it cannot be).
             if self.sigma.calibration.is_none() {
-                let n_c = orientation.inverse() * e.normal_in_world;
-                let r = if m.has_point(0) {
-                    n_c.dot(&m.mean_points[0])
-                } else {
-                    self.measure.sheets[0]
-                        .distance_from_line(&n_c, &m.lines_n[0])
-                        .unwrap_or(self.goal_distance_m)
-                };
-                let centre = Vector3::from(robot.camera_in_world.position_m);
-                let offset = r.abs().max(1e-3) + e.normal_in_world.dot(&centre);
-                self.sigma.start_calibration(&e.normal_in_world, offset);
+                self.start_calibration(
+                    m,
+                    orientation,
+                    robot,
+                    &e.normal_in_world,
+                    fits,
+                    sample_dt,
+                    time_s,
+                );
+            } else if self.sigma.wants_redesign() {
+                self.redesign_excitation(orientation, robot, fits, sample_dt, time_s);
             }
-            let since = self.mode.acquiring_since(time_s);
-            if self.sigma.calibrating(time_s - since) {
-                return None;
+            match self.sigma.judge(time_s) {
+                Verdict::Collecting => return None,
+                Verdict::NotIdentifiable => {
+                    self.mode = Mode::NotIdentifiable;
+                    return None;
+                }
+                Verdict::Identified => {
+                    // σ̂ is known: the face the solver found replaces the
+                    // directions reconstructed through the nominal σ.
+                    if let Some(face) = self.sigma.take_face() {
+                        self.normal.restart_from(&face.normal);
+                        return Some((face.normal, e.observability));
+                    }
+                }
             }
         }
         Some((e.normal_in_world, e.observability))
@@ -703,13 +747,135 @@ impl Servo {
         }
     }
 
-    /// The acquisition output: roll (and tilt while self-calibrating).
-    fn acquiring(&mut self, time_s: f64) -> Output {
+    /// Self-calibration's start: the face through the nominal σ, and the
+    /// acquisition motion designed from here.
+    #[allow(clippy::too_many_arguments)]
+    fn start_calibration(
+        &mut self,
+        m: &Measurement,
+        orientation: &UnitQuaternion<f64>,
+        robot: &RobotState,
+        normal_w: &Vector3<f64>,
+        fits: &[Option<crate::profile::LineFit>; MAX_SHEETS],
+        sample_dt: f64,
+        time_s: f64,
+    ) {
+        let n_c = orientation.inverse() * normal_w;
+        let r = if m.has_point(0) {
+            n_c.dot(&m.mean_points[0])
+        } else {
+            self.measure.sheets[0]
+                .distance_from_line(&n_c, &m.lines_n[0])
+                .unwrap_or(self.goal_distance_m)
+        };
+        let centre = Vector3::from(robot.camera_in_world.position_m);
+        let face = Face {
+            normal: *normal_w,
+            offset: r.abs().max(1e-3) + normal_w.dot(&centre),
+        };
+        let sheets = self.measure.sheet_count;
+        let mut covariances = [nalgebra::Matrix2::identity(); MAX_SHEETS];
+        for (c, f) in covariances.iter_mut().zip(fits) {
+            if let Some(f) = f {
+                *c = f.covariance;
+            }
+        }
+        let start = Pose {
+            orientation: *orientation,
+            centre,
+        };
+        let nominal = *self.sigma.nominal();
+        let inputs = DesignInputs {
+            intrinsics: &nominal,
+            face: &face,
+            start: &start,
+            sheets: &self.measure.sheets[..sheets],
+            covariances: &covariances[..sheets],
+            sample_rate_hz: if sample_dt > 0.0 {
+                1.0 / sample_dt
+            } else {
+                1000.0
+            },
+            w_max: self.w_max,
+        };
+        let inliers = core::array::from_fn(|s| fits[s].map_or(0, |f| f.inliers));
+        self.sigma.start_calibration(face, &inputs, time_s, inliers);
+    }
+
+    /// The acquisition motion designed again from here, on the settled
+    /// estimate of σ and the face.
+    fn redesign_excitation(
+        &mut self,
+        orientation: &UnitQuaternion<f64>,
+        robot: &RobotState,
+        fits: &[Option<crate::profile::LineFit>; MAX_SHEETS],
+        sample_dt: f64,
+        time_s: f64,
+    ) {
+        let Some(cal) = self.sigma.calibration.as_ref() else {
+            return;
+        };
+        let (k, face) = (cal.intrinsics(), cal.face());
+        let sheets = self.measure.sheet_count;
+        let mut covariances = [nalgebra::Matrix2::identity(); MAX_SHEETS];
+        for (c, f) in covariances.iter_mut().zip(fits) {
+            if let Some(f) = f {
+                *c = f.covariance;
+            }
+        }
+        let start = Pose {
+            orientation: *orientation,
+            centre: Vector3::from(robot.camera_in_world.position_m),
+        };
+        let inputs = DesignInputs {
+            intrinsics: &k,
+            face: &face,
+            start: &start,
+            sheets: &self.measure.sheets[..sheets],
+            covariances: &covariances[..sheets],
+            sample_rate_hz: if sample_dt > 0.0 {
+                1.0 / sample_dt
+            } else {
+                1000.0
+            },
+            w_max: self.w_max,
+        };
+        let inliers = core::array::from_fn(|s| fits[s].map_or(0, |f| f.inliers));
+        self.sigma.redesign(&inputs, time_s, inliers);
+    }
+
+    /// Self-calibration gave up: zero twist with halt, state NotIdentifiable.
+    fn not_identifiable_output(&mut self) -> Output {
+        self.report.intrinsics = self.sigma.intrinsics.to_array();
+        self.report.intrinsics_std = self.sigma.std;
+        self.law.interrupt();
+        Output {
+            twist: CameraTwist::zero(),
+            halt: true,
+            state: ServoState::NotIdentifiable,
+            rejection: None,
+            report: self.report,
+        }
+    }
+
+    /// The acquisition output: a roll until the normal is observed; while
+    /// self-calibrating, the designed excitation.
+    fn acquiring(
+        &mut self,
+        time_s: f64,
+        orientation: &UnitQuaternion<f64>,
+        fits: &[Option<crate::profile::LineFit>; MAX_SHEETS],
+    ) -> Output {
         let since_s = self.mode.acquiring_since(time_s);
         self.mode = Mode::Acquiring { since_s };
         self.report.intrinsics = self.sigma.intrinsics.to_array();
-        let tilts = self.sigma.mode == IntrinsicsMode::Ekf;
-        let mut twist = acquisition_twist(&self.acquire, since_s, time_s, tilts);
+        let inliers = core::array::from_fn(|s| fits[s].map(|f| f.inliers));
+        let mut twist = match self.sigma.excitation.as_mut() {
+            Some(flight) if self.sigma.mode == IntrinsicsMode::Ekf => {
+                flight.twist(time_s, orientation, &inliers)
+            }
+            _ => acquisition_twist(&self.acquire, since_s, time_s, false),
+        };
         saturate(&mut twist, self.v_max, self.w_max);
         self.law.interrupt();
         Output {

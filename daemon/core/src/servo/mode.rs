@@ -11,9 +11,13 @@ use nalgebra::Vector3;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) enum Mode {
     Waiting,
-    Acquiring { since_s: f64 },
+    Acquiring {
+        since_s: f64,
+    },
     Servoing,
     Converged,
+    /// Self-calibration gave up (the bound never reached the tolerance).
+    NotIdentifiable,
 }
 
 impl Mode {

@@ -7,7 +7,9 @@ use super::config::IntrinsicsMode;
 use crate::camera::Intrinsics;
 use crate::control::{CameraTwist, LineFeatures, LineJacobian};
 use crate::geometry::ImageLine;
-use crate::intrinsics::{EkfConfig, IntrinsicsEkf, pixel_line_jacobians};
+use crate::intrinsics::excitation::{DesignInputs, Flight, design};
+use crate::intrinsics::model::{Face, Pose};
+use crate::intrinsics::{EkfConfig, SelfCalibration, Verdict, pixel_line_jacobians};
 use crate::linalg::damped_pinv;
 use crate::profile::LineFit;
 use crate::sheet::LightSheet;
@@ -22,9 +24,15 @@ pub(super) struct Sigma {
     pub intrinsics: Intrinsics,
     nominal: Intrinsics,
     bound: f64,
-    pub calibration: Option<IntrinsicsEkf>,
-    /// Self-calibration has been accepted (converged or timed out).
-    pub calibration_done: bool,
+    pub calibration: Option<SelfCalibration>,
+    /// The designed acquisition motion, as flown.
+    pub excitation: Option<Flight>,
+    /// The identified face has been handed to the normal estimator.
+    face_taken: bool,
+    /// When self-calibration started, seconds (its time limit counts from here).
+    calibration_started_s: f64,
+    /// The motion has been designed again on the settled estimate.
+    redesigned: bool,
     pub ekf_config: EkfConfig,
     /// The goal lines as configured (pixels) and under σ̂ (normalised).
     goal_pixel_lines: [ImageLine; MAX_SHEETS],
@@ -50,7 +58,10 @@ impl Sigma {
             nominal: intrinsics,
             bound,
             calibration: None,
-            calibration_done: false,
+            excitation: None,
+            face_taken: false,
+            calibration_started_s: 0.0,
+            redesigned: false,
             ekf_config,
             goal_pixel_lines,
             goal_lines_normalised,
@@ -107,8 +118,9 @@ impl Sigma {
         }
     }
 
-    /// Self-calibration on a keyframe: adds each sheet's pixel line, solves,
-    /// and adopts the new σ̂.
+    /// Self-calibration: adds the sample's pixel lines at the camera pose
+    /// and runs one solver iteration while acquiring; σ̂ follows the best
+    /// hypothesis. Nothing once the verdict is in.
     pub fn calibrate(
         &mut self,
         sheets: &[LightSheet],
@@ -116,52 +128,116 @@ impl Sigma {
         robot: &RobotState,
         fits: &[Option<LineFit>; MAX_SHEETS],
     ) {
-        let centre = Vector3::from(robot.camera_in_world.position_m);
         let Some(cal) = self.calibration.as_mut() else {
             return;
         };
-        if !cal.is_keyframe(orientation, &centre) {
+        if cal.verdict() == Verdict::NotIdentifiable {
             return;
         }
-        for (sheet, fit) in sheets.iter().zip(fits) {
-            if let Some(fit) = fit {
-                let _ = cal.add(sheet, (orientation, &centre), &fit.line, &fit.covariance);
-            }
+        let pose = Pose {
+            orientation: *orientation,
+            centre: Vector3::from(robot.camera_in_world.position_m),
+        };
+        cal.add_sample(&pose, sheets, &fits[..sheets.len()]);
+        cal.iterate();
+        // While acquiring σ̂ in use follows the estimate (nothing servoes on
+        // it yet); once identified it follows the refinement every 50
+        // samples, a change of a few hundredths of a percent.
+        let identified = cal.verdict() == Verdict::Identified;
+        if !identified || cal.samples().0.is_multiple_of(50) {
+            let k = cal.intrinsics();
+            self.std = cal.bound_px();
+            self.set(k);
         }
-        // While acquiring, the loop has time to spare: iterate more.
-        if self.calibration_done {
-            cal.solve();
-        } else {
-            cal.solve_n(3 * self.ekf_config.iterations);
-        }
-        let k = cal.intrinsics();
-        self.std = cal.intrinsics_std();
-        self.set(k);
     }
 
-    /// Seeds self-calibration with the face seen through the nominal σ.
-    pub fn start_calibration(&mut self, normal_in_world: &Vector3<f64>, offset: f64) {
+    /// Seeds self-calibration with the face seen through the nominal σ and
+    /// designs the acquisition motion from the pose it starts at.
+    pub fn start_calibration(
+        &mut self,
+        face: Face,
+        design_inputs: &DesignInputs<'_>,
+        now_s: f64,
+        inliers: [usize; MAX_SHEETS],
+    ) {
         if self.calibration.is_none() {
-            self.calibration = Some(IntrinsicsEkf::new(
-                self.ekf_config,
-                &self.nominal,
-                normal_in_world,
-                offset,
-            ));
+            self.calibration = Some(SelfCalibration::new(self.ekf_config, &self.nominal, face));
+            let e = design(&self.ekf_config.excitation, design_inputs);
+            let start = design_inputs.start.orientation;
+            self.excitation = Some(Flight::new(e, now_s, start, inliers));
+            self.calibration_started_s = now_s;
+            self.redesigned = false;
         }
     }
 
-    /// Whether self-calibration still holds the servo in Acquiring.
-    pub fn calibrating(&mut self, acquiring_for_s: f64) -> bool {
-        let converged = self
+    /// Designs the motion again, once, from the settled estimate of σ and the
+    /// face (the first design had only the nominal σ's view of the face).
+    pub fn redesign(
+        &mut self,
+        design_inputs: &DesignInputs<'_>,
+        now_s: f64,
+        inliers: [usize; MAX_SHEETS],
+    ) {
+        let e = design(&self.ekf_config.excitation, design_inputs);
+        let start = design_inputs.start.orientation;
+        self.excitation = Some(Flight::new(e, now_s, start, inliers));
+        self.redesigned = true;
+    }
+
+    /// Whether the motion should be designed again now: the estimate has
+    /// settled and it has not been.
+    pub fn wants_redesign(&self) -> bool {
+        !self.redesigned
+            && self
+                .calibration
+                .as_ref()
+                .is_some_and(|c| c.verdict() == Verdict::Collecting && c.settled_once())
+    }
+
+    /// The nominal intrinsics.
+    pub const fn nominal(&self) -> &Intrinsics {
+        &self.nominal
+    }
+
+    /// The self-calibration's verdict at `now_s`; adopts σ̂ when Identified.
+    pub fn judge(&mut self, now_s: f64) -> Verdict {
+        let since = self.calibration_started_s;
+        let Some(cal) = self.calibration.as_mut() else {
+            return Verdict::Collecting;
+        };
+        let before = cal.verdict();
+        let verdict = cal.judge(now_s - since);
+        if verdict == Verdict::Identified && before != Verdict::Identified {
+            let k = cal.intrinsics();
+            self.std = cal.bound_px();
+            self.set(k);
+        }
+        verdict
+    }
+
+    /// The identified face, once (the first call after Identified).
+    pub fn take_face(&mut self) -> Option<Face> {
+        let cal = self.calibration.as_ref()?;
+        if cal.verdict() != Verdict::Identified || self.face_taken {
+            return None;
+        }
+        self.face_taken = true;
+        Some(cal.face())
+    }
+
+    /// Forgets an acquisition that did not identify σ (re-arming retries).
+    pub fn restart_unless_identified(&mut self) {
+        let identified = self
             .calibration
             .as_ref()
-            .is_some_and(IntrinsicsEkf::converged);
-        if !self.calibration_done && !converged && acquiring_for_s < self.ekf_config.max_acquire_s {
-            true
-        } else {
-            self.calibration_done = true;
-            false
+            .is_some_and(|c| c.verdict() == Verdict::Identified);
+        if !identified {
+            self.calibration = None;
+            self.excitation = None;
+            self.face_taken = false;
+            self.redesigned = false;
+            let nominal = self.nominal;
+            self.set(nominal);
         }
     }
 
