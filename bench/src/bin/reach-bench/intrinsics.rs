@@ -130,8 +130,6 @@ fn run_mode(s: &Scenario, mode: IntrinsicsMode) -> Result<Outcome, String> {
     let mut acquiring_since: Option<f64> = None;
     let mut sums = [0.0; 5];
     let mut count = 0usize;
-    let debug = std::env::var_os("REACH_BENCH_DEBUG").is_some();
-    let (mut last_state, mut last_rejection) = (ServoState::Starting, None);
     let evaluation = lockstep::run_observed(s, &cfg, &limits, false, false, |step| {
         let (t, out) = (step.truth, step.output);
         let now = t.header.sim_time_ns as f64 * 1e-9;
@@ -206,33 +204,6 @@ fn run_mode(s: &Scenario, mode: IntrinsicsMode) -> Result<Outcome, String> {
             count += 1;
         }
         o.sigma_final = out.report.intrinsics;
-        if debug && step.k % 250 == 0 && collecting {
-            if let Some((c, _)) = calibration {
-                eprintln!(
-                    "{} {}: {now:.2} σ̂ {:.2?} bound {:?} χ² {:.2} refined lines {} live {}",
-                    s.name,
-                    mode.name(),
-                    c.intrinsics().to_array(),
-                    c.bound(),
-                    c.chi2_per_dof(),
-                    c.refined_lines(),
-                    c.live_hypotheses()
-                );
-            }
-        }
-        if debug && (out.state != last_state || out.rejection != last_rejection) {
-            eprintln!(
-                "{} {}: {now:.3} s {} {:?} σ̂ {:.1?} bound {:?}",
-                s.name,
-                mode.name(),
-                out.state.name(),
-                out.rejection,
-                out.report.intrinsics,
-                calibration.map(|(c, _)| c.bound())
-            );
-            last_state = out.state;
-            last_rejection = out.rejection;
-        }
     })?;
     o.converged_s = evaluation.convergence_time_s;
     o.success = evaluation.success;
@@ -267,11 +238,6 @@ fn cases(n: usize, seed: u64) -> Result<Vec<Scenario>, String> {
             *v *= if rng.uniform() < 0.5 { 0.7 } else { 1.3 };
         }
         s.camera.nominal_intrinsics = nominal;
-        if std::env::var_os("REACH_BENCH_NOISELESS").is_some() {
-            s.noise.peak_sigma_px = 0.0;
-            s.noise.outlier_fraction = 0.0;
-            s.noise.dropout_fraction = 0.0;
-        }
         out.push(s);
     }
     Ok(out)

@@ -166,7 +166,7 @@ pub enum Verdict {
 struct Line {
     pose: Pose,
     sheet: LightSheet,
-    line: ImageLine,
+    measured: ImageLine,
     weight: Matrix2<f64>,
     /// Samples this stored line stands for.
     count: f64,
@@ -183,7 +183,7 @@ const EMPTY: Line = Line {
         normal: Vector3::new(0.0, 0.0, 1.0),
         z0: 1.0,
     },
-    line: ImageLine {
+    measured: ImageLine {
         theta: 0.0,
         rho: 0.0,
     },
@@ -310,6 +310,9 @@ impl SelfCalibration {
             config,
             nominal: *nominal,
             prior_info: [prior; 4],
+            // Inline, not boxed: the servo allocates nothing after
+            // construction, and this is built when acquisition starts.
+            #[allow(clippy::large_stack_arrays)]
             lines: [EMPTY; CAPACITY],
             len: 0,
             stride: 1,
@@ -356,7 +359,7 @@ impl SelfCalibration {
             self.lines[self.len] = Line {
                 pose: *pose,
                 sheet: *sheet,
-                line: fit.line,
+                measured: fit.line,
                 weight,
                 count: self.stride as f64,
                 tick,
@@ -466,7 +469,7 @@ impl SelfCalibration {
             } else {
                 (predict(k, face, &l.sheet, &l.pose)?, None)
             };
-            let r = residual(&l.line, &predicted);
+            let r = residual(&l.measured, &predicted);
             let e2 = (r.transpose() * l.weight * r)[(0, 0)].max(0.0);
             let hk = self.config.huber_k;
             let (w, cost) = if self.robust && e2 > hk * hk {
@@ -829,6 +832,7 @@ mod tests {
     use super::*;
     use crate::profile::LineFit;
 
+    #[allow(clippy::unnecessary_wraps)]
     fn fit(line: ImageLine, cov: Matrix2<f64>) -> Option<LineFit> {
         Some(LineFit {
             line,
