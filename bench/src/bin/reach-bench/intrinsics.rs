@@ -225,7 +225,13 @@ fn worst_relative(est: &[f64; 4], truth: &[f64; 4]) -> f64 {
 fn cases(n: usize, seed: u64) -> Result<Vec<Scenario>, String> {
     let paper = Scenario::from_toml(Scenario::bundled("paper").ok_or("no paper scenario")?)
         .map_err(|e| e.to_string())?;
-    let mut out = vec![paper];
+    // The paper's rig twice: at its configured tolerance (a 1 % one-sigma
+    // bound, for the 2 % target), and at the loosest the 2 % target admits
+    // (a 2 % one-sigma bound): the best reach its motion allows.
+    let mut loose = paper.clone();
+    loose.name = "paper-tolerance-2pct".into();
+    loose.control.intrinsics_tolerance_fraction = 0.02;
+    let mut out = vec![paper, loose];
     for s in (seed..)
         .map(Scenario::random_workcell)
         .filter(|s| Simulator::new(s.clone()).is_ok())
@@ -357,6 +363,8 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
     let jobs: Vec<(usize, IntrinsicsMode)> = (0..scenarios.len())
         .flat_map(|c| MODES.map(|m| (c, m)))
         .collect();
+    // (The loose paper case runs all three modes too, to keep the indices
+    // simple; only its `ekf` row is reported.)
     let began = std::time::Instant::now();
     let results = run_all(&jobs, &scenarios);
     let elapsed = began.elapsed().as_secs_f64();
@@ -379,7 +387,7 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
          position mm / normal ° / |τ − 1|. Percentages are the worst intrinsic, relative \
          to its true value.\n",
         jobs.len(),
-        servo_window_s(&scenarios[scenarios.len().min(2) - 1]),
+        servo_window_s(&scenarios[scenarios.len().min(3) - 1]),
         servo_window_s(&scenarios[0]),
     );
     let mut json_cases = Vec::new();
@@ -395,31 +403,42 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
         md,
         "| mode | verdict | acquisition s | σ̂ error % | solver bound % | CRB at truth % | excitation | converged s | final pos / normal / τ |\n|---|---|---|---|---|---|---|---|---|"
     );
-    for (m, mode) in MODES.iter().enumerate() {
-        let o = get(0, m)?;
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            mode.name(),
-            o.verdict.unwrap_or("–"),
-            o.acquisition_s.map_or("–".into(), |a| format!("{a:.2}")),
-            pct(Some(worst_relative(
-                &o.sigma_at_servo.unwrap_or(o.sigma_final),
-                &truth
-            ))),
-            pct(o.solver_bound),
-            pct(o
-                .truth_bound
-                .map(|b| b.iter().fold(0.0, |m, x| f64::max(m, *x)))),
-            excitation_text(o.excitation),
-            o.converged_s.map_or("–".into(), |c| format!("{c:.1}")),
-            errors_text(o.final_errors),
-        );
+    for (c, label) in [(0, "1 %"), (1, "2 %")] {
+        for (m, mode) in MODES.iter().enumerate() {
+            if c == 1 && *mode != IntrinsicsMode::Ekf {
+                continue;
+            }
+            let o = get(c, m)?;
+            let _ = writeln!(
+                md,
+                "| {}{} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                mode.name(),
+                if *mode == IntrinsicsMode::Ekf {
+                    format!(" (tolerance {label})")
+                } else {
+                    String::new()
+                },
+                o.verdict.unwrap_or("–"),
+                o.acquisition_s.map_or("–".into(), |a| format!("{a:.2}")),
+                pct(Some(worst_relative(
+                    &o.sigma_at_servo.unwrap_or(o.sigma_final),
+                    &truth
+                ))),
+                pct(o.solver_bound),
+                pct(o
+                    .truth_bound
+                    .map(|b| b.iter().fold(0.0, |m, x| f64::max(m, *x)))),
+                excitation_text(o.excitation),
+                o.converged_s.map_or("–".into(), |c| format!("{c:.1}")),
+                errors_text(o.final_errors),
+            );
+        }
     }
     json_cases.push(json!({
         "name": paper.name, "truth": truth, "nominal": paper.camera.nominal_intrinsics,
         "known": json_outcome(get(0, 0)?, &truth),
         "ekf": json_outcome(get(0, 1)?, &truth),
+        "ekf_tolerance_2pct": json_outcome(get(1, 1)?, &truth),
         "paper_law": json_outcome(get(0, 2)?, &truth),
     }));
     // The random cases.
@@ -428,7 +447,7 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
         "\n## {n} workcell-like cases, every intrinsic 30 % off\n\n| case | verdict | acquisition s | σ̂ error % | solver bound % | CRB at truth % | min eig | excitation | ekf final | known final | ≤ 2× known | paper law σ̂ error % / final pos mm |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     let (mut sigma_ok, mut both_ok, mut acq) = (0usize, 0usize, Vec::new());
-    for c in 1..scenarios.len() {
+    for c in 2..scenarios.len() {
         let s = &scenarios[c];
         let truth = s.camera.intrinsics;
         let (known, ekf, law) = (get(c, 0)?, get(c, 1)?, get(c, 2)?);

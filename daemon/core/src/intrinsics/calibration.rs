@@ -8,9 +8,11 @@
 //!   is enough to find the minimum, not to know it well: a kept sample's
 //!   noise is still one sample's. So once the best hypothesis has settled,
 //!   every sample from then on is linearised there and accumulated into
-//!   normal equations (a refinement; when its step grows past 0.2 % the
-//!   linearisation point moves to its solution, keeping what it holds):
-//!   its solution is σ̂, and its inverse is the honest Cramér–Rao bound. Weights are the inverse of each fit's full 2×2 (θ, ρ)
+//!   normal equations (a refinement): its solution is σ̂, and its inverse
+//!   is the honest Cramér–Rao bound. When its solution moves beyond twice
+//!   its bound (and 0.1 %) from where it was linearised, that point was poor
+//!   and it starts over from the solution; smaller moves shift the
+//!   linearisation point, keeping what it holds. Weights are the inverse of each fit's full 2×2 (θ, ρ)
 //!   covariance, correlation kept.
 //! - **Several starts.** A grid of hypotheses over the focal lengths and the
 //!   principal point around the nominal values; each is first solved for
@@ -503,8 +505,7 @@ impl SelfCalibration {
     pub fn iterate(&mut self) {
         if self.verdict == Verdict::Identified {
             if let Some(x) = self.refined()
-                && x.step > 2e-3
-                && x.step <= 0.05
+                && x.step > 2e-4
             {
                 self.relinearise(&x);
             }
@@ -554,10 +555,13 @@ impl SelfCalibration {
         let limit = self.config.max_chi2_per_dof;
         if x.chi2_per_dof > limit && h.settled && h.chi2_per_dof <= limit {
             self.start_refinement(h.k, h.face);
-        } else if x.step > 0.05 {
-            // A step that large is not a linear correction: start over.
-            self.start_refinement(h.k, h.face);
-        } else if x.step > 2e-3 {
+        } else if x.step > f64::max(1e-3, 2.0 * x.bound.iter().fold(0.0, |m, b| f64::max(m, *b))) {
+            // The solution has moved well beyond what the data's noise
+            // allows from where the lines were linearised: the point was
+            // poor, and lines linearised there would bias the answer. Start
+            // over from the better point (early, little is lost).
+            self.start_refinement(x.k, x.face);
+        } else if x.step > 2e-4 {
             self.relinearise(&x);
         }
     }
@@ -704,7 +708,7 @@ impl SelfCalibration {
             let known = x.bound.iter().all(|v| *v <= self.config.converged_fraction);
             let consistent = x.chi2_per_dof <= self.config.max_chi2_per_dof
                 && h.chi2_per_dof <= self.config.max_chi2_per_dof;
-            let linear = x.step <= 2e-3;
+            let linear = x.step <= 1e-3;
             // The subset's own bound is optimistic (its lines stand for their
             // neighbours); if even it is wide, the direction is not identified
             // and the refinement's narrow bound is an artefact of linearising

@@ -7,7 +7,7 @@
 //! tilt signs and f. Each candidate's Fisher information over one period
 //! is predicted from the nominal intrinsics and the face as first seen, at
 //! the measured line covariances; the one with the largest log-determinant
-//! (D-optimal) that respects the angular-rate limit and keeps the stripe
+//! of σ's information with the face as a nuisance (Ds-optimal) that respects the angular-rate limit and keeps the stripe
 //! near where it started on the face, and that part of it in view, is flown.
 //! The face's extent is not known in advance: while flying, the servo
 //! shrinks the motion when a stripe's inliers drop (it nears an edge).
@@ -80,8 +80,8 @@ pub struct Excitation {
     pub tilt_rad: [f64; 2],
     /// Base frequency f, Hz.
     pub rate_hz: f64,
-    /// log det of the predicted relative information over one period (−∞
-    /// when singular).
+    /// log det of the predicted information about σ (relative, the face a
+    /// nuisance) over one period (−∞ when singular).
     pub log_det: f64,
     /// The predicted Cramér–Rao bound after one period, worst intrinsic, as
     /// a fraction of its value.
@@ -145,9 +145,9 @@ impl Excitation {
 /// The designed motion as flown: the camera tracks the attitude target
 /// `q_start · exp(s · angles(t))` (feed-forward plus a proportional pull,
 /// so it neither drifts nor depends on rates integrating exactly), and the
-/// scale s halves whenever a stripe's inliers fall below 70 % of what they
-/// were at the start: the stripe is nearing the face's edge, which the
-/// design could not know.
+/// scale s halves (twice at most) whenever a stripe's inliers fall below
+/// half of what they were at the start: the stripe is nearing the face's
+/// edge, which the design could not know.
 #[derive(Debug, Clone, Copy)]
 pub struct Flight {
     /// The designed motion.
@@ -204,8 +204,8 @@ impl Flight {
             .inliers0
             .iter()
             .zip(inliers)
-            .any(|(n0, n)| n.is_some_and(|n| *n0 > 0 && 10 * n < 7 * n0));
-        if nearing_edge && now_s - self.shrunk_at_s >= 0.5 && self.scale > 0.05 {
+            .any(|(n0, n)| n.is_some_and(|n| *n0 > 0 && 2 * n < *n0));
+        if nearing_edge && now_s - self.shrunk_at_s >= 0.5 && self.scale > 0.3 {
             self.scale *= 0.5;
             self.shrunk_at_s = now_s;
             self.shrinks += 1;
@@ -316,12 +316,23 @@ fn evaluate(
     Some(info)
 }
 
-/// log det of the information about relative changes (σ/σ, radians, d/r).
+/// log det of the information about σ's relative changes with the face a
+/// nuisance (the Schur complement of the face block): Ds-optimality, since
+/// the tolerance is on σ. −∞ when singular.
 fn log_det(info: &Information, k: &Intrinsics, r: f64) -> f64 {
-    super::model::relative_eigenvalues(info, k, r)
-        .iter()
-        .map(|l| if *l > 0.0 { l.ln() } else { f64::NEG_INFINITY })
-        .sum()
+    let s = k.to_array();
+    let scale = [s[0], s[1], s[2], s[3], 1.0, 1.0, r];
+    let m = Information::from_fn(|i, j| info[(i, j)] * scale[i] * scale[j]);
+    let a = m.fixed_view::<4, 4>(0, 0).into_owned();
+    let b = m.fixed_view::<4, 3>(0, 4).into_owned();
+    let d = m.fixed_view::<3, 3>(4, 4).into_owned();
+    let Some(d_inv) = d.cholesky().map(|c| c.inverse()) else {
+        return f64::NEG_INFINITY;
+    };
+    let schur = a - b * d_inv * b.transpose();
+    schur.cholesky().map_or(f64::NEG_INFINITY, |c| {
+        2.0 * c.l().diagonal().iter().map(|x| x.ln()).sum::<f64>()
+    })
 }
 
 /// The D-optimal member of the family. When every candidate breaks a limit
