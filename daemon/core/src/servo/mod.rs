@@ -713,7 +713,7 @@ impl Servo {
                     sample_dt,
                     time_s,
                 );
-            } else if self.sigma.wants_redesign() {
+            } else if self.sigma.wants_redesign(time_s) {
                 self.redesign_excitation(orientation, robot, fits, sample_dt, time_s);
             }
             match self.sigma.judge(time_s) {

@@ -184,14 +184,17 @@ impl Sigma {
         self.redesigned = true;
     }
 
-    /// Whether the motion should be designed again now: the estimate has
-    /// settled and it has not been.
-    pub fn wants_redesign(&self) -> bool {
+    /// Whether the motion should be designed again now: it has not been,
+    /// and the estimate has settled, or two seconds of the first design have
+    /// not settled it (then the best estimate so far beats the nominal σ's
+    /// view of the face).
+    pub fn wants_redesign(&self, now_s: f64) -> bool {
+        let waited = now_s - self.calibration_started_s >= 2.0;
         !self.redesigned
             && self
                 .calibration
                 .as_ref()
-                .is_some_and(|c| c.verdict() == Verdict::Collecting && c.settled_once())
+                .is_some_and(|c| c.verdict() == Verdict::Collecting && (c.settled_once() || waited))
     }
 
     /// The nominal intrinsics.
