@@ -231,3 +231,57 @@ fn run_demo(args: &[&str], out: &std::path::Path) -> (String, serde_json::Value)
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     (stdout, summary)
 }
+
+#[test]
+fn demo_reports_a_rig_that_cannot_identify_its_intrinsics_and_reachd_logs_the_bound() {
+    // The workcell with every intrinsic 30 % off and a rig that may only
+    // roll (no tilts): the focal scale stays unidentified (issue 15).
+    let dir = std::env::temp_dir().join(format!("reach-demo-unid-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/scenarios/workcell.toml"),
+    )
+    .unwrap()
+    .replace(
+        "nominal_intrinsics = [600.0, 600.0, 320.0, 240.0]",
+        "nominal_intrinsics = [780.0, 420.0, 416.0, 168.0]",
+    )
+    .replace(
+        "[control]\n",
+        "[control]\nexcitation_max_tilt_rad = 0.0\nacquire_max_s = 2.0\n",
+    );
+    let scenario = dir.join("roll-only.toml");
+    std::fs::write(&scenario, text).unwrap();
+    let out = dir.join("run");
+    let run = std::process::Command::new(binary("reach"))
+        .args(["demo", "--scenario", scenario.to_str().unwrap()])
+        .args(["--intrinsics", "ekf", "--out", out.to_str().unwrap()])
+        .output()
+        .expect("run reach demo");
+    let stderr = String::from_utf8_lossy(&run.stderr).into_owned();
+    println!("{}\n{stderr}", String::from_utf8_lossy(&run.stdout));
+    assert!(run.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("not identifiable"),
+        "the demo says so: {stderr}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let k = &summary["intrinsics_final"];
+    assert_eq!(k["identified"], serde_json::Value::Bool(false), "{k}");
+    // The bound reached on α_u: wide, or none at all (null: the information
+    // is singular, as a pure roll's is).
+    assert!(
+        k["bound_relative"][0].as_f64().is_none_or(|b| b > 1e-3),
+        "the bound reached: {k}"
+    );
+    // Graded by the truth: the camera never approached the face.
+    assert_ne!(summary["success"], serde_json::Value::Bool(true));
+    let log = std::fs::read_to_string(out.join("reachd.log")).unwrap();
+    let line = log
+        .lines()
+        .find(|l| l.contains("intrinsics not identifiable"))
+        .unwrap_or_else(|| panic!("reachd logs it:\n{log}"));
+    assert!(line.contains("Cramér–Rao bound reached"), "{line}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -532,7 +532,9 @@ fn demo(
             .zip(last.intrinsics_std)
             .map(|(e, s)| s / e.abs().max(1e-12))
             .collect();
-        let identified = ServoState::from_u32(last.state) != ServoState::NotIdentifiable;
+        // Any NotIdentifiable status counts: the demo stops on it, and what
+        // follows (the shutdown) is not the verdict.
+        let identified = !not_identifiable;
         summary["intrinsics_final"] = serde_json::json!({
             "estimate": last.intrinsics,
             "std": last.intrinsics_std,
