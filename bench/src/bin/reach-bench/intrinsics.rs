@@ -377,7 +377,7 @@ pub fn run(n: usize, seed: u64, out: &Path) -> Result<(), String> {
     let _ = writeln!(
         md,
         "{} runs in lockstep on all cores, {elapsed:.0} s. Every case flown three ways: the \
-         intrinsics known, self-calibrated (`ekf`: D-optimal excitation, multi-start solver, \
+         intrinsics known, self-calibrated (`ekf`: Ds-optimal excitation, multi-start solver, \
          acquisition ended by the Cramér–Rao bound), and the paper's adaptive law. \
          \"CRB at truth\" is the bound of the trajectory actually flown during acquisition, \
          evaluated at the true intrinsics and face from the measured line covariances \

@@ -335,7 +335,7 @@ fn log_det(info: &Information, k: &Intrinsics, r: f64) -> f64 {
     })
 }
 
-/// The D-optimal member of the family. When every candidate breaks a limit
+/// The Ds-optimal member of the family. When every candidate breaks a limit
 /// (typically: the face as first seen through the nominal intrinsics is
 /// too wrong to predict the stripe), a gentle tilted motion: half the
 /// largest roll and tilts, scaled down to the rate limit. Never a roll

@@ -11,7 +11,7 @@
 //!   every sample's pixel lines, identifiability first. [`model`] is the
 //!   measurement model with its analytic Jacobian, the Fisher information
 //!   and the Cramér–Rao bound; [`excitation`] designs the acquisition motion
-//!   that maximises that information (D-optimal over a small family);
+//!   that maximises the information about σ (Ds-optimal over a small family);
 //!   [`calibration`] is the multi-start Levenberg–Marquardt solver that
 //!   stops acquiring when the bound says σ is known, and says so when it
 //!   cannot be.
