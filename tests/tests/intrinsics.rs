@@ -199,3 +199,60 @@ fn the_designed_excitation_tilts_and_the_acquisition_ends_by_the_bound() {
         );
     }
 }
+
+#[test]
+fn a_stripe_the_excitation_carries_off_the_face_is_recovered_and_the_reach_completes() {
+    // Workcell case 1 with every intrinsic 30 % off (as `reach-bench
+    // intrinsics` draws it): its designed motion carries the stripe over a
+    // face edge. The refused samples are counted, the camera turns back
+    // to where acquisition started instead of halting there, and the
+    // acquisition goes on with a smaller motion.
+    let mut s = Scenario::random_workcell(1);
+    let mut rng = reach_sim::rng::Rng::new(s.seed + 1000);
+    let mut nominal = s.camera.intrinsics;
+    for v in &mut nominal {
+        *v *= if rng.uniform() < 0.5 { 0.7 } else { 1.3 };
+    }
+    s.camera.nominal_intrinsics = nominal;
+    let truth = s.camera.intrinsics;
+    let run = run_mode(&s, IntrinsicsMode::Ekf, 25.0);
+    let acquiring_refused = run
+        .ticks
+        .iter()
+        .filter(|t| t.state == ServoState::Acquiring && t.rejection.is_some())
+        .count();
+    let servo_at = run.servo_start();
+    assert!(
+        matches!(
+            run.ticks[servo_at].state,
+            ServoState::Servoing | ServoState::Converged
+        ),
+        "acquisition ended and the servo ran"
+    );
+    let worst = run
+        .final_intrinsics
+        .iter()
+        .zip(truth)
+        .map(|(e, t)| ((e - t) / t).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "{acquiring_refused} samples refused while acquiring (stripe off the face); servoing from {:.2} s; σ̂ {:?} ({:.3} % off)",
+        run.ticks[servo_at].time_s,
+        run.final_intrinsics,
+        100.0 * worst
+    );
+    assert!(
+        acquiring_refused > 0,
+        "the stripe left the face during the flight"
+    );
+    assert!(
+        run.rejected >= acquiring_refused as u64,
+        "each refusal counted"
+    );
+    assert!(worst <= 0.02, "σ̂ {:?} vs {truth:?}", run.final_intrinsics);
+    assert!(
+        run.converged_at().is_some(),
+        "reached the face (by the truth)"
+    );
+    assert!((run.last().tau - 1.0).abs() < 0.01, "τ {}", run.last().tau);
+}

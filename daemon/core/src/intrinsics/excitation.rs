@@ -147,7 +147,8 @@ impl Excitation {
 /// so it neither drifts nor depends on rates integrating exactly), and the
 /// scale s halves (twice at most) whenever a stripe's inliers fall below
 /// half of what they were at the start: the stripe is nearing the face's
-/// edge, which the design could not know.
+/// edge, which the design could not know. If the stripe is lost all the
+/// same, the flight turns back to where it started and halves again.
 #[derive(Debug, Clone, Copy)]
 pub struct Flight {
     /// The designed motion.
@@ -190,6 +191,21 @@ impl Flight {
     #[must_use]
     pub const fn scale(&self) -> f64 {
         self.scale
+    }
+
+    /// The stripe was lost (the motion carried it off the face): the twist
+    /// back to the starting attitude, where it was seen, and the motion
+    /// halved for when it is seen again.
+    pub fn recover(&mut self, now_s: f64, current: &UnitQuaternion<f64>) -> CameraTwist {
+        if now_s - self.shrunk_at_s >= 0.5 && self.scale > 0.1 {
+            self.scale *= 0.5;
+            self.shrunk_at_s = now_s;
+            self.shrinks += 1;
+        }
+        CameraTwist {
+            v: Vector3::zeros(),
+            w: (current.inverse() * self.start).scaled_axis() * PULL_PER_S,
+        }
     }
 
     /// The twist at `now_s` from attitude `current`, given each sheet's

@@ -565,8 +565,43 @@ impl Servo {
     pub fn step(&mut self, inputs: &Inputs<'_>) -> Output {
         match self.try_step(inputs) {
             Ok(out) => out,
-            Err(why) => self.reject(why),
+            Err(why) => match self.recover_stripe(why, inputs) {
+                Some(out) => {
+                    why.count(&mut self.counters);
+                    out
+                }
+                None => self.reject(why),
+            },
         }
+    }
+
+    /// Self-calibration's own motion carried the stripe off the face: the
+    /// sample is refused and counted as any other, but instead of halting
+    /// where the stripe is lost the camera turns back to where acquisition
+    /// started (a pure rotation at the rate limit, v = 0) and the motion
+    /// halves. Only for a stripe the profile lost, only while the flight is
+    /// on, only with a valid robot state.
+    fn recover_stripe(&mut self, why: Rejection, inputs: &Inputs<'_>) -> Option<Output> {
+        let flying = self.armed
+            && self.sigma.mode == IntrinsicsMode::Ekf
+            && matches!(self.mode, Mode::Acquiring { .. })
+            && matches!(why, Rejection::Profile(_));
+        if !flying {
+            return None;
+        }
+        let orientation = self.measure.check(inputs.sample, inputs.robot).ok()?;
+        let time_s = inputs.sample.header.sim_time_ns as f64 * 1e-9;
+        let flight = self.sigma.excitation.as_mut()?;
+        let mut twist = flight.recover(time_s, &orientation);
+        saturate(&mut twist, self.v_max, self.w_max);
+        self.law.interrupt();
+        Some(Output {
+            twist,
+            halt: false,
+            state: ServoState::Acquiring,
+            rejection: Some(why),
+            report: self.report,
+        })
     }
 
     /// The pipeline, in method.md's order; each stage is one call.
