@@ -27,8 +27,10 @@
 //! - **Accepted by the bound, not a timer.** The refinement is taken once
 //!   the best hypothesis has settled, its Cramér–Rao bound puts every intrinsic within
 //!   `converged_fraction`, its residuals are consistent with the noise
-//!   (χ² per degree of freedom), and no other hypothesis explains the data
-//!   as well with a different σ. At `max_acquire_s` without that, the
+//!   (χ² per degree of freedom, also evaluated exactly on the subset), it
+//!   agrees with the best hypothesis's own solution within three standard
+//!   deviations of their difference, and no other hypothesis explains the
+//!   data as well with a different σ. At `max_acquire_s` without that, the
 //!   verdict is [`Verdict::NotIdentifiable`] and the servo does not servo on
 //!   a guess.
 
@@ -559,8 +561,9 @@ impl SelfCalibration {
             // The solution has moved well beyond what the data's noise
             // allows from where the lines were linearised: the point was
             // poor, and lines linearised there would bias the answer. Start
-            // over from the better point (early, little is lost).
-            self.start_refinement(x.k, x.face);
+            // over (early, little is lost) from the best hypothesis, which
+            // the exact model solved on the subset.
+            self.start_refinement(h.k, h.face);
         } else if x.step > 2e-4 {
             self.relinearise(&x);
         }
@@ -723,6 +726,7 @@ impl SelfCalibration {
                 && linear
                 && subset
                 && !self.ambiguous(b, &x.bound)
+                && self.agrees_with_subset(&x)
                 && self.explains_subset(&x)
             {
                 self.verdict = Verdict::Identified;
@@ -733,6 +737,22 @@ impl SelfCalibration {
             self.verdict = Verdict::NotIdentifiable;
         }
         self.verdict
+    }
+
+    /// Whether the refinement agrees with the best hypothesis (the exact
+    /// model on the subset) within three standard deviations of their
+    /// difference. The subset's bound is scaled by √stride: each stored line
+    /// stands for `stride` samples but carries one sample's noise.
+    fn agrees_with_subset(&self, x: &Refined) -> bool {
+        let Some(b) = self.best else { return false };
+        let h = &self.hypotheses[b];
+        let (hk, xk) = (h.k.to_array(), x.k.to_array());
+        let subset = intrinsics_bound(&h.info, &h.k);
+        let inflate = (self.stride as f64).sqrt();
+        (0..4).all(|i| {
+            let sd = (inflate * subset[i]).hypot(x.bound[i]) * hk[i].abs();
+            (hk[i] - xk[i]).abs() <= 3.0 * sd
+        })
     }
 
     /// Whether the refined solution, evaluated exactly (not in the linear
@@ -816,6 +836,14 @@ impl SelfCalibration {
     #[must_use]
     pub fn refined_lines(&self) -> f64 {
         self.refinement.map_or(0.0, |r| r.lines)
+    }
+
+    /// The best hypothesis's σ on the stored subset, its subset bound
+    /// (relative) and the subset's stride: for diagnostics.
+    #[must_use]
+    pub fn subset_estimate(&self) -> (Intrinsics, [f64; 4], u64) {
+        let h = self.best_or_seed();
+        (h.k, intrinsics_bound(&h.info, &h.k), self.stride)
     }
 
     /// Hypotheses still being solved.
@@ -913,6 +941,87 @@ mod tests {
             assert!((e - t).abs() / t < 1e-3, "σ̂ {est:?} vs {truth:?}");
         }
         assert!(cal.face().normal.angle(&face.normal) < 1e-3);
+    }
+
+    /// Box–Muller on a small LCG: a deterministic normal deviate for tests.
+    fn gauss(state: &mut u64) -> f64 {
+        let mut uniform = || {
+            *state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((*state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let (a, b) = (uniform(), uniform());
+        (-2.0 * a.ln()).sqrt() * (2.0 * core::f64::consts::PI * b).cos()
+    }
+
+    #[test]
+    fn with_noise_the_error_is_within_a_few_bounds() {
+        let truth = Intrinsics {
+            alpha_u: 600.0,
+            alpha_v: 590.0,
+            u0: 322.0,
+            v0: 238.0,
+        };
+        let nominal = Intrinsics {
+            alpha_u: 780.0,
+            alpha_v: 420.0,
+            u0: 225.0,
+            v0: 310.0,
+        };
+        let sheets = [
+            LightSheet::crossing_axis(0.05, 0.3, false),
+            LightSheet::crossing_axis(0.05, 0.3, true),
+        ];
+        let face = Face {
+            normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
+            offset: 0.45,
+        };
+        let seed_face = Face {
+            normal: Vector3::new(0.1, 0.0, 1.0).normalize(),
+            offset: 0.5,
+        };
+        let (st, sr) = (1e-4_f64, 0.05_f64);
+        let cov = Matrix2::new(st * st, 0.0, 0.0, sr * sr);
+        let mut worst_ratio: f64 = 0.0;
+        for run in 0..4u64 {
+            let mut rng = 0x1234_5678 ^ run;
+            let mut cal = SelfCalibration::new(EkfConfig::default(), &nominal, seed_face);
+            let mut verdict = None;
+            for k in 0..8000 {
+                let t = f64::from(k) * 1e-3;
+                let p = 2.0 * core::f64::consts::PI * 0.25 * t;
+                let pose = Pose {
+                    orientation: UnitQuaternion::from_scaled_axis(Vector3::new(
+                        0.14 * (1.3 * p).sin(),
+                        0.14 * (0.7 * p).sin(),
+                        0.35 * p.sin(),
+                    )),
+                    centre: Vector3::zeros(),
+                };
+                let fits: [Option<LineFit>; 2] = core::array::from_fn(|s| {
+                    let mut l = predict(&truth, &face, &sheets[s], &pose).unwrap();
+                    l.theta += st * gauss(&mut rng);
+                    l.rho += sr * gauss(&mut rng);
+                    fit(l, cov)
+                });
+                cal.add_sample(&pose, &sheets, &fits);
+                cal.iterate();
+                if cal.judge(t) != Verdict::Collecting {
+                    verdict = Some((cal.verdict(), t));
+                    break;
+                }
+            }
+            let est = cal.intrinsics().to_array();
+            let bound = cal.bound();
+            let ratio = (0..4)
+                .map(|i| ((est[i] - truth.to_array()[i]) / truth.to_array()[i]).abs() / bound[i])
+                .fold(0.0, f64::max);
+            println!("run {run}: {verdict:?} σ̂ {est:?} bound {bound:?} error/bound {ratio:.2}");
+            assert_eq!(verdict.map(|v| v.0), Some(Verdict::Identified));
+            worst_ratio = worst_ratio.max(ratio);
+        }
+        assert!(worst_ratio < 4.0, "error {worst_ratio:.1} bounds");
     }
 
     #[test]
