@@ -11,6 +11,15 @@ use reach_core::servo::IntrinsicsMode;
 use reach_sim::scenario::Scenario;
 use reach_tests::{Run, run_in_process, scenario};
 
+/// Workcell-like case `seed` of the generator with the nominal intrinsics
+/// off the truth by `factors` (e.g. 1.3 and 0.7: 30 % each way).
+fn off_by(seed: u64, factors: [f64; 4]) -> Scenario {
+    let mut s = Scenario::random_workcell(seed);
+    let truth = s.camera.intrinsics;
+    s.camera.nominal_intrinsics = core::array::from_fn(|i| truth[i] * factors[i]);
+    s
+}
+
 fn run_mode(s: &Scenario, mode: IntrinsicsMode, duration: f64) -> Run {
     let cfg =
         reach_launcher::daemon_config::servo_config(s, ControllerKind::Quaternion, mode).unwrap();
@@ -20,14 +29,8 @@ fn run_mode(s: &Scenario, mode: IntrinsicsMode, duration: f64) -> Run {
 #[test]
 fn self_calibration_recovers_thirty_percent_wrong_intrinsics_and_reaches_the_face() {
     // Workcell-like case 3 of the generator, every intrinsic 30 % off.
-    let mut s = Scenario::random_workcell(3);
+    let s = off_by(3, [1.3, 0.7, 0.7, 1.3]);
     let truth = s.camera.intrinsics;
-    s.camera.nominal_intrinsics = [
-        truth[0] * 1.3,
-        truth[1] * 0.7,
-        truth[2] * 0.7,
-        truth[3] * 1.3,
-    ];
     let run = run_mode(&s, IntrinsicsMode::Ekf, 20.0);
     let worst = run
         .final_intrinsics
@@ -90,14 +93,7 @@ fn a_rig_that_can_only_roll_is_declared_not_identifiable_and_never_servoes_on_a_
     // The same case, but the rig may not tilt: a roll about the optical
     // axis leaves the focal scale in an exact null direction (method.md §6),
     // so the bound never reaches the tolerance.
-    let mut s = Scenario::random_workcell(3);
-    let truth = s.camera.intrinsics;
-    s.camera.nominal_intrinsics = [
-        truth[0] * 1.3,
-        truth[1] * 0.7,
-        truth[2] * 0.7,
-        truth[3] * 1.3,
-    ];
+    let mut s = off_by(3, [1.3, 0.7, 0.7, 1.3]);
     s.control.excitation_max_tilt_rad = 0.0;
     s.control.acquire_max_s = 3.0;
     let run = run_mode(&s, IntrinsicsMode::Ekf, 6.0);
@@ -150,14 +146,8 @@ fn a_rig_that_can_only_roll_is_declared_not_identifiable_and_never_servoes_on_a_
 
 #[test]
 fn the_designed_excitation_tilts_and_the_acquisition_ends_by_the_bound() {
-    let mut s = Scenario::random_workcell(3);
+    let s = off_by(3, [0.7, 1.3, 1.3, 0.7]);
     let truth = s.camera.intrinsics;
-    s.camera.nominal_intrinsics = [
-        truth[0] * 0.7,
-        truth[1] * 1.3,
-        truth[2] * 1.3,
-        truth[3] * 0.7,
-    ];
     let cfg = reach_launcher::daemon_config::servo_config(
         &s,
         ControllerKind::Quaternion,

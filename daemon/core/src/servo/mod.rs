@@ -230,6 +230,49 @@ pub struct Servo {
     max_range_m: f64,
 }
 
+/// Builds the excitation design's inputs at the current pose (each sheet's
+/// measured line covariance, the sample rate) and hands them, with each
+/// sheet's inlier count, to `f`.
+fn with_design_inputs<R>(
+    (sheets, w_max): (&[LightSheet], f64),
+    (intrinsics, face): (&Intrinsics, &Face),
+    (orientation, robot, fits, sample_dt): (
+        &UnitQuaternion<f64>,
+        &RobotState,
+        &[Option<crate::profile::LineFit>; MAX_SHEETS],
+        f64,
+    ),
+    f: impl FnOnce(&DesignInputs<'_>, [usize; MAX_SHEETS]) -> R,
+) -> R {
+    let mut covariances = [nalgebra::Matrix2::identity(); MAX_SHEETS];
+    for (c, fit) in covariances.iter_mut().zip(fits) {
+        if let Some(fit) = fit {
+            *c = fit.covariance;
+        }
+    }
+    let start = Pose {
+        orientation: *orientation,
+        centre: Vector3::from(robot.camera_in_world.position_m),
+    };
+    let inputs = DesignInputs {
+        intrinsics,
+        face,
+        start: &start,
+        sheets,
+        covariances: &covariances[..sheets.len()],
+        sample_rate_hz: if sample_dt > 0.0 {
+            1.0 / sample_dt
+        } else {
+            1000.0
+        },
+        w_max,
+    };
+    f(
+        &inputs,
+        core::array::from_fn(|s| fits[s].map_or(0, |fit| fit.inliers)),
+    )
+}
+
 fn pixel_line(f: &[f64; 2]) -> ImageLine {
     ImageLine {
         theta: f[0],
@@ -808,33 +851,15 @@ impl Servo {
             normal: *normal_w,
             offset: r.abs().max(1e-3) + normal_w.dot(&centre),
         };
-        let sheets = self.measure.sheet_count;
-        let mut covariances = [nalgebra::Matrix2::identity(); MAX_SHEETS];
-        for (c, f) in covariances.iter_mut().zip(fits) {
-            if let Some(f) = f {
-                *c = f.covariance;
-            }
-        }
-        let start = Pose {
-            orientation: *orientation,
-            centre,
-        };
         let nominal = *self.sigma.nominal();
-        let inputs = DesignInputs {
-            intrinsics: &nominal,
-            face: &face,
-            start: &start,
-            sheets: &self.measure.sheets[..sheets],
-            covariances: &covariances[..sheets],
-            sample_rate_hz: if sample_dt > 0.0 {
-                1.0 / sample_dt
-            } else {
-                1000.0
-            },
-            w_max: self.w_max,
-        };
-        let inliers = core::array::from_fn(|s| fits[s].map_or(0, |f| f.inliers));
-        self.sigma.start_calibration(face, &inputs, time_s, inliers);
+        let n = self.measure.sheet_count;
+        let sigma = &mut self.sigma;
+        with_design_inputs(
+            (&self.measure.sheets[..n], self.w_max),
+            (&nominal, &face),
+            (orientation, robot, fits, sample_dt),
+            |inputs, inliers| sigma.start_calibration(face, inputs, time_s, inliers),
+        );
     }
 
     /// The acquisition motion designed again from here, on the settled
@@ -851,32 +876,14 @@ impl Servo {
             return;
         };
         let (k, face) = (cal.intrinsics(), cal.face());
-        let sheets = self.measure.sheet_count;
-        let mut covariances = [nalgebra::Matrix2::identity(); MAX_SHEETS];
-        for (c, f) in covariances.iter_mut().zip(fits) {
-            if let Some(f) = f {
-                *c = f.covariance;
-            }
-        }
-        let start = Pose {
-            orientation: *orientation,
-            centre: Vector3::from(robot.camera_in_world.position_m),
-        };
-        let inputs = DesignInputs {
-            intrinsics: &k,
-            face: &face,
-            start: &start,
-            sheets: &self.measure.sheets[..sheets],
-            covariances: &covariances[..sheets],
-            sample_rate_hz: if sample_dt > 0.0 {
-                1.0 / sample_dt
-            } else {
-                1000.0
-            },
-            w_max: self.w_max,
-        };
-        let inliers = core::array::from_fn(|s| fits[s].map_or(0, |f| f.inliers));
-        self.sigma.redesign(&inputs, time_s, inliers);
+        let n = self.measure.sheet_count;
+        let sigma = &mut self.sigma;
+        with_design_inputs(
+            (&self.measure.sheets[..n], self.w_max),
+            (&k, &face),
+            (orientation, robot, fits, sample_dt),
+            |inputs, inliers| sigma.redesign(inputs, time_s, inliers),
+        );
     }
 
     /// Self-calibration gave up: zero twist with halt, state NotIdentifiable.
