@@ -139,7 +139,7 @@ fn a_rig_that_can_only_roll_is_declared_not_identifiable_and_never_servoes_on_a_
     // The status carries the bound reached: the focal lengths' is wide.
     let bound_u = run.final_intrinsics_std[0] / run.final_intrinsics[0];
     assert!(
-        bound_u > 5e-4,
+        bound_u > s.control.intrinsics_tolerance_fraction,
         "the bound it reports ({bound_u}) is above the tolerance"
     );
 }
