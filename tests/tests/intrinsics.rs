@@ -20,6 +20,15 @@ fn off_by(seed: u64, factors: [f64; 4]) -> Scenario {
     s
 }
 
+/// The worst intrinsic's relative error of `estimate` against `truth`.
+fn worst_relative(estimate: &[f64; 4], truth: &[f64; 4]) -> f64 {
+    estimate
+        .iter()
+        .zip(truth)
+        .map(|(e, t)| ((e - t) / t).abs())
+        .fold(0.0, f64::max)
+}
+
 fn run_mode(s: &Scenario, mode: IntrinsicsMode, duration: f64) -> Run {
     let cfg =
         reach_launcher::daemon_config::servo_config(s, ControllerKind::Quaternion, mode).unwrap();
@@ -32,12 +41,7 @@ fn self_calibration_recovers_thirty_percent_wrong_intrinsics_and_reaches_the_fac
     let s = off_by(3, [1.3, 0.7, 0.7, 1.3]);
     let truth = s.camera.intrinsics;
     let run = run_mode(&s, IntrinsicsMode::Ekf, 20.0);
-    let worst = run
-        .final_intrinsics
-        .iter()
-        .zip(truth)
-        .map(|(e, t)| ((e - t) / t).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_relative(&run.final_intrinsics, &truth);
     println!(
         "σ̂ {:?} vs {truth:?}: worst {:.3} %, std {:?}",
         run.final_intrinsics,
@@ -219,12 +223,7 @@ fn a_stripe_the_excitation_carries_off_the_face_is_recovered_and_the_reach_compl
         ),
         "acquisition ended and the servo ran"
     );
-    let worst = run
-        .final_intrinsics
-        .iter()
-        .zip(truth)
-        .map(|(e, t)| ((e - t) / t).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_relative(&run.final_intrinsics, &truth);
     println!(
         "{acquiring_refused} samples refused while acquiring (stripe off the face); servoing from {:.2} s; σ̂ {:?} ({:.3} % off)",
         run.ticks[servo_at].time_s,

@@ -14,8 +14,6 @@ use reach_sim::metrics::{Evaluation, percentile};
 use reach_sim::scenario::Scenario;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Which cases belong to a set of the report.
 type CaseFilter = dyn Fn(&str) -> bool;
@@ -108,34 +106,12 @@ fn run_all(
     jobs: &[(Scenario, Variant)],
     keep: impl Fn(&Scenario) -> bool + Sync,
 ) -> Vec<Result<(Evaluation, Option<RunRecord>), String>> {
-    let next = AtomicUsize::new(0);
-    let results = Mutex::new(vec![None; jobs.len()]);
-    let workers = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some((scenario, variant)) = jobs.get(i) else {
-                        break;
-                    };
-                    let r = variant.config(scenario).and_then(|cfg| {
-                        lockstep::run(scenario, &cfg, &Limits::for_scenario(scenario), false)
-                    });
-                    let r = r.map(|rec| (rec.evaluation, keep(scenario).then_some(rec)));
-                    if let Ok(mut all) = results.lock() {
-                        all[i] = Some(r);
-                    }
-                }
-            });
-        }
-    });
-    results
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err("not run".into())))
-        .collect()
+    crate::pool::map(jobs, &Err("not run".into()), |(scenario, variant)| {
+        let r = variant
+            .config(scenario)
+            .and_then(|cfg| lockstep::run(scenario, &cfg, &Limits::for_scenario(scenario), false));
+        r.map(|rec| (rec.evaluation, keep(scenario).then_some(rec)))
+    })
 }
 
 /// Mean, sample standard deviation and worst (largest) of `x`.

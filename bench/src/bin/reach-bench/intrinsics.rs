@@ -32,8 +32,6 @@ use reach_sim::scenario::Scenario;
 use serde_json::json;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// What one run of one mode gave.
 #[derive(Debug, Clone, Default)]
@@ -259,31 +257,9 @@ fn run_all(
     jobs: &[(usize, IntrinsicsMode)],
     scenarios: &[Scenario],
 ) -> Vec<Result<Outcome, String>> {
-    let next = AtomicUsize::new(0);
-    let results = Mutex::new(vec![None; jobs.len()]);
-    let workers = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(&(case, mode)) = jobs.get(i) else {
-                        break;
-                    };
-                    let r = run_mode(&scenarios[case], mode);
-                    if let Ok(mut all) = results.lock() {
-                        all[i] = Some(r);
-                    }
-                }
-            });
-        }
-    });
-    results
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err("not run".into())))
-        .collect()
+    crate::pool::map(jobs, &Err("not run".into()), |&(case, mode)| {
+        run_mode(&scenarios[case], mode)
+    })
 }
 
 fn pct(x: Option<f64>) -> String {

@@ -20,6 +20,7 @@ mod intrinsics;
 mod latency;
 mod peers;
 mod plot;
+mod pool;
 mod soak;
 mod stats;
 

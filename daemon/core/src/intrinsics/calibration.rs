@@ -876,26 +876,33 @@ mod tests {
         })
     }
 
+    /// The true intrinsics and a two-sheet (cross-hair) head.
+    fn cross_hair_rig() -> (Intrinsics, [LightSheet; 2]) {
+        (
+            Intrinsics {
+                alpha_u: 600.0,
+                alpha_v: 590.0,
+                u0: 322.0,
+                v0: 238.0,
+            },
+            [
+                LightSheet::crossing_axis(0.05, 0.3, false),
+                LightSheet::crossing_axis(0.05, 0.3, true),
+            ],
+        )
+    }
+
     /// Noise-free lines from a tilting, rolling camera: every start of the
     /// grid region converges to the truth and the verdict comes by the bound.
     #[test]
     fn the_multi_start_solver_recovers_thirty_percent_wrong_intrinsics() {
-        let truth = Intrinsics {
-            alpha_u: 600.0,
-            alpha_v: 590.0,
-            u0: 322.0,
-            v0: 238.0,
-        };
+        let (truth, sheets) = cross_hair_rig();
         let nominal = Intrinsics {
             alpha_u: 420.0,
             alpha_v: 770.0,
             u0: 225.0,
             v0: 310.0,
         };
-        let sheets = [
-            LightSheet::crossing_axis(0.05, 0.3, false),
-            LightSheet::crossing_axis(0.05, 0.3, true),
-        ];
         let face = Face {
             normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
             offset: 0.25,
@@ -957,22 +964,13 @@ mod tests {
 
     #[test]
     fn with_noise_the_error_is_within_a_few_bounds() {
-        let truth = Intrinsics {
-            alpha_u: 600.0,
-            alpha_v: 590.0,
-            u0: 322.0,
-            v0: 238.0,
-        };
+        let (truth, sheets) = cross_hair_rig();
         let nominal = Intrinsics {
             alpha_u: 780.0,
             alpha_v: 420.0,
             u0: 225.0,
             v0: 310.0,
         };
-        let sheets = [
-            LightSheet::crossing_axis(0.05, 0.3, false),
-            LightSheet::crossing_axis(0.05, 0.3, true),
-        ];
         let face = Face {
             normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
             offset: 0.45,
