@@ -8,31 +8,15 @@
 //! binaries: `cargo build --release` first.
 
 use ipc_types::{ServoStatus, service as leaf};
+use reach_bench::cell::{Launch, realtime_workcell, stop as stop_child};
 use reach_bench::percentile;
 use reach_rt::control_loop::sleep_until;
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
 use std::io::Write;
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-
-fn release_bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("bench path");
-    let dir = exe
-        .parent()
-        .and_then(|d| d.parent())
-        .expect("target/release");
-    let p = dir.join(name);
-    assert!(
-        p.exists(),
-        "{} missing: run `cargo build --release` first",
-        p.display()
-    );
-    p
-}
 
 fn rss_kib(pid: u32, key: &str) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
@@ -70,25 +54,19 @@ fn main() {
     let mut cfg = reach_rt::config::DaemonConfig::defaults();
     cfg.servo.start_armed = true;
     std::fs::write(&config, reach_rt::config::to_toml(&cfg)).unwrap();
-    let mut daemon = Command::new(release_bin("reachd"))
-        .args(["--config", config.to_str().unwrap(), "--namespace", &ns])
-        .stderr(Stdio::null())
-        .spawn()
+    let dir = std::env::temp_dir().join(&ns);
+    std::fs::create_dir_all(&dir).expect("run dir");
+    let launch = Launch { dir: &dir };
+    let mut daemon = launch
+        .start(
+            "reachd",
+            "reachd",
+            &["--config", config.to_str().unwrap(), "--namespace", &ns],
+        )
         .expect("reachd");
-    std::thread::sleep(Duration::from_millis(300));
     let duration = (seconds + 10).to_string();
-    let mut sim = Command::new(release_bin("reach-sim"))
-        .args([
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            &duration,
-        ])
-        .stderr(Stdio::null())
-        .spawn()
+    let mut sim = launch
+        .start("reach-sim", "reach-sim", &realtime_workcell(&ns, &duration))
         .expect("reach-sim");
 
     // The floor: timer wake-up lateness at 1 kHz in this process, same run.
@@ -133,10 +111,8 @@ fn main() {
     let hwm = rss_kib(daemon.id(), "VmHWM:");
     stop.store(true, Ordering::Relaxed);
     let floor = floor.join().unwrap();
-    let _ = sim.kill();
-    let _ = Command::new("kill").arg(daemon.id().to_string()).status();
-    let _ = daemon.wait();
-    let _ = sim.wait();
+    stop_child(&mut sim);
+    stop_child(&mut daemon);
     let last = last.expect("status received");
 
     let mut report = String::new();

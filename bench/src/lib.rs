@@ -1,6 +1,8 @@
 //! Shared inputs of reach's benchmarks: recorded-style samples from the
 //! simulator, so every benchmark measures the same work.
 
+pub mod cell;
+
 use ipc_types::{RobotState, StripeSample};
 use reach_core::control::ControllerKind;
 use reach_core::servo::{Servo, ServoConfig};

@@ -15,7 +15,7 @@ use crate::scene::Renderer;
 use crate::scene::{Face, NoiseConfig, box_faces};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use reach_config::{
-    ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low, positive_or_inf,
+    ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf,
 };
 
 /// The camera.
@@ -209,7 +209,7 @@ pub struct World {
 impl Scenario {
     /// Parses and validates TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let s: Self = toml::from_str(text).map_err(|e| from_toml_error(&e, text))?;
+        let s: Self = reach_config::parse_toml(text)?;
         s.validate()?;
         Ok(s)
     }

@@ -164,7 +164,7 @@ impl std::fmt::Display for LoadError {
 impl BridgeConfig {
     /// Parses and checks `text`.
     pub fn parse(text: &str) -> Result<Self, ConfigError> {
-        let c: Self = toml::from_str(text).map_err(|e| reach_config::from_toml_error(&e, text))?;
+        let c: Self = reach_config::parse_toml(text)?;
         c.validate()?;
         Ok(c)
     }

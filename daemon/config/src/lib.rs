@@ -81,62 +81,88 @@ pub fn count_in_range(key: &str, value: usize, lo: usize, hi: usize) -> Result<(
     }
 }
 
-/// Turns a TOML parse error into a `ConfigError` naming the offending key
-/// by its full dotted path (`servo.gains.translation_per_s`,
-/// `servo.sheets[1].z0_m`) where the parser knows where it is.
-#[must_use]
-pub fn from_toml_error(err: &toml::de::Error, source: &str) -> ConfigError {
-    let message = err.message().to_string();
-    // serde names unknown and missing fields in backticks; a mistyped value
-    // is in backticks too, so only these two forms name a field that way.
-    let field = ["unknown field `", "missing field `"]
-        .iter()
-        .find_map(|p| message.strip_prefix(p))
-        .and_then(|rest| rest.split('`').next())
-        .map(str::to_string);
-    let key = match err.span() {
-        None => field.unwrap_or_else(|| "<file>".to_string()),
-        Some(span) => {
-            let before = &source[..span.start.min(source.len())];
-            let table = table_path(before);
-            let line = before.rsplit('\n').next().unwrap_or("");
-            // The span is on the value or on the whole table: the key is the
-            // line's own (`key = …`), else the named field, else the table.
-            let own = line
-                .split_once('=')
-                .map(|(k, _)| k.trim().trim_matches('"').to_string())
-                .filter(|k| !k.is_empty() && !k.starts_with('['));
-            match own.or(field) {
-                Some(k) if table.is_empty() => k,
-                Some(k) => format!("{table}.{k}"),
-                None if table.is_empty() => "<file>".to_string(),
-                None => table,
-            }
-        }
-    };
-    ConfigError::new(key, message)
+/// Parses a TOML config into `T`, naming the offending key by its full
+/// dotted path (`servo.gains.translation_per_s`, `servo.sheets[1].z0_m`)
+/// as serde tracked it while deserialising: a wrong type or value names the
+/// key itself, an unknown key names itself inside its table, a missing one
+/// names the table and the field. A file that is not TOML at all is
+/// `<file>`, with the parser's line and column in the reason.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(source: &str) -> Result<T, ConfigError> {
+    let deserializer = toml::Deserializer::parse(source)
+        .map_err(|e| ConfigError::new("<file>", e.to_string().trim_end().to_string()))?;
+    serde_path_to_error::deserialize(deserializer).map_err(|e| {
+        let path = e.path().to_string();
+        let message = e.inner().message().to_string();
+        let table = if path == "." { String::new() } else { path };
+        // A missing field is reported at its table; serde names the field.
+        let missing = message
+            .strip_prefix("missing field `")
+            .and_then(|rest| rest.split('`').next());
+        let key = match (missing, table.is_empty()) {
+            (Some(field), true) => field.to_string(),
+            (Some(field), false) => format!("{table}.{field}"),
+            (None, true) => "<file>".to_string(),
+            (None, false) => table,
+        };
+        ConfigError::new(key, message)
+    })
 }
 
-/// The dotted path of the table that `before` ends in: the last `[a.b]`
-/// header, or `a.b[i]` for the i-th `[[a.b]]`.
-fn table_path(before: &str) -> String {
-    let mut path = String::new();
-    let mut counts: Vec<(String, usize)> = Vec::new();
-    for line in before.lines() {
-        let t = line.trim();
-        if let Some(name) = t.strip_prefix("[[").and_then(|r| r.split_once("]]")) {
-            let name = name.0.trim().to_string();
-            let i = if let Some((_, c)) = counts.iter_mut().find(|(n, _)| *n == name) {
-                *c += 1;
-                *c - 1
-            } else {
-                counts.push((name.clone(), 1));
-                0
-            };
-            path = format!("{name}[{i}]");
-        } else if let Some(name) = t.strip_prefix('[').and_then(|r| r.split_once(']')) {
-            path = name.0.trim().to_string();
-        }
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct File {
+        servo: Servo,
     }
-    path
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Servo {
+        rate_hz: f64,
+        #[serde(default)]
+        sheets: Vec<Sheet>,
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Sheet {
+        z0_m: f64,
+    }
+
+    fn key(source: &str) -> String {
+        parse_toml::<File>(source).expect_err("bad config").key
+    }
+
+    #[test]
+    fn each_kind_of_error_names_its_full_key() {
+        assert_eq!(key("[servo]\nrate_hz = \"fast\"\n"), "servo.rate_hz");
+        assert_eq!(key("[servo]\nrate_hz = 1\nbogus = 2\n"), "servo.bogus");
+        assert_eq!(key("[servo]\n"), "servo.rate_hz");
+        assert_eq!(key("[other]\n"), "other");
+        assert_eq!(
+            key("[servo]\nrate_hz = 1\n[[servo.sheets]]\nz0_m = 1\n[[servo.sheets]]\nz0_m = \"x\"\n"),
+            "servo.sheets[1].z0_m"
+        );
+        assert_eq!(key("[servo\nrate_hz = 1\n"), "<file>");
+        assert!(parse_toml::<File>("[servo]\nrate_hz = 1\n").is_ok());
+    }
+
+    #[test]
+    fn ranges_are_closed_or_open_as_named() {
+        assert!(in_range("k", 1.0, 0.0, 1.0).is_ok());
+        assert!(in_range("k", f64::NAN, 0.0, 1.0).is_err());
+        assert!(in_range_open_low("k", 0.0, 0.0, 1.0).is_err());
+        assert!(in_range_open_low("k", 1e-9, 0.0, 1.0).is_ok());
+        assert!(positive_or_inf("k", f64::INFINITY).is_ok());
+        assert!(positive_or_inf("k", 0.0).is_err());
+        let e = count_in_range("a.b", 9, 1, 8).expect_err("out of range");
+        assert_eq!(e.key, "a.b");
+        assert!(e.reason.contains("[1, 8]"), "{e}");
+    }
 }

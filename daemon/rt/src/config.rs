@@ -5,7 +5,7 @@
 //! `workcell`). Every key is validated at start; a bad one is named with
 //! its allowed range and reachd exits with code 2.
 
-use reach_config::{ConfigError, count_in_range, from_toml_error, in_range, in_range_open_low};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
 use reach_core::servo::ServoConfig;
 use std::path::{Path, PathBuf};
 
@@ -87,7 +87,7 @@ impl DaemonConfig {
 
     /// Parses and validates TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let cfg: Self = toml::from_str(text).map_err(|e| from_toml_error(&e, text))?;
+        let cfg: Self = reach_config::parse_toml(text)?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -7,14 +7,14 @@
 //! overruns, deadline misses and loop allocations across the whole run,
 //! bridges starting, running and stopping included.
 
-use crate::latency::{err, readiness, sibling, stop, wait_ready};
+use reach_bench::cell::{Launch, err, realtime_workcell, stop};
 use crate::stats::{Series, TABLE_HEADER};
 use ipc_types::{ServoStatus, service as leaf};
 use reach_launcher::remote::{ZenohSettings, telemetry_key};
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -27,9 +27,7 @@ fn cpu_s(child: &Child) -> Option<f64> {
     let rest = text.rsplit_once(')')?.1;
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    // SAFETY: sysconf has no preconditions.
-    #[allow(unsafe_code)]
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let hz = f64::from(rustix::param::clock_ticks_per_second() as u32);
     Some(ticks / hz)
 }
 
@@ -157,40 +155,15 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| err("out dir", e))?;
     let ns = format!("bbridge{}", std::process::id());
     let config_path = crate::latency::workcell_config_file(&dir, &ns)?;
-    let log = |name: &str| {
-        std::fs::File::create(dir.join(format!("{name}.log")))
-            .map_or_else(|_| Stdio::null(), Stdio::from)
-    };
-    let start = |name: &str, tag: &str, args: &[&str]| -> Result<Child, String> {
-        let ready = readiness(&dir, tag)?;
-        let mut child = Command::new(sibling(name)?)
-            .args(args)
-            .env("NOTIFY_SOCKET", ready.path())
-            .stderr(log(tag))
-            .spawn()
-            .map_err(|e| err(name, e))?;
-        wait_ready(&ready, &mut child, name)?;
-        Ok(child)
-    };
+    let launch = Launch { dir: &dir };
+    let start = |name: &str, tag: &str, args: &[&str]| launch.start(name, tag, args);
     let mut daemon = start(
         "reachd",
         "reachd",
         &["--config", config_path.to_str().unwrap_or_default()],
     )?;
     let duration = format!("{}", 2.0 * (seconds + 3.0) + 30.0);
-    let mut sim = start(
-        "reach-sim",
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            &duration,
-        ],
-    )?;
+    let mut sim = start("reach-sim", "reach-sim", &realtime_workcell(&ns, &duration))?;
     let stop_ipc = Arc::new(AtomicBool::new(false));
     let latest: Latest = Arc::default();
     let ipc = ipc_side(ns.clone(), Arc::clone(&stop_ipc), Arc::clone(&latest));

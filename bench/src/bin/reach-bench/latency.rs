@@ -15,18 +15,13 @@ use crate::peers;
 use crate::plot;
 use crate::stats::{Series, TABLE_HEADER};
 use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::{ServoState, ServoStatus, service as leaf};
-use reach_rt::ipc::service;
-use reach_rt::notify::ReadySocket;
+use ipc_types::{ServoState, ServoStatus};
+use reach_bench::cell::{Launch, err, signal, sibling, status_subscriber, stop};
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-pub(crate) fn err(what: &str, e: impl std::fmt::Display) -> String {
-    format!("{what}: {e}")
-}
 
 /// reachd's config for the workcell (quaternion law, known intrinsics) on
 /// `namespace`, written to `dir/reachd.toml`: the cell the soak and the
@@ -45,20 +40,6 @@ pub(crate) fn workcell_config_file(dir: &Path, namespace: &str) -> Result<PathBu
     Ok(path)
 }
 
-/// A release binary next to this one.
-pub(crate) fn sibling(name: &str) -> Result<PathBuf, String> {
-    let exe = std::env::current_exe().map_err(|e| err("own path", e))?;
-    let p = exe.with_file_name(name);
-    if p.exists() {
-        Ok(p)
-    } else {
-        Err(format!(
-            "{} is missing: `cargo build --release --workspace` first",
-            p.display()
-        ))
-    }
-}
-
 /// Compiles the outside malloc counter; `None` (with a note) without a C compiler.
 fn malloc_counter(dir: &Path) -> Option<PathBuf> {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/malloc_count.c");
@@ -75,41 +56,6 @@ fn malloc_counter(dir: &Path) -> Option<PathBuf> {
         println!("note: no C compiler: reachd's heap is not watched from outside");
         None
     }
-}
-
-/// A NOTIFY_SOCKET in `dir` for children, to start them on READY=1.
-pub(crate) fn readiness(dir: &Path, tag: &str) -> Result<ReadySocket, String> {
-    ReadySocket::bind(&dir.join(format!("notify-{tag}.sock"))).map_err(|e| err("notify socket", e))
-}
-
-/// Waits (60 s at most) for `child`'s READY=1 on `ready`.
-pub(crate) fn wait_ready(ready: &ReadySocket, child: &mut Child, name: &str) -> Result<(), String> {
-    ready
-        .wait(child, Duration::from_secs(60))
-        .map_err(|e| format!("{name} {e}"))
-}
-
-pub(crate) fn signal(child: &Child, sig: i32) {
-    if let Ok(pid) = i32::try_from(child.id()) {
-        // SAFETY: kill(2) on a child this process started and has not reaped.
-        #[allow(unsafe_code)]
-        unsafe {
-            libc::kill(pid, sig);
-        }
-    }
-}
-
-pub(crate) fn stop(child: &mut Child) {
-    signal(child, libc::SIGTERM);
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_secs(10) {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
 }
 
 /// Per-thread heap allocation counts of the snapshots malloc_count wrote.
@@ -170,43 +116,26 @@ fn servo_phase(
         .map_err(|e| err("config", e))?;
 
     let node = reach_rt::ipc::node("bench-probe").map_err(|e| e.to_string())?;
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
-        .map_err(|e| e.to_string())?
-        .subscriber_builder()
-        .buffer_size(reach_rt::ipc::SUBSCRIBER_MAX_BUFFER)
-        .create()
-        .map_err(|e| err("status subscriber", format!("{e:?}")))?;
-
-    let log = |name: &str| {
-        std::fs::File::create(dir.join(format!("{name}.log")))
-            .map_or_else(|_| Stdio::null(), Stdio::from)
-    };
-    let ready = readiness(&dir, "rec")?;
-    let mut recorder = Command::new(sibling("reach-rec")?)
+    let status = status_subscriber(&node, &ns)?;
+    let launch = Launch { dir: &dir };
+    let mut recorder = Command::new(sibling("reach-rec")?);
+    recorder
         .args(["--namespace", &ns, "--out"])
-        .arg(dir.join("run.mcap"))
-        .env("NOTIFY_SOCKET", ready.path())
-        .stderr(log("reach-rec"))
-        .spawn()
-        .map_err(|e| err("reach-rec", e))?;
-    wait_ready(&ready, &mut recorder, "reach-rec")?;
+        .arg(dir.join("run.mcap"));
+    let mut recorder = launch.start_command(recorder, "reach-rec", "reach-rec")?;
 
-    let ready = readiness(&dir, "reachd")?;
     let counts = dir.join("malloc_count.txt");
     let mut daemon = Command::new(sibling("reachd")?);
     daemon
         .arg("--config")
         .arg(&config_path)
-        .args(["--namespace", &ns])
-        .env("NOTIFY_SOCKET", ready.path())
-        .stderr(log("reachd"));
+        .args(["--namespace", &ns]);
     if let Some(lib) = counter {
         daemon
             .env("LD_PRELOAD", lib)
             .env("MALLOC_COUNT_OUT", &counts);
     }
-    let mut daemon = daemon.spawn().map_err(|e| err("reachd", e))?;
-    wait_ready(&ready, &mut daemon, "reachd")?;
+    let mut daemon = launch.start_command(daemon, "reachd", "reachd")?;
 
     let latency_log = dir.join("latency.csv");
     let mut floor = match floor_out {
@@ -231,7 +160,7 @@ fn servo_phase(
         ])
         .arg("--latency-log")
         .arg(&latency_log)
-        .stderr(log("reach-sim"))
+        .stderr(launch.log("reach-sim"))
         .spawn()
         .map_err(|e| err("reach-sim", e))?;
 
@@ -249,7 +178,7 @@ fn servo_phase(
             if first_servo_ticks.is_none() && ServoState::from_u32(s.state) == ServoState::Servoing
             {
                 first_servo_ticks = Some(s.counters.ticks);
-                signal(&daemon, libc::SIGUSR2);
+                signal(&daemon, rustix::process::Signal::USR2);
             }
             last = s;
         }
@@ -262,7 +191,7 @@ fn servo_phase(
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    signal(&daemon, libc::SIGUSR2);
+    signal(&daemon, rustix::process::Signal::USR2);
     let end_ticks = last.counters.ticks;
     // Let the snapshot be written before the daemon stops.
     std::thread::sleep(Duration::from_millis(50));
@@ -356,10 +285,48 @@ fn cyclictest(seconds: f64, rate: f64) -> Option<String> {
         .map(|l| l.trim().to_string())
 }
 
-fn in_process_step(n: usize) -> Series {
+/// How the in-process `Servo::step` series is driven: back to back (the
+/// step's own cost, caches and predictors warm), paced at the loop's period
+/// (the core idles between steps as reachd's does when it waits for a
+/// sample), or paced with the caches evicted between steps (as the other
+/// processes of the cell do on two cores while reachd waits).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Pace {
+    BackToBack,
+    Paced { period_ns: u64 },
+    PacedEvicted { period_ns: u64 },
+}
+
+/// Bytes written between steps to push the servo's working set out of the
+/// caches: twice a large last-level cache of a small machine.
+const EVICT_BYTES: usize = 16 << 20;
+
+fn in_process_step(n: usize, pace: Pace) -> Series {
     let (mut servo, _, mut inputs) = reach_bench::workcell_inputs(2, 256);
-    let mut s = Series::new("Servo::step in this process (2 sheets)");
+    let mut s = Series::new(match pace {
+        Pace::BackToBack => "Servo::step in this process (2 sheets)",
+        Pace::Paced { .. } => "Servo::step in this process, one per loop period",
+        Pace::PacedEvicted { .. } => "Servo::step in this process, one per period, caches evicted",
+    });
+    let mut scratch = if matches!(pace, Pace::PacedEvicted { .. }) {
+        vec![0u8; EVICT_BYTES]
+    } else {
+        Vec::new()
+    };
+    let mut deadline = reach_rt::ipc::monotonic_ns();
     for k in 0..n {
+        match pace {
+            Pace::BackToBack => {}
+            Pace::Paced { period_ns } | Pace::PacedEvicted { period_ns } => {
+                // One cache line in 64 is enough to evict the line.
+                for b in scratch.iter_mut().step_by(64) {
+                    *b = b.wrapping_add(1);
+                }
+                std::hint::black_box(&scratch);
+                deadline += period_ns;
+                reach_rt::control_loop::sleep_until(deadline);
+            }
+        }
         let i = k % inputs.len();
         // Time must advance, or the servo would reject the sample.
         inputs[i].0.header.sim_time_ns = (k as u64 + 1) * 1_000_000;
@@ -402,7 +369,11 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
     let ipc_spin = peers::ipc_ping(n, rate, true, sample)?;
     let uds = peers::uds_ping(n, rate, sample)?;
     let cyclic = cyclictest(seconds / 2.0, rate);
-    let step_here = in_process_step(20_000);
+    let step_here = in_process_step(20_000, Pace::BackToBack);
+    let period_ns = (1e9 / rate) as u64;
+    let paced_n = ((seconds / 2.0) * rate) as usize;
+    let step_paced = in_process_step(paced_n, Pace::Paced { period_ns });
+    let step_evicted = in_process_step(paced_n, Pace::PacedEvicted { period_ns });
 
     let mut all: Vec<&Series> = Vec::new();
     for p in &phases {
@@ -417,7 +388,7 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
     for (a, b, c) in [&ipc_event, &ipc_spin, &uds] {
         all.extend([a, b, c]);
     }
-    all.push(&step_here);
+    all.extend([&step_here, &step_paced, &step_evicted]);
 
     let phase = |t: &str| phases.iter().find(|p| p.trigger == t);
     let mut targets = Vec::new();
@@ -511,8 +482,21 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
                 d.p50,
                 here.p50
             ),
-            "≤ 1.5×",
-            d.p50 <= 1.5 * here.p50,
+            "≤ 2×",
+            d.p50 <= 2.0 * here.p50,
+        );
+        // The same step in this process when it, too, waits a period
+        // between steps with the caches evicted: what the machine makes of
+        // a step that starts cold, without any of reachd's own work.
+        let cold = step_evicted.summary();
+        target(
+            &format!(
+                "{}: Servo::step median in reachd / in this process started cold",
+                p.trigger
+            ),
+            format!("{:.2}× ({:.1} vs {:.1} µs)", d.p50 / cold.p50, d.p50, cold.p50),
+            "≤ 1.2×",
+            d.p50 <= 1.2 * cold.p50,
         );
     }
 

@@ -5,12 +5,11 @@
 //! Targets over 10 minutes: RSS growth ≤ 1 MiB per process, 0 recorder
 //! gaps, 0 loop heap allocations.
 
-use crate::latency::{err, readiness, sibling, stop, wait_ready};
-use ipc_types::{ServoStatus, service as leaf};
-use reach_rt::ipc::service;
+use reach_bench::cell::{Launch, err, realtime_workcell, status_subscriber, stop};
+use ipc_types::ServoStatus;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 const NAMES: [&str; 3] = ["reachd", "reach-sim", "reach-rec"];
@@ -51,27 +50,9 @@ pub fn run(minutes: f64, out: &Path) -> Result<(), String> {
     let ns = format!("soak{}", std::process::id());
     let config_path = crate::latency::workcell_config_file(&dir, &ns)?;
     let node = reach_rt::ipc::node("soak-probe").map_err(|e| e.to_string())?;
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
-        .map_err(|e| e.to_string())?
-        .subscriber_builder()
-        .buffer_size(reach_rt::ipc::SUBSCRIBER_MAX_BUFFER)
-        .create()
-        .map_err(|e| err("status subscriber", format!("{e:?}")))?;
-    let log = |name: &str| {
-        std::fs::File::create(dir.join(format!("{name}.log")))
-            .map_or_else(|_| Stdio::null(), Stdio::from)
-    };
-    let start = |name: &str, args: &[&str]| -> Result<Child, String> {
-        let ready = readiness(&dir, name)?;
-        let mut child = Command::new(sibling(name)?)
-            .args(args)
-            .env("NOTIFY_SOCKET", ready.path())
-            .stderr(log(name))
-            .spawn()
-            .map_err(|e| err(name, e))?;
-        wait_ready(&ready, &mut child, name)?;
-        Ok(child)
-    };
+    let status = status_subscriber(&node, &ns)?;
+    let launch = Launch { dir: &dir };
+    let start = |name: &str, args: &[&str]| launch.start(name, name, args);
     let mcap = dir.join("soak.mcap");
     let seconds = minutes * 60.0;
     let mut recorder = start(
@@ -88,18 +69,7 @@ pub fn run(minutes: f64, out: &Path) -> Result<(), String> {
         &["--config", config_path.to_str().unwrap_or_default()],
     )?;
     let duration = format!("{}", seconds + 30.0);
-    let mut sim = start(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            &duration,
-        ],
-    )?;
+    let mut sim = start("reach-sim", &realtime_workcell(&ns, &duration))?;
     let newest = |status: &iceoryx2::port::subscriber::Subscriber<_, ServoStatus, ()>| {
         let mut last = None;
         while let Ok(Some(s)) = status.receive() {
