@@ -1,272 +1,29 @@
 //! What each reach stream looks like in the recording (architecture.md,
-//! reach-rec channels): JSON with a jsonschema for the plotted streams,
-//! `foxglove.PointCloud` for the laser profile (binary, lossless, shown in
-//! the 3D panel), `foxglove.FrameTransform` for `/tf`. The decoders read
-//! back exactly what the encoders wrote; replay depends on that.
+//! reach-rec channels): JSON with a jsonschema for the plotted streams
+//! (reach-wire's documents, one definition for the document and its
+//! schema), `foxglove.PointCloud` for the laser profile (binary, lossless,
+//! shown in the 3D panel), `foxglove.FrameTransform` for `/tf`. The decoders
+//! read back exactly what the encoders wrote, through the same documents;
+//! replay depends on that.
 
 use foxglove::Encode;
 use foxglove::messages::{
     PackedElementField, PointCloud, Timestamp, packed_element_field::NumericType,
 };
 use ipc_types::{
-    COMMAND_HALT, COMMAND_VALID, LAYOUT_VERSION, MAX_POINTS, MAX_SHEETS, RobotState, ServoState,
-    ServoStatus, SimTruth, StripePoint, StripeSample, TwistCommand,
+    COMMAND_HALT, MAX_POINTS, MAX_SHEETS, RobotState, StripePoint, StripeSample, TwistCommand,
 };
 use reach_core::camera::Intrinsics;
 use reach_core::sheet::LightSheet;
-use serde_json::json;
-
-/// Seconds of a nanosecond count.
-#[must_use]
-pub fn seconds(ns: u64) -> f64 {
-    ns as f64 * 1e-9
-}
+pub use reach_wire::channels::{
+    COMMAND, JSON_CHANNELS, JsonChannel, ROBOT, STATUS, STRIPE_META, TRUTH, command_json,
+    robot_json, seconds, status_json, stripe_meta_json, truth_json,
+};
 
 /// A foxglove timestamp.
 #[must_use]
 pub fn timestamp(ns: u64) -> Timestamp {
     Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
-}
-
-/// One JSON channel: topic, schema name and its properties' JSON types.
-#[derive(Debug, Clone, Copy)]
-pub struct JsonChannel {
-    /// MCAP topic.
-    pub topic: &'static str,
-    /// Schema name.
-    pub schema: &'static str,
-    /// (property, JSON type); arrays are of numbers.
-    pub properties: &'static [(&'static str, &'static str)],
-}
-
-impl JsonChannel {
-    /// The jsonschema Foxglove reads to offer the fields for plotting.
-    #[must_use]
-    pub fn jsonschema(&self) -> String {
-        let props: serde_json::Map<String, serde_json::Value> = self
-            .properties
-            .iter()
-            .map(|(name, ty)| {
-                let t = if *ty == "array" {
-                    json!({"type": "array", "items": {"type": "number"}})
-                } else {
-                    json!({ "type": ty })
-                };
-                ((*name).to_string(), t)
-            })
-            .collect();
-        json!({"type": "object", "title": self.schema, "properties": props}).to_string()
-    }
-}
-
-/// `/sim/truth`.
-pub const TRUTH: JsonChannel = JsonChannel {
-    topic: "/sim/truth",
-    schema: "reach.SimTruth",
-    properties: &[
-        ("t", "number"),
-        ("seq", "integer"),
-        ("position", "array"),
-        ("orientation", "array"),
-        ("tau", "number"),
-        ("theta", "number"),
-        ("rho", "number"),
-        ("features", "array"),
-        ("features_goal", "array"),
-        ("normal", "array"),
-        ("distance_m", "number"),
-    ],
-};
-/// `/servo/status`.
-pub const STATUS: JsonChannel = JsonChannel {
-    topic: "/servo/status",
-    schema: "reach.ServoStatus",
-    properties: &[
-        ("t", "number"),
-        ("seq", "integer"),
-        ("stamp_ns", "integer"),
-        ("state", "string"),
-        ("state_code", "integer"),
-        ("tau", "number"),
-        ("theta", "number"),
-        ("rho", "number"),
-        ("tau_goal", "number"),
-        ("theta_goal", "number"),
-        ("rho_goal", "number"),
-        ("features", "array"),
-        ("features_goal", "array"),
-        ("v", "array"),
-        ("w", "array"),
-        ("v_norm", "number"),
-        ("w_norm", "number"),
-        ("normal", "array"),
-        ("normal_world", "array"),
-        ("observability", "number"),
-        ("distance_m", "number"),
-        ("intrinsics", "array"),
-        ("intrinsics_std", "array"),
-        ("cond", "number"),
-        ("step_ns", "integer"),
-        ("late_ns", "integer"),
-        ("work_ns", "integer"),
-        ("work_cpu_ns", "integer"),
-        ("max_work_cpu_ns", "integer"),
-        ("max_connection_work_cpu_ns", "integer"),
-        ("counters", "object"),
-    ],
-};
-/// `/servo/command`.
-pub const COMMAND: JsonChannel = JsonChannel {
-    topic: "/servo/command",
-    schema: "reach.TwistCommand",
-    properties: &[
-        ("t", "number"),
-        ("seq", "integer"),
-        ("stamp_ns", "integer"),
-        ("source_seq", "integer"),
-        ("source_stamp_ns", "integer"),
-        ("source_robot_seq", "integer"),
-        ("v", "array"),
-        ("w", "array"),
-        ("halt", "boolean"),
-        ("valid", "boolean"),
-        ("safety_override", "boolean"),
-        ("state", "integer"),
-    ],
-};
-/// `/robot/state`.
-pub const ROBOT: JsonChannel = JsonChannel {
-    topic: "/robot/state",
-    schema: "reach.RobotState",
-    properties: &[
-        ("t", "number"),
-        ("seq", "integer"),
-        ("stamp_ns", "integer"),
-        ("sim_time_ns", "integer"),
-        ("layout_version", "integer"),
-        ("position", "array"),
-        ("orientation", "array"),
-        ("twist", "object"),
-        ("applied_command_seq", "integer"),
-    ],
-};
-/// `/sensor/stripe_meta`: the profile's header, sheet and point counts.
-pub const STRIPE_META: JsonChannel = JsonChannel {
-    topic: "/sensor/stripe_meta",
-    schema: "reach.StripeSampleHeader",
-    properties: &[
-        ("t", "number"),
-        ("seq", "integer"),
-        ("stamp_ns", "integer"),
-        ("sim_time_ns", "integer"),
-        ("layout_version", "integer"),
-        ("sheet_count", "integer"),
-        ("point_counts", "array"),
-    ],
-};
-
-/// Every JSON channel.
-pub const JSON_CHANNELS: [JsonChannel; 5] = [TRUTH, STATUS, COMMAND, ROBOT, STRIPE_META];
-
-fn to_bytes(v: &serde_json::Value) -> Vec<u8> {
-    serde_json::to_vec(v).unwrap_or_default()
-}
-
-/// `/sim/truth` JSON.
-#[must_use]
-pub fn truth_json(t: &SimTruth) -> Vec<u8> {
-    to_bytes(&json!({
-        "t": seconds(t.header.sim_time_ns), "seq": t.header.seq,
-        "position": t.camera_in_world.position_m, "orientation": t.camera_in_world.orientation_wxyz,
-        "tau": t.tau, "theta": t.features[0], "rho": t.features[1],
-        "features": &t.features[..2 * t.sheet_count as usize], "features_goal": &t.features_goal[..2 * t.sheet_count as usize],
-        "normal": t.normal_in_camera, "distance_m": t.distance_m,
-    }))
-}
-
-fn norm(v: &[f64; 3]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}
-
-/// The status counters as JSON, one field per cause.
-fn counters_json(c: &ipc_types::Counters) -> serde_json::Value {
-    json!({
-            "ticks": c.ticks, "samples_used": c.samples_used, "rejected": c.rejected_samples(),
-        "rejected_non_finite": c.rejected_non_finite, "rejected_capacity": c.rejected_capacity,
-        "rejected_backwards": c.rejected_backwards, "rejected_layout": c.rejected_layout,
-        "rejected_profile": c.rejected_profile, "stale_ticks": c.stale_ticks,
-        "deadline_misses": c.deadline_misses, "overruns": c.overruns,
-        "connection_ticks": c.connection_ticks, "halts": c.halts,
-        "rejected_repeated": c.rejected_repeated,
-        "rejected_robot_state": c.rejected_robot_state,
-        "rejected_sheet_count": c.rejected_sheet_count,
-        "rejected_track_lost": c.rejected_track_lost,
-        "rejected_line": c.rejected_line,
-        "rejected_distance": c.rejected_distance,
-        "rejected_jacobian": c.rejected_jacobian,
-        "rejected_adaptation": c.rejected_adaptation,
-        "rejected_twist": c.rejected_twist,
-        "publish_failures": c.publish_failures,
-        "loop_heap_allocations": c.loop_heap_allocations,
-        "loop_pool_allocations": c.loop_pool_allocations,
-    })
-}
-
-/// `/servo/status` JSON.
-#[must_use]
-pub fn status_json(s: &ServoStatus) -> Vec<u8> {
-    let c = &s.counters;
-    let n = (2 * s.sheet_count as usize).min(s.features.len());
-    to_bytes(&json!({
-        "t": seconds(s.header.sim_time_ns), "seq": s.header.seq, "stamp_ns": s.header.stamp_ns,
-        "state": ServoState::from_u32(s.state).name(), "state_code": s.state,
-        "tau": s.tau, "theta": s.features[0], "rho": s.features[1],
-        "tau_goal": s.tau_goal, "theta_goal": s.features_goal[0], "rho_goal": s.features_goal[1],
-        "features": &s.features[..n], "features_goal": &s.features_goal[..n],
-        "v": s.twist_in_camera.linear_m_s, "w": s.twist_in_camera.angular_rad_s,
-        "v_norm": norm(&s.twist_in_camera.linear_m_s), "w_norm": norm(&s.twist_in_camera.angular_rad_s),
-        "normal": s.normal_in_camera, "normal_world": s.normal_in_world, "observability": s.observability,
-        "distance_m": s.distance_m, "intrinsics": s.intrinsics, "intrinsics_std": s.intrinsics_std,
-        "cond": if s.cond.is_finite() { s.cond } else { -1.0 }, "step_ns": s.step_ns, "late_ns": s.late_ns,
-        "work_ns": s.work_ns, "work_cpu_ns": s.work_cpu_ns, "max_work_cpu_ns": s.max_work_cpu_ns,
-        "max_connection_work_cpu_ns": s.max_connection_work_cpu_ns,
-        "counters": counters_json(c),
-    }))
-}
-
-/// `/servo/command` JSON.
-#[must_use]
-pub fn command_json(c: &TwistCommand) -> Vec<u8> {
-    to_bytes(&json!({
-        "t": seconds(c.header.sim_time_ns), "seq": c.header.seq, "stamp_ns": c.header.stamp_ns,
-        "source_seq": c.source_seq, "source_stamp_ns": c.source_stamp_ns, "source_robot_seq": c.source_robot_seq,
-        "v": c.twist_in_camera.linear_m_s, "w": c.twist_in_camera.angular_rad_s,
-        "halt": c.is_halt(), "valid": c.flags & COMMAND_VALID != 0, "state": c.state,
-        "safety_override": c.flags & ipc_types::COMMAND_SAFETY_OVERRIDE != 0,
-    }))
-}
-
-/// `/robot/state` JSON.
-#[must_use]
-pub fn robot_json(r: &RobotState) -> Vec<u8> {
-    to_bytes(&json!({
-        "t": seconds(r.header.sim_time_ns), "seq": r.header.seq, "stamp_ns": r.header.stamp_ns,
-        "sim_time_ns": r.header.sim_time_ns, "layout_version": r.header.layout_version,
-        "position": r.camera_in_world.position_m, "orientation": r.camera_in_world.orientation_wxyz,
-        "twist": { "linear": r.twist_in_camera.linear_m_s, "angular": r.twist_in_camera.angular_rad_s },
-        "applied_command_seq": r.applied_command_seq,
-    }))
-}
-
-/// `/sensor/stripe_meta` JSON.
-#[must_use]
-pub fn stripe_meta_json(s: &StripeSample) -> Vec<u8> {
-    let counts: Vec<u32> = s.sheets.iter().map(|p| p.point_count).collect();
-    to_bytes(&json!({
-        "t": seconds(s.header.sim_time_ns), "seq": s.header.seq, "stamp_ns": s.header.stamp_ns,
-        "sim_time_ns": s.header.sim_time_ns, "layout_version": s.header.layout_version,
-        "sheet_count": s.sheet_count, "point_counts": counts,
-    }))
 }
 
 /// Bytes per point in the `/sensor/stripe` point cloud.
@@ -325,48 +82,21 @@ pub struct Projection {
 #[error("{0}")]
 pub struct DecodeError(pub String);
 
-fn field<'a>(v: &'a serde_json::Value, key: &str) -> Result<&'a serde_json::Value, DecodeError> {
-    v.get(key)
-        .ok_or_else(|| DecodeError(format!("missing `{key}`")))
-}
-fn u64_of(v: &serde_json::Value, key: &str) -> Result<u64, DecodeError> {
-    field(v, key)?
-        .as_u64()
-        .ok_or_else(|| DecodeError(format!("`{key}` is not an integer")))
-}
-fn f64s<const N: usize>(v: &serde_json::Value) -> Result<[f64; N], DecodeError> {
-    let a = v
-        .as_array()
-        .ok_or_else(|| DecodeError("not an array".into()))?;
-    let mut out = [0.0; N];
-    if a.len() != N {
-        return Err(DecodeError(format!("expected {N} numbers")));
-    }
-    for (o, x) in out.iter_mut().zip(a) {
-        // NaN and ±inf are written as null by serde_json; read them back as NaN.
-        *o = x.as_f64().unwrap_or(f64::NAN);
-    }
-    Ok(out)
-}
-
 /// Rebuilds a `StripeSample` from its meta JSON and point cloud.
 pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeError> {
     use foxglove::Decode;
-    let m: serde_json::Value =
+    let m: reach_wire::channels::StripeMeta =
         serde_json::from_slice(meta).map_err(|e| DecodeError(e.to_string()))?;
     let cloud = PointCloud::decode(cloud).map_err(|e| DecodeError(e.to_string()))?;
     let mut s = StripeSample::default();
-    s.header.seq = u64_of(&m, "seq")?;
-    s.header.stamp_ns = u64_of(&m, "stamp_ns")?;
-    s.header.sim_time_ns = u64_of(&m, "sim_time_ns")?;
-    s.header.layout_version = u64_of(&m, "layout_version")? as u32;
-    s.sheet_count = u64_of(&m, "sheet_count")? as u32;
-    let counts = field(&m, "point_counts")?
-        .as_array()
-        .ok_or_else(|| DecodeError("point_counts".into()))?;
-    for (i, c) in counts.iter().enumerate().take(MAX_SHEETS) {
+    s.header.seq = m.seq;
+    s.header.stamp_ns = m.stamp_ns;
+    s.header.sim_time_ns = m.sim_time_ns;
+    s.header.layout_version = m.layout_version;
+    s.sheet_count = m.sheet_count;
+    for (i, c) in m.point_counts.iter().enumerate().take(MAX_SHEETS) {
         s.sheets[i].sheet_id = i as u32;
-        s.sheets[i].point_count = c.as_u64().unwrap_or(0) as u32;
+        s.sheets[i].point_count = *c;
     }
     let mut filled = [0usize; MAX_SHEETS];
     for chunk in cloud.data.chunks_exact(POINT_STRIDE) {
@@ -388,23 +118,9 @@ pub fn decode_stripe(meta: &[u8], cloud: &[u8]) -> Result<StripeSample, DecodeEr
 
 /// Rebuilds a `RobotState` from its JSON.
 pub fn decode_robot(bytes: &[u8]) -> Result<RobotState, DecodeError> {
-    let v: serde_json::Value =
-        serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
-    let mut r = RobotState::default();
-    r.header.seq = u64_of(&v, "seq")?;
-    r.header.stamp_ns = u64_of(&v, "stamp_ns")?;
-    r.header.sim_time_ns = u64_of(&v, "sim_time_ns")?;
-    r.header.layout_version = v
-        .get("layout_version")
-        .and_then(serde_json::Value::as_u64)
-        .unwrap_or(u64::from(LAYOUT_VERSION)) as u32;
-    r.camera_in_world.position_m = f64s(field(&v, "position")?)?;
-    r.camera_in_world.orientation_wxyz = f64s(field(&v, "orientation")?)?;
-    let twist = field(&v, "twist")?;
-    r.twist_in_camera.linear_m_s = f64s(field(twist, "linear")?)?;
-    r.twist_in_camera.angular_rad_s = f64s(field(twist, "angular")?)?;
-    r.applied_command_seq = u64_of(&v, "applied_command_seq")?;
-    Ok(r)
+    serde_json::from_slice::<reach_wire::channels::Robot>(bytes)
+        .map(|r| r.to_state())
+        .map_err(|e| DecodeError(e.to_string()))
 }
 
 /// The parts of a recorded command replay compares.
@@ -430,24 +146,17 @@ pub struct RecordedCommand {
 
 /// Reads a recorded command.
 pub fn decode_command(bytes: &[u8]) -> Result<RecordedCommand, DecodeError> {
-    let v: serde_json::Value =
+    let c: reach_wire::channels::Command =
         serde_json::from_slice(bytes).map_err(|e| DecodeError(e.to_string()))?;
     Ok(RecordedCommand {
-        seq: u64_of(&v, "seq")?,
-        source_seq: u64_of(&v, "source_seq")?,
-        source_robot_seq: u64_of(&v, "source_robot_seq")?,
-        v: f64s(field(&v, "v")?)?,
-        w: f64s(field(&v, "w")?)?,
-        halt: field(&v, "halt")?.as_bool().unwrap_or(true),
-        safety_override: v
-            .get("safety_override")
-            .and_then(serde_json::Value::as_bool)
-            .unwrap_or(false),
-        state: v
-            .get("state")
-            .and_then(serde_json::Value::as_u64)
-            .and_then(|s| u32::try_from(s).ok())
-            .unwrap_or(0),
+        seq: c.seq,
+        source_seq: c.source_seq,
+        source_robot_seq: c.source_robot_seq,
+        v: c.v,
+        w: c.w,
+        halt: c.halt,
+        safety_override: c.safety_override,
+        state: c.state,
     })
 }
 
@@ -461,46 +170,67 @@ pub const fn halt_flag(c: &TwistCommand) -> bool {
 mod tests {
     use super::*;
 
-    /// Every field a channel writes is in its published schema, with the
-    /// schema's JSON type (a viewer plots what the schema offers).
     #[test]
-    fn every_json_message_matches_its_published_schema() {
-        let mut stripe = Box::<StripeSample>::default();
-        stripe.sheet_count = 2;
-        let mut status = ServoStatus {
-            sheet_count: 2,
-            ..ServoStatus::default()
-        };
-        status.cond = 3.0;
-        let encoded = [
-            (TRUTH, truth_json(&ipc_types::SimTruth::default())),
-            (STATUS, status_json(&status)),
-            (COMMAND, command_json(&TwistCommand::default())),
-            (ROBOT, robot_json(&RobotState::default())),
-            (STRIPE_META, stripe_meta_json(&stripe)),
-        ];
-        for (channel, bytes) in encoded {
-            let schema: serde_json::Value = serde_json::from_str(&channel.jsonschema()).unwrap();
-            let props = schema["properties"].as_object().unwrap();
-            let msg: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
-            for (key, value) in msg.as_object().unwrap() {
-                let ty =
-                    props.get(key).unwrap_or_else(|| {
-                        panic!("{}: `{key}` is not in the schema", channel.topic)
-                    })["type"]
-                        .as_str()
-                        .unwrap();
-                let ok = match ty {
-                    "number" => value.is_number(),
-                    "integer" => value.is_u64() || value.is_i64(),
-                    "string" => value.is_string(),
-                    "boolean" => value.is_boolean(),
-                    "array" => value.is_array(),
-                    "object" => value.is_object(),
-                    _ => false,
-                };
-                assert!(ok, "{}: `{key}` = {value} is not a {ty}", channel.topic);
-            }
+    fn a_stripe_sample_comes_back_from_its_meta_and_cloud() {
+        let mut s = Box::<StripeSample>::default();
+        s.header.seq = 41;
+        s.header.stamp_ns = 5_000_000_123;
+        s.header.sim_time_ns = 2_500_000_000;
+        s.header.layout_version = ipc_types::LAYOUT_VERSION;
+        s.sheet_count = 2;
+        s.sheets[0].point_count = 3;
+        s.sheets[1].point_count = 1;
+        for (i, p) in s.sheets[0].points[..3].iter_mut().enumerate() {
+            *p = StripePoint {
+                u: 10.5 + i as f32,
+                v: 200.25,
+                intensity: 0.75,
+                flags: 0,
+            };
         }
+        s.sheets[1].points[0] = StripePoint {
+            u: 320.0,
+            v: -1.5,
+            intensity: 1.0,
+            flags: 0,
+        };
+        s.sheets[1].sheet_id = 1;
+        let back = decode_stripe(&stripe_meta_json(&s), &stripe_cloud(&s)).unwrap();
+        assert_eq!(back.header, s.header);
+        assert_eq!(back.sheet_count, 2);
+        for k in 0..2 {
+            let n = s.sheets[k].point_count as usize;
+            assert_eq!(back.sheets[k].point_count as usize, n);
+            assert_eq!(back.sheets[k].points[..n], s.sheets[k].points[..n]);
+        }
+    }
+
+    #[test]
+    fn a_command_comes_back_as_replay_compares_it() {
+        let mut c = TwistCommand::default();
+        c.header.seq = 9;
+        c.source_seq = 8;
+        c.source_robot_seq = 7;
+        c.twist_in_camera.linear_m_s = [0.1, -0.2, 0.3];
+        c.twist_in_camera.angular_rad_s = [0.0, 0.5, f64::NAN];
+        c.flags = COMMAND_HALT | ipc_types::COMMAND_SAFETY_OVERRIDE;
+        c.state = 5;
+        let back = decode_command(&command_json(&c)).unwrap();
+        assert_eq!(
+            (back.seq, back.source_seq, back.source_robot_seq),
+            (9, 8, 7)
+        );
+        assert_eq!(back.v, [0.1, -0.2, 0.3]);
+        assert!(back.w[2].is_nan());
+        assert!(back.halt && back.safety_override && halt_flag(&c));
+        assert_eq!(back.state, 5);
+    }
+
+    #[test]
+    fn an_old_command_without_the_newer_fields_still_reads() {
+        let old = br#"{"seq":1,"source_seq":1,"source_robot_seq":1,"v":[0,0,0],"w":[0,0,0],"halt":false,"t":0,"stamp_ns":0,"source_stamp_ns":0}"#;
+        let c = decode_command(old).unwrap();
+        assert!(!c.safety_override);
+        assert_eq!(c.state, 0);
     }
 }

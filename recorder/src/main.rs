@@ -9,8 +9,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf};
+use reach_ipc::ipc::service;
 use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS};
-use reach_rt::ipc::service;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -61,11 +61,11 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    let args = match reach_rt::cli::parse_args::<Args>() {
+    let args = match reach_ipc::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach_rt::cli::init_logging();
+    reach_ipc::cli::init_logging();
     // MCAP chunks (megabytes, compressed and freed every second) in their
     // own mappings, so their memory goes back to the system each time
     // instead of fragmenting the heap (the soak's RSS growth).
@@ -118,7 +118,7 @@ fn replay(file: &PathBuf) -> ExitCode {
 }
 
 fn record(args: &Args) -> anyhow::Result<()> {
-    let namespace = reach_rt::ipc::namespace(args.namespace.as_deref());
+    let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
     let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<String>> {
         p.as_ref()
             .map(|p| std::fs::read_to_string(p).with_context(|| p.display().to_string()))
@@ -132,7 +132,7 @@ fn record(args: &Args) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
-    let _ = reach_rt::ipc::cleanup_dead_nodes();
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
     let live = args
         .live
         .as_deref()
@@ -165,7 +165,7 @@ fn record(args: &Args) -> anyhow::Result<()> {
         .unwrap_or_else(|_| Err(anyhow::anyhow!("the receive thread ended at start")))?;
     tracing::info!(out = %args.out.display(), namespace = %namespace, "recording");
     let throttle = args.throttle_us.map(Duration::from_micros);
-    let mut notifier = reach_rt::notify::Notifier::ready("recording");
+    let mut notifier = reach_ipc::notify::Notifier::ready("recording");
     loop {
         notifier.tick();
         match rx.recv_timeout(Duration::from_millis(100)) {
@@ -235,8 +235,8 @@ fn receive(
     spare: &crossbeam_queue::ArrayQueue<Box<StripeSample>>,
 ) -> anyhow::Result<()> {
     let ports = (|| -> anyhow::Result<_> {
-        let node = reach_rt::ipc::node("reach-rec")?;
-        let buffer = reach_rt::ipc::SUBSCRIBER_MAX_BUFFER;
+        let node = reach_ipc::ipc::node("reach-rec")?;
+        let buffer = reach_ipc::ipc::SUBSCRIBER_MAX_BUFFER;
         macro_rules! sub {
             ($t:ty, $leaf:expr, $what:literal) => {
                 service::<$t>(&node, namespace, $leaf)?

@@ -1,5 +1,7 @@
 //! The camera-laser head as the emulator builds it (method.md §2): a pinhole
-//! camera and light sheets fixed in its frame.
+//! camera and line lasers fixed in its frame, each casting a light sheet
+//! (the plane of its fan: through the laser's origin, holding its two fan
+//! directions). The stripe on a face is where the fan meets the face.
 //!
 //! Written from method.md, not taken from reach-core, so that the emulator
 //! is an independent oracle: a sign or convention error in the servo's
@@ -99,57 +101,148 @@ impl Camera {
     }
 }
 
-/// A light sheet `n_sᵀ P = z0` in the camera frame.
+/// A line laser fixed in the camera frame: its light leaves `origin` in a
+/// flat fan spanned by `central` (the ray through the middle of the fan)
+/// and `spread` (the direction the fan opens along). The light sheet is the
+/// plane of the fan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Laser {
+    /// Where the light leaves the laser, m (camera frame).
+    pub origin: Vector3<f64>,
+    /// The fan's central ray (any length).
+    pub central: Vector3<f64>,
+    /// The axis the fan opens along (any length, not along `central`).
+    pub spread: Vector3<f64>,
+}
+
+impl Laser {
+    /// A laser mounted as the paper's calibration describes it (method.md
+    /// §2), read physically: it sits on the camera's horizontal axis at the
+    /// baseline `baseline_m` from the lens, on the −x side; its central ray
+    /// leaves at the disparity angle α from the baseline, towards the
+    /// optical axis; its fan opens along the camera's vertical axis, turned
+    /// by the tilt β about the optical axis.
+    #[must_use]
+    pub fn mounted(alpha_rad: f64, beta_rad: f64, baseline_m: f64) -> Self {
+        Self {
+            origin: Vector3::new(-baseline_m, 0.0, 0.0),
+            central: Vector3::new(alpha_rad.cos(), 0.0, alpha_rad.sin()),
+            spread: Vector3::new(-beta_rad.sin(), beta_rad.cos(), 0.0),
+        }
+    }
+
+    /// The laser whose fan lies in the plane `normal · X = offset`, as a
+    /// laser mounted beside the lens is: where the plane crosses the
+    /// camera's x axis (or y axis, whichever it meets nearer the lens;
+    /// on the optical axis when it crosses neither), its central ray aimed
+    /// at the plane's crossing of the optical axis (straight ahead when it
+    /// has none), its fan opening across. `None` for a plane through the
+    /// camera centre or a zero normal.
+    #[must_use]
+    pub fn in_plane(normal: &Vector3<f64>, offset: f64) -> Option<Self> {
+        let scale = normal.norm();
+        if !(scale > 1e-12 && offset.is_finite() && offset.abs() > 1e-12 * scale) {
+            return None;
+        }
+        let origin = if normal.x.abs().max(normal.y.abs()) < 1e-9 * scale {
+            *normal * (offset / (scale * scale))
+        } else if normal.x.abs() >= normal.y.abs() {
+            Vector3::new(offset / normal.x, 0.0, 0.0)
+        } else {
+            Vector3::new(0.0, offset / normal.y, 0.0)
+        };
+        let ahead = if normal.z.abs() > 1e-9 * scale {
+            Vector3::new(0.0, 0.0, offset / normal.z) - origin
+        } else {
+            Vector3::z()
+        };
+        // Within the plane: drop any part along the normal.
+        let central = ahead - *normal * (normal.dot(&ahead) / (scale * scale));
+        let spread = normal.cross(&central);
+        (central.norm() > 1e-12 && spread.norm() > 1e-12).then_some(Self {
+            origin,
+            central,
+            spread,
+        })
+    }
+
+    /// The light sheet of this laser: the plane through `origin` that holds
+    /// both fan directions.
+    #[must_use]
+    pub fn sheet(&self) -> Sheet {
+        let n = self.central.cross(&self.spread);
+        let n = n / n.norm();
+        let offset = n.dot(&self.origin);
+        // Written with the offset positive: the camera centre on the
+        // normal's negative side.
+        let sign = if offset < 0.0 { -1.0 } else { 1.0 };
+        Sheet {
+            laser: *self,
+            normal: n * sign,
+            z0: offset * sign,
+        }
+    }
+}
+
+/// A light sheet in the camera frame: the plane `normal · X = z0` of a
+/// [`Laser`]'s fan (unit normal, `z0` the plane's distance from the camera
+/// centre).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sheet {
-    /// Plane normal n_s (not necessarily unit).
+    /// The laser that casts it.
+    pub laser: Laser,
+    /// Unit plane normal (camera frame), oriented so that `z0 > 0`.
     pub normal: Vector3<f64>,
-    /// Plane offset z0, metres.
+    /// Distance of the plane from the camera centre, m.
     pub z0: f64,
 }
 
 impl Sheet {
-    /// The line where the sheet meets the plane `nᵀX = offset` (camera
-    /// frame): a point and a direction, `None` when they are parallel.
+    /// The line the laser draws on the plane `nᵀX = offset` (camera frame):
+    /// a point (where the fan's ray that meets the plane most squarely hits
+    /// it) and a direction (the fan's direction along the plane); `None`
+    /// when the fan is parallel to the plane.
     #[must_use]
     pub fn meet(
         &self,
         plane_normal: &Vector3<f64>,
         plane_offset: f64,
     ) -> Option<(Vector3<f64>, Vector3<f64>)> {
-        let d = self.normal.cross(plane_normal);
-        if d.norm() < 1e-12 {
+        let Laser {
+            origin,
+            central,
+            spread,
+        } = self.laser;
+        let (a, b) = (plane_normal.dot(&central), plane_normal.dot(&spread));
+        // The fan direction that gains no height over the plane.
+        let along = spread * a - central * b;
+        if along.norm() < 1e-12 * central.norm() * spread.norm() * plane_normal.norm() {
             return None;
         }
-        // The point of the line nearest the origin: a combination of both normals.
-        let (n1, n2) = (self.normal, *plane_normal);
-        let (a11, a12, a22) = (n1.dot(&n1), n1.dot(&n2), n2.dot(&n2));
-        let det = a11 * a22 - a12 * a12;
-        let a = (self.z0 * a22 - plane_offset * a12) / det;
-        let b = (plane_offset * a11 - self.z0 * a12) / det;
-        Some((n1 * a + n2 * b, d))
+        // The fan direction that climbs it fastest, and where it arrives.
+        let squarely = central * a + spread * b;
+        let t = (plane_offset - plane_normal.dot(&origin)) / plane_normal.dot(&squarely);
+        Some((origin + squarely * t, along))
     }
 
-    /// Where its laser sits: the sheet's point on the camera's x (or y)
-    /// axis, as for a laser mounted beside the lens.
+    /// Where its laser sits.
     #[must_use]
     pub fn emitter(&self) -> Vector3<f64> {
-        if self.normal.x.abs() >= self.normal.y.abs() {
-            Vector3::new(self.z0 / self.normal.x, 0.0, 0.0)
-        } else {
-            Vector3::new(0.0, self.z0 / self.normal.y, 0.0)
-        }
+        self.laser.origin
     }
 
-    /// Whether a near-vertical stripe is scanned by rows (else by columns).
+    /// Whether the stripe is scanned by rows (the fan opens more along the
+    /// camera's vertical than its horizontal axis: a near-vertical stripe
+    /// each row crosses once), else by columns.
     #[must_use]
     pub fn scans_rows(&self) -> bool {
-        self.normal.x.abs() >= self.normal.y.abs()
+        self.laser.spread.y.abs() >= self.laser.spread.x.abs()
     }
 }
 
 /// A sheet in a scenario file: the plane (`normal`, `z0_m`) or the paper's
-/// calibration (`alpha_rad`, `baseline_m`, optional `beta_rad`, eq. 5). The
+/// calibration (`alpha_rad`, `baseline_m`, optional `beta_rad`), read as
+/// how the laser is mounted ([`Laser::mounted`]). The
 /// keys are those of reachd's `[[servo.sheets]]`, so one head description
 /// serves both.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -175,22 +268,31 @@ pub struct SheetSpec {
 impl SheetSpec {
     /// Validates and builds the sheet; `key` is this entry's dotted key.
     pub fn build(&self, key: &str) -> Result<Sheet, ConfigError> {
-        let sheet = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
-            (Some(n), Some(z0), None, None) => Sheet {
-                normal: Vector3::from(n),
-                z0,
-            },
+        let laser = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
+            (Some(n), Some(z0), None, None) => {
+                let n = Vector3::from(n);
+                if !(n.iter().all(|c| c.is_finite()) && n.norm() > 1e-9) {
+                    return Err(ConfigError::new(
+                        format!("{key}.normal"),
+                        "the sheet needs a finite non-zero normal",
+                    ));
+                }
+                if !(z0.is_finite() && z0 > 0.0) {
+                    return Err(ConfigError::new(
+                        format!("{key}.z0_m"),
+                        "the sheet needs a finite z0_m > 0",
+                    ));
+                }
+                Laser::in_plane(&n, z0).ok_or_else(|| {
+                    ConfigError::new(format!("{key}.normal"), "no laser casts this plane")
+                })?
+            }
             (None, None, Some(alpha), Some(y0)) => {
                 in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.57)?;
                 in_range_open_low(&format!("{key}.baseline_m"), y0, 0.0, 10.0)?;
                 let beta = self.beta_rad.unwrap_or(0.0);
                 in_range(&format!("{key}.beta_rad"), beta, -1.5, 1.5)?;
-                // Eq. 5: z = z0 + tan α (x + y tan β) with z0 = y0 tan α.
-                let t = alpha.tan();
-                Sheet {
-                    normal: Vector3::new(-t, -t * beta.tan(), 1.0),
-                    z0: y0 * t,
-                }
+                Laser::mounted(alpha, beta, y0)
             }
             _ => {
                 return Err(ConfigError::new(
@@ -199,19 +301,7 @@ impl SheetSpec {
                 ));
             }
         };
-        if !(sheet.normal.iter().all(|c| c.is_finite()) && sheet.normal.norm() > 1e-9) {
-            return Err(ConfigError::new(
-                format!("{key}.normal"),
-                "the sheet needs a finite non-zero normal",
-            ));
-        }
-        if !(sheet.z0.is_finite() && sheet.z0 > 0.0) {
-            return Err(ConfigError::new(
-                format!("{key}.z0_m"),
-                "the sheet needs a finite z0_m > 0",
-            ));
-        }
-        Ok(sheet)
+        Ok(laser.sheet())
     }
 }
 
@@ -278,19 +368,24 @@ mod tests {
     }
 
     #[test]
-    fn the_calibration_form_follows_eq_5() {
+    fn the_mounted_laser_lights_the_points_of_eq_5() {
+        // method.md §2 as written: the points with z = y0 tan α + tan α (x +
+        // y tan β) are lit, and the laser sits at the baseline on x.
+        let (alpha, beta, y0) = (0.5f64, 0.1f64, 0.06);
         let spec = SheetSpec {
-            alpha_rad: Some(0.5),
-            beta_rad: Some(0.1),
-            baseline_m: Some(0.06),
+            alpha_rad: Some(alpha),
+            beta_rad: Some(beta),
+            baseline_m: Some(y0),
             ..SheetSpec::default()
         };
         let sheet = spec.build("sheets[0]").unwrap();
-        // A point with z = z0 + tan α (x + y tan β) lies on the sheet.
-        let (x, y) = (0.03, -0.07);
-        let z = 0.06 * 0.5f64.tan() + 0.5f64.tan() * (x + y * 0.1f64.tan());
-        let residual = sheet.normal.dot(&Vector3::new(x, y, z)) - sheet.z0;
-        assert!(residual.abs() < 1e-12, "{residual}");
+        for (x, y) in [(0.03, -0.07), (-0.2, 0.4), (0.0, 0.0)] {
+            let z = y0 * alpha.tan() + alpha.tan() * (x + y * beta.tan());
+            let residual = sheet.normal.dot(&Vector3::new(x, y, z)) - sheet.z0;
+            assert!(residual.abs() < 1e-12, "({x}, {y}): {residual}");
+        }
+        assert_eq!(sheet.emitter(), Vector3::new(-y0, 0.0, 0.0));
+        assert!(sheet.scans_rows());
         let bad = SheetSpec {
             alpha_rad: Some(2.0),
             baseline_m: Some(0.06),
@@ -300,5 +395,50 @@ mod tests {
             bad.build("sheets[1]").unwrap_err().key,
             "sheets[1].alpha_rad"
         );
+    }
+
+    #[test]
+    fn a_plane_sheet_has_its_laser_beside_the_lens_aimed_at_the_axis_crossing() {
+        // The workcell's sheets: baseline 0.05 m, crossing the optical axis
+        // at 0.3 m, one beside the lens horizontally, one vertically.
+        for (normal, origin, rows) in [
+            ([-6.0, 0.0, 1.0], Vector3::new(-0.05, 0.0, 0.0), true),
+            ([0.0, -6.0, 1.0], Vector3::new(0.0, -0.05, 0.0), false),
+        ] {
+            let spec = SheetSpec {
+                normal: Some(normal),
+                z0_m: Some(0.3),
+                ..SheetSpec::default()
+            };
+            let sheet = spec.build("sheets[0]").unwrap();
+            assert!((sheet.emitter() - origin).norm() < 1e-15);
+            assert_eq!(sheet.scans_rows(), rows);
+            // The central ray reaches the optical axis at 0.3 m.
+            let l = sheet.laser;
+            let k = usize::from(l.origin.x == 0.0);
+            let t = -l.origin[k] / l.central[k];
+            let hit = l.origin + l.central * t;
+            assert!((hit - Vector3::new(0.0, 0.0, 0.3)).norm() < 1e-12, "{hit}");
+            // The plane's distance from the lens: 0.3 / |n|.
+            let n = Vector3::from(normal);
+            assert!((sheet.z0 - 0.3 / n.norm()).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn the_stripe_on_a_plane_lies_on_both_the_plane_and_the_fan() {
+        let sheet = Laser::mounted(1.2, -0.3, 0.1).sheet();
+        let face = Vector3::new(0.2, -0.1, 1.0).normalize();
+        let (p, d) = sheet.meet(&face, 0.8).unwrap();
+        for s in [-1.0, 0.0, 2.5] {
+            let x = p + d * s;
+            assert!((face.dot(&x) - 0.8).abs() < 1e-12);
+            // On the fan: in the plane of origin, central and spread.
+            let l = sheet.laser;
+            let volume = (x - l.origin).dot(&l.central.cross(&l.spread));
+            assert!(volume.abs() < 1e-12, "{volume}");
+        }
+        // A face the fan runs parallel to shows no stripe.
+        assert!(sheet.meet(&sheet.normal, 1.0).is_none());
     }
 }

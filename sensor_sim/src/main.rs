@@ -5,9 +5,9 @@
 
 use anyhow::Context;
 use clap::Parser;
-use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::{RobotState, SimTruth, StripeSample, TwistCommand, service as leaf};
-use reach_rt::ipc::{monotonic_ns, service};
+use ipc_types::{SimTruth, StripeSample, TwistCommand, service as leaf};
+use reach_ipc::ipc::{monotonic_ns, service};
+use reach_ipc::lockstep::Lockstep;
 use reach_sim::Simulator;
 use reach_sim::scenario::Scenario;
 use std::path::PathBuf;
@@ -136,11 +136,11 @@ fn load_scenario(args: &Args) -> Result<Scenario, String> {
 }
 
 fn main() -> ExitCode {
-    let args = match reach_rt::cli::parse_args::<Args>() {
+    let args = match reach_ipc::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach_rt::cli::init_logging();
+    reach_ipc::cli::init_logging();
     let scenario = match load_scenario(&args) {
         Ok(s) => s,
         Err(e) => {
@@ -181,37 +181,16 @@ fn main() -> ExitCode {
 }
 
 fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
-    let namespace = reach_rt::ipc::namespace(args.namespace.as_deref());
+    let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
-    let _ = reach_rt::ipc::cleanup_dead_nodes();
-    let node = reach_rt::ipc::node("reach-sim")?;
-    let stripe_pub = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
-        .publisher_builder()
-        .create()
-        .context("stripe publisher")?;
-    let robot_pub = service::<RobotState>(&node, &namespace, leaf::ROBOT_STATE)?
-        .publisher_builder()
-        .create()
-        .context("robot publisher")?;
-    let truth_pub = service::<SimTruth>(&node, &namespace, leaf::TRUTH)?
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
+    let ports = Lockstep::open("reach-sim", &namespace)?;
+    let truth_pub = service::<SimTruth>(ports.node(), &namespace, leaf::TRUTH)?
         .publisher_builder()
         .create()
         .context("truth publisher")?;
-    let command_sub = service::<TwistCommand>(&node, &namespace, leaf::COMMAND)?
-        .subscriber_builder()
-        .buffer_size(64)
-        .create()
-        .context("command subscriber")?;
-    let sample_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)?
-        .notifier_builder()
-        .create()
-        .context("sample_ready notifier")?;
-    let command_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)?
-        .listener_builder()
-        .create()
-        .context("command_ready listener")?;
     let mut latency = args.latency_log.clone().map(|path| LatencyLog {
         path,
         rows: Vec::with_capacity(1 << 20),
@@ -252,7 +231,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
     let lockstep_period = (args.lockstep_max_rate > 0.0)
         .then(|| Duration::from_secs_f64(1.0 / args.lockstep_max_rate));
     let mut newest_command: Option<TwistCommand> = None;
-    let mut notifier = reach_rt::notify::Notifier::ready("publishing");
+    let mut notifier = reach_ipc::notify::Notifier::ready("publishing");
 
     while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
         notifier.tick();
@@ -266,44 +245,36 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
         }
         let stalled = stall_at.is_some_and(|s| t >= s) && stall_until.is_some_and(|u| t < u);
         let stamp = monotonic_ns();
-        let seq = sim.tick() + 1;
         let frozen_now = freeze_at.is_some_and(|f| t >= f);
+        let mut seq = None;
         if frozen_now && let Some(old) = frozen.as_deref() {
             // The frozen driver republishes its last sample byte for byte.
-            let sample = stripe_pub.loan_uninit().context("loan stripe")?;
-            sample.write_payload(*old).send().context("send stripe")?;
-            let _ = sample_ready.notify();
+            ports.republish(old)?;
         } else if !stalled {
-            let mut sample = stripe_pub.loan().context("loan stripe")?;
-            sim.sample(stamp, sample.payload_mut());
-            let payload = sample.payload_mut();
-            if in_fault(t, nan_at) {
-                payload.sheets[0].points[0].u = f32::NAN;
-            }
-            if in_fault(t, empty_at) || occlusion.is_some_and(|(a, b)| t >= a && t < b) {
-                for s in &mut payload.sheets {
-                    s.point_count = 0;
+            let occluded = occlusion.is_some_and(|(a, b)| t >= a && t < b);
+            let jump = !jumped && jump_at.is_some_and(|j| t >= j);
+            jumped |= jump;
+            let render = |payload: &mut StripeSample, robot: &mut ipc_types::RobotState| {
+                sim.sample(stamp, payload);
+                if in_fault(t, nan_at) {
+                    payload.sheets[0].points[0].u = f32::NAN;
                 }
-            }
-            if in_fault(t, over_at) {
-                payload.sheets[0].point_count = ipc_types::MAX_POINTS as u32 + 7;
-            }
-            if !jumped && jump_at.is_some_and(|j| t >= j) {
-                jumped = true;
-                payload.header.sim_time_ns =
-                    payload.header.sim_time_ns.saturating_sub(1_000_000_000);
-            }
-            let mut robot = robot_pub.loan().context("loan robot state")?;
-            sim.robot_state(stamp, robot.payload_mut());
-            robot.send().context("send robot state")?;
-            // The stamp says when the sample left the sensor (after
-            // rendering): latency is measured from here.
-            sample.payload_mut().header.stamp_ns = monotonic_ns();
-            if freeze_at.is_some() {
-                frozen = Some(Box::new(*sample.payload()));
-            }
-            sample.send().context("send stripe")?;
-            let _ = sample_ready.notify();
+                if in_fault(t, empty_at) || occluded {
+                    for s in &mut payload.sheets {
+                        s.point_count = 0;
+                    }
+                }
+                if in_fault(t, over_at) {
+                    payload.sheets[0].point_count = ipc_types::MAX_POINTS as u32 + 7;
+                }
+                if jump {
+                    payload.header.sim_time_ns =
+                        payload.header.sim_time_ns.saturating_sub(1_000_000_000);
+                }
+                sim.robot_state(stamp, robot);
+            };
+            let keep = freeze_at.map(|_| frozen.get_or_insert_with(Box::default).as_mut());
+            seq = Some(ports.publish(render, keep)?);
         }
         let mut truth = truth_pub.loan().context("loan truth")?;
         sim.truth(stamp, truth.payload_mut());
@@ -311,7 +282,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
 
         if args.realtime || stalled || frozen_now {
             // The robot applies the newest command it has at its cycle.
-            let _ = command_sub.update_connections();
+            ports.update_connections();
             if let Some(c) = newest_command.take() {
                 sim.command(
                     c.twist_in_camera.linear_m_s,
@@ -326,18 +297,18 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
             // Until the next cycle, take each command the moment it is published.
             next_tick += real_period;
             loop {
-                while let Ok(Some(c)) = command_sub.receive() {
+                while let Ok(Some(c)) = ports.try_command() {
                     let received = monotonic_ns();
                     if let Some(log) = latency.as_mut() {
-                        log.record(c.payload(), received);
+                        log.record(&c, received);
                     }
-                    newest_command = Some(*c.payload());
+                    newest_command = Some(c);
                 }
                 let now = Instant::now();
                 if next_tick <= now || stop.load(Ordering::Acquire) {
                     break;
                 }
-                let _ = reach_rt::ipc::wait_for_event(&command_ready, next_tick - now);
+                let _ = ports.wait_command_ready(next_tick - now);
             }
             let now = Instant::now();
             if next_tick + real_period < now {
@@ -355,39 +326,24 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
                     next_tick = now;
                 }
             }
-            let waited = Instant::now();
             let mut warned = false;
-            let answer = loop {
-                if stop.load(Ordering::Acquire) {
-                    break None;
-                }
-                notifier.tick();
-                match command_sub.receive() {
-                    Ok(Some(c)) if c.source_seq == seq => {
-                        if let Some(log) = latency.as_mut() {
-                            log.record(c.payload(), monotonic_ns());
-                        }
-                        break Some(*c.payload());
-                    }
-                    Ok(Some(_)) => {}
-                    Ok(None) => {
-                        // Woken by the daemon's command_ready; the timeout
-                        // only bounds how late a stop is seen.
-                        let _ = reach_rt::ipc::wait_for_event(
-                            &command_ready,
-                            Duration::from_millis(20),
+            let seq = seq.context("lockstep: no sample published this frame")?;
+            let answer = ports
+                .await_answer(seq, |waited| {
+                    notifier.tick();
+                    if !warned && waited > Duration::from_secs(5) {
+                        tracing::warn!(
+                            seq,
+                            "lockstep: no command answers sample {seq} after 5 s; still waiting"
                         );
+                        warned = true;
                     }
-                    Err(e) => anyhow::bail!("receive command: {e:?}"),
-                }
-                if !warned && waited.elapsed() > Duration::from_secs(5) {
-                    tracing::warn!(
-                        seq,
-                        "lockstep: no command answers sample {seq} after 5 s; still waiting"
-                    );
-                    warned = true;
-                }
-            };
+                    !stop.load(Ordering::Acquire)
+                })
+                .context("receive command")?;
+            if let (Some(c), Some(log)) = (answer.as_ref(), latency.as_mut()) {
+                log.record(c, monotonic_ns());
+            }
             let Some(c) = answer else { break };
             sim.command(
                 c.twist_in_camera.linear_m_s,

@@ -468,115 +468,80 @@ impl Child {
     }
 }
 
-/// Publishes simulator frames (stripe sample and robot state) on a
-/// namespace, as reach-sim would, from inside a test.
+/// Publishes simulator frames on a namespace from inside a test, through
+/// the emulator's own side of the lockstep protocol
+/// ([`reach_ipc::lockstep::Lockstep`], which reach-sim runs): robot state,
+/// then the stripe sample, then `{ns}/sample_ready`.
 #[derive(Debug)]
 pub struct Feeder {
-    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-    stripe: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, StripeSample, ()>,
-    robot: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, RobotState, ()>,
+    ports: reach_ipc::lockstep::Lockstep,
 }
 
 impl Feeder {
-    /// Opens the two publishers under `namespace`.
+    /// Opens the emulator's ports under `namespace`.
     #[must_use]
     pub fn new(namespace: &str) -> Self {
-        use ipc_types::service as leaf;
-        use reach_rt::ipc::service;
-        let node = reach_rt::ipc::node("test-feeder").expect("node");
-        let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)
-            .unwrap()
-            .publisher_builder()
-            .create()
-            .unwrap();
-        let robot = service::<RobotState>(&node, namespace, leaf::ROBOT_STATE)
-            .unwrap()
-            .publisher_builder()
-            .create()
-            .unwrap();
         Self {
-            _node: node,
-            stripe,
-            robot,
+            ports: reach_ipc::lockstep::Lockstep::open("test-feeder", namespace)
+                .expect("the emulator's ports"),
         }
     }
 
-    /// Publishes the simulator's current frame, stamped now.
-    pub fn publish(&self, sim: &mut Simulator) {
-        self.publish_with(sim, |_| {});
+    /// Publishes the simulator's current frame, stamped now; returns its seq.
+    pub fn publish(&self, sim: &mut Simulator) -> u64 {
+        self.publish_with(sim, |_| {})
     }
 
     /// As [`Self::publish`], with the stripe sample edited before it is sent
     /// (fault injection).
-    pub fn publish_with(&self, sim: &mut Simulator, edit: impl FnOnce(&mut StripeSample)) {
-        let now = reach_rt::ipc::monotonic_ns();
-        let mut sample = self.stripe.loan().unwrap();
-        sim.sample(now, sample.payload_mut());
-        edit(sample.payload_mut());
-        sample.send().unwrap();
-        let mut state = self.robot.loan().unwrap();
-        sim.robot_state(now, state.payload_mut());
-        state.send().unwrap();
+    pub fn publish_with(&self, sim: &mut Simulator, edit: impl FnOnce(&mut StripeSample)) -> u64 {
+        let now = reach_ipc::ipc::monotonic_ns();
+        self.ports
+            .publish(
+                |sample, robot: &mut RobotState| {
+                    sim.sample(now, sample);
+                    edit(sample);
+                    sim.robot_state(now, robot);
+                },
+                None,
+            )
+            .expect("publish a frame")
     }
 }
 
 /// A simulated sensor and robot on a thread of the test process, in
-/// lockstep over real iceoryx2 ports as reach-sim runs it: publish frame k
-/// and notify `{ns}/sample_ready`, wait (woken by `{ns}/command_ready`) for
-/// the command answering k, apply it, advance. Stops on `stop` or when no
-/// answer comes within 10 s; returns the simulator and the frames served.
+/// lockstep over real iceoryx2 ports as reach-sim runs it (the same
+/// [`reach_ipc::lockstep::Lockstep`]): publish frame k, wait (woken by
+/// `{ns}/command_ready`) for the command answering k, apply it, advance.
+/// Stops on `stop` or when no answer comes within 10 s; returns the
+/// simulator and the frames served.
 #[must_use]
 pub fn spawn_lockstep_feeder(
     namespace: &str,
     mut sim: Simulator,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> std::thread::JoinHandle<(Simulator, u64)> {
-    use ipc_types::{TwistCommand, service as leaf};
     use std::sync::atomic::Ordering;
     let namespace = namespace.to_string();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let handle = std::thread::spawn(move || {
-        let feeder = Feeder::new(&namespace);
-        let node = reach_rt::ipc::node("test-robot").expect("node");
-        let commands = reach_rt::ipc::service::<TwistCommand>(&node, &namespace, leaf::COMMAND)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(16)
-            .create()
-            .unwrap();
-        let sample_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::SAMPLE_READY)
-            .unwrap()
-            .notifier_builder()
-            .create()
-            .unwrap();
-        let command_ready = reach_rt::ipc::event_service(&node, &namespace, leaf::COMMAND_READY)
-            .unwrap()
-            .listener_builder()
-            .create()
-            .unwrap();
+        let ports = reach_ipc::lockstep::Lockstep::open("test-feeder", &namespace)
+            .expect("the emulator's ports");
         ready_tx.send(()).unwrap();
         let mut frames = 0u64;
-        'run: while !stop.load(Ordering::Acquire) {
-            feeder.publish(&mut sim);
-            let seq = sim.tick() + 1;
-            let _ = sample_ready.notify();
+        while !stop.load(Ordering::Acquire) {
+            let now = reach_ipc::ipc::monotonic_ns();
             frames += 1;
-            let asked = std::time::Instant::now();
-            let answer = loop {
-                if stop.load(Ordering::Acquire) || asked.elapsed().as_secs() >= 10 {
-                    break 'run;
-                }
-                match commands.receive() {
-                    Ok(Some(c)) if c.source_seq == seq => break *c.payload(),
-                    Ok(Some(_)) => {}
-                    _ => {
-                        let _ = reach_rt::ipc::wait_for_event(
-                            &command_ready,
-                            std::time::Duration::from_millis(5),
-                        );
-                    }
-                }
-            };
+            let answer = ports
+                .publish_and_wait(
+                    |sample, robot: &mut RobotState| {
+                        sim.sample(now, sample);
+                        sim.robot_state(now, robot);
+                    },
+                    |waited| !stop.load(Ordering::Acquire) && waited.as_secs() < 10,
+                )
+                .expect("lockstep");
+            let Some(answer) = answer else { break };
             sim.command(
                 answer.twist_in_camera.linear_m_s,
                 answer.twist_in_camera.angular_rad_s,

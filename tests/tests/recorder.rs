@@ -381,7 +381,7 @@ fn the_foxglove_layout_plots_only_what_the_recorder_writes() {
                 .find(|c| c.topic == topic)
                 .unwrap_or_else(|| panic!("{id}: {topic} is not recorded"));
             assert!(
-                channel.properties.iter().any(|(p, _)| *p == field),
+                channel.json_schema()["properties"].get(field).is_some(),
                 "{id}: {topic} has no field {field}"
             );
             plotted += 1;

@@ -3,7 +3,7 @@
 //! 2.
 
 use reach_config::ConfigError;
-use reach_launcher::remote::ZenohSettings;
+use reach_wire::zenoh::ZenohSettings;
 use std::path::{Path, PathBuf};
 
 /// Where the installed config lives.

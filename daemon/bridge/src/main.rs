@@ -6,9 +6,12 @@ use crossbeam_queue::ArrayQueue;
 use ipc_types::{RobotState, ServoStatus, SimTruth, TwistCommand, service as leaf};
 use reach_bridge::config::BridgeConfig;
 use reach_bridge::rate::Limiter;
-use reach_launcher::control::{ControlClient, response_json};
-use reach_launcher::remote::{control_key, failure_json, request_from_json, telemetry_key};
-use reach_rt::ipc::{monotonic_ns, service};
+use reach_ipc::control::ControlClient;
+use reach_ipc::ipc::{monotonic_ns, service};
+use reach_wire::channels;
+use reach_wire::control::{
+    control_key, failure_json, request_from_json, response_json, telemetry_key,
+};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -53,11 +56,11 @@ struct Counts {
 }
 
 fn main() -> ExitCode {
-    let args = match reach_rt::cli::parse_args::<Args>() {
+    let args = match reach_ipc::cli::parse_args::<Args>() {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach_rt::cli::init_logging();
+    reach_ipc::cli::init_logging();
     let (config, source) = match BridgeConfig::load(args.config.as_deref()) {
         Ok(c) => c,
         Err(e) => {
@@ -90,7 +93,7 @@ fn main() -> ExitCode {
 }
 
 fn run(config: &BridgeConfig) -> Result<(), String> {
-    reach_rt::ipc::setup_config().map_err(|e| e.to_string())?;
+    reach_ipc::ipc::setup_config().map_err(|e| e.to_string())?;
     let stop = Arc::new(AtomicBool::new(false));
     for s in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(s, Arc::clone(&stop)).map_err(|e| e.to_string())?;
@@ -185,10 +188,10 @@ fn forward(
     counts: &Counts,
     putter: &std::thread::Thread,
 ) -> Result<(), String> {
-    let _ = reach_rt::ipc::cleanup_dead_nodes();
-    let node = reach_rt::ipc::node("reach-bridge").map_err(|e| e.to_string())?;
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
+    let node = reach_ipc::ipc::node("reach-bridge").map_err(|e| e.to_string())?;
     let ns = &config.namespace;
-    let buffer = reach_rt::ipc::SUBSCRIBER_MAX_BUFFER;
+    let buffer = reach_ipc::ipc::SUBSCRIBER_MAX_BUFFER;
     macro_rules! sub {
         ($t:ty, $leaf:expr) => {
             service::<$t>(&node, ns, $leaf)
@@ -205,7 +208,7 @@ fn forward(
     let truth = sub!(SimTruth, leaf::TRUTH);
     // Woken by reachd's relay after each status (once a tick); the timeout
     // keeps the robot's and the simulator's streams flowing without reachd.
-    let status_ready = reach_rt::ipc::event_service(&node, ns, leaf::STATUS_READY)
+    let status_ready = reach_ipc::ipc::event_service(&node, ns, leaf::STATUS_READY)
         .map_err(|e| e.to_string())?
         .listener_builder()
         .create()
@@ -217,7 +220,7 @@ fn forward(
         Limiter::new(t.robot_state.hz()),
         Limiter::new(t.truth.hz()),
     ];
-    let mut notifier = reach_rt::notify::Notifier::ready("bridging");
+    let mut notifier = reach_ipc::notify::Notifier::ready("bridging");
     tracing::info!(
         cell = %config.cell,
         namespace = %ns,
@@ -256,10 +259,10 @@ fn forward(
                 }
             };
         }
-        drain!(status, 0, reach_rec::encode::status_json);
-        drain!(command, 1, reach_rec::encode::command_json);
-        drain!(robot, 2, reach_rec::encode::robot_json);
-        drain!(truth, 3, reach_rec::encode::truth_json);
+        drain!(status, 0, channels::status_json);
+        drain!(command, 1, channels::command_json);
+        drain!(robot, 2, channels::robot_json);
+        drain!(truth, 3, channels::truth_json);
         // With every stream rate-limited, sleep until just before the next
         // one is due (the subscribers' buffers hold what comes meanwhile;
         // only the newest is wanted), then wake with the tick that brings it.
@@ -274,7 +277,7 @@ fn forward(
                 std::thread::sleep(Duration::from_nanos(early - now).min(IDLE_LIMITED));
             }
         }
-        reach_rt::ipc::wait_for_event(&status_ready, IDLE);
+        reach_ipc::ipc::wait_for_event(&status_ready, IDLE);
         let _ = status_ready.try_wait(|_| {});
     }
     notifier.stopping();
@@ -303,7 +306,7 @@ fn serve_control(
                 .unwrap_or_default();
             let doc: serde_json::Value = serde_json::from_slice(&bytes)
                 .map_err(|e| failure_json(2, &format!("the request is not JSON: {e}")))?;
-            let request = request_from_json(&doc).map_err(|e| failure_json(2, &e))?;
+            let request = request_from_json(&doc).map_err(|e| failure_json(2, &e.to_string()))?;
             if !remote && request.kind != ipc_types::ControlKind::GetStatus as u32 {
                 return Err(failure_json(
                     1,

@@ -111,7 +111,7 @@ fn connect(target: &Target) -> Result<Box<dyn Transport>, (u8, String)> {
             settings
                 .validate("--remote")
                 .map_err(|e| (2, format!("{}: {}", e.key, e.reason)))?;
-            let session = settings.open().map_err(|e| (3, e))?;
+            let session = settings.open().map_err(|e| (3, e.to_string()))?;
             Ok(Box::new(Remote {
                 session,
                 cell: cell.clone(),

@@ -140,10 +140,7 @@ pub struct Ports {
 }
 
 fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
-    IpcError {
-        what: what.to_string(),
-        detail: format!("{e:?}"),
-    }
+    IpcError::new(what, e)
 }
 
 /// Why reachd's ports could not be opened.

@@ -1,16 +1,17 @@
 //! reach-rt: what turns the method into a running daemon (architecture.md,
-//! reachd): iceoryx2 ports and services (`ipc`), the daemon config
-//! (`config`), the loop driver (`control_loop`), the helper thread that logs
-//! and talks to systemd (`helper`, `notify`), real-time settings
-//! (`realtime`) and the loop allocator (`pool_alloc`). The one crate of
-//! reach that holds `unsafe`; every block says why it is sound.
+//! reachd): the daemon config (`config`), the loop driver (`control_loop`),
+//! the helper thread that logs and talks to systemd (`helper`), real-time
+//! settings (`realtime`) and the loop allocator (`pool_alloc`). The generic
+//! iceoryx2 helpers (`ipc`, `cli`, `notify`) live in reach-ipc, which the
+//! emulator links without linking the method; they are re-exported here so
+//! the daemon's code names them as before. Every `unsafe` block says why it
+//! is sound.
 
-pub mod cli;
+pub use reach_ipc::{cli, ipc, notify};
+
 pub mod config;
 pub mod control_loop;
 pub mod helper;
-pub mod ipc;
-pub mod notify;
 pub mod pool_alloc;
 pub mod realtime;
 pub mod relay;
