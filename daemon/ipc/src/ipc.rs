@@ -145,6 +145,8 @@ pub enum IpcError {
 
 impl IpcError {
     /// A failure to create `what` (a port, or a thread serving ports).
+    // Takes the error by value, as `map_err` hands it over.
+    #[allow(clippy::needless_pass_by_value)]
     pub fn new(what: impl Into<String>, detail: impl Debug) -> Self {
         Self::Port {
             what: what.into(),
@@ -166,7 +168,7 @@ enum OpenFailure {
 }
 
 impl OpenFailure {
-    fn into_error(self, service: String, namespace: &str, detail: impl Debug) -> IpcError {
+    fn into_error(self, service: String, namespace: &str, detail: &impl Debug) -> IpcError {
         let detail = format!("{detail:?}");
         match self {
             Self::DoesNotExist => IpcError::DoesNotExist { service },
@@ -422,7 +424,7 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .max_publishers(MAX_PUBLISHERS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| pubsub_failure(&e).into_error(full, namespace, e))
+        .map_err(|e| pubsub_failure(&e).into_error(full, namespace, &e))
 }
 
 /// Clients of `{ns}/control` at once (operators' `reach ctl`, the demo, tests).
@@ -461,7 +463,7 @@ pub fn control_service(
             iceoryx2::service::builder::request_response::RequestResponseOpenOrCreateError::RequestResponseOpenError(e)
         })
     };
-    result.map_err(|e| request_response_failure(&e).into_error(full, namespace, e))
+    result.map_err(|e| request_response_failure(&e).into_error(full, namespace, &e))
 }
 
 /// Opens (or creates) the event service `{namespace}/{leaf}`.
@@ -477,7 +479,7 @@ pub fn event_service(
         .max_listeners(MAX_EVENT_PORTS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| event_failure(&e).into_error(full, namespace, e))
+        .map_err(|e| event_failure(&e).into_error(full, namespace, &e))
 }
 
 /// Waits up to `timeout` for a notification on `listener` and drains what
