@@ -1,6 +1,11 @@
 //! `Servo::step` on the workcell profile: one sheet (480 rows) and two sheets
 //! (480 rows + 640 columns). Criterion gives the median; a second pass times
 //! 100 000 single calls for p50/p99/max.
+//!
+//! With `REACH_STEP_CALLS=N` (and optionally `REACH_STEP_SHEETS=1|2`) it only
+//! runs N steps per sheet count and exits: the mode to run under
+//! `valgrind --tool=callgrind --toggle-collect='*Servo*step*'`, whose
+//! instruction counts, unlike wall time, do not depend on the machine's load.
 
 use criterion::Criterion;
 use reach_bench::{percentile, workcell_inputs};
@@ -50,7 +55,34 @@ fn percentiles() {
     }
 }
 
+/// N steps per sheet count, nothing timed (for callgrind).
+fn profile_only(calls: u64) {
+    let only = std::env::var("REACH_STEP_SHEETS").ok();
+    for sheets in [1usize, 2] {
+        if only.as_deref().is_some_and(|o| o != sheets.to_string()) {
+            continue;
+        }
+        let (mut servo, _, mut inputs) = workcell_inputs(sheets, 256);
+        for k in 0..calls {
+            let i = (k % 256) as usize;
+            inputs[i].0.header.sim_time_ns = (k + 1) * 1_000_000;
+            let (sample, robot) = &inputs[i];
+            let out = servo.step(&Inputs { sample, robot });
+            assert!(out.rejection.is_none(), "{:?}", out.rejection);
+            black_box(out);
+        }
+        println!("step/workcell/{sheets}-sheet: {calls} steps");
+    }
+}
+
 fn main() {
+    if let Some(calls) = std::env::var("REACH_STEP_CALLS")
+        .ok()
+        .and_then(|n| n.parse().ok())
+    {
+        profile_only(calls);
+        return;
+    }
     percentiles();
     let mut c = Criterion::default().configure_from_args();
     bench_step(&mut c);
