@@ -3,9 +3,9 @@
 //! the very next step; every refusal has its own reason and changes nothing.
 //! Graded by what the servo commands and by the emulator's truth.
 
-use ipc_types::{Goal, RobotState, ServoState, SimTruth, StripeSample, refusal};
+use ipc_types::{Goal, RobotState, ServoState, SimTruth, StripeSample};
 use reach_core::control::ControllerKind;
-use reach_core::servo::{Inputs, OnConverged, Output, Servo, ServoConfig};
+use reach_core::servo::{Inputs, OnConverged, Output, Refusal, Servo, ServoConfig};
 use reach_sim::Simulator;
 use reach_tests::{converged_by_truth, scenario, servo_config};
 
@@ -126,19 +126,19 @@ fn every_refusal_has_its_reason_and_changes_nothing() {
     let mut cell = Cell::new(false, OnConverged::Hold);
     let configured = cell.servo.goal();
     // No sample yet, or the loop says the sensor is stale.
-    assert_eq!(cell.servo.arm(None, true), Err(refusal::NO_SENSOR));
-    assert_eq!(cell.servo.teach(true), Err(refusal::NO_SENSOR));
+    assert_eq!(cell.servo.arm(None, true), Err(Refusal::NoSensor));
+    assert_eq!(cell.servo.teach(true), Err(Refusal::NoSensor));
     for _ in 0..10 {
         cell.step();
     }
-    assert_eq!(cell.servo.arm(None, false), Err(refusal::NO_SENSOR));
+    assert_eq!(cell.servo.arm(None, false), Err(Refusal::NoSensor));
     let far = Goal {
         distance_m: 1000.0,
         ..configured
     };
     assert_eq!(
         cell.servo.arm(Some(&far), true),
-        Err(refusal::GOAL_OUT_OF_RANGE)
+        Err(Refusal::GoalOutOfRange)
     );
     // Features no face can produce at this distance.
     let mut nonsense = configured;
@@ -146,7 +146,7 @@ fn every_refusal_has_its_reason_and_changes_nothing() {
     nonsense.features[3] = -5.0e4;
     assert_eq!(
         cell.servo.arm(Some(&nonsense), true),
-        Err(refusal::GOAL_OUT_OF_RANGE)
+        Err(Refusal::GoalOutOfRange)
     );
     let one_sheet = Goal {
         sheet_count: 1,
@@ -154,7 +154,7 @@ fn every_refusal_has_its_reason_and_changes_nothing() {
     };
     assert_eq!(
         cell.servo.arm(Some(&one_sheet), true),
-        Err(refusal::BAD_REQUEST)
+        Err(Refusal::BadRequest)
     );
     assert_eq!(cell.servo.goal(), configured, "a refusal changed the goal");
     assert!(!cell.servo.armed());
@@ -167,9 +167,9 @@ fn every_refusal_has_its_reason_and_changes_nothing() {
     };
     assert_eq!(
         cell.servo.arm(Some(&other), true),
-        Err(refusal::ALREADY_ARMED)
+        Err(Refusal::AlreadyArmed)
     );
-    assert_eq!(cell.servo.teach(true), Err(refusal::ALREADY_ARMED));
+    assert_eq!(cell.servo.teach(true), Err(Refusal::AlreadyArmed));
     assert_eq!(cell.servo.goal(), configured);
 }
 

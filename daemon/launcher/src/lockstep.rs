@@ -189,7 +189,7 @@ pub fn run_observed(
             .arm_at_ns
             .is_some_and(|at| !armed_once && t.header.sim_time_ns >= at)
         {
-            servo.arm(None, true).map_err(ipc_types::refusal::text)?;
+            servo.arm(None, true).map_err(|r| r.to_string())?;
             armed_once = true;
         }
         let begin = time_steps.then(Instant::now);

@@ -324,7 +324,7 @@ impl ControlLoop {
                         self.servo
                             .arm(goal, sensor_ok)
                             .err()
-                            .unwrap_or(refusal::NONE)
+                            .map_or(refusal::NONE, reach_core::servo::Refusal::code)
                     }
                     Some(ControlKind::Disarm) => {
                         self.servo.disarm();
@@ -332,9 +332,11 @@ impl ControlLoop {
                         self.last_output = Some(self.servo.disarmed_output());
                         refusal::NONE
                     }
-                    Some(ControlKind::Teach) => {
-                        self.servo.teach(sensor_ok).err().unwrap_or(refusal::NONE)
-                    }
+                    Some(ControlKind::Teach) => self
+                        .servo
+                        .teach(sensor_ok)
+                        .err()
+                        .map_or(refusal::NONE, reach_core::servo::Refusal::code),
                     Some(ControlKind::GetStatus) => refusal::NONE,
                     None => refusal::BAD_REQUEST,
                 }

@@ -165,8 +165,6 @@ pub struct AcquireConfig {
     pub amplitude_rad: f64,
     /// Roll frequency, Hz.
     pub rate_hz: f64,
-    /// Tilt amplitude about x and y while self-calibrating (`ekf`), radians.
-    pub tilt_amplitude_rad: f64,
 }
 
 impl AcquireConfig {
@@ -179,12 +177,6 @@ impl AcquireConfig {
             0.5,
         )?;
         in_range_open_low(&format!("{key}.rate_hz"), self.rate_hz, 0.0, 50.0)?;
-        in_range(
-            &format!("{key}.tilt_amplitude_rad"),
-            self.tilt_amplitude_rad,
-            0.0,
-            0.3,
-        )?;
         Ok(())
     }
 }
@@ -194,7 +186,6 @@ impl Default for AcquireConfig {
         Self {
             amplitude_rad: 5f64.to_radians(),
             rate_hz: 0.5,
-            tilt_amplitude_rad: 3f64.to_radians(),
         }
     }
 }

@@ -1,10 +1,12 @@
-//! Stage 4, the law (method.md §5): one type per controller, each owning
+//! Stage 6, the twist: the law (method.md §5): one type per controller, each owning
 //! its own state: the paper's quaternion law (translation along the
 //! estimated normal, rotation on the line error), classical IBVS on
 //! (θ, ρ, τ), and IBVS with a Kalman-filter interaction matrix.
 
-use super::Rejection;
 use super::config::RotationError;
+use super::measure::{Checked, Measurement};
+use super::output::FaceReady;
+use super::{Goal, Rejection};
 use crate::camera::Intrinsics;
 use crate::control::{
     CameraTwist, FEATURES, FeatureVector, IbvsVariant, Interaction, KalmanJacobian, KfConfig,
@@ -54,6 +56,17 @@ impl Model<'_> {
     }
 }
 
+/// The laws' gains, per second, and the relative damping μ of their
+/// pseudo-inverses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct LawGains {
+    /// λ_t (also IBVS's λ).
+    pub translation: f64,
+    /// λ_r.
+    pub rotation: f64,
+    pub damping: f64,
+}
+
 /// What every law sees in one step.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct LawInputs<'a> {
@@ -82,17 +95,17 @@ pub(super) struct LawInputs<'a> {
 }
 
 impl<'a> LawInputs<'a> {
-    /// Errors, features and Jacobians at the estimate (n̂, r, τ) (method.md §4–5).
+    /// Errors, features and Jacobians at the face the face stage found
+    /// (method.md §4–5).
     pub fn at(
         model: Model<'a>,
-        m: &super::measure::Measurement,
-        robot: &ipc_types::RobotState,
-        (normal_c, distance, tau): (Vector3<f64>, f64, f64),
-        servo: &super::Servo,
-        time_ns: u64,
+        m: &Measurement,
+        checked: &Checked<'_>,
+        face: &FaceReady,
+        (goal, gains): (&Goal, &LawGains),
     ) -> Result<Self, Rejection> {
         let sheets = model.sheets.len();
-        let mut line_error = m.features - servo.goal;
+        let mut line_error = m.features - goal.features;
         for s in 0..sheets {
             line_error[2 * s] = wrap_angle(line_error[2 * s]);
         }
@@ -100,29 +113,29 @@ impl<'a> LawInputs<'a> {
         error
             .fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0)
             .copy_from(&line_error);
-        error[FEATURES - 1] = tau - servo.tau_goal;
+        error[FEATURES - 1] = face.tau - goal.tau;
         let mut s_now = FeatureVector::zeros();
         s_now
             .fixed_rows_mut::<{ 2 * MAX_SHEETS }>(0)
             .copy_from(&m.features);
-        s_now[FEATURES - 1] = tau;
+        s_now[FEATURES - 1] = face.tau;
         let (j_v, j_w, at_r) = model
-            .stacked(&normal_c, distance)
+            .stacked(&face.normal_c, face.distance_m)
             .ok_or(Rejection::Jacobian)?;
-        let t = &robot.twist_in_camera;
+        let t = &checked.robot.twist_in_camera;
         Ok(Self {
             model,
-            normal_c,
-            tau,
-            tau_goal: servo.tau_goal,
-            goal_distance_m: servo.goal_distance_m,
+            normal_c: face.normal_c,
+            tau: face.tau,
+            tau_goal: goal.tau,
+            goal_distance_m: goal.distance_m,
             line_error,
             error,
             s_now,
             j_v,
             j_w,
             at_r,
-            goal_interaction: servo.goal_interaction.unwrap_or_else(Interaction::zeros),
+            goal_interaction: goal.interaction.unwrap_or_else(Interaction::zeros),
             robot_twist: Vector6::new(
                 t.linear_m_s[0],
                 t.linear_m_s[1],
@@ -131,9 +144,9 @@ impl<'a> LawInputs<'a> {
                 t.angular_rad_s[1],
                 t.angular_rad_s[2],
             ),
-            time_ns,
-            gains: servo.gains,
-            damping: servo.damping,
+            time_ns: checked.time_ns,
+            gains: (gains.translation, gains.rotation),
+            damping: gains.damping,
         })
     }
 }

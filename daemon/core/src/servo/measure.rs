@@ -1,18 +1,63 @@
-//! Stage 1, measure (method.md §2–3): check the sample and the robot state,
-//! fit each sheet's grasping-face stripe line, and turn the lines into
-//! features, normalised lines, 3D stripe directions and the mean stripe
-//! point per sheet.
+//! The measuring stages (method.md §2–3): the checked sample (counts,
+//! finiteness, time order, a usable robot pose), each sheet's fitted
+//! grasping-face stripe line, and the features under the intrinsics in use:
+//! pixel features, normalised lines, 3D stripe directions and the mean
+//! stripe point per sheet; and the face distance along a normal.
 
 use super::Rejection;
 use crate::camera::Intrinsics;
 use crate::control::LineFeatures;
 use crate::geometry::{ImageLine, quaternion_from_wxyz};
+use crate::intrinsics::model::Pose;
 use crate::profile::{LineFit, ProfileConfig, ProfileError, ProfileProcessor, all_finite};
 use crate::sheet::LightSheet;
 use ipc_types::{MAX_SHEETS, RobotState, StripeSample};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix2, UnitQuaternion, Vector3};
 
-/// What one sample shows, per sheet (first `sheet_count` entries valid).
+/// Stage 1: a sample the servo can use, with its robot state.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Checked<'a> {
+    pub sample: &'a StripeSample,
+    pub robot: &'a RobotState,
+    /// R_WC.
+    pub orientation: UnitQuaternion<f64>,
+    /// Sim time, ns and s.
+    pub time_ns: u64,
+    pub time_s: f64,
+    /// Since the last sample used, seconds (0 for the first).
+    pub dt_s: f64,
+}
+
+impl Checked<'_> {
+    /// The camera pose T_WC.
+    pub fn pose(&self) -> Pose {
+        Pose {
+            orientation: self.orientation,
+            centre: Vector3::from(self.robot.camera_in_world.position_m),
+        }
+    }
+}
+
+/// Stage 2: each sheet's fitted line (the first `sheet_count` are `Some`).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Lines {
+    pub fits: [Option<LineFit>; MAX_SHEETS],
+}
+
+impl Lines {
+    /// Each sheet's (θ, ρ) covariance (identity where none).
+    pub fn covariances(&self) -> [Matrix2<f64>; MAX_SHEETS] {
+        core::array::from_fn(|s| self.fits[s].map_or_else(Matrix2::identity, |f| f.covariance))
+    }
+
+    /// Each sheet's inlier count.
+    pub fn inliers(&self) -> [Option<usize>; MAX_SHEETS] {
+        core::array::from_fn(|s| self.fits[s].map(|f| f.inliers))
+    }
+}
+
+/// Stage 4, the features: what one sample shows under the intrinsics in
+/// use, per sheet (first `sheet_count` entries valid).
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Measurement {
     /// Pixel (θ, ρ) per sheet.
@@ -40,7 +85,7 @@ pub(super) struct Measurer {
     max_range_m: f64,
     processors: [ProfileProcessor; MAX_SHEETS],
     /// Sim time of the last sample used, ns.
-    pub last_time_ns: Option<u64>,
+    last_time_ns: Option<u64>,
 }
 
 impl Measurer {
@@ -59,13 +104,23 @@ impl Measurer {
         }
     }
 
+    /// Stripe points farther than this are ignored, metres.
+    pub const fn max_range_m(&self) -> f64 {
+        self.max_range_m
+    }
+
+    /// The head's sheets in use.
+    pub fn head(&self) -> &[LightSheet] {
+        &self.sheets[..self.sheet_count]
+    }
+
     /// Checks what the transport cannot: counts, finiteness, time order and
-    /// a usable robot pose. Returns the camera orientation R_WC.
-    pub fn check(
+    /// a usable robot pose.
+    pub fn check<'a>(
         &self,
-        sample: &StripeSample,
-        robot: &RobotState,
-    ) -> Result<UnitQuaternion<f64>, Rejection> {
+        sample: &'a StripeSample,
+        robot: &'a RobotState,
+    ) -> Result<Checked<'a>, Rejection> {
         if sample.sheet_count as usize != self.sheet_count {
             return Err(Rejection::SheetCount);
         }
@@ -89,22 +144,35 @@ impl Measurer {
             .chain(&t.linear_m_s)
             .chain(&t.angular_rad_s)
             .all(|c| c.is_finite());
-        match quaternion_from_wxyz(&pose.orientation_wxyz) {
-            Some(q) if finite => Ok(q),
-            _ => Err(Rejection::RobotState),
-        }
+        let orientation = match quaternion_from_wxyz(&pose.orientation_wxyz) {
+            Some(q) if finite => q,
+            _ => return Err(Rejection::RobotState),
+        };
+        let time_ns = sample.header.sim_time_ns;
+        Ok(Checked {
+            sample,
+            robot,
+            orientation,
+            time_ns,
+            time_s: time_ns as f64 * 1e-9,
+            dt_s: self
+                .last_time_ns
+                .map_or(0.0, |p| time_ns.saturating_sub(p) as f64 * 1e-9),
+        })
+    }
+
+    /// Marks the checked sample as used (its time is the new floor).
+    pub const fn accept(&mut self, checked: &Checked<'_>) {
+        self.last_time_ns = Some(checked.time_ns);
     }
 
     /// The grasping face's pixel line per sheet. A lost track is forgotten
     /// so the next valid profile is acquired afresh, and Halted leaves by
     /// itself when the stripe returns.
-    pub fn fit_lines(
-        &mut self,
-        sample: &StripeSample,
-    ) -> Result<[Option<LineFit>; MAX_SHEETS], Rejection> {
+    pub fn fit_lines(&mut self, checked: &Checked<'_>) -> Result<Lines, Rejection> {
         let mut fits = [None; MAX_SHEETS];
         for s in 0..self.sheet_count {
-            let profile = &sample.sheets[s];
+            let profile = &checked.sample.sheets[s];
             let points = &profile.points[..profile.point_count as usize];
             match self.processors[s].process(points) {
                 Ok(fit) => fits[s] = Some(fit),
@@ -116,16 +184,12 @@ impl Measurer {
                 }
             }
         }
-        Ok(fits)
+        Ok(Lines { fits })
     }
 
     /// Features, normalised lines, stripe directions and mean points under
     /// the intrinsics `k`.
-    pub fn measure(
-        &self,
-        fits: &[Option<LineFit>; MAX_SHEETS],
-        k: &Intrinsics,
-    ) -> Result<Measurement, Rejection> {
+    pub fn measure(&self, lines: &Lines, k: &Intrinsics) -> Result<Measurement, Rejection> {
         let mut m = Measurement {
             features: LineFeatures::zeros(),
             lines_n: [ImageLine {
@@ -138,7 +202,7 @@ impl Measurer {
         // pixel_to_normalised with the divisions taken once per sample.
         let (iu, iv) = (1.0 / k.alpha_u, 1.0 / k.alpha_v);
         for s in 0..self.sheet_count {
-            let fit = fits[s].ok_or(Rejection::Profile(ProfileError::Degenerate))?;
+            let fit = lines.fits[s].ok_or(Rejection::Profile(ProfileError::Degenerate))?;
             m.features[2 * s] = fit.line.theta;
             m.features[2 * s + 1] = fit.line.rho;
             let line_n = k.line_to_normalised(&fit.line).ok_or(Rejection::Line)?;

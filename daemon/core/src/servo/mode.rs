@@ -1,7 +1,7 @@
-//! Stage 3, the mode (method.md §3, §5, §8): Acquiring while the face
-//! normal is not observable (a roll about the optical axis, plus small
-//! tilts while self-calibrating), then Servoing, then Converged once the
-//! error has stayed inside the tolerance; the convergence bookkeeping.
+//! The mode (method.md §3, §5, §8): Acquiring while the face normal is not
+//! observable (a roll about the optical axis; the designed motion while
+//! self-calibrating), then Servoing, then Converged once the error has
+//! stayed inside the tolerance; the convergence bookkeeping.
 
 use super::config::{AcquireConfig, ToleranceConfig};
 use crate::control::{CameraTwist, LineFeatures};
@@ -31,29 +31,13 @@ impl Mode {
 }
 
 /// The excitation while the normal is not observable: a roll about the
-/// optical axis at `acquire.rate_hz`, and with `tilts` small tilts at other
-/// frequencies so the stripe sweeps the face both ways.
-pub(super) fn acquisition_twist(
-    acquire: &AcquireConfig,
-    since_s: f64,
-    now_s: f64,
-    tilts: bool,
-) -> CameraTwist {
+/// optical axis at `acquire.rate_hz`.
+pub(super) fn acquisition_twist(acquire: &AcquireConfig, since_s: f64, now_s: f64) -> CameraTwist {
     let omega = 2.0 * core::f64::consts::PI * acquire.rate_hz;
     let phase = omega * (now_s - since_s);
-    let roll = acquire.amplitude_rad * omega * phase.cos();
-    let (tilt_x, tilt_y) = if tilts {
-        let a = acquire.tilt_amplitude_rad;
-        (
-            a * 1.3 * omega * (1.3 * phase).sin(),
-            a * 0.7 * omega * (0.7 * phase).sin(),
-        )
-    } else {
-        (0.0, 0.0)
-    };
     CameraTwist {
         v: Vector3::zeros(),
-        w: Vector3::new(tilt_x, tilt_y, roll),
+        w: Vector3::new(0.0, 0.0, acquire.amplitude_rad * omega * phase.cos()),
     }
 }
 
