@@ -259,14 +259,20 @@ impl Chord {
             self.scaled_distance(p) * self.inv_len
         }
     }
+}
 
-    /// Whether `p` lies farther than `threshold` from the chord, without a division.
-    fn farther_than(&self, p: &Vector2<f64>, threshold: f64) -> bool {
-        if self.len < 1e-12 {
-            (p - self.a).norm_squared() > threshold * threshold
-        } else {
-            self.scaled_distance(p) > threshold * self.len
-        }
+/// Whether `p` lies farther than `threshold` from the chord `a`–`b` (from
+/// `a` when the chord is degenerate), with neither a square root nor a
+/// division: the outlier test runs on every point of every profile.
+fn farther_than(a: &Vector2<f64>, b: &Vector2<f64>, p: &Vector2<f64>, threshold: f64) -> bool {
+    let d = b - a;
+    let len2 = d.norm_squared();
+    let t2 = threshold * threshold;
+    if len2 < 1e-24 {
+        (p - a).norm_squared() > t2
+    } else {
+        let cross = d.x * (p.y - a.y) - d.y * (p.x - a.x);
+        cross * cross > t2 * len2
     }
 }
 
@@ -362,6 +368,19 @@ impl ProfileProcessor {
         if !all_finite(profile) {
             return Err(ProfileError::NonFinite);
         }
+        self.process_checked(profile)
+    }
+
+    /// [`Self::process`] on a profile already known to be finite and
+    /// within capacity (the servo checks every sample first).
+    pub(crate) fn process_checked(
+        &mut self,
+        profile: &[StripePoint],
+    ) -> Result<LineFit, ProfileError> {
+        self.segments.clear();
+        if profile.len() > MAX_POINTS {
+            return Err(ProfileError::OverCapacity);
+        }
         self.kept = 0;
         for p in profile {
             // Branch-free copy: write every point, advance only past valid ones.
@@ -384,9 +403,13 @@ impl ProfileProcessor {
         let n = self.kept;
         let thr = self.config.outlier_threshold_px;
         let pts = &self.points;
-        let beyond =
-            |i: usize, a: usize, b: usize| Chord::new(&pts[a], &pts[b]).farther_than(&pts[i], thr);
-        for i in 0..n {
+        let beyond = |i: usize, a: usize, b: usize| farther_than(&pts[a], &pts[b], &pts[i], thr);
+        // Inside, an outlier is off both its near and its wide chord; the
+        // wide chord is looked at only for a point off the near one.
+        for i in 2..n.saturating_sub(2) {
+            self.mask[i] = !(beyond(i, i - 1, i + 1) && beyond(i, i - 2, i + 2));
+        }
+        for i in (0..n.min(2)).chain(n.saturating_sub(2).max(2)..n) {
             let near = (i >= 1 && i + 1 < n).then(|| beyond(i, i - 1, i + 1));
             let wide = (i >= 2 && i + 2 < n).then(|| beyond(i, i - 2, i + 2));
             // At the ends, compare with the line through the next two inward points.

@@ -174,7 +174,7 @@ impl Measurer {
         for s in 0..self.sheet_count {
             let profile = &checked.sample.sheets[s];
             let points = &profile.points[..profile.point_count as usize];
-            match self.processors[s].process(points) {
+            match self.processors[s].process_checked(points) {
                 Ok(fit) => fits[s] = Some(fit),
                 Err(e) => {
                     if e == ProfileError::TrackLost {
