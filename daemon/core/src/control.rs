@@ -95,12 +95,6 @@ impl CameraTwist {
         self.v.iter().chain(self.w.iter()).all(|c| c.is_finite())
     }
 
-    /// (v, ω) as one 6-vector.
-    #[must_use]
-    pub fn stacked(&self) -> Vector6<f64> {
-        Vector6::new(self.v.x, self.v.y, self.v.z, self.w.x, self.w.y, self.w.z)
-    }
-
     /// From a stacked (v, ω).
     #[must_use]
     pub fn from_stacked(x: &Vector6<f64>) -> Self {

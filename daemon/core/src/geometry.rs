@@ -40,12 +40,6 @@ pub fn quaternion_from_wxyz(q: &[f64; 4]) -> Option<UnitQuaternion<f64>> {
     Some(UnitQuaternion::new_unchecked(raw / norm))
 }
 
-/// Wire `[w, x, y, z]` of a unit quaternion.
-#[must_use]
-pub fn quaternion_to_wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
-    [q.w, q.i, q.j, q.k]
-}
-
 /// An image line `x cos θ + y sin θ = ρ`, ρ ≥ 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImageLine {

@@ -187,12 +187,6 @@ impl Flight {
         }
     }
 
-    /// The amplitude scale in use.
-    #[must_use]
-    pub const fn scale(&self) -> f64 {
-        self.scale
-    }
-
     /// The stripe was lost (the motion carried it off the face): the twist
     /// back to the starting attitude, where it was seen, and the motion
     /// halved for when it is seen again.

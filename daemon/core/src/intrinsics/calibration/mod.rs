@@ -34,7 +34,6 @@
 //!   verdict is [`Verdict::NotIdentifiable`] and the servo does not servo on
 //!   a guess.
 
-use super::excitation::ExcitationConfig;
 use super::model::{
     Face, Information, Pose, Step, accumulate, intrinsics_bound, predict, predict_with_jacobian,
     relative_eigenvalues, residual, tangent_basis,
@@ -43,8 +42,12 @@ use crate::camera::Intrinsics;
 use crate::geometry::ImageLine;
 use crate::profile::LineFit;
 use crate::sheet::LightSheet;
-use nalgebra::{Matrix2, Matrix3x2, UnitQuaternion, Vector2, Vector3};
-use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
+use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
+
+mod config;
+mod refinement;
+pub use config::EkfConfig;
+use refinement::{Refined, Refinement};
 
 /// Lines the refinement needs before it answers (a quarter second of a
 /// two-sheet head at 1 kHz).
@@ -55,105 +58,6 @@ pub const CAPACITY: usize = 256;
 /// Starting hypotheses: 3 focal scales × (the nominal principal point and
 /// four shifts of it).
 pub const HYPOTHESES: usize = 15;
-
-/// Tuning of the self-calibration (`servo.ekf`).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EkfConfig {
-    /// Prior std of each intrinsic around the nominal value, as a fraction
-    /// of the focal length: weak, it only keeps a direction the data do not
-    /// fix yet from running away.
-    pub prior_fraction: f64,
-    /// The hypotheses' focal lengths: nominal × (1 + g)^{−1, 0, 1}.
-    pub grid_focal_fraction: f64,
-    /// The hypotheses' principal-point shifts: ± g × focal length in u0 and v0.
-    pub grid_centre_fraction: f64,
-    /// Iterations of each hypothesis solving for the face alone first.
-    pub face_iterations: usize,
-    /// No solve before this many stored lines.
-    pub min_measurements: u64,
-    /// Huber threshold on a line's normalised residual (near convergence only).
-    pub huber_k: f64,
-    /// A solution whose weighted residuals exceed this χ² per degree of
-    /// freedom is inconsistent with the noise and refused.
-    pub max_chi2_per_dof: f64,
-    /// Acquisition ends once every intrinsic's Cramér–Rao bound is below
-    /// this fraction of its value ...
-    pub converged_fraction: f64,
-    /// ... and is declared not identifiable after this long without, seconds.
-    pub max_acquire_s: f64,
-    /// The designed excitation.
-    pub excitation: ExcitationConfig,
-}
-
-impl EkfConfig {
-    /// Checks every key under `key` (e.g. `servo.ekf`).
-    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        let e = self;
-        in_range_open_low(
-            &format!("{key}.prior_fraction"),
-            e.prior_fraction,
-            0.0,
-            10.0,
-        )?;
-        in_range(
-            &format!("{key}.grid_focal_fraction"),
-            e.grid_focal_fraction,
-            0.0,
-            1.0,
-        )?;
-        in_range(
-            &format!("{key}.grid_centre_fraction"),
-            e.grid_centre_fraction,
-            0.0,
-            1.0,
-        )?;
-        count_in_range(&format!("{key}.face_iterations"), e.face_iterations, 0, 20)?;
-        count_in_range(
-            &format!("{key}.min_measurements"),
-            e.min_measurements as usize,
-            8,
-            CAPACITY,
-        )?;
-        in_range_open_low(&format!("{key}.huber_k"), e.huber_k, 0.0, 100.0)?;
-        in_range_open_low(
-            &format!("{key}.max_chi2_per_dof"),
-            e.max_chi2_per_dof,
-            0.0,
-            1e6,
-        )?;
-        in_range_open_low(
-            &format!("{key}.converged_fraction"),
-            e.converged_fraction,
-            0.0,
-            1.0,
-        )?;
-        in_range_open_low(
-            &format!("{key}.max_acquire_s"),
-            e.max_acquire_s,
-            0.0,
-            3600.0,
-        )?;
-        e.excitation.validate(&format!("{key}.excitation"))
-    }
-}
-
-impl Default for EkfConfig {
-    fn default() -> Self {
-        Self {
-            prior_fraction: 0.5,
-            grid_focal_fraction: 0.3,
-            grid_centre_fraction: 0.15,
-            face_iterations: 3,
-            min_measurements: 32,
-            huber_k: 3.0,
-            max_chi2_per_dof: 4.0,
-            converged_fraction: 1e-3,
-            max_acquire_s: 20.0,
-            excitation: ExcitationConfig::default(),
-        }
-    }
-}
 
 /// What the self-calibration concludes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -218,33 +122,6 @@ struct Hypothesis {
     live: bool,
     /// The data's information at (k, face).
     info: Information,
-}
-
-/// Every sample since the best hypothesis settled, linearised there: the
-/// stored subset finds the basin, this keeps all the information (the
-/// problem is linear to second order within the few tenths of a percent
-/// around a settled estimate; it is relinearised when the step grows).
-#[derive(Debug, Clone, Copy)]
-struct Refinement {
-    /// The point it is linearised at.
-    k: Intrinsics,
-    face: Face,
-    basis: Matrix3x2<f64>,
-    h: Information,
-    g: Step,
-    cost: f64,
-    lines: f64,
-}
-
-/// The refinement's solution: σ̂, the face, its bound and χ² per dof.
-#[derive(Debug, Clone, Copy)]
-struct Refined {
-    k: Intrinsics,
-    face: Face,
-    bound: [f64; 4],
-    chi2_per_dof: f64,
-    /// The step from the linearisation point, relative, worst intrinsic.
-    step: f64,
 }
 
 /// The accumulated normal equations of one pass.
@@ -371,72 +248,6 @@ impl SelfCalibration {
             self.len += 1;
             self.total_count += self.stride as f64;
         }
-    }
-
-    /// Adds one line to the refinement's normal equations (Huber-weighted).
-    fn refine_with(
-        &mut self,
-        pose: &Pose,
-        sheet: &LightSheet,
-        line: &ImageLine,
-        weight: &Matrix2<f64>,
-    ) {
-        let hk = self.config.huber_k;
-        let Some(r) = self.refinement.as_mut() else {
-            return;
-        };
-        let Some((predicted, row)) = predict_with_jacobian(&r.k, &r.face, &r.basis, sheet, pose)
-        else {
-            return;
-        };
-        let res = residual(line, &predicted);
-        let e2 = (res.transpose() * weight * res)[(0, 0)].max(0.0);
-        let (w, cost) = if e2 > hk * hk {
-            let e = e2.sqrt();
-            (hk / e, 2.0 * hk * e - hk * hk)
-        } else {
-            (1.0, e2)
-        };
-        accumulate(&mut r.h, &row, weight, w);
-        r.g += row.transpose() * (weight * w) * res;
-        r.cost += cost;
-        r.lines += 1.0;
-    }
-
-    /// The refinement's current solution, once its information is positive definite.
-    fn refined(&self) -> Option<Refined> {
-        let r = self
-            .refinement
-            .as_ref()
-            .filter(|r| r.lines >= REFINED_LINES)?;
-        let cov = super::model::covariance(&r.h)?;
-        let step = cov * r.g;
-        let x = r.k.to_array();
-        let k = Intrinsics::from_array(core::array::from_fn(|i| x[i] + step[i]));
-        let face = r
-            .face
-            .retract(&r.basis, Vector2::new(step[4], step[5]), step[6]);
-        let dof = (2.0 * r.lines - 7.0).max(1.0);
-        Some(Refined {
-            k,
-            face,
-            bound: intrinsics_bound(&r.h, &k),
-            chi2_per_dof: (r.cost - step.dot(&r.g)).max(0.0) / dof,
-            step: (0..4).fold(0.0, |m, i| f64::max(m, (step[i] / x[i]).abs())),
-        })
-    }
-
-    /// Starts (or restarts) the refinement at (k, face).
-    fn start_refinement(&mut self, k: Intrinsics, face: Face) {
-        self.refinement = Some(Refinement {
-            k,
-            face,
-            basis: tangent_basis(&face.normal),
-            h: Information::zeros(),
-            g: Step::zeros(),
-            cost: 0.0,
-            lines: 0.0,
-        });
     }
 
     /// Keeps every other stored sample, each now standing for twice as many.
@@ -567,25 +378,6 @@ impl SelfCalibration {
         } else if x.step > 2e-4 {
             self.relinearise(&x);
         }
-    }
-
-    /// Moves the refinement's linearisation point to its solution without
-    /// discarding anything: in the linear model g becomes g − H δ and the
-    /// cost c − 2 gᵀδ + δᵀHδ; samples from now on are linearised at the new
-    /// point. The tangent basis stays (the normal moved by milliradians).
-    fn relinearise(&mut self, x: &Refined) {
-        let Some(r) = self.refinement.as_mut() else {
-            return;
-        };
-        let Some(cov) = super::model::covariance(&r.h) else {
-            return;
-        };
-        let delta = cov * r.g;
-        r.cost =
-            (r.cost - 2.0 * r.g.dot(&delta) + (delta.transpose() * r.h * delta)[(0, 0)]).max(0.0);
-        r.g -= r.h * delta;
-        r.k = x.k;
-        r.face = x.face;
     }
 
     fn iterate_hypothesis(&mut self, i: usize) {
@@ -832,20 +624,6 @@ impl SelfCalibration {
         self.robust
     }
 
-    /// Lines in the refinement (every sample's since the best settled).
-    #[must_use]
-    pub fn refined_lines(&self) -> f64 {
-        self.refinement.map_or(0.0, |r| r.lines)
-    }
-
-    /// The best hypothesis's σ on the stored subset, its subset bound
-    /// (relative) and the subset's stride: for diagnostics.
-    #[must_use]
-    pub fn subset_estimate(&self) -> (Intrinsics, [f64; 4], u64) {
-        let h = self.best_or_seed();
-        (h.k, intrinsics_bound(&h.info, &h.k), self.stride)
-    }
-
     /// Hypotheses still being solved.
     #[must_use]
     pub fn live_hypotheses(&self) -> usize {
@@ -860,249 +638,4 @@ impl SelfCalibration {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::profile::LineFit;
-
-    #[allow(clippy::unnecessary_wraps)]
-    fn fit(line: ImageLine, cov: Matrix2<f64>) -> Option<LineFit> {
-        Some(LineFit {
-            line,
-            covariance: cov,
-            inliers: 100,
-            rms_px: 0.1,
-            first: 0,
-            last: 0,
-        })
-    }
-
-    /// The true intrinsics and a two-sheet (cross-hair) head.
-    fn cross_hair_rig() -> (Intrinsics, [LightSheet; 2]) {
-        (
-            Intrinsics {
-                alpha_u: 600.0,
-                alpha_v: 590.0,
-                u0: 322.0,
-                v0: 238.0,
-            },
-            [
-                LightSheet::crossing_axis(0.05, 0.3, false),
-                LightSheet::crossing_axis(0.05, 0.3, true),
-            ],
-        )
-    }
-
-    /// Noise-free lines from a tilting, rolling camera: every start of the
-    /// grid region converges to the truth and the verdict comes by the bound.
-    #[test]
-    fn the_multi_start_solver_recovers_thirty_percent_wrong_intrinsics() {
-        let (truth, sheets) = cross_hair_rig();
-        let nominal = Intrinsics {
-            alpha_u: 420.0,
-            alpha_v: 770.0,
-            u0: 225.0,
-            v0: 310.0,
-        };
-        let face = Face {
-            normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
-            offset: 0.25,
-        };
-        let seed = Face {
-            normal: Vector3::new(0.1, 0.0, 1.0).normalize(),
-            offset: 0.3,
-        };
-        let mut cal = SelfCalibration::new(EkfConfig::default(), &nominal, seed);
-        let cov = Matrix2::new(1e-8, 0.0, 0.0, 1e-3);
-        let mut identified_at = None;
-        for k in 0..6000 {
-            let t = f64::from(k) * 1e-3;
-            let pose = Pose {
-                orientation: UnitQuaternion::from_scaled_axis(Vector3::new(
-                    0.1 * (1.3 * t).sin(),
-                    -0.1 * (0.7 * t).sin(),
-                    0.2 * t.sin(),
-                )),
-                centre: Vector3::zeros(),
-            };
-            let fits: [Option<LineFit>; 2] = core::array::from_fn(|s| {
-                let l = predict(&truth, &face, &sheets[s], &pose).unwrap();
-                fit(l, cov)
-            });
-            cal.add_sample(&pose, &sheets, &fits);
-            cal.iterate();
-            if cal.judge(t) == Verdict::Identified {
-                identified_at = Some(t);
-                break;
-            }
-        }
-        let est = cal.intrinsics().to_array();
-        println!(
-            "σ̂ {est:?} at {identified_at:?} s, bound {:?}, χ²/dof {:.3e}, live {}, eig {:?}",
-            cal.bound(),
-            cal.chi2_per_dof(),
-            cal.live_hypotheses(),
-            cal.eigenvalues()
-        );
-        assert!(identified_at.is_some(), "identified by the bound");
-        for (e, t) in est.iter().zip(truth.to_array()) {
-            assert!((e - t).abs() / t < 1e-3, "σ̂ {est:?} vs {truth:?}");
-        }
-        assert!(cal.face().normal.angle(&face.normal) < 1e-3);
-    }
-
-    /// Box–Muller on a small LCG: a deterministic normal deviate for tests.
-    fn gauss(state: &mut u64) -> f64 {
-        let mut uniform = || {
-            *state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((*state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        };
-        let (a, b) = (uniform(), uniform());
-        (-2.0 * a.ln()).sqrt() * (2.0 * core::f64::consts::PI * b).cos()
-    }
-
-    #[test]
-    fn with_noise_the_error_is_within_a_few_bounds() {
-        let (truth, sheets) = cross_hair_rig();
-        let nominal = Intrinsics {
-            alpha_u: 780.0,
-            alpha_v: 420.0,
-            u0: 225.0,
-            v0: 310.0,
-        };
-        let face = Face {
-            normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
-            offset: 0.45,
-        };
-        let seed_face = Face {
-            normal: Vector3::new(0.1, 0.0, 1.0).normalize(),
-            offset: 0.5,
-        };
-        let (st, sr) = (1e-4_f64, 0.05_f64);
-        let cov = Matrix2::new(st * st, 0.0, 0.0, sr * sr);
-        let mut worst_ratio: f64 = 0.0;
-        for run in 0..4u64 {
-            let mut rng = 0x1234_5678 ^ run;
-            let mut cal = SelfCalibration::new(EkfConfig::default(), &nominal, seed_face);
-            let mut verdict = None;
-            for k in 0..8000 {
-                let t = f64::from(k) * 1e-3;
-                let p = 2.0 * core::f64::consts::PI * 0.25 * t;
-                let pose = Pose {
-                    orientation: UnitQuaternion::from_scaled_axis(Vector3::new(
-                        0.14 * (1.3 * p).sin(),
-                        0.14 * (0.7 * p).sin(),
-                        0.35 * p.sin(),
-                    )),
-                    centre: Vector3::zeros(),
-                };
-                let fits: [Option<LineFit>; 2] = core::array::from_fn(|s| {
-                    let mut l = predict(&truth, &face, &sheets[s], &pose).unwrap();
-                    l.theta += st * gauss(&mut rng);
-                    l.rho += sr * gauss(&mut rng);
-                    fit(l, cov)
-                });
-                cal.add_sample(&pose, &sheets, &fits);
-                cal.iterate();
-                if cal.judge(t) != Verdict::Collecting {
-                    verdict = Some((cal.verdict(), t));
-                    break;
-                }
-            }
-            let est = cal.intrinsics().to_array();
-            let bound = cal.bound();
-            let ratio = (0..4)
-                .map(|i| ((est[i] - truth.to_array()[i]) / truth.to_array()[i]).abs() / bound[i])
-                .fold(0.0, f64::max);
-            println!("run {run}: {verdict:?} σ̂ {est:?} bound {bound:?} error/bound {ratio:.2}");
-            assert_eq!(verdict.map(|v| v.0), Some(Verdict::Identified));
-            worst_ratio = worst_ratio.max(ratio);
-        }
-        assert!(worst_ratio < 4.0, "error {worst_ratio:.1} bounds");
-    }
-
-    #[test]
-    fn a_pure_roll_is_declared_not_identifiable() {
-        let truth = Intrinsics {
-            alpha_u: 600.0,
-            alpha_v: 600.0,
-            u0: 320.0,
-            v0: 240.0,
-        };
-        let sheets = [LightSheet::crossing_axis(0.05, 0.3, false)];
-        let face = Face {
-            normal: Vector3::new(0.2, -0.1, 1.0).normalize(),
-            offset: 0.25,
-        };
-        let nominal = Intrinsics {
-            alpha_u: 500.0,
-            alpha_v: 500.0,
-            ..truth
-        };
-        let config = EkfConfig {
-            max_acquire_s: 2.0,
-            ..EkfConfig::default()
-        };
-        let mut cal = SelfCalibration::new(config, &nominal, face);
-        let cov = Matrix2::new(1e-8, 0.0, 0.0, 1e-3);
-        let mut verdict = Verdict::Collecting;
-        for k in 0..2500 {
-            let t = f64::from(k) * 1e-3;
-            let pose = Pose {
-                orientation: UnitQuaternion::from_scaled_axis(Vector3::new(
-                    0.0,
-                    0.0,
-                    0.3 * t.sin(),
-                )),
-                centre: Vector3::zeros(),
-            };
-            let l = predict(&truth, &face, &sheets[0], &pose).unwrap();
-            cal.add_sample(&pose, &sheets, &[fit(l, cov)]);
-            cal.iterate();
-            verdict = cal.judge(t);
-            if verdict != Verdict::Collecting {
-                break;
-            }
-        }
-        println!("bound {:?}", cal.bound());
-        assert_eq!(verdict, Verdict::NotIdentifiable);
-        assert!(cal.bound().iter().any(|b| *b > 0.01));
-    }
-
-    #[test]
-    fn the_buffer_spans_the_whole_acquisition_and_counts_every_sample() {
-        let nominal = Intrinsics {
-            alpha_u: 600.0,
-            alpha_v: 600.0,
-            u0: 320.0,
-            v0: 240.0,
-        };
-        let face = Face {
-            normal: Vector3::z(),
-            offset: 0.3,
-        };
-        let mut cal = SelfCalibration::new(EkfConfig::default(), &nominal, face);
-        let sheets = [LightSheet::crossing_axis(0.05, 0.3, false)];
-        let line = ImageLine {
-            theta: 0.1,
-            rho: 300.0,
-        };
-        let pose = Pose {
-            orientation: UnitQuaternion::identity(),
-            centre: Vector3::zeros(),
-        };
-        for _ in 0..5000 {
-            cal.add_sample(
-                &pose,
-                &sheets,
-                &[fit(line, Matrix2::new(1e-6, 0.0, 0.0, 1e-2))],
-            );
-        }
-        let (samples, held) = cal.samples();
-        assert_eq!(samples, 5000);
-        assert!(held <= CAPACITY && held > CAPACITY / 4);
-        assert!((cal.total_count - 5000.0).abs() <= cal.stride as f64);
-        assert!(cal.lines[held - 1].tick > 4900);
-    }
-}
+mod tests;
