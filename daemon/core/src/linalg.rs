@@ -117,7 +117,15 @@ mod tests {
         let j = Matrix2x3::new(1.0, 2.0, 0.5, -0.3, 0.1, 2.0);
         let (p, cond) = damped_pinv(&j, 2, 0.0);
         assert!((j * p - nalgebra::Matrix2::identity()).norm() < 1e-12);
-        assert!(cond > 1.0 && cond.is_finite());
+        // cond = σ_max/σ_min from the 2×2 J Jᵀ's eigenvalues in closed form.
+        let g = j * j.transpose();
+        let (half_trace, det) = (0.5 * (g[(0, 0)] + g[(1, 1)]), g.determinant());
+        let root = (half_trace * half_trace - det).sqrt();
+        let expected = ((half_trace + root) / (half_trace - root)).sqrt();
+        assert!(
+            (cond - expected).abs() < 1e-9 * expected,
+            "{cond} vs {expected}"
+        );
         // Minimum norm: the solution lies in J's row space.
         let x = p * nalgebra::Vector2::new(1.0, -1.0);
         let null = j.row(0).transpose().cross(&j.row(1).transpose());
@@ -131,7 +139,9 @@ mod tests {
         assert!(cond.is_infinite());
         let j = Matrix3::new(1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let (p, cond) = damped_pinv(&j, 2, 1e-6);
-        assert!(p.iter().all(|c| c.is_finite()));
         assert!(cond.is_infinite());
+        // Rank one, J = (1, 2, 0)ᵀ e₁ᵀ: J⁺ = e₁ (1, 2, 0) / 5 by hand.
+        let expected = Matrix3::new(0.2, 0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        assert!((p - expected).norm() < 1e-9, "{p}");
     }
 }

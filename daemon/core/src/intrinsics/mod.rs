@@ -121,7 +121,14 @@ mod tests {
                     );
                 }
             }
-            assert!((lp.theta - at(&k, &line).theta).abs() < 1e-12);
+            // Points of the normalised line, taken to pixels, lie on L_p.
+            let (c, s) = (line.theta.cos(), line.theta.sin());
+            for t in [-0.4, 0.3] {
+                let (x, y) = (rho * c - t * s, rho * s + t * c);
+                let (u, v) = (k.alpha_u * x + k.u0, k.alpha_v * y + k.v0);
+                let off = u * lp.theta.cos() + v * lp.theta.sin() - lp.rho;
+                assert!(off.abs() < 1e-9, "pixel off L_p by {off}");
+            }
         }
     }
 }

@@ -224,8 +224,23 @@ mod tests {
             let p = pose(t);
             for sheet in &sheets {
                 let (line, row) = predict_with_jacobian(&k, &face, &basis, sheet, &p).unwrap();
-                let base = predict(&k, &face, sheet, &p).unwrap();
-                assert!(residual(&line, &base).norm() < 1e-12);
+                // Independently of the model: points on both the face and the
+                // sheet (camera frame), projected through K, lie on the line.
+                let n_c = p.orientation.inverse() * face.normal;
+                let r = face.offset - face.normal.dot(&p.centre);
+                let along = n_c.cross(&sheet.normal);
+                let a = nalgebra::Matrix3::from_rows(&[
+                    n_c.transpose(),
+                    sheet.normal.transpose(),
+                    along.transpose(),
+                ]);
+                let on_both = a.try_inverse().unwrap() * Vector3::new(r, sheet.z0, 0.0);
+                for t in [-0.05, 0.05] {
+                    let q = on_both + along.normalize() * t;
+                    let (u, v) = (k.alpha_u * q.x / q.z + k.u0, k.alpha_v * q.y / q.z + k.v0);
+                    let off = u * line.theta.cos() + v * line.theta.sin() - line.rho;
+                    assert!(off.abs() < 1e-6, "pixel off the predicted line by {off}");
+                }
                 for j in 0..7 {
                     let h = if j < 4 { 1e-4 } else { 1e-7 };
                     let at = |s: f64| {

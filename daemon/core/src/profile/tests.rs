@@ -62,9 +62,16 @@ fn tls_recovers_a_known_line_despite_ten_percent_outliers() {
     );
     assert!((fit.line.rho - truth.rho).abs() < 0.1, "ρ {}", fit.line.rho);
     assert!(fit.inliers >= 420, "inliers {}", fit.inliers);
-    // The covariance is consistent with 0.1 px noise over 480 rows.
+    // The covariance is consistent with 0.1 px noise over 480 rows: by
+    // hand, σθ = σ / √(N L²/12) with L = 480 / cos θ the segment's length,
+    // 3.4e-5 rad for the N ≈ 430 inliers.
     let sd_theta = fit.covariance[(0, 0)].sqrt();
-    assert!(sd_theta > 1e-6 && sd_theta < 1e-3, "σθ {sd_theta}");
+    let length = 480.0 / truth.theta.cos();
+    let expected = 0.1 / (fit.inliers as f64 * length * length / 12.0).sqrt();
+    assert!(
+        (sd_theta / expected - 1.0).abs() < 0.3,
+        "σθ {sd_theta} vs {expected}"
+    );
 }
 
 #[test]
