@@ -347,16 +347,22 @@ impl ProfileProcessor {
     /// Inlier pixels of the tracked segment of the last profile.
     pub fn tracked_points(&self) -> impl Iterator<Item = Vector2<f64>> + '_ {
         let seg = self.segments.get(self.tracked_index).copied();
-        let (first, last) = seg.map_or((1, 0), |s| (s.first, s.last));
-        let line = seg.map(|s| LineEval::new(&s.line));
+        // No segment: an empty range (the line is then never evaluated).
+        let (range, line) = seg.map_or(
+            (
+                0..0,
+                LineEval::new(&ImageLine {
+                    theta: 0.0,
+                    rho: 0.0,
+                }),
+            ),
+            |s| (s.first..s.last + 1, LineEval::new(&s.line)),
+        );
         let threshold = self.config.inlier_threshold_px;
-        (first..=last).filter_map(move |i| {
-            let p = self.points[i];
-            match line {
-                Some(l) if self.mask[i] && l.distance(&p) <= threshold => Some(p),
-                _ => None,
-            }
-        })
+        self.points[range.clone()]
+            .iter()
+            .zip(&self.mask[range])
+            .filter_map(move |(p, m)| (*m && line.distance(p) <= threshold).then_some(*p))
     }
 
     /// Processes one profile; returns the tracked face's fit.
@@ -490,11 +496,11 @@ impl ProfileProcessor {
         let mut inlier = [false; MAX_POINTS];
         let mut count = 0;
         let line = LineEval::new(&coarse.line);
-        for i in a..=b {
-            let ok =
-                self.mask[i] && line.distance(&self.points[i]) <= self.config.inlier_threshold_px;
-            inlier[i - a] = ok;
-            count += usize::from(ok);
+        let threshold = self.config.inlier_threshold_px;
+        let range = self.points[a..=b].iter().zip(&self.mask[a..=b]);
+        for ((p, m), ok) in range.zip(inlier.iter_mut()) {
+            *ok = *m && line.distance(p) <= threshold;
+            count += usize::from(*ok);
         }
         if count < self.config.min_segment_points {
             return Err(ProfileError::TooFewPoints);
