@@ -57,6 +57,10 @@ pub mod service {
     /// Request-response, operator (`reach ctl`, `reach demo`) → reachd:
     /// [`crate::ControlRequest`] answered by [`crate::ControlResponse`].
     pub const CONTROL: &str = "control";
+    /// `ControlRecord`, reachd's relay thread → reach-rec: every control
+    /// request the loop applied, with its answer and the tick it was applied
+    /// at (what replay needs to apply it again).
+    pub const CONTROL_LOG: &str = "control_log";
 }
 
 /// Longest service name [`service_name`] builds.
@@ -619,6 +623,30 @@ pub struct ControlResponse {
     pub status: ServoStatus,
 }
 
+/// One control request as reachd's loop applied it (`{ns}/control_log`):
+/// the request, the answer, and the loop's inputs to it, so that a replay
+/// applies it at the same tick and must give the same answer.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.ControlRecord.v6")]
+pub struct ControlRecord {
+    /// seq per record; stamp when applied; sim time of the last sample stepped.
+    pub header: Header,
+    /// The loop tick it was applied at, from 1: the seq of the
+    /// [`TwistCommand`] that tick published. A tick applies its requests
+    /// after receiving and before stepping on its sample.
+    pub tick: u64,
+    /// 1 when the loop judged the sensor live as it applied the request (a
+    /// recent usable sample and a robot state): Arm's and Teach's input.
+    pub sensor_live: u32,
+    /// Explicit padding, zero.
+    pub reserved: u32,
+    /// The request as received.
+    pub request: ControlRequest,
+    /// The answer sent.
+    pub response: ControlResponse,
+}
+
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
@@ -685,6 +713,7 @@ mod tests {
                 Goal::type_name(),
                 ControlRequest::type_name(),
                 ControlResponse::type_name(),
+                ControlRecord::type_name(),
             ]
         };
         for name in names {

@@ -457,6 +457,51 @@ pub const fn halt_flag(c: &TwistCommand) -> bool {
     c.flags & COMMAND_HALT != 0
 }
 
+/// `/servo/control`: one control request reachd's loop applied, its answer
+/// and the tick it was applied at (reach-rec writes it, `reach replay`
+/// applies it again). The jsonschema of [`control_json`].
+pub const CONTROL_SCHEMA: &str = r#"{"type":"object","title":"reach.ControlRecord","properties":{
+"t":{"type":"number"},"seq":{"type":"integer"},"stamp_ns":{"type":"integer"},
+"tick":{"type":"integer"},"sensor_live":{"type":"boolean"},
+"request":{"type":"object","properties":{"kind":{"type":"string"},"kind_code":{"type":"integer"},
+"layout_version":{"type":"integer"},"use_current_goal":{"type":"boolean"},
+"goal":{"type":"object","properties":{"distance_m":{"type":"number"},"tau":{"type":"number"},
+"sheet_count":{"type":"integer"},"features":{"type":"array","items":{"type":"number"}}}}}},
+"accepted":{"type":"boolean"},"refusal":{"type":"integer"},"refusal_reason":{"type":"string"},
+"armed":{"type":"boolean"},
+"goal":{"type":"object","properties":{"distance_m":{"type":"number"},"tau":{"type":"number"},
+"sheet_count":{"type":"integer"},"features":{"type":"array","items":{"type":"number"}}}}}}"#;
+
+/// `/servo/control` JSON (schema [`CONTROL_SCHEMA`]): sim time, tick, the
+/// request's kind and parameters, accepted or refused with the reason, and
+/// the goal held after it. Numbers are written exactly (replay reads them).
+#[must_use]
+pub fn control_json(r: &ipc_types::ControlRecord) -> Vec<u8> {
+    // Every feature slot, used or not: replay rebuilds the request exactly.
+    let goal = |g: &ipc_types::Goal| {
+        json!({"distance_m": g.distance_m, "tau": g.tau, "sheet_count": g.sheet_count,
+               "features": g.features})
+    };
+    let (q, a) = (&r.request, &r.response);
+    let kind = match ipc_types::ControlKind::from_u32(q.kind) {
+        Some(ipc_types::ControlKind::Arm) => "arm",
+        Some(ipc_types::ControlKind::Disarm) => "disarm",
+        Some(ipc_types::ControlKind::Teach) => "teach",
+        Some(ipc_types::ControlKind::GetStatus) => "status",
+        None => "unknown",
+    };
+    serde_json::to_vec(&json!({
+        "t": r.header.sim_time_ns as f64 * 1e-9, "seq": r.header.seq,
+        "stamp_ns": r.header.stamp_ns, "tick": r.tick, "sensor_live": r.sensor_live != 0,
+        "request": {"kind": kind, "kind_code": q.kind, "layout_version": q.layout_version,
+                    "use_current_goal": q.use_current_goal != 0, "goal": goal(&q.goal)},
+        "accepted": a.accepted != 0, "refusal": a.refusal,
+        "refusal_reason": ipc_types::refusal::text(a.refusal), "armed": a.armed != 0,
+        "goal": goal(&a.goal),
+    }))
+    .unwrap_or_default()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

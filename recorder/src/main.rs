@@ -2,13 +2,15 @@
 //! Foxglove (architecture.md, reach-rec), and replays recordings
 //! (`reach-rec replay RUN.mcap`, also reached as `reach replay`).
 //!
-//! Exit codes: 0 done, 1 replay found differing commands, 2 bad usage or an
+//! Exit codes: 0 done, 1 replay found differing commands or answers, 2 bad usage or an
 //! unreadable file, 3 a runtime failure.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::{RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf};
+use ipc_types::{
+    ControlRecord, RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf,
+};
 use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS};
 use reach_rt::ipc::service;
 use std::path::PathBuf;
@@ -98,13 +100,17 @@ fn replay(file: &PathBuf) -> ExitCode {
     match result {
         Ok(r) => {
             println!("replayed {} ticks: {} commands differ", r.ticks, r.differ);
+            println!(
+                "applied {} control requests: {} answers differ",
+                r.requests, r.answers_differ
+            );
             if r.overridden > 0 {
                 println!(
                     "({} commands were safety overrides and not compared)",
                     r.overridden
                 );
             }
-            if r.differ == 0 && r.ticks > 0 {
+            if r.matches() {
                 ExitCode::SUCCESS
             } else {
                 ExitCode::from(1)
@@ -179,6 +185,7 @@ fn record(args: &Args) -> anyhow::Result<()> {
                     Message::Command(c) => rec.command(&c)?,
                     Message::Status(s) => rec.status(&s)?,
                     Message::Truth(t) => rec.truth(&t)?,
+                    Message::Control(r) => rec.control(&r)?,
                 }
                 if let Some(t) = throttle {
                     std::thread::sleep(t);
@@ -223,6 +230,8 @@ enum Message {
     Command(TwistCommand),
     Status(ServoStatus),
     Truth(SimTruth),
+    /// Rare (an operator's request), so boxed.
+    Control(Box<ControlRecord>),
 }
 
 /// The receive thread: subscribes to every stream and queues what arrives
@@ -251,9 +260,10 @@ fn receive(
         let command = sub!(TwistCommand, leaf::COMMAND, "command");
         let status = sub!(ServoStatus, leaf::STATUS, "status");
         let truth = sub!(SimTruth, leaf::TRUTH, "truth");
-        Ok((node, stripe, robot, command, status, truth))
+        let control = sub!(ControlRecord, leaf::CONTROL_LOG, "control_log");
+        Ok((node, stripe, robot, command, status, truth, control))
     })();
-    let (_node, stripe, robot, command, status, truth) = match ports {
+    let (_node, stripe, robot, command, status, truth, control) = match ports {
         Ok(p) => {
             let _ = ready.send(Ok(()));
             p
@@ -291,6 +301,10 @@ fn receive(
         }
         while let Ok(Some(s)) = truth.receive() {
             send(Message::Truth(*s.payload()))?;
+            n += 1;
+        }
+        while let Ok(Some(s)) = control.receive() {
+            send(Message::Control(Box::new(*s.payload())))?;
             n += 1;
         }
         if stopping && n == 0 {

@@ -7,7 +7,7 @@
 use crate::encode::{self, JSON_CHANNELS, Projection};
 use foxglove::Encode;
 use foxglove::messages::{FrameTransform, PointCloud, Quaternion, SceneUpdate, Vector3};
-use ipc_types::{RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand};
+use ipc_types::{ControlRecord, RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand};
 use mcap::records::MessageHeader;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -50,12 +50,20 @@ impl StreamStats {
 }
 
 /// The streams, in the order of the services.
-pub const STREAMS: [&str; 5] = ["stripe", "robot_state", "command", "status", "truth"];
+pub const STREAMS: [&str; 6] = [
+    "stripe",
+    "robot_state",
+    "command",
+    "status",
+    "truth",
+    "control_log",
+];
 
 /// Channel ids of one open file.
 #[derive(Debug, Clone, Copy)]
 struct Channels {
     json: [u16; 5],
+    control: u16,
     cloud: u16,
     tf: u16,
     scene: u16,
@@ -84,7 +92,7 @@ pub struct Recorder {
     channels: Channels,
     info: RecordingInfo,
     /// Per stream stats, indexed like [`STREAMS`].
-    pub stats: [StreamStats; 5],
+    pub stats: [StreamStats; 6],
     last_flush: Instant,
     projection: Option<Projection>,
     scenario: Option<(reach_sim::scenario::Scenario, reach_sim::scenario::World)>,
@@ -159,12 +167,13 @@ impl Recorder {
             writer: None,
             channels: Channels {
                 json: [0; 5],
+                control: 0,
                 cloud: 0,
                 tf: 0,
                 scene: 0,
             },
             info,
-            stats: [StreamStats::default(); 5],
+            stats: [StreamStats::default(); 6],
             last_flush: Instant::now(),
             projection,
             scenario,
@@ -221,6 +230,29 @@ impl Recorder {
                 foxglove::Schema::new(c.schema, "jsonschema", c.jsonschema().into_bytes()),
             ));
         }
+        let control = {
+            let schema = w
+                .add_schema(
+                    "reach.ControlRecord",
+                    "jsonschema",
+                    encode::CONTROL_SCHEMA.as_bytes(),
+                )
+                .map_err(err)?;
+            let id = w
+                .add_channel(schema, "/servo/control", "json", &BTreeMap::new())
+                .map_err(err)?;
+            added.push((
+                id,
+                "/servo/control",
+                "json",
+                foxglove::Schema::new(
+                    "reach.ControlRecord",
+                    "jsonschema",
+                    encode::CONTROL_SCHEMA.as_bytes().to_vec(),
+                ),
+            ));
+            id
+        };
         let mut add_proto = |w: &mut mcap::Writer<BufWriter<File>>,
                              schema: Option<foxglove::Schema>,
                              topic: &'static str|
@@ -272,6 +304,7 @@ impl Recorder {
         self.writer = Some(w);
         self.channels = Channels {
             json,
+            control,
             cloud,
             tf,
             scene,
@@ -374,6 +407,18 @@ impl Recorder {
             s.header.sim_time_ns,
             s.header.stamp_ns,
             &encode::status_json(s),
+        )
+    }
+
+    /// Records a control request reachd applied, as `/servo/control`.
+    pub fn control(&mut self, r: &ControlRecord) -> anyhow::Result<()> {
+        self.stream(5, r.header.seq);
+        self.write(
+            self.channels.control,
+            r.header.seq,
+            r.header.sim_time_ns,
+            r.header.stamp_ns,
+            &encode::control_json(r),
         )
     }
 
@@ -521,7 +566,7 @@ impl Recorder {
     }
 
     /// Writes the totals and the summary; the file then reads with an indexed reader.
-    pub fn finish(mut self) -> anyhow::Result<[StreamStats; 5]> {
+    pub fn finish(mut self) -> anyhow::Result<[StreamStats; 6]> {
         self.finish_file()?;
         Ok(self.stats)
     }

@@ -4,27 +4,36 @@
 //! (bounded by a tick count): it registers its thread with the loop
 //! allocator, waits for the next tick as the configured [`Trigger`] says
 //! (an absolute deadline; a new sample or the deadline; or a busy poll), and
-//! calls [`ControlLoop::tick`]: drain both subscribers keeping the newest
-//! sample, call `Servo::step` once per new stripe sample, apply the safety
-//! rules (stale input, deadline misses), publish one `TwistCommand` (and
+//! calls [`ControlLoop::tick`], a pipeline of stages: count the deadline,
+//! receive (drain both subscribers keeping the newest sample), serve the
+//! control requests, judge the sample (repeated, foreign layout), step the
+//! servo once per new stripe sample, apply the safety rules (stale input,
+//! deadline misses), note the state change, publish one `TwistCommand` (and
 //! notify `{ns}/command_ready`) and hand one `ServoStatus` to the relay
 //! thread that publishes it (`relay`, which also brings it the control
-//! requests). It allocates nothing, takes no lock and logs nothing: events
-//! go to a bounded lock-free queue that a helper thread drains, liveness to
-//! an atomic heartbeat.
+//! requests and publishes their records). It allocates nothing, takes no
+//! lock and logs nothing: events go to a bounded lock-free queue that a
+//! helper thread drains, liveness to an atomic heartbeat.
+//!
+//! `tick` reads and writes through [`LoopPorts`], so the in-process
+//! lockstep harness (`reach_launcher::lockstep`) runs this same tick.
 
-use crate::ipc::{IpcError, event_service, monotonic_ns, service};
+mod control;
+mod driver;
+mod ports;
+mod publish;
+mod trigger;
+
+pub use control::{apply_request, response};
+pub use driver::{LoopOptions, run, sleep_until};
+pub use ports::{LoopPorts, OpenError, Ports};
+pub use trigger::{Trigger, UnknownTrigger};
+
+use crate::ipc::monotonic_ns;
 use crate::relay::Relay;
 use crossbeam_queue::ArrayQueue;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::prelude::*;
 use ipc_types::{
-    COMMAND_HALT, COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters, Header, LAYOUT_VERSION,
-    RobotState, ServoState, ServoStatus, StripeSample, Twist, TwistCommand, service as leaf,
+    Counters, LAYOUT_VERSION, RobotState, ServoState, ServoStatus, StripeSample, Twist,
 };
 use reach_core::servo::{Inputs, Output, Rejection, Servo};
 use std::sync::Arc;
@@ -82,131 +91,6 @@ pub const LOANS_PER_TICK: u64 = 1;
 /// loop a bounded, small amount of work per tick, the rest wait their turn.
 pub const MAX_CONTROL_REQUESTS_PER_TICK: usize = 2;
 
-/// What wakes the loop (`trigger` in reachd.toml).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Trigger {
-    /// A fixed-rate loop on absolute CLOCK_MONOTONIC deadlines.
-    #[default]
-    Timer,
-    /// Wake on `{ns}/sample_ready` (with the next deadline as the timeout,
-    /// so stale input still halts on time), step at once and publish.
-    Sample,
-    /// Busy-poll the stripe subscriber until a sample or the deadline: for a
-    /// core isolated for the loop.
-    Spin,
-}
-
-impl Trigger {
-    /// The config spelling.
-    #[must_use]
-    pub const fn name(self) -> &'static str {
-        match self {
-            Self::Timer => "timer",
-            Self::Sample => "sample",
-            Self::Spin => "spin",
-        }
-    }
-}
-
-impl core::str::FromStr for Trigger {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        [Self::Timer, Self::Sample, Self::Spin]
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| format!("`{s}` is not one of: timer, sample, spin"))
-    }
-}
-
-/// The loop's ports: those of its fixed peers, the sensor and the robot.
-/// `{ns}/status` and `{ns}/control`, which observers and operators join at
-/// any time, are the relay thread's (`relay`).
-#[derive(Debug)]
-pub struct Ports {
-    /// The iceoryx2 node (kept alive with the ports).
-    pub node: Node<ipc::Service>,
-    /// `{ns}/stripe`.
-    pub stripe: Subscriber<ipc::Service, StripeSample, ()>,
-    /// `{ns}/robot_state`.
-    pub robot: Subscriber<ipc::Service, RobotState, ()>,
-    /// `{ns}/command`.
-    pub command: Publisher<ipc::Service, TwistCommand, ()>,
-    /// `{ns}/sample_ready`: woken by reach-sim after each stripe publish.
-    pub sample_ready: Listener<ipc::Service>,
-    /// `{ns}/command_ready`: notified after each command publish.
-    pub command_ready: Notifier<ipc::Service>,
-}
-
-fn ipc_err(what: &str, e: impl core::fmt::Debug) -> IpcError {
-    IpcError {
-        what: what.to_string(),
-        detail: format!("{e:?}"),
-    }
-}
-
-/// Why reachd's ports could not be opened.
-#[derive(Debug, thiserror::Error)]
-pub enum OpenError {
-    /// Another controller already publishes `{ns}/command`: one controller
-    /// drives one robot, so this daemon must not start.
-    #[error(
-        "namespace `{0}` already has a controller: another reachd publishes `{0}/command` \
-         (one controller per namespace); stop it, or start this one with another --namespace"
-    )]
-    NamespaceInUse(String),
-    /// Any other iceoryx2 failure.
-    #[error(transparent)]
-    Ipc(#[from] IpcError),
-}
-
-impl Ports {
-    /// Creates the node and every port of reachd under `namespace`. The
-    /// command publisher comes first: on a namespace that already has a
-    /// controller nothing else is opened.
-    pub fn open(namespace: &str) -> Result<Self, OpenError> {
-        let node = crate::ipc::node("reachd")?;
-        let command = service::<TwistCommand>(&node, namespace, leaf::COMMAND)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| match e {
-                iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
-                    OpenError::NamespaceInUse(namespace.to_string())
-                }
-                other => OpenError::Ipc(ipc_err("command publisher", other)),
-            })?;
-        let stripe = service::<StripeSample>(&node, namespace, leaf::STRIPE)?
-            .subscriber_builder()
-            .buffer_size(8)
-            .create()
-            .map_err(|e| ipc_err("stripe subscriber", e))?;
-        let robot = service::<RobotState>(&node, namespace, leaf::ROBOT_STATE)?
-            .subscriber_builder()
-            .buffer_size(8)
-            .create()
-            .map_err(|e| ipc_err("robot_state subscriber", e))?;
-        let sample_ready = event_service(&node, namespace, leaf::SAMPLE_READY)?
-            .listener_builder()
-            .create()
-            .map_err(|e| ipc_err("sample_ready listener", e))?;
-        let command_ready = event_service(&node, namespace, leaf::COMMAND_READY)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| ipc_err("command_ready notifier", e))?;
-        let _ = command.update_connections();
-        let _ = command_ready.update_connections();
-        Ok(Self {
-            node,
-            stripe,
-            robot,
-            command,
-            sample_ready,
-            command_ready,
-        })
-    }
-}
-
 /// Values shared with the helper thread; atomics only.
 #[derive(Debug, Default)]
 pub struct Shared {
@@ -236,6 +120,24 @@ pub struct TickTiming {
     pub by_deadline: bool,
 }
 
+/// What a tick publishes: the safety stage's verdict.
+#[derive(Debug, Clone, Copy)]
+struct Decision {
+    twist: Twist,
+    halt: bool,
+    overridden: bool,
+    state: ServoState,
+}
+
+/// How the transport rules judge the newest sample.
+#[derive(Debug, Clone, Copy)]
+struct Judged {
+    /// Its seq or stamp does not advance: an old one republished.
+    repeated: bool,
+    /// Another layout in its header (or the robot state's).
+    foreign: bool,
+}
+
 /// The loop's state: the servo plus the safety bookkeeping.
 #[derive(Debug)]
 pub struct ControlLoop {
@@ -250,7 +152,7 @@ pub struct ControlLoop {
     source: (u64, u64, u64),
     counters: Counters,
     command_seq: u64,
-    status_seq: u64,
+    control_seq: u64,
     consecutive_misses: u32,
     state: ServoState,
     last_step_ns: u64,
@@ -288,7 +190,7 @@ impl ControlLoop {
             source: (0, 0, 0),
             counters: Counters::default(),
             command_seq: 0,
-            status_seq: 0,
+            control_seq: 0,
             consecutive_misses: 0,
             state: ServoState::WaitingForSensor,
             last_step_ns: 0,
@@ -304,59 +206,32 @@ impl ControlLoop {
         }
     }
 
-    /// Answers at most [`MAX_CONTROL_REQUESTS_PER_TICK`] requests of
-    /// `{ns}/control` (handed over by the relay); never waits. `now_ns`
-    /// judges whether the sensor is live.
-    fn serve_control(&mut self, now_ns: u64) {
-        use ipc_types::{ControlKind, ControlResponse, refusal};
-        for _ in 0..MAX_CONTROL_REQUESTS_PER_TICK {
-            let Some((slot, req)) = self.relay.next_request() else {
-                break;
-            };
-            let sensor_ok = self.have_robot
-                && self
-                    .last_arrival_ns
-                    .is_some_and(|t| now_ns.saturating_sub(t) <= self.stale_after_ns);
-            let code = if req.layout_version == LAYOUT_VERSION {
-                match ControlKind::from_u32(req.kind) {
-                    Some(ControlKind::Arm) => {
-                        let goal = (req.use_current_goal == 0).then_some(&req.goal);
-                        self.servo
-                            .arm(goal, sensor_ok)
-                            .err()
-                            .unwrap_or(refusal::NONE)
-                    }
-                    Some(ControlKind::Disarm) => {
-                        self.servo.disarm();
-                        // Halt at once, even before the next sample.
-                        self.last_output = Some(self.servo.disarmed_output());
-                        refusal::NONE
-                    }
-                    Some(ControlKind::Teach) => {
-                        self.servo.teach(sensor_ok).err().unwrap_or(refusal::NONE)
-                    }
-                    Some(ControlKind::GetStatus) => refusal::NONE,
-                    None => refusal::BAD_REQUEST,
-                }
-            } else {
-                refusal::BAD_REQUEST
-            };
-            let armed = self.servo.armed();
-            let response = ControlResponse {
-                layout_version: LAYOUT_VERSION,
-                accepted: u32::from(code == refusal::NONE),
-                refusal: code,
-                armed: u32::from(armed),
-                goal: self.servo.goal(),
-                status: self.last_status,
-            };
-            self.relay.answer(slot, response);
-            self.event(Event::Control {
-                kind: req.kind,
-                refusal: code,
-                armed,
-            });
-        }
+    /// A loop with its own helper queue and an [`Relay::in_process`] relay,
+    /// for a harness that plays the relay's and helper's parts itself
+    /// ([`Self::relay`], [`Self::take_event`]).
+    #[must_use]
+    pub fn in_process(servo: Servo, stale_after_s: f64, max_consecutive_misses: u32) -> Self {
+        Self::new(
+            servo,
+            stale_after_s,
+            max_consecutive_misses,
+            Arc::new(Shared::default()),
+            Arc::new(ArrayQueue::new(EVENT_QUEUE)),
+            Relay::in_process(),
+        )
+    }
+
+    /// The relay the loop meets (for an in-process harness: submit requests,
+    /// take answers, statuses and records).
+    #[must_use]
+    pub const fn relay(&self) -> &Arc<Relay> {
+        &self.relay
+    }
+
+    /// The next event for the helper thread, oldest first.
+    #[must_use]
+    pub fn take_event(&self) -> Option<Event> {
+        self.events.pop()
     }
 
     /// Records the work of the tick that just ended (wake-up to its last
@@ -383,6 +258,25 @@ impl ControlLoop {
         self.state
     }
 
+    /// The servo (read-only: its report and diagnostics).
+    #[must_use]
+    pub const fn servo(&self) -> &Servo {
+        &self.servo
+    }
+
+    /// What the servo last returned (a step, a refusal by the loop's layout
+    /// rule, or the halt of a Disarm); `None` before the first sample.
+    #[must_use]
+    pub const fn last_output(&self) -> Option<&Output> {
+        self.last_output.as_ref()
+    }
+
+    /// The status of the last tick, as handed to the relay.
+    #[must_use]
+    pub const fn last_status(&self) -> &ServoStatus {
+        &self.last_status
+    }
+
     fn event(&self, e: Event) {
         if self.events.push(e).is_err() {
             self.shared.events_dropped.fetch_add(1, Ordering::Relaxed);
@@ -390,39 +284,53 @@ impl ControlLoop {
     }
 
     /// One loop iteration. Returns the state it published.
-    pub fn tick(&mut self, ports: &Ports, timing: TickTiming) -> ServoState {
+    pub fn tick<P: LoopPorts>(&mut self, ports: &P, timing: TickTiming) -> ServoState {
+        let mut late_ns = self.count_deadline(timing);
+        // The stripe first, then the robot state: the robot side publishes
+        // its state before the sample, so a sample seen here always has the
+        // state that preceded it seen too (the other order could take a
+        // sample whose state arrives a tick later, and drop it unanswered).
+        let newest = ports.newest_stripe();
+        while let Some(robot) = ports.next_robot() {
+            self.robot = robot;
+            self.have_robot = true;
+        }
+        self.serve_control(timing.wake_ns);
+        if let Some(sample) = newest.as_deref() {
+            let judged = self.judge(sample, timing.wake_ns);
+            if self.have_robot && !judged.repeated && !judged.foreign {
+                self.step_on(sample, timing, &mut late_ns);
+            }
+        }
+        drop(newest);
+        let decision = self.safety(timing.wake_ns);
+        self.note_state(decision.state);
+        self.publish(ports, &decision, timing.wake_ns, late_ns);
+        self.shared.heartbeat.fetch_add(1, Ordering::Release);
+        decision.state
+    }
+
+    /// Counts the tick and its deadline miss; returns its lateness.
+    fn count_deadline(&mut self, timing: TickTiming) -> i64 {
         self.counters.ticks += 1;
-        let mut late_ns = timing.wake_ns as i64 - timing.deadline_ns as i64;
+        let late_ns = timing.wake_ns as i64 - timing.deadline_ns as i64;
         if timing.by_deadline && late_ns > timing.period_ns as i64 {
             self.counters.deadline_misses += 1;
             self.consecutive_misses += 1;
         } else {
             self.consecutive_misses = 0;
         }
+        late_ns
+    }
 
-        // The stripe first, then the robot state: the robot side publishes
-        // its state before the sample, so a sample seen here always has the
-        // state that preceded it seen too (the other order could take a
-        // sample whose state arrives a tick later, and drop it unanswered).
-        let mut newest = None;
-        while let Ok(Some(sample)) = ports.stripe.receive() {
-            newest = Some(sample);
-        }
-        while let Ok(Some(sample)) = ports.robot.receive() {
-            self.robot = *sample.payload();
-            self.have_robot = true;
-        }
-        self.serve_control(timing.wake_ns);
-
-        let mut twist = Twist::default();
-        let mut halt = true;
-        let mut overridden = false;
-        let state;
+    /// The transport rules: a repeated sample is counted and not stepped on;
+    /// a foreign layout is refused here, before the servo sees it, and counts
+    /// as arrived input (so it does not read as a stale sensor).
+    fn judge(&mut self, sample: &StripeSample, now_ns: u64) -> Judged {
         // A sample whose seq or stamp does not advance is an old one
         // republished (a frozen sensor): not fresh input, not stepped on.
-        let repeated = newest.as_ref().is_some_and(|s| {
-            self.last_sample
-                .is_some_and(|(seq, stamp)| s.header.seq <= seq || s.header.stamp_ns <= stamp)
+        let repeated = self.last_sample.is_some_and(|(seq, stamp)| {
+            sample.header.seq <= seq || sample.header.stamp_ns <= stamp
         });
         if repeated {
             self.counters.rejected_repeated += 1;
@@ -431,326 +339,107 @@ impl ControlLoop {
             }
         }
         // Another layout cannot open the typed services at all; a header
-        // that says otherwise is refused here, before the servo sees it.
-        let foreign = newest.as_ref().is_some_and(|s| {
-            s.header.layout_version != LAYOUT_VERSION
-                || (self.have_robot && self.robot.header.layout_version != LAYOUT_VERSION)
-        });
+        // that says otherwise is refused here.
+        let foreign = sample.header.layout_version != LAYOUT_VERSION
+            || (self.have_robot && self.robot.header.layout_version != LAYOUT_VERSION);
         if foreign && !repeated {
             Rejection::Layout.count(&mut self.counters);
             self.event(Event::Rejected(Rejection::Layout));
-            self.last_arrival_ns = Some(timing.wake_ns);
+            self.last_arrival_ns = Some(now_ns);
             self.last_output = Some(Output::refused(Rejection::Layout, *self.servo.report()));
         }
-        if let Some(sample) = newest
-            .as_ref()
-            .filter(|_| self.have_robot && !repeated && !foreign)
-        {
-            self.last_arrival_ns = Some(timing.wake_ns);
-            self.last_sample = Some((sample.header.seq, sample.header.stamp_ns));
-            if !timing.by_deadline {
-                late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
-            }
-            let start = monotonic_ns();
-            let out = self.servo.step(&Inputs {
-                sample: sample.payload(),
-                robot: &self.robot,
-            });
-            self.last_step_ns = monotonic_ns().saturating_sub(start);
-            self.source = (
-                sample.header.seq,
-                sample.header.stamp_ns,
-                self.robot.header.seq,
-            );
-            self.last_sim_time_ns = sample.header.sim_time_ns;
-            if let Some(why) = out.rejection {
-                self.event(Event::Rejected(why));
-            }
-            self.last_output = Some(out);
+        Judged { repeated, foreign }
+    }
+
+    /// `Servo::step` on a fresh sample and the robot state received with it.
+    fn step_on(&mut self, sample: &StripeSample, timing: TickTiming, late_ns: &mut i64) {
+        self.last_arrival_ns = Some(timing.wake_ns);
+        self.last_sample = Some((sample.header.seq, sample.header.stamp_ns));
+        if !timing.by_deadline {
+            *late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
         }
-        drop(newest);
-        let age = self
-            .last_arrival_ns
-            .map(|t| timing.wake_ns.saturating_sub(t));
+        let start = monotonic_ns();
+        let out = self.servo.step(&Inputs {
+            sample,
+            robot: &self.robot,
+        });
+        self.last_step_ns = monotonic_ns().saturating_sub(start);
+        self.source = (
+            sample.header.seq,
+            sample.header.stamp_ns,
+            self.robot.header.seq,
+        );
+        self.last_sim_time_ns = sample.header.sim_time_ns;
+        if let Some(why) = out.rejection {
+            self.event(Event::Rejected(why));
+        }
+        self.last_output = Some(out);
+    }
+
+    /// The safety rules over the servo's last output: stale input halts,
+    /// so do too many deadline misses in a row.
+    fn safety(&mut self, now_ns: u64) -> Decision {
+        let mut d = Decision {
+            twist: Twist::default(),
+            halt: true,
+            overridden: false,
+            state: ServoState::WaitingForSensor,
+        };
+        let age = self.last_arrival_ns.map(|t| now_ns.saturating_sub(t));
         match (age, self.last_output) {
             (Some(a), _) if a > self.stale_after_ns => {
                 self.counters.stale_ticks += 1;
-                overridden = true;
+                d.overridden = true;
                 if self.state != ServoState::Halted {
                     self.event(Event::Stale { age_ns: a });
                 }
-                state = ServoState::Halted;
+                d.state = ServoState::Halted;
             }
             (Some(_), Some(out)) => {
-                twist.linear_m_s = out.twist.v.into();
-                twist.angular_rad_s = out.twist.w.into();
-                halt = out.halt;
-                state = out.state;
+                d.twist.linear_m_s = out.twist.v.into();
+                d.twist.angular_rad_s = out.twist.w.into();
+                d.halt = out.halt;
+                d.state = out.state;
             }
-            _ => state = ServoState::WaitingForSensor,
+            _ => {}
         }
-        let state = if self.consecutive_misses >= self.max_consecutive_misses {
+        if self.consecutive_misses >= self.max_consecutive_misses {
             if self.consecutive_misses == self.max_consecutive_misses {
                 self.event(Event::MissedDeadlines {
                     count: self.consecutive_misses,
                 });
             }
-            twist = Twist::default();
-            halt = true;
-            overridden = true;
-            ServoState::Halted
-        } else {
-            state
-        };
+            d = Decision {
+                twist: Twist::default(),
+                halt: true,
+                overridden: true,
+                state: ServoState::Halted,
+            };
+        }
+        d
+    }
+
+    /// Counts halts and reports a change of state.
+    fn note_state(&mut self, state: ServoState) {
         if state == ServoState::Halted && self.state != ServoState::Halted {
             self.counters.halts += 1;
         }
-        if state != self.state {
-            self.event(Event::State {
-                from: self.state,
-                to: state,
+        if state == self.state {
+            return;
+        }
+        self.event(Event::State {
+            from: self.state,
+            to: state,
+        });
+        if state == ServoState::NotIdentifiable
+            && let Some(out) = self.last_output
+        {
+            let (std, k) = (out.report.intrinsics_std, out.report.intrinsics);
+            self.event(Event::NotIdentifiable {
+                bound: core::array::from_fn(|i| std[i] / k[i].abs().max(1e-12)),
             });
-            if state == ServoState::NotIdentifiable
-                && let Some(out) = self.last_output
-            {
-                let (std, k) = (out.report.intrinsics_std, out.report.intrinsics);
-                self.event(Event::NotIdentifiable {
-                    bound: core::array::from_fn(|i| std[i] / k[i].abs().max(1e-12)),
-                });
-            }
-            self.state = state;
-            self.shared.state.store(state as u32, Ordering::Relaxed);
         }
-        self.publish(
-            ports,
-            twist,
-            halt,
-            overridden,
-            state,
-            timing.wake_ns,
-            late_ns,
-        );
-        self.shared.heartbeat.fetch_add(1, Ordering::Release);
-        state
+        self.state = state;
+        self.shared.state.store(state as u32, Ordering::Relaxed);
     }
-
-    fn publish(
-        &mut self,
-        ports: &Ports,
-        twist: Twist,
-        halt: bool,
-        overridden: bool,
-        state: ServoState,
-        now_ns: u64,
-        late_ns: i64,
-    ) {
-        self.command_seq += 1;
-        let command = TwistCommand {
-            // Stamped as it leaves: the robot side measures transport from here.
-            header: Header::new(self.command_seq, monotonic_ns(), self.last_sim_time_ns),
-            source_seq: self.source.0,
-            source_stamp_ns: self.source.1,
-            source_robot_seq: self.source.2,
-            twist_in_camera: if halt { Twist::default() } else { twist },
-            flags: if halt { COMMAND_HALT } else { COMMAND_VALID }
-                | if overridden {
-                    COMMAND_SAFETY_OVERRIDE
-                } else {
-                    0
-                },
-            state: state as u32,
-        };
-        let sent = ports
-            .command
-            .loan_uninit()
-            .map(|s| s.write_payload(command))
-            .map(iceoryx2::sample_mut::SampleMut::send);
-        if matches!(sent, Ok(Ok(_))) {
-            // A listener that is gone or full is not the loop's problem.
-            let _ = ports.command_ready.notify();
-        } else {
-            self.counters.publish_failures += 1;
-            self.event(Event::PublishFailed);
-        }
-        self.status_seq += 1;
-        let mut status = ServoStatus {
-            header: Header::new(self.status_seq, now_ns, self.last_sim_time_ns),
-            ..ServoStatus::default()
-        };
-        if let Some(out) = &self.last_output {
-            out.write_status(&mut status);
-        } else {
-            let report = self.servo.report();
-            status.sheet_count = report.sheets as u32;
-            status
-                .features_goal
-                .copy_from_slice(report.features_goal.as_slice());
-            status.tau_goal = report.tau_goal;
-            status.intrinsics = report.intrinsics;
-        }
-        status.state = state as u32;
-        status.twist_in_camera = command.twist_in_camera;
-        status.step_ns = self.last_step_ns;
-        status.late_ns = late_ns;
-        status.work_ns = self.last_work_ns;
-        status.work_cpu_ns = self.last_work_cpu_ns;
-        status.max_work_cpu_ns = self.max_work_cpu_ns;
-        status.max_connection_work_cpu_ns = self.max_connection_work_cpu_ns;
-        // The servo counts what it judges; the loop what the transport
-        // shows (layout, repeats) and its own timing.
-        let (statuses_dropped, relay_failures) = self.relay.failures();
-        let l = &self.counters;
-        status.counters = Counters {
-            ticks: l.ticks,
-            stale_ticks: l.stale_ticks,
-            deadline_misses: l.deadline_misses,
-            halts: l.halts,
-            overruns: l.overruns,
-            connection_ticks: l.connection_ticks,
-            publish_failures: l.publish_failures + statuses_dropped + relay_failures,
-            rejected_layout: l.rejected_layout,
-            rejected_repeated: l.rejected_repeated,
-            loop_heap_allocations: crate::pool_alloc::heap_allocations_in_loop(),
-            loop_pool_allocations: crate::pool_alloc::pool_allocations(),
-            ..*self.servo.counters()
-        };
-        self.last_status = status;
-        self.relay.push_status(status);
-    }
-
-    /// The stop path: one zero twist with the halt flag.
-    pub fn publish_final_halt(&mut self, ports: &Ports) {
-        let now = monotonic_ns();
-        self.publish(
-            ports,
-            Twist::default(),
-            true,
-            true,
-            ServoState::Halted,
-            now,
-            0,
-        );
-    }
-}
-
-/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so it never drifts).
-pub fn sleep_until(deadline_ns: u64) {
-    let ts = rustix::time::Timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as i64,
-        tv_nsec: (deadline_ns % 1_000_000_000) as i64,
-    };
-    while let Err(e) =
-        rustix::thread::clock_nanosleep_absolute(rustix::thread::ClockId::Monotonic, &ts)
-    {
-        if e != rustix::io::Errno::INTR {
-            break;
-        }
-    }
-}
-
-/// How [`run`] drives the loop.
-#[derive(Debug, Clone, Copy)]
-pub struct LoopOptions {
-    /// The tick period (the deadline spacing in every trigger mode), ns.
-    pub period_ns: u64,
-    /// What wakes the loop.
-    pub trigger: Trigger,
-    /// Return after this many ticks (tests and benches); `None`: until stop.
-    pub max_ticks: Option<u64>,
-    /// Test hook: stall the loop (heartbeat stops) after this many ticks,
-    /// still honouring stop.
-    pub freeze_after_ticks: Option<u64>,
-}
-
-/// Waits for the next tick. Returns the wake time and whether the deadline
-/// (rather than a sample) woke the loop.
-fn wait(ports: &Ports, trigger: Trigger, deadline_ns: u64) -> (u64, bool) {
-    match trigger {
-        Trigger::Timer => {
-            sleep_until(deadline_ns);
-            (monotonic_ns(), true)
-        }
-        Trigger::Sample | Trigger::Spin => loop {
-            // A notification may belong to a sample an earlier tick already
-            // took; wake only for a sample that is really there.
-            if ports.stripe.has_samples().unwrap_or(false) {
-                return (monotonic_ns(), false);
-            }
-            let now = monotonic_ns();
-            if now >= deadline_ns {
-                return (now, true);
-            }
-            if trigger == Trigger::Sample {
-                let timeout = core::time::Duration::from_nanos(deadline_ns - now);
-                let _ = crate::ipc::wait_for_event(&ports.sample_ready, timeout);
-            } else {
-                core::hint::spin_loop();
-            }
-        },
-    }
-}
-
-/// The loop driver the binary runs: until `shared.stop` (or `max_ticks`),
-/// then the final halt. Its thread is the loop thread for the allocator's
-/// accounting from the first wait on.
-pub fn run(ports: &Ports, control: &mut ControlLoop, options: LoopOptions) {
-    let shared = Arc::clone(&control.shared);
-    let period_ns = options.period_ns;
-    // Drain notifications that predate the loop, so the first wait is real.
-    let _ = ports.sample_ready.try_wait(|_| {});
-    let _ = ports.stripe.update_connections();
-    let _ = ports.robot.update_connections();
-    crate::pool_alloc::register_loop_thread();
-    let mut deadline = monotonic_ns() + period_ns;
-    let mut ticks = 0u64;
-    loop {
-        let (wake_ns, by_deadline) = wait(ports, options.trigger, deadline);
-        let wake_cpu_ns = crate::ipc::thread_cpu_ns();
-        let wake_allocations =
-            crate::pool_alloc::pool_allocations() + crate::pool_alloc::heap_allocations_in_loop();
-        if shared.stop.load(Ordering::Acquire) {
-            break;
-        }
-        control.tick(
-            ports,
-            TickTiming {
-                wake_ns,
-                deadline_ns: deadline,
-                period_ns,
-                by_deadline,
-            },
-        );
-        control.record_work(
-            monotonic_ns().saturating_sub(wake_ns),
-            crate::ipc::thread_cpu_ns().saturating_sub(wake_cpu_ns),
-            period_ns,
-            (crate::pool_alloc::pool_allocations() + crate::pool_alloc::heap_allocations_in_loop())
-                .saturating_sub(wake_allocations),
-        );
-        ticks += 1;
-        if options.max_ticks.is_some_and(|n| ticks >= n) {
-            break;
-        }
-        if options.freeze_after_ticks.is_some_and(|n| ticks >= n) {
-            while !shared.stop.load(Ordering::Acquire) {
-                sleep_until(monotonic_ns() + 5_000_000);
-            }
-            break;
-        }
-        if by_deadline {
-            deadline += period_ns;
-            // After an overrun, skip the missed deadlines instead of bursting.
-            while deadline <= wake_ns {
-                deadline += period_ns;
-            }
-        } else {
-            // A sample started this tick. The next deadline is one and a half
-            // periods on, so a sensor at the loop rate with some jitter
-            // wakes the loop itself, and the deadline only fires when
-            // samples really stop (the stale-input halt keeps its timing).
-            deadline = wake_ns + period_ns + period_ns / 2;
-        }
-    }
-    control.publish_final_halt(ports);
-    crate::pool_alloc::unregister_loop_thread();
 }

@@ -14,16 +14,23 @@
 //! one futex wake: no lock, no allocation); the relay hands each control
 //! request to the loop with a slot number and sends the loop's answer back
 //! from that slot. A request is applied by the loop in one tick or not at
-//! all, and every request gets its answer. After publishing, the relay
-//! notifies `{ns}/status_ready`, so a forwarder (reach-bridge) wakes once a
-//! tick instead of polling.
+//! all, and every request gets its answer. The loop also hands over a
+//! `ControlRecord` of each request it applied (request, answer, tick, the
+//! sensor judgement), which the relay publishes on `{ns}/control_log` for
+//! reach-rec and replay; a record that finds the queue full is dropped and
+//! counted, never waited for. After publishing, the relay notifies
+//! `{ns}/status_ready`, so a forwarder (reach-bridge) wakes once a tick
+//! instead of polling.
+//!
+//! [`Relay::in_process`] is the same meeting point without a thread, for
+//! the in-process lockstep harness, which plays the relay's part itself.
 
 use crate::control_loop::OpenError;
 use crate::ipc::{IpcError, service};
 use crossbeam_queue::ArrayQueue;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use ipc_types::{ControlRequest, ControlResponse, ServoStatus, service as leaf};
+use ipc_types::{ControlRecord, ControlRequest, ControlResponse, ServoStatus, service as leaf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::thread::{JoinHandle, Thread};
@@ -36,6 +43,10 @@ pub const STATUS_QUEUE: usize = 256;
 /// (`MAX_CONTROL_CLIENTS` × 2), so a request taken is never refused for room.
 pub const CONTROL_SLOTS: usize = crate::ipc::MAX_CONTROL_CLIENTS * 2;
 
+/// Control records the relay may fall behind by; the loop applies two
+/// requests a tick at most, and the relay drains them each wake-up.
+pub const RECORD_QUEUE: usize = 64;
+
 /// How long the relay sleeps when nothing wakes it: the control service's
 /// polling period.
 const IDLE: Duration = Duration::from_millis(1);
@@ -46,7 +57,9 @@ pub struct Relay {
     status: ArrayQueue<ServoStatus>,
     requests: ArrayQueue<(u32, ControlRequest)>,
     responses: ArrayQueue<(u32, ControlResponse)>,
+    records: ArrayQueue<ControlRecord>,
     statuses_dropped: AtomicU64,
+    records_dropped: AtomicU64,
     publish_failures: AtomicU64,
     stop: AtomicBool,
     thread: OnceLock<Thread>,
@@ -58,10 +71,53 @@ impl Relay {
             status: ArrayQueue::new(STATUS_QUEUE),
             requests: ArrayQueue::new(CONTROL_SLOTS),
             responses: ArrayQueue::new(CONTROL_SLOTS),
+            records: ArrayQueue::new(RECORD_QUEUE),
             statuses_dropped: AtomicU64::new(0),
+            records_dropped: AtomicU64::new(0),
             publish_failures: AtomicU64::new(0),
             stop: AtomicBool::new(false),
             thread: OnceLock::new(),
+        }
+    }
+
+    /// The meeting point without a relay thread: whoever holds it submits
+    /// requests ([`Self::submit`]) and takes answers, statuses and records
+    /// itself (the in-process lockstep harness).
+    #[must_use]
+    pub fn in_process() -> Arc<Self> {
+        Arc::new(Self::new())
+    }
+
+    /// Relay side: hands a request to the loop in `slot` (its answer comes
+    /// back with that slot); false when the loop has as many in flight as
+    /// there are slots.
+    pub fn submit(&self, slot: u32, request: ControlRequest) -> bool {
+        self.requests.push((slot, request)).is_ok()
+    }
+
+    /// Relay side: the next answer, with its slot.
+    #[must_use]
+    pub fn take_answer(&self) -> Option<(u32, ControlResponse)> {
+        self.responses.pop()
+    }
+
+    /// Relay side: the next status to publish.
+    #[must_use]
+    pub fn take_status(&self) -> Option<ServoStatus> {
+        self.status.pop()
+    }
+
+    /// Relay side: the next control record to publish.
+    #[must_use]
+    pub fn take_record(&self) -> Option<ControlRecord> {
+        self.records.pop()
+    }
+
+    /// Loop side: queues the record of an applied request; a full queue
+    /// drops it and counts it (the loop never waits).
+    pub fn push_record(&self, record: ControlRecord) {
+        if self.records.push(record).is_err() {
+            self.records_dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
 
@@ -87,12 +143,13 @@ impl Relay {
         self.wake();
     }
 
-    /// Statuses dropped because the relay fell behind, and statuses or
-    /// answers that iceoryx2 refused to publish.
+    /// Statuses and control records dropped because the relay fell behind,
+    /// and statuses, records or answers that iceoryx2 refused to publish.
     #[must_use]
     pub fn failures(&self) -> (u64, u64) {
         (
-            self.statuses_dropped.load(Ordering::Relaxed),
+            self.statuses_dropped.load(Ordering::Relaxed)
+                + self.records_dropped.load(Ordering::Relaxed),
             self.publish_failures.load(Ordering::Relaxed),
         )
     }
@@ -149,6 +206,7 @@ struct Ports {
     status: iceoryx2::port::publisher::Publisher<ipc::Service, ServoStatus, ()>,
     status_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
     control: ControlServer,
+    control_log: iceoryx2::port::publisher::Publisher<ipc::Service, ControlRecord, ()>,
 }
 
 fn open(namespace: &str) -> Result<Ports, IpcError> {
@@ -165,12 +223,18 @@ fn open(namespace: &str) -> Result<Ports, IpcError> {
         .server_builder()
         .create()
         .map_err(|e| IpcError::new("control server", e))?;
+    let control_log = service::<ControlRecord>(&node, namespace, leaf::CONTROL_LOG)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| IpcError::new("control_log publisher", e))?;
     let _ = status.update_connections();
+    let _ = control_log.update_connections();
     Ok(Ports {
         _node: node,
         status,
         status_ready,
         control,
+        control_log,
     })
 }
 
@@ -211,25 +275,11 @@ pub fn start(namespace: &str) -> Result<RelayThread, OpenError> {
 
 fn serve(relay: &Relay, ports: &Ports) {
     let mut slots: Vec<Option<Active>> = (0..CONTROL_SLOTS).map(|_| None).collect();
+    let mut records_dropped = 0;
     loop {
         let stopping = relay.stop.load(Ordering::Acquire);
-        let mut published = false;
-        while let Some(status) = relay.status.pop() {
-            let sent = ports
-                .status
-                .loan_uninit()
-                .map(|s| s.write_payload(status))
-                .map(iceoryx2::sample_mut::SampleMut::send);
-            if matches!(sent, Ok(Ok(_))) {
-                published = true;
-            } else {
-                relay.publish_failures.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        if published {
-            // A listener that is gone or full is not the daemon's problem.
-            let _ = ports.status_ready.notify();
-        }
+        publish_statuses(relay, ports);
+        publish_records(relay, ports, &mut records_dropped);
         while let Some((slot, response)) = relay.responses.pop() {
             if let Some(active) = slots.get_mut(slot as usize).and_then(Option::take) {
                 // A client that left is not the daemon's problem.
@@ -248,5 +298,49 @@ fn serve(relay: &Relay, ports: &Ports) {
             let _ = relay.requests.push((free as u32, request));
         }
         std::thread::park_timeout(IDLE);
+    }
+}
+
+/// Publishes every queued status, then notifies `{ns}/status_ready` once.
+fn publish_statuses(relay: &Relay, ports: &Ports) {
+    let mut published = false;
+    while let Some(status) = relay.status.pop() {
+        let sent = ports
+            .status
+            .loan_uninit()
+            .map(|s| s.write_payload(status))
+            .map(iceoryx2::sample_mut::SampleMut::send);
+        if matches!(sent, Ok(Ok(_))) {
+            published = true;
+        } else {
+            relay.publish_failures.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+    if published {
+        // A listener that is gone or full is not the daemon's problem.
+        let _ = ports.status_ready.notify();
+    }
+}
+
+/// Publishes every queued control record; says so when records were lost.
+fn publish_records(relay: &Relay, ports: &Ports, reported_drops: &mut u64) {
+    while let Some(record) = relay.records.pop() {
+        let sent = ports
+            .control_log
+            .loan_uninit()
+            .map(|s| s.write_payload(record))
+            .map(iceoryx2::sample_mut::SampleMut::send);
+        if !matches!(sent, Ok(Ok(_))) {
+            relay.publish_failures.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+    let dropped = relay.records_dropped.load(Ordering::Relaxed);
+    if dropped != *reported_drops {
+        tracing::warn!(
+            dropped = dropped - *reported_drops,
+            "control records dropped: the record queue was full; a recording of this run \
+             will not replay"
+        );
+        *reported_drops = dropped;
     }
 }

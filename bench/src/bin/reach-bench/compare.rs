@@ -107,9 +107,10 @@ fn run_all(
     keep: impl Fn(&Scenario) -> bool + Sync,
 ) -> Vec<Result<(Evaluation, Option<RunRecord>), String>> {
     crate::pool::map(jobs, &Err("not run".into()), |(scenario, variant)| {
-        let r = variant
-            .config(scenario)
-            .and_then(|cfg| lockstep::run(scenario, &cfg, &Limits::for_scenario(scenario), false));
+        let r = variant.config(scenario).and_then(|cfg| {
+            lockstep::run(scenario, &cfg, &Limits::for_scenario(scenario), false)
+                .map_err(String::from)
+        });
         r.map(|rec| (rec.evaluation, keep(scenario).then_some(rec)))
     })
 }
