@@ -16,8 +16,8 @@ use ipc_types::{
 use reach_core::camera::Intrinsics;
 use reach_core::sheet::LightSheet;
 pub use reach_wire::channels::{
-    COMMAND, JSON_CHANNELS, JsonChannel, ROBOT, STATUS, STRIPE_META, TRUTH, command_json,
-    robot_json, seconds, status_json, stripe_meta_json, truth_json,
+    COMMAND, CONTROL, JSON_CHANNELS, JsonChannel, ROBOT, STATUS, STRIPE_META, TRUTH, command_json,
+    control_json, robot_json, seconds, status_json, stripe_meta_json, truth_json,
 };
 
 /// A foxglove timestamp.

@@ -77,8 +77,13 @@ pub const ROBOT: JsonChannel = JsonChannel::of::<Robot>("/robot/state", "reach.R
 pub const STRIPE_META: JsonChannel =
     JsonChannel::of::<StripeMeta>("/sensor/stripe_meta", "reach.StripeSampleHeader");
 
+/// `/servo/control`: each control request reachd's loop applied, with its
+/// answer and the tick it was applied at (`reach replay` applies it again).
+pub const CONTROL: JsonChannel =
+    JsonChannel::of::<ControlLog>("/servo/control", "reach.ControlRecord");
+
 /// Every JSON channel.
-pub const JSON_CHANNELS: [JsonChannel; 5] = [TRUTH, STATUS, COMMAND, ROBOT, STRIPE_META];
+pub const JSON_CHANNELS: [JsonChannel; 6] = [TRUTH, STATUS, COMMAND, ROBOT, STRIPE_META, CONTROL];
 
 /// A document as bytes (serde_json cannot fail on these types: string
 /// keys, no maps of other keys).
@@ -672,4 +677,161 @@ mod tests {
             ipc_types::MAX_FEATURES
         );
     }
+}
+
+/// A goal as `/servo/control` writes it: every feature slot, used or not,
+/// so that replay rebuilds the request exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct GoalDoc {
+    /// r*, m.
+    #[serde(deserialize_with = "number_or_nan")]
+    pub distance_m: f64,
+    /// τ*.
+    #[serde(deserialize_with = "number_or_nan")]
+    pub tau: f64,
+    /// Sheets in `features`.
+    pub sheet_count: u32,
+    /// (θ*, ρ*) per sheet slot, rad and px.
+    #[serde(deserialize_with = "numbers_or_nan")]
+    pub features: [f64; ipc_types::MAX_FEATURES],
+}
+
+impl From<&ipc_types::Goal> for GoalDoc {
+    fn from(g: &ipc_types::Goal) -> Self {
+        Self {
+            distance_m: g.distance_m,
+            tau: g.tau,
+            sheet_count: g.sheet_count,
+            features: g.features,
+        }
+    }
+}
+
+impl From<&GoalDoc> for ipc_types::Goal {
+    fn from(g: &GoalDoc) -> Self {
+        Self {
+            distance_m: g.distance_m,
+            tau: g.tau,
+            sheet_count: g.sheet_count,
+            reserved: 0,
+            features: g.features,
+        }
+    }
+}
+
+/// The request of a `/servo/control` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ControlRequestDoc {
+    /// `arm`, `disarm`, `teach`, `status`, or `unknown`.
+    pub kind: String,
+    /// The request's kind as sent (ipc_types `ControlKind`).
+    pub kind_code: u32,
+    /// The sender's layout version.
+    pub layout_version: u32,
+    /// Arm with the goal reachd holds.
+    pub use_current_goal: bool,
+    /// Arm's goal.
+    pub goal: GoalDoc,
+}
+
+/// `/servo/control`: sim time, tick, the request's kind and parameters,
+/// accepted or refused with the reason, and the goal held after it. Numbers
+/// are written exactly (replay reads them back).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ControlLog {
+    /// Sim time of the last sample stepped, s.
+    pub t: f64,
+    /// Record number.
+    pub seq: u64,
+    /// CLOCK_MONOTONIC when applied, ns.
+    pub stamp_ns: u64,
+    /// The loop tick it was applied at.
+    pub tick: u64,
+    /// Whether the loop judged the sensor live (Arm's and Teach's input).
+    pub sensor_live: bool,
+    /// The request as received.
+    pub request: ControlRequestDoc,
+    /// Accepted (else refused).
+    pub accepted: bool,
+    /// The refusal code (0: accepted).
+    pub refusal: u32,
+    /// Why, in words.
+    pub refusal_reason: String,
+    /// Armed after it.
+    pub armed: bool,
+    /// The goal held after it.
+    pub goal: GoalDoc,
+}
+
+const fn control_kind_name(kind: u32) -> &'static str {
+    match ipc_types::ControlKind::from_u32(kind) {
+        Some(ipc_types::ControlKind::Arm) => "arm",
+        Some(ipc_types::ControlKind::Disarm) => "disarm",
+        Some(ipc_types::ControlKind::Teach) => "teach",
+        Some(ipc_types::ControlKind::GetStatus) => "status",
+        None => "unknown",
+    }
+}
+
+impl From<&ipc_types::ControlRecord> for ControlLog {
+    fn from(r: &ipc_types::ControlRecord) -> Self {
+        let (q, a) = (&r.request, &r.response);
+        Self {
+            t: seconds(r.header.sim_time_ns),
+            seq: r.header.seq,
+            stamp_ns: r.header.stamp_ns,
+            tick: r.tick,
+            sensor_live: r.sensor_live != 0,
+            request: ControlRequestDoc {
+                kind: control_kind_name(q.kind).to_string(),
+                kind_code: q.kind,
+                layout_version: q.layout_version,
+                use_current_goal: q.use_current_goal != 0,
+                goal: GoalDoc::from(&q.goal),
+            },
+            accepted: a.accepted != 0,
+            refusal: a.refusal,
+            refusal_reason: ipc_types::refusal::text(a.refusal).to_string(),
+            armed: a.armed != 0,
+            goal: GoalDoc::from(&a.goal),
+        }
+    }
+}
+
+impl ControlLog {
+    /// The record reachd published (all but the answer's status, which
+    /// replay does not compare, and the sim time, which it does not need).
+    #[must_use]
+    pub fn record(&self) -> ipc_types::ControlRecord {
+        let mut r = ipc_types::ControlRecord {
+            tick: self.tick,
+            sensor_live: u32::from(self.sensor_live),
+            request: ipc_types::ControlRequest {
+                layout_version: self.request.layout_version,
+                kind: self.request.kind_code,
+                use_current_goal: u32::from(self.request.use_current_goal),
+                reserved: 0,
+                goal: (&self.request.goal).into(),
+            },
+            ..ipc_types::ControlRecord::default()
+        };
+        r.header.seq = self.seq;
+        r.header.stamp_ns = self.stamp_ns;
+        r.response.accepted = u32::from(self.accepted);
+        r.response.refusal = self.refusal;
+        r.response.armed = u32::from(self.armed);
+        r.response.goal = (&self.goal).into();
+        r
+    }
+}
+
+/// `/servo/control` JSON ([`CONTROL`]).
+#[must_use]
+pub fn control_json(r: &ipc_types::ControlRecord) -> Vec<u8> {
+    to_bytes(&ControlLog::from(r))
+}
+
+/// Reads a `/servo/control` document back into the record.
+pub fn decode_control(bytes: &[u8]) -> Result<ipc_types::ControlRecord, serde_json::Error> {
+    serde_json::from_slice::<ControlLog>(bytes).map(|d| d.record())
 }

@@ -314,6 +314,7 @@ impl Servo {
     fn pipeline(&mut self, inputs: &Inputs<'_>, trace: &mut Trace) -> Result<Command, Rejection> {
         let checked = self.measure.check(inputs.sample, inputs.robot)?;
         let lines = self.measure.fit_lines(&checked)?;
+        trace.line_covariance = Some(lines.covariances());
         let intrinsics = self.sigma.observe(&checked, &lines, self.measure.head());
         trace.std = Some(self.sigma.std);
         let features = self.measure.measure(&lines, &intrinsics)?;

@@ -137,6 +137,9 @@ pub struct Report {
     pub intrinsics: [f64; 4],
     /// One-sigma of the intrinsics (self-calibration: its Cramér–Rao bound).
     pub intrinsics_std: [f64; 4],
+    /// Each sheet's fitted (θ, ρ) covariance this step (identity where none):
+    /// what an outside evaluation of the information flown needs.
+    pub line_covariance: [nalgebra::Matrix2<f64>; ipc_types::MAX_SHEETS],
 }
 
 /// The face as the face stage found it.
@@ -159,6 +162,7 @@ pub(super) struct Trace {
     /// σ̂ as the law (or the acquisition) used it.
     pub intrinsics: Option<[f64; 4]>,
     pub features: Option<LineFeatures>,
+    pub line_covariance: Option<[nalgebra::Matrix2<f64>; ipc_types::MAX_SHEETS]>,
     pub observability: Option<f64>,
     pub face: Option<FaceReady>,
     pub cond: Option<f64>,
@@ -175,6 +179,9 @@ impl Report {
         }
         if let Some(f) = t.features {
             self.features = f;
+        }
+        if let Some(c) = t.line_covariance {
+            self.line_covariance = c;
         }
         if let Some(o) = t.observability {
             self.observability = o;
