@@ -51,3 +51,27 @@ fn a_start_without_a_visible_stripe_is_a_clear_error() {
         "{err}"
     );
 }
+
+#[test]
+fn exit_at_injects_a_sensor_crash_with_exit_3() {
+    // README: fault injection `--exit-at`; in realtime nothing waits for a
+    // daemon, so the run reaches the fault by itself.
+    let ns = format!("reach-sim-cli-exit-{}", std::process::id());
+    let out = sim(&[
+        "--scenario",
+        "workcell",
+        "--namespace",
+        &ns,
+        "--realtime",
+        "--duration",
+        "5",
+        "--exit-at",
+        "0.2",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(
+        err.contains("fault injection") && err.contains("0.200"),
+        "{err}"
+    );
+}

@@ -40,7 +40,7 @@ pub struct Run {
     pub start: Vector3<f64>,
     /// The goal camera centre.
     pub goal: Vector3<f64>,
-    /// Samples the servo refused.
+    /// Samples the servo refused (counted from its outputs).
     pub rejected: u64,
     /// σ̂ at the end.
     pub final_intrinsics: [f64; 4],
@@ -88,6 +88,31 @@ impl Run {
     #[must_use]
     pub fn converged_at(&self) -> Option<f64> {
         metrics::converged_at(&self.truth, &self.tolerance).map(|ns| ns as f64 * 1e-9)
+    }
+
+    /// How much of the truth's initial τ error is left at the end,
+    /// |τ_end − 1| / |τ_0 − 1| (τ* = 1 by the definition of τ): 1 for a
+    /// controller that does nothing.
+    #[must_use]
+    pub fn tau_error_left(&self) -> f64 {
+        (self.last().tau - 1.0).abs() / (self.ticks[0].tau - 1.0).abs()
+    }
+
+    /// As [`Self::tau_error_left`] for the worst of the truth's feature
+    /// errors against their goals (θ in rad, ρ in px, each relative to its
+    /// own start).
+    #[must_use]
+    pub fn feature_error_left(&self) -> f64 {
+        (0..4)
+            .map(|i| {
+                let e0 = self.ticks[0].feature_error[i].abs();
+                if e0 > 0.0 {
+                    self.last().feature_error[i].abs() / e0
+                } else {
+                    0.0
+                }
+            })
+            .fold(0.0, f64::max)
     }
 
     /// The last tick.
@@ -159,10 +184,14 @@ pub fn run_in_process(scenario: &Scenario, config: &ServoConfig, duration_s: f64
     })
     .expect("the run starts");
     let report = last_report.expect("a run has ticks");
+    // The emulator's goal pose (where the scenario's goal features are seen).
+    let goal = truths.first().map_or_else(Vector3::zeros, |t| {
+        Vector3::from(t.goal_in_world.position_m)
+    });
     Run {
         ticks,
         start,
-        goal: Vector3::zeros(),
+        goal,
         rejected,
         final_intrinsics: report.intrinsics,
         final_intrinsics_std: report.intrinsics_std,
@@ -630,7 +659,7 @@ pub fn next_status(probe: &StatusProbe, daemon: &mut Child) -> ipc_types::ServoS
         }
         assert!(
             watchdog.elapsed() < std::time::Duration::from_secs(30),
-            "no status from reachd: {}",
+            "hang guard: no status from reachd in 30 s: {}",
             daemon.stderr()
         );
         std::thread::sleep(std::time::Duration::from_millis(1));
@@ -728,3 +757,5 @@ mod probe {
     }
 }
 pub use probe::Probe;
+
+pub mod rules;

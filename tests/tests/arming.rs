@@ -62,10 +62,20 @@ fn disarmed_it_measures_but_never_moves_armed_it_converges_and_holds() {
         assert!(out.halt && out.state == ServoState::Disarmed);
         assert!(out.twist.v.norm() == 0.0 && out.twist.w.norm() == 0.0);
     }
-    assert!(
-        cell.servo.report().features[1] != 0.0,
-        "measured while disarmed"
+    // Measured while disarmed: the servo's features are the emulator's.
+    let (measured, truth) = (
+        cell.servo.report().features,
+        cell.truth.last().unwrap().features,
     );
+    for i in 0..4 {
+        let tolerance = if i % 2 == 0 { 5e-3 } else { 0.5 };
+        assert!(
+            (measured[i] - truth[i]).abs() <= tolerance,
+            "feature {i}: measured {} while disarmed, truth {}",
+            measured[i],
+            truth[i]
+        );
+    }
     let start = cell.truth[0].camera_in_world.position_m;
     assert_eq!(cell.truth.last().unwrap().camera_in_world.position_m, start);
     cell.servo.arm(None, true).unwrap();
@@ -181,17 +191,54 @@ fn a_taught_goal_is_where_the_robot_stands() {
     }
     cell.servo.teach(true).unwrap();
     let taught = cell.servo.goal();
-    assert!((taught.distance_m - cell.truth.last().unwrap().distance_m).abs() < 1e-3);
-    cell.servo.arm(None, true).unwrap();
-    let start = cell.truth.last().unwrap().camera_in_world.position_m;
-    for _ in 0..3000 {
+    let at_teach = *cell.truth.last().unwrap();
+    // The taught goal is the emulator's distance and features there.
+    assert!((taught.distance_m - at_teach.distance_m).abs() < 1e-3);
+    for i in 0..4 {
+        let tolerance = if i % 2 == 0 { 5e-3 } else { 0.5 };
+        assert!(
+            (taught.features[i] - at_teach.features[i]).abs() <= tolerance,
+            "taught feature {i}: {} against the truth's {}",
+            taught.features[i],
+            at_teach.features[i]
+        );
+    }
+    // Servo away toward the configured goal, disarm, and arm with the
+    // taught goal: the emulator's distance and features come back to the
+    // taught ones (a servo that ignored the taught goal would stay away).
+    let configured = Cell::new(false, OnConverged::Hold).servo.goal();
+    cell.servo.arm(Some(&configured), true).unwrap();
+    for _ in 0..2000 {
         cell.step();
     }
-    // Already at the goal: it stays within a millimetre of where it was taught.
-    let end = cell.truth.last().unwrap().camera_in_world.position_m;
-    let moved = (0..3)
-        .map(|i| (end[i] - start[i]).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    assert!(moved < 1e-3, "moved {moved} m from the taught pose");
+    let away = cell.truth.last().unwrap().distance_m;
+    cell.servo.disarm();
+    cell.servo.arm(Some(&taught), true).unwrap();
+    for _ in 0..12_000 {
+        cell.step();
+    }
+    let back = *cell.truth.last().unwrap();
+    println!(
+        "taught at {:.4} m, sent to {away:.4} m, back at {:.4} m",
+        at_teach.distance_m, back.distance_m
+    );
+    assert!(
+        (away - at_teach.distance_m).abs() > 0.02,
+        "the configured goal did not move the robot away: nothing to judge"
+    );
+    assert!(
+        (back.distance_m - at_teach.distance_m).abs() < 2e-3,
+        "back at {} m, taught at {} m",
+        back.distance_m,
+        at_teach.distance_m
+    );
+    for i in 0..4 {
+        let tolerance = if i % 2 == 0 { 5e-3 } else { 0.5 };
+        assert!(
+            (back.features[i] - at_teach.features[i]).abs() <= tolerance,
+            "feature {i} back at {}, taught {}",
+            back.features[i],
+            at_teach.features[i]
+        );
+    }
 }

@@ -180,3 +180,41 @@ fn every_key_out_of_range_mistyped_or_unknown_exits_2_naming_it() {
         tables.len()
     );
 }
+
+#[test]
+fn the_config_comes_from_the_flag_else_reach_config() {
+    // README: `reachd --config FILE`, else `$REACH_CONFIG`, else … the
+    // compiled-in defaults; `--print-config` prints the effective one.
+    let file = |rate: u32, tag: &str| {
+        let path =
+            std::env::temp_dir().join(format!("reach-env-{}-{tag}.toml", std::process::id()));
+        std::fs::write(&path, format!("rate_hz = {rate}.0\n")).unwrap();
+        path
+    };
+    let (from_env, from_flag) = (file(777, "env"), file(555, "flag"));
+    let rate = |args: &[&str]| {
+        let out = Command::new(binary("reachd"))
+            .args(args)
+            .arg("--print-config")
+            .env("REACH_CONFIG", &from_env)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+        v["rate_hz"].as_float().expect("rate_hz")
+    };
+    assert!(
+        (rate(&[]) - 777.0).abs() < 1e-9,
+        "$REACH_CONFIG was not read"
+    );
+    assert!(
+        (rate(&["--config", from_flag.to_str().unwrap()]) - 555.0).abs() < 1e-9,
+        "--config must win over $REACH_CONFIG"
+    );
+    let _ = std::fs::remove_file(from_env);
+    let _ = std::fs::remove_file(from_flag);
+}

@@ -43,6 +43,28 @@ fn an_operator_arms_teaches_and_disarms_a_real_reachd() {
     let (code, status, err) = ctl(&ns, &["status"]);
     assert_eq!(code, Some(0), "{err}");
     assert_eq!(status["armed"], false);
+    // README: `--namespace NS` (or `$REACH_NAMESPACE`) picks the daemon.
+    let by_env = std::process::Command::new(binary("reach"))
+        .args(["ctl", "status", "--json"])
+        .env("REACH_NAMESPACE", &ns)
+        .output()
+        .expect("run reach ctl");
+    assert_eq!(
+        by_env.status.code(),
+        Some(0),
+        "$REACH_NAMESPACE: {}",
+        String::from_utf8_lossy(&by_env.stderr)
+    );
+    let by_env = std::process::Command::new(binary("reach"))
+        .args(["ctl", "status", "--json"])
+        .env("REACH_NAMESPACE", format!("{ns}none"))
+        .output()
+        .expect("run reach ctl");
+    assert_eq!(
+        by_env.status.code(),
+        Some(3),
+        "$REACH_NAMESPACE picks no daemon"
+    );
     // No sensor yet: Arm is refused with the reason, exit 1.
     let (code, refused, _) = ctl(&ns, &["arm"]);
     assert_eq!(code, Some(1));
@@ -94,6 +116,22 @@ fn an_operator_arms_teaches_and_disarms_a_real_reachd() {
     }
     let taught_distance = taught["goal"]["distance_m"].as_f64().unwrap();
     assert!((taught_distance - taught["status"]["distance_m"].as_f64().unwrap()).abs() < 1e-9);
+    // And they are the emulator's: the robot has not moved (disarmed), so
+    // the truth's distance and features are those of the pose taught.
+    let here = truth.last().unwrap();
+    assert!(
+        (taught_distance - here.distance_m).abs() < 1e-3,
+        "taught {taught_distance} m, the face is {} m away",
+        here.distance_m
+    );
+    for (i, g) in goal.iter().enumerate().take(4) {
+        let tolerance = if i % 2 == 0 { 5e-3 } else { 0.5 };
+        assert!(
+            (g - here.features[i]).abs() <= tolerance,
+            "taught feature {i} {g}, truth {}",
+            here.features[i]
+        );
+    }
 
     // Arm with the taught goal; arming again with another goal is refused.
     let (code, armed, err) = ctl(&ns, &["arm"]);

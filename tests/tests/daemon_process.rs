@@ -3,10 +3,15 @@
 
 use ipc_types::{ServoState, ServoStatus, SimTruth};
 use reach_core::control::ControllerKind;
+use reach_tests::rules::check_stale_halt;
 use reach_tests::{
     Child, Probe, converged_by_truth, daemon_config_file, scenario, unique_namespace,
 };
 use std::time::Duration;
+
+/// reachd's default `stale_after_s` (50 ms) and the 1 kHz loop's period.
+const STALE_AFTER_NS: u64 = 50_000_000;
+const PERIOD_NS: u64 = 1_000_000;
 
 fn deviation(truth: &[SimTruth]) -> f64 {
     reach_sim::metrics::path(truth).max_deviation_m
@@ -113,7 +118,7 @@ fn paper_converges_in_lockstep() {
 }
 
 #[test]
-fn nan_and_over_capacity_samples_are_rejected_and_counted() {
+fn injected_faults_are_rejected_and_counted_each_under_its_cause() {
     let (_, status, mut daemon) = lockstep(
         "workcell",
         ControllerKind::Quaternion,
@@ -124,14 +129,32 @@ fn nan_and_over_capacity_samples_are_rejected_and_counted() {
             "0.5",
             "--overcapacity-at",
             "1.0",
+            "--empty-at",
+            "1.3",
+            "--time-jump-at",
+            "1.6",
             "--fault-samples",
             "5",
         ],
     );
     let last = status.last().expect("status").counters;
     println!("counters after faults: {last:?}");
+    // Each injected fault under its own counter (README: reach-sim's fault
+    // injection), five samples each; the time jump is one sample stamped
+    // 1 s back.
     assert_eq!(last.rejected_non_finite, 5);
     assert_eq!(last.rejected_capacity, 5);
+    assert_eq!(last.rejected_profile, 5, "empty samples");
+    assert_eq!(
+        last.rejected_backwards, 1,
+        "the sample stamped back in time"
+    );
+    assert_eq!(
+        last.rejected_samples(),
+        16,
+        "nothing else was refused: {last:?}"
+    );
+    assert_eq!(last.samples_used + 16, 2000, "every other sample was used");
     // The daemon kept running: it still publishes and exits cleanly.
     assert!(daemon.0.try_wait().unwrap().is_none(), "daemon died");
     assert!(daemon.terminate_cleanly());
@@ -165,48 +188,49 @@ fn a_stalled_sensor_halts_within_stale_after_and_servoing_resumes() {
         ],
         &[],
     );
-    let (_, status, commands) =
-        probe.collect(Duration::from_secs(30), |_, _, _| sim_done(&mut sim));
-    assert!(!commands.is_empty());
-    // Find the stall: the first halt after servoing started, and the resumption.
-    let servo_idx = commands
+    // 30 s only ends a test that would otherwise hang; nothing is timed by it.
+    let (_, status, _) = probe.collect(Duration::from_secs(30), |_, _, _| sim_done(&mut sim));
+    // Judged in reachd's own status stamps (wake-up and lateness of each
+    // tick), after servoing started: the rule, stale_after + one period.
+    let servo_idx = status
         .iter()
-        .position(|(_, c)| !c.is_halt())
+        .position(|s| ServoState::from_u32(s.state) == ServoState::Servoing)
         .expect("servoing started");
-    let halt_idx = servo_idx
-        + commands[servo_idx..]
-            .iter()
-            .position(|(_, c)| c.is_halt())
-            .expect("a halt during the stall");
-    let resume_idx = halt_idx
-        + commands[halt_idx..]
-            .iter()
-            .position(|(_, c)| !c.is_halt())
-            .expect("servoing resumed");
-    let halted = commands[resume_idx].0 - commands[halt_idx].0;
-    // The halt answered the last sample before the stall; its age when halting:
-    let last_sample_stamp = commands[halt_idx - 1].1.source_stamp_ns;
-    let halt_stamp = commands[halt_idx].1.header.stamp_ns;
-    let reaction_ms = (halt_stamp - last_sample_stamp) as f64 / 1e6;
+    let halt = check_stale_halt(&status, servo_idx, STALE_AFTER_NS, PERIOD_NS)
+        .unwrap_or_else(|e| panic!("stall: {e}"));
+    let fresh = status[halt.fresh];
+    // Servoing resumes on the very tick that takes the first sample after
+    // the stall, and every tick until then halts with zero twist.
+    let resume = (halt.halt + 1..status.len())
+        .find(|&i| status[i].header.sim_time_ns != fresh.header.sim_time_ns)
+        .expect("a sample after the stall");
+    let resumed = status[resume];
     println!(
-        "stall: halted {:.0} ms after the last sample, for {:.0} ms, then resumed",
-        reaction_ms,
-        halted.as_secs_f64() * 1e3
+        "stall: halted {:.1} ms after the fresh tick (deadline {:.1} ms), resumed after {:.3} s of sim time",
+        halt.age_ns as f64 * 1e-6,
+        halt.deadline_age_ns as f64 * 1e-6,
+        (resumed.header.sim_time_ns - fresh.header.sim_time_ns) as f64 * 1e-9
     );
     assert!(
-        reaction_ms <= 50.0 + 15.0,
-        "halted {reaction_ms} ms after the last sample; stale_after is 50 ms"
+        status[halt.halt..resume].iter().all(|s| {
+            ServoState::from_u32(s.state) == ServoState::Halted
+                && s.twist_in_camera.linear_m_s == [0.0; 3]
+                && s.twist_in_camera.angular_rad_s == [0.0; 3]
+        }),
+        "a tick without fresh input moved the robot"
     );
+    // The halt is the stall's: the next sample is 0.5 s of sim time on
+    // (reach-sim's robot keeps its clock while the sensor is silent).
     assert!(
-        halted >= Duration::from_millis(300),
-        "the halt lasted only {halted:?}"
+        resumed.header.sim_time_ns - fresh.header.sim_time_ns >= 500_000_000 - PERIOD_NS,
+        "the halt found is not the stall's: {fresh:?} -> {resumed:?}"
     );
-    assert!(status.iter().any(|s| s.counters.stale_ticks > 0));
-    assert!(
-        commands[halt_idx..resume_idx]
-            .iter()
-            .all(|(_, c)| c.twist_in_camera.linear_m_s == [0.0; 3])
+    assert_eq!(
+        ServoState::from_u32(resumed.state),
+        ServoState::Servoing,
+        "servoing resumes with the first sample after the stall"
     );
+    assert!(resumed.twist_in_camera.linear_m_s != [0.0; 3]);
     assert!(daemon.terminate_cleanly());
 }
 

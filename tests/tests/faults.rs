@@ -5,10 +5,15 @@
 
 use ipc_types::ServoState;
 use reach_core::control::ControllerKind;
+use reach_tests::rules::check_stale_halt;
 use reach_tests::{
     Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
 };
 use std::time::{Duration, Instant};
+
+/// reachd's default `stale_after_s` (50 ms) and the 1 kHz loop's period.
+const STALE_AFTER_NS: u64 = 50_000_000;
+const PERIOD_NS: u64 = 1_000_000;
 
 #[test]
 fn a_second_reachd_on_a_namespace_in_use_refuses_to_start() {
@@ -68,54 +73,58 @@ fn a_frozen_sensor_is_stale_by_its_own_stamp_and_halts_within_stale_after() {
         ],
         &[],
     );
-    // The last status in which a fresh sample was used, and the first Halted one after it.
-    let (mut last_fresh, mut used, mut halted_at, mut repeated) = (None, 0u64, None, 0u64);
-    let mut servoed = false;
-    let watchdog = Instant::now();
+    // Every status until reach-sim finishes; 60 s only ends a test that
+    // would otherwise hang, nothing is timed by it.
+    let mut statuses = Vec::new();
+    let hang_guard = Instant::now();
     loop {
         while let Ok(Some(s)) = probe.1.receive() {
-            let s = *s.payload();
-            let state = ServoState::from_u32(s.state);
-            servoed |= matches!(state, ServoState::Servoing | ServoState::Acquiring);
-            if s.counters.samples_used > used {
-                used = s.counters.samples_used;
-                last_fresh = Some(s.header.stamp_ns);
-                halted_at = None;
-            } else if servoed && state == ServoState::Halted && halted_at.is_none() {
-                halted_at = Some(s.header.stamp_ns);
-            }
-            repeated = s.counters.rejected_repeated;
+            statuses.push(*s.payload());
         }
         if let Ok(Some(_)) = sim.0.try_wait() {
             break;
         }
         assert!(
-            watchdog.elapsed() < Duration::from_secs(60),
-            "reach-sim did not finish"
+            hang_guard.elapsed() < Duration::from_secs(60),
+            "hang guard: reach-sim did not finish"
         );
         std::thread::sleep(Duration::from_millis(1));
     }
-    assert!(servoed, "the daemon never servoed before the freeze");
-    assert!(
-        repeated > 100,
-        "republished samples are counted: {repeated}"
-    );
-    let (fresh, halt) = (
-        last_fresh.unwrap(),
-        halted_at.expect("a frozen sensor must halt"),
-    );
-    let after_ms = (halt - fresh) as f64 * 1e-6;
+    while let Ok(Some(s)) = probe.1.receive() {
+        statuses.push(*s.payload());
+    }
+    let servoed = statuses
+        .iter()
+        .position(|s| ServoState::from_u32(s.state) == ServoState::Servoing)
+        .expect("the daemon never servoed before the freeze");
+    // Judged in reachd's own status stamps: the first tick more than
+    // stale_after past the last fresh sample halts, its deadline within
+    // stale_after + one period.
+    let halt = check_stale_halt(&statuses, servoed, STALE_AFTER_NS, PERIOD_NS)
+        .unwrap_or_else(|e| panic!("frozen sensor: {e}"));
+    let last = statuses.last().expect("statuses").counters;
+    let used = statuses[halt.fresh].counters.samples_used;
     println!(
-        "frozen sensor: halt {after_ms:.1} ms after the last fresh sample; {repeated} repeats counted"
+        "frozen sensor: halt {:.1} ms after the last fresh tick (deadline {:.1} ms); {} repeats counted",
+        halt.age_ns as f64 * 1e-6,
+        halt.deadline_age_ns as f64 * 1e-6,
+        last.rejected_repeated
     );
-    // stale_after is 50 ms; a few ticks of slack, generous for a loaded machine.
+    // The frozen sensor republishes until the end: every republished
+    // sample is a repeat, none is used, and the loop stays halted.
     assert!(
-        after_ms <= 50.0 + 25.0,
-        "halted {after_ms:.1} ms after the last fresh sample"
+        last.rejected_repeated >= 1,
+        "republished samples are counted"
+    );
+    assert_eq!(
+        last.samples_used, used,
+        "a republished sample was used as fresh input"
     );
     assert!(
-        after_ms >= 45.0,
-        "halted before stale_after: {after_ms:.1} ms"
+        statuses[halt.halt..]
+            .iter()
+            .all(|s| ServoState::from_u32(s.state) == ServoState::Halted),
+        "the loop moved again on republished samples"
     );
     assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
 }

@@ -1,15 +1,17 @@
 //! `Servo::step` fuzzed with arbitrary damage to real samples (issue 11):
 //! never a panic, never a hang; every output is either a refusal (zero
 //! twist, halt, a cause) or a finite twist within the configured limits.
-//! Bounded here (2048 cases of 16 steps each); `PROPTEST_CASES=100000` for a
-//! long run.
+//! Every controller with every intrinsics mode it accepts (`known`,
+//! `paper`: the adaptive law, quaternion only; `ekf`: self-calibration),
+//! and the combinations it refuses refused by name. Bounded here (2048
+//! cases of 16 steps each); `PROPTEST_CASES=100000` for a long run.
 
 use ipc_types::{MAX_POINTS, RobotState, StripeSample};
 use proptest::prelude::*;
 use reach_core::control::ControllerKind;
-use reach_core::servo::{Inputs, Servo};
+use reach_core::servo::{Inputs, IntrinsicsMode, Servo, ServoConfig};
 use reach_sim::Simulator;
-use reach_tests::{scenario, servo_config};
+use reach_tests::scenario;
 
 #[derive(Debug, Clone)]
 enum Damage {
@@ -81,20 +83,63 @@ fn apply(d: &Damage, s: &mut StripeSample, r: &mut RobotState) {
     }
 }
 
+/// Every (controller, intrinsics mode) pair `Servo::new` accepts: the
+/// adaptive law exists for the quaternion controller only (README).
+const COMBINATIONS: [(ControllerKind, IntrinsicsMode); 7] = [
+    (ControllerKind::Quaternion, IntrinsicsMode::Known),
+    (ControllerKind::Quaternion, IntrinsicsMode::Paper),
+    (ControllerKind::Quaternion, IntrinsicsMode::Ekf),
+    (ControllerKind::Ibvs, IntrinsicsMode::Known),
+    (ControllerKind::Ibvs, IntrinsicsMode::Ekf),
+    (ControllerKind::IbvsKf, IntrinsicsMode::Known),
+    (ControllerKind::IbvsKf, IntrinsicsMode::Ekf),
+];
+
+fn config(controller: ControllerKind, mode: IntrinsicsMode) -> ServoConfig {
+    reach_launcher::daemon_config::servo_config(&scenario("workcell"), controller, mode)
+        .expect("servo config")
+}
+
+#[test]
+fn the_fuzzed_combinations_are_all_and_the_refused_ones_say_why() {
+    for controller in ControllerKind::ALL {
+        for mode in IntrinsicsMode::ALL {
+            let accepted = reach_launcher::daemon_config::servo_config(
+                &scenario("workcell"),
+                controller,
+                mode,
+            )
+            .and_then(|c| Servo::new(&c));
+            let listed = COMBINATIONS.contains(&(controller, mode));
+            match accepted {
+                Ok(_) => assert!(listed, "{controller:?}/{mode:?} runs but is not fuzzed"),
+                Err(e) => {
+                    assert!(!listed, "{controller:?}/{mode:?} is refused: {e}");
+                    let text = e.to_string();
+                    assert!(
+                        mode == IntrinsicsMode::Paper
+                            && controller != ControllerKind::Quaternion
+                            && text.contains("intrinsics_mode")
+                            && text.contains("quaternion controller only"),
+                        "{controller:?}/{mode:?}: {text}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 2048, ..ProptestConfig::default() })]
 
     #[test]
     fn damaged_samples_never_panic_and_outputs_stay_safe(
         damages in proptest::collection::vec(damage(), 16),
-        controller in prop_oneof![
-            Just(ControllerKind::Quaternion),
-            Just(ControllerKind::Ibvs),
-            Just(ControllerKind::IbvsKf),
-        ],
+        combination in 0..COMBINATIONS.len(),
     ) {
+        let (controller, mode) = COMBINATIONS[combination];
         let s = scenario("workcell");
-        let cfg = servo_config(&s, controller);
+        let cfg = config(controller, mode);
         let mut servo = Servo::new(&cfg).unwrap();
         let mut sim = Simulator::new(s).unwrap();
         let (mut sample, mut robot) = (Box::new(StripeSample::default()), RobotState::default());

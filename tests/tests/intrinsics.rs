@@ -88,8 +88,18 @@ fn the_adaptive_law_runs_the_paper_scenario_and_reports_what_it_gets() {
         run.ticks.iter().all(|t| t.tau <= tau0 * 1.01),
         "the adaptive law drove the camera away from the face"
     );
-    let refused = run.ticks.iter().filter(|t| t.rejection.is_some()).count() as u64;
-    assert_eq!(refused, run.rejected, "each refusal counted once");
+    // What a law that does nothing would not do: the truth's τ error
+    // shrinks by the stated factor.
+    println!(
+        "paper law: τ error left {:.3e}, worst feature error left {:.3e}",
+        run.tau_error_left(),
+        run.feature_error_left()
+    );
+    assert!(
+        run.tau_error_left() <= 0.5,
+        "the adaptive law left {:.3e} of the τ error",
+        run.tau_error_left()
+    );
 }
 
 #[test]

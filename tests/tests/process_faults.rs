@@ -10,6 +10,7 @@
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use ipc_types::{RobotState, ServoState, SimTruth, service as leaf};
+use reach_tests::rules::{check_stale_halt, robot_rest};
 use reach_tests::{
     Child, Probe, converged_by_truth, scenario, start_workcell_daemon, unique_namespace,
 };
@@ -54,35 +55,28 @@ fn sigkill_of_reach_sim_halts_in_time_and_a_new_sim_is_picked_up() {
     let probe = Probe::new(&ns);
     let mut daemon = start_workcell_daemon(&ns);
     let mut sim = start_sim(&ns, &["--realtime", "--duration", "30"]);
-    // Servoing for a while (300 commands that move), then SIGKILL.
-    let (_, _, commands) = probe.collect(Duration::from_secs(60), |_, _, c| {
+    // Servoing for a while (300 commands that move), then SIGKILL. The
+    // timeouts only end a test that would otherwise hang.
+    let (_, mut statuses, commands) = probe.collect(Duration::from_secs(60), |_, _, c| {
         c.iter().filter(|(_, c)| !c.is_halt()).count() >= 300
     });
     assert!(commands.iter().any(|(_, c)| !c.is_halt()), "never servoed");
     sim.signal(libc::SIGKILL);
     let _ = sim.0.wait();
-    let (_, _, after) = probe.collect(Duration::from_secs(30), |_, _, c| {
-        c.iter().any(|(_, c)| c.is_halt())
+    let killed_at = statuses.len();
+    let stale_before = statuses.last().map_or(0, |s| s.counters.stale_ticks);
+    let (_, after, _) = probe.collect(Duration::from_secs(30), |_, s, _| {
+        s.iter().any(|s| s.counters.stale_ticks > stale_before)
     });
-    let last_sample = after
-        .iter()
-        .chain(&commands)
-        .map(|(_, c)| c.source_stamp_ns)
-        .max()
-        .unwrap();
-    let halt = after
-        .iter()
-        .find(|(_, c)| c.is_halt())
-        .expect("a halt after the sensor died")
-        .1;
-    let delay_ms = (halt.header.stamp_ns - last_sample) as f64 * 1e-6;
-    println!("SIGKILL reach-sim: halt {delay_ms:.1} ms after the last sample");
-    assert!(
-        halt.header.stamp_ns - last_sample >= STALE_AFTER_NS - PERIOD_NS
-            && halt.header.stamp_ns - last_sample <= STALE_AFTER_NS + 25 * PERIOD_NS,
-        "halted {delay_ms:.1} ms after the last sample (stale_after 50 ms)"
+    statuses.extend(after);
+    // Judged in reachd's own status stamps: the rule, stale_after + one period.
+    let halt = check_stale_halt(&statuses, killed_at, STALE_AFTER_NS, PERIOD_NS)
+        .unwrap_or_else(|e| panic!("SIGKILL reach-sim: {e}"));
+    println!(
+        "SIGKILL reach-sim: halt {:.1} ms after the last fresh tick (deadline {:.1} ms)",
+        halt.age_ns as f64 * 1e-6,
+        halt.deadline_age_ns as f64 * 1e-6
     );
-    assert!(halt.twist_in_camera.linear_m_s == [0.0; 3]);
 
     // A new sensor on the namespace: the daemon picks it up and the robot,
     // restarted at the scenario's start, reaches the face.
@@ -109,42 +103,56 @@ fn sigkill_of_reachd_stops_the_robot_and_a_new_reachd_finishes_the_reach() {
     let robot = robot_probe(&ns);
     let mut daemon = start_workcell_daemon(&ns);
     let mut sim = start_sim(&ns, &["--realtime", "--duration", "20"]);
-    let (_, _, commands) = probe.collect(Duration::from_secs(60), |_, _, c| {
+    let _ = probe.collect(Duration::from_secs(60), |_, _, c| {
         c.iter().filter(|(_, c)| !c.is_halt()).count() >= 1000
     });
     daemon.signal(libc::SIGKILL);
     let _ = daemon.0.wait();
-    let last_command = commands.last().unwrap().1.header.stamp_ns;
-    // The robot's own report: moving, then at rest once the timeout passed.
-    let mut rest = None;
-    let watchdog = std::time::Instant::now();
-    while rest.is_none() {
+    // The robot's own report, in sim time: moving under the last command
+    // it applied, then at rest once the command timeout passed and it
+    // braked at its limits. 30 s only ends a test that would otherwise hang.
+    let mut states = Vec::new();
+    let hang_guard = std::time::Instant::now();
+    let rest = loop {
         while let Ok(Some(r)) = robot.1.receive() {
-            let t = &r.twist_in_camera;
-            let moving = t
-                .linear_m_s
-                .iter()
-                .chain(&t.angular_rad_s)
-                .any(|x| *x != 0.0);
-            if !moving && r.header.stamp_ns > last_command && rest.is_none() {
-                rest = Some(r.header.stamp_ns);
-            }
+            states.push(*r.payload());
+        }
+        if let Some(rest) = robot_rest(&states) {
+            break rest;
         }
         assert!(
-            watchdog.elapsed() < Duration::from_secs(30),
-            "robot never at rest"
+            hang_guard.elapsed() < Duration::from_secs(30),
+            "hang guard: the robot never came to rest"
         );
         std::thread::sleep(Duration::from_millis(1));
-    }
-    let rest_ms = (rest.unwrap() - last_command) as f64 * 1e-6;
-    let timeout_ms = s.robot.command_timeout_s * 1e3;
+    };
+    let dt = 1.0 / s.control.rate_hz;
+    let brake = (rest.peak.0 / s.robot.a_max_m_s2).max(rest.peak.1 / s.robot.alpha_max_rad_s2);
+    let bound = s.robot.command_timeout_s + brake + (s.robot.delay_ticks as f64 + 2.0) * dt;
     println!(
-        "SIGKILL reachd: robot at rest {rest_ms:.1} ms after the last command (timeout {timeout_ms} ms)"
+        "SIGKILL reachd: robot at rest {:.1} ms of sim time after applying the last command \
+         (timeout {:.0} ms, braking from {:.3} m/s, {:.3} rad/s: bound {:.1} ms)",
+        (rest.rest_s - rest.applied_s) * 1e3,
+        s.robot.command_timeout_s * 1e3,
+        rest.peak.0,
+        rest.peak.1,
+        bound * 1e3
     );
-    // The timeout, then braking at the robot's limits; a few cycles of slack.
     assert!(
-        rest_ms <= timeout_ms + 60.0,
-        "robot at rest only {rest_ms:.1} ms after the last command"
+        rest.peak.0 > 0.0,
+        "the robot was not moving under the last command: nothing to judge"
+    );
+    assert!(
+        rest.rest_s - rest.applied_s <= bound,
+        "robot at rest only {:.1} ms of sim time after the last command (bound {:.1} ms)",
+        (rest.rest_s - rest.applied_s) * 1e3,
+        bound * 1e3
+    );
+    // It kept the last command until the timeout: no earlier stop.
+    assert!(
+        rest.rest_s - rest.applied_s
+            >= s.robot.command_timeout_s - (s.robot.delay_ticks as f64 + 1.0) * dt,
+        "the robot stopped before its command timeout"
     );
 
     // A new reachd: cleans the dead node, takes over, reaches the face from

@@ -76,7 +76,10 @@ fn stop(run: &mut Run) {
             .wait_timeout(Duration::from_secs(10))
             .is_some_and(|s| s.success())
     );
-    std::thread::sleep(Duration::from_millis(300));
+    // No wait for the recorder to catch up: the daemon's last messages are
+    // in the recorder's subscriber queues once it has exited, and reach-rec
+    // drains what is left on SIGTERM before it writes the summary (the
+    // completeness checks of the callers test exactly that).
     run.recorder.signal(libc::SIGTERM);
     let status = run
         .recorder
@@ -282,7 +285,10 @@ fn sigkill_loses_at_most_the_last_second() {
         while let Ok(Some(t)) = truth_probe.receive() {
             seen_ns = seen_ns.max(t.header.sim_time_ns);
         }
-        assert!(watchdog.elapsed() < Duration::from_secs(60), "no truth");
+        assert!(
+            watchdog.elapsed() < Duration::from_secs(60),
+            "hang guard: no truth up to 3.5 s of sim time"
+        );
         std::thread::sleep(Duration::from_millis(1));
     }
     run.recorder.0.kill().unwrap();

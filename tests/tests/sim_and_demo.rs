@@ -9,7 +9,19 @@ use std::time::{Duration, Instant};
 
 #[test]
 fn reach_sim_publishes_in_order_in_realtime() {
-    let ns = unique_namespace("rate");
+    realtime_samples(1.0);
+}
+
+#[test]
+fn time_scale_runs_sim_time_faster_than_the_wall() {
+    // README: `--realtime [--rate HZ] [--time-scale S]`.
+    realtime_samples(2.0);
+}
+
+/// reach-sim in realtime at 200 Hz for 3 s of sim time with `--time-scale
+/// scale`, its samples checked in their own headers.
+fn realtime_samples(scale: f64) {
+    let ns = unique_namespace(&format!("rate{}", scale as u32));
     let node = reach_rt::ipc::node("rate-probe").unwrap();
     let sub = service::<StripeSample>(&node, &ns, leaf::STRIPE)
         .unwrap()
@@ -27,30 +39,64 @@ fn reach_sim_publishes_in_order_in_realtime() {
             "--realtime",
             "--rate",
             "200",
+            "--time-scale",
+            &scale.to_string(),
             "--duration",
             "3",
         ],
         &[],
     );
-    let mut stamps = Vec::new();
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_secs(20) && sim.0.try_wait().unwrap().is_none() {
+    // Until reach-sim exits; 60 s only ends a test that would otherwise hang.
+    let mut headers = Vec::new();
+    let hang_guard = Instant::now();
+    loop {
         let _ = sub.update_connections();
         while let Ok(Some(s)) = sub.receive() {
-            stamps.push(s.header.stamp_ns);
+            headers.push(s.header);
         }
+        if sim.0.try_wait().unwrap().is_some() {
+            break;
+        }
+        assert!(
+            hang_guard.elapsed() < Duration::from_secs(60),
+            "hang guard: reach-sim did not finish"
+        );
         std::thread::sleep(Duration::from_millis(2));
     }
-    assert!(stamps.len() > 100, "received {} samples", stamps.len());
-    let span_s = (stamps[stamps.len() - 1] - stamps[0]) as f64 * 1e-9;
-    let rate = (stamps.len() - 1) as f64 / span_s;
+    while let Ok(Some(s)) = sub.receive() {
+        headers.push(s.header);
+    }
+    assert!(headers.len() > 100, "received {} samples", headers.len());
+    let span_s = (headers[headers.len() - 1].stamp_ns - headers[0].stamp_ns) as f64 * 1e-9;
     println!(
-        "reach-sim realtime: {} samples at {rate:.1} Hz (configured 200 Hz)",
-        stamps.len()
+        "reach-sim realtime: {} samples at {:.1} Hz of wall time (configured 200 Hz; printed, not asserted)",
+        headers.len(),
+        (headers.len() - 1) as f64 / span_s
     );
-    // No wall-clock rate is asserted (bench/ measures timing); the samples
-    // come in order, each newer than the last.
-    assert!(stamps.windows(2).all(|w| w[1] > w[0]), "stamps advance");
+    // No wall-clock rate is asserted (bench/ measures timing). In the
+    // samples' own headers: every sample, in order, each newer than the
+    // last, 5 ms × scale of sim time apart (200 Hz of wall time on the
+    // 1 kHz robot's clock), and the last within a period of the 3 s asked.
+    let step_ns = (5_000_000.0 * scale) as u64;
+    assert!(
+        headers.windows(2).all(|w| w[1].seq == w[0].seq + 1),
+        "samples missing or out of order"
+    );
+    assert!(
+        headers.windows(2).all(|w| w[1].stamp_ns > w[0].stamp_ns),
+        "stamps advance"
+    );
+    assert!(
+        headers
+            .windows(2)
+            .all(|w| w[1].sim_time_ns - w[0].sim_time_ns == step_ns),
+        "a 200 Hz sensor at time scale {scale} samples every {step_ns} ns of sim time"
+    );
+    let last_s = headers[headers.len() - 1].sim_time_ns as f64 * 1e-9;
+    assert!(
+        (3.0 - step_ns as f64 * 1e-9 - 1e-9..3.0).contains(&last_s),
+        "the last sample at {last_s} s of a 3 s run"
+    );
 }
 
 #[test]

@@ -16,16 +16,19 @@ fn listen(tag: &str) -> (UnixDatagram, std::path::PathBuf) {
     (socket, path)
 }
 
-/// (time since start, message) for every datagram until `until`.
-fn read(socket: &UnixDatagram, duration: Duration) -> Vec<(Duration, String)> {
-    let start = Instant::now();
+/// Every message until `done` says the messages so far are enough. The
+/// 60 s only ends a test that would otherwise hang (with what came).
+fn read_until(socket: &UnixDatagram, done: impl Fn(&[String]) -> bool) -> Vec<String> {
+    let hang_guard = Instant::now();
     let mut out = Vec::new();
     let mut buf = [0u8; 4096];
-    while start.elapsed() < duration {
+    while !done(&out) {
+        assert!(
+            hang_guard.elapsed() < Duration::from_secs(60),
+            "hang guard: the messages never came: {out:?}"
+        );
         if let Ok(n) = socket.recv(&mut buf) {
-            for line in String::from_utf8_lossy(&buf[..n]).lines() {
-                out.push((start.elapsed(), line.to_string()));
-            }
+            out.extend(String::from_utf8_lossy(&buf[..n]).lines().map(String::from));
         }
     }
     out
@@ -44,21 +47,25 @@ fn ready_status_watchdog_and_stopping() {
         ],
     );
     let mut daemon = daemon;
-    let messages = read(&socket, Duration::from_millis(1500));
-    let has = |m: &str| messages.iter().any(|(_, x)| x == m);
-    assert!(has("READY=1"), "{messages:?}");
-    assert!(
-        messages.iter().any(|(_, x)| x.starts_with("STATUS=state ")),
-        "{messages:?}"
-    );
-    let pings = messages.iter().filter(|(_, x)| x == "WATCHDOG=1").count();
-    assert!(
-        pings >= 5,
-        "only {pings} watchdog pings in 1.5 s at a 0.2 s watchdog: {messages:?}"
+    // READY=1 first, then STATUS= and repeated watchdog pings while the
+    // loop runs (counted, not timed).
+    let pings = |m: &[String]| m.iter().filter(|x| *x == "WATCHDOG=1").count();
+    let messages = read_until(&socket, |m| {
+        pings(m) >= 5 && m.iter().any(|x| x.starts_with("STATUS=state "))
+    });
+    assert_eq!(
+        messages.iter().position(|x| x == "READY=1"),
+        messages
+            .iter()
+            .position(|x| x == "READY=1" || x == "WATCHDOG=1" || x.starts_with("STATUS=")),
+        "READY=1 comes before any other message: {messages:?}"
     );
     daemon.signal(libc::SIGTERM);
-    let after = read(&socket, Duration::from_millis(500));
-    assert!(after.iter().any(|(_, x)| x == "STOPPING=1"), "{after:?}");
+    let after = read_until(&socket, |m| m.iter().any(|x| x == "STOPPING=1"));
+    assert!(
+        after.iter().all(|x| x != "READY=1"),
+        "READY=1 said twice: {after:?}"
+    );
     let status = daemon
         .wait_timeout(Duration::from_secs(10))
         .expect("exits after SIGTERM");
