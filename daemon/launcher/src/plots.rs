@@ -422,7 +422,12 @@ mod tests {
         let (truth, status) = run();
         let plots = prepare(&truth, &status);
         for p in &plots {
-            assert_eq!(p.span_s, (0.0, 120.0), "{}", p.file);
+            assert!(
+                p.span_s.0.abs() < 1e-9 && (p.span_s.1 - 120.0).abs() < 1e-9,
+                "{}: x axis {:?}",
+                p.file,
+                p.span_s
+            );
             for l in &p.lines {
                 // 12001 points decimated by 3: 11999 is not a multiple of 3,
                 // the last must be kept anyway.
