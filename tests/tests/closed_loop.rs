@@ -88,14 +88,10 @@ fn workcell_quaternion_law_is_straight_and_exponential() {
     );
 }
 
-/// The share of the truth's τ error a baseline leaves at the end of its
-/// run (measured on this tree and rounded up; a do-nothing controller
-/// leaves 1).
-fn baseline_tau_error_left(scenario: &str, label: &str) -> f64 {
-    match (scenario, label) {
-        _ => 0.5,
-    }
-}
+/// The share of the truth's τ error a baseline may leave at the end of its
+/// run: at least half of it removed (a do-nothing controller leaves 1).
+/// A stated factor, not yet tightened per baseline from measured runs.
+const BASELINE_TAU_ERROR_LEFT: f64 = 0.5;
 
 #[test]
 fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell() {
@@ -127,7 +123,7 @@ fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell(
             println!(
                 "{label}: τ error left {tau_left:.3e}, worst feature error left {features_left:.3e}"
             );
-            let allowed = baseline_tau_error_left(name, label.rsplit('/').next().unwrap());
+            let allowed = BASELINE_TAU_ERROR_LEFT;
             assert!(
                 tau_left <= allowed,
                 "{label}: {tau_left:.3e} of the τ error left, more than {allowed:.1e}"
