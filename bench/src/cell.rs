@@ -19,10 +19,7 @@ pub fn err(what: &str, e: impl std::fmt::Display) -> String {
 pub fn sibling(name: &str) -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| err("own path", e))?;
     let here = exe.with_file_name(name);
-    let above = exe
-        .parent()
-        .and_then(Path::parent)
-        .map(|d| d.join(name));
+    let above = exe.parent().and_then(Path::parent).map(|d| d.join(name));
     [Some(here.clone()), above]
         .into_iter()
         .flatten()
@@ -91,7 +88,12 @@ impl Launch<'_> {
     }
 
     /// Starts `command` (stderr into `tag`'s log) and waits for its READY=1.
-    pub fn start_command(&self, mut command: Command, name: &str, tag: &str) -> Result<Child, String> {
+    pub fn start_command(
+        &self,
+        mut command: Command,
+        name: &str,
+        tag: &str,
+    ) -> Result<Child, String> {
         let ready = readiness(self.dir, tag)?;
         let mut child = command
             .env("NOTIFY_SOCKET", ready.path())

@@ -14,9 +14,7 @@ use crate::robot::RobotConfig;
 use crate::scene::Renderer;
 use crate::scene::{Face, NoiseConfig, box_faces};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
-use reach_config::{
-    ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf,
-};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
 
 /// The camera.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -146,7 +146,9 @@ mod tests {
         assert_eq!(key("[servo]\n"), "servo.rate_hz");
         assert_eq!(key("[other]\n"), "other");
         assert_eq!(
-            key("[servo]\nrate_hz = 1\n[[servo.sheets]]\nz0_m = 1\n[[servo.sheets]]\nz0_m = \"x\"\n"),
+            key(
+                "[servo]\nrate_hz = 1\n[[servo.sheets]]\nz0_m = 1\n[[servo.sheets]]\nz0_m = \"x\"\n"
+            ),
             "servo.sheets[1].z0_m"
         );
         assert_eq!(key("[servo\nrate_hz = 1\n"), "<file>");

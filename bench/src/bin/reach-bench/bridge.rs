@@ -7,9 +7,9 @@
 //! overruns, deadline misses and loop allocations across the whole run,
 //! bridges starting, running and stopping included.
 
-use reach_bench::cell::{Launch, err, realtime_workcell, stop};
 use crate::stats::{Series, TABLE_HEADER};
 use ipc_types::{ServoStatus, service as leaf};
+use reach_bench::cell::{Launch, err, realtime_workcell, stop};
 use reach_launcher::remote::{ZenohSettings, telemetry_key};
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;

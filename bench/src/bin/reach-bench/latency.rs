@@ -16,7 +16,7 @@ use crate::plot;
 use crate::stats::{Series, TABLE_HEADER};
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{ServoState, ServoStatus};
-use reach_bench::cell::{Launch, err, signal, sibling, status_subscriber, stop};
+use reach_bench::cell::{Launch, err, sibling, signal, status_subscriber, stop};
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -494,7 +494,12 @@ pub fn run(seconds: f64, rate: f64, only: Option<&str>, out: &Path) -> Result<()
                 "{}: Servo::step median in reachd / in this process started cold",
                 p.trigger
             ),
-            format!("{:.2}× ({:.1} vs {:.1} µs)", d.p50 / cold.p50, d.p50, cold.p50),
+            format!(
+                "{:.2}× ({:.1} vs {:.1} µs)",
+                d.p50 / cold.p50,
+                d.p50,
+                cold.p50
+            ),
             "≤ 1.2×",
             d.p50 <= 1.2 * cold.p50,
         );

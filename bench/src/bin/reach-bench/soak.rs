@@ -5,8 +5,8 @@
 //! Targets over 10 minutes: RSS growth ≤ 1 MiB per process, 0 recorder
 //! gaps, 0 loop heap allocations.
 
-use reach_bench::cell::{Launch, err, realtime_workcell, status_subscriber, stop};
 use ipc_types::ServoStatus;
+use reach_bench::cell::{Launch, err, realtime_workcell, status_subscriber, stop};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::process::Child;
