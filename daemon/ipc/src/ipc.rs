@@ -184,7 +184,7 @@ impl OpenFailure {
     }
 }
 
-fn pubsub_failure(e: &PublishSubscribeOpenOrCreateError) -> OpenFailure {
+fn pubsub_failure(e: PublishSubscribeOpenOrCreateError) -> OpenFailure {
     use PublishSubscribeOpenError as O;
     match e {
         PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) => match o {
@@ -210,7 +210,7 @@ fn pubsub_failure(e: &PublishSubscribeOpenOrCreateError) -> OpenFailure {
     }
 }
 
-fn event_failure(e: &EventOpenOrCreateError) -> OpenFailure {
+fn event_failure(e: EventOpenOrCreateError) -> OpenFailure {
     use EventOpenError as O;
     match e {
         EventOpenOrCreateError::EventOpenError(o) => match o {
@@ -236,7 +236,7 @@ fn event_failure(e: &EventOpenOrCreateError) -> OpenFailure {
     }
 }
 
-fn request_response_failure(e: &RequestResponseOpenOrCreateError) -> OpenFailure {
+fn request_response_failure(e: RequestResponseOpenOrCreateError) -> OpenFailure {
     use RequestResponseOpenError as O;
     match e {
         RequestResponseOpenOrCreateError::RequestResponseOpenError(o) => match o {
@@ -424,7 +424,7 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .max_publishers(MAX_PUBLISHERS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| pubsub_failure(&e).into_error(full, namespace, &e))
+        .map_err(|e| pubsub_failure(e).into_error(full, namespace, &e))
 }
 
 /// Clients of `{ns}/control` at once (operators' `reach ctl`, the demo, tests).
@@ -463,7 +463,7 @@ pub fn control_service(
             iceoryx2::service::builder::request_response::RequestResponseOpenOrCreateError::RequestResponseOpenError(e)
         })
     };
-    result.map_err(|e| request_response_failure(&e).into_error(full, namespace, &e))
+    result.map_err(|e| request_response_failure(e).into_error(full, namespace, &e))
 }
 
 /// Opens (or creates) the event service `{namespace}/{leaf}`.
@@ -479,7 +479,7 @@ pub fn event_service(
         .max_listeners(MAX_EVENT_PORTS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| event_failure(&e).into_error(full, namespace, &e))
+        .map_err(|e| event_failure(e).into_error(full, namespace, &e))
 }
 
 /// Waits up to `timeout` for a notification on `listener` and drains what
