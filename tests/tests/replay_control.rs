@@ -123,8 +123,8 @@ fn a_run_operated_with_reach_ctl_replays_with_its_requests_and_not_without() {
     let workcell = scenario("workcell");
     cfg.servo = servo_config(&workcell, ControllerKind::Quaternion);
     cfg.servo.start_armed = false;
-    // The configured goal: features a face produces (arming with it is
-    // accepted), at the taught distance and another τ*.
+    // The configured goal (features a face produces at its distance: arming
+    // with it is accepted), with another τ*.
     let goal: Vec<f64> = cfg.servo.goal.features.iter().flatten().copied().collect();
     let goal_features: Vec<String> = goal.iter().map(|f| format!("{f}")).collect();
     let beyond_range = format!("{}", 2.0 * cfg.servo.max_range_m);
@@ -184,8 +184,13 @@ fn a_run_operated_with_reach_ctl_replays_with_its_requests_and_not_without() {
     let taught_distance = answer["goal"]["distance_m"].as_f64().unwrap();
     assert!(taught_distance > 0.0, "{answer}");
 
-    let features = goal_features.join(",");
-    let (code, answer) = ctl(&ns, &["arm", "--features", &features, "--tau", "1.05"]);
+    // `=`: the first feature may be negative.
+    let features = format!("--features={}", goal_features.join(","));
+    let distance = format!("{}", cfg.servo.goal.distance_m);
+    let (code, answer) = ctl(
+        &ns,
+        &["arm", "--distance", &distance, &features, "--tau", "1.05"],
+    );
     assert_eq!(code, Some(0), "arm --features: {answer}");
     assert_eq!(answer["goal"]["tau"], 1.05);
     wait_for(&probe, &mut daemon, 300, armed);
@@ -238,7 +243,10 @@ fn a_run_operated_with_reach_ctl_replays_with_its_requests_and_not_without() {
     for (i, f) in goal.iter().enumerate() {
         assert_eq!(with_features["features"][i].as_f64(), Some(*f));
     }
-    assert_eq!(with_features["distance_m"].as_f64(), Some(taught_distance));
+    assert_eq!(
+        with_features["distance_m"].as_f64(),
+        Some(cfg.servo.goal.distance_m)
+    );
     let ticks: Vec<u64> = records
         .iter()
         .map(|r| r["tick"].as_u64().unwrap())
