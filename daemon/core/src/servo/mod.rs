@@ -466,3 +466,6 @@ impl Servo {
         Command::Move(self.limits.saturated(twist), ServoState::Acquiring)
     }
 }
+
+#[cfg(test)]
+mod tests;
