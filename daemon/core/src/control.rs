@@ -49,14 +49,27 @@ impl ControllerKind {
     pub const ALL: [Self; 3] = [Self::Quaternion, Self::Ibvs, Self::IbvsKf];
 }
 
-impl core::str::FromStr for ControllerKind {
-    type Err = String;
+/// A name that is not one of a choice's (a controller, an intrinsics mode).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{given}` is not one of: {choices}")]
+pub struct UnknownName {
+    /// The name given.
+    pub given: String,
+    /// The names accepted.
+    pub choices: &'static str,
+}
 
-    fn from_str(s: &str) -> Result<Self, String> {
+impl core::str::FromStr for ControllerKind {
+    type Err = UnknownName;
+
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
         Self::ALL
             .into_iter()
             .find(|c| c.name() == s)
-            .ok_or_else(|| format!("`{s}` is not one of: quaternion, ibvs, ibvs-kf"))
+            .ok_or_else(|| UnknownName {
+                given: s.to_owned(),
+                choices: "quaternion, ibvs, ibvs-kf",
+            })
     }
 }
 

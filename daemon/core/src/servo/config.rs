@@ -277,13 +277,16 @@ impl IntrinsicsMode {
 }
 
 impl core::str::FromStr for IntrinsicsMode {
-    type Err = String;
+    type Err = crate::control::UnknownName;
 
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         Self::ALL
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| format!("`{s}` is not one of: known, paper, ekf"))
+            .ok_or_else(|| crate::control::UnknownName {
+                given: s.to_owned(),
+                choices: "known, paper, ekf",
+            })
     }
 }
 
