@@ -266,7 +266,7 @@ impl Servo {
     /// The disarmed output: measured and reported, zero twist with halt.
     #[must_use]
     pub fn disarmed_output(&self) -> Output {
-        Output::of(Command::Halt(ServoState::Disarmed), None, self.report)
+        Output::of(Command::Halt(ServoState::Disarmed), None, &self.report)
     }
 
     /// One control step for one stripe sample.
@@ -275,11 +275,11 @@ impl Servo {
         let result = self.pipeline(inputs, &mut trace);
         self.report = self.report.after(&trace);
         match result {
-            Ok(command) => Output::of(command, None, self.report),
+            Ok(command) => Output::of(command, None, &self.report),
             Err(why) => {
                 why.count(&mut self.counters);
                 match self.recover_stripe(why, inputs) {
-                    Some(command) => Output::of(command, Some(why), self.report),
+                    Some(command) => Output::of(command, Some(why), &self.report),
                     None => Output::refused(why, self.report),
                 }
             }
@@ -314,6 +314,9 @@ impl Servo {
     fn pipeline(&mut self, inputs: &Inputs<'_>, trace: &mut Trace) -> Result<Command, Rejection> {
         let checked = self.measure.check(inputs.sample, inputs.robot)?;
         let lines = self.measure.fit_lines(&checked)?;
+        trace.line_covariance = Some(core::array::from_fn(|s| {
+            lines.fits[s].map_or_else(nalgebra::Matrix2::zeros, |f| f.covariance)
+        }));
         let intrinsics = self.sigma.observe(&checked, &lines, self.measure.head());
         trace.std = Some(self.sigma.std);
         let features = self.measure.measure(&lines, &intrinsics)?;

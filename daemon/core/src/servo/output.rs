@@ -3,7 +3,7 @@
 
 use crate::control::{CameraTwist, LineFeatures};
 use crate::profile::ProfileError;
-use ipc_types::{Counters, ServoState, ServoStatus, refusal};
+use ipc_types::{Counters, MAX_SHEETS, ServoState, ServoStatus, refusal};
 use nalgebra::Vector3;
 
 /// Why a sample was refused: one variant, and one counter, per cause.
@@ -137,6 +137,8 @@ pub struct Report {
     pub intrinsics: [f64; 4],
     /// One-sigma of the intrinsics (self-calibration: its Cramér–Rao bound).
     pub intrinsics_std: [f64; 4],
+    /// Each sheet's fitted (θ, ρ) covariance, pixels.
+    pub line_covariance: [nalgebra::Matrix2<f64>; MAX_SHEETS],
 }
 
 /// The face as the face stage found it.
@@ -154,6 +156,8 @@ pub(super) struct FaceReady {
 /// keeps the previous step's value.
 #[derive(Debug, Clone, Copy, Default)]
 pub(super) struct Trace {
+    /// Each sheet's fitted line covariance (zero where none).
+    pub line_covariance: Option<[nalgebra::Matrix2<f64>; MAX_SHEETS]>,
     /// One-sigma of σ̂ as the σ stage left it.
     pub std: Option<[f64; 4]>,
     /// σ̂ as the law (or the acquisition) used it.
@@ -167,6 +171,9 @@ pub(super) struct Trace {
 impl Report {
     /// This report updated with what the stages of a step produced.
     pub(super) fn after(mut self, t: &Trace) -> Self {
+        if let Some(c) = t.line_covariance {
+            self.line_covariance = c;
+        }
         if let Some(std) = t.std {
             self.intrinsics_std = std;
         }
@@ -231,7 +238,7 @@ impl Output {
     }
 
     /// The output of a command, with the step's report.
-    pub(super) fn of(command: Command, rejection: Option<Rejection>, report: Report) -> Self {
+    pub(super) fn of(command: Command, rejection: Option<Rejection>, report: &Report) -> Self {
         let (twist, halt, state) = match command {
             Command::Halt(state) => (CameraTwist::zero(), true, state),
             Command::Move(twist, state) => (twist, false, state),
@@ -241,7 +248,7 @@ impl Output {
             halt,
             state,
             rejection,
-            report,
+            report: *report,
         }
     }
 
