@@ -14,7 +14,7 @@
 //! and is not compared.
 
 use crate::encode::{DecodeError, RecordedCommand, decode_command, decode_robot, decode_stripe};
-use ipc_types::{ControlRecord, ControlRequest, Goal, MAX_FEATURES, RobotState, StripeSample};
+use ipc_types::{ControlRecord, Goal, RobotState, StripeSample};
 use reach_core::servo::{Inputs, Servo};
 use reach_rt::config::DaemonConfig;
 use reach_rt::control_loop::apply_request;
@@ -220,7 +220,7 @@ pub fn decode_control(bytes: &[u8]) -> Result<ControlRecord, DecodeError> {
 mod tests {
     use super::*;
     use crate::encode::control_json;
-    use ipc_types::{ControlKind, Header, refusal};
+    use ipc_types::{ControlKind, ControlRequest, Header, refusal};
 
     /// What the recorder writes for a request reads back as that request,
     /// exactly (replay applies it again), and the answer's fields with it.
