@@ -14,6 +14,7 @@ use reach_rt::control_loop::sleep_until;
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
 use std::io::Write;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};

@@ -185,10 +185,25 @@ fn every_key_out_of_range_mistyped_or_unknown_exits_2_naming_it() {
 fn the_config_comes_from_the_flag_else_reach_config() {
     // README: `reachd --config FILE`, else `$REACH_CONFIG`, else … the
     // compiled-in defaults; `--print-config` prints the effective one.
+    // A whole config (the compiled-in defaults, as printed) with its
+    // top-level rate changed: `servo` has no default, so a file needs it.
+    let defaults = Command::new(binary("reachd"))
+        .arg("--print-config")
+        .env_remove("REACH_CONFIG")
+        .output()
+        .unwrap();
+    let defaults = String::from_utf8_lossy(&defaults.stdout).to_string();
+    assert!(defaults.starts_with("namespace") || defaults.contains("\nrate_hz = 1000.0\n"));
     let file = |rate: u32, tag: &str| {
         let path =
             std::env::temp_dir().join(format!("reach-env-{}-{tag}.toml", std::process::id()));
-        std::fs::write(&path, format!("rate_hz = {rate}.0\n")).unwrap();
+        let text = defaults.replacen(
+            "\nrate_hz = 1000.0\n",
+            &format!("\nrate_hz = {rate}.0\n"),
+            1,
+        );
+        assert_ne!(text, defaults, "the defaults name rate_hz = 1000.0");
+        std::fs::write(&path, text).unwrap();
         path
     };
     let (from_env, from_flag) = (file(777, "env"), file(555, "flag"));

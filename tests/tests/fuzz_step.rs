@@ -6,7 +6,7 @@
 //! and the combinations it refuses refused by name. Bounded here (2048
 //! cases of 16 steps each); `PROPTEST_CASES=100000` for a long run.
 
-use ipc_types::{MAX_POINTS, RobotState, StripeSample};
+use ipc_types::{MAX_POINTS, RobotState, ServoState, StripeSample};
 use proptest::prelude::*;
 use reach_core::control::ControllerKind;
 use reach_core::servo::{Inputs, IntrinsicsMode, Servo, ServoConfig};
@@ -148,8 +148,19 @@ proptest! {
             sim.robot_state(0, &mut robot);
             apply(d, &mut sample, &mut robot);
             let out = servo.step(&Inputs { sample: &sample, robot: &robot });
+            let halted = out.halt && out.twist.v.norm() == 0.0 && out.twist.w.norm() == 0.0;
+            // A refused sample halts, except the one documented recovery: a
+            // stripe lost during the self-calibration's acquisition flight
+            // is refused and counted while the camera turns back (README,
+            // "Excitation designed"), a bounded, finite twist in Acquiring.
+            let recovering = mode == IntrinsicsMode::Ekf
+                && out.state == ServoState::Acquiring
+                && !out.halt
+                && out.twist.is_finite()
+                && out.twist.v.norm() <= cfg.v_max_m_s * (1.0 + 1e-12)
+                && out.twist.w.norm() <= cfg.w_max_rad_s * (1.0 + 1e-12);
             if out.rejection.is_some() {
-                prop_assert!(out.halt && out.twist.v.norm() == 0.0 && out.twist.w.norm() == 0.0);
+                prop_assert!(halted || recovering, "{:?} refused {:?} and moved: {:?}", (controller, mode), out.rejection, out.twist);
             } else {
                 prop_assert!(out.twist.is_finite());
                 prop_assert!(out.twist.v.norm() <= cfg.v_max_m_s * (1.0 + 1e-12));

@@ -171,7 +171,8 @@ fn a_foxglove_client_sees_the_cell_live_and_a_stalled_one_costs_nothing() {
         .lines()
         .filter(|l| l.contains("recorded stream"))
         .collect();
-    assert_eq!(recorded.len(), 5, "{log}");
+    // Every stream: stripe, robot state, command, status, truth, control log.
+    assert_eq!(recorded.len(), 6, "{log}");
     assert!(
         recorded.iter().all(|l| l.contains("gaps=0")),
         "the stalled viewer cost the recording messages: {recorded:?}"

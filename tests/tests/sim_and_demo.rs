@@ -78,9 +78,20 @@ fn realtime_samples(scale: f64) {
     // last, 5 ms × scale of sim time apart (200 Hz of wall time on the
     // 1 kHz robot's clock), and the last within a period of the 3 s asked.
     let step_ns = (5_000_000.0 * scale) as u64;
+    // seq is the frame's robot tick + 1 (the robot's clock is 1 kHz of sim
+    // time): consecutive samples are step_ns / 1 ms ticks apart, so a
+    // missing or reordered one shows as another gap.
+    let ticks_per_sample = step_ns / 1_000_000;
     assert!(
-        headers.windows(2).all(|w| w[1].seq == w[0].seq + 1),
-        "samples missing or out of order"
+        headers
+            .windows(2)
+            .all(|w| w[1].seq == w[0].seq + ticks_per_sample),
+        "samples missing or out of order: seq steps {:?}",
+        headers
+            .windows(2)
+            .map(|w| w[1].seq as i64 - w[0].seq as i64)
+            .take(8)
+            .collect::<Vec<_>>()
     );
     assert!(
         headers.windows(2).all(|w| w[1].stamp_ns > w[0].stamp_ns),
