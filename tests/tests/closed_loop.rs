@@ -89,11 +89,22 @@ fn workcell_quaternion_law_is_straight_and_exponential() {
 }
 
 /// The share of the truth's τ error a baseline may leave at the end of its
-/// run (a do-nothing controller leaves 1). IBVS with L* fixed at the goal
-/// loses the stripe on the workcell (README) after removing 16 % of it
-/// (0.838 left, deterministic in lockstep), so the bound every baseline
-/// must beat is 0.9: a controller that does nothing fails it.
-const BASELINE_TAU_ERROR_LEFT: f64 = 0.9;
+/// run; a controller that does nothing leaves exactly 1. Bounds from the
+/// measured (deterministic, lockstep) runs: on the workcell the kf and
+/// current-Jacobian baselines converge (4.7e-3 and 5.7e-3 left), IBVS with L*
+/// fixed at the goal loses the stripe after removing 16 % (0.838 left); on
+/// the paper rig it loses it after 2 % (0.977 left, README).
+fn baseline_tau_error_left(
+    scenario: &str,
+    controller: ControllerKind,
+    variant: IbvsVariant,
+) -> f64 {
+    match (scenario, controller, variant) {
+        ("workcell", ControllerKind::Ibvs, IbvsVariant::Desired) => 0.9,
+        ("workcell", _, _) => 0.05,
+        _ => 0.99,
+    }
+}
 
 #[test]
 fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell() {
@@ -125,7 +136,7 @@ fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell(
             println!(
                 "{label}: τ error left {tau_left:.3e}, worst feature error left {features_left:.3e}"
             );
-            let allowed = BASELINE_TAU_ERROR_LEFT;
+            let allowed = baseline_tau_error_left(name, controller, variant);
             assert!(
                 tau_left <= allowed,
                 "{label}: {tau_left:.3e} of the τ error left, more than {allowed:.1e}"
