@@ -154,7 +154,16 @@ fn injected_faults_are_rejected_and_counted_each_under_its_cause() {
         16,
         "nothing else was refused: {last:?}"
     );
-    assert_eq!(last.samples_used + 16, 2000, "every other sample was used");
+    // Every other sample was used. The probe stops collecting when
+    // reach-sim exits, which it may do as soon as it has the last command,
+    // before the status of that last step reaches the probe (seen under two
+    // CPU hogs: 1999). So the last status seen counts all but at most that
+    // one step.
+    assert!(
+        (1999..=2000).contains(&(last.samples_used + 16)),
+        "every other sample was used: {} + 16 of 2000",
+        last.samples_used
+    );
     // The daemon kept running: it still publishes and exits cleanly.
     assert!(daemon.0.try_wait().unwrap().is_none(), "daemon died");
     assert!(daemon.terminate_cleanly());
