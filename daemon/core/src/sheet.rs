@@ -72,16 +72,29 @@ impl LightSheet {
         y: f64,
         max_range_m: f64,
     ) -> Result<Vector3<f64>, ReverseProjectionError> {
-        let m = Vector3::new(x, y, 1.0);
-        let d = self.normal.dot(&m);
+        self.reverse_project_depth(x, y, max_range_m)
+            .map(|z| Vector3::new(x * z, y * z, z))
+    }
+
+    /// The depth z = z0 / (n_sᵀ m) of [`Self::reverse_project`]'s point
+    /// P = z (x, y, 1), in scalars: the servo sums hundreds of these a step.
+    #[inline]
+    pub fn reverse_project_depth(
+        &self,
+        x: f64,
+        y: f64,
+        max_range_m: f64,
+    ) -> Result<f64, ReverseProjectionError> {
+        let n = &self.normal;
+        let d = n.x * x + n.y * y + n.z;
         if d <= 1e-12 {
             return Err(ReverseProjectionError::RayMissesSheet);
         }
-        let p = m * (self.z0 / d);
-        if p.norm_squared() > max_range_m * max_range_m {
+        let z = self.z0 / d;
+        if z * z * (x * x + y * y + 1.0) > max_range_m * max_range_m {
             return Err(ReverseProjectionError::OutOfRange);
         }
-        Ok(p)
+        Ok(z)
     }
 
     /// Homogeneous coefficients of the stripe's normalised image line on the

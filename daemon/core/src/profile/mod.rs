@@ -17,6 +17,7 @@
 //! maps the line to normalised coordinates with the intrinsics in use.
 
 use crate::geometry::{ImageLine, wrap_angle};
+use core::f64::consts::{FRAC_PI_2, PI};
 use ipc_types::{MAX_POINTS, StripePoint};
 use nalgebra::{Matrix2, Vector2};
 use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
@@ -136,6 +137,116 @@ pub struct LineFit {
     pub last: usize,
 }
 
+/// Raw moments of a set of points about an origin: the count, the sums of
+/// the coordinates and of their products, gathered in the same pass that
+/// looks at the points for another reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Moments {
+    n: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+}
+
+impl Moments {
+    /// Adds the point (dx, dy), relative to the origin.
+    #[inline]
+    fn push(&mut self, dx: f64, dy: f64) {
+        self.n += 1.0;
+        self.sx += dx;
+        self.sy += dy;
+        self.sxx += dx * dx;
+        self.sxy += dx * dy;
+        self.syy += dy * dy;
+    }
+
+    /// The moments of the points in `self` and not in `part` (a subset).
+    #[inline]
+    fn without(&self, part: &Self) -> Self {
+        Self {
+            n: self.n - part.n,
+            sx: self.sx - part.sx,
+            sy: self.sy - part.sy,
+            sxx: self.sxx - part.sxx,
+            sxy: self.sxy - part.sxy,
+            syy: self.syy - part.syy,
+        }
+    }
+
+    /// The moments about `origin` of `points` where `mask` is true.
+    #[must_use]
+    pub fn of(points: &[Vector2<f64>], mask: &[bool], origin: &Vector2<f64>) -> Self {
+        let mut m = Self::default();
+        for (p, _) in points.iter().zip(mask).filter(|(_, k)| **k) {
+            m.push(p.x - origin.x, p.y - origin.y);
+        }
+        m
+    }
+
+    /// The total-least-squares line through the points (the principal axis
+    /// of their 2×2 scatter), in the frame the moments were taken in shifted
+    /// back by `origin`, with the covariance of (θ, ρ).
+    pub fn fit(&self, origin: &Vector2<f64>, noise_floor_px: f64) -> Result<LineFit, ProfileError> {
+        // The count is a sum of 0/1 weights: exact in f64.
+        let n = self.n as usize;
+        if n < 2 {
+            return Err(ProfileError::TooFewPoints);
+        }
+        let nf = self.n;
+        let (mx, my) = (self.sx / nf, self.sy / nf);
+        let sxx = (self.sxx - nf * mx * mx).max(0.0);
+        let syy = (self.syy - nf * my * my).max(0.0);
+        let sxy = self.sxy - nf * mx * my;
+        let half_trace = 0.5 * (sxx + syy);
+        let root = (0.25 * (sxx - syy) * (sxx - syy) + sxy * sxy).sqrt();
+        let lambda_max = half_trace + root;
+        let lambda_min = (half_trace - root).max(0.0);
+        if !(lambda_max.is_finite() && lambda_max > 1e-18) {
+            return Err(ProfileError::Degenerate);
+        }
+        if lambda_min > 0.25 * lambda_max {
+            return Err(ProfileError::Degenerate);
+        }
+        let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+        let (sin_phi, cos_phi) = phi.sin_cos();
+        let normal = Vector2::new(-sin_phi, cos_phi);
+        let centroid = Vector2::new(origin.x + mx, origin.y + my);
+        let mut rho = normal.dot(&centroid);
+        // normal = (cos θ, sin θ) with θ = φ + π/2 ∈ [0, π] (φ ∈ [−π/2, π/2]).
+        let mut theta = phi + FRAC_PI_2;
+        let mut along_dir = Vector2::new(-normal.y, normal.x);
+        if rho < 0.0 {
+            // The opposite normal: θ ± π, kept in (−π, π].
+            rho = -rho;
+            theta = if theta > 0.0 { theta - PI } else { theta + PI };
+            along_dir = -along_dir;
+        }
+        // Covariance of (θ, ρ): residual variance σ² over the spread along the
+        // line for θ; σ²/N at the centroid for ρ, carried to the origin by the
+        // centroid's along-line coordinate (direction (−sin θ, cos θ)).
+        let dof = if n > 2 { nf - 2.0 } else { 1.0 };
+        let sigma2 = (lambda_min / dof).max(noise_floor_px * noise_floor_px);
+        let var_theta = sigma2 / lambda_max;
+        let along = along_dir.dot(&centroid);
+        let covariance = Matrix2::new(
+            var_theta,
+            along * var_theta,
+            along * var_theta,
+            sigma2 / nf + along * along * var_theta,
+        );
+        Ok(LineFit {
+            line: ImageLine { theta, rho },
+            covariance,
+            inliers: n,
+            rms_px: (lambda_min / nf).sqrt(),
+            first: 0,
+            last: 0,
+        })
+    }
+}
+
 /// Fits a line by total least squares to `points` where `mask` is true.
 /// The scatter is accumulated about a provisional origin (the first point)
 /// so large pixel coordinates do not cancel.
@@ -148,79 +259,7 @@ pub fn tls_fit(
         Some((p, _)) => *p,
         None => return Err(ProfileError::TooFewPoints),
     };
-    // One pass: raw moments about the first point (small numbers, so the
-    // central moments below lose nothing to cancellation at pixel scale).
-    let (mut n, mut sx, mut sy, mut rxx, mut rxy, mut ryy) = (0usize, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for (p, m) in points.iter().zip(mask) {
-        let w = f64::from(u8::from(*m));
-        let (dx, dy) = (p.x - origin.x, p.y - origin.y);
-        n += usize::from(*m);
-        sx += w * dx;
-        sy += w * dy;
-        rxx += w * dx * dx;
-        rxy += w * dx * dy;
-        ryy += w * dy * dy;
-    }
-    if n < 2 {
-        return Err(ProfileError::TooFewPoints);
-    }
-    let nf = n as f64;
-    let (mx, my) = (sx / nf, sy / nf);
-    let sxx = (rxx - nf * mx * mx).max(0.0);
-    let syy = (ryy - nf * my * my).max(0.0);
-    let sxy = rxy - nf * mx * my;
-    let half_trace = 0.5 * (sxx + syy);
-    let root = (0.25 * (sxx - syy) * (sxx - syy) + sxy * sxy).sqrt();
-    let lambda_max = half_trace + root;
-    let lambda_min = (half_trace - root).max(0.0);
-    if !(lambda_max.is_finite() && lambda_max > 1e-18) {
-        return Err(ProfileError::Degenerate);
-    }
-    if lambda_min > 0.25 * lambda_max {
-        return Err(ProfileError::Degenerate);
-    }
-    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    let normal = Vector2::new(-phi.sin(), phi.cos());
-    let centroid = Vector2::new(origin.x + mx, origin.y + my);
-    let mut rho = normal.dot(&centroid);
-    let mut theta = normal.y.atan2(normal.x);
-    if rho < 0.0 {
-        rho = -rho;
-        theta = wrap_angle(theta + core::f64::consts::PI);
-    }
-    // Covariance of (θ, ρ): residual variance σ² over the spread along the
-    // line for θ; σ²/N at the centroid for ρ, carried to the origin by the
-    // centroid's along-line coordinate.
-    let dof = if n > 2 { nf - 2.0 } else { 1.0 };
-    let sigma2 = (lambda_min / dof).max(noise_floor_px * noise_floor_px);
-    let var_theta = sigma2 / lambda_max;
-    let along = Vector2::new(-theta.sin(), theta.cos()).dot(&centroid);
-    let covariance = Matrix2::new(
-        var_theta,
-        along * var_theta,
-        along * var_theta,
-        sigma2 / nf + along * along * var_theta,
-    );
-    Ok(LineFit {
-        line: ImageLine { theta, rho },
-        covariance,
-        inliers: n,
-        rms_px: (lambda_min / nf).sqrt(),
-        first: 0,
-        last: 0,
-    })
-}
-
-/// Whether every coordinate of every point is finite. Not short-circuiting,
-/// so it runs as straight-line code over the whole profile.
-#[must_use]
-pub fn all_finite(points: &[StripePoint]) -> bool {
-    const EXP: u32 = 0x7f80_0000;
-    let bad = points.iter().fold(0u32, |acc, p| {
-        let nonfinite = |x: f32| u32::from(x.to_bits() & EXP == EXP);
-        acc | nonfinite(p.u) | nonfinite(p.v) | nonfinite(p.intensity)
-    });
-    bad == 0
+    Moments::of(points, mask, &origin).fit(&origin, noise_floor_px)
 }
 
 /// The chord from `a` to `b`, ready to measure many points against: the
@@ -307,6 +346,8 @@ pub struct ProfileProcessor {
     points: [Vector2<f64>; MAX_POINTS],
     kept: usize,
     mask: [bool; MAX_POINTS],
+    /// The first kept point: the origin of the moments.
+    origin: Vector2<f64>,
     segments: heapless::Vec<LineFit, MAX_SEGMENTS>,
     tracked: Option<ImageLine>,
     tracked_index: usize,
@@ -321,6 +362,7 @@ impl ProfileProcessor {
             points: [Vector2::zeros(); MAX_POINTS],
             kept: 0,
             mask: [false; MAX_POINTS],
+            origin: Vector2::zeros(),
             segments: heapless::Vec::new(),
             tracked: None,
             tracked_index: 0,
@@ -367,35 +409,48 @@ impl ProfileProcessor {
 
     /// Processes one profile; returns the tracked face's fit.
     pub fn process(&mut self, profile: &[StripePoint]) -> Result<LineFit, ProfileError> {
-        self.segments.clear();
-        if profile.len() > MAX_POINTS {
-            return Err(ProfileError::OverCapacity);
-        }
-        if !all_finite(profile) {
-            return Err(ProfileError::NonFinite);
-        }
-        self.process_checked(profile)
+        self.load(profile)?;
+        self.process_loaded()
     }
 
-    /// [`Self::process`] on a profile already known to be finite and
-    /// within capacity (the servo checks every sample first).
-    pub(crate) fn process_checked(
-        &mut self,
-        profile: &[StripePoint],
-    ) -> Result<LineFit, ProfileError> {
+    /// The first stage alone: copies the valid peaks (intensity > 0) into
+    /// the processor's buffer and refuses a profile over capacity or with a
+    /// NaN or infinite coordinate anywhere. The check and the copy are one
+    /// pass over the sample (the only pass that reads shared memory). The
+    /// tracking is untouched: a profile loaded and never processed (another
+    /// sheet's was refused) changes nothing.
+    pub fn load(&mut self, profile: &[StripePoint]) -> Result<(), ProfileError> {
+        const EXP: u32 = 0x7f80_0000;
         self.segments.clear();
+        self.kept = 0;
         if profile.len() > MAX_POINTS {
             return Err(ProfileError::OverCapacity);
         }
-        self.kept = 0;
+        let nonfinite = |x: f32| u32::from(x.to_bits() & EXP == EXP);
+        let mut bad = 0u32;
+        let mut kept = 0;
         for p in profile {
-            // Branch-free copy: write every point, advance only past valid ones.
-            self.points[self.kept] = Vector2::new(f64::from(p.u), f64::from(p.v));
-            self.kept += usize::from(p.intensity > 0.0);
+            bad |= nonfinite(p.u) | nonfinite(p.v) | nonfinite(p.intensity);
+            // Invalid peaks are rare: a predicted branch beats a branch-free copy.
+            if p.intensity > 0.0 {
+                self.points[kept] = Vector2::new(f64::from(p.u), f64::from(p.v));
+                kept += 1;
+            }
         }
+        if bad != 0 {
+            return Err(ProfileError::NonFinite);
+        }
+        self.kept = kept;
+        Ok(())
+    }
+
+    /// Processes the profile [`Self::load`] took.
+    pub fn process_loaded(&mut self) -> Result<LineFit, ProfileError> {
+        self.segments.clear();
         if self.kept < self.config.min_segment_points.max(2) {
             return Err(ProfileError::TooFewPoints);
         }
+        self.origin = self.points[0];
         self.flag_outliers();
         self.split_and_fit();
         if self.segments.is_empty() {
@@ -412,8 +467,10 @@ impl ProfileProcessor {
         let beyond = |i: usize, a: usize, b: usize| farther_than(&pts[a], &pts[b], &pts[i], thr);
         // Inside, an outlier is off both its near and its wide chord; the
         // wide chord is looked at only for a point off the near one.
-        for i in 2..n.saturating_sub(2) {
-            self.mask[i] = !(beyond(i, i - 1, i + 1) && beyond(i, i - 2, i + 2));
+        let inside = &mut self.mask[2..n.saturating_sub(2).max(2)];
+        for (w, m) in pts[..n].windows(5).zip(inside) {
+            *m =
+                !(farther_than(&w[1], &w[3], &w[2], thr) && farther_than(&w[0], &w[4], &w[2], thr));
         }
         for i in (0..n.min(2)).chain(n.saturating_sub(2).max(2)..n) {
             let near = (i >= 1 && i + 1 < n).then(|| beyond(i, i - 1, i + 1));
@@ -435,6 +492,45 @@ impl ProfileProcessor {
         }
     }
 
+    /// The moments of the unmasked points of [a, b], and whether one lies
+    /// farther than the split threshold from the chord a–b: one pass gives a
+    /// leaf its coarse fit. Only a range that splits looks for its farthest
+    /// point ([`Self::farthest`]), so the pass carries no running maximum.
+    fn scan(&self, a: usize, b: usize) -> (Moments, bool) {
+        let chord = Chord::new(&self.points[a], &self.points[b]);
+        let o = self.origin;
+        let mut moments = Moments::default();
+        // |cross| is the distance times the chord's constant length.
+        let limit = self.config.split_threshold_px * chord.len;
+        let mut beyond = false;
+        let span = self.points[a..=b].iter().zip(&self.mask[a..=b]);
+        for (p, _) in span.filter(|(_, m)| **m) {
+            moments.push(p.x - o.x, p.y - o.y);
+            beyond |= chord.scaled_distance(p) > limit;
+        }
+        if chord.len < 1e-12 {
+            // A degenerate chord: distances from its end instead.
+            beyond = self.farthest(a, b).0 > self.config.split_threshold_px;
+        }
+        (moments, beyond)
+    }
+
+    /// The unmasked point of (a, b) farthest from the chord a–b, with its
+    /// distance in pixels (from `a` when the chord is degenerate).
+    fn farthest(&self, a: usize, b: usize) -> (f64, usize) {
+        let chord = Chord::new(&self.points[a], &self.points[b]);
+        let mut worst = (0.0, a);
+        for i in a + 1..b {
+            if self.mask[i] {
+                let d = chord.distance(&self.points[i]);
+                if d > worst.0 {
+                    worst = (d, i);
+                }
+            }
+        }
+        worst
+    }
+
     fn split_and_fit(&mut self) {
         let n = self.kept;
         let mut stack = [(0usize, 0usize); MAX_RANGES];
@@ -452,36 +548,13 @@ impl ProfileProcessor {
         while depth > 0 {
             depth -= 1;
             let (a, b) = stack[depth];
-            let chord = Chord::new(&self.points[a], &self.points[b]);
-            // The farthest point by |cross| (the distance times the chord's
-            // constant length: the same point, one division fewer per point).
-            let degenerate = chord.len < 1e-12;
-            let mut worst = (0.0, a);
-            for i in a + 1..b {
-                if self.mask[i] {
-                    let p = &self.points[i];
-                    let d = if degenerate {
-                        chord.distance(p)
-                    } else {
-                        chord.scaled_distance(p)
-                    };
-                    if d > worst.0 {
-                        worst = (d, i);
-                    }
-                }
-            }
-            let worst_px = if degenerate {
-                worst.0
-            } else {
-                worst.0 * chord.inv_len
-            };
-            let splittable = worst_px > self.config.split_threshold_px && depth + 2 <= MAX_RANGES;
-            if splittable {
-                let k = worst.1;
+            let (coarse, beyond) = self.scan(a, b);
+            if beyond && depth + 2 <= MAX_RANGES {
+                let k = self.farthest(a, b).1;
                 stack[depth] = (k, b);
                 stack[depth + 1] = (a, k);
                 depth += 2;
-            } else if let Ok(fit) = self.fit_range(a, b)
+            } else if let Ok(fit) = self.fit_range(a, b, &coarse)
                 && self.segments.push(fit).is_err()
             {
                 return;
@@ -489,23 +562,36 @@ impl ProfileProcessor {
         }
     }
 
-    /// TLS on the masked points of [a, b], then once more on its inliers.
-    fn fit_range(&self, a: usize, b: usize) -> Result<LineFit, ProfileError> {
+    /// TLS on the masked points of [a, b] (their moments `coarse`), then
+    /// once more on its inliers (one pass: each point is tested against the
+    /// coarse line and accumulated in the same step).
+    fn fit_range(
+        &self,
+        a: usize,
+        b: usize,
+        coarse_moments: &Moments,
+    ) -> Result<LineFit, ProfileError> {
         let floor = self.config.noise_floor_px;
-        let coarse = tls_fit(&self.points[a..=b], &self.mask[a..=b], floor)?;
-        let mut inlier = [false; MAX_POINTS];
-        let mut count = 0;
+        let o = self.origin;
+        let coarse = coarse_moments.fit(&o, floor)?;
         let line = LineEval::new(&coarse.line);
         let threshold = self.config.inlier_threshold_px;
-        let range = self.points[a..=b].iter().zip(&self.mask[a..=b]);
-        for ((p, m), ok) in range.zip(inlier.iter_mut()) {
-            *ok = *m && line.distance(p) <= threshold;
-            count += usize::from(*ok);
+        // The inliers are the coarse set less the few points off its line.
+        let mut off = Moments::default();
+        for (p, _) in self.points[a..=b]
+            .iter()
+            .zip(&self.mask[a..=b])
+            .filter(|(_, m)| **m)
+        {
+            if line.distance(p) > threshold {
+                off.push(p.x - o.x, p.y - o.y);
+            }
         }
-        if count < self.config.min_segment_points {
+        let inliers = coarse_moments.without(&off);
+        if (inliers.n as usize) < self.config.min_segment_points {
             return Err(ProfileError::TooFewPoints);
         }
-        let mut fit = tls_fit(&self.points[a..=b], &inlier[..=b - a], floor)?;
+        let mut fit = inliers.fit(&o, floor)?;
         fit.first = a;
         fit.last = b;
         Ok(fit)
@@ -518,7 +604,11 @@ impl ProfileProcessor {
             let similar = wrap_angle(left.line.theta - right.line.theta).abs()
                 < 0.5 * self.config.gate_theta_rad;
             let merged = similar
-                .then(|| self.fit_range(left.first, right.last))
+                .then(|| {
+                    let (a, b) = (left.first, right.last);
+                    let coarse = Moments::of(&self.points[a..=b], &self.mask[a..=b], &self.origin);
+                    self.fit_range(a, b, &coarse)
+                })
                 .and_then(Result::ok);
             match merged {
                 Some(m)

@@ -9,7 +9,7 @@ use crate::camera::Intrinsics;
 use crate::control::LineFeatures;
 use crate::geometry::{ImageLine, quaternion_from_wxyz};
 use crate::intrinsics::model::Pose;
-use crate::profile::{LineFit, ProfileConfig, ProfileError, ProfileProcessor, all_finite};
+use crate::profile::{LineFit, ProfileConfig, ProfileError, ProfileProcessor};
 use crate::sheet::LightSheet;
 use ipc_types::{MAX_SHEETS, RobotState, StripeSample};
 use nalgebra::{Matrix2, UnitQuaternion, Vector3};
@@ -17,7 +17,6 @@ use nalgebra::{Matrix2, UnitQuaternion, Vector3};
 /// Stage 1: a sample the servo can use, with its robot state.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Checked<'a> {
-    pub sample: &'a StripeSample,
     pub robot: &'a RobotState,
     /// R_WC.
     pub orientation: UnitQuaternion<f64>,
@@ -115,20 +114,26 @@ impl Measurer {
     }
 
     /// Checks what the transport cannot: counts, finiteness, time order and
-    /// a usable robot pose.
+    /// a usable robot pose. Each sheet's profile is checked as it is copied
+    /// into its processor (one pass over the shared sample), ready for
+    /// [`Self::fit_lines`].
     pub fn check<'a>(
-        &self,
+        &mut self,
         sample: &'a StripeSample,
         robot: &'a RobotState,
     ) -> Result<Checked<'a>, Rejection> {
         if sample.sheet_count as usize != self.sheet_count {
             return Err(Rejection::SheetCount);
         }
-        for profile in &sample.sheets[..self.sheet_count] {
+        for (profile, processor) in sample.sheets[..self.sheet_count]
+            .iter()
+            .zip(&mut self.processors)
+        {
             let points = profile.points().ok_or(Rejection::Capacity)?;
-            if !all_finite(points) {
-                return Err(Rejection::NonFinite);
-            }
+            processor.load(points).map_err(|e| match e {
+                ProfileError::NonFinite => Rejection::NonFinite,
+                _ => Rejection::Capacity,
+            })?;
         }
         if self
             .last_time_ns
@@ -150,7 +155,6 @@ impl Measurer {
         };
         let time_ns = sample.header.sim_time_ns;
         Ok(Checked {
-            sample,
             robot,
             orientation,
             time_ns,
@@ -168,13 +172,11 @@ impl Measurer {
 
     /// The grasping face's pixel line per sheet. A lost track is forgotten
     /// so the next valid profile is acquired afresh, and Halted leaves by
-    /// itself when the stripe returns.
-    pub fn fit_lines(&mut self, checked: &Checked<'_>) -> Result<Lines, Rejection> {
+    /// itself when the stripe returns. `_checked` is the proof that [`Self::check`] loaded this sample.
+    pub fn fit_lines(&mut self, _checked: &Checked<'_>) -> Result<Lines, Rejection> {
         let mut fits = [None; MAX_SHEETS];
         for s in 0..self.sheet_count {
-            let profile = &checked.sample.sheets[s];
-            let points = &profile.points[..profile.point_count as usize];
-            match self.processors[s].process_checked(points) {
+            match self.processors[s].process_loaded() {
                 Ok(fit) => fits[s] = Some(fit),
                 Err(e) => {
                     if e == ProfileError::TrackLost {
@@ -208,11 +210,14 @@ impl Measurer {
             let line_n = k.line_to_normalised(&fit.line).ok_or(Rejection::Line)?;
             m.lines_n[s] = line_n;
             m.directions[s] = self.sheets[s].stripe_direction(&line_n);
-            let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+            // Σ P = Σ z (x, y, 1), summed in scalars.
+            let (mut sx, mut sy, mut sz, mut count) = (0.0, 0.0, 0.0, 0u32);
             for p in self.processors[s].tracked_points() {
-                let (mx, my) = ((p.x - k.u0) * iu, (p.y - k.v0) * iv);
-                if let Ok(point) = self.sheets[s].reverse_project(mx, my, self.max_range_m) {
-                    sum += point;
+                let (x, y) = ((p.x - k.u0) * iu, (p.y - k.v0) * iv);
+                if let Ok(z) = self.sheets[s].reverse_project_depth(x, y, self.max_range_m) {
+                    sx += x * z;
+                    sy += y * z;
+                    sz += z;
                     count += 1;
                 }
             }
@@ -221,7 +226,7 @@ impl Measurer {
             m.mean_points[s] = if count == 0 {
                 Vector3::from_element(f64::NAN)
             } else {
-                sum / count as f64
+                Vector3::new(sx, sy, sz) / f64::from(count)
             };
         }
         Ok(m)
