@@ -100,9 +100,9 @@ fn main() {
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(seconds) {
         while let Ok(Some(s)) = sub.receive() {
-            late.push(s.late_ns);
-            if s.step_ns > 0 {
-                step.push(s.step_ns as i64);
+            late.push(s.timing.late_ns);
+            if s.timing.step_ns > 0 {
+                step.push(s.timing.step_ns as i64);
             }
             last = Some(*s.payload());
         }

@@ -360,6 +360,7 @@ impl ServoState {
 
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
 #[repr(C)]
 #[type_name("reach.Counters.v6")]
 pub struct Counters {
@@ -489,6 +490,19 @@ pub struct ServoStatus {
     pub cond: f64,
     /// The twist published with this status.
     pub twist_in_camera: Twist,
+    /// The loop's timing: this step's, and the previous tick's work.
+    pub timing: LoopTiming,
+    /// Safety counters.
+    pub counters: Counters,
+}
+
+/// The loop's timing as each status reports it (the same bytes, in the
+/// same order, as when these were fields of [`ServoStatus`] itself).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
+#[repr(C)]
+#[type_name("reach.LoopTiming.v6")]
+pub struct LoopTiming {
     /// Time spent in `Servo::step`, ns.
     pub step_ns: u64,
     /// Lateness of this tick's wake-up, ns.
@@ -503,8 +517,6 @@ pub struct ServoStatus {
     /// The longest CPU work of a tick that set up a connection
     /// (`counters.connection_ticks`), ns.
     pub max_connection_work_cpu_ns: u64,
-    /// Safety counters.
-    pub counters: Counters,
 }
 
 /// A goal as the control service carries it (the `[servo.goal]` of

@@ -3,8 +3,8 @@
 
 use iceoryx2::prelude::*;
 use ipc_types::{
-    COMMAND_HALT, COMMAND_VALID, Counters, Header, MAX_POINTS, Pose, RobotState, ServoStatus,
-    SimTruth, StripePoint, StripeSample, Twist, TwistCommand,
+    COMMAND_HALT, COMMAND_VALID, Counters, Header, LoopTiming, MAX_POINTS, Pose, RobotState,
+    ServoStatus, SimTruth, StripePoint, StripeSample, Twist, TwistCommand,
 };
 
 fn round_trip<T: core::fmt::Debug + Copy + PartialEq + ZeroCopySend + 'static>(
@@ -95,7 +95,10 @@ fn every_message_round_trips_through_shared_memory() {
             features: [0.3, 12.0, 0.0, 0.0],
             tau: 1.5,
             cond: 12.5,
-            late_ns: -20,
+            timing: LoopTiming {
+                late_ns: -20,
+                ..LoopTiming::default()
+            },
             counters: Counters {
                 ticks: 9,
                 rejected_non_finite: 2,

@@ -10,7 +10,7 @@
 //! through the pinhole (the join of two projected points), never the
 //! servo's line formula.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use reach_config::{ConfigError, in_range, in_range_open_low};
 
 /// A pinhole camera: pixel (u, v) = (α_u x/z + u0, α_v y/z + v0).
@@ -64,19 +64,14 @@ impl Camera {
         }
     }
 
-    /// K, mapping a camera-frame direction to homogeneous pixels.
+    /// The homogeneous pixel (u w, v w, w) of a camera-frame point or
+    /// direction `x`, with w = x_z.
     #[must_use]
-    pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.alpha_u,
-            0.0,
-            self.u0,
-            0.0,
-            self.alpha_v,
-            self.v0,
-            0.0,
-            0.0,
-            1.0,
+    pub fn homogeneous(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(
+            self.alpha_u * x.x + self.u0 * x.z,
+            self.alpha_v * x.y + self.v0 * x.z,
+            x.z,
         )
     }
 
@@ -95,8 +90,7 @@ impl Camera {
     /// image of `p` and the vanishing point of `d`, in homogeneous pixels.
     #[must_use]
     pub fn image_of_line(&self, p: &Vector3<f64>, d: &Vector3<f64>) -> Option<PixelLine> {
-        let k = self.matrix();
-        let l = (k * p).cross(&(k * d));
+        let l = self.homogeneous(p).cross(&self.homogeneous(d));
         PixelLine::from_coefficients(l.x, l.y, l.z)
     }
 }

@@ -61,7 +61,7 @@ pub fn check_stale_halt(
     }
     let (f, h) = (&statuses[fresh], &statuses[halt]);
     let age_ns = h.header.stamp_ns.saturating_sub(f.header.stamp_ns);
-    let deadline_ns = h.header.stamp_ns as i64 - h.late_ns;
+    let deadline_ns = h.header.stamp_ns as i64 - h.timing.late_ns;
     let deadline_age_ns = deadline_ns - f.header.stamp_ns as i64;
     let found = StaleHalt {
         fresh,
@@ -151,7 +151,7 @@ mod tests {
                 let mut s = ServoStatus::default();
                 s.header.seq = k;
                 s.header.stamp_ns = k * 1_000_000 + late_ns as u64;
-                s.late_ns = late_ns;
+                s.timing.late_ns = late_ns;
                 s.header.sim_time_ns = k.min(last_fresh) * 1_000_000;
                 s.counters.samples_used = k.min(last_fresh);
                 s.counters.stale_ticks = (k + 1).saturating_sub(halt_at);

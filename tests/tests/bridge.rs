@@ -193,7 +193,7 @@ fn telemetry_and_remote_control_through_the_bridge() {
         "bridge started, ran and was killed: {} ticks, {connection_ticks} loop connection ticks \
          (longest {} ns CPU), {} overruns, {} deadline misses, loop heap allocations {}",
         after.counters.ticks - before.counters.ticks,
-        after.max_connection_work_cpu_ns,
+        after.timing.max_connection_work_cpu_ns,
         after.counters.overruns - before.counters.overruns,
         after.counters.deadline_misses - before.counters.deadline_misses,
         after.counters.loop_heap_allocations
@@ -210,9 +210,9 @@ fn telemetry_and_remote_control_through_the_bridge() {
         "the bridge's command subscription was not counted"
     );
     assert!(
-        after.max_connection_work_cpu_ns < 1_000_000,
+        after.timing.max_connection_work_cpu_ns < 1_000_000,
         "a tick that set up a connection took {} ns of CPU, over the period",
-        after.max_connection_work_cpu_ns
+        after.timing.max_connection_work_cpu_ns
     );
     assert!(mid.counters.ticks < after.counters.ticks);
 

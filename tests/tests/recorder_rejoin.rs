@@ -29,10 +29,13 @@ fn ticks_with_work(
 ) -> (ServoStatus, (u64, u64)) {
     let first = next_status(probe, daemon);
     let mut last = first;
-    let mut work = (first.work_cpu_ns, first.work_ns);
+    let mut work = (first.timing.work_cpu_ns, first.timing.work_ns);
     while last.counters.ticks < first.counters.ticks + n {
         last = next_status(probe, daemon);
-        work = (work.0.max(last.work_cpu_ns), work.1.max(last.work_ns));
+        work = (
+            work.0.max(last.timing.work_cpu_ns),
+            work.1.max(last.timing.work_ns),
+        );
     }
     (last, work)
 }
@@ -67,7 +70,7 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
     // it (`connection_ticks`) with its CPU time.
     let (base, quiet_work) = ticks_with_work(&probe, &mut daemon, 1000);
     assert!(
-        base.work_ns > 0 && base.work_cpu_ns > 0,
+        base.timing.work_ns > 0 && base.timing.work_cpu_ns > 0,
         "the daemon measures its ticks' work"
     );
 
@@ -129,7 +132,7 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
         connect_work.0,
         join_work.0,
         join_work.1,
-        after.max_connection_work_cpu_ns,
+        after.timing.max_connection_work_cpu_ns,
         after.counters.overruns,
         after.counters.loop_heap_allocations
     );
@@ -143,9 +146,9 @@ fn a_killed_recorder_reads_back_and_a_new_one_joins_without_a_loop_allocation() 
     );
     // The one connection the loop sets up itself fits in its tick.
     assert!(
-        after.max_connection_work_cpu_ns < period_ns,
+        after.timing.max_connection_work_cpu_ns < period_ns,
         "a tick that set up a connection took {} ns of CPU, over the period",
-        after.max_connection_work_cpu_ns
+        after.timing.max_connection_work_cpu_ns
     );
     drop(second);
     sim.signal(libc::SIGTERM);

@@ -391,7 +391,7 @@ pub fn run_observed(
             k,
             truth: &t,
             output: &out,
-            step_ns: time_steps.then(|| control.last_status().step_ns),
+            step_ns: time_steps.then(|| control.last_status().timing.step_ns),
             servo: control.servo(),
         });
         truth.push(t);

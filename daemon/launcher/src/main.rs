@@ -621,8 +621,8 @@ fn summarise(
     let (path, final_error) = (eval.path, eval.final_error);
     let mut steps: Vec<f64> = status
         .iter()
-        .filter(|s| s.step_ns > 0)
-        .map(|s| s.step_ns as f64)
+        .filter(|s| s.timing.step_ns > 0)
+        .map(|s| s.timing.step_ns as f64)
         .collect();
     steps.sort_unstable_by(f64::total_cmp);
     let counters = status.last().map(|s| s.counters).unwrap_or_default();

@@ -9,8 +9,8 @@
 //! back as NaN.
 
 use ipc_types::{
-    COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters as WireCounters, LAYOUT_VERSION, MAX_SHEETS,
-    RobotState, ServoState, ServoStatus, SimTruth, StripeSample, TwistCommand,
+    COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters as WireCounters, LAYOUT_VERSION, LoopTiming,
+    MAX_SHEETS, RobotState, ServoState, ServoStatus, SimTruth, StripeSample, TwistCommand,
 };
 use schemars::{JsonSchema, Schema};
 use serde::{Deserialize, Deserializer, Serialize};
@@ -170,89 +170,22 @@ impl From<&SimTruth> for Truth {
     }
 }
 
-/// The status counters, one field per cause.
+/// The status counters: the daemon's own, one field per cause under its
+/// own name, and the sum of the rejected samples.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, JsonSchema)]
 pub struct Counters {
-    /// Loop iterations.
-    pub ticks: u64,
-    /// Samples the servo used.
-    pub samples_used: u64,
     /// All rejected stripe samples.
     pub rejected: u64,
-    /// Rejected for NaN/Inf coordinates.
-    pub rejected_non_finite: u64,
-    /// Rejected for a point count over capacity.
-    pub rejected_capacity: u64,
-    /// Rejected for a timestamp going backwards.
-    pub rejected_backwards: u64,
-    /// Rejected for a layout version mismatch.
-    pub rejected_layout: u64,
-    /// Rejected by the profile processing.
-    pub rejected_profile: u64,
-    /// Ticks with stale input.
-    pub stale_ticks: u64,
-    /// Ticks woken later than the period.
-    pub deadline_misses: u64,
-    /// Ticks whose own work took longer than a period.
-    pub overruns: u64,
-    /// Ticks that set up an iceoryx2 connection on the loop's ports.
-    pub connection_ticks: u64,
-    /// Transitions into Halted.
-    pub halts: u64,
-    /// Samples whose seq or stamp did not advance.
-    pub rejected_repeated: u64,
-    /// Robot states rejected.
-    pub rejected_robot_state: u64,
-    /// Samples with another sheet count than the head's.
-    pub rejected_sheet_count: u64,
-    /// Samples whose stripe left the tracking gate.
-    pub rejected_track_lost: u64,
-    /// Samples whose line has no image under the intrinsics in use.
-    pub rejected_line: u64,
-    /// Samples that gave no face distance.
-    pub rejected_distance: u64,
-    /// Samples with a degenerate stripe Jacobian.
-    pub rejected_jacobian: u64,
-    /// Samples the adaptive law could not solve.
-    pub rejected_adaptation: u64,
-    /// Samples whose twist was not finite.
-    pub rejected_twist: u64,
-    /// Status or command messages that could not be published.
-    pub publish_failures: u64,
-    /// Loop-thread allocations that reached the heap.
-    pub loop_heap_allocations: u64,
-    /// Loop-thread allocations the loop's pool served.
-    pub loop_pool_allocations: u64,
+    /// Every counter of the daemon's status.
+    #[serde(flatten)]
+    pub each: WireCounters,
 }
 
 impl From<&WireCounters> for Counters {
     fn from(c: &WireCounters) -> Self {
         Self {
-            ticks: c.ticks,
-            samples_used: c.samples_used,
             rejected: c.rejected_samples(),
-            rejected_non_finite: c.rejected_non_finite,
-            rejected_capacity: c.rejected_capacity,
-            rejected_backwards: c.rejected_backwards,
-            rejected_layout: c.rejected_layout,
-            rejected_profile: c.rejected_profile,
-            stale_ticks: c.stale_ticks,
-            deadline_misses: c.deadline_misses,
-            overruns: c.overruns,
-            connection_ticks: c.connection_ticks,
-            halts: c.halts,
-            rejected_repeated: c.rejected_repeated,
-            rejected_robot_state: c.rejected_robot_state,
-            rejected_sheet_count: c.rejected_sheet_count,
-            rejected_track_lost: c.rejected_track_lost,
-            rejected_line: c.rejected_line,
-            rejected_distance: c.rejected_distance,
-            rejected_jacobian: c.rejected_jacobian,
-            rejected_adaptation: c.rejected_adaptation,
-            rejected_twist: c.rejected_twist,
-            publish_failures: c.publish_failures,
-            loop_heap_allocations: c.loop_heap_allocations,
-            loop_pool_allocations: c.loop_pool_allocations,
+            each: *c,
         }
     }
 }
@@ -308,18 +241,10 @@ pub struct Status {
     pub intrinsics_std: [f64; 4],
     /// Condition number of the control Jacobian (-1 when not finite).
     pub cond: f64,
-    /// Time in `Servo::step`, ns.
-    pub step_ns: u64,
-    /// Lateness of the tick's wake-up, ns.
-    pub late_ns: i64,
-    /// The previous tick's wall time of work, ns.
-    pub work_ns: u64,
-    /// The previous tick's work in CPU time, ns.
-    pub work_cpu_ns: u64,
-    /// The longest tick's CPU work, ns.
-    pub max_work_cpu_ns: u64,
-    /// The longest CPU work of a tick that set up a connection, ns.
-    pub max_connection_work_cpu_ns: u64,
+    /// The loop's timing (`step_ns`, `late_ns`, the work figures), as its
+    /// own fields.
+    #[serde(flatten)]
+    pub timing: LoopTiming,
     /// The safety counters.
     pub counters: Counters,
 }
@@ -352,12 +277,7 @@ impl From<&ServoStatus> for Status {
             intrinsics: s.intrinsics,
             intrinsics_std: s.intrinsics_std,
             cond: if s.cond.is_finite() { s.cond } else { -1.0 },
-            step_ns: s.step_ns,
-            late_ns: s.late_ns,
-            work_ns: s.work_ns,
-            work_cpu_ns: s.work_cpu_ns,
-            max_work_cpu_ns: s.max_work_cpu_ns,
-            max_connection_work_cpu_ns: s.max_connection_work_cpu_ns,
+            timing: s.timing,
             counters: Counters::from(&s.counters),
         }
     }

@@ -323,7 +323,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
          overruns (a tick's CPU work over the period, whatever the cause: the baseline row shows \
          what happens with no bridge); deadline misses (the unprioritised loop woken late). \
          Longest connection tick of the run: {:.0} µs CPU.",
-        last.max_connection_work_cpu_ns as f64 / 1e3
+        last.timing.max_connection_work_cpu_ns as f64 / 1e3
     );
     let _ = writeln!(
         md,
@@ -334,7 +334,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         c.ticks,
         c.overruns,
         c.deadline_misses,
-        last.max_work_cpu_ns as f64 / 1e3,
+        last.timing.max_work_cpu_ns as f64 / 1e3,
         c.loop_heap_allocations
     );
     let json = serde_json::json!({
@@ -358,7 +358,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         })).collect::<Vec<_>>(),
         "reachd": {
             "ticks": c.ticks, "overruns": c.overruns, "deadline_misses": c.deadline_misses,
-            "max_work_cpu_ns": last.max_work_cpu_ns,
+            "max_work_cpu_ns": last.timing.max_work_cpu_ns,
             "loop_heap_allocations": c.loop_heap_allocations,
         },
     });

@@ -174,7 +174,10 @@ fn servo_phase(
         let _ = status.update_connections();
         while let Ok(Some(s)) = status.receive() {
             let s = *s.payload();
-            statuses.insert(s.header.seq, (s.header.stamp_ns, s.step_ns, s.late_ns));
+            statuses.insert(
+                s.header.seq,
+                (s.header.stamp_ns, s.timing.step_ns, s.timing.late_ns),
+            );
             if first_servo_ticks.is_none() && ServoState::from_u32(s.state) == ServoState::Servoing
             {
                 first_servo_ticks = Some(s.counters.ticks);

@@ -37,6 +37,33 @@ where
         .map_err(|x| x.to_string())
 }
 
+/// One line per series in the plots' colours, in turn; labelled for the
+/// legend when the plot has text.
+fn draw_lines<'a, 'n, DB, CT, L>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    lines: impl Iterator<Item = (&'n str, L)>,
+    text: bool,
+) -> Result<(), String>
+where
+    DB: DrawingBackend + 'a,
+    DB::ErrorType: 'static,
+    CT: CoordTranslate<From = (f64, f64)>,
+    L: IntoIterator<Item = (f64, f64)>,
+{
+    for (i, (name, points)) in lines.enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        let drawn = chart
+            .draw_series(LineSeries::new(points, color.stroke_width(2)))
+            .map_err(|x| x.to_string())?;
+        if text {
+            drawn.label(name).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Writes a PNG with the empirical CDF of each series (x: µs, log scale).
 pub fn cdf(path: &Path, series: &[&Series]) -> Result<(), String> {
     let text = reach_launcher::fonts::register_plot_font();
@@ -161,20 +188,10 @@ pub fn comparison(
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw().map_err(|x| e(&x))?;
-        for (i, (name, s)) in series.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
-            let drawn = chart
-                .draw_series(LineSeries::new(
-                    s.t.iter().copied().zip(pick(s).iter().copied()),
-                    color.stroke_width(2),
-                ))
-                .map_err(|x| e(&x))?;
-            if text {
-                drawn.label(*name).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
-                });
-            }
-        }
+        let lines = series
+            .iter()
+            .map(|(name, s)| (*name, s.t.iter().copied().zip(pick(s).iter().copied())));
+        draw_lines(&mut chart, lines, text)?;
         if text {
             legend(&mut chart, SeriesLabelPosition::UpperRight, 13)?;
         }
@@ -218,20 +235,10 @@ pub fn comparison(
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw().map_err(|x| e(&x))?;
-        for (i, (name, s)) in series.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
-            let drawn = chart
-                .draw_series(LineSeries::new(
-                    s.position.iter().map(|p| (p[axes.0], p[axes.1])),
-                    color.stroke_width(2),
-                ))
-                .map_err(|x| e(&x))?;
-            if text {
-                drawn.label(*name).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
-                });
-            }
-        }
+        let lines = series
+            .iter()
+            .map(|(name, s)| (*name, s.position.iter().map(|p| (p[axes.0], p[axes.1]))));
+        draw_lines(&mut chart, lines, text)?;
         // The straight segment from the start of the first run to the goal.
         if let Some(start) = series.first().and_then(|(_, s)| s.position.first()) {
             chart

@@ -162,6 +162,21 @@ pub(super) struct LawOutput {
     pub j_w: LineJacobian,
 }
 
+impl LawOutput {
+    /// An IBVS law's output: `interaction` inverted on the feature error,
+    /// with the line error and Jacobians of the inputs.
+    fn ibvs(interaction: &Interaction, x: &LawInputs<'_>, sheets: usize) -> Self {
+        let (twist, cond) = ibvs_law(interaction, &x.error, x.gains.0, sheets, x.damping);
+        Self {
+            twist,
+            cond,
+            error: x.line_error,
+            j_v: x.j_v,
+            j_w: x.j_w,
+        }
+    }
+}
+
 /// The paper's quaternion law.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct QuaternionLaw {
@@ -223,14 +238,7 @@ impl IbvsLaw {
                 interaction_matrix(&x.j_v, &x.j_w, &x.normal_c, x.goal_distance_m)
             }
         };
-        let (twist, cond) = ibvs_law(&l, &x.error, x.gains.0, sheets, x.damping);
-        LawOutput {
-            twist,
-            cond,
-            error: x.line_error,
-            j_v: x.j_v,
-            j_w: x.j_w,
-        }
+        LawOutput::ibvs(&l, x, sheets)
     }
 }
 
@@ -270,14 +278,7 @@ impl KalmanIbvsLaw {
             kf.update(&ds, &(x.robot_twist * dt), dt, &active);
         }
         self.previous = Some((x.s_now, x.time_ns));
-        let (twist, cond) = ibvs_law(kf.jacobian(), &x.error, x.gains.0, sheets, x.damping);
-        LawOutput {
-            twist,
-            cond,
-            error: x.line_error,
-            j_v: x.j_v,
-            j_w: x.j_w,
-        }
+        LawOutput::ibvs(kf.jacobian(), x, sheets)
     }
 }
 

@@ -70,12 +70,12 @@ impl ControlLoop {
         }
         status.state = state as u32;
         status.twist_in_camera = command.twist_in_camera;
-        status.step_ns = self.last_step_ns;
-        status.late_ns = late_ns;
-        status.work_ns = self.last_work_ns;
-        status.work_cpu_ns = self.last_work_cpu_ns;
-        status.max_work_cpu_ns = self.max_work_cpu_ns;
-        status.max_connection_work_cpu_ns = self.max_connection_work_cpu_ns;
+        status.timing.step_ns = self.last_step_ns;
+        status.timing.late_ns = late_ns;
+        status.timing.work_ns = self.last_work_ns;
+        status.timing.work_cpu_ns = self.last_work_cpu_ns;
+        status.timing.max_work_cpu_ns = self.max_work_cpu_ns;
+        status.timing.max_connection_work_cpu_ns = self.max_connection_work_cpu_ns;
         status.counters = self.counters_now();
         status
     }
