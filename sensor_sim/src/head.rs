@@ -11,7 +11,7 @@
 //! servo's line formula.
 
 use nalgebra::Vector3;
-use reach_config::{ConfigError, in_range, in_range_open_low};
+use reach_config::{ConfigError, SheetGeometry};
 
 /// A pinhole camera: pixel (u, v) = (α_u x/z + u0, α_v y/z + v0).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -234,69 +234,26 @@ impl Sheet {
     }
 }
 
-/// A sheet in a scenario file: the plane (`normal`, `z0_m`) or the paper's
-/// calibration (`alpha_rad`, `baseline_m`, optional `beta_rad`), read as
-/// how the laser is mounted ([`Laser::mounted`]). The
-/// keys are those of reachd's `[[servo.sheets]]`, so one head description
-/// serves both.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SheetSpec {
-    /// Plane normal n_s (with `z0_m`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub normal: Option<[f64; 3]>,
-    /// Plane offset, metres (with `normal`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub z0_m: Option<f64>,
-    /// Disparity angle α, radians.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub alpha_rad: Option<f64>,
-    /// Tilt β, radians.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub beta_rad: Option<f64>,
-    /// Baseline y0, metres.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub baseline_m: Option<f64>,
-}
+/// A sheet in a scenario file, with the keys of reachd's `[[servo.sheets]]`
+/// (one head description serves both), read as how the laser is mounted.
+pub use reach_config::SheetSpec;
 
-impl SheetSpec {
-    /// Validates and builds the sheet; `key` is this entry's dotted key.
-    pub fn build(&self, key: &str) -> Result<Sheet, ConfigError> {
-        let laser = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
-            (Some(n), Some(z0), None, None) => {
-                let n = Vector3::from(n);
-                if !(n.iter().all(|c| c.is_finite()) && n.norm() > 1e-9) {
-                    return Err(ConfigError::new(
-                        format!("{key}.normal"),
-                        "the sheet needs a finite non-zero normal",
-                    ));
-                }
-                if !(z0.is_finite() && z0 > 0.0) {
-                    return Err(ConfigError::new(
-                        format!("{key}.z0_m"),
-                        "the sheet needs a finite z0_m > 0",
-                    ));
-                }
-                Laser::in_plane(&n, z0).ok_or_else(|| {
-                    ConfigError::new(format!("{key}.normal"), "no laser casts this plane")
-                })?
-            }
-            (None, None, Some(alpha), Some(y0)) => {
-                in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.57)?;
-                in_range_open_low(&format!("{key}.baseline_m"), y0, 0.0, 10.0)?;
-                let beta = self.beta_rad.unwrap_or(0.0);
-                in_range(&format!("{key}.beta_rad"), beta, -1.5, 1.5)?;
-                Laser::mounted(alpha, beta, y0)
-            }
-            _ => {
-                return Err(ConfigError::new(
-                    key,
-                    "give either `normal` and `z0_m`, or `alpha_rad`, `baseline_m` (and optionally `beta_rad`)",
-                ));
-            }
-        };
-        Ok(laser.sheet())
-    }
+/// The sheet of the laser a scenario entry describes: a plane is cast by
+/// [`Laser::in_plane`], the paper's calibration read as [`Laser::mounted`];
+/// `key` names the entry in errors.
+pub fn build_sheet(spec: &SheetSpec, key: &str) -> Result<Sheet, ConfigError> {
+    let laser = match spec.geometry(key)? {
+        SheetGeometry::Plane { normal, z0_m } => Laser::in_plane(&Vector3::from(normal), z0_m)
+            .ok_or_else(|| {
+                ConfigError::new(format!("{key}.normal"), "no laser casts this plane")
+            })?,
+        SheetGeometry::Calibration {
+            alpha_rad,
+            beta_rad,
+            baseline_m,
+        } => Laser::mounted(alpha_rad, beta_rad, baseline_m),
+    };
+    Ok(laser.sheet())
 }
 
 /// The total-least-squares line through pixels, as a user's teach step fits
@@ -372,7 +329,7 @@ mod tests {
             baseline_m: Some(y0),
             ..SheetSpec::default()
         };
-        let sheet = spec.build("sheets[0]").unwrap();
+        let sheet = build_sheet(&spec, "sheets[0]").unwrap();
         for (x, y) in [(0.03, -0.07), (-0.2, 0.4), (0.0, 0.0)] {
             let z = y0 * alpha.tan() + alpha.tan() * (x + y * beta.tan());
             let residual = sheet.normal.dot(&Vector3::new(x, y, z)) - sheet.z0;
@@ -386,7 +343,7 @@ mod tests {
             ..SheetSpec::default()
         };
         assert_eq!(
-            bad.build("sheets[1]").unwrap_err().key,
+            build_sheet(&bad, "sheets[1]").unwrap_err().key,
             "sheets[1].alpha_rad"
         );
     }
@@ -404,7 +361,7 @@ mod tests {
                 z0_m: Some(0.3),
                 ..SheetSpec::default()
             };
-            let sheet = spec.build("sheets[0]").unwrap();
+            let sheet = build_sheet(&spec, "sheets[0]").unwrap();
             assert!((sheet.emitter() - origin).norm() < 1e-15);
             assert_eq!(sheet.scans_rows(), rows);
             // The central ray reaches the optical axis at 0.3 m.

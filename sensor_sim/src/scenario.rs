@@ -8,7 +8,7 @@
 //! face normal through the goal centre at τ0 · r* from the face, rotated by
 //! `start.angle_rad` about `start.axis` (an axis of the goal camera frame).
 
-use crate::head::{Camera, Sheet, SheetSpec, fit_line};
+use crate::head::{Camera, Sheet, SheetSpec, build_sheet, fit_line};
 use crate::rng::Rng;
 use crate::robot::RobotConfig;
 use crate::scene::Renderer;
@@ -244,7 +244,7 @@ impl Scenario {
             ipc_types::MAX_SHEETS,
         )?;
         for (i, s) in self.sheets.iter().enumerate() {
-            s.build(&format!("sheets[{i}]"))?;
+            build_sheet(s, &format!("sheets[{i}]"))?;
         }
         if !matches!(self.object.kind.as_str(), "box" | "plane") {
             return Err(ConfigError::new(
@@ -373,7 +373,7 @@ impl Scenario {
             .sheets
             .iter()
             .enumerate()
-            .map(|(i, s)| s.build(&format!("sheets[{i}]")))
+            .map(|(i, s)| build_sheet(s, &format!("sheets[{i}]")))
             .collect::<Result<Vec<_>, _>>()?;
         let axis = Unit::new_normalize(Vector3::from(self.start.axis));
         let orientation = UnitQuaternion::from_axis_angle(&axis, self.start.angle_rad);

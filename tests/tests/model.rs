@@ -10,10 +10,9 @@ use reach_core::camera::Intrinsics;
 use reach_core::control::ControllerKind;
 use reach_core::geometry::wrap_angle;
 use reach_core::profile::{ProfileConfig, ProfileProcessor};
-use reach_core::servo::SheetConfig;
 use reach_core::sheet::LightSheet;
 use reach_sim::Simulator;
-use reach_sim::head::SheetSpec;
+use reach_sim::head::{SheetSpec, build_sheet};
 use reach_sim::rng::Rng;
 use reach_sim::scenario::Scenario;
 use reach_tests::{run_in_process, scenario, servo_config};
@@ -21,15 +20,7 @@ use reach_tests::{run_in_process, scenario, servo_config};
 /// reach-core's sheet from a scenario's sheet keys (reachd reads the same
 /// keys in `[[servo.sheets]]`).
 fn core_sheet(x: &SheetSpec) -> LightSheet {
-    SheetConfig {
-        normal: x.normal,
-        z0_m: x.z0_m,
-        alpha_rad: x.alpha_rad,
-        beta_rad: x.beta_rad,
-        baseline_m: x.baseline_m,
-    }
-    .build("sheet")
-    .unwrap()
+    LightSheet::from_spec(x, "sheet").unwrap()
 }
 
 /// The emulator's scenario sheets as reach-core builds them from the same keys.
@@ -80,7 +71,7 @@ fn reach_core_and_the_emulators_laser_give_the_same_sheet_plane() {
     let cases = sheet_cases();
     for spec in &cases {
         let core = core_sheet(spec);
-        let emulator = spec.build("sheet").unwrap();
+        let emulator = build_sheet(spec, "sheet").unwrap();
         let (n_core, d_core) = unit_plane(&core.normal, core.z0);
         let (n_sim, d_sim) = unit_plane(&emulator.normal, emulator.z0);
         assert!(
@@ -104,7 +95,7 @@ fn the_paper_laser_sits_at_its_baseline_and_crosses_the_axis_at_z0() {
     // Hand-computed from the paper's numbers (α = 85°, β = 18°, y0 = 0.35 m):
     // the lit plane crosses the optical axis at y0 tan α = 4.0005 m and the
     // camera's x axis at −y0.
-    let sheet = scenario("paper").sheets[0].build("sheet").unwrap();
+    let sheet = build_sheet(&scenario("paper").sheets[0], "sheet").unwrap();
     let (n, d) = unit_plane(&sheet.normal, sheet.z0);
     let crossing = d / n.z;
     assert!((crossing - 0.35 * 85f64.to_radians().tan()).abs() < 1e-12);

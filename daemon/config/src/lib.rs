@@ -5,6 +5,9 @@
 
 use core::fmt;
 
+pub mod sheet;
+pub use sheet::{SheetGeometry, SheetSpec};
+
 /// A config value outside what reach accepts.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ConfigError {

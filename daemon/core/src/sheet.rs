@@ -4,6 +4,7 @@
 
 use crate::geometry::ImageLine;
 use nalgebra::Vector3;
+use reach_config::{ConfigError, SheetGeometry, SheetSpec};
 
 /// A light sheet `n_sᵀ P = z0` in the camera frame. `n_s` need not be unit;
 /// the calibration form has n_s = (−tan α, −tan α tan β, 1).
@@ -27,6 +28,21 @@ pub enum ReverseProjectionError {
 }
 
 impl LightSheet {
+    /// The sheet a config entry describes; `key` names the entry in errors.
+    pub fn from_spec(spec: &SheetSpec, key: &str) -> Result<Self, ConfigError> {
+        Ok(match spec.geometry(key)? {
+            SheetGeometry::Plane { normal, z0_m } => Self {
+                normal: Vector3::from(normal),
+                z0: z0_m,
+            },
+            SheetGeometry::Calibration {
+                alpha_rad,
+                beta_rad,
+                baseline_m,
+            } => Self::from_calibration(alpha_rad, beta_rad, baseline_m),
+        })
+    }
+
     /// From the paper's calibration (eq. 5): disparity angle α, tilt β
     /// (radians), baseline y0 (metres): z = z0 + tan α (x + y tan β), z0 = y0 tan α.
     #[must_use]

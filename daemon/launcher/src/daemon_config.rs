@@ -5,7 +5,7 @@
 
 use reach_config::ConfigError;
 use reach_core::control::ControllerKind;
-use reach_core::servo::{Gains, GoalConfig, IntrinsicsMode, ServoConfig, SheetConfig};
+use reach_core::servo::{Gains, GoalConfig, IntrinsicsMode, ServoConfig};
 use reach_rt::config::DaemonConfig;
 use reach_sim::scenario::Scenario;
 
@@ -28,17 +28,7 @@ pub fn servo_config(
         scenario.camera.nominal_intrinsics
     };
     // The head is described once, with the same keys on both sides.
-    cfg.sheets = scenario
-        .sheets
-        .iter()
-        .map(|s| SheetConfig {
-            normal: s.normal,
-            z0_m: s.z0_m,
-            alpha_rad: s.alpha_rad,
-            beta_rad: s.beta_rad,
-            baseline_m: s.baseline_m,
-        })
-        .collect();
+    cfg.sheets.clone_from(&scenario.sheets);
     cfg.goal = GoalConfig {
         distance_m: scenario.goal.distance_m,
         tau: 1.0,

@@ -74,15 +74,8 @@ fn truth_model(s: &Scenario) -> Result<TruthModel, String> {
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            reach_core::servo::SheetConfig {
-                normal: c.normal,
-                z0_m: c.z0_m,
-                alpha_rad: c.alpha_rad,
-                beta_rad: c.beta_rad,
-                baseline_m: c.baseline_m,
-            }
-            .build(&format!("sheets[{i}]"))
-            .map_err(|e| e.to_string())
+            reach_core::sheet::LightSheet::from_spec(c, &format!("sheets[{i}]"))
+                .map_err(|e| e.to_string())
         })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(TruthModel {

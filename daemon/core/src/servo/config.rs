@@ -12,76 +12,9 @@ use ipc_types::MAX_SHEETS;
 use nalgebra::Vector3;
 use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
 
-/// One light sheet of the head, by calibration or by plane.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct SheetConfig {
-    /// Plane normal n_s in the camera frame (with `z0_m`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub normal: Option<[f64; 3]>,
-    /// Plane offset z0, metres (with `normal`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub z0_m: Option<f64>,
-    /// The paper's calibration (eq. 5): disparity angle α, radians.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub alpha_rad: Option<f64>,
-    /// Tilt β, radians.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub beta_rad: Option<f64>,
-    /// Baseline y0, metres.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub baseline_m: Option<f64>,
-}
-
-impl SheetConfig {
-    /// The sheet `n_sᵀP = z0`.
-    #[must_use]
-    pub const fn plane(normal: [f64; 3], z0_m: f64) -> Self {
-        Self {
-            normal: Some(normal),
-            z0_m: Some(z0_m),
-            alpha_rad: None,
-            beta_rad: None,
-            baseline_m: None,
-        }
-    }
-
-    /// Validates and builds the sheet; `key` is this entry's dotted key.
-    pub fn build(&self, key: &str) -> Result<LightSheet, ConfigError> {
-        let sheet = match (self.normal, self.z0_m, self.alpha_rad, self.baseline_m) {
-            (Some(n), Some(z0), None, None) => LightSheet {
-                normal: Vector3::from(n),
-                z0,
-            },
-            (None, None, Some(alpha), Some(y0)) => {
-                in_range_open_low(&format!("{key}.alpha_rad"), alpha, 0.0, 1.57)?;
-                in_range_open_low(&format!("{key}.baseline_m"), y0, 0.0, 10.0)?;
-                let beta = self.beta_rad.unwrap_or(0.0);
-                in_range(&format!("{key}.beta_rad"), beta, -1.5, 1.5)?;
-                LightSheet::from_calibration(alpha, beta, y0)
-            }
-            _ => {
-                return Err(ConfigError::new(
-                    key,
-                    "give either `normal` and `z0_m`, or `alpha_rad`, `baseline_m` (and optionally `beta_rad`)",
-                ));
-            }
-        };
-        if !(sheet.normal.iter().all(|c| c.is_finite()) && sheet.normal.norm() > 1e-9) {
-            return Err(ConfigError::new(
-                format!("{key}.normal"),
-                "the sheet needs a finite non-zero normal",
-            ));
-        }
-        if !sheet.is_valid() {
-            return Err(ConfigError::new(
-                format!("{key}.z0_m"),
-                "the sheet needs a finite z0_m > 0",
-            ));
-        }
-        Ok(sheet)
-    }
-}
+/// One light sheet of the head, by calibration or by plane: the keys
+/// reach-config defines for reachd and the emulator alike.
+pub use reach_config::SheetSpec as SheetConfig;
 
 /// The goal as a user teaches it: desired stripe features and distance.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -443,7 +376,7 @@ impl ServoConfig {
         in_range(&k("intrinsics[3]"), intr.v0, -1e6, 1e6)?;
         count_in_range(&k("sheets (count)"), self.sheets.len(), 1, MAX_SHEETS)?;
         for (i, s) in self.sheets.iter().enumerate() {
-            s.build(&format!("{prefix}.sheets[{i}]"))?;
+            LightSheet::from_spec(s, &format!("{prefix}.sheets[{i}]"))?;
         }
         self.goal.validate(&k("goal"), self.sheets.len())?;
         self.gains.validate(&k("gains"))?;

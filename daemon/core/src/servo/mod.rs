@@ -97,7 +97,7 @@ fn build_sheets(config: &ServoConfig) -> Result<[LightSheet; MAX_SHEETS], Config
         z0: 1.0,
     }; MAX_SHEETS];
     for (i, s) in config.sheets.iter().enumerate() {
-        sheets[i] = s.build(&format!("servo.sheets[{i}]"))?;
+        sheets[i] = LightSheet::from_spec(s, &format!("servo.sheets[{i}]"))?;
     }
     Ok(sheets)
 }
