@@ -724,3 +724,38 @@ mod probe {
 pub use probe::Probe;
 
 pub mod rules;
+
+/// Copies the MCAP recording `src` to `dst`, metadata first, passing each
+/// message through `edit`: it may change the message, or return `false` to
+/// leave it out. Returns how many were left out. Tests make a recording's
+/// altered twin with it.
+pub fn rewrite_mcap(
+    src: &[u8],
+    dst: &std::path::Path,
+    mut edit: impl FnMut(&mut mcap::Message<'_>) -> bool,
+) -> usize {
+    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
+    for record in mcap::read::LinearReader::new_with_options(src, options)
+        .unwrap()
+        .flatten()
+    {
+        if let mcap::records::Record::Metadata(m) = record {
+            w.write_metadata(&m).unwrap();
+        }
+    }
+    let mut dropped = 0;
+    for mut m in mcap::read::MessageStream::new_with_options(src, options)
+        .unwrap()
+        .flatten()
+    {
+        if edit(&mut m) {
+            w.write(&m).unwrap();
+        } else {
+            dropped += 1;
+        }
+    }
+    w.finish().unwrap();
+    dropped
+}

@@ -5,7 +5,8 @@ use ipc_types::{ServoState, ServoStatus, SimTruth};
 use reach_core::control::ControllerKind;
 use reach_tests::rules::check_stale_halt;
 use reach_tests::{
-    Child, Probe, converged_by_truth, daemon_config_file, scenario, unique_namespace,
+    Child, Probe, converged_by_truth, daemon_config_file, scenario, start_workcell_sim,
+    unique_namespace,
 };
 use std::time::Duration;
 
@@ -180,23 +181,7 @@ fn a_stalled_sensor_halts_within_stale_after_and_servoing_resumes() {
         &["--config", cfg.to_str().unwrap(), "--namespace", &ns],
         &[],
     );
-    let mut sim = Child::start(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--duration",
-            "2.5",
-            "--stall-at",
-            "1.0",
-            "--stall-for",
-            "0.5",
-        ],
-        &[],
-    );
+    let mut sim = start_workcell_sim(&ns, "2.5", &["--stall-at", "1.0", "--stall-for", "0.5"]);
     // 30 s only ends a test that would otherwise hang; nothing is timed by it.
     let (_, status, _) = probe.collect(Duration::from_secs(30), |_, _, _| sim_done(&mut sim));
     // Judged in reachd's own status stamps (wake-up and lateness of each

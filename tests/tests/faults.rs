@@ -7,7 +7,8 @@ use ipc_types::ServoState;
 use reach_core::control::ControllerKind;
 use reach_tests::rules::check_stale_halt;
 use reach_tests::{
-    Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
+    Child, daemon_config_file, next_status, scenario, start_workcell_sim, status_probe,
+    unique_namespace,
 };
 use std::time::{Duration, Instant};
 
@@ -56,23 +57,7 @@ fn a_frozen_sensor_is_stale_by_its_own_stamp_and_halts_within_stale_after() {
         &[],
     );
     next_status(&probe, &mut daemon);
-    let mut sim = Child::start(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--rate",
-            "1000",
-            "--freeze-at",
-            "1.5",
-            "--duration",
-            "2.5",
-        ],
-        &[],
-    );
+    let mut sim = start_workcell_sim(&ns, "2.5", &["--rate", "1000", "--freeze-at", "1.5"]);
     // Every status until reach-sim finishes; 60 s only ends a test that
     // would otherwise hang, nothing is timed by it.
     let mut statuses = Vec::new();

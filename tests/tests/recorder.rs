@@ -8,7 +8,7 @@ use foxglove::Decode;
 use ipc_types::{ServoStatus, SimTruth, service as leaf};
 use reach_core::control::ControllerKind;
 use reach_rt::ipc::service;
-use reach_tests::{Child, binary, daemon_config_file, scenario, unique_namespace};
+use reach_tests::{Child, binary, daemon_config_file, rewrite_mcap, scenario, unique_namespace};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -236,22 +236,7 @@ fn a_lockstep_recording_is_complete_indexed_and_replays_bit_for_bit() {
 
 /// Copies `src` to `dst`, moving one stripe point of sample `seq` by 0.5 px.
 fn alter_one_stripe(src: &[u8], dst: &Path, seq: u32) {
-    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
-    let mut w =
-        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
-    for record in mcap::read::LinearReader::new_with_options(src, options)
-        .unwrap()
-        .flatten()
-    {
-        if let mcap::records::Record::Metadata(m) = record {
-            w.write_metadata(&m).unwrap();
-        }
-    }
-    for m in mcap::read::MessageStream::new_with_options(src, options)
-        .unwrap()
-        .flatten()
-    {
-        let mut m = m;
+    rewrite_mcap(src, dst, |m| {
         if m.channel.topic == "/sensor/stripe" && m.sequence == seq {
             let mut cloud = foxglove::messages::PointCloud::decode(&m.data[..]).unwrap();
             let mut data = cloud.data.to_vec();
@@ -262,9 +247,8 @@ fn alter_one_stripe(src: &[u8], dst: &Path, seq: u32) {
             foxglove::Encode::encode(&cloud, &mut buf).unwrap();
             m.data = buf.into();
         }
-        w.write(&m).unwrap();
-    }
-    w.finish().unwrap();
+        true
+    });
 }
 
 #[test]

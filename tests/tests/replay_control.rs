@@ -11,7 +11,8 @@
 use ipc_types::{ServoState, ServoStatus, refusal};
 use reach_core::control::ControllerKind;
 use reach_tests::{
-    Child, StatusProbe, binary, next_status, scenario, servo_config, status_probe, unique_namespace,
+    Child, StatusProbe, binary, next_status, rewrite_mcap, scenario, servo_config, status_probe,
+    unique_namespace,
 };
 use std::path::Path;
 
@@ -75,30 +76,7 @@ fn control_messages(bytes: &[u8]) -> Vec<serde_json::Value> {
 
 /// Copies `src` to `dst` without its `/servo/control` messages.
 fn drop_control(src: &[u8], dst: &Path) -> usize {
-    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
-    let mut w =
-        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
-    for record in mcap::read::LinearReader::new_with_options(src, options)
-        .unwrap()
-        .flatten()
-    {
-        if let mcap::records::Record::Metadata(m) = record {
-            w.write_metadata(&m).unwrap();
-        }
-    }
-    let mut dropped = 0;
-    for m in mcap::read::MessageStream::new_with_options(src, options)
-        .unwrap()
-        .flatten()
-    {
-        if m.channel.topic == "/servo/control" {
-            dropped += 1;
-        } else {
-            w.write(&m).unwrap();
-        }
-    }
-    w.finish().unwrap();
-    dropped
+    rewrite_mcap(src, dst, |m| m.channel.topic != "/servo/control")
 }
 
 fn replay(file: &Path) -> (Option<i32>, String) {

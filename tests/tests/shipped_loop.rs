@@ -7,7 +7,8 @@
 use ipc_types::ServoState;
 use reach_core::control::ControllerKind;
 use reach_tests::{
-    Child, daemon_config_file, next_status, scenario, status_probe, unique_namespace,
+    Child, daemon_config_file, next_status, scenario, start_workcell_sim, status_probe,
+    unique_namespace,
 };
 use std::time::{Duration, Instant};
 
@@ -31,21 +32,7 @@ fn servo_in_realtime(trigger: &str) {
     // Readiness: the first status.
     let first = next_status(&probe, &mut daemon);
     assert_eq!(first.counters.loop_heap_allocations, 0);
-    let mut sim = Child::start(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--rate",
-            "1000",
-            "--duration",
-            "4.5",
-        ],
-        &[],
-    );
+    let mut sim = start_workcell_sim(&ns, "4.5", &["--rate", "1000"]);
     let mut servoing = 0u64;
     let mut last = first;
     let watchdog = Instant::now();

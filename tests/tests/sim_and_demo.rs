@@ -4,7 +4,7 @@
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{StripeSample, service as leaf};
 use reach_rt::ipc::service;
-use reach_tests::{Child, binary, unique_namespace};
+use reach_tests::{binary, start_workcell_sim, unique_namespace};
 use std::time::{Duration, Instant};
 
 #[test]
@@ -29,22 +29,10 @@ fn realtime_samples(scale: f64) {
         .buffer_size(128)
         .create()
         .unwrap();
-    let mut sim = Child::start(
-        "reach-sim",
-        &[
-            "--scenario",
-            "workcell",
-            "--namespace",
-            &ns,
-            "--realtime",
-            "--rate",
-            "200",
-            "--time-scale",
-            &scale.to_string(),
-            "--duration",
-            "3",
-        ],
-        &[],
+    let mut sim = start_workcell_sim(
+        &ns,
+        "3",
+        &["--rate", "200", "--time-scale", &scale.to_string()],
     );
     // Until reach-sim exits; 60 s only ends a test that would otherwise hang.
     let mut headers = Vec::new();
