@@ -127,7 +127,7 @@ impl LatencyLog {
 }
 
 fn load_scenario(args: &Args) -> Result<Scenario, String> {
-    let mut scenario = Scenario::load(&args.scenario, args.seed)?;
+    let mut scenario = Scenario::load(&args.scenario, args.seed).map_err(|e| e.to_string())?;
     if let Some(d) = args.duration {
         scenario.duration_s = d;
     }

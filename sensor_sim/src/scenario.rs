@@ -204,6 +204,35 @@ pub struct World {
     pub intrinsics: Camera,
 }
 
+/// Why [`Scenario::load`] has no scenario.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// A bundled scenario does not parse (a build defect).
+    #[error("bundled scenario {name}: {source}")]
+    Bundled {
+        /// Its name.
+        name: String,
+        /// What is wrong, with its key.
+        source: ConfigError,
+    },
+    /// The file cannot be read.
+    #[error("scenario `{path}`: {source}")]
+    Read {
+        /// The file as given.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not a valid scenario.
+    #[error("scenario {path}: {source}")]
+    Invalid {
+        /// The file as given.
+        path: String,
+        /// What is wrong, with its key.
+        source: ConfigError,
+    },
+}
+
 impl Scenario {
     /// Parses and validates TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -447,15 +476,23 @@ impl Scenario {
 
     /// A scenario by name (`paper`, `workcell`, `random`: a seeded
     /// workcell-like case) or TOML file, with an optional seed override.
-    pub fn load(spec: &str, seed: Option<u64>) -> Result<Self, String> {
+    pub fn load(spec: &str, seed: Option<u64>) -> Result<Self, ScenarioError> {
         let mut scenario = if spec == "random" {
             Self::random_workcell(seed.unwrap_or(0))
         } else if let Some(text) = Self::bundled(spec) {
-            Self::from_toml(text).map_err(|e| format!("bundled scenario {spec}: {e}"))?
+            Self::from_toml(text).map_err(|source| ScenarioError::Bundled {
+                name: spec.to_owned(),
+                source,
+            })?
         } else {
-            let text =
-                std::fs::read_to_string(spec).map_err(|e| format!("scenario `{spec}`: {e}"))?;
-            Self::from_toml(&text).map_err(|e| format!("scenario {spec}: {e}"))?
+            let text = std::fs::read_to_string(spec).map_err(|source| ScenarioError::Read {
+                path: spec.to_owned(),
+                source,
+            })?;
+            Self::from_toml(&text).map_err(|source| ScenarioError::Invalid {
+                path: spec.to_owned(),
+                source,
+            })?
         };
         if let Some(seed) = seed {
             scenario.seed = seed;

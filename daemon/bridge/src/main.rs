@@ -98,7 +98,7 @@ fn run(config: &BridgeConfig) -> Result<(), String> {
     for s in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(s, Arc::clone(&stop)).map_err(|e| e.to_string())?;
     }
-    let session = config.zenoh.open()?;
+    let session = config.zenoh.open().map_err(|e| e.to_string())?;
     let counts = Arc::new(Counts {
         forwarded: Default::default(),
         dropped: AtomicU64::new(0),

@@ -55,12 +55,6 @@ pub enum LockstepError {
     NoSamples,
 }
 
-impl From<LockstepError> for String {
-    fn from(e: LockstepError) -> Self {
-        e.to_string()
-    }
-}
-
 /// When a run stops and how it is judged.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {

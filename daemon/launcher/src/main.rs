@@ -178,10 +178,12 @@ fn print_config(
     seed: Option<u64>,
     namespace: &str,
 ) -> ExitCode {
-    let config = Scenario::load(scenario, seed).and_then(|s| {
-        daemon_config::daemon_config(&s, controller, intrinsics, namespace)
-            .map_err(|e| e.to_string())
-    });
+    let config = Scenario::load(scenario, seed)
+        .map_err(|e| e.to_string())
+        .and_then(|s| {
+            daemon_config::daemon_config(&s, controller, intrinsics, namespace)
+                .map_err(|e| e.to_string())
+        });
     match config {
         Ok(c) => {
             print!("{}", reach_rt::config::to_toml(&c));
@@ -299,7 +301,7 @@ fn demo(
     realtime: bool,
     trigger: Option<Trigger>,
 ) -> Result<ExitCode, (u8, String)> {
-    let scenario = Scenario::load(name, Some(seed)).map_err(|e| (2, e))?;
+    let scenario = Scenario::load(name, Some(seed)).map_err(|e| (2, e.to_string()))?;
     let servo = daemon_config::servo_config(&scenario, controller, intrinsics)
         .map_err(|e| (2, e.to_string()))?;
     let scenario_text = toml::to_string(&scenario).map_err(|e| (3, e.to_string()))?;

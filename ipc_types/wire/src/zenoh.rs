@@ -38,14 +38,6 @@ pub enum ZenohError {
     Session(String),
 }
 
-// Callers whose own error is a message (binaries, benchmarks) take this one
-// with `?`.
-impl From<ZenohError> for String {
-    fn from(e: ZenohError) -> Self {
-        e.to_string()
-    }
-}
-
 /// How a process joins the Zenoh network (`[zenoh]` of bridge.toml).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]

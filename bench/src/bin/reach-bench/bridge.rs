@@ -91,13 +91,15 @@ fn zenoh_floor(seconds: f64) -> Result<Series, String> {
         listen: vec![endpoint.clone()],
         ..ZenohSettings::default()
     }
-    .open()?;
+    .open()
+    .map_err(|e| e.to_string())?;
     let b = ZenohSettings {
         mode: "client".into(),
         connect: vec![endpoint],
         ..ZenohSettings::default()
     }
-    .open()?;
+    .open()
+    .map_err(|e| e.to_string())?;
     let arrivals: Arc<std::sync::Mutex<Vec<i64>>> = Arc::default();
     let sub = {
         let arrivals = Arc::clone(&arrivals);
@@ -206,7 +208,8 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
             connect: vec![format!("tcp/127.0.0.1:{port}")],
             ..ZenohSettings::default()
         }
-        .open()?;
+        .open()
+        .map_err(|e| e.to_string())?;
         // Arrival is stamped in the subscriber's callback, as Zenoh delivers
         // it (no hand-over to another thread in the measurement).
         let arrivals: Arc<std::sync::Mutex<Vec<(u64, u64)>>> = Arc::default();

@@ -109,7 +109,7 @@ fn run_all(
     crate::pool::map(jobs, &Err("not run".into()), |(scenario, variant)| {
         let r = variant.config(scenario).and_then(|cfg| {
             lockstep::run(scenario, &cfg, &Limits::for_scenario(scenario), false)
-                .map_err(String::from)
+                .map_err(|e| e.to_string())
         });
         r.map(|rec| (rec.evaluation, keep(scenario).then_some(rec)))
     })
@@ -178,14 +178,15 @@ fn aggregate(name: &str, runs: &[&Evaluation]) -> Aggregate {
 /// `Servo::step` time per controller on `workcell`, one thread, nothing
 /// else running: (median, p99, max) in µs.
 fn step_times(rows: &[Variant]) -> Result<Vec<(f64, f64, f64)>, String> {
-    let scenario = Scenario::load("workcell", None)?;
+    let scenario = Scenario::load("workcell", None).map_err(|e| e.to_string())?;
     let mut out = Vec::new();
     for v in rows {
         let cfg = v.config(&scenario)?;
         let mut ns = Vec::new();
         // Three runs, so one scheduling hiccup does not decide the p99.
         for _ in 0..3 {
-            let rec = lockstep::run(&scenario, &cfg, &Limits::for_scenario(&scenario), true)?;
+            let rec = lockstep::run(&scenario, &cfg, &Limits::for_scenario(&scenario), true)
+                .map_err(|e| e.to_string())?;
             ns.extend(rec.step_ns);
         }
         ns.sort_unstable();

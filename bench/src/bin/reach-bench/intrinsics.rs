@@ -195,7 +195,8 @@ fn run_mode(s: &Scenario, mode: IntrinsicsMode) -> Result<Outcome, String> {
             count += 1;
         }
         o.sigma_final = out.report.intrinsics;
-    })?;
+    })
+    .map_err(|e| e.to_string())?;
     o.converged_s = evaluation.convergence_time_s;
     o.success = evaluation.success;
     if count > 0 {

@@ -27,7 +27,8 @@ use std::time::{Duration, Instant};
 /// `namespace`, written to `dir/reachd.toml`: the cell the soak and the
 /// bridge bench run.
 pub(crate) fn workcell_config_file(dir: &Path, namespace: &str) -> Result<PathBuf, String> {
-    let scenario = reach_sim::scenario::Scenario::load("workcell", None)?;
+    let scenario =
+        reach_sim::scenario::Scenario::load("workcell", None).map_err(|e| e.to_string())?;
     let config = reach_launcher::daemon_config::daemon_config(
         &scenario,
         reach_core::control::ControllerKind::Quaternion,
