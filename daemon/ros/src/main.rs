@@ -1,0 +1,625 @@
+//! reach-ros: see the crate docs (lib.rs). Exit codes: 0 stopped by a
+//! signal, 2 bad usage or config, 3 runtime failure (DDS or iceoryx2
+//! refused, `{ns}/robot_state` already has a publisher).
+
+use anyhow::anyhow;
+use clap::Parser;
+use ipc_types::{ControlKind, RobotState, ServoStatus, TwistCommand, service as leaf};
+use reach_ipc::control::ControlClient;
+use reach_ipc::ipc::{monotonic_ns, service};
+use reach_ros::command::{Forwarder, Mount, Out};
+use reach_ros::config::RosConfig;
+use reach_ros::counters::{Counters, Event};
+use reach_ros::geometry::{Rigid, body_twist};
+use reach_ros::msg::{self, TfMessage, TriggerRequest, TriggerResponse, TwistStamped};
+use reach_ros::tf::{TfError, TfTree};
+use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
+    QosProfile, Server, ServiceTypeName, Subscription,
+};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// reach-ros: reach on a ROS 2 cell (MoveIt Servo twists out, TF in).
+#[derive(Debug, Parser)]
+#[command(name = "reach-ros", version)]
+struct Args {
+    /// The config (default: $REACH_ROS_CONFIG, else /etc/reach/ros.toml, else built-in defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The iceoryx2 namespace (default: the config's, else $REACH_NAMESPACE).
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Print the effective config and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+/// How long each thread waits for its input before it looks at `stop`.
+const IDLE: Duration = Duration::from_millis(20);
+
+/// reachd's status older than this is reported STALE.
+const STATUS_STALE_NS: u64 = 1_000_000_000;
+
+fn main() -> ExitCode {
+    let args = match reach_ipc::cli::parse_args::<Args>() {
+        Ok(a) => a,
+        Err(code) => return code,
+    };
+    reach_ipc::cli::init_logging();
+    let (mut config, source) = match RosConfig::load(args.config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("reach-ros: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if args.namespace.is_some() || std::env::var_os("REACH_NAMESPACE").is_some() {
+        config.namespace = reach_ipc::ipc::resolve_namespace(args.namespace.as_deref(), &config.namespace);
+        if let Err(e) = config.validate() {
+            eprintln!("reach-ros: --namespace: {e}");
+            return ExitCode::from(2);
+        }
+    }
+    if args.print_config {
+        return match toml::to_string(&config) {
+            Ok(t) => {
+                print!("{t}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("reach-ros: {e}");
+                ExitCode::from(3)
+            }
+        };
+    }
+    match run(&config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!(
+                "reach-ros ({}): {e:#}",
+                source.map_or_else(|| "built-in defaults".into(), |p| p.display().to_string())
+            );
+            ExitCode::from(3)
+        }
+    }
+}
+
+/// CLOCK_REALTIME now, ns: ROS time.
+fn realtime_ns() -> i64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::Realtime);
+    t.tv_sec * 1_000_000_000 + t.tv_nsec
+}
+
+/// What the threads share.
+struct Shared {
+    config: RosConfig,
+    stop: AtomicBool,
+    counters: Counters,
+    tree: Mutex<TfTree>,
+    /// seq of the last command sent to Servo (RobotState's
+    /// `applied_command_seq`: the robot applies what Servo is given).
+    last_sent_seq: AtomicU64,
+}
+
+fn qos(depth: usize, durability: Durability) -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
+        .durability(durability)
+        .history(History::KeepLast { depth })
+}
+
+fn ros_name(full: &str) -> anyhow::Result<Name> {
+    let (ns, base) = full.rsplit_once('/').unwrap_or(("", full));
+    let ns = if ns.is_empty() { "/" } else { ns };
+    Name::new(ns, base).map_err(|e| anyhow!("ROS name `{full}`: {e:?}"))
+}
+
+fn topic(node: &Node, name: &str, t: msg::TypeName, q: &QosProfile) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
+    node.create_topic(&ros_name(name)?, MessageTypeName::new(t.0, t.1), q)
+        .map_err(|e| anyhow!("DDS topic {name}: {e:?}"))
+}
+
+type Trigger = Server<TriggerRequest, TriggerResponse>;
+
+fn run(config: &RosConfig) -> anyhow::Result<()> {
+    reach_ipc::ipc::setup_config()?;
+    let shared = Arc::new(Shared {
+        config: config.clone(),
+        stop: AtomicBool::new(false),
+        counters: Counters::default(),
+        tree: Mutex::new(TfTree::new()),
+        last_sent_seq: AtomicU64::new(0),
+    });
+    // A flag of its own for the signals: `Shared` is built before them.
+    let signalled = Arc::new(AtomicBool::new(false));
+    for s in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(s, Arc::clone(&signalled))?;
+    }
+
+    let context = Context::with_options(ContextOptions::new().domain_id(config.node.domain_id))
+        .map_err(|e| anyhow!("DDS participant on domain {}: {e:?}", config.node.domain_id))?;
+    let mut node = context
+        .new_node(
+            NodeName::new(&config.node.ros_namespace, &config.node.name)
+                .map_err(|e| anyhow!("node name: {e:?}"))?,
+            NodeOptions::new().enable_rosout(false),
+        )
+        .map_err(|e| anyhow!("ROS node: {e:?}"))?;
+    let depth = config.qos.depth;
+    let twist_topic = topic(&node, &config.topics.twist, msg::TWIST_STAMPED, &qos(depth, Durability::Volatile))?;
+    let twist_pub: Publisher<TwistStamped> = node
+        .create_publisher(&twist_topic, None)
+        .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.twist))?;
+    let status_pub = if config.services.status {
+        let t = topic(&node, &config.topics.status, msg::DIAGNOSTIC_STATUS, &qos(1, Durability::Volatile))?;
+        Some(
+            node.create_publisher::<msg::DiagnosticStatus>(&t, None)
+                .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.status))?,
+        )
+    } else {
+        None
+    };
+    let tf_topic = topic(&node, &config.topics.tf, msg::TF_MESSAGE, &qos(depth.max(100), Durability::Volatile))?;
+    let mut tf_sub: Subscription<TfMessage> = node
+        .create_subscription(&tf_topic, None)
+        .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf))?;
+    let tf_static_topic = topic(
+        &node,
+        &config.topics.tf_static,
+        msg::TF_MESSAGE,
+        &qos(depth.max(100), Durability::TransientLocal),
+    )?;
+    let mut tf_static_sub: Subscription<TfMessage> = node
+        .create_subscription(&tf_static_topic, None)
+        .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf_static))?;
+    let mut servers: Vec<(ControlKind, Trigger)> = Vec::new();
+    if config.services.control {
+        let service_qos = qos(10, Durability::Volatile);
+        for (kind, leaf) in [
+            (ControlKind::Arm, "arm"),
+            (ControlKind::Disarm, "disarm"),
+            (ControlKind::Teach, "teach"),
+        ] {
+            let fq = format!("{}/{}", node.fully_qualified_name().trim_end_matches('/'), leaf);
+            let s = node
+                .create_server::<TriggerRequest, TriggerResponse>(
+                    config.service_mapping(),
+                    &ros_name(&fq)?,
+                    &ServiceTypeName::new(msg::TRIGGER.0, msg::TRIGGER.1),
+                    service_qos.clone(),
+                    service_qos.clone(),
+                )
+                .map_err(|e| anyhow!("service {fq}: {e:?}"))?;
+            servers.push((kind, s));
+        }
+    }
+
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let out = {
+        let (shared, ready) = (Arc::clone(&shared), ready_tx.clone());
+        let name = node.fully_qualified_name();
+        std::thread::Builder::new()
+            .name("ros-command".into())
+            .spawn(move || commands_out(&shared, &twist_pub, status_pub.as_ref(), &name, &ready))?
+    };
+    let control = {
+        let (shared, ready) = (Arc::clone(&shared), ready_tx);
+        std::thread::Builder::new()
+            .name("ros-control".into())
+            .spawn(move || serve_control(&shared, &mut servers, &ready))?
+    };
+    let result = (|| {
+        for _ in 0..2 {
+            ready_rx
+                .recv()
+                .map_err(|_| anyhow!("a reach-ros thread died while starting"))?
+                .map_err(|e| anyhow!(e))?;
+        }
+        tf_in(&shared, &signalled, &mut tf_sub, &mut tf_static_sub)
+    })();
+    shared.stop.store(true, Ordering::Release);
+    let _ = out.join();
+    let _ = control.join();
+    let snapshot = shared.counters.snapshot();
+    tracing::info!(counters = ?snapshot, "reach-ros stopped");
+    drop(node);
+    result
+}
+
+/// The main thread: TF in, `RobotState` out. Sends READY=1 once every port
+/// exists.
+fn tf_in(
+    shared: &Shared,
+    signalled: &AtomicBool,
+    tf_sub: &mut Subscription<TfMessage>,
+    tf_static_sub: &mut Subscription<TfMessage>,
+) -> anyhow::Result<()> {
+    let c = &shared.config;
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
+    let node = reach_ipc::ipc::node("reach-ros")?;
+    let robot = service::<RobotState>(&node, &c.namespace, leaf::ROBOT_STATE)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| {
+            anyhow!(
+                "{}/robot_state publisher: {e:?}: another process (reach-sim with its own robot?) \
+                 publishes the robot on this namespace",
+                c.namespace
+            )
+        })?;
+    let mut poll = Poll::new()?;
+    poll.registry().register(tf_sub, Token(1), Interest::READABLE)?;
+    poll.registry().register(tf_static_sub, Token(2), Interest::READABLE)?;
+    let mut events = Events::with_capacity(8);
+    let mut notifier = reach_ipc::notify::Notifier::ready("bridging ROS 2");
+    tracing::info!(
+        namespace = %c.namespace,
+        domain = c.node.domain_id,
+        twist = %c.topics.twist,
+        base = %c.frames.base,
+        camera = %c.frames.camera,
+        "reach-ros up"
+    );
+    let max_age_ns = (c.timing.tf_max_age_s * 1e9) as i64;
+    let mut seq = 0u64;
+    let mut last: Option<(Rigid, i64)> = None;
+    while !signalled.load(Ordering::Acquire) && !shared.stop.load(Ordering::Acquire) {
+        notifier.tick();
+        if let Err(e) = poll.poll(&mut events, Some(IDLE))
+            && e.kind() != std::io::ErrorKind::Interrupted
+        {
+            return Err(e.into());
+        }
+        // Edge-triggered: take everything, from both, before composing.
+        let mut fresh = false;
+        for (sub, is_static) in [(&*tf_static_sub, true), (&*tf_sub, false)] {
+            loop {
+                match sub.take() {
+                    Ok(Some((m, _))) => {
+                        fresh |= store(shared, &m, is_static);
+                    }
+                    Ok(None) => break,
+                    Err(e) => shared
+                        .counters
+                        .count(Event::TfUndecodable, || format!("a TF message could not be read: {e:?}")),
+                }
+            }
+        }
+        if !fresh {
+            continue;
+        }
+        let now_real = realtime_ns();
+        let now_mono = monotonic_ns();
+        let looked = shared
+            .tree
+            .lock()
+            .map_err(|_| anyhow!("TF tree poisoned"))?
+            .lookup(&c.frames.base, &c.frames.camera, now_real, max_age_ns);
+        let l = match looked {
+            Ok(l) => l,
+            Err(e) => {
+                let event = match e {
+                    TfError::Stale { .. } => Event::TfStale,
+                    TfError::Future { .. } => Event::TfFuture,
+                    _ => Event::TfMissing,
+                };
+                shared.counters.count(event, || e.to_string());
+                continue;
+            }
+        };
+        let stamp_real = l.stamp_ns.unwrap_or(now_real);
+        if last.is_some_and(|(_, s)| s >= stamp_real) {
+            // Nothing newer on the path: never republish an old pose.
+            continue;
+        }
+        let stamp_mono = now_mono as i64 - (now_real - stamp_real);
+        let (v, w) = match last {
+            Some((prev, prev_stamp)) if stamp_real - prev_stamp < max_age_ns => {
+                body_twist(&prev, &l.transform, (stamp_real - prev_stamp) as f64 * 1e-9)
+            }
+            _ => ([0.0; 3], [0.0; 3]),
+        };
+        seq += 1;
+        let stamp_mono = stamp_mono.max(0) as u64;
+        let state = RobotState {
+            header: ipc_types::Header::new(seq, stamp_mono, stamp_mono),
+            camera_in_world: ipc_types::Pose {
+                orientation_wxyz: l.transform.rotation_wxyz,
+                position_m: l.transform.translation_m,
+            },
+            twist_in_camera: ipc_types::Twist {
+                linear_m_s: v,
+                angular_rad_s: w,
+            },
+            applied_command_seq: shared.last_sent_seq.load(Ordering::Relaxed),
+        };
+        match robot.send_copy(state) {
+            Ok(_) => shared.counters.tick(Event::RobotState),
+            Err(e) => shared
+                .counters
+                .count(Event::PublishFailed, || format!("robot_state: {e:?}")),
+        }
+        last = Some((l.transform, stamp_real));
+    }
+    notifier.stopping();
+    Ok(())
+}
+
+/// Stores a TF message's transforms; whether any was taken.
+fn store(shared: &Shared, m: &TfMessage, is_static: bool) -> bool {
+    let Ok(mut tree) = shared.tree.lock() else {
+        return false;
+    };
+    let mut any = false;
+    for t in &m.transforms {
+        match tree.insert(t, is_static) {
+            Ok(()) => any = true,
+            Err(e) => {
+                let event = match e {
+                    TfError::Malformed { .. } => Event::TfMalformed,
+                    TfError::Cycle { .. } => Event::TfCycle,
+                    _ => Event::TfBadFrames,
+                };
+                shared.counters.count(event, || e.to_string());
+            }
+        }
+    }
+    any
+}
+
+/// The mount and the command frame, as the tree has them now.
+fn mount(shared: &Shared, now_real: i64) -> Result<Mount, TfError> {
+    let f = &shared.config.frames;
+    let max_age_ns = (shared.config.timing.tf_max_age_s * 1e9) as i64;
+    let tree = shared.tree.lock().map_err(|_| TfError::Missing {
+        target: f.end_effector.clone(),
+        frame: f.camera.clone(),
+    })?;
+    let camera_in_ee = tree.lookup(&f.end_effector, &f.camera, now_real, max_age_ns)?.transform;
+    let ee_in_command = if f.command == f.end_effector {
+        Rigid::IDENTITY
+    } else {
+        tree.lookup(&f.command, &f.end_effector, now_real, max_age_ns)?.transform
+    };
+    Ok(Mount {
+        camera_in_ee,
+        ee_in_command,
+    })
+}
+
+/// The command thread: `{ns}/command` → TwistStamped, `{ns}/status` →
+/// `/reach/status`. Woken by reachd's `command_ready` after each command.
+fn commands_out(
+    shared: &Shared,
+    twist_pub: &Publisher<TwistStamped>,
+    status_pub: Option<&Publisher<msg::DiagnosticStatus>>,
+    node_name: &str,
+    ready: &std::sync::mpsc::Sender<Result<(), String>>,
+) {
+    let c = &shared.config;
+    let ports = (|| -> Result<_, reach_ipc::ipc::IpcError> {
+        let node = reach_ipc::ipc::node("reach-ros-command")?;
+        let buffer = reach_ipc::ipc::SUBSCRIBER_MAX_BUFFER;
+        let command = service::<TwistCommand>(&node, &c.namespace, leaf::COMMAND)?
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| reach_ipc::ipc::IpcError::new("command subscriber", e))?;
+        let status = service::<ServoStatus>(&node, &c.namespace, leaf::STATUS)?
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| reach_ipc::ipc::IpcError::new("status subscriber", e))?;
+        let wake = reach_ipc::ipc::event_service(&node, &c.namespace, leaf::COMMAND_READY)?
+            .listener_builder()
+            .create()
+            .map_err(|e| reach_ipc::ipc::IpcError::new("command_ready listener", e))?;
+        Ok((node, command, status, wake))
+    })();
+    let (_node, command, status, wake) = match ports {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e.to_string()));
+            return;
+        }
+    };
+    let max_age_ns = (c.timing.command_max_age_s * 1e9) as i64;
+    let status_period_ns = (1e9 / c.timing.status_hz) as u64;
+    let mut forwarder = Forwarder::new();
+    let mut latest_status: Option<ServoStatus> = None;
+    let mut next_status_ns = 0u64;
+    while !shared.stop.load(Ordering::Acquire) {
+        reach_ipc::ipc::wait_for_event(&wake, IDLE);
+        while let Ok(Some(s)) = command.receive() {
+            let cmd = *s.payload();
+            let now_real = realtime_ns();
+            let now_mono = monotonic_ns() as i64;
+            let age_ns = now_mono - cmd.header.stamp_ns as i64;
+            let out = forwarder.on_command(&cmd, age_ns, max_age_ns, || mount(shared, now_real));
+            let (v, w, why) = match out {
+                Out::Nothing(why) => {
+                    if why != Event::HaltSent {
+                        shared.counters.count(why, || describe(why, &cmd));
+                    }
+                    continue;
+                }
+                Out::Zero(why) => ([0.0; 3], [0.0; 3], Some(why)),
+                Out::Twist(v, w) => (v, w, None),
+            };
+            // The stamp is the command's own, in ROS time: what Servo judges
+            // its age by.
+            let stamp = msg::Time::from_ns(now_real - age_ns.max(0));
+            let message = TwistStamped {
+                header: msg::Header {
+                    stamp,
+                    frame_id: c.frames.command.clone(),
+                },
+                twist: msg::Twist {
+                    linear: v.into(),
+                    angular: w.into(),
+                },
+            };
+            match twist_pub.publish(message) {
+                Ok(()) => {
+                    shared.last_sent_seq.store(cmd.header.seq, Ordering::Relaxed);
+                    match why {
+                        None => shared.counters.tick(Event::TwistSent),
+                        Some(Event::HaltSent) => shared.counters.tick(Event::HaltSent),
+                        Some(other) => {
+                            shared.counters.count(other, || describe(other, &cmd));
+                            shared.counters.tick(Event::HaltSent);
+                        }
+                    }
+                }
+                Err(e) => shared
+                    .counters
+                    .count(Event::PublishFailed, || format!("{}: {e:?}", c.topics.twist)),
+            }
+        }
+        while let Ok(Some(s)) = status.receive() {
+            latest_status = Some(*s.payload());
+        }
+        let now = monotonic_ns();
+        if let Some(p) = status_pub
+            && now >= next_status_ns
+        {
+            next_status_ns = now + status_period_ns;
+            let fresh = latest_status
+                .as_ref()
+                .filter(|s| now.saturating_sub(s.header.stamp_ns) < STATUS_STALE_NS);
+            let d = reach_ros::status::diagnostic(node_name, &c.namespace, fresh, &shared.counters);
+            if let Err(e) = p.publish(d) {
+                shared
+                    .counters
+                    .count(Event::PublishFailed, || format!("{}: {e:?}", c.topics.status));
+            }
+        }
+    }
+    // Stopping: a last zero twist unless the arm was already told to halt.
+    if !forwarder.halted() && shared.counters.get(Event::TwistSent) > 0 {
+        let _ = twist_pub.publish(TwistStamped {
+            header: msg::Header {
+                stamp: msg::Time::from_ns(realtime_ns()),
+                frame_id: c.frames.command.clone(),
+            },
+            twist: msg::Twist::default(),
+        });
+    }
+}
+
+fn describe(why: Event, cmd: &TwistCommand) -> String {
+    let seq = cmd.header.seq;
+    match why {
+        Event::CommandOld => format!("command seq {seq} does not advance: an old command, not sent"),
+        Event::CommandLate => format!("command seq {seq} arrived too old: not sent"),
+        Event::CommandMalformed => format!("command seq {seq} has non-finite numbers: a halt sent"),
+        Event::CommandNoTransform => format!(
+            "command seq {seq}: no end effector → camera (or command frame) transform in TF: a halt sent"
+        ),
+        _ => format!("command seq {seq}"),
+    }
+}
+
+/// The control thread: each Trigger request is one request to
+/// `{ns}/control`, answered with reachd's answer in `message`.
+fn serve_control(
+    shared: &Shared,
+    servers: &mut [(ControlKind, Trigger)],
+    ready: &std::sync::mpsc::Sender<Result<(), String>>,
+) {
+    let setup = (|| -> std::io::Result<Poll> {
+        let poll = Poll::new()?;
+        for (i, (_, s)) in servers.iter_mut().enumerate() {
+            poll.registry().register(s, Token(i), Interest::READABLE)?;
+        }
+        Ok(poll)
+    })();
+    let mut poll = match setup {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            let _ = ready.send(Err(format!("service poll: {e}")));
+            return;
+        }
+    };
+    let timeout = Duration::from_secs_f64(shared.config.timing.control_timeout_s);
+    let mut events = Events::with_capacity(8);
+    let mut client: Option<ControlClient> = None;
+    while !shared.stop.load(Ordering::Acquire) {
+        let _ = poll.poll(&mut events, Some(IDLE * 5));
+        for (kind, server) in servers.iter() {
+            loop {
+                let (id, _) = match server.receive_request() {
+                    Ok(Some(r)) => r,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!("a {kind:?} request could not be read: {e:?}");
+                        break;
+                    }
+                };
+                shared.counters.tick(Event::ControlRequest);
+                let answer = forward(shared, &mut client, *kind, timeout);
+                tracing::info!(request = ?kind, success = answer.success, message = %answer.message, "control request");
+                if let Err(e) = server.send_response(id, answer) {
+                    tracing::warn!("answering a {kind:?} request: {e:?}");
+                }
+            }
+        }
+    }
+}
+
+fn forward(
+    shared: &Shared,
+    client: &mut Option<ControlClient>,
+    kind: ControlKind,
+    timeout: Duration,
+) -> TriggerResponse {
+    let request = match kind {
+        ControlKind::Arm => ControlClient::arm(None),
+        k => ControlClient::simple(k),
+    };
+    let result = (|| {
+        if client.is_none() {
+            *client = Some(ControlClient::connect(&shared.config.namespace)?);
+        }
+        client.as_ref().expect("just connected").request(&request, timeout)
+    })();
+    match result {
+        Ok(r) => {
+            let state = ServoState::from_u32(r.status.state).name();
+            let message = if r.accepted == 1 {
+                format!("accepted; armed: {}; state: {state}", r.armed == 1)
+            } else {
+                format!("refused: {}", ipc_types::refusal::text(r.refusal))
+            };
+            TriggerResponse {
+                success: r.accepted == 1,
+                message,
+            }
+        }
+        Err(e) => {
+            // Reconnect on the next call: reachd may have been restarted.
+            *client = None;
+            shared
+                .counters
+                .count(Event::ControlFailed, || format!("control request: {e}"));
+            TriggerResponse {
+                success: false,
+                message: e.to_string(),
+            }
+        }
+    }
+}
+
+use ipc_types::ServoState;
