@@ -1,0 +1,271 @@
+#!/usr/bin/env python3
+"""An independent ROS 2 peer for reach-ros's tests, on Eclipse Cyclone DDS
+(PyPI `cyclonedds`), written from the ROS 2 DDS conventions, not from
+reach-ros: topics `rt/<name>`, types `pkg::msg::dds_::Name_`, services on
+`rq/<name>Request` and `rr/<name>Reply` with rmw_cyclonedds's 16-byte request
+header (client GUID's last 8 bytes, sequence number) ahead of the fields.
+
+It stands in for MoveIt Servo (subscribes to the twist input), for the
+robot (publishes /tf and /tf_static) and for an operator (`ros2 service
+call /reach/arm std_srvs/srv/Trigger`, `ros2 topic echo /reach/status`).
+
+Usage: ros_peer.py -- REACH_ROS [ARGS...]: starts reach-ros as its child
+(killed with this process), then reads one JSON command per line on stdin
+and writes one JSON event per line on stdout:
+
+  {"op": "wait_matched"}                      -> {"event": "matched"}
+  {"op": "tf", "static": bool, "parent": P, "child": C,
+   "t": [x, y, z], "q": [x, y, z, w], "age_s": A}   (stamp: now - A)
+  {"op": "call", "service": "arm"}            -> {"event": "reply", ...}
+  twist received                              -> {"event": "twist", ...}
+  status received                             -> {"event": "status", ...}
+"""
+
+import ctypes
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+from cyclonedds.core import Policy, Qos
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl import types
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: types.int32
+    nanosec: types.uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
+    x: types.float64
+    y: types.float64
+    z: types.float64
+
+
+@dataclass
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: types.float64
+    y: types.float64
+    z: types.float64
+    w: types.float64
+
+
+@dataclass
+class Twist(IdlStruct, typename="geometry_msgs::msg::dds_::Twist_"):
+    linear: Vector3
+    angular: Vector3
+
+
+@dataclass
+class TwistStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TwistStamped_"):
+    header: Header
+    twist: Twist
+
+
+@dataclass
+class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
+    translation: Vector3
+    rotation: Quaternion
+
+
+@dataclass
+class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
+    header: Header
+    child_frame_id: str
+    transform: Transform
+
+
+@dataclass
+class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
+    transforms: types.sequence[TransformStamped]
+
+
+@dataclass
+class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
+    key: str
+    value: str
+
+
+@dataclass
+class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
+    level: types.uint8
+    name: str
+    message: str
+    hardware_id: str
+    values: types.sequence[KeyValue]
+
+
+# rmw_cyclonedds puts its request header (the client's GUID, last 8 bytes,
+# and a sequence number) in front of the service's fields.
+@dataclass
+class TriggerRequest(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Request_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    structure_needs_at_least_one_member: types.uint8
+
+
+@dataclass
+class TriggerResponse(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Response_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    success: bool
+    message: str
+
+
+def emit(doc):
+    sys.stdout.write(json.dumps(doc) + "\n")
+    sys.stdout.flush()
+
+
+def reliable(depth, transient_local=False):
+    return Qos(
+        Policy.Reliability.Reliable(duration(seconds=1)),
+        Policy.Durability.TransientLocal if transient_local else Policy.Durability.Volatile,
+        Policy.History.KeepLast(depth),
+    )
+
+
+def start_reach_ros(argv):
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    PR_SET_PDEATHSIG = 1
+
+    def die_with_parent():
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+    return subprocess.Popen(argv, preexec_fn=die_with_parent, stdin=subprocess.DEVNULL)
+
+
+def main():
+    argv = sys.argv[sys.argv.index("--") + 1:]
+    dp = DomainParticipant(0)
+    twist_reader = DataReader(dp, Topic(dp, "rt/servo_node/delta_twist_cmds", TwistStamped), qos=reliable(100))
+    status_reader = DataReader(dp, Topic(dp, "rt/reach/status", DiagnosticStatus), qos=reliable(10))
+    tf_writer = DataWriter(dp, Topic(dp, "rt/tf", TFMessage), qos=reliable(100))
+    tf_static_writer = DataWriter(dp, Topic(dp, "rt/tf_static", TFMessage), qos=reliable(1, transient_local=True))
+    services = {}
+    for name in ("arm", "disarm", "teach"):
+        rq = DataWriter(dp, Topic(dp, f"rq/reach/{name}Request", TriggerRequest), qos=reliable(10))
+        rr = DataReader(dp, Topic(dp, f"rr/reach/{name}Reply", TriggerResponse), qos=reliable(10))
+        services[name] = (rq, rr)
+    guid = list(os.urandom(8))
+    seq = 0
+    child = start_reach_ros(argv)
+    emit({"event": "spawned", "pid": child.pid})
+
+    def drain():
+        for s in twist_reader.take(N=100):
+            h, t = s.header, s.twist
+            emit({
+                "event": "twist",
+                "stamp": [h.stamp.sec, h.stamp.nanosec],
+                "frame_id": h.frame_id,
+                "linear": [t.linear.x, t.linear.y, t.linear.z],
+                "angular": [t.angular.x, t.angular.y, t.angular.z],
+            })
+        for s in status_reader.take(N=100):
+            emit({
+                "event": "status",
+                "level": s.level,
+                "name": s.name,
+                "message": s.message,
+                "hardware_id": s.hardware_id,
+                "values": {kv.key: kv.value for kv in s.values},
+            })
+
+    def wait(cond, what):
+        give_up = time.monotonic() + 60  # a hang guard only
+        while not cond():
+            drain()
+            if child.poll() is not None:
+                emit({"event": "error", "what": f"reach-ros exited ({child.returncode}) while waiting for {what}"})
+                sys.exit(1)
+            if time.monotonic() > give_up:
+                emit({"event": "error", "what": f"hang guard: {what}"})
+                sys.exit(1)
+            time.sleep(0.002)
+
+    def tf_message(cmd):
+        stamp_ns = time.time_ns() - int(cmd.get("age_s", 0.0) * 1e9)
+        stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+        t, q = cmd["t"], cmd["q"]
+        return TFMessage(transforms=[TransformStamped(
+            header=Header(stamp=stamp, frame_id=cmd["parent"]),
+            child_frame_id=cmd["child"],
+            transform=Transform(
+                translation=Vector3(x=t[0], y=t[1], z=t[2]),
+                rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+            ),
+        )]), stamp_ns
+
+    buffered = b""
+    while True:
+        ready, _, _ = select.select([sys.stdin.buffer], [], [], 0.002)
+        drain()
+        if child.poll() is not None:
+            emit({"event": "exited", "code": child.returncode})
+            return
+        if not ready:
+            continue
+        chunk = os.read(sys.stdin.fileno(), 65536)
+        if not chunk:
+            child.terminate()
+            child.wait()
+            return
+        buffered += chunk
+        while b"\n" in buffered:
+            line, buffered = buffered.split(b"\n", 1)
+            cmd = json.loads(line)
+            op = cmd["op"]
+            if op == "wait_matched":
+                wait(lambda: twist_reader.get_subscription_matched_status().current_count > 0
+                     and status_reader.get_subscription_matched_status().current_count > 0
+                     and tf_writer.get_publication_matched_status().current_count > 0
+                     and tf_static_writer.get_publication_matched_status().current_count > 0
+                     and all(rq.get_publication_matched_status().current_count > 0
+                             and rr.get_subscription_matched_status().current_count > 0
+                             for rq, rr in services.values()),
+                     "reach-ros's endpoints")
+                emit({"event": "matched"})
+            elif op == "tf":
+                m, stamp_ns = tf_message(cmd)
+                (tf_static_writer if cmd.get("static") else tf_writer).write(m)
+                emit({"event": "tf_sent", "stamp_ns": stamp_ns, "child": cmd["child"]})
+            elif op == "call":
+                rq, rr = services[cmd["service"]]
+                seq += 1
+                rq.write(TriggerRequest(client_guid=guid, seq=seq, structure_needs_at_least_one_member=0))
+                answer = []
+
+                def answered():
+                    for r in rr.take(N=10):
+                        if list(r.client_guid) == guid and r.seq == seq:
+                            answer.append(r)
+                    return bool(answer)
+
+                wait(answered, f"the answer to {cmd['service']}")
+                emit({"event": "reply", "service": cmd["service"],
+                      "success": answer[0].success, "message": answer[0].message})
+            else:
+                emit({"event": "error", "what": f"unknown op {op}"})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,427 @@
+//! reach-ros (issue 25) against an independent DDS: Eclipse Cyclone DDS
+//! (PyPI `cyclonedds`, `tests/py/ros_peer.py`) as MoveIt Servo, the robot's
+//! TF and an operator. Each test runs reach-ros and the peer inside one
+//! private network namespace (`unshare -n`, loopback up, multicast routed
+//! on it), so no DDS traffic leaves the test; iceoryx2 works across that
+//! boundary, so the test process feeds `{ns}/command` and reads
+//! `{ns}/robot_state` from outside it. Everything starts on readiness
+//! (READY=1, endpoints matched, first message); expectations are computed
+//! by hand in the comments, never by reach-ros's code.
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{COMMAND_HALT, COMMAND_VALID, Header, RobotState, Twist, TwistCommand};
+use reach_ipc::ipc::{event_service, monotonic_ns, service};
+use reach_ipc::notify::ReadySocket;
+use serde_json::{Value, json};
+use std::io::{BufRead, Write};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+const CYCLONE_LO: &str = "<CycloneDDS><Domain><General><Interfaces>\
+    <NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces></General></Domain></CycloneDDS>";
+
+/// A hang guard, never a schedule.
+const GUARD: Duration = Duration::from_secs(60);
+
+const H: f64 = std::f64::consts::FRAC_1_SQRT_2;
+
+/// Whether this host can run the peer: `unshare -n` and the `cyclonedds`
+/// module. `.ci/setup` installs the module; without either, the tests say
+/// so loudly and skip.
+fn can_run() -> bool {
+    let ok = |program: &str, args: &[&str]| {
+        Command::new(program)
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    let unshare = ok("unshare", &["-n", "true"]);
+    let cyclone = ok("python3", &["-c", "import cyclonedds.domain"]);
+    if !(unshare && cyclone) {
+        eprintln!(
+            "\n\n*** SKIPPED: the ROS 2 DDS tests need `unshare -n` (root or CAP_SYS_ADMIN: {unshare}) \
+             and Python's cyclonedds (`pip install cyclonedds`, in .ci/setup: {cyclone}) ***\n\n"
+        );
+    }
+    unshare && cyclone
+}
+
+/// reach-ros, built from the current sources with the whole workspace's
+/// features (what `cargo build --workspace` makes; a no-op after it).
+fn reach_ros() -> std::path::PathBuf {
+    static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe.parent().and_then(std::path::Path::parent).expect("target/<profile>");
+    BUILT.get_or_init(|| {
+        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        for (key, _) in std::env::vars_os() {
+            let k = key.to_string_lossy();
+            if k.starts_with("CARGO_PKG_") || k.starts_with("CARGO_MANIFEST_") || k == "OUT_DIR" {
+                cmd.env_remove(&key);
+            }
+        }
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["build", "--quiet", "--workspace", "--bins"]);
+        if dir.ends_with("release") {
+            cmd.arg("--release");
+        }
+        let _ = cmd.status();
+    });
+    let path = dir.join("reach-ros");
+    assert!(path.exists(), "{} is not built", path.display());
+    path
+}
+
+/// The Cyclone DDS peer with reach-ros as its child, both in a fresh
+/// network namespace.
+struct Peer {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    events: mpsc::Receiver<Value>,
+    /// Every status event seen so far.
+    statuses: Vec<Value>,
+    log: std::path::PathBuf,
+}
+
+impl Peer {
+    fn start(namespace: &str) -> Self {
+        let config = std::env::temp_dir().join(format!("ros-{namespace}.toml"));
+        // The peer speaks rmw_cyclonedds's service mapping. Generous ages:
+        // the tests check what is refused with stamps far beyond them.
+        std::fs::write(
+            &config,
+            format!(
+                "namespace = \"{namespace}\"\n[node]\nservice_mapping = \"cyclone\"\n\
+                 [timing]\ntf_max_age_s = 2.0\ncommand_max_age_s = 1.0\nstatus_hz = 50.0\n"
+            ),
+        )
+        .expect("write config");
+        let sock = reach_tests::temp_path("reach-ros-ready", "sock");
+        let ready = ReadySocket::bind(&sock).expect("notify socket");
+        let log = reach_tests::temp_path("reach-ros-peer", "log");
+        let peer = concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_peer.py");
+        let script = format!(
+            "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo \
+             && exec python3 {peer} -- {} --config {}",
+            reach_ros().display(),
+            config.display()
+        );
+        let mut child = Command::new("unshare")
+            .args(["-n", "--", "sh", "-c", &script])
+            .env("NOTIFY_SOCKET", &sock)
+            .env("CYCLONEDDS_URI", CYCLONE_LO)
+            .env("REACH_LOG", "info,rustdds=warn,ros2_client=warn")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).expect("log"))
+            .spawn()
+            .expect("spawn unshare");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, events) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if let Ok(v) = serde_json::from_str::<Value>(&line)
+                    && tx.send(v).is_err()
+                {
+                    break;
+                }
+            }
+        });
+        if let Err(e) = ready.wait(&mut child, GUARD) {
+            panic!(
+                "reach-ros {e}: {}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        }
+        let stdin = child.stdin.take().expect("stdin");
+        let mut peer = Self {
+            child,
+            stdin,
+            events,
+            statuses: Vec::new(),
+            log,
+        };
+        peer.send(&json!({"op": "wait_matched"}));
+        peer.next("matched");
+        peer
+    }
+
+    fn send(&mut self, cmd: &Value) {
+        writeln!(self.stdin, "{cmd}").expect("write to the peer");
+        self.stdin.flush().expect("flush");
+    }
+
+    /// The next event of `kind` (status events are kept aside).
+    fn next(&mut self, kind: &str) -> Value {
+        let give_up = Instant::now() + GUARD;
+        loop {
+            let left = give_up.saturating_duration_since(Instant::now());
+            let Ok(v) = self.events.recv_timeout(left) else {
+                panic!(
+                    "hang guard: no `{kind}` event from the peer; its log:\n{}",
+                    std::fs::read_to_string(&self.log).unwrap_or_default()
+                );
+            };
+            assert_ne!(v["event"], "error", "{v}");
+            if v["event"] == "status" {
+                self.statuses.push(v.clone());
+            }
+            if v["event"] == kind {
+                return v;
+            }
+        }
+    }
+
+    /// The first status whose `values[key]` parses to at least `at_least`.
+    fn status_with(&mut self, key: &str, at_least: u64) -> Value {
+        let hit = |s: &Value| {
+            s["values"][key]
+                .as_str()
+                .and_then(|v| v.parse::<u64>().ok())
+                .is_some_and(|n| n >= at_least)
+        };
+        if let Some(s) = self.statuses.iter().find(|s| hit(s)) {
+            return s.clone();
+        }
+        loop {
+            let s = self.next("status");
+            if hit(&s) {
+                return s;
+            }
+        }
+    }
+
+    fn tf(&mut self, is_static: bool, parent: &str, child: &str, t: [f64; 3], q_xyzw: [f64; 4], age_s: f64) -> i64 {
+        self.send(&json!({
+            "op": "tf", "static": is_static, "parent": parent, "child": child,
+            "t": t, "q": q_xyzw, "age_s": age_s
+        }));
+        self.next("tf_sent")["stamp_ns"].as_i64().expect("stamp")
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        // The peer ends reach-ros (its child dies with it) and exits.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_file(&self.log);
+    }
+}
+
+/// CLOCK_REALTIME − CLOCK_MONOTONIC now, ns, as this process reads them.
+fn clock_offset_ns() -> i64 {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("after 1970")
+        .as_nanos() as i64;
+    now - monotonic_ns() as i64
+}
+
+fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .expect("an array")
+        .iter()
+        .map(|x| x.as_f64().expect("a number"))
+        .collect()
+}
+
+fn stamp_ns(v: &Value) -> i64 {
+    v["stamp"][0].as_i64().unwrap() * 1_000_000_000 + v["stamp"][1].as_i64().unwrap()
+}
+
+#[test]
+fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("rosdds");
+    let node = reach_ipc::ipc::node("test-ros").expect("node");
+    let commands = service::<TwistCommand>(&node, &ns, ipc_types::service::COMMAND)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let command_ready = event_service(&node, &ns, ipc_types::service::COMMAND_READY)
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
+    let mut peer = Peer::start(&ns);
+    let next_robot = || -> RobotState {
+        let give_up = Instant::now() + GUARD;
+        loop {
+            let _ = robot.update_connections();
+            if let Ok(Some(s)) = robot.receive() {
+                return *s.payload();
+            }
+            assert!(Instant::now() < give_up, "hang guard: no robot state");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    let send = |seq: u64, flags: u32, v: [f64; 3], w: [f64; 3]| {
+        let _ = commands.update_connections();
+        commands
+            .send_copy(TwistCommand {
+                header: Header::new(seq, monotonic_ns(), 0),
+                twist_in_camera: Twist {
+                    linear_m_s: v,
+                    angular_rad_s: w,
+                },
+                flags,
+                ..TwistCommand::default()
+            })
+            .expect("send a command");
+        command_ready.notify().expect("notify");
+    };
+
+    // The mount, static: camera 5 cm along tool0's y and 10 cm along its z,
+    // turned 180° about x (q = (x 1, y 0, z 0, w 0)). The arm, dynamic:
+    // tool0 at (0.4, 0.1, 0.5) in base_link, turned 90° about z.
+    peer.tf(true, "tool0", "camera_optical_frame", [0.0, 0.05, 0.1], [1.0, 0.0, 0.0, 0.0], 0.0);
+    let tf_stamp = peer.tf(false, "base_link", "tool0", [0.4, 0.1, 0.5], [0.0, 0.0, H, H], 0.0);
+    let first = next_robot();
+    // By hand: p = (0.4, 0.1, 0.5) + Rz(90°)(0, 0.05, 0.1) = (0.4 − 0.05, 0.1, 0.6);
+    // q = (w H, z H) ⊗ (x 1) = (w 0, x H, y H, z 0).
+    assert!(
+        close(&first.camera_in_world.position_m, &[0.35, 0.1, 0.6], 1e-12),
+        "{first:?}"
+    );
+    let q = first.camera_in_world.orientation_wxyz;
+    let sign = if q[1] < 0.0 { -1.0 } else { 1.0 };
+    assert!(
+        close(&q.map(|x| x * sign), &[0.0, H, H, 0.0], 1e-12),
+        "{q:?}"
+    );
+    // The TF stamp, mapped into CLOCK_MONOTONIC (by this process's own
+    // reading of the two clocks' offset; 2 ms for reading them apart).
+    let expected = tf_stamp - clock_offset_ns();
+    let mapped = first.header.stamp_ns as i64;
+    assert!(
+        (mapped - expected).abs() < 2_000_000,
+        "robot state stamped {mapped}, the TF stamp is {expected} in CLOCK_MONOTONIC"
+    );
+
+    // A camera twist v = (0.01, 0.02, 0.03), ω = (0.1, 0, 0). In tool0:
+    // R = Rx(180°): R v = (0.01, −0.02, −0.03), R ω = (0.1, 0, 0); the lever
+    // arm r = (0, 0.05, 0.1): ω × r = (0, −0.1·0.1, 0.1·0.05) = (0, −0.01, 0.005);
+    // v_ee = R v − ω × r = (0.01, −0.01, −0.035).
+    let before = monotonic_ns() as i64;
+    send(1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    let twist = peer.next("twist");
+    assert_eq!(twist["frame_id"], "tool0", "{twist}");
+    assert!(close(&floats(&twist["linear"]), &[0.01, -0.01, -0.035], 1e-12), "{twist}");
+    assert!(close(&floats(&twist["angular"]), &[0.1, 0.0, 0.0], 1e-12), "{twist}");
+    // Stamped in ROS time (CLOCK_REALTIME) with the command's own stamp:
+    // within [the moment before it was sent, plus 2 ms of clock reading].
+    let stamp = stamp_ns(&twist) - clock_offset_ns();
+    assert!(
+        stamp >= before - 2_000_000 && stamp <= monotonic_ns() as i64 + 2_000_000,
+        "TwistStamped stamp {stamp} (monotonic) against the command's {before}"
+    );
+
+    // Two halts: one zero twist. Then a fresh command, the old seq 1 again
+    // (never sent again), and another fresh one. R v for v = (0, 0, 0.02)
+    // is (0, 0, −0.02); for v = (0.03, 0, 0) it is (0.03, 0, 0).
+    send(2, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
+    send(3, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
+    send(4, COMMAND_VALID, [0.0, 0.0, 0.02], [0.0; 3]);
+    send(1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    send(5, COMMAND_VALID, [0.03, 0.0, 0.0], [0.0; 3]);
+    let seen: Vec<(Vec<f64>, Vec<f64>)> = (0..3)
+        .map(|_| {
+            let t = peer.next("twist");
+            (floats(&t["linear"]), floats(&t["angular"]))
+        })
+        .collect();
+    let expected = [
+        ([0.0; 3], [0.0; 3]),
+        ([0.0, 0.0, -0.02], [0.0; 3]),
+        ([0.03, 0.0, 0.0], [0.0; 3]),
+    ];
+    for (got, want) in seen.iter().zip(&expected) {
+        assert!(
+            close(&got.0, &want.0, 1e-12) && close(&got.1, &want.1, 1e-12),
+            "twists in order {seen:?}, expected {expected:?}"
+        );
+    }
+    let s = peer.status_with("commands_old", 1);
+    assert_eq!(s["values"]["halts_sent"], "1", "{s}");
+    assert_eq!(s["values"]["twists_sent"], "3", "{s}");
+
+    // A stale transform (10 s old) and a malformed one (a quaternion of
+    // norm 2) publish nothing: the next robot state is the fresh pose after
+    // them, with the next seq. By hand: (0.5, 0.2, 0.5) + (−0.05, 0, 0.1).
+    peer.tf(false, "base_link", "tool0", [9.0, 9.0, 9.0], [0.0, 0.0, H, H], 10.0);
+    peer.tf(false, "base_link", "tool0", [8.0, 8.0, 8.0], [0.0, 0.0, 0.0, 2.0], 0.0);
+    peer.tf(false, "base_link", "tool0", [0.5, 0.2, 0.5], [0.0, 0.0, H, H], 0.0);
+    let mut fresh = next_robot();
+    // Any robot state from the first pose's TF being re-evaluated would
+    // carry the first pose; skip nothing else.
+    while fresh.camera_in_world.position_m == first.camera_in_world.position_m
+        && fresh.header.seq == first.header.seq
+    {
+        fresh = next_robot();
+    }
+    assert_eq!(fresh.header.seq, first.header.seq + 1, "{fresh:?}");
+    assert!(
+        close(&fresh.camera_in_world.position_m, &[0.45, 0.2, 0.6], 1e-12),
+        "{fresh:?}"
+    );
+    // The arm moved 0.1 m along base y in the time between the two TF
+    // stamps: in the camera frame that is R_cam⁻¹ (0, 0.1, 0) / dt, nonzero.
+    assert!(fresh.twist_in_camera.linear_m_s.iter().any(|v| v.abs() > 0.0));
+    assert_eq!(fresh.applied_command_seq, 5, "the last command sent");
+    let s = peer.status_with("tf_malformed", 1);
+    assert!(s["values"]["tf_stale"].as_str().unwrap().parse::<u64>().unwrap() >= 1, "{s}");
+}
+
+#[test]
+fn trigger_services_answer_with_reachds_answer() {
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("rossrv");
+    let mut daemon = reach_tests::start_disarmed_daemon(&ns);
+    let mut peer = Peer::start(&ns);
+    // reachd, disarmed and without a sensor, refuses arm and teach for the
+    // want of a sensor (ipc_types' refusal NO_SENSOR) and accepts disarm.
+    let no_sensor = format!("refused: {}", ipc_types::refusal::text(ipc_types::refusal::NO_SENSOR));
+    for (service, success, starts) in [
+        ("arm", false, no_sensor.as_str()),
+        ("teach", false, no_sensor.as_str()),
+        ("disarm", true, "accepted; armed: false"),
+    ] {
+        peer.send(&json!({"op": "call", "service": service}));
+        let r = peer.next("reply");
+        assert_eq!(r["service"], service);
+        assert_eq!(r["success"], success, "{r}");
+        assert!(
+            r["message"].as_str().unwrap().starts_with(starts),
+            "{service}: {r}"
+        );
+    }
+    // The status a ROS user echoes: reachd's state, the namespace.
+    let s = peer.status_with("control_requests", 3);
+    assert_eq!(s["message"], "Disarmed", "{s}");
+    assert_eq!(s["level"], 0, "{s}");
+    assert_eq!(s["hardware_id"], ns.as_str(), "{s}");
+    assert_eq!(s["name"], "/reach", "{s}");
+    drop(peer);
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+}
