@@ -398,6 +398,7 @@ fn trigger_services_answer_with_reachds_answer() {
     }
     let ns = reach_tests::unique_namespace("rossrv");
     let mut daemon = reach_tests::start_disarmed_daemon(&ns);
+    let probe = reach_tests::status_probe(&ns);
     let mut peer = Peer::start(&ns);
     // reachd, disarmed and without a sensor, refuses arm and teach for the
     // want of a sensor (ipc_types' refusal NO_SENSOR) and accepts disarm.
@@ -416,9 +417,14 @@ fn trigger_services_answer_with_reachds_answer() {
             "{service}: {r}"
         );
     }
-    // The status a ROS user echoes: reachd's state, the namespace.
+    // The status a ROS user echoes: reachd's state as reachd itself
+    // publishes it on `{ns}/status` (disarmed without a sensor: it waits
+    // for one), the namespace.
     let s = peer.status_with("control_requests", 3);
-    assert_eq!(s["message"], "Disarmed", "{s}");
+    let own = reach_tests::next_status(&probe, &mut daemon);
+    let state = ipc_types::ServoState::from_u32(own.state).name();
+    assert_eq!(s["message"], state, "{s}");
+    assert_eq!(s["values"]["state"], state, "{s}");
     assert_eq!(s["level"], 0, "{s}");
     assert_eq!(s["hardware_id"], ns.as_str(), "{s}");
     assert_eq!(s["name"], "/reach", "{s}");

@@ -351,13 +351,40 @@ fn tf_in(
     Ok(())
 }
 
-/// Stores a TF message's transforms; whether any was taken.
+/// Stores a TF message's transforms; whether any was taken. A dynamic
+/// transform already older than the age limit, or stamped that far in the
+/// future, never enters the tree.
 fn store(shared: &Shared, m: &TfMessage, is_static: bool) -> bool {
+    let max_age_ns = (shared.config.timing.tf_max_age_s * 1e9) as i64;
+    let now_real = realtime_ns();
     let Ok(mut tree) = shared.tree.lock() else {
         return false;
     };
     let mut any = false;
     for t in &m.transforms {
+        let age_ns = now_real - t.header.stamp.to_ns();
+        if !is_static && age_ns > max_age_ns {
+            shared.counters.count(Event::TfStale, || {
+                format!(
+                    "transform {} → {} is {:.1} ms old: refused",
+                    t.header.frame_id,
+                    t.child_frame_id,
+                    age_ns as f64 * 1e-6
+                )
+            });
+            continue;
+        }
+        if !is_static && -age_ns > max_age_ns {
+            shared.counters.count(Event::TfFuture, || {
+                format!(
+                    "transform {} → {} is stamped {:.1} ms in the future (a clock jump?): refused",
+                    t.header.frame_id,
+                    t.child_frame_id,
+                    -age_ns as f64 * 1e-6
+                )
+            });
+            continue;
+        }
         match tree.insert(t, is_static) {
             Ok(()) => any = true,
             Err(e) => {
