@@ -431,3 +431,35 @@ fn trigger_services_answer_with_reachds_answer() {
     drop(peer);
     assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
 }
+
+#[test]
+fn a_bad_config_key_exits_2_naming_it() {
+    for (text, key) in [
+        ("[frames]\ncamera = \"\"\n", "frames.camera"),
+        ("[node]\ndomain_id = 300\n", "node.domain_id"),
+        ("[timing]\ntf_max_age_s = -1\n", "timing.tf_max_age_s"),
+        ("[topics]\ntwist = \"servo\"\n", "topics.twist"),
+        ("[qos]\ndepth = 0\n", "qos.depth"),
+        ("[services]\narm = true\n", "services.arm"),
+    ] {
+        let path = reach_tests::temp_path("ros-bad", "toml");
+        std::fs::write(&path, text).unwrap();
+        let out = Command::new(reach_ros())
+            .args(["--config", path.to_str().unwrap()])
+            .output()
+            .expect("run reach-ros");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{text}: {stderr}");
+        assert!(stderr.contains(&format!("`{key}`")), "{text}: {stderr}");
+        let _ = std::fs::remove_file(&path);
+    }
+    // The defaults, printed, are config/ros.toml's values.
+    let out = Command::new(reach_ros())
+        .args(["--print-config", "--namespace", "cellx"])
+        .output()
+        .expect("run reach-ros");
+    let printed: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    assert_eq!(printed["namespace"].as_str(), Some("cellx"));
+    assert_eq!(printed["frames"]["end_effector"].as_str(), Some("tool0"));
+    assert_eq!(printed["topics"]["twist"].as_str(), Some("/servo_node/delta_twist_cmds"));
+}

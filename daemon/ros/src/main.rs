@@ -51,7 +51,7 @@ fn main() -> ExitCode {
         Ok(a) => a,
         Err(code) => return code,
     };
-    reach_ipc::cli::init_logging();
+    init_logging();
     let (mut config, source) = match RosConfig::load(args.config.as_deref()) {
         Ok(c) => c,
         Err(e) => {
@@ -88,6 +88,22 @@ fn main() -> ExitCode {
             ExitCode::from(3)
         }
     }
+}
+
+/// reach's stderr logger (reach-ipc's `cli::init_logging`, whose form it
+/// keeps), with RustDDS and ros2-client at `warn` unless `REACH_LOG` says
+/// otherwise: at `info` they log every discovery step.
+fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .without_time()
+        .with_target(false)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
+                .unwrap_or_else(|_| "info,rustdds=warn,ros2_client=warn".into()),
+        )
+        .init();
 }
 
 /// CLOCK_REALTIME now, ns: ROS time.
