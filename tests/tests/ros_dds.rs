@@ -54,7 +54,10 @@ fn can_run() -> bool {
 fn reach_ros() -> std::path::PathBuf {
     static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
     let exe = std::env::current_exe().expect("test executable");
-    let dir = exe.parent().and_then(std::path::Path::parent).expect("target/<profile>");
+    let dir = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .expect("target/<profile>");
     BUILT.get_or_init(|| {
         let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
         let mut cmd = Command::new(cargo);
@@ -64,8 +67,12 @@ fn reach_ros() -> std::path::PathBuf {
                 cmd.env_remove(&key);
             }
         }
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args(["build", "--quiet", "--workspace", "--bins"]);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
+            "build",
+            "--quiet",
+            "--workspace",
+            "--bins",
+        ]);
         if dir.ends_with("release") {
             cmd.arg("--release");
         }
@@ -196,7 +203,15 @@ impl Peer {
         }
     }
 
-    fn tf(&mut self, is_static: bool, parent: &str, child: &str, t: [f64; 3], q_xyzw: [f64; 4], age_s: f64) -> i64 {
+    fn tf(
+        &mut self,
+        is_static: bool,
+        parent: &str,
+        child: &str,
+        t: [f64; 3],
+        q_xyzw: [f64; 4],
+        age_s: f64,
+    ) -> i64 {
         self.send(&json!({
             "op": "tf", "static": is_static, "parent": parent, "child": child,
             "t": t, "q": q_xyzw, "age_s": age_s
@@ -293,8 +308,22 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     // The mount, static: camera 5 cm along tool0's y and 10 cm along its z,
     // turned 180° about x (q = (x 1, y 0, z 0, w 0)). The arm, dynamic:
     // tool0 at (0.4, 0.1, 0.5) in base_link, turned 90° about z.
-    peer.tf(true, "tool0", "camera_optical_frame", [0.0, 0.05, 0.1], [1.0, 0.0, 0.0, 0.0], 0.0);
-    let tf_stamp = peer.tf(false, "base_link", "tool0", [0.4, 0.1, 0.5], [0.0, 0.0, H, H], 0.0);
+    peer.tf(
+        true,
+        "tool0",
+        "camera_optical_frame",
+        [0.0, 0.05, 0.1],
+        [1.0, 0.0, 0.0, 0.0],
+        0.0,
+    );
+    let tf_stamp = peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [0.4, 0.1, 0.5],
+        [0.0, 0.0, H, H],
+        0.0,
+    );
     let first = next_robot();
     // By hand: p = (0.4, 0.1, 0.5) + Rz(90°)(0, 0.05, 0.1) = (0.4 − 0.05, 0.1, 0.6);
     // q = (w H, z H) ⊗ (x 1) = (w 0, x H, y H, z 0).
@@ -325,8 +354,14 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     send(1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
     let twist = peer.next("twist");
     assert_eq!(twist["frame_id"], "tool0", "{twist}");
-    assert!(close(&floats(&twist["linear"]), &[0.01, -0.01, -0.035], 1e-12), "{twist}");
-    assert!(close(&floats(&twist["angular"]), &[0.1, 0.0, 0.0], 1e-12), "{twist}");
+    assert!(
+        close(&floats(&twist["linear"]), &[0.01, -0.01, -0.035], 1e-12),
+        "{twist}"
+    );
+    assert!(
+        close(&floats(&twist["angular"]), &[0.1, 0.0, 0.0], 1e-12),
+        "{twist}"
+    );
     // Stamped in ROS time (CLOCK_REALTIME) with the command's own stamp:
     // within [the moment before it was sent, plus 2 ms of clock reading].
     let stamp = stamp_ns(&twist) - clock_offset_ns();
@@ -367,9 +402,30 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     // A stale transform (10 s old) and a malformed one (a quaternion of
     // norm 2) publish nothing: the next robot state is the fresh pose after
     // them, with the next seq. By hand: (0.5, 0.2, 0.5) + (−0.05, 0, 0.1).
-    peer.tf(false, "base_link", "tool0", [9.0, 9.0, 9.0], [0.0, 0.0, H, H], 10.0);
-    peer.tf(false, "base_link", "tool0", [8.0, 8.0, 8.0], [0.0, 0.0, 0.0, 2.0], 0.0);
-    peer.tf(false, "base_link", "tool0", [0.5, 0.2, 0.5], [0.0, 0.0, H, H], 0.0);
+    peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [9.0, 9.0, 9.0],
+        [0.0, 0.0, H, H],
+        10.0,
+    );
+    peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [8.0, 8.0, 8.0],
+        [0.0, 0.0, 0.0, 2.0],
+        0.0,
+    );
+    peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [0.5, 0.2, 0.5],
+        [0.0, 0.0, H, H],
+        0.0,
+    );
     let mut fresh = next_robot();
     // Any robot state from the first pose's TF being re-evaluated would
     // carry the first pose; skip nothing else.
@@ -385,10 +441,24 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     );
     // The arm moved 0.1 m along base y in the time between the two TF
     // stamps: in the camera frame that is R_cam⁻¹ (0, 0.1, 0) / dt, nonzero.
-    assert!(fresh.twist_in_camera.linear_m_s.iter().any(|v| v.abs() > 0.0));
+    assert!(
+        fresh
+            .twist_in_camera
+            .linear_m_s
+            .iter()
+            .any(|v| v.abs() > 0.0)
+    );
     assert_eq!(fresh.applied_command_seq, 5, "the last command sent");
     let s = peer.status_with("tf_malformed", 1);
-    assert!(s["values"]["tf_stale"].as_str().unwrap().parse::<u64>().unwrap() >= 1, "{s}");
+    assert!(
+        s["values"]["tf_stale"]
+            .as_str()
+            .unwrap()
+            .parse::<u64>()
+            .unwrap()
+            >= 1,
+        "{s}"
+    );
 }
 
 #[test]
@@ -402,7 +472,10 @@ fn trigger_services_answer_with_reachds_answer() {
     let mut peer = Peer::start(&ns);
     // reachd, disarmed and without a sensor, refuses arm and teach for the
     // want of a sensor (ipc_types' refusal NO_SENSOR) and accepts disarm.
-    let no_sensor = format!("refused: {}", ipc_types::refusal::text(ipc_types::refusal::NO_SENSOR));
+    let no_sensor = format!(
+        "refused: {}",
+        ipc_types::refusal::text(ipc_types::refusal::NO_SENSOR)
+    );
     for (service, success, starts) in [
         ("arm", false, no_sensor.as_str()),
         ("teach", false, no_sensor.as_str()),
@@ -461,5 +534,8 @@ fn a_bad_config_key_exits_2_naming_it() {
     let printed: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
     assert_eq!(printed["namespace"].as_str(), Some("cellx"));
     assert_eq!(printed["frames"]["end_effector"].as_str(), Some("tool0"));
-    assert_eq!(printed["topics"]["twist"].as_str(), Some("/servo_node/delta_twist_cmds"));
+    assert_eq!(
+        printed["topics"]["twist"].as_str(),
+        Some("/servo_node/delta_twist_cmds")
+    );
 }

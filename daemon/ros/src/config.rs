@@ -234,8 +234,7 @@ fn ros_name_ok(s: &str, absolute: bool) -> bool {
 fn frame_ok(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 200
-        && s
-            .bytes()
+        && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'/' || b == b'-')
 }
 
@@ -299,13 +298,19 @@ impl RosConfig {
         if !ros_name_ok(&n.name, false) || n.name.contains('/') {
             return Err(ConfigError::new(
                 "node.name",
-                format!("`{}`: a ROS node name (letters, digits, _; not starting with a digit)", n.name),
+                format!(
+                    "`{}`: a ROS node name (letters, digits, _; not starting with a digit)",
+                    n.name
+                ),
             ));
         }
         if n.ros_namespace != "/" && !ros_name_ok(&n.ros_namespace, true) {
             return Err(ConfigError::new(
                 "node.ros_namespace",
-                format!("`{}`: `/` or an absolute ROS name such as `/cell1`", n.ros_namespace),
+                format!(
+                    "`{}`: `/` or an absolute ROS name such as `/cell1`",
+                    n.ros_namespace
+                ),
             ));
         }
         // ROS 2 maps domain ids to UDP ports; 232 is the highest that fits.
@@ -329,7 +334,9 @@ impl RosConfig {
             if !ros_name_ok(v, true) {
                 return Err(ConfigError::new(
                     key,
-                    format!("`{v}`: an absolute ROS topic name such as `/servo_node/delta_twist_cmds`"),
+                    format!(
+                        "`{v}`: an absolute ROS topic name such as `/servo_node/delta_twist_cmds`"
+                    ),
                 ));
             }
         }

@@ -60,7 +60,8 @@ fn main() -> ExitCode {
         }
     };
     if args.namespace.is_some() || std::env::var_os("REACH_NAMESPACE").is_some() {
-        config.namespace = reach_ipc::ipc::resolve_namespace(args.namespace.as_deref(), &config.namespace);
+        config.namespace =
+            reach_ipc::ipc::resolve_namespace(args.namespace.as_deref(), &config.namespace);
         if let Err(e) = config.validate() {
             eprintln!("reach-ros: --namespace: {e}");
             return ExitCode::from(2);
@@ -136,7 +137,12 @@ fn ros_name(full: &str) -> anyhow::Result<Name> {
     Name::new(ns, base).map_err(|e| anyhow!("ROS name `{full}`: {e:?}"))
 }
 
-fn topic(node: &Node, name: &str, t: msg::TypeName, q: &QosProfile) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
+fn topic(
+    node: &Node,
+    name: &str,
+    t: msg::TypeName,
+    q: &QosProfile,
+) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
     node.create_topic(&ros_name(name)?, MessageTypeName::new(t.0, t.1), q)
         .map_err(|e| anyhow!("DDS topic {name}: {e:?}"))
 }
@@ -168,12 +174,22 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
         )
         .map_err(|e| anyhow!("ROS node: {e:?}"))?;
     let depth = config.qos.depth;
-    let twist_topic = topic(&node, &config.topics.twist, msg::TWIST_STAMPED, &qos(depth, Durability::Volatile))?;
+    let twist_topic = topic(
+        &node,
+        &config.topics.twist,
+        msg::TWIST_STAMPED,
+        &qos(depth, Durability::Volatile),
+    )?;
     let twist_pub: Publisher<TwistStamped> = node
         .create_publisher(&twist_topic, None)
         .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.twist))?;
     let status_pub = if config.services.status {
-        let t = topic(&node, &config.topics.status, msg::DIAGNOSTIC_STATUS, &qos(1, Durability::Volatile))?;
+        let t = topic(
+            &node,
+            &config.topics.status,
+            msg::DIAGNOSTIC_STATUS,
+            &qos(1, Durability::Volatile),
+        )?;
         Some(
             node.create_publisher::<msg::DiagnosticStatus>(&t, None)
                 .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.status))?,
@@ -181,7 +197,12 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
     } else {
         None
     };
-    let tf_topic = topic(&node, &config.topics.tf, msg::TF_MESSAGE, &qos(depth.max(100), Durability::Volatile))?;
+    let tf_topic = topic(
+        &node,
+        &config.topics.tf,
+        msg::TF_MESSAGE,
+        &qos(depth.max(100), Durability::Volatile),
+    )?;
     let mut tf_sub: Subscription<TfMessage> = node
         .create_subscription(&tf_topic, None)
         .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf))?;
@@ -202,7 +223,11 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
             (ControlKind::Disarm, "disarm"),
             (ControlKind::Teach, "teach"),
         ] {
-            let fq = format!("{}/{}", node.fully_qualified_name().trim_end_matches('/'), leaf);
+            let fq = format!(
+                "{}/{}",
+                node.fully_qualified_name().trim_end_matches('/'),
+                leaf
+            );
             let s = node
                 .create_server::<TriggerRequest, TriggerResponse>(
                     config.service_mapping(),
@@ -270,8 +295,10 @@ fn tf_in(
             )
         })?;
     let mut poll = Poll::new()?;
-    poll.registry().register(tf_sub, Token(1), Interest::READABLE)?;
-    poll.registry().register(tf_static_sub, Token(2), Interest::READABLE)?;
+    poll.registry()
+        .register(tf_sub, Token(1), Interest::READABLE)?;
+    poll.registry()
+        .register(tf_static_sub, Token(2), Interest::READABLE)?;
     let mut events = Events::with_capacity(8);
     let mut notifier = reach_ipc::notify::Notifier::ready("bridging ROS 2");
     tracing::info!(
@@ -301,9 +328,9 @@ fn tf_in(
                         fresh |= store(shared, &m, is_static);
                     }
                     Ok(None) => break,
-                    Err(e) => shared
-                        .counters
-                        .count(Event::TfUndecodable, || format!("a TF message could not be read: {e:?}")),
+                    Err(e) => shared.counters.count(Event::TfUndecodable, || {
+                        format!("a TF message could not be read: {e:?}")
+                    }),
                 }
             }
         }
@@ -424,11 +451,14 @@ fn mount(shared: &Shared, now_real: i64) -> Result<Mount, TfError> {
         target: f.end_effector.clone(),
         frame: f.camera.clone(),
     })?;
-    let camera_in_ee = tree.lookup(&f.end_effector, &f.camera, now_real, max_age_ns)?.transform;
+    let camera_in_ee = tree
+        .lookup(&f.end_effector, &f.camera, now_real, max_age_ns)?
+        .transform;
     let ee_in_command = if f.command == f.end_effector {
         Rigid::IDENTITY
     } else {
-        tree.lookup(&f.command, &f.end_effector, now_real, max_age_ns)?.transform
+        tree.lookup(&f.command, &f.end_effector, now_real, max_age_ns)?
+            .transform
     };
     Ok(Mount {
         camera_in_ee,
@@ -513,7 +543,9 @@ fn commands_out(
             };
             match twist_pub.publish(message) {
                 Ok(()) => {
-                    shared.last_sent_seq.store(cmd.header.seq, Ordering::Relaxed);
+                    shared
+                        .last_sent_seq
+                        .store(cmd.header.seq, Ordering::Relaxed);
                     match why {
                         None => shared.counters.tick(Event::TwistSent),
                         Some(Event::HaltSent) => shared.counters.tick(Event::HaltSent),
@@ -523,9 +555,9 @@ fn commands_out(
                         }
                     }
                 }
-                Err(e) => shared
-                    .counters
-                    .count(Event::PublishFailed, || format!("{}: {e:?}", c.topics.twist)),
+                Err(e) => shared.counters.count(Event::PublishFailed, || {
+                    format!("{}: {e:?}", c.topics.twist)
+                }),
             }
         }
         while let Ok(Some(s)) = status.receive() {
@@ -541,9 +573,9 @@ fn commands_out(
                 .filter(|s| now.saturating_sub(s.header.stamp_ns) < STATUS_STALE_NS);
             let d = reach_ros::status::diagnostic(node_name, &c.namespace, fresh, &shared.counters);
             if let Err(e) = p.publish(d) {
-                shared
-                    .counters
-                    .count(Event::PublishFailed, || format!("{}: {e:?}", c.topics.status));
+                shared.counters.count(Event::PublishFailed, || {
+                    format!("{}: {e:?}", c.topics.status)
+                });
             }
         }
     }
@@ -562,7 +594,9 @@ fn commands_out(
 fn describe(why: Event, cmd: &TwistCommand) -> String {
     let seq = cmd.header.seq;
     match why {
-        Event::CommandOld => format!("command seq {seq} does not advance: an old command, not sent"),
+        Event::CommandOld => {
+            format!("command seq {seq} does not advance: an old command, not sent")
+        }
         Event::CommandLate => format!("command seq {seq} arrived too old: not sent"),
         Event::CommandMalformed => format!("command seq {seq} has non-finite numbers: a halt sent"),
         Event::CommandNoTransform => format!(
@@ -636,7 +670,10 @@ fn forward(
         if client.is_none() {
             *client = Some(ControlClient::connect(&shared.config.namespace)?);
         }
-        client.as_ref().expect("just connected").request(&request, timeout)
+        client
+            .as_ref()
+            .expect("just connected")
+            .request(&request, timeout)
     })();
     match result {
         Ok(r) => {

@@ -62,7 +62,10 @@ pub fn diagnostic(
             );
             kv("ticks", s.counters.ticks.to_string());
             kv("halts", s.counters.halts.to_string());
-            kv("rejected_samples", s.counters.rejected_samples().to_string());
+            kv(
+                "rejected_samples",
+                s.counters.rejected_samples().to_string(),
+            );
             kv("deadline_misses", s.counters.deadline_misses.to_string());
             let lvl = match state {
                 ServoState::Fault => level::ERROR,

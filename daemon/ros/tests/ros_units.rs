@@ -54,14 +54,17 @@ mod geometry {
             translation_m: [0.001, 0.0, 0.0],
         };
         let (v, w) = body_twist(&a, &b, 0.01);
-        assert!((v[0] - 0.1).abs() < 1e-9 && (w[2] - 1.0).abs() < 1e-9, "{v:?} {w:?}");
+        assert!(
+            (v[0] - 0.1).abs() < 1e-9 && (w[2] - 1.0).abs() < 1e-9,
+            "{v:?} {w:?}"
+        );
     }
 }
 
 mod tf {
-    use reach_ros::tf::*;
     use reach_ros::msg::TransformStamped;
     use reach_ros::msg::{Header, Quaternion, Time, Transform, Vector3};
+    use reach_ros::tf::*;
 
     fn tf(parent: &str, child: &str, xyz: [f64; 3], q_xyzw: [f64; 4], ns: i64) -> TransformStamped {
         TransformStamped {
@@ -89,8 +92,11 @@ mod tf {
     #[test]
     fn a_chain_composes_and_is_stamped_by_its_dynamic_link() {
         let mut t = TfTree::new();
-        t.insert(&tf("base_link", "tool0", [1.0, 0.0, 0.0], I, NOW - 5), false)
-            .unwrap();
+        t.insert(
+            &tf("base_link", "tool0", [1.0, 0.0, 0.0], I, NOW - 5),
+            false,
+        )
+        .unwrap();
         t.insert(&tf("tool0", "cam", [0.0, 0.0, 0.5], I, 0), true)
             .unwrap();
         let l = t.lookup("base_link", "cam", NOW, AGE).unwrap();
@@ -141,10 +147,10 @@ mod tf {
 }
 
 mod command {
+    use ipc_types::{COMMAND_HALT, COMMAND_VALID, Header, Twist, TwistCommand};
     use reach_ros::command::*;
     use reach_ros::counters::Event;
     use reach_ros::geometry::Rigid;
-    use ipc_types::{COMMAND_HALT, COMMAND_VALID, Header, Twist, TwistCommand};
 
     fn cmd(seq: u64, flags: u32, v: [f64; 3], w: [f64; 3]) -> TwistCommand {
         TwistCommand {
@@ -181,7 +187,10 @@ mod command {
             Out::Nothing(Event::CommandOld)
         );
         let halt = |s| cmd(s, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
-        assert_eq!(f.on_command(&halt(2), 0, 10, mount), Out::Zero(Event::HaltSent));
+        assert_eq!(
+            f.on_command(&halt(2), 0, 10, mount),
+            Out::Zero(Event::HaltSent)
+        );
         assert_eq!(
             f.on_command(&halt(3), 0, 10, mount),
             Out::Nothing(Event::HaltSent)
@@ -239,9 +248,15 @@ mod config {
             ("[frames]\ncommand = \"\"", "frames.command"),
             ("[qos]\ndepth = 0", "qos.depth"),
             ("[timing]\ntf_max_age_s = 0", "timing.tf_max_age_s"),
-            ("[timing]\ncommand_max_age_s = 2", "timing.command_max_age_s"),
+            (
+                "[timing]\ncommand_max_age_s = 2",
+                "timing.command_max_age_s",
+            ),
             ("[timing]\nstatus_hz = -1", "timing.status_hz"),
-            ("[timing]\ncontrol_timeout_s = nan", "timing.control_timeout_s"),
+            (
+                "[timing]\ncontrol_timeout_s = nan",
+                "timing.control_timeout_s",
+            ),
             ("[services]\ncontrol = 1", "services.control"),
             ("[services]\nstatus = \"yes\"", "services.status"),
             ("[servo]\nintegration = true", "servo.integration"),
