@@ -10,7 +10,7 @@ robot (publishes /tf and /tf_static) and for an operator (`ros2 service
 call /reach/arm std_srvs/srv/Trigger`, `ros2 topic echo /reach/status`).
 
 Usage: ros_peer.py -- REACH_ROS [ARGS...]: starts reach-ros as its child
-(killed with this process), then reads one JSON command per line on stdin
+(sent SIGTERM when this process dies), then reads one JSON command per line on stdin
 and writes one JSON event per line on stdout:
 
   {"op": "wait_matched"}                      -> {"event": "matched"}
@@ -148,7 +148,7 @@ def start_reach_ros(argv):
     PR_SET_PDEATHSIG = 1
 
     def die_with_parent():
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
     return subprocess.Popen(argv, preexec_fn=die_with_parent, stdin=subprocess.DEVNULL)
 

@@ -426,14 +426,7 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
         [0.0, 0.0, H, H],
         0.0,
     );
-    let mut fresh = next_robot();
-    // Any robot state from the first pose's TF being re-evaluated would
-    // carry the first pose; skip nothing else.
-    while fresh.camera_in_world.position_m == first.camera_in_world.position_m
-        && fresh.header.seq == first.header.seq
-    {
-        fresh = next_robot();
-    }
+    let fresh = next_robot();
     assert_eq!(fresh.header.seq, first.header.seq + 1, "{fresh:?}");
     assert!(
         close(&fresh.camera_in_world.position_m, &[0.45, 0.2, 0.6], 1e-12),

@@ -4,7 +4,7 @@
 
 use anyhow::anyhow;
 use clap::Parser;
-use ipc_types::{ControlKind, RobotState, ServoStatus, TwistCommand, service as leaf};
+use ipc_types::{ControlKind, RobotState, ServoState, ServoStatus, TwistCommand, service as leaf};
 use reach_ipc::control::ControlClient;
 use reach_ipc::ipc::{monotonic_ns, service};
 use reach_ros::command::{Forwarder, Mount, Out};
@@ -635,7 +635,7 @@ fn serve_control(
     let mut client: Option<ControlClient> = None;
     while !shared.stop.load(Ordering::Acquire) {
         let _ = poll.poll(&mut events, Some(IDLE * 5));
-        for (kind, server) in servers.iter() {
+        for (kind, server) in &*servers {
             loop {
                 let (id, _) = match server.receive_request() {
                     Ok(Some(r)) => r,
@@ -701,5 +701,3 @@ fn forward(
         }
     }
 }
-
-use ipc_types::ServoState;

@@ -164,6 +164,8 @@ mod command {
         }
     }
 
+    // The forwarder takes the transforms as a fallible lookup.
+    #[allow(clippy::unnecessary_wraps)]
     fn mount() -> Result<Mount, ()> {
         Ok(Mount {
             camera_in_ee: Rigid {
