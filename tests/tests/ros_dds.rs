@@ -442,7 +442,19 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
             .any(|v| v.abs() > 0.0)
     );
     assert_eq!(fresh.applied_command_seq, 5, "the last command sent");
+    // No reachd on this namespace: a service call says so, never hangs.
+    peer.send(&json!({"op": "call", "service": "arm"}));
+    let r = peer.next("reply");
+    assert_eq!(r["success"], false, "{r}");
+    assert!(
+        r["message"]
+            .as_str()
+            .unwrap()
+            .contains(&format!("no reachd on namespace `{ns}`")),
+        "{r}"
+    );
     let s = peer.status_with("tf_malformed", 1);
+    assert_eq!(s["level"], 3, "no status from reachd is STALE: {s}");
     assert!(
         s["values"]["tf_stale"]
             .as_str()
