@@ -13,6 +13,8 @@
 // and iceoryx2's contract for it is met by construction (repr(C), no pointers).
 #![allow(unsafe_code)]
 
+pub mod frame;
+
 use iceoryx2_bb_derive_macros::ZeroCopySend;
 // The derive macro names the trait by its bare identifier.
 #[allow(unused_imports)]
@@ -20,10 +22,13 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 6;
+pub const LAYOUT_VERSION: u32 = 7;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
+
+/// Unit of the width in [`StripePoint::flags`], pixels.
+pub const POINT_WIDTH_UNIT_PX: f32 = 1.0 / 256.0;
 
 /// Light sheets one sample can carry (a cross-hair head has two).
 pub const MAX_SHEETS: usize = 2;
@@ -107,7 +112,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v6")]
+#[type_name("reach.Header.v7")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -138,7 +143,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v6")]
+#[type_name("reach.StripePoint.v7")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -147,14 +152,16 @@ pub struct StripePoint {
     pub v: f32,
     /// Peak intensity, 0..1; 0 marks a row without a valid peak.
     pub intensity: f32,
-    /// Reserved for sensor flags, zero.
+    /// Sensor flags: reach-cam puts the line's width (its Gaussian σ
+    /// across the scan line) here in units of [`POINT_WIDTH_UNIT_PX`];
+    /// reach-sim's peaks leave it zero. reachd does not read it.
     pub flags: u32,
 }
 
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v6")]
+#[type_name("reach.SheetProfile.v7")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -188,7 +195,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v6")]
+#[type_name("reach.StripeSample.v7")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -215,7 +222,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v6")]
+#[type_name("reach.Pose.v7")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -235,7 +242,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v6")]
+#[type_name("reach.Twist.v7")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -246,7 +253,7 @@ pub struct Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v6")]
+#[type_name("reach.RobotState.v7")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -269,7 +276,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v6")]
+#[type_name("reach.TwistCommand.v7")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -361,7 +368,7 @@ impl ServoState {
 /// Safety counters of the daemon, monotonic over its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Counters.v6")]
+#[type_name("reach.Counters.v7")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -457,7 +464,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v6")]
+#[type_name("reach.ServoStatus.v7")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -511,7 +518,7 @@ pub struct ServoStatus {
 /// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Goal.v6")]
+#[type_name("reach.Goal.v7")]
 pub struct Goal {
     /// Goal face distance r*, metres.
     pub distance_m: f64,
@@ -557,7 +564,7 @@ impl ControlKind {
 /// A request on `{ns}/control`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRequest.v6")]
+#[type_name("reach.ControlRequest.v7")]
 pub struct ControlRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -607,7 +614,7 @@ pub mod refusal {
 /// The answer to every [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlResponse.v6")]
+#[type_name("reach.ControlResponse.v7")]
 pub struct ControlResponse {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -628,7 +635,7 @@ pub struct ControlResponse {
 /// applies it at the same tick and must give the same answer.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRecord.v6")]
+#[type_name("reach.ControlRecord.v7")]
 pub struct ControlRecord {
     /// seq per record; stamp when applied; sim time of the last sample stepped.
     pub header: Header,
@@ -648,9 +655,9 @@ pub struct ControlRecord {
 }
 
 /// Ground truth from the simulator; never read by the daemon.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v6")]
+#[type_name("reach.SimTruth.v7")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,
@@ -674,6 +681,29 @@ pub struct SimTruth {
     pub features: [f64; MAX_FEATURES],
     /// Goal pixel (θ*, ρ*) per sheet.
     pub features_goal: [f64; MAX_FEATURES],
+    /// Camera frames (`reach-sim --camera shm|gige`): where each sheet's
+    /// line was drawn in the frame of this seq, scan line by scan line; the
+    /// centres an extraction should find. [`frame::LineTruth::NONE`] without frames.
+    pub lines: [frame::LineTruth; MAX_SHEETS],
+}
+
+impl Default for SimTruth {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            camera_in_world: Pose::default(),
+            goal_in_world: Pose::default(),
+            start_in_world: Pose::default(),
+            normal_in_camera: [0.0; 3],
+            distance_m: 0.0,
+            tau: 0.0,
+            sheet_count: 0,
+            face_id: 0,
+            features: [0.0; MAX_FEATURES],
+            features_goal: [0.0; MAX_FEATURES],
+            lines: [frame::LineTruth::NONE; MAX_SHEETS],
+        }
+    }
 }
 
 #[cfg(test)]
@@ -714,6 +744,11 @@ mod tests {
                 ControlRequest::type_name(),
                 ControlResponse::type_name(),
                 ControlRecord::type_name(),
+                frame::Frame::type_name(),
+                frame::FrameInfo::type_name(),
+                frame::CamStatus::type_name(),
+                frame::CamCounters::type_name(),
+                frame::LineTruth::type_name(),
             ]
         };
         for name in names {

@@ -5,6 +5,7 @@
 //! The binary publishes what `Simulator` produces over iceoryx2; the
 //! in-process closed-loop tests and the benchmarks drive it directly.
 
+pub mod camera;
 pub mod head;
 pub mod metrics;
 pub mod rng;
@@ -262,6 +263,7 @@ impl Simulator {
             face_id: 0,
             features: [0.0; ipc_types::MAX_FEATURES],
             features_goal: [0.0; ipc_types::MAX_FEATURES],
+            lines: [ipc_types::frame::LineTruth::NONE; ipc_types::MAX_SHEETS],
         };
         for (i, (f, g)) in features.iter().zip(&self.goal_features).enumerate() {
             out.features[2 * i] = f[0];

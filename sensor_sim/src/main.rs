@@ -3,6 +3,8 @@
 //! reach-sim). Lockstep by default: publish sample k, wait for the command
 //! answering k, apply it, advance.
 
+mod camera_run;
+
 use anyhow::Context;
 use clap::Parser;
 use ipc_types::{SimTruth, StripeSample, TwistCommand, service as leaf};
@@ -15,6 +17,17 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+
+/// What the head hands on: peaks, or camera frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum CameraMode {
+    /// The emulator computes the stripe peaks and publishes `{ns}/stripe`.
+    Peaks,
+    /// Rendered camera frames on `{ns}/frame` (reach-cam extracts the peaks).
+    Shm,
+    /// Rendered frames served as a GigE Vision device (the `gige` feature).
+    Gige,
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -92,6 +105,10 @@ struct Args {
     /// this file at exit: the robot side of `reach-bench latency`.
     #[arg(long)]
     latency_log: Option<PathBuf>,
+    /// `peaks` (the emulator's peaks on `{ns}/stripe`), `shm` (camera frames
+    /// on `{ns}/frame`, for reach-cam) or `gige`.
+    #[arg(long, value_enum, default_value = "peaks")]
+    camera: CameraMode,
 }
 
 /// When each command reached the robot side, kept in memory during the run
@@ -171,6 +188,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if args.camera != CameraMode::Peaks {
+        return camera_run::main(&args, sim);
+    }
     match run(&args, sim) {
         Ok(code) => code,
         Err(e) => {

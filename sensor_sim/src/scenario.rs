@@ -27,6 +27,13 @@ pub struct CameraConfig {
     /// The initial guess the daemon starts from when intrinsics are estimated
     /// (`paper`, `ekf`); with `known` it is told `intrinsics`.
     pub nominal_intrinsics: [f64; 4],
+    /// `[camera.laser]`: the line as camera frames show it (`--camera shm`;
+    /// defaults when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub laser: Option<crate::camera::LaserImage>,
+    /// `[camera.sensor]`: the image sensor (`--camera shm`; defaults when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<crate::camera::SensorConfig>,
 }
 
 /// The object.

@@ -427,6 +427,34 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .map_err(|e| pubsub_failure(e).into_error(full, namespace, &e))
 }
 
+/// Frames a subscriber of `{ns}/frame` can hold unread: a frame is 2 MiB,
+/// and an extractor that falls behind wants the newest, not a backlog.
+pub const FRAME_BUFFER: usize = 2;
+
+/// Subscribers of `{ns}/frame` at once (reach-cam, reach-rec, a viewer).
+pub const FRAME_SUBSCRIBERS: usize = 3;
+
+/// Opens (or creates) `{namespace}/frame`: as [`service`], with the small
+/// buffers a 2 MiB payload needs (the shared memory is sized by buffers ×
+/// subscribers × payload). Publisher and subscribers open it with this one
+/// function, so their settings always match.
+pub fn frame_service(
+    node: &Node<ipc::Service>,
+    namespace: &str,
+) -> Result<PortFactory<ipc::Service, ipc_types::frame::Frame, ()>, IpcError> {
+    let (full, name) = service_name(namespace, ipc_types::frame::FRAME_SERVICE)?;
+    node.service_builder(&name)
+        .publish_subscribe::<ipc_types::frame::Frame>()
+        .subscriber_max_buffer_size(FRAME_BUFFER)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(0)
+        .max_subscribers(FRAME_SUBSCRIBERS)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| pubsub_failure(e).into_error(full, namespace, &e))
+}
+
 /// Clients of `{ns}/control` at once (operators' `reach ctl`, the demo, tests).
 pub const MAX_CONTROL_CLIENTS: usize = 8;
 
@@ -567,4 +595,21 @@ pub fn monotonic_ns() -> u64 {
 pub fn thread_cpu_ns() -> u64 {
     let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+/// Loans a frame on `{ns}/frame`, zeroed in place: a frame is 2 MiB and
+/// must never be built on a stack (test threads have 2 MiB in all), and a
+/// half-written frame must not expose uninitialised shared memory.
+pub fn loan_zeroed_frame(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, ipc_types::frame::Frame, ()>,
+) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Service, ipc_types::frame::Frame, ()>, IpcError> {
+    let mut slot = publisher
+        .loan_uninit()
+        .map_err(|e| IpcError::new("loan a frame", e))?;
+    ipc_types::frame::Frame::zeroed_in_place(slot.payload_mut());
+    // SAFETY: `zeroed_in_place` has written every byte of the payload, and
+    // all-zero bytes are a valid `Frame`.
+    #[allow(unsafe_code)]
+    let sample = unsafe { slot.assume_init() };
+    Ok(sample)
 }

@@ -1,0 +1,263 @@
+//! `reach-sim --camera shm`: the emulator as a camera. Each frame the robot
+//! state is published, the frame is rendered (`reach_sim::camera`) straight
+//! into a loaned `{ns}/frame` payload and sent (zero-copy), `{ns}/frame_ready`
+//! is notified, and `{ns}/truth` carries where the lines were drawn. The
+//! stripe is reach-cam's to publish, so this mode opens no `{ns}/stripe`
+//! publisher. Realtime (`--realtime`, frames at `--rate`, default
+//! [`DEFAULT_FRAME_RATE_HZ`]) or lockstep (one frame per control period;
+//! the next frame waits for the command that answers this one, or for
+//! [`LOCKSTEP_FRAME_TIMEOUT`] when the extractor dropped the frame).
+
+use crate::{Args, CameraMode};
+use anyhow::Context;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use ipc_types::frame::Frame;
+use ipc_types::{Header, RobotState, SimTruth, TwistCommand, service as leaf};
+use reach_ipc::ipc::{
+    event_service, frame_service, loan_zeroed_frame, monotonic_ns, node, service, wait_for_event,
+};
+use reach_sim::Simulator;
+use reach_sim::camera::FrameRenderer;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Realtime frame rate without `--rate`, Hz: a machine-vision camera's, not
+/// the control loop's.
+pub const DEFAULT_FRAME_RATE_HZ: f64 = 100.0;
+
+/// Lockstep: how long a frame waits for its answer before the emulator
+/// moves on (reach-cam publishes nothing for an unusable frame).
+pub const LOCKSTEP_FRAME_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// Starts the camera modes; exit codes as reach-sim's.
+pub fn main(args: &Args, sim: Simulator) -> ExitCode {
+    if args.camera == CameraMode::Gige {
+        eprintln!(
+            "reach-sim: --camera gige needs the GigE Vision device, which this build does not have (not built yet; use --camera shm)"
+        );
+        return ExitCode::from(2);
+    }
+    let faults = [
+        args.stall_at,
+        args.freeze_at,
+        args.occlude_at,
+        args.exit_at,
+        args.nan_at,
+        args.empty_at,
+        args.overcapacity_at,
+        args.time_jump_at,
+    ];
+    if faults.iter().any(Option::is_some) || args.latency_log.is_some() {
+        eprintln!(
+            "reach-sim: the fault-injection flags and --latency-log act on peaks; they are not available with --camera shm"
+        );
+        return ExitCode::from(2);
+    }
+    let renderer = match FrameRenderer::new(sim.scenario(), sim.scenario().seed) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("reach-sim: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(args, sim, renderer) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("reach-sim: {e:#}");
+            ExitCode::from(3)
+        }
+    }
+}
+
+/// The emulator's ports as a camera.
+struct Ports {
+    robot: Publisher<ipc::Service, RobotState, ()>,
+    truth: Publisher<ipc::Service, SimTruth, ()>,
+    frame: Publisher<ipc::Service, Frame, ()>,
+    frame_ready: Notifier<ipc::Service>,
+    commands: Subscriber<ipc::Service, TwistCommand, ()>,
+    command_ready: Listener<ipc::Service>,
+    _node: Node<ipc::Service>,
+}
+
+impl Ports {
+    fn open(namespace: &str) -> anyhow::Result<Self> {
+        let node = node("reach-sim")?;
+        Ok(Self {
+            robot: service::<RobotState>(&node, namespace, leaf::ROBOT_STATE)?
+                .publisher_builder()
+                .create()
+                .context("robot_state publisher")?,
+            truth: service::<SimTruth>(&node, namespace, leaf::TRUTH)?
+                .publisher_builder()
+                .create()
+                .context("truth publisher")?,
+            frame: frame_service(&node, namespace)?
+                .publisher_builder()
+                .max_loaned_samples(1)
+                .create()
+                .context("frame publisher")?,
+            frame_ready: event_service(&node, namespace, ipc_types::frame::FRAME_READY_SERVICE)?
+                .notifier_builder()
+                .create()
+                .context("frame_ready notifier")?,
+            commands: service::<TwistCommand>(&node, namespace, leaf::COMMAND)?
+                .subscriber_builder()
+                .buffer_size(64)
+                .create()
+                .context("command subscriber")?,
+            command_ready: event_service(&node, namespace, leaf::COMMAND_READY)?
+                .listener_builder()
+                .create()
+                .context("command_ready listener")?,
+            _node: node,
+        })
+    }
+
+    /// Robot state, frame, truth of the current pose; returns the frame's seq.
+    fn publish(&self, sim: &mut Simulator, renderer: &mut FrameRenderer) -> anyhow::Result<u64> {
+        let seq = sim.tick() + 1;
+        let mut robot = self.robot.loan().context("loan a robot state")?;
+        sim.robot_state(monotonic_ns(), robot.payload_mut());
+        robot.send().context("send a robot state")?;
+
+        let mut frame = loan_zeroed_frame(&self.frame)?;
+        let exposure_ns = (renderer.sensor().exposure_us * 1e3) as u64;
+        let f = frame.payload_mut();
+        let bytes = renderer.data_bytes();
+        renderer.render(
+            sim.world(),
+            &sim.robot().orientation,
+            &sim.robot().position,
+            &mut f.pixels[..bytes],
+        );
+        // The exposure ends as the image is read out (now).
+        let end = monotonic_ns();
+        renderer.describe(&mut f.info);
+        f.info.header = Header::new(seq, end, sim.time_ns());
+        f.info.frame_id = seq;
+        f.info.exposure_end_ns = end;
+        f.info.exposure_start_ns = end.saturating_sub(exposure_ns);
+        frame.send().context("send a frame")?;
+        let _ = self.frame_ready.notify();
+
+        let mut truth = self.truth.loan().context("loan truth")?;
+        let t = truth.payload_mut();
+        sim.truth(end, t);
+        t.lines = *renderer.lines();
+        truth.send().context("send truth")?;
+        Ok(seq)
+    }
+
+    fn newest_command(&self) -> anyhow::Result<Option<TwistCommand>> {
+        let mut newest = None;
+        while let Some(c) = self.commands.receive().context("receive a command")? {
+            newest = Some(*c.payload());
+        }
+        Ok(newest)
+    }
+}
+
+fn apply(sim: &mut Simulator, c: &TwistCommand) {
+    sim.command(
+        c.twist_in_camera.linear_m_s,
+        c.twist_in_camera.angular_rad_s,
+        c.is_halt(),
+        c.header.seq,
+    );
+}
+
+fn run(args: &Args, mut sim: Simulator, mut renderer: FrameRenderer) -> anyhow::Result<()> {
+    let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
+    let ports = Ports::open(&namespace)?;
+    let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
+    let real_period = Duration::from_secs_f64(1.0 / args.rate.unwrap_or(DEFAULT_FRAME_RATE_HZ));
+    let steps_per_frame = if args.realtime {
+        (args.time_scale * real_period.as_secs_f64() / (sim.period_ns() as f64 * 1e-9))
+            .max(1.0)
+            .round() as u64
+    } else {
+        1
+    };
+    tracing::info!(
+        scenario = %sim.scenario().name,
+        namespace = %namespace,
+        mode = if args.realtime { "realtime" } else { "lockstep" },
+        "reach-sim running as a camera (frames on {namespace}/frame)"
+    );
+    let mut notifier = reach_ipc::notify::Notifier::ready("publishing frames");
+    let mut next_tick = Instant::now();
+    let mut unanswered = 0u64;
+    while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
+        notifier.tick();
+        let _ = ports.commands.update_connections();
+        let seq = ports.publish(&mut sim, &mut renderer)?;
+        if args.realtime {
+            if let Some(c) = ports.newest_command()? {
+                apply(&mut sim, &c);
+            }
+            for _ in 0..steps_per_frame {
+                sim.advance();
+            }
+            next_tick += real_period;
+            let now = Instant::now();
+            if next_tick > now {
+                let _ = wait_until(&ports, next_tick, &stop);
+            } else if next_tick + real_period < now {
+                next_tick = now;
+            }
+        } else {
+            let asked = Instant::now();
+            let mut answer = None;
+            while answer.is_none()
+                && asked.elapsed() < LOCKSTEP_FRAME_TIMEOUT
+                && !stop.load(Ordering::Acquire)
+            {
+                while let Some(c) = ports.commands.receive().context("receive a command")? {
+                    if c.source_seq == seq {
+                        answer = Some(*c.payload());
+                    }
+                }
+                if answer.is_none() {
+                    let _ = wait_for_event(&ports.command_ready, Duration::from_millis(20));
+                }
+            }
+            match answer {
+                Some(c) => apply(&mut sim, &c),
+                None => unanswered += 1,
+            }
+            sim.advance();
+        }
+    }
+    notifier.stopping();
+    tracing::info!(
+        sim_time_s = sim.time_ns() as f64 * 1e-9,
+        frames = sim.tick(),
+        unanswered,
+        "reach-sim done"
+    );
+    Ok(())
+}
+
+/// Sleeps until `deadline`, woken early only by a stop.
+fn wait_until(ports: &Ports, deadline: Instant, stop: &AtomicBool) -> bool {
+    loop {
+        let now = Instant::now();
+        if now >= deadline || stop.load(Ordering::Acquire) {
+            return true;
+        }
+        // Commands are taken at the next frame; the event only shortens waits.
+        let _ = wait_for_event(&ports.command_ready, deadline - now);
+    }
+}
