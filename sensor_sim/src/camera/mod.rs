@@ -56,7 +56,7 @@ impl Default for LaserImage {
         Self {
             width_px: 1.5,
             peak_dn: 200.0,
-            reference_distance_m: 0.3,
+            reference_distance_m: 0.25,
             face_albedo: Vec::new(),
             speckle_contrast: 0.0,
         }

@@ -1,0 +1,264 @@
+//! `cam.toml` (config/cam.toml is the documented example). Every key is
+//! checked; a bad one is reported with its full key, and the binary exits 2.
+
+use crate::extract::{Estimator, ExtractSettings, Scan};
+use ipc_types::MAX_SHEETS;
+use ipc_types::frame::{FRAME_MAX_HEIGHT, FRAME_MAX_WIDTH, PIXEL_MONO8, PIXEL_MONO16};
+use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
+use std::path::{Path, PathBuf};
+
+/// Where the installed config lives.
+pub const SYSTEM_CONFIG: &str = "/etc/reach/cam.toml";
+
+/// `[camera]`: what frames to expect (and, from a GigE Vision camera, what
+/// to ask for).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSettings {
+    /// `mono8` or `mono16`; frames of another format are rejected.
+    pub pixel_format: String,
+    /// Significant bits (8 for mono8; 10, 12 or 16 for mono16).
+    pub bit_depth: u32,
+    /// Frame width, pixels; frames of another size are rejected.
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+    /// Exposure, µs (GigE `ExposureTime`; shm frames carry their own).
+    pub exposure_us: f64,
+    /// Frame rate, Hz (GigE `AcquisitionFrameRate`; shm: the emulator's).
+    pub frame_rate_hz: f64,
+    /// The region searched for peaks, frame pixels.
+    pub roi: Roi,
+}
+
+impl Default for CameraSettings {
+    fn default() -> Self {
+        Self {
+            pixel_format: "mono8".into(),
+            bit_depth: 8,
+            width: 640,
+            height: 480,
+            exposure_us: 1000.0,
+            frame_rate_hz: 100.0,
+            roi: Roi::default(),
+        }
+    }
+}
+
+/// A rectangle of the frame; width or height 0: to the frame's edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Roi {
+    /// First column.
+    pub x: u32,
+    /// First row.
+    pub y: u32,
+    /// Columns (0: to the right edge).
+    pub width: u32,
+    /// Rows (0: to the bottom edge).
+    pub height: u32,
+}
+
+/// `[[sheets]]`: the head's light sheets, in the order reachd knows them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SheetSettings {
+    /// The sheet's index in the head's calibration (the profile's `sheet_id`).
+    pub id: u32,
+    /// `columns`: the line runs across the image, one peak per column;
+    /// `rows`: it runs down the image, one peak per row.
+    pub scan: Scan,
+}
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CamConfig {
+    /// `shm` (frames on `{ns}/frame`), `gige:ADDRESS` or `gige-name:NAME`.
+    pub source: String,
+    /// The camera.
+    pub camera: CameraSettings,
+    /// The extraction.
+    pub extraction: ExtractSettings,
+    /// The sheets (the workcell's cross-hair by default).
+    pub sheets: Vec<SheetSettings>,
+}
+
+impl Default for CamConfig {
+    fn default() -> Self {
+        Self {
+            source: "shm".into(),
+            camera: CameraSettings::default(),
+            extraction: ExtractSettings::default(),
+            sheets: vec![
+                SheetSettings {
+                    id: 0,
+                    scan: Scan::Rows,
+                },
+                SheetSettings {
+                    id: 1,
+                    scan: Scan::Columns,
+                },
+            ],
+        }
+    }
+}
+
+/// Where frames come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// `{ns}/frame`.
+    Shm,
+    /// A GigE Vision camera at an address.
+    GigeAddress(String),
+    /// A GigE Vision camera by its device name.
+    GigeName(String),
+}
+
+impl CamConfig {
+    /// Parses and checks TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let c: Self = reach_config::parse_toml(text)?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The config from `flag`, else `$REACH_CAM_CONFIG`, else
+    /// [`SYSTEM_CONFIG`] if it exists, else the defaults; with where it came from.
+    pub fn load(flag: Option<&Path>) -> Result<(Self, String), ConfigError> {
+        let path = flag
+            .map(Path::to_path_buf)
+            .or_else(|| std::env::var_os("REACH_CAM_CONFIG").map(PathBuf::from))
+            .or_else(|| Some(PathBuf::from(SYSTEM_CONFIG)).filter(|p| p.exists()));
+        let Some(path) = path else {
+            let c = Self::default();
+            c.validate()?;
+            return Ok((c, "built-in defaults".into()));
+        };
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| ConfigError::new("<file>", format!("{}: {e}", path.display())))?;
+        Ok((Self::from_toml(&text)?, path.display().to_string()))
+    }
+
+    /// The source, parsed.
+    pub fn source(&self) -> Result<Source, ConfigError> {
+        parse_source(&self.source)
+    }
+
+    /// The PFNC code of `camera.pixel_format`.
+    #[must_use]
+    pub fn pixel_code(&self) -> u32 {
+        if self.camera.pixel_format == "mono16" {
+            PIXEL_MONO16
+        } else {
+            PIXEL_MONO8
+        }
+    }
+
+    /// Checks every key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        parse_source(&self.source)?;
+        let c = &self.camera;
+        match (c.pixel_format.as_str(), c.bit_depth) {
+            ("mono8", 8) | ("mono16", 10 | 12 | 16) => {}
+            ("mono8" | "mono16", _) => {
+                return Err(ConfigError::new(
+                    "camera.bit_depth",
+                    "8 for mono8; 10, 12 or 16 for mono16",
+                ));
+            }
+            _ => {
+                return Err(ConfigError::new(
+                    "camera.pixel_format",
+                    "`mono8` or `mono16`",
+                ));
+            }
+        }
+        count_in_range("camera.width", c.width as usize, 2, FRAME_MAX_WIDTH as usize)?;
+        count_in_range(
+            "camera.height",
+            c.height as usize,
+            2,
+            FRAME_MAX_HEIGHT as usize,
+        )?;
+        in_range_open_low("camera.exposure_us", c.exposure_us, 0.0, 1e7)?;
+        in_range_open_low("camera.frame_rate_hz", c.frame_rate_hz, 0.0, 10_000.0)?;
+        count_in_range("camera.roi.x", c.roi.x as usize, 0, c.width as usize - 2)?;
+        count_in_range("camera.roi.y", c.roi.y as usize, 0, c.height as usize - 2)?;
+        count_in_range(
+            "camera.roi.width",
+            c.roi.width as usize,
+            0,
+            (c.width - c.roi.x) as usize,
+        )?;
+        count_in_range(
+            "camera.roi.height",
+            c.roi.height as usize,
+            0,
+            (c.height - c.roi.y) as usize,
+        )?;
+        let full = f64::from((1u32 << c.bit_depth) - 1);
+        let e = &self.extraction;
+        in_range_open_low("extraction.threshold_dn", e.threshold_dn, 0.0, full)?;
+        count_in_range("extraction.window_px", e.window_px as usize, 2, 512)?;
+        count_in_range("extraction.half_width_px", e.half_width_px as usize, 1, 64)?;
+        in_range_open_low("extraction.max_width_px", e.max_width_px, 0.0, 100.0)?;
+        in_range("extraction.ambiguity_ratio", e.ambiguity_ratio, 0.0, 1.0)?;
+        in_range("extraction.crossing_mask_px", e.crossing_mask_px, 0.0, 200.0)?;
+        count_in_range("extraction.min_points", e.min_points as usize, 1, 4096)?;
+        in_range(
+            "extraction.max_saturated_fraction",
+            e.max_saturated_fraction,
+            0.0,
+            1.0,
+        )?;
+        let _: Estimator = e.estimator;
+        count_in_range("sheets", self.sheets.len(), 1, MAX_SHEETS)?;
+        for (i, s) in self.sheets.iter().enumerate() {
+            if self.sheets[..i].iter().any(|o| o.id == s.id) {
+                return Err(ConfigError::new(
+                    format!("sheets[{i}].id"),
+                    format!("sheet {} is listed twice", s.id),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn parse_source(text: &str) -> Result<Source, ConfigError> {
+    if text == "shm" {
+        return Ok(Source::Shm);
+    }
+    let (kind, rest) = text.split_once(':').unwrap_or((text, ""));
+    match (kind, rest.is_empty()) {
+        ("gige", false) => Ok(Source::GigeAddress(rest.to_string())),
+        ("gige-name", false) => Ok(Source::GigeName(rest.to_string())),
+        _ => Err(ConfigError::new(
+            "source",
+            format!("`{text}`: give `shm`, `gige:ADDRESS` or `gige-name:NAME`"),
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_example_is_the_defaults() {
+        let shipped = CamConfig::from_toml(include_str!("../../../config/cam.toml")).unwrap();
+        assert_eq!(shipped, CamConfig::default());
+    }
+
+    #[test]
+    fn a_bad_key_is_named() {
+        let key = |t: &str| CamConfig::from_toml(t).unwrap_err().key;
+        assert_eq!(key("[extraction]\nthreshold_dn = -1.0\n"), "extraction.threshold_dn");
+        assert_eq!(key("[camera]\nbit_depth = 12\n"), "camera.bit_depth");
+        assert_eq!(key("source = \"usb\"\n"), "source");
+        assert_eq!(key("[camera.roi]\nx = 900\n"), "camera.roi.x");
+        assert_eq!(key("[extraction]\nestimator = \"best\"\n"), "extraction.estimator");
+        assert_eq!(key("[extraction]\nwindwo_px = 3\n"), "extraction.windwo_px");
+    }
+}

@@ -1,0 +1,504 @@
+//! Sub-pixel laser-line extraction: one peak per scan line (a column for a
+//! line that runs across the image, a row for one that runs down it), as
+//! laser profilers compute on board (`../shared/notes/camera.md`).
+//!
+//! Per scan line: the search runs over a tracking window of ±`window_px`
+//! around the previous frame's peak on that line (the whole ROI when there
+//! is none); the brightest pixel above `threshold_dn` seeds the peak; the
+//! run of pixels above the threshold around it, at most ±`half_width_px`,
+//! is the peak's support. A second run inside the window reaching
+//! `ambiguity_ratio` of the peak is a second candidate line: the scan line
+//! is dropped (counted). The centre is the thresholded centre of gravity
+//! over the support (`cog`, the default: 0.012 px RMS in the note's
+//! measurement), or the 3-point Gaussian (log-parabola) or parabola fit at
+//! the brightest pixel, or that pixel itself (`argmax`). The 3-point
+//! Gaussian, on the support minus the window's background, also gives the
+//! line's width σ; a line wider than `max_width_px` is dropped (counted). A
+//! saturated peak (flat top) keeps the centre of gravity, whatever the
+//! estimator, and skips the width check; the frame's verdict on saturation
+//! is the caller's.
+//!
+//! Where the two lines of a cross-hair cross, each lights the other's scan
+//! lines from end to end: peaks within `crossing_mask_px` of the crossing
+//! (found from a trimmed straight fit of each line) are dropped (counted).
+//!
+//! All buffers are sized at construction; [`Extractor::extract`] allocates
+//! nothing.
+
+use ipc_types::MAX_POINTS;
+
+/// How a sheet's line is scanned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scan {
+    /// One peak per column (the line runs across the image).
+    Columns,
+    /// One peak per row (the line runs down the image).
+    Rows,
+}
+
+/// The sub-pixel estimator of a peak's centre.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimator {
+    /// Thresholded centre of gravity over the peak's support.
+    Cog,
+    /// 3-point Gaussian: a parabola through the logarithms.
+    Gaussian,
+    /// 3-point parabola (biased on a Gaussian profile; for comparison).
+    Parabola,
+    /// The brightest pixel (whole pixels; for comparison).
+    Argmax,
+}
+
+/// `[extraction]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExtractSettings {
+    /// A peak's pixels are those above this, DN.
+    pub threshold_dn: f64,
+    /// Tracking window: ± this many pixels around the previous peak.
+    pub window_px: u32,
+    /// A peak's support extends at most this far from its brightest pixel.
+    pub half_width_px: u32,
+    /// The centre estimator.
+    pub estimator: Estimator,
+    /// Lines wider than this σ, pixels, are dropped.
+    pub max_width_px: f64,
+    /// A second run above the threshold reaching this fraction of the
+    /// peak in the window makes the scan line ambiguous.
+    pub ambiguity_ratio: f64,
+    /// Peaks this close to a cross-hair's crossing (pixels along the scan
+    /// direction) are dropped; 0: no mask.
+    pub crossing_mask_px: f64,
+    /// A frame with fewer peaks than this over all sheets shows no laser.
+    pub min_points: u32,
+    /// A frame with more than this fraction of saturated peaks is rejected.
+    pub max_saturated_fraction: f64,
+}
+
+impl Default for ExtractSettings {
+    fn default() -> Self {
+        Self {
+            threshold_dn: 30.0,
+            window_px: 12,
+            half_width_px: 6,
+            estimator: Estimator::Cog,
+            max_width_px: 5.0,
+            ambiguity_ratio: 0.5,
+            crossing_mask_px: 8.0,
+            min_points: 16,
+            max_saturated_fraction: 0.5,
+        }
+    }
+}
+
+/// A frame's pixels, read-only.
+#[derive(Debug, Clone, Copy)]
+pub struct Image<'a> {
+    data: &'a [u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+    wide: bool,
+}
+
+impl<'a> Image<'a> {
+    /// A view of `data` (row-major, `stride` bytes a row; `wide`: 16-bit
+    /// little-endian pixels); `None` when `data` is too short.
+    #[must_use]
+    pub fn new(data: &'a [u8], width: usize, height: usize, stride: usize, wide: bool) -> Option<Self> {
+        let row = width * if wide { 2 } else { 1 };
+        (stride >= row && height > 0 && data.len() >= stride * (height - 1) + row).then_some(Self {
+            data,
+            width,
+            height,
+            stride,
+            wide,
+        })
+    }
+
+    /// Pixels per row.
+    #[must_use]
+    pub const fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Rows.
+    #[must_use]
+    pub const fn height(&self) -> usize {
+        self.height
+    }
+
+    /// The pixel at column `x`, row `y`.
+    #[inline]
+    #[must_use]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        if self.wide {
+            let i = y * self.stride + 2 * x;
+            f32::from(u16::from_le_bytes([self.data[i], self.data[i + 1]]))
+        } else {
+            f32::from(self.data[y * self.stride + x])
+        }
+    }
+}
+
+/// The search region, frame pixels: columns `x0..x1`, rows `y0..y1`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Region {
+    /// First column.
+    pub x0: usize,
+    /// One past the last column.
+    pub x1: usize,
+    /// First row.
+    pub y0: usize,
+    /// One past the last row.
+    pub y1: usize,
+}
+
+/// One peak.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Peak {
+    /// The scan line (column or row index in the frame).
+    pub scan: u32,
+    /// Sub-pixel centre along the scan line, frame pixels.
+    pub centre_px: f32,
+    /// The brightest pixel's value, DN.
+    pub intensity_dn: f32,
+    /// The line's Gaussian σ along the scan line, pixels.
+    pub width_px: f32,
+    /// The brightest pixel is at full scale.
+    pub saturated: bool,
+}
+
+/// What one frame's extraction dropped and found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PeakCounts {
+    /// Peaks kept, all sheets.
+    pub found: u32,
+    /// Of those, saturated.
+    pub saturated: u32,
+    /// Dropped: line too wide.
+    pub too_wide: u32,
+    /// Dropped: two candidate lines in the window.
+    pub ambiguous: u32,
+    /// Dropped: at a cross-hair's crossing.
+    pub masked: u32,
+}
+
+/// Why one scan line has no peak.
+enum Drop {
+    TooWide,
+    Ambiguous,
+}
+
+/// One sheet's state: its scan direction, the previous frame's peaks (the
+/// tracking windows), this frame's peaks, a scan-line buffer.
+#[derive(Debug, Clone)]
+struct SheetState {
+    scan: Scan,
+    previous: Vec<f32>,
+    peaks: Vec<Peak>,
+    line: Vec<f32>,
+}
+
+/// The extractor of a head's sheets.
+#[derive(Debug, Clone)]
+pub struct Extractor {
+    settings: ExtractSettings,
+    full_scale: f32,
+    sheets: Vec<SheetState>,
+}
+
+impl Extractor {
+    /// An extractor for sheets scanned as `scans`, on frames whose full
+    /// scale is `full_scale` DN.
+    #[must_use]
+    pub fn new(settings: ExtractSettings, scans: &[Scan], full_scale: f32) -> Self {
+        let sheets = scans
+            .iter()
+            .map(|&scan| SheetState {
+                scan,
+                previous: vec![f32::NAN; MAX_POINTS],
+                peaks: Vec::with_capacity(MAX_POINTS),
+                line: Vec::with_capacity(MAX_POINTS),
+            })
+            .collect();
+        Self {
+            settings,
+            full_scale,
+            sheets,
+        }
+    }
+
+    /// Forgets the tracking windows (the next frame is searched whole).
+    pub fn reset(&mut self) {
+        for s in &mut self.sheets {
+            s.previous.fill(f32::NAN);
+        }
+    }
+
+    /// The last frame's peaks of sheet `s` (in scan order).
+    #[must_use]
+    pub fn peaks(&self, s: usize) -> &[Peak] {
+        &self.sheets[s].peaks
+    }
+
+    /// Extracts every sheet's peaks from `image` inside `region`.
+    pub fn extract(&mut self, image: &Image<'_>, region: Region) -> PeakCounts {
+        let mut counts = PeakCounts::default();
+        let (settings, full) = (self.settings, self.full_scale);
+        for sheet in &mut self.sheets {
+            extract_sheet(sheet, image, region, &settings, full, &mut counts);
+        }
+        if settings.crossing_mask_px > 0.0 {
+            mask_crossings(&mut self.sheets, settings.crossing_mask_px, &mut counts);
+        }
+        for sheet in &self.sheets {
+            counts.found += sheet.peaks.len() as u32;
+            counts.saturated += sheet.peaks.iter().filter(|p| p.saturated).count() as u32;
+        }
+        counts
+    }
+}
+
+fn extract_sheet(
+    sheet: &mut SheetState,
+    image: &Image<'_>,
+    region: Region,
+    settings: &ExtractSettings,
+    full: f32,
+    counts: &mut PeakCounts,
+) {
+    sheet.peaks.clear();
+    let (scans, along) = match sheet.scan {
+        Scan::Columns => ((region.x0, region.x1), (region.y0, region.y1)),
+        Scan::Rows => ((region.y0, region.y1), (region.x0, region.x1)),
+    };
+    let window = settings.window_px as f32;
+    for i in scans.0..scans.1.min(MAX_POINTS) {
+        let previous = sheet.previous[i];
+        let (lo, hi) = if previous.is_finite() {
+            let lo = (previous - window).floor().max(along.0 as f32) as usize;
+            let hi = ((previous + window).ceil() as usize + 1).min(along.1);
+            (lo, hi)
+        } else {
+            along
+        };
+        sheet.previous[i] = f32::NAN;
+        if hi <= lo + 2 {
+            continue;
+        }
+        sheet.line.clear();
+        match sheet.scan {
+            Scan::Columns => sheet.line.extend((lo..hi).map(|y| image.at(i, y))),
+            Scan::Rows => sheet.line.extend((lo..hi).map(|x| image.at(x, i))),
+        }
+        match find_peak(&sheet.line, settings, full) {
+            Ok(Some(mut peak)) => {
+                peak.scan = i as u32;
+                peak.centre_px += lo as f32;
+                sheet.previous[i] = peak.centre_px;
+                sheet.peaks.push(peak);
+            }
+            Ok(None) => {}
+            Err(Drop::TooWide) => counts.too_wide += 1,
+            Err(Drop::Ambiguous) => counts.ambiguous += 1,
+        }
+    }
+}
+
+/// The peak of one scan line's window `p` (centre relative to `p[0]`).
+fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, Drop> {
+    let threshold = s.threshold_dn as f32;
+    let (mut imax, mut vmax) = (0, f32::MIN);
+    for (i, &v) in p.iter().enumerate() {
+        if v > vmax {
+            (imax, vmax) = (i, v);
+        }
+    }
+    if vmax <= threshold {
+        return Ok(None);
+    }
+    // The whole run above the threshold, and the support inside it.
+    let (mut rl, mut rh) = (imax, imax);
+    while rl > 0 && p[rl - 1] > threshold {
+        rl -= 1;
+    }
+    while rh + 1 < p.len() && p[rh + 1] > threshold {
+        rh += 1;
+    }
+    let hw = s.half_width_px as usize;
+    let (lo, hi) = (rl.max(imax.saturating_sub(hw)), rh.min(imax + hw));
+    let second = (s.ambiguity_ratio as f32 * vmax).max(threshold);
+    let outside = p[..rl].iter().chain(&p[rh + 1..]);
+    if outside.clone().any(|&v| v > second) {
+        return Err(Drop::Ambiguous);
+    }
+    // Background: the window's pixels clear of the run.
+    let (mut sum, mut n) = (0.0f32, 0u32);
+    for (j, &v) in p.iter().enumerate() {
+        if j + 2 < rl || j > rh + 2 {
+            sum += v;
+            n += 1;
+        }
+    }
+    let background = if n > 0 { sum / n as f32 } else { 0.0 };
+    let saturated = vmax >= full;
+    // Thresholded centre of gravity and the support's second moment.
+    let (mut w, mut wx) = (0.0f32, 0.0f32);
+    for (j, &v) in p.iter().enumerate().take(hi + 1).skip(lo) {
+        let weight = v - threshold;
+        w += weight;
+        wx += weight * j as f32;
+    }
+    let cog = wx / w;
+    let three = (imax > 0 && imax + 1 < p.len()).then(|| {
+        (
+            p[imax - 1] - background,
+            p[imax] - background,
+            p[imax + 1] - background,
+        )
+    });
+    let gaussian = three.and_then(|(a, b, c)| {
+        (a > 0.0 && b > 0.0 && c > 0.0).then(|| {
+            let (la, lb, lc) = (a.ln(), b.ln(), c.ln());
+            let d2 = la - 2.0 * lb + lc;
+            (d2 < 0.0).then(|| (0.5 * (la - lc) / d2, (-1.0 / d2).sqrt()))
+        })?
+    });
+    let width = gaussian.map_or_else(
+        || {
+            let (mut m2, mut wt) = (0.0f32, 0.0f32);
+            for (j, &v) in p.iter().enumerate().take(hi + 1).skip(lo) {
+                let weight = v - background;
+                m2 += weight * (j as f32 - cog).powi(2);
+                wt += weight;
+            }
+            (m2 / wt.max(f32::MIN_POSITIVE)).sqrt()
+        },
+        |(_, sigma)| sigma,
+    );
+    if !saturated && width > s.max_width_px as f32 {
+        return Err(Drop::TooWide);
+    }
+    let centre = if saturated {
+        cog
+    } else {
+        match s.estimator {
+            Estimator::Cog => cog,
+            Estimator::Argmax => imax as f32,
+            Estimator::Gaussian => gaussian.map_or(cog, |(d, _)| imax as f32 + d),
+            Estimator::Parabola => three
+                .and_then(|(a, b, c)| {
+                    let d2 = a - 2.0 * b + c;
+                    (d2 < 0.0).then(|| imax as f32 + 0.5 * (a - c) / d2)
+                })
+                .unwrap_or(cog),
+        }
+    };
+    Ok(Some(Peak {
+        scan: 0,
+        centre_px: centre,
+        intensity_dn: vmax,
+        width_px: width,
+        saturated,
+    }))
+}
+
+/// A straight fit `centre = a + b · scan` of a sheet's peaks, trimmed once
+/// of peaks more than 2 px off; `None` with fewer than 4 peaks.
+fn trimmed_fit(peaks: &[Peak]) -> Option<(f64, f64)> {
+    let fit = |keep: &dyn Fn(&Peak) -> bool| {
+        let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for p in peaks.iter().filter(|p| keep(p)) {
+            let (x, y) = (f64::from(p.scan), f64::from(p.centre_px));
+            n += 1.0;
+            sx += x;
+            sy += y;
+            sxx += x * x;
+            sxy += x * y;
+        }
+        let det = n * sxx - sx * sx;
+        (n >= 4.0 && det.abs() > 1e-9).then(|| {
+            let b = (n * sxy - sx * sy) / det;
+            ((sy - b * sx) / n, b)
+        })
+    };
+    let (a, b) = fit(&|_| true)?;
+    fit(&|p| (f64::from(p.centre_px) - (a + b * f64::from(p.scan))).abs() < 2.0).or(Some((a, b)))
+}
+
+/// Drops the peaks of each (columns, rows) pair of sheets near where their
+/// lines cross.
+fn mask_crossings(sheets: &mut [SheetState], mask_px: f64, counts: &mut PeakCounts) {
+    for a in 0..sheets.len() {
+        for b in 0..sheets.len() {
+            if sheets[a].scan != Scan::Columns || sheets[b].scan != Scan::Rows {
+                continue;
+            }
+            // Sheet a: v = a0 + a1 u; sheet b: u = b0 + b1 v.
+            let (Some((a0, a1)), Some((b0, b1))) =
+                (trimmed_fit(&sheets[a].peaks), trimmed_fit(&sheets[b].peaks))
+            else {
+                continue;
+            };
+            let det = 1.0 - a1 * b1;
+            if det.abs() < 1e-6 {
+                continue;
+            }
+            let u = (b0 + b1 * a0) / det;
+            let v = a0 + a1 * u;
+            for (s, at) in [(a, u), (b, v)] {
+                let before = sheets[s].peaks.len();
+                sheets[s]
+                    .peaks
+                    .retain(|p| (f64::from(p.scan) - at).abs() >= mask_px);
+                counts.masked += (before - sheets[s].peaks.len()) as u32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pixel-integrated Gaussian of peak `amp` at `c`, σ, over `bg`.
+    fn profile(len: usize, c: f32, sigma: f32, amp: f32, bg: f32) -> Vec<f32> {
+        (0..len)
+            .map(|j| {
+                let x = j as f32 - c;
+                bg + amp * (-x * x / (2.0 * sigma * sigma)).exp()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_gaussian_fit_finds_a_sampled_gaussian_exactly() {
+        let s = ExtractSettings {
+            estimator: Estimator::Gaussian,
+            ..ExtractSettings::default()
+        };
+        for c in [10.0, 10.25, 10.5, 11.9] {
+            let p = profile(25, c, 1.5, 200.0, 0.0);
+            let peak = find_peak(&p, &s, 255.0).ok().flatten().unwrap();
+            assert!((peak.centre_px - c).abs() < 1e-3, "{c}: {}", peak.centre_px);
+            assert!((peak.width_px - 1.5).abs() < 1e-2, "{}", peak.width_px);
+        }
+    }
+
+    #[test]
+    fn two_lines_in_one_window_are_ambiguous_and_a_wide_one_too_wide() {
+        let s = ExtractSettings::default();
+        let mut p = profile(40, 10.0, 1.5, 200.0, 10.0);
+        for (x, y) in p.iter_mut().zip(profile(40, 28.0, 1.5, 150.0, 0.0)) {
+            *x += y;
+        }
+        assert!(matches!(find_peak(&p, &s, 255.0), Err(Drop::Ambiguous)));
+        let wide = profile(60, 30.0, 8.0, 200.0, 10.0);
+        assert!(matches!(find_peak(&wide, &s, 255.0), Err(Drop::TooWide)));
+        let dark = profile(40, 10.0, 1.5, 15.0, 10.0);
+        assert!(matches!(find_peak(&dark, &s, 255.0), Ok(None)));
+    }
+}
