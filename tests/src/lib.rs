@@ -264,7 +264,14 @@ fn ensure_built(dir: &std::path::Path) {
         cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
             .args(["build", "--quiet", "--bins"])
             .args(["-p", "reachd", "-p", "reach-sim", "-p", "reach-rec"])
-            .args(["-p", "reach-launcher", "-p", "reach-bridge", "-p", "reach-cam"]);
+            .args([
+                "-p",
+                "reach-launcher",
+                "-p",
+                "reach-bridge",
+                "-p",
+                "reach-cam",
+            ]);
         if dir.ends_with("release") {
             cmd.arg("--release");
         }

@@ -150,7 +150,11 @@ fn centre_of_gravity_meets_the_issue_target_and_degrades_with_noise() {
         );
         assert!(e.n > 10_000, "too few peaks to judge: {}", e.n);
         assert!(e.max.is_finite(), "a peak where no line was drawn");
-        assert!(e.found_fraction > 0.97, "{:.3} of the drawn line found", e.found_fraction);
+        assert!(
+            e.found_fraction > 0.97,
+            "{:.3} of the drawn line found",
+            e.found_fraction
+        );
         rms.push(e.rms);
     }
     // The workcell's default SNR (2 DN): the issue's target.
@@ -181,16 +185,26 @@ fn estimators_rank_as_the_note_measured() {
         );
     }
     // Whole pixels: uniform quantisation error, RMS 1/√12.
-    assert!((argmax.rms - 12f64.sqrt().recip()).abs() < 0.03, "{}", argmax.rms);
+    assert!(
+        (argmax.rms - 12f64.sqrt().recip()).abs() < 0.03,
+        "{}",
+        argmax.rms
+    );
     // Sub-pixel estimators beat whole pixels several times over, and rank
     // as the note measured them: centre of gravity, Gaussian, parabola.
     for e in [&cog, &gauss, &parabola] {
         assert!(e.rms < 0.2 * argmax.rms, "{e:?}");
     }
-    assert!(cog.rms < gauss.rms && gauss.rms < parabola.rms, "{cog:?} {gauss:?} {parabola:?}");
+    assert!(
+        cog.rms < gauss.rms && gauss.rms < parabola.rms,
+        "{cog:?} {gauss:?} {parabola:?}"
+    );
     // The parabola is biased on a Gaussian profile; the Gaussian fit is not.
     assert!(noiseless_gauss.rms < 0.01, "{noiseless_gauss:?}");
-    assert!(noiseless_parabola.rms > 2.0 * noiseless_gauss.rms, "{noiseless_parabola:?}");
+    assert!(
+        noiseless_parabola.rms > 2.0 * noiseless_gauss.rms,
+        "{noiseless_parabola:?}"
+    );
 }
 
 #[test]

@@ -11,7 +11,10 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::frame::{CAM_STATUS_SERVICE, CamStatus};
 use ipc_types::{SimTruth, StripeSample, service as leaf};
 use reach_ipc::ipc::{node, service};
-use reach_tests::{Child, Probe, converged_by_truth, scenario, start_workcell_daemon, start_workcell_sim, unique_namespace};
+use reach_tests::{
+    Child, Probe, converged_by_truth, scenario, start_workcell_daemon, start_workcell_sim,
+    unique_namespace,
+};
 use std::time::Duration;
 
 #[test]
@@ -78,7 +81,11 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
         matches!(sim.0.try_wait(), Ok(Some(_)))
     });
     let status = sim.wait_timeout(Duration::from_secs(10));
-    assert!(status.is_some_and(|s| s.success()), "reach-sim: {}", sim.stderr());
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "reach-sim: {}",
+        sim.stderr()
+    );
     let converged = converged_by_truth(&s, &truth);
     let last = truth.last().expect("truth");
     println!(
@@ -98,13 +105,24 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
     );
     let c = last_status.expect("reach-cam statuses").counters;
     println!("reach-cam: {c:?}");
-    assert!(converged.is_some(), "the run from images did not converge by the truth: final τ {}", last.tau);
-    assert!(errors.len() > 10_000, "too few points matched: {}", errors.len());
+    assert!(
+        converged.is_some(),
+        "the run from images did not converge by the truth: final τ {}",
+        last.tau
+    );
+    assert!(
+        errors.len() > 10_000,
+        "too few points matched: {}",
+        errors.len()
+    );
     // From τ0 = 3 (a dim, far line) to the goal: within the accuracy the
     // in-process measurement shows at 2 DN, with room for the far start.
     assert!(at(0.95) < 0.15, "p95 {}", at(0.95));
     assert!(c.samples_published >= c.frames * 9 / 10, "{c:?}");
-    assert_eq!(c.loop_heap_allocations, 0, "reach-cam's loop reached the heap: {c:?}");
+    assert_eq!(
+        c.loop_heap_allocations, 0,
+        "reach-cam's loop reached the heap: {c:?}"
+    );
     assert!(
         c.loop_pool_allocations >= c.samples_published,
         "the allocator does not see the loop thread: {c:?}"

@@ -11,7 +11,9 @@ use iceoryx2::prelude::*;
 use ipc_types::frame::{CAM_STATUS_SERVICE, CamStatus, FRAME_READY_SERVICE, Frame, PIXEL_MONO16};
 use ipc_types::{Header, StripeSample, service as leaf};
 use nalgebra::{UnitQuaternion, Vector3};
-use reach_ipc::ipc::{event_service, frame_service, loan_zeroed_frame, monotonic_ns, node, service};
+use reach_ipc::ipc::{
+    event_service, frame_service, loan_zeroed_frame, monotonic_ns, node, service,
+};
 use reach_sim::Simulator;
 use reach_sim::camera::FrameRenderer;
 use reach_tests::{Child, scenario, temp_path, unique_namespace};
@@ -40,7 +42,11 @@ impl Camera {
         Self {
             sim: Simulator::new(s.clone()).unwrap(),
             renderer: FrameRenderer::new(&s, 3).unwrap(),
-            frames: frame_service(&node, ns).unwrap().publisher_builder().create().unwrap(),
+            frames: frame_service(&node, ns)
+                .unwrap()
+                .publisher_builder()
+                .create()
+                .unwrap(),
             ready: event_service(&node, ns, FRAME_READY_SERVICE)
                 .unwrap()
                 .notifier_builder()
@@ -128,7 +134,10 @@ fn bad_frames_are_rejected_each_under_its_own_cause() {
     assert_eq!(samples.len(), 1);
     let sample = &samples[0];
     assert_eq!(sample.header.seq, 1);
-    assert_eq!(sample.header.stamp_ns, camera.mid_ns, "stamped at mid-exposure");
+    assert_eq!(
+        sample.header.stamp_ns, camera.mid_ns,
+        "stamped at mid-exposure"
+    );
     assert_eq!(sample.header.sim_time_ns, 1_000_000);
     assert_eq!(sample.sheet_count, 2);
     // The points lie where the renderer drew the lines (goal view, 2 DN noise).
@@ -140,7 +149,11 @@ fn bad_frames_are_rejected_each_under_its_own_cause() {
         let mut errors: Vec<f64> = points
             .iter()
             .map(|p| {
-                let (scan, along) = if truth.scans_rows == 1 { (p.v, p.u) } else { (p.u, p.v) };
+                let (scan, along) = if truth.scans_rows == 1 {
+                    (p.v, p.u)
+                } else {
+                    (p.u, p.v)
+                };
                 f64::from((along - truth.centre_px[scan as usize]).abs())
             })
             .collect();
@@ -179,33 +192,52 @@ fn bad_frames_are_rejected_each_under_its_own_cause() {
         4
     );
     let samples = camera.stripes();
-    assert_eq!(samples.iter().map(|s| s.header.seq).collect::<Vec<_>>(), [7]);
+    assert_eq!(
+        samples.iter().map(|s| s.header.seq).collect::<Vec<_>>(),
+        [7]
+    );
     assert!(cam.terminate_cleanly(), "{}", cam.stderr());
 }
 
 #[test]
 fn every_bad_config_key_exits_2_naming_it() {
     for (text, key) in [
-        ("[extraction]\nthreshold_dn = 0.0\n", "extraction.threshold_dn"),
-        ("[extraction]\nestimator = \"best\"\n", "extraction.estimator"),
+        (
+            "[extraction]\nthreshold_dn = 0.0\n",
+            "extraction.threshold_dn",
+        ),
+        (
+            "[extraction]\nestimator = \"best\"\n",
+            "extraction.estimator",
+        ),
         ("[extraction]\nwindow = 3\n", "extraction.window"),
         ("[camera]\npixel_format = \"rgb8\"\n", "camera.pixel_format"),
         ("[camera]\nwidth = 4096\n", "camera.width"),
         ("[camera.roi]\nx = 700\n", "camera.roi.x"),
         ("source = \"usb:0\"\n", "source"),
-        ("[[sheets]]\nid = 0\nscan = \"diagonal\"\n", "sheets[0].scan"),
-        ("[[sheets]]\nid = 0\nscan = \"rows\"\n[[sheets]]\nid = 0\nscan = \"columns\"\n", "sheets[1].id"),
+        (
+            "[[sheets]]\nid = 0\nscan = \"diagonal\"\n",
+            "sheets[0].scan",
+        ),
+        (
+            "[[sheets]]\nid = 0\nscan = \"rows\"\n[[sheets]]\nid = 0\nscan = \"columns\"\n",
+            "sheets[1].id",
+        ),
     ] {
         let path = temp_path("cam-bad", "toml");
         std::fs::write(&path, text).unwrap();
         let mut cam = Child::start("reach-cam", &["--config", path.to_str().unwrap()], &[]);
-        let status = cam.wait_timeout(Duration::from_secs(30)).expect("reach-cam exits");
+        let status = cam
+            .wait_timeout(Duration::from_secs(30))
+            .expect("reach-cam exits");
         let err = cam.stderr();
         assert_eq!(status.code(), Some(2), "{key}: {err}");
         assert!(err.contains(key), "{key} not named: {err}");
         let _ = std::fs::remove_file(path);
     }
     let mut cam = Child::start("reach-cam", &["--source", "gige-name"], &[]);
-    let status = cam.wait_timeout(Duration::from_secs(30)).expect("reach-cam exits");
+    let status = cam
+        .wait_timeout(Duration::from_secs(30))
+        .expect("reach-cam exits");
     assert_eq!(status.code(), Some(2), "{}", cam.stderr());
 }

@@ -28,10 +28,17 @@ fn systemd_units_pass_systemd_analyze_verify() {
         "reach-sim.service",
         "reach-rec.service",
         "reach-bridge.service",
+        "reach-cam.service",
         "reach.target",
     ] {
         let mut text = std::fs::read_to_string(src.join(name)).unwrap();
-        for bin in ["reachd", "reach-sim", "reach-rec", "reach-bridge"] {
+        for bin in [
+            "reachd",
+            "reach-sim",
+            "reach-rec",
+            "reach-bridge",
+            "reach-cam",
+        ] {
             text = text.replace(
                 &format!("/usr/local/bin/{bin} "),
                 &format!("{} ", binary(bin).display()),
@@ -85,6 +92,10 @@ fn systemd_units_pass_systemd_analyze_verify() {
         ("reach-sim.service", &["Type=notify", "RemoveIPC=no"][..]),
         (
             "reach-bridge.service",
+            &["Type=notify", "RemoveIPC=no", "WatchdogSec="][..],
+        ),
+        (
+            "reach-cam.service",
             &["Type=notify", "RemoveIPC=no", "WatchdogSec="][..],
         ),
     ] {

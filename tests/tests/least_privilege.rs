@@ -35,6 +35,7 @@ fn every_unit_exposes_little() {
         ("reach-sim", 2.5),
         ("reach-rec", 3.0),
         ("reach-bridge", 2.5),
+        ("reach-cam", 2.5),
     ] {
         let out = Command::new("systemd-analyze")
             .args(["security", "--offline=true"])

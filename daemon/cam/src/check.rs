@@ -73,7 +73,8 @@ pub fn header(
     {
         return Err(FrameRejection::Format);
     }
-    if info.width != expected.width || info.height != expected.height || info.data_bytes().is_none() {
+    if info.width != expected.width || info.height != expected.height || info.data_bytes().is_none()
+    {
         return Err(FrameRejection::Size);
     }
     if last_frame_id.is_some_and(|last| info.frame_id <= last) {
@@ -84,7 +85,8 @@ pub fn header(
 
 /// Judges a searched frame by its peaks.
 pub fn peaks(counts: &PeakCounts, settings: &ExtractSettings) -> Result<(), FrameRejection> {
-    if f64::from(counts.saturated) > settings.max_saturated_fraction * f64::from(counts.found.max(1))
+    if f64::from(counts.saturated)
+        > settings.max_saturated_fraction * f64::from(counts.found.max(1))
     {
         return Err(FrameRejection::Saturated);
     }

@@ -174,7 +174,12 @@ impl CamConfig {
                 ));
             }
         }
-        count_in_range("camera.width", c.width as usize, 2, FRAME_MAX_WIDTH as usize)?;
+        count_in_range(
+            "camera.width",
+            c.width as usize,
+            2,
+            FRAME_MAX_WIDTH as usize,
+        )?;
         count_in_range(
             "camera.height",
             c.height as usize,
@@ -204,7 +209,12 @@ impl CamConfig {
         count_in_range("extraction.half_width_px", e.half_width_px as usize, 1, 64)?;
         in_range_open_low("extraction.max_width_px", e.max_width_px, 0.0, 100.0)?;
         in_range("extraction.ambiguity_ratio", e.ambiguity_ratio, 0.0, 1.0)?;
-        in_range("extraction.crossing_mask_px", e.crossing_mask_px, 0.0, 200.0)?;
+        in_range(
+            "extraction.crossing_mask_px",
+            e.crossing_mask_px,
+            0.0,
+            200.0,
+        )?;
         count_in_range("extraction.min_points", e.min_points as usize, 1, 4096)?;
         in_range(
             "extraction.max_saturated_fraction",
@@ -254,11 +264,17 @@ mod tests {
     #[test]
     fn a_bad_key_is_named() {
         let key = |t: &str| CamConfig::from_toml(t).unwrap_err().key;
-        assert_eq!(key("[extraction]\nthreshold_dn = -1.0\n"), "extraction.threshold_dn");
+        assert_eq!(
+            key("[extraction]\nthreshold_dn = -1.0\n"),
+            "extraction.threshold_dn"
+        );
         assert_eq!(key("[camera]\nbit_depth = 12\n"), "camera.bit_depth");
         assert_eq!(key("source = \"usb\"\n"), "source");
         assert_eq!(key("[camera.roi]\nx = 900\n"), "camera.roi.x");
-        assert_eq!(key("[extraction]\nestimator = \"best\"\n"), "extraction.estimator");
+        assert_eq!(
+            key("[extraction]\nestimator = \"best\"\n"),
+            "extraction.estimator"
+        );
         assert_eq!(key("[extraction]\nwindwo_px = 3\n"), "extraction.windwo_px");
     }
 }

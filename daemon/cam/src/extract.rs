@@ -107,7 +107,13 @@ impl<'a> Image<'a> {
     /// A view of `data` (row-major, `stride` bytes a row; `wide`: 16-bit
     /// little-endian pixels); `None` when `data` is too short.
     #[must_use]
-    pub fn new(data: &'a [u8], width: usize, height: usize, stride: usize, wide: bool) -> Option<Self> {
+    pub fn new(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        wide: bool,
+    ) -> Option<Self> {
         let row = width * if wide { 2 } else { 1 };
         (stride >= row && height > 0 && data.len() >= stride * (height - 1) + row).then_some(Self {
             data,

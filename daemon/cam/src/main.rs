@@ -18,11 +18,15 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::frame::{CamStatus, FRAME_READY_SERVICE, Frame};
-use ipc_types::{Header, MAX_SHEETS, POINT_WIDTH_UNIT_PX, StripePoint, StripeSample, service as leaf};
+use ipc_types::{
+    Header, MAX_SHEETS, POINT_WIDTH_UNIT_PX, StripePoint, StripeSample, service as leaf,
+};
 use reach_cam::check::{self, Expected};
 use reach_cam::config::{CamConfig, Source};
 use reach_cam::extract::{Extractor, Image, Region, Scan};
-use reach_ipc::ipc::{event_service, frame_service, monotonic_ns, node, service, thread_cpu_ns, wait_for_event};
+use reach_ipc::ipc::{
+    event_service, frame_service, monotonic_ns, node, service, thread_cpu_ns, wait_for_event,
+};
 use reach_rt::pool_alloc;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -38,7 +42,11 @@ static ALLOCATOR: pool_alloc::LoopAllocator = pool_alloc::LoopAllocator;
 const WAKE_BOUND: Duration = Duration::from_millis(50);
 
 #[derive(Debug, Parser)]
-#[command(name = "reach-cam", version, about = "reach's camera: frames in, sub-pixel stripe profiles out")]
+#[command(
+    name = "reach-cam",
+    version,
+    about = "reach's camera: frames in, sub-pixel stripe profiles out"
+)]
 struct Args {
     /// `shm`, `gige:ADDRESS` or `gige-name:NAME` (overrides the config's `source`).
     #[arg(long)]
@@ -129,8 +137,16 @@ fn spawn_watchdog(heartbeat: Arc<AtomicU64>) {
 /// The search region of a config, frame pixels.
 fn region(config: &CamConfig) -> Region {
     let c = &config.camera;
-    let w = if c.roi.width == 0 { c.width - c.roi.x } else { c.roi.width };
-    let h = if c.roi.height == 0 { c.height - c.roi.y } else { c.roi.height };
+    let w = if c.roi.width == 0 {
+        c.width - c.roi.x
+    } else {
+        c.roi.width
+    };
+    let h = if c.roi.height == 0 {
+        c.height - c.roi.y
+    } else {
+        c.roi.height
+    };
     Region {
         x0: c.roi.x as usize,
         x1: (c.roi.x + w) as usize,
@@ -140,9 +156,19 @@ fn region(config: &CamConfig) -> Region {
 }
 
 /// Writes the extracted profiles into a zeroed stripe sample.
-fn fill_sample(out: &mut StripeSample, frame: &Frame, extractor: &Extractor, config: &CamConfig, full: f32) {
+fn fill_sample(
+    out: &mut StripeSample,
+    frame: &Frame,
+    extractor: &Extractor,
+    config: &CamConfig,
+    full: f32,
+) {
     let info = &frame.info;
-    out.header = Header::new(info.frame_id, info.exposure_mid_ns(), info.header.sim_time_ns);
+    out.header = Header::new(
+        info.frame_id,
+        info.exposure_mid_ns(),
+        info.header.sim_time_ns,
+    );
     out.sheet_count = config.sheets.len() as u32;
     let (ox, oy) = (info.offset_x as f32, info.offset_y as f32);
     for (s, sheet) in config.sheets.iter().enumerate().take(MAX_SHEETS) {
@@ -159,7 +185,9 @@ fn fill_sample(out: &mut StripeSample, frame: &Frame, extractor: &Extractor, con
                 u: u + ox,
                 v: v + oy,
                 intensity: (p.intensity_dn / full).clamp(1e-6, 1.0),
-                flags: (p.width_px / POINT_WIDTH_UNIT_PX).round().clamp(0.0, 65_535.0) as u32,
+                flags: (p.width_px / POINT_WIDTH_UNIT_PX)
+                    .round()
+                    .clamp(0.0, 65_535.0) as u32,
             };
         }
     }
@@ -184,7 +212,9 @@ fn run(args: &Args, config: &CamConfig) -> anyhow::Result<()> {
     let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
         .publisher_builder()
         .create()
-        .context("stripe publisher (is reach-sim running with --camera peaks on this namespace?)")?;
+        .context(
+            "stripe publisher (is reach-sim running with --camera peaks on this namespace?)",
+        )?;
     let sample_ready = event_service(&node, &namespace, leaf::SAMPLE_READY)?
         .notifier_builder()
         .create()
@@ -217,7 +247,10 @@ fn run(args: &Args, config: &CamConfig) -> anyhow::Result<()> {
 
     let mut state = LoopState::default();
     pool_alloc::register_loop_thread();
-    let (heap0, pool0) = (pool_alloc::heap_allocations_in_loop(), pool_alloc::pool_allocations());
+    let (heap0, pool0) = (
+        pool_alloc::heap_allocations_in_loop(),
+        pool_alloc::pool_allocations(),
+    );
     while !stop.load(Ordering::Acquire) {
         heartbeat.fetch_add(1, Ordering::Relaxed);
         let _ = wait_for_event(&frame_ready, WAKE_BOUND);
@@ -262,7 +295,10 @@ fn run(args: &Args, config: &CamConfig) -> anyhow::Result<()> {
                     }
                 }
                 Err(why) => {
-                    if matches!(why, check::FrameRejection::Saturated | check::FrameRejection::Empty) {
+                    if matches!(
+                        why,
+                        check::FrameRejection::Saturated | check::FrameRejection::Empty
+                    ) {
                         state.last_frame_id = Some(f.info.frame_id);
                         // The tracks are no longer trustworthy: search whole.
                         extractor.reset();

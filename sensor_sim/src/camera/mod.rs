@@ -148,7 +148,12 @@ pub fn validate(laser: &LaserImage, sensor: &SensorConfig) -> Result<(), ConfigE
     }
     let full = sensor.full_scale();
     in_range("camera.sensor.ambient_dn", sensor.ambient_dn, 0.0, full)?;
-    in_range("camera.sensor.read_noise_dn", sensor.read_noise_dn, 0.0, full)?;
+    in_range(
+        "camera.sensor.read_noise_dn",
+        sensor.read_noise_dn,
+        0.0,
+        full,
+    )?;
     in_range(
         "camera.sensor.electrons_per_dn",
         sensor.electrons_per_dn,

@@ -24,7 +24,8 @@ fn erf(x: f64) -> f64 {
     let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
     let poly = t
         * (0.254_829_592
-            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
     let y = 1.0 - poly * (-x * x).exp();
     if x < 0.0 { -y } else { y }
 }
@@ -101,9 +102,7 @@ impl FrameRenderer {
         if width > FRAME_MAX_WIDTH || height > FRAME_MAX_HEIGHT {
             return Err(ConfigError::new(
                 "camera.image_size",
-                format!(
-                    "camera frames hold at most {FRAME_MAX_WIDTH} × {FRAME_MAX_HEIGHT} pixels"
-                ),
+                format!("camera frames hold at most {FRAME_MAX_WIDTH} × {FRAME_MAX_HEIGHT} pixels"),
             ));
         }
         Ok(Self {
@@ -137,7 +136,11 @@ impl FrameRenderer {
     }
 
     /// Sets the sensor's noise and the line's width and peak (for sweeps).
-    pub fn set_imaging(&mut self, laser: LaserImage, sensor: SensorConfig) -> Result<(), ConfigError> {
+    pub fn set_imaging(
+        &mut self,
+        laser: LaserImage,
+        sensor: SensorConfig,
+    ) -> Result<(), ConfigError> {
         validate(&laser, &sensor)?;
         self.laser = laser;
         self.sensor = sensor;
@@ -276,7 +279,8 @@ impl FrameRenderer {
         let ambient = self.sensor.ambient_dn as f32;
         let read = self.sensor.read_noise_dn as f32;
         let speckle = self.laser.speckle_contrast as f32;
-        let shot = (self.sensor.electrons_per_dn > 0.0).then(|| 1.0 / self.sensor.electrons_per_dn as f32);
+        let shot =
+            (self.sensor.electrons_per_dn > 0.0).then(|| 1.0 / self.sensor.electrons_per_dn as f32);
         let wide = self.bytes_per_pixel() == 2;
         let (rng, normals) = (&mut self.rng, &mut self.normals);
         for (idx, &laser) in self.signal.iter().enumerate() {
