@@ -27,6 +27,8 @@ pub const FRAME_MAX_BYTES: usize = FRAME_MAX_WIDTH as usize * FRAME_MAX_HEIGHT a
 pub const FRAME_SERVICE: &str = "frame";
 /// Leaf of the event notified after each frame: `{ns}/frame_ready`.
 pub const FRAME_READY_SERVICE: &str = "frame_ready";
+/// Leaf of the renderer's truth about each frame: `{ns}/frame_truth`.
+pub const FRAME_TRUTH_SERVICE: &str = "frame_truth";
 /// Leaf of reach-cam's status: `{ns}/cam_status`.
 pub const CAM_STATUS_SERVICE: &str = "cam_status";
 
@@ -49,7 +51,7 @@ pub const fn bytes_per_pixel(pixel_format: u32) -> Option<u32> {
 /// What a frame is: size, format, exposure.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.FrameInfo.v7")]
+#[type_name("reach.FrameInfo.v6")]
 pub struct FrameInfo {
     /// seq per frame; stamp when published; sim (or sensor) time at
     /// mid-exposure.
@@ -103,7 +105,7 @@ impl FrameInfo {
 /// One camera frame: header, then the pixels.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Frame.v7")]
+#[type_name("reach.Frame.v6")]
 pub struct Frame {
     /// Size, format, exposure.
     pub info: FrameInfo,
@@ -135,7 +137,7 @@ impl Frame {
 /// reach-cam's counters, monotonic over its life (`{ns}/cam_status`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamCounters.v7")]
+#[type_name("reach.CamCounters.v6")]
 pub struct CamCounters {
     /// Frames received.
     pub frames: u64,
@@ -172,7 +174,7 @@ pub struct CamCounters {
 /// reach-cam's status after each frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamStatus.v7")]
+#[type_name("reach.CamStatus.v6")]
 pub struct CamStatus {
     /// seq per status; stamp when published; sim time of the frame.
     pub header: Header,
@@ -189,11 +191,10 @@ pub struct CamStatus {
 }
 
 /// Where the camera renderer drew one sheet's line: the sub-pixel centre on
-/// every scan line (column or row), as `SimTruth` carries it for measuring
-/// an extraction against.
+/// every scan line (column or row), for measuring an extraction against.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.LineTruth.v7")]
+#[type_name("reach.LineTruth.v6")]
 pub struct LineTruth {
     /// 1: scan lines are rows (the line runs vertically; `centre_px[v]` is
     /// a column); 0: columns (`centre_px[u]` is a row).
@@ -221,4 +222,28 @@ impl Default for LineTruth {
     fn default() -> Self {
         Self::NONE
     }
+}
+
+/// The emulator's truth about one camera frame (`{ns}/frame_truth`, beside
+/// `{ns}/truth` with the same seq): where each sheet's line was drawn, the
+/// centres an extraction should find. Its own service rather than fields of
+/// `SimTruth`: at 16 KiB it would multiply the size of every per-tick truth
+/// that runs, tests and the demo keep (peaks mode has no frames).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("reach.FrameTruth.v6")]
+pub struct FrameTruth {
+    /// seq = the frame's seq (and frame id) and its `SimTruth`'s; stamp and
+    /// sim time as the frame's.
+    pub header: Header,
+    /// Per sheet, in the scenario's order.
+    pub lines: [LineTruth; crate::MAX_SHEETS],
+}
+
+impl FrameTruth {
+    /// No lines.
+    pub const NONE: Self = Self {
+        header: Header::new(0, 0, 0),
+        lines: [LineTruth::NONE; crate::MAX_SHEETS],
+    };
 }

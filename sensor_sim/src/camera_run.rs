@@ -1,7 +1,8 @@
 //! `reach-sim --camera shm`: the emulator as a camera. Each frame the robot
 //! state is published, the frame is rendered (`reach_sim::camera`) straight
 //! into a loaned `{ns}/frame` payload and sent (zero-copy), `{ns}/frame_ready`
-//! is notified, and `{ns}/truth` carries where the lines were drawn. The
+//! is notified, `{ns}/truth` follows, and `{ns}/frame_truth` carries where
+//! the lines were drawn (same seq). The
 //! stripe is reach-cam's to publish, so this mode opens no `{ns}/stripe`
 //! publisher. Realtime (`--realtime`, frames at `--rate`, default
 //! [`DEFAULT_FRAME_RATE_HZ`]) or lockstep (one frame per control period;
@@ -16,7 +17,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use ipc_types::frame::Frame;
+use ipc_types::frame::{FRAME_TRUTH_SERVICE, Frame, FrameTruth};
 use ipc_types::{Header, RobotState, SimTruth, TwistCommand, service as leaf};
 use reach_ipc::ipc::{
     event_service, frame_service, loan_zeroed_frame, monotonic_ns, node, service, wait_for_event,
@@ -80,6 +81,7 @@ pub fn main(args: &Args, sim: Simulator) -> ExitCode {
 struct Ports {
     robot: Publisher<ipc::Service, RobotState, ()>,
     truth: Publisher<ipc::Service, SimTruth, ()>,
+    frame_truth: Publisher<ipc::Service, FrameTruth, ()>,
     frame: Publisher<ipc::Service, Frame, ()>,
     frame_ready: Notifier<ipc::Service>,
     commands: Subscriber<ipc::Service, TwistCommand, ()>,
@@ -99,6 +101,10 @@ impl Ports {
                 .publisher_builder()
                 .create()
                 .context("truth publisher")?,
+            frame_truth: service::<FrameTruth>(&node, namespace, FRAME_TRUTH_SERVICE)?
+                .publisher_builder()
+                .create()
+                .context("frame_truth publisher")?,
             frame: frame_service(&node, namespace)?
                 .publisher_builder()
                 .max_loaned_samples(1)
@@ -149,10 +155,14 @@ impl Ports {
         let _ = self.frame_ready.notify();
 
         let mut truth = self.truth.loan().context("loan truth")?;
-        let t = truth.payload_mut();
-        sim.truth(end, t);
-        t.lines = *renderer.lines();
+        sim.truth(end, truth.payload_mut());
         truth.send().context("send truth")?;
+        let lines = self.frame_truth.loan_uninit().context("loan frame truth")?;
+        let lines = lines.write_payload(FrameTruth {
+            header: Header::new(seq, end, sim.time_ns()),
+            lines: *renderer.lines(),
+        });
+        lines.send().context("send frame truth")?;
         Ok(seq)
     }
 

@@ -263,7 +263,6 @@ impl Simulator {
             face_id: 0,
             features: [0.0; ipc_types::MAX_FEATURES],
             features_goal: [0.0; ipc_types::MAX_FEATURES],
-            lines: [ipc_types::frame::LineTruth::NONE; ipc_types::MAX_SHEETS],
         };
         for (i, (f, g)) in features.iter().zip(&self.goal_features).enumerate() {
             out.features[2 * i] = f[0];

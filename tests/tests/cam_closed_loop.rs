@@ -2,13 +2,13 @@
 //! on `{ns}/frame`, `reach-cam --source shm` extracts the profiles onto
 //! `{ns}/stripe`, the unchanged reachd servoes on them, reach-sim moves the
 //! robot. Judged by the emulator's truth: the run converges, the published
-//! points lie on the lines the renderer drew (truth `lines`, matched by
-//! seq = frame id), and reach-cam's loop thread never reached the heap while
+//! points lie on the lines the renderer drew (`{ns}/frame_truth`, matched
+//! by seq = frame id), and reach-cam's loop thread never reached the heap while
 //! its allocator saw that thread's loans (the proof reachd's shipped loop
 //! gives, `shipped_loop.rs`). Every process is started on READY=1.
 
 use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::frame::{CAM_STATUS_SERVICE, CamStatus};
+use ipc_types::frame::{CAM_STATUS_SERVICE, CamStatus, FRAME_TRUTH_SERVICE, FrameTruth};
 use ipc_types::{SimTruth, StripeSample, service as leaf};
 use reach_ipc::ipc::{node, service};
 use reach_tests::{
@@ -29,6 +29,13 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
         .buffer_size(128)
         .create()
         .unwrap();
+    let frame_truth = service::<FrameTruth>(&listener, &ns, FRAME_TRUTH_SERVICE)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(128)
+        .create()
+        .unwrap();
+    let mut lines: std::collections::VecDeque<FrameTruth> = std::collections::VecDeque::new();
     let cam_status = service::<CamStatus>(&listener, &ns, CAM_STATUS_SERVICE)
         .unwrap()
         .subscriber_builder()
@@ -48,8 +55,16 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
     let mut pending: Vec<(u64, Vec<(usize, f32, f32)>)> = Vec::new();
     let mut last_status = None;
     let mut samples = 0u64;
-    let (truth, _, _) = probe.collect(Duration::from_secs(120), |truth: &[SimTruth], _, _| {
+    let (truth, _, _) = probe.collect(Duration::from_secs(120), |_: &[SimTruth], _, _| {
         let _ = stripes.update_connections();
+        let _ = frame_truth.update_connections();
+        while let Ok(Some(x)) = frame_truth.receive() {
+            lines.push_back(*x);
+            // The last second of frames is plenty to match the samples with.
+            if lines.len() > 100 {
+                lines.pop_front();
+            }
+        }
         let _ = cam_status.update_connections();
         while let Ok(Some(x)) = stripes.receive() {
             samples += 1;
@@ -68,11 +83,12 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
             last_status = Some(*x);
         }
         pending.retain(|(seq, points)| {
-            let Ok(k) = truth.binary_search_by_key(seq, |t| t.header.seq) else {
-                return true;
+            let Some(drawn) = lines.iter().find(|t| t.header.seq == *seq) else {
+                // Not yet received; or lost: dropped once older than the window.
+                return lines.front().is_none_or(|t| t.header.seq < *seq);
             };
             for &(sheet, u, v) in points {
-                let line = &truth[k].lines[sheet];
+                let line = &drawn.lines[sheet];
                 let (scan, along) = if line.scans_rows == 1 { (v, u) } else { (u, v) };
                 errors.push(f64::from((along - line.centre_px[scan as usize]).abs()));
             }

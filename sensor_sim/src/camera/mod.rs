@@ -21,7 +21,7 @@
 //!
 //! What an extraction should find, the sub-pixel centre of each sheet's
 //! cross-section on each scan line, is kept in [`LineTruth`] and published
-//! with the frame's `SimTruth`.
+//! on `{ns}/frame_truth` with the frame's seq.
 
 mod render;
 

@@ -94,6 +94,8 @@ pub struct FrameRenderer {
 impl FrameRenderer {
     /// A renderer for `scenario`'s camera (its `[camera.laser]` and
     /// `[camera.sensor]`, else their defaults), noise seeded by `seed`.
+    // The truth table (16 KiB) is built once, straight into its box.
+    #[allow(clippy::large_stack_arrays)]
     pub fn new(scenario: &Scenario, seed: u64) -> Result<Self, ConfigError> {
         let laser = scenario.camera.laser.clone().unwrap_or_default();
         let sensor = scenario.camera.sensor.clone().unwrap_or_default();
