@@ -239,11 +239,3 @@ pub struct FrameTruth {
     /// Per sheet, in the scenario's order.
     pub lines: [LineTruth; crate::MAX_SHEETS],
 }
-
-impl FrameTruth {
-    /// No lines.
-    pub const NONE: Self = Self {
-        header: Header::new(0, 0, 0),
-        lines: [LineTruth::NONE; crate::MAX_SHEETS],
-    };
-}

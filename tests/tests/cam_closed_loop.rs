@@ -17,6 +17,9 @@ use reach_tests::{
 };
 use std::time::Duration;
 
+/// A sample's seq and its points (sheet, u, v), waiting for its frame's truth.
+type Pending = (u64, Vec<(usize, f32, f32)>);
+
 #[test]
 fn the_workcell_converges_on_frames_through_reach_cam() {
     let ns = unique_namespace("camloop");
@@ -52,7 +55,7 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
     let mut sim = start_workcell_sim(&ns, "15", &["--camera", "shm", "--rate", "100"]);
 
     let mut errors = Vec::new();
-    let mut pending: Vec<(u64, Vec<(usize, f32, f32)>)> = Vec::new();
+    let mut pending: Vec<Pending> = Vec::new();
     let mut last_status = None;
     let mut samples = 0u64;
     let (truth, _, _) = probe.collect(Duration::from_secs(120), |_: &[SimTruth], _, _| {
@@ -69,7 +72,7 @@ fn the_workcell_converges_on_frames_through_reach_cam() {
         while let Ok(Some(x)) = stripes.receive() {
             samples += 1;
             // Every fifth sample's points, to match with the truth of its frame.
-            if samples % 5 == 0 {
+            if samples.is_multiple_of(5) {
                 let mut points = Vec::new();
                 for (sheet, profile) in x.sheets.iter().enumerate().take(x.sheet_count as usize) {
                     for p in profile.points().unwrap_or(&[]) {
