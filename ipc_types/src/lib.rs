@@ -13,6 +13,8 @@
 // and iceoryx2's contract for it is met by construction (repr(C), no pointers).
 #![allow(unsafe_code)]
 
+pub mod frame;
+
 use iceoryx2_bb_derive_macros::ZeroCopySend;
 // The derive macro names the trait by its bare identifier.
 #[allow(unused_imports)]
@@ -24,6 +26,9 @@ pub const LAYOUT_VERSION: u32 = 6;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
+
+/// Unit of the width in [`StripePoint::flags`], pixels.
+pub const POINT_WIDTH_UNIT_PX: f32 = 1.0 / 256.0;
 
 /// Light sheets one sample can carry (a cross-hair head has two).
 pub const MAX_SHEETS: usize = 2;
@@ -147,7 +152,9 @@ pub struct StripePoint {
     pub v: f32,
     /// Peak intensity, 0..1; 0 marks a row without a valid peak.
     pub intensity: f32,
-    /// Reserved for sensor flags, zero.
+    /// Sensor flags: reach-cam puts the line's width (its Gaussian σ
+    /// across the scan line) here in units of [`POINT_WIDTH_UNIT_PX`];
+    /// reach-sim's peaks leave it zero. reachd does not read it.
     pub flags: u32,
 }
 
@@ -726,6 +733,12 @@ mod tests {
                 ControlRequest::type_name(),
                 ControlResponse::type_name(),
                 ControlRecord::type_name(),
+                frame::Frame::type_name(),
+                frame::FrameInfo::type_name(),
+                frame::CamStatus::type_name(),
+                frame::CamCounters::type_name(),
+                frame::LineTruth::type_name(),
+                frame::FrameTruth::type_name(),
             ]
         };
         for name in names {

@@ -5,6 +5,7 @@
 //! The binary publishes what `Simulator` produces over iceoryx2; the
 //! in-process closed-loop tests and the benchmarks drive it directly.
 
+pub mod camera;
 pub mod head;
 pub mod metrics;
 pub mod rng;
