@@ -8,7 +8,7 @@
 //! runtime failure.
 //!
 //! The loop runs on the main thread, registered with the loop allocator
-//! (reach-rt's `pool_alloc`, the allocator reachd's proof uses): every
+//! (reach-alloc, the allocator reachd's proof uses): every
 //! allocation it makes after start-up is counted, and the counts travel in
 //! each status. No logging in the loop (formatting allocates): the summary
 //! is logged at exit. WATCHDOG=1 comes from a helper thread while the loop's
@@ -21,13 +21,13 @@ use ipc_types::frame::{CamStatus, FRAME_READY_SERVICE, Frame};
 use ipc_types::{
     Header, MAX_SHEETS, POINT_WIDTH_UNIT_PX, StripePoint, StripeSample, service as leaf,
 };
+use reach_alloc as pool_alloc;
 use reach_cam::check::{self, Expected};
 use reach_cam::config::{CamConfig, Source};
 use reach_cam::extract::{Extractor, Image, Region, Scan};
 use reach_ipc::ipc::{
     event_service, frame_service, monotonic_ns, node, service, thread_cpu_ns, wait_for_event,
 };
-use reach_rt::pool_alloc;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
