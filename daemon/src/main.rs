@@ -21,12 +21,9 @@ static ALLOCATOR: reach_rt::pool_alloc::LoopAllocator = reach_rt::pool_alloc::Lo
 /// Exit code when another controller already runs on the namespace.
 const EXIT_NAMESPACE_IN_USE: u8 = 4;
 
+/// Reach's fixed-rate visual-servoing daemon.
 #[derive(Debug, Parser)]
-#[command(
-    name = "reachd",
-    version,
-    about = "reach's fixed-rate visual-servoing daemon"
-)]
+#[command(name = "reachd", version)]
 struct Args {
     /// Config file (else $REACH_CONFIG, else /etc/reach/reachd.toml, else built-in defaults).
     #[arg(long)]

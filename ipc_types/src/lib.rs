@@ -250,6 +250,15 @@ pub struct Twist {
     pub angular_rad_s: [f64; 3],
 }
 
+impl Twist {
+    /// (v, ω) as six numbers, linear first.
+    #[must_use]
+    pub const fn to_array(&self) -> [f64; 6] {
+        let (v, w) = (self.linear_m_s, self.angular_rad_s);
+        [v[0], v[1], v[2], w[0], w[1], w[2]]
+    }
+}
+
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]

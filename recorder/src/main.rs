@@ -19,12 +19,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+/// Reach's MCAP recorder and replay.
 #[derive(Debug, Parser)]
-#[command(
-    name = "reach-rec",
-    version,
-    about = "reach's MCAP recorder and replay"
-)]
+#[command(name = "reach-rec", version)]
 struct Args {
     #[command(subcommand)]
     command: Option<Cmd>,

@@ -193,13 +193,7 @@ fn run(args: &Args, mut sim: Simulator, mut renderer: FrameRenderer) -> anyhow::
     let ports = Ports::open(&namespace)?;
     let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
     let real_period = Duration::from_secs_f64(1.0 / args.rate.unwrap_or(DEFAULT_FRAME_RATE_HZ));
-    let steps_per_frame = if args.realtime {
-        (args.time_scale * real_period.as_secs_f64() / (sim.period_ns() as f64 * 1e-9))
-            .max(1.0)
-            .round() as u64
-    } else {
-        1
-    };
+    let steps_per_frame = sim.steps_per_tick(args.realtime, args.time_scale, real_period);
     tracing::info!(
         scenario = %sim.scenario().name,
         namespace = %namespace,

@@ -13,6 +13,7 @@ pub mod robot;
 pub mod scenario;
 pub mod scene;
 
+use core::time::Duration;
 use ipc_types::{Header, MAX_POINTS, Pose, RobotState, SimTruth, StripePoint, StripeSample, Twist};
 use nalgebra::{UnitQuaternion, Vector3};
 use rng::Rng;
@@ -149,24 +150,48 @@ impl Simulator {
         &self.goal_features
     }
 
+    /// How many sim steps one wall-clock tick of `real_period` covers: in
+    /// realtime, `time_scale` times the period over the sim step (at least
+    /// one); in lockstep, one.
+    #[must_use]
+    pub fn steps_per_tick(&self, realtime: bool, time_scale: f64, real_period: Duration) -> u64 {
+        if realtime {
+            (time_scale * real_period.as_secs_f64() / (self.period_ns() as f64 * 1e-9))
+                .max(1.0)
+                .round() as u64
+        } else {
+            1
+        }
+    }
+
     /// Renders one sheet without noise at the current pose (for tests and checks).
     pub fn render_sheet_noise_free(&mut self, sheet: usize) -> Vec<Peak> {
         let mut out = Vec::new();
-        let mut rng = Rng::new(0);
+        self.render_sheet(sheet, false, &mut out);
+        out
+    }
+
+    /// The peaks of sheet `sheet` at the current pose into `out`, with the
+    /// scenario's noise (from the run's own generator) or none.
+    fn render_sheet(&mut self, sheet: usize, noisy: bool, out: &mut Vec<Peak>) {
+        let quiet = scene::NoiseConfig::default();
+        let mut still = Rng::new(0);
+        let (noise, rng) = if noisy {
+            (&self.scenario.noise, &mut self.rng)
+        } else {
+            (&quiet, &mut still)
+        };
+        let size = self.scenario.camera.image_size;
         self.renderer.render(
             &self.world.faces,
             (&self.robot.orientation, &self.robot.position),
             &self.world.intrinsics,
-            (
-                self.scenario.camera.image_size[0],
-                self.scenario.camera.image_size[1],
-            ),
+            (size[0], size[1]),
             &self.world.sheets[sheet],
-            &scene::NoiseConfig::default(),
-            &mut rng,
-            &mut out,
+            noise,
+            rng,
+            out,
         );
-        out
     }
 
     /// Renders the frame at the current pose into `out` (seq = tick + 1).
@@ -174,28 +199,18 @@ impl Simulator {
         out.header = Header::new(self.tick + 1, stamp_ns, self.time_ns());
         out.sheet_count = self.world.sheets.len() as u32;
         self.on_face = usize::MAX;
-        for (s, sheet) in self.world.sheets.iter().enumerate() {
-            self.renderer.render(
-                &self.world.faces,
-                (&self.robot.orientation, &self.robot.position),
-                &self.world.intrinsics,
-                (
-                    self.scenario.camera.image_size[0],
-                    self.scenario.camera.image_size[1],
-                ),
-                sheet,
-                &self.scenario.noise,
-                &mut self.rng,
-                &mut self.peaks,
-            );
+        // The peak buffer is lent out and back, never reallocated.
+        let mut peaks = core::mem::take(&mut self.peaks);
+        for s in 0..self.world.sheets.len() {
+            self.render_sheet(s, true, &mut peaks);
             self.on_face = self
                 .on_face
-                .min(self.peaks.iter().filter(|p| p.face == 0).count());
+                .min(peaks.iter().filter(|p| p.face == 0).count());
             let profile = &mut out.sheets[s];
             profile.sheet_id = s as u32;
-            let n = self.peaks.len().min(MAX_POINTS);
+            let n = peaks.len().min(MAX_POINTS);
             profile.point_count = n as u32;
-            for (dst, p) in profile.points.iter_mut().zip(&self.peaks[..n]) {
+            for (dst, p) in profile.points.iter_mut().zip(&peaks[..n]) {
                 *dst = StripePoint {
                     u: p.u as f32,
                     v: p.v as f32,
@@ -204,6 +219,7 @@ impl Simulator {
                 };
             }
         }
+        self.peaks = peaks;
     }
 
     /// Ground truth about the last frame [`Self::sample`] rendered: the
@@ -308,17 +324,7 @@ mod tests {
         let mut rng = Rng::new(99);
         let mut checked = 0;
         for trial in 0..40 {
-            let mut s = base.clone();
-            if trial % 2 == 1 {
-                s.sheets.truncate(1);
-            }
-            s.start.angle_rad = rng.range(0.0, 0.4);
-            s.start.axis = [
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-            ];
-            s.start.tau = rng.range(1.0, 3.0);
+            let s = base.with_random_start(&mut rng, trial % 2 == 1);
             let Ok(mut sim) = Simulator::new(s) else {
                 continue;
             };

@@ -29,12 +29,9 @@ enum CameraMode {
     Gige,
 }
 
+/// Reach's camera-laser head and robot emulator.
 #[derive(Debug, Parser)]
-#[command(
-    name = "reach-sim",
-    version,
-    about = "reach's camera-laser head and robot emulator"
-)]
+#[command(name = "reach-sim", version)]
 struct Args {
     /// `paper`, `workcell`, `random` (seeded workcell-like case) or a TOML file.
     #[arg(long, default_value = "workcell")]
@@ -218,13 +215,7 @@ fn run(args: &Args, mut sim: Simulator) -> anyhow::Result<ExitCode> {
     let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
     let real_period =
         Duration::from_secs_f64(1.0 / args.rate.unwrap_or(sim.scenario().control.rate_hz));
-    let sim_steps_per_tick = if args.realtime {
-        (args.time_scale * real_period.as_secs_f64() / (sim.period_ns() as f64 * 1e-9))
-            .max(1.0)
-            .round() as u64
-    } else {
-        1
-    };
+    let sim_steps_per_tick = sim.steps_per_tick(args.realtime, args.time_scale, real_period);
     tracing::info!(
         scenario = %sim.scenario().name,
         namespace = %namespace,

@@ -507,6 +507,25 @@ impl Scenario {
         Ok(scenario)
     }
 
+    /// This scenario from a random start: a rotation of up to 0.4 rad about
+    /// a random axis and τ in [1, 3], on its first sheet only when
+    /// `one_sheet`; for checks over many views of one face.
+    #[must_use]
+    pub fn with_random_start(&self, rng: &mut Rng, one_sheet: bool) -> Self {
+        let mut s = self.clone();
+        if one_sheet {
+            s.sheets.truncate(1);
+        }
+        s.start.angle_rad = rng.range(0.0, 0.4);
+        s.start.axis = [
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        ];
+        s.start.tau = rng.range(1.0, 3.0);
+        s
+    }
+
     /// A seeded workcell-like case: random face tilt, start distance and
     /// rotation, the workcell noise. The start stripe visibility is checked
     /// by the simulator when it starts.

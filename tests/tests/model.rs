@@ -168,17 +168,7 @@ fn both_predicted_lines_are_the_rendered_stripe() {
     let mut rng = Rng::new(99);
     let mut checked = 0;
     for trial in 0..40 {
-        let mut s = base.clone();
-        if trial % 2 == 1 {
-            s.sheets.truncate(1);
-        }
-        s.start.angle_rad = rng.range(0.0, 0.4);
-        s.start.axis = [
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        ];
-        s.start.tau = rng.range(1.0, 3.0);
+        let s = base.with_random_start(&mut rng, trial % 2 == 1);
         let core = core_sheets(&s);
         let camera = Intrinsics::from_array(s.camera.intrinsics);
         let Ok(mut sim) = Simulator::new(s) else {

@@ -172,14 +172,7 @@ impl BridgeConfig {
     /// `--config FILE`, else `$REACH_BRIDGE_CONFIG`, else
     /// [`SYSTEM_CONFIG`], else the defaults.
     pub fn load(flag: Option<&Path>) -> Result<(Self, Option<PathBuf>), LoadError> {
-        let path = flag
-            .map(Path::to_path_buf)
-            .or_else(|| std::env::var_os("REACH_BRIDGE_CONFIG").map(PathBuf::from))
-            .or_else(|| {
-                Path::new(SYSTEM_CONFIG)
-                    .exists()
-                    .then(|| PathBuf::from(SYSTEM_CONFIG))
-            });
+        let path = reach_config::config_source(flag, "REACH_BRIDGE_CONFIG", SYSTEM_CONFIG);
         let Some(path) = path else {
             return Ok((Self::default(), None));
         };

@@ -5,7 +5,7 @@ use crate::extract::{Estimator, ExtractSettings, Scan};
 use ipc_types::MAX_SHEETS;
 use ipc_types::frame::{FRAME_MAX_HEIGHT, FRAME_MAX_WIDTH, PIXEL_MONO8, PIXEL_MONO16};
 use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Where the installed config lives.
 pub const SYSTEM_CONFIG: &str = "/etc/reach/cam.toml";
@@ -126,10 +126,7 @@ impl CamConfig {
     /// The config from `flag`, else `$REACH_CAM_CONFIG`, else
     /// [`SYSTEM_CONFIG`] if it exists, else the defaults; with where it came from.
     pub fn load(flag: Option<&Path>) -> Result<(Self, String), ConfigError> {
-        let path = flag
-            .map(Path::to_path_buf)
-            .or_else(|| std::env::var_os("REACH_CAM_CONFIG").map(PathBuf::from))
-            .or_else(|| Some(PathBuf::from(SYSTEM_CONFIG)).filter(|p| p.exists()));
+        let path = reach_config::config_source(flag, "REACH_CAM_CONFIG", SYSTEM_CONFIG);
         let Some(path) = path else {
             let c = Self::default();
             c.validate()?;

@@ -41,12 +41,9 @@ static ALLOCATOR: pool_alloc::LoopAllocator = pool_alloc::LoopAllocator;
 /// Longest wait for a frame before the loop looks at its stop flag.
 const WAKE_BOUND: Duration = Duration::from_millis(50);
 
+/// Reach's camera: frames in, sub-pixel stripe profiles out.
 #[derive(Debug, Parser)]
-#[command(
-    name = "reach-cam",
-    version,
-    about = "reach's camera: frames in, sub-pixel stripe profiles out"
-)]
+#[command(name = "reach-cam", version)]
 struct Args {
     /// `shm`, `gige:ADDRESS` or `gige-name:NAME` (overrides the config's `source`).
     #[arg(long)]

@@ -36,6 +36,24 @@ impl ConfigError {
     }
 }
 
+/// The file a process takes its config from, in the order every reach
+/// process documents: `--config FILE` (`flag`), else the file named by the
+/// environment variable `env`, else `system` if it exists; `None`: the
+/// compiled defaults.
+#[must_use]
+pub fn config_source(
+    flag: Option<&std::path::Path>,
+    env: &str,
+    system: &str,
+) -> Option<std::path::PathBuf> {
+    flag.map(std::path::Path::to_path_buf)
+        .or_else(|| std::env::var_os(env).map(std::path::PathBuf::from))
+        .or_else(|| {
+            let system = std::path::Path::new(system);
+            system.exists().then(|| system.to_path_buf())
+        })
+}
+
 /// `value` must be finite and within [lo, hi].
 pub fn in_range(key: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if value.is_finite() && (lo..=hi).contains(&value) {

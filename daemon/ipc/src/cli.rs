@@ -19,6 +19,13 @@ pub fn parse_args<T: clap::Parser>() -> Result<T, ExitCode> {
 
 /// Installs the stderr logger.
 pub fn init_logging() {
+    init_logging_with("info");
+}
+
+/// Installs the stderr logger with `default_filter` where `REACH_LOG` is
+/// not set (e.g. `info,rustdds=warn` for a process whose libraries are
+/// chatty at `info`).
+pub fn init_logging_with(default_filter: &str) {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(false)
@@ -26,7 +33,7 @@ pub fn init_logging() {
         .with_target(false)
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
-                .unwrap_or_else(|_| "info".into()),
+                .unwrap_or_else(|_| default_filter.into()),
         )
         .init();
 }

@@ -25,12 +25,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+/// Reach launcher: run the whole system.
 #[derive(Debug, Parser)]
-#[command(
-    name = "reach",
-    version,
-    about = "reach launcher: run the whole system"
-)]
+#[command(name = "reach", version)]
 struct Args {
     #[command(subcommand)]
     command: Cmd,

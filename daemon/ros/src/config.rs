@@ -255,14 +255,7 @@ impl RosConfig {
     /// `--config FILE`, else `$REACH_ROS_CONFIG`, else [`SYSTEM_CONFIG`],
     /// else the defaults.
     pub fn load(flag: Option<&Path>) -> Result<(Self, Option<PathBuf>), LoadError> {
-        let path = flag
-            .map(Path::to_path_buf)
-            .or_else(|| std::env::var_os("REACH_ROS_CONFIG").map(PathBuf::from))
-            .or_else(|| {
-                Path::new(SYSTEM_CONFIG)
-                    .exists()
-                    .then(|| PathBuf::from(SYSTEM_CONFIG))
-            });
+        let path = reach_config::config_source(flag, "REACH_ROS_CONFIG", SYSTEM_CONFIG);
         let Some(path) = path else {
             return Ok((Self::defaults(), None));
         };

@@ -91,20 +91,10 @@ fn main() -> ExitCode {
     }
 }
 
-/// reach's stderr logger (reach-ipc's `cli::init_logging`, whose form it
-/// keeps), with RustDDS and ros2-client at `warn` unless `REACH_LOG` says
-/// otherwise: at `info` they log every discovery step.
+/// reach's stderr logger, with RustDDS and ros2-client at `warn` unless
+/// `REACH_LOG` says otherwise: at `info` they log every discovery step.
 fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(false)
-        .without_time()
-        .with_target(false)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("REACH_LOG")
-                .unwrap_or_else(|_| "info,rustdds=warn,ros2_client=warn".into()),
-        )
-        .init();
+    reach_ipc::cli::init_logging_with("info,rustdds=warn,ros2_client=warn");
 }
 
 /// CLOCK_REALTIME now, ns: ROS time.

@@ -48,18 +48,7 @@ pub fn diagnostic(
             kv("features", list(&s.features[..n]));
             kv("features_goal", list(&s.features_goal[..n]));
             kv("distance_m", format!("{}", s.distance_m));
-            let t = &s.twist_in_camera;
-            kv(
-                "twist_in_camera",
-                list(&[
-                    t.linear_m_s[0],
-                    t.linear_m_s[1],
-                    t.linear_m_s[2],
-                    t.angular_rad_s[0],
-                    t.angular_rad_s[1],
-                    t.angular_rad_s[2],
-                ]),
-            );
+            kv("twist_in_camera", list(&s.twist_in_camera.to_array()));
             kv("ticks", s.counters.ticks.to_string());
             kv("halts", s.counters.halts.to_string());
             kv(

@@ -129,14 +129,7 @@ impl DaemonConfig {
     /// Loads the config by the documented search order. Returns it and the
     /// file it came from (None: compiled defaults).
     pub fn load(flag: Option<&Path>) -> Result<(Self, Option<PathBuf>), LoadError> {
-        let candidate = flag
-            .map(Path::to_path_buf)
-            .or_else(|| std::env::var_os("REACH_CONFIG").map(PathBuf::from))
-            .or_else(|| {
-                Path::new(SYSTEM_CONFIG)
-                    .exists()
-                    .then(|| PathBuf::from(SYSTEM_CONFIG))
-            });
+        let candidate = reach_config::config_source(flag, "REACH_CONFIG", SYSTEM_CONFIG);
         let Some(path) = candidate else {
             return Ok((Self::defaults(), None));
         };
