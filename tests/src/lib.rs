@@ -215,6 +215,18 @@ pub fn servo_config(scenario: &Scenario, controller: ControllerKind) -> ServoCon
     .expect("servo config")
 }
 
+/// The config a `--print-config` run printed, parsed; panics with the
+/// process's stderr if it did not succeed.
+#[must_use]
+pub fn printed_config(out: &std::process::Output) -> toml::Value {
+    assert!(
+        out.status.success(),
+        "--print-config failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("the printed config is TOML")
+}
+
 /// Path of a workspace binary next to the test executable (target/<profile>/).
 #[must_use]
 pub fn binary(name: &str) -> std::path::PathBuf {

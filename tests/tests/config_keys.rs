@@ -3,7 +3,7 @@
 //! unknown key exits 2 with a message naming the key. The keys come from
 //! `reachd --print-config`, so a new key is covered the day it is added.
 
-use reach_tests::binary;
+use reach_tests::{binary, printed_config};
 use std::process::Command;
 
 /// Keys for which every number is meaningful (a plane normal's scale, the
@@ -99,8 +99,7 @@ fn every_key_out_of_range_mistyped_or_unknown_exits_2_naming_it() {
         .arg("--print-config")
         .output()
         .unwrap();
-    assert!(defaults.status.success());
-    let base: toml::Value = toml::from_str(&String::from_utf8_lossy(&defaults.stdout)).unwrap();
+    let base = printed_config(&defaults);
     let mut keys = Vec::new();
     leaves(&base, "", &mut keys);
     assert!(keys.len() > 60, "found only {} keys", keys.len());
@@ -214,13 +213,7 @@ fn the_config_comes_from_the_flag_else_reach_config() {
             .env("REACH_CONFIG", &from_env)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let v: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
-        v["rate_hz"].as_float().expect("rate_hz")
+        printed_config(&out)["rate_hz"].as_float().expect("rate_hz")
     };
     assert!(
         (rate(&[]) - 777.0).abs() < 1e-9,

@@ -6,7 +6,8 @@
 use foxglove::Decode;
 use reach_sim::scenario::Scenario;
 use reach_tests::{
-    Child, binary, next_status, start_workcell_sim, status_probe, temp_path, unique_namespace,
+    Child, binary, next_status, printed_config, start_workcell_sim, status_probe, temp_path,
+    unique_namespace,
 };
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -168,12 +169,7 @@ fn bridge_print_config_prints_the_effective_config_and_refuses_a_bad_key() {
         .args(["--config", cfg.to_str().unwrap(), "--print-config"])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let printed: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    let printed = printed_config(&out);
     assert_eq!(printed["cell"].as_str(), Some("cell-7"));
     assert_eq!(printed["telemetry"]["status"].as_float(), Some(20.0));
     // The keys the file left out are there with their defaults.

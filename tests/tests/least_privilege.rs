@@ -363,31 +363,25 @@ fn the_cell_runs_as_its_own_user_and_no_other_user_reaches_it() {
     signal_traced(&recorder);
     let r_stop = recorder.wait_timeout(Duration::from_secs(30));
 
-    assert!(
-        sim_exit.is_some_and(|e| e.success()),
-        "the cell servoes as its own user: reach-sim {sim_exit:?}: {}",
-        sim.stderr()
+    let exited_cleanly = |exit: Option<std::process::ExitStatus>, what: &str, stderr: String| {
+        assert!(
+            exit.is_some_and(|e| e.success()),
+            "{what} {exit:?}: {stderr}"
+        );
+    };
+    exited_cleanly(
+        sim_exit,
+        "the cell servoes as its own user: reach-sim",
+        sim.stderr(),
     );
-    assert!(
-        d_stop.is_some_and(|e| e.success()),
-        "reachd: {}",
-        daemon.stderr()
-    );
+    exited_cleanly(d_stop, "reachd", daemon.stderr());
     assert!(
         remote.status.success(),
         "the bridge, as the cell's user, answers a remote status: {}",
         String::from_utf8_lossy(&remote.stderr)
     );
-    assert!(
-        b_stop.is_some_and(|e| e.success()),
-        "reach-bridge: {}",
-        bridge.stderr()
-    );
-    assert!(
-        r_stop.is_some_and(|e| e.success()),
-        "reach-rec: {}",
-        recorder.stderr()
-    );
+    exited_cleanly(b_stop, "reach-bridge", bridge.stderr());
+    exited_cleanly(r_stop, "reach-rec", recorder.stderr());
     let bytes = std::fs::read(&mcap).unwrap();
     let summary = mcap::Summary::read(&bytes)
         .unwrap()

@@ -536,7 +536,7 @@ fn a_bad_config_key_exits_2_naming_it() {
         .args(["--print-config", "--namespace", "cellx"])
         .output()
         .expect("run reach-ros");
-    let printed: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    let printed = reach_tests::printed_config(&out);
     assert_eq!(printed["namespace"].as_str(), Some("cellx"));
     assert_eq!(printed["frames"]["end_effector"].as_str(), Some("tool0"));
     assert_eq!(

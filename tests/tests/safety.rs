@@ -113,13 +113,56 @@ fn backwards_time_bad_robot_states_and_bad_counts_are_rejected_and_counted_by_ca
     assert!(out.rejection.is_none() && !out.halt, "{out:?}");
 }
 
+/// The loop under test as reachd runs it, on a fresh namespace: its ports,
+/// its relay thread, a feeder publishing reach-sim's workcell in reach-sim's
+/// order, and the emulator.
+struct LoopRig {
+    ns: String,
+    ports: Ports,
+    _relay: reach_rt::relay::RelayThread,
+    feeder: Feeder,
+    control: ControlLoop,
+    sim: Simulator,
+}
+
+impl LoopRig {
+    fn new(tag: &str, max_misses: u32) -> Self {
+        let ns = unique_namespace(tag);
+        let s = scenario("workcell");
+        let ports = Ports::open(&ns).unwrap();
+        let relay = reach_rt::relay::start(&ns).unwrap();
+        let feeder = Feeder::new(&ns);
+        let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
+        let control = ControlLoop::new(
+            servo,
+            0.05,
+            max_misses,
+            Arc::new(Shared::default()),
+            Arc::new(ArrayQueue::new(EVENT_QUEUE)),
+            relay.relay(),
+        );
+        Self {
+            ns,
+            ports,
+            _relay: relay,
+            feeder,
+            control,
+            sim: Simulator::new(s).unwrap(),
+        }
+    }
+}
+
 #[test]
 fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
-    let ns = unique_namespace("miss");
-    let s = scenario("workcell");
-    let ports = Ports::open(&ns).unwrap();
-    let relay = reach_rt::relay::start(&ns).unwrap();
-    let feeder = Feeder::new(&ns);
+    let max_misses = 5;
+    let LoopRig {
+        ns,
+        ports,
+        _relay,
+        feeder,
+        mut control,
+        mut sim,
+    } = LoopRig::new("miss", max_misses);
     let node = reach_rt::ipc::node("miss-probe").unwrap();
     let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
         .unwrap()
@@ -127,19 +170,6 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
         .buffer_size(64)
         .create()
         .unwrap();
-    let shared = Arc::new(Shared::default());
-    let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
-    let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
-    let max_misses = 5;
-    let mut control = ControlLoop::new(
-        servo,
-        0.05,
-        max_misses,
-        Arc::clone(&shared),
-        events,
-        relay.relay(),
-    );
-    let mut sim = Simulator::new(s).unwrap();
     let period = 1_000_000u64;
     let mut tick = |late_ns: u64, sim: &mut Simulator| {
         feeder.publish(sim);
@@ -191,11 +221,14 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
 
 #[test]
 fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
-    let ns = unique_namespace("layout");
-    let s = scenario("workcell");
-    let ports = Ports::open(&ns).unwrap();
-    let relay = reach_rt::relay::start(&ns).unwrap();
-    let feeder = Feeder::new(&ns);
+    let LoopRig {
+        ns,
+        ports,
+        _relay,
+        feeder,
+        mut control,
+        mut sim,
+    } = LoopRig::new("layout", 5);
     let node = reach_rt::ipc::node("layout-probe").unwrap();
     let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
         .unwrap()
@@ -203,11 +236,6 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
         .buffer_size(64)
         .create()
         .unwrap();
-    let shared = Arc::new(Shared::default());
-    let events = Arc::new(ArrayQueue::new(EVENT_QUEUE));
-    let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
-    let mut control = ControlLoop::new(servo, 0.05, 5, Arc::clone(&shared), events, relay.relay());
-    let mut sim = Simulator::new(s).unwrap();
     let mut ticks = 0u64;
     let mut tick = |foreign: bool, sim: &mut Simulator| {
         ticks += 1;
