@@ -249,19 +249,33 @@ def main():
                 (tf_static_writer if cmd.get("static") else tf_writer).write(m)
                 emit({"event": "tf_sent", "stamp_ns": stamp_ns, "child": cmd["child"]})
             elif op == "call":
+                # Discovery is not symmetric: this peer can see reach-ros's
+                # endpoints before reach-ros sees this peer's, and a request
+                # or reply sent in between is lost (VOLATILE), as for any
+                # ROS 2 client. So the peer does what a ROS client with a
+                # timeout does: it sends the request again, under a new
+                # sequence number, until one is answered.
                 rq, rr = services[cmd["service"]]
-                seq += 1
-                rq.write(TriggerRequest(client_guid=guid, seq=seq, structure_needs_at_least_one_member=0))
+                sent = set()
                 answer = []
+                next_send = [0.0]
 
                 def answered():
+                    nonlocal seq
+                    now = time.monotonic()
+                    if now >= next_send[0]:
+                        seq += 1
+                        sent.add(seq)
+                        rq.write(TriggerRequest(client_guid=guid, seq=seq,
+                                                structure_needs_at_least_one_member=0))
+                        next_send[0] = now + 1.0
                     for r in rr.take(N=10):
-                        if list(r.client_guid) == guid and r.seq == seq:
+                        if list(r.client_guid) == guid and r.seq in sent:
                             answer.append(r)
                     return bool(answer)
 
                 wait(answered, f"the answer to {cmd['service']}")
-                emit({"event": "reply", "service": cmd["service"],
+                emit({"event": "reply", "service": cmd["service"], "attempts": len(sent),
                       "success": answer[0].success, "message": answer[0].message})
             else:
                 emit({"event": "error", "what": f"unknown op {op}"})

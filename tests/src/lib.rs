@@ -247,7 +247,9 @@ pub fn binary(name: &str) -> std::path::PathBuf {
 
 /// The binaries the process tests start, built once per test process with
 /// the test's own profile, so `cargo test -p reach-tests` alone tests the
-/// current sources (a no-op when `cargo test --workspace` built them).
+/// current sources. Built as `cargo build --workspace` builds them (the
+/// features of the shipped binaries, not the tests' dev-dependency ones), so
+/// it is a no-op after that build.
 fn ensure_built(dir: &std::path::Path) {
     static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
     BUILT.get_or_init(|| {
@@ -273,17 +275,12 @@ fn ensure_built(dir: &std::path::Path) {
                 cmd.env_remove(&key);
             }
         }
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args(["build", "--quiet", "--bins"])
-            .args(["-p", "reachd", "-p", "reach-sim", "-p", "reach-rec"])
-            .args([
-                "-p",
-                "reach-launcher",
-                "-p",
-                "reach-bridge",
-                "-p",
-                "reach-cam",
-            ]);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
+            "build",
+            "--quiet",
+            "--workspace",
+            "--bins",
+        ]);
         if dir.ends_with("release") {
             cmd.arg("--release");
         }

@@ -29,6 +29,7 @@ fn systemd_units_pass_systemd_analyze_verify() {
         "reach-rec.service",
         "reach-bridge.service",
         "reach-cam.service",
+        "reach-ros.service",
         "reach.target",
     ] {
         let mut text = std::fs::read_to_string(src.join(name)).unwrap();
@@ -38,6 +39,7 @@ fn systemd_units_pass_systemd_analyze_verify() {
             "reach-rec",
             "reach-bridge",
             "reach-cam",
+            "reach-ros",
         ] {
             text = text.replace(
                 &format!("/usr/local/bin/{bin} "),
@@ -96,6 +98,10 @@ fn systemd_units_pass_systemd_analyze_verify() {
         ),
         (
             "reach-cam.service",
+            &["Type=notify", "RemoveIPC=no", "WatchdogSec="][..],
+        ),
+        (
+            "reach-ros.service",
             &["Type=notify", "RemoveIPC=no", "WatchdogSec="][..],
         ),
     ] {

@@ -36,6 +36,7 @@ fn every_unit_exposes_little() {
         ("reach-rec", 3.0),
         ("reach-bridge", 2.5),
         ("reach-cam", 2.5),
+        ("reach-ros", 2.5),
     ] {
         let out = Command::new("systemd-analyze")
             .args(["security", "--offline=true"])

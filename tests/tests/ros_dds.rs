@@ -12,6 +12,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{COMMAND_HALT, COMMAND_VALID, Header, RobotState, Twist, TwistCommand};
 use reach_ipc::ipc::{event_service, monotonic_ns, service};
 use reach_ipc::notify::ReadySocket;
+use reach_tests::binary;
 use serde_json::{Value, json};
 use std::io::{BufRead, Write};
 use std::process::{Command, Stdio};
@@ -49,40 +50,6 @@ fn can_run() -> bool {
     unshare && cyclone
 }
 
-/// reach-ros, built from the current sources with the whole workspace's
-/// features (what `cargo build --workspace` makes; a no-op after it).
-fn reach_ros() -> std::path::PathBuf {
-    static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
-    let exe = std::env::current_exe().expect("test executable");
-    let dir = exe
-        .parent()
-        .and_then(std::path::Path::parent)
-        .expect("target/<profile>");
-    BUILT.get_or_init(|| {
-        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        for (key, _) in std::env::vars_os() {
-            let k = key.to_string_lossy();
-            if k.starts_with("CARGO_PKG_") || k.starts_with("CARGO_MANIFEST_") || k == "OUT_DIR" {
-                cmd.env_remove(&key);
-            }
-        }
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
-            "build",
-            "--quiet",
-            "--workspace",
-            "--bins",
-        ]);
-        if dir.ends_with("release") {
-            cmd.arg("--release");
-        }
-        let _ = cmd.status();
-    });
-    let path = dir.join("reach-ros");
-    assert!(path.exists(), "{} is not built", path.display());
-    path
-}
-
 /// The Cyclone DDS peer with reach-ros as its child, both in a fresh
 /// network namespace.
 struct Peer {
@@ -114,7 +81,7 @@ impl Peer {
         let script = format!(
             "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo \
              && exec python3 {peer} -- {} --config {}",
-            reach_ros().display(),
+            binary("reach-ros").display(),
             config.display()
         );
         let mut child = Command::new("unshare")
@@ -522,7 +489,7 @@ fn a_bad_config_key_exits_2_naming_it() {
     ] {
         let path = reach_tests::temp_path("ros-bad", "toml");
         std::fs::write(&path, text).unwrap();
-        let out = Command::new(reach_ros())
+        let out = Command::new(binary("reach-ros"))
             .args(["--config", path.to_str().unwrap()])
             .output()
             .expect("run reach-ros");
@@ -532,7 +499,7 @@ fn a_bad_config_key_exits_2_naming_it() {
         let _ = std::fs::remove_file(&path);
     }
     // The defaults, printed, are config/ros.toml's values.
-    let out = Command::new(reach_ros())
+    let out = Command::new(binary("reach-ros"))
         .args(["--print-config", "--namespace", "cellx"])
         .output()
         .expect("run reach-ros");
