@@ -46,10 +46,12 @@ fn zenoh_client(port: u16) -> zenoh::Session {
     .expect("a zenoh client session")
 }
 
-/// `reach ctl --remote … ARGS --json`: exit code, JSON answer, stderr.
+/// `reach ctl --remote … ARGS --json`: exit code, JSON answer, stderr. The
+/// wait for an answer is a hang guard long enough for a loaded machine.
 fn remote_ctl(port: u16, cell: &str, args: &[&str]) -> (Option<i32>, serde_json::Value, String) {
     let out = std::process::Command::new(binary("reach"))
         .args(["ctl", "--remote", &endpoint(port), "--cell", cell, "--json"])
+        .args(["--timeout", "30"])
         .args(args)
         .output()
         .expect("run reach ctl");

@@ -70,6 +70,15 @@ fn an_operator_arms_teaches_and_disarms_a_real_reachd() {
     assert_eq!(code, Some(1));
     assert_eq!(refused["accepted"], false);
     assert!(refused["refusal"].as_str().unwrap().contains("no sensor"));
+    // A longer wait for the answer, as a loaded machine may need; a wait
+    // that is not a positive duration exits 2 naming the flag.
+    let (code, status, err) = ctl(&ns, &["status", "--timeout", "30"]);
+    assert_eq!((code, &status["armed"]), (Some(0), &false.into()), "{err}");
+    for bad in ["0", "-1", "nan"] {
+        let (code, _, err) = ctl(&ns, &["status", "--timeout", bad]);
+        assert_eq!(code, Some(2), "--timeout {bad}: {err}");
+        assert!(err.contains("--timeout"), "{err}");
+    }
     // Bad arguments: exit 2, naming them.
     let (code, _, err) = ctl(&ns, &["arm", "--features=1,2,3"]);
     assert_eq!(code, Some(2));

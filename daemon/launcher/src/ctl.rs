@@ -53,9 +53,10 @@ pub enum Action {
     Disarm,
 }
 
-/// Waiting for an answer: the loop answers within a tick or two; this only
-/// guards against a daemon that is gone.
-const TIMEOUT: Duration = Duration::from_secs(2);
+/// Waiting for an answer, unless `--timeout` says otherwise: the loop
+/// answers within a tick or two; this only guards against a daemon that is
+/// gone.
+pub const TIMEOUT: Duration = Duration::from_secs(2);
 
 /// One request and its answer (as `response_json` writes it), or why there
 /// is none with its exit code.
@@ -63,9 +64,15 @@ trait Transport {
     fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)>;
 }
 
-impl Transport for ControlClient {
+struct Local {
+    client: ControlClient,
+    timeout: Duration,
+}
+
+impl Transport for Local {
     fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)> {
-        ControlClient::request(self, request, TIMEOUT)
+        self.client
+            .request(request, self.timeout)
             .map(|r| response_json(&r))
             .map_err(|e| (3, e.to_string()))
     }
@@ -74,11 +81,12 @@ impl Transport for ControlClient {
 struct Remote {
     session: zenoh::Session,
     cell: String,
+    timeout: Duration,
 }
 
-/// The bridge waits up to its own timeout for reachd; this one also covers
-/// the network.
-const REMOTE_TIMEOUT: Duration = Duration::from_secs(5);
+/// The default with `--remote`: the bridge waits up to its own timeout for
+/// reachd; this one also covers the network.
+pub const REMOTE_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl Transport for Remote {
     fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)> {
@@ -86,16 +94,21 @@ impl Transport for Remote {
             &self.session,
             &self.cell,
             &remote::request_json(request),
-            REMOTE_TIMEOUT,
+            self.timeout,
         )
         .map_err(|RemoteFailure { exit, message }| (exit, message))
     }
 }
 
-fn connect(target: &Target) -> Result<Box<dyn Transport>, (u8, String)> {
+fn connect(target: &Target, timeout: Option<Duration>) -> Result<Box<dyn Transport>, (u8, String)> {
     match target {
         Target::Local(namespace) => ControlClient::connect(namespace)
-            .map(|c| Box::new(c) as Box<dyn Transport>)
+            .map(|client| {
+                Box::new(Local {
+                    client,
+                    timeout: timeout.unwrap_or(TIMEOUT),
+                }) as Box<dyn Transport>
+            })
             .map_err(|e: ControlError| (3, e.to_string())),
         Target::Remote {
             endpoint,
@@ -115,6 +128,7 @@ fn connect(target: &Target) -> Result<Box<dyn Transport>, (u8, String)> {
             Ok(Box::new(Remote {
                 session,
                 cell: cell.clone(),
+                timeout: timeout.unwrap_or(REMOTE_TIMEOUT),
             }))
         }
     }
@@ -125,9 +139,10 @@ fn failed((code, message): (u8, String)) -> ExitCode {
     ExitCode::from(code)
 }
 
-/// Runs `reach ctl ACTION` against `target`.
-pub fn run(action: &Action, target: &Target, json: bool) -> ExitCode {
-    let client = match connect(target) {
+/// Runs `reach ctl ACTION` against `target`, waiting up to `timeout` for
+/// each answer (default [`TIMEOUT`], with `--remote` [`REMOTE_TIMEOUT`]).
+pub fn run(action: &Action, target: &Target, json: bool, timeout: Option<Duration>) -> ExitCode {
+    let client = match connect(target, timeout) {
         Ok(c) => c,
         Err(e) => return failed(e),
     };

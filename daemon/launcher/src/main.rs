@@ -99,6 +99,14 @@ enum Cmd {
         /// Print the answer as JSON.
         #[arg(long, global = true)]
         json: bool,
+        /// How long to wait for each answer, seconds (default 2; 5 with --remote).
+        #[arg(
+            long,
+            global = true,
+            value_name = "SECONDS",
+            allow_negative_numbers = true
+        )]
+        timeout: Option<f64>,
     },
     /// Replay a recording through the servo and compare every command bit for bit.
     Replay {
@@ -137,7 +145,15 @@ fn main() -> ExitCode {
             cell,
             zenoh_config,
             json,
+            timeout,
         } => {
+            let timeout = match timeout.map(Duration::try_from_secs_f64) {
+                None => None,
+                Some(Ok(t)) if !t.is_zero() => Some(t),
+                Some(_) => {
+                    return fail(2, "--timeout: a positive number of seconds");
+                }
+            };
             let target = match (remote, cell) {
                 (Some(endpoint), Some(cell)) => ctl::Target::Remote {
                     endpoint,
@@ -149,7 +165,7 @@ fn main() -> ExitCode {
                     ipc_types::DEFAULT_NAMESPACE,
                 )),
             };
-            return ctl::run(&action, &target, json);
+            return ctl::run(&action, &target, json, timeout);
         }
         Cmd::Config {
             scenario,
