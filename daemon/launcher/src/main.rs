@@ -406,9 +406,12 @@ fn demo(
     if realtime {
         sim_args.push("--realtime");
     }
-    let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
+    // Connected before reach-sim starts: once it is ready it runs, and the
+    // loop below must be draining the truth by then (a subscriber holds 128
+    // samples; a connect that takes long under load would lose the first).
     let control =
         reach_launcher::control::ControlClient::connect(&ns).map_err(|e| (3, e.to_string()))?;
+    let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
     let mut armed = false;
 
     let (mut truth, mut status) = (Vec::new(), Vec::new());
