@@ -150,40 +150,42 @@ impl LoopRig {
             sim: Simulator::new(s).unwrap(),
         }
     }
+
+    /// One tick as reachd's loop runs it: the emulator's frame (edited by
+    /// `edit`) published in reach-sim's order, the emulator advanced, then
+    /// `ControlLoop::tick` woken `late_ns` after its deadline.
+    fn tick(&mut self, late_ns: u64, edit: impl FnOnce(&mut StripeSample)) -> ServoState {
+        self.feeder.publish_with(&mut self.sim, edit);
+        self.sim.advance();
+        let wake = monotonic_ns();
+        self.control.tick(
+            &self.ports,
+            TickTiming {
+                wake_ns: wake,
+                deadline_ns: wake - late_ns,
+                period_ns: PERIOD_NS,
+                by_deadline: true,
+            },
+        )
+    }
 }
+
+const PERIOD_NS: u64 = 1_000_000;
 
 #[test]
 fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     let max_misses = 5;
-    let LoopRig {
-        ns,
-        ports,
-        _relay,
-        feeder,
-        mut control,
-        mut sim,
-    } = LoopRig::new("miss", max_misses);
+    let mut rig = LoopRig::new("miss", max_misses);
     let node = reach_rt::ipc::node("miss-probe").unwrap();
-    let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
+    let commands = service::<TwistCommand>(&node, &rig.ns, leaf::COMMAND)
         .unwrap()
         .subscriber_builder()
         .buffer_size(64)
         .create()
         .unwrap();
-    let period = 1_000_000u64;
-    let mut tick = |late_ns: u64, sim: &mut Simulator| {
-        feeder.publish(sim);
-        sim.advance();
-        let wake = monotonic_ns();
-        let state = control.tick(
-            &ports,
-            TickTiming {
-                wake_ns: wake,
-                deadline_ns: wake - late_ns,
-                period_ns: period,
-                by_deadline: true,
-            },
-        );
+    let period = PERIOD_NS;
+    let mut tick = |late_ns: u64| {
+        let state = rig.tick(late_ns, |_| {});
         let mut last = None;
         while let Ok(Some(c)) = commands.receive() {
             last = Some(*c.payload());
@@ -191,14 +193,14 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
         (state, last.expect("one command per tick"))
     };
     for _ in 0..10 {
-        let (state, c) = tick(0, &mut sim);
+        let (state, c) = tick(0);
         assert_eq!(state, ServoState::Servoing);
         assert!(!c.is_halt());
     }
     // Late by two periods, again and again.
     let mut halted_after = None;
     for k in 1..=8 {
-        let (state, c) = tick(2 * period, &mut sim);
+        let (state, c) = tick(2 * period);
         if state == ServoState::Halted && halted_after.is_none() {
             assert!(c.is_halt() && c.twist_in_camera.linear_m_s == [0.0; 3]);
             assert!(c.flags & ipc_types::COMMAND_SAFETY_OVERRIDE != 0);
@@ -210,7 +212,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
         Some(max_misses as usize),
         "halt after exactly {max_misses} misses in a row"
     );
-    let (state, c) = tick(0, &mut sim);
+    let (state, c) = tick(0);
     assert_eq!(
         state,
         ServoState::Servoing,
@@ -221,40 +223,22 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
 
 #[test]
 fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
-    let LoopRig {
-        ns,
-        ports,
-        _relay,
-        feeder,
-        mut control,
-        mut sim,
-    } = LoopRig::new("layout", 5);
+    let mut rig = LoopRig::new("layout", 5);
     let node = reach_rt::ipc::node("layout-probe").unwrap();
-    let status = service::<ServoStatus>(&node, &ns, leaf::STATUS)
+    let status = service::<ServoStatus>(&node, &rig.ns, leaf::STATUS)
         .unwrap()
         .subscriber_builder()
         .buffer_size(64)
         .create()
         .unwrap();
     let mut ticks = 0u64;
-    let mut tick = |foreign: bool, sim: &mut Simulator| {
+    let mut tick = |foreign: bool| {
         ticks += 1;
-        feeder.publish_with(sim, |x| {
+        let state = rig.tick(0, |x| {
             if foreign {
                 x.header.layout_version = LAYOUT_VERSION + 1;
             }
         });
-        sim.advance();
-        let wake = monotonic_ns();
-        let state = control.tick(
-            &ports,
-            TickTiming {
-                wake_ns: wake,
-                deadline_ns: wake,
-                period_ns: 1_000_000,
-                by_deadline: true,
-            },
-        );
         // The relay thread publishes this tick's status.
         let give_up = std::time::Instant::now() + std::time::Duration::from_secs(10);
         let mut last: Option<ServoStatus> = None;
@@ -267,9 +251,9 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
         (state, last.expect("one status per tick"))
     };
     for _ in 0..5 {
-        assert_eq!(tick(false, &mut sim).0, ServoState::Servoing);
+        assert_eq!(tick(false).0, ServoState::Servoing);
     }
-    let (state, st) = tick(true, &mut sim);
+    let (state, st) = tick(true);
     assert_eq!(state, ServoState::Halted, "a foreign layout halts");
     assert_eq!(st.twist_in_camera.linear_m_s, [0.0; 3]);
     assert_eq!(
@@ -277,9 +261,5 @@ fn a_foreign_layout_is_refused_by_the_loop_with_a_halt_and_counted() {
         (1, 5),
         "counted under its own cause, never stepped"
     );
-    assert_eq!(
-        tick(false, &mut sim).0,
-        ServoState::Servoing,
-        "and it resumes"
-    );
+    assert_eq!(tick(false).0, ServoState::Servoing, "and it resumes");
 }
