@@ -258,17 +258,17 @@ def main():
                 rq, rr = services[cmd["service"]]
                 sent = set()
                 answer = []
-                next_send = [0.0]
+                next_send = 0.0
 
                 def answered():
-                    nonlocal seq
+                    nonlocal seq, next_send
                     now = time.monotonic()
-                    if now >= next_send[0]:
+                    if now >= next_send:
                         seq += 1
                         sent.add(seq)
                         rq.write(TriggerRequest(client_guid=guid, seq=seq,
                                                 structure_needs_at_least_one_member=0))
-                        next_send[0] = now + 1.0
+                        next_send = now + 1.0
                     for r in rr.take(N=10):
                         if list(r.client_guid) == guid and r.seq in sent:
                             answer.append(r)

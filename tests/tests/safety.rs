@@ -183,7 +183,6 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
         .buffer_size(64)
         .create()
         .unwrap();
-    let period = PERIOD_NS;
     let mut tick = |late_ns: u64| {
         let state = rig.tick(late_ns, |_| {});
         let mut last = None;
@@ -200,7 +199,7 @@ fn consecutive_deadline_misses_halt_and_on_time_ticks_resume() {
     // Late by two periods, again and again.
     let mut halted_after = None;
     for k in 1..=8 {
-        let (state, c) = tick(2 * period);
+        let (state, c) = tick(2 * PERIOD_NS);
         if state == ServoState::Halted && halted_after.is_none() {
             assert!(c.is_halt() && c.twist_in_camera.linear_m_s == [0.0; 3]);
             assert!(c.flags & ipc_types::COMMAND_SAFETY_OVERRIDE != 0);

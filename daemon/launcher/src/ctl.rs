@@ -56,7 +56,7 @@ pub enum Action {
 /// Waiting for an answer, unless `--timeout` says otherwise: the loop
 /// answers within a tick or two; this only guards against a daemon that is
 /// gone.
-pub const TIMEOUT: Duration = Duration::from_secs(2);
+const TIMEOUT: Duration = Duration::from_secs(2);
 
 /// One request and its answer (as `response_json` writes it), or why there
 /// is none with its exit code.
@@ -86,7 +86,7 @@ struct Remote {
 
 /// The default with `--remote`: the bridge waits up to its own timeout for
 /// reachd; this one also covers the network.
-pub const REMOTE_TIMEOUT: Duration = Duration::from_secs(5);
+const REMOTE_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl Transport for Remote {
     fn request(&self, request: &ipc_types::ControlRequest) -> Result<Value, (u8, String)> {
