@@ -50,10 +50,21 @@ fn lockstep(
     let expected = (duration_s * 1000.0).round() as usize;
     // Until every frame is seen, or reach-sim has finished (a probe on a
     // loaded machine may miss a few; the grading uses what it saw).
-    let (truth, status, _) = probe.collect(Duration::from_secs(300), |t, _, _| {
+    let (truth, mut status, _) = probe.collect(Duration::from_secs(300), |t, _, _| {
         t.len() >= expected || matches!(sim.0.try_wait(), Ok(Some(_)))
     });
     let exit = sim.wait_timeout(Duration::from_secs(30));
+    // reachd keeps ticking (and halting on staleness) after reach-sim is
+    // gone: the statuses of its next 100 ticks carry the final counters,
+    // whatever the probe had not yet received when reach-sim exited (seen
+    // under load: the last two steps' statuses). 30 s only ends a test
+    // that would otherwise hang.
+    let ticks_at_exit = status.last().map_or(0, |s| s.counters.ticks);
+    let (_, after, _) = probe.collect(Duration::from_secs(30), |_, s, _| {
+        s.last()
+            .is_some_and(|s| s.counters.ticks >= ticks_at_exit + 100)
+    });
+    status.extend(after);
     assert!(
         exit.is_some_and(|e| e.success()),
         "reach-sim failed: {}",
@@ -155,13 +166,11 @@ fn injected_faults_are_rejected_and_counted_each_under_its_cause() {
         16,
         "nothing else was refused: {last:?}"
     );
-    // Every other sample was used. The probe stops collecting when
-    // reach-sim exits, which it may do as soon as it has the last command,
-    // before the status of that last step reaches the probe (seen under two
-    // CPU hogs: 1999). So the last status seen counts all but at most that
-    // one step.
-    assert!(
-        (1999..=2000).contains(&(last.samples_used + 16)),
+    // Every other sample was used (the last status is from after reach-sim
+    // exited: see lockstep).
+    assert_eq!(
+        last.samples_used + 16,
+        2000,
         "every other sample was used: {} + 16 of 2000",
         last.samples_used
     );
