@@ -51,7 +51,7 @@ pub const fn bytes_per_pixel(pixel_format: u32) -> Option<u32> {
 /// What a frame is: size, format, exposure.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.FrameInfo.v6")]
+#[type_name("reach.FrameInfo.v7")]
 pub struct FrameInfo {
     /// seq per frame; stamp when published; sim (or sensor) time at
     /// mid-exposure.
@@ -105,7 +105,7 @@ impl FrameInfo {
 /// One camera frame: header, then the pixels.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Frame.v6")]
+#[type_name("reach.Frame.v7")]
 pub struct Frame {
     /// Size, format, exposure.
     pub info: FrameInfo,
@@ -137,7 +137,7 @@ impl Frame {
 /// reach-cam's counters, monotonic over its life (`{ns}/cam_status`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamCounters.v6")]
+#[type_name("reach.CamCounters.v7")]
 pub struct CamCounters {
     /// Frames received.
     pub frames: u64,
@@ -163,6 +163,20 @@ pub struct CamCounters {
     pub peaks_masked: u64,
     /// Stripe samples that could not be published.
     pub publish_failures: u64,
+    /// GigE Vision: buffers the stream delivered incomplete (missing
+    /// packets after resend, a timeout, an aborted frame); none is used.
+    pub incomplete_frames: u64,
+    /// GigE Vision: frames the camera sent that never arrived (gaps in its
+    /// frame ids, and frames lost for want of a free stream buffer).
+    pub dropped_frames: u64,
+    /// GigE Vision: times the camera went away (its control channel lost,
+    /// or no frame within the configured timeout).
+    pub camera_lost: u64,
+    /// GigE Vision: times reach-cam opened the camera again after it went away.
+    pub reconnects: u64,
+    /// GigE Vision: feature writes the device refused (each named in the log
+    /// at start-up).
+    pub feature_refused: u64,
     /// Allocations the extraction loop's thread made since the loop started
     /// that reached the system heap (0 in a healthy reach-cam).
     pub loop_heap_allocations: u64,
@@ -174,7 +188,7 @@ pub struct CamCounters {
 /// reach-cam's status after each frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamStatus.v6")]
+#[type_name("reach.CamStatus.v7")]
 pub struct CamStatus {
     /// seq per status; stamp when published; sim time of the frame.
     pub header: Header,
@@ -194,7 +208,7 @@ pub struct CamStatus {
 /// every scan line (column or row), for measuring an extraction against.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.LineTruth.v6")]
+#[type_name("reach.LineTruth.v7")]
 pub struct LineTruth {
     /// 1: scan lines are rows (the line runs vertically; `centre_px[v]` is
     /// a column); 0: columns (`centre_px[u]` is a row).
@@ -231,7 +245,7 @@ impl Default for LineTruth {
 /// that runs, tests and the demo keep (peaks mode has no frames).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.FrameTruth.v6")]
+#[type_name("reach.FrameTruth.v7")]
 pub struct FrameTruth {
     /// seq = the frame's seq (and frame id) and its `SimTruth`'s; stamp and
     /// sim time as the frame's.

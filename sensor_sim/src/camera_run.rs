@@ -39,9 +39,9 @@ pub const LOCKSTEP_FRAME_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Starts the camera modes; exit codes as reach-sim's.
 pub fn main(args: &Args, sim: Simulator) -> ExitCode {
-    if args.camera == CameraMode::Gige {
+    if args.camera == CameraMode::Gige && !cfg!(feature = "gige") {
         eprintln!(
-            "reach-sim: --camera gige needs the GigE Vision device, which this build does not have (not built yet; use --camera shm)"
+            "reach-sim: --camera gige needs the GigE Vision device, which this build does not have (build with `--features gige`, which needs libaravis-dev; or use --camera shm)"
         );
         return ExitCode::from(2);
     }
@@ -68,6 +68,16 @@ pub fn main(args: &Args, sim: Simulator) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    #[cfg(feature = "gige")]
+    if args.camera == CameraMode::Gige {
+        return match run_gige(args, sim, renderer) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("reach-sim: {e:#}");
+                ExitCode::from(3)
+            }
+        };
+    }
     match run(args, sim, renderer) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -264,4 +274,84 @@ fn wait_until(ports: &Ports, deadline: Instant, stop: &AtomicBool) -> bool {
         // Commands are taken at the next frame; the event only shortens waits.
         let _ = wait_for_event(&ports.command_ready, deadline - now);
     }
+}
+
+/// `--camera gige`: the robot in real time at the control rate (`--rate`,
+/// else the scenario's), its state and the truth published every cycle, the
+/// newest command applied each cycle; frames are the GigE Vision device's,
+/// paced by its own `AcquisitionFrameRate` and rendered at the pose of the
+/// moment (`crate::gige`).
+#[cfg(feature = "gige")]
+fn run_gige(args: &Args, mut sim: Simulator, renderer: FrameRenderer) -> anyhow::Result<()> {
+    use crate::gige::{GigeDevice, Pose};
+    use std::sync::Mutex;
+    let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
+    let _ = reach_ipc::ipc::cleanup_dead_nodes();
+    let ports = Ports::open(&namespace)?;
+    let pose_now = |sim: &Simulator| Pose {
+        orientation: sim.robot().orientation,
+        position: sim.robot().position,
+    };
+    let pose = Arc::new(Mutex::new(pose_now(&sim)));
+    let device = GigeDevice::start(
+        &args.gige_address,
+        &args.gige_serial,
+        sim.world().clone(),
+        renderer,
+        Arc::clone(&pose),
+    )?;
+    let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
+    let real_period =
+        Duration::from_secs_f64(1.0 / args.rate.unwrap_or(sim.scenario().control.rate_hz));
+    let steps = sim.steps_per_tick(true, args.time_scale, real_period);
+    tracing::info!(
+        scenario = %sim.scenario().name,
+        namespace = %namespace,
+        address = %args.gige_address,
+        "reach-sim running as a GigE Vision camera (Aravis-{}) on {}",
+        args.gige_serial,
+        args.gige_address
+    );
+    let mut notifier = reach_ipc::notify::Notifier::ready("serving GigE Vision frames");
+    let mut next_tick = Instant::now();
+    while !stop.load(Ordering::Acquire) && sim.time_ns() < duration_ns {
+        notifier.tick();
+        let _ = ports.commands.update_connections();
+        let stamp = monotonic_ns();
+        let mut robot = ports.robot.loan().context("loan a robot state")?;
+        sim.robot_state(stamp, robot.payload_mut());
+        robot.send().context("send a robot state")?;
+        let mut truth = ports.truth.loan().context("loan truth")?;
+        sim.truth(stamp, truth.payload_mut());
+        truth.send().context("send truth")?;
+        if let Some(c) = ports.newest_command()? {
+            apply(&mut sim, &c);
+        }
+        for _ in 0..steps {
+            sim.advance();
+        }
+        if let Ok(mut p) = pose.lock() {
+            *p = pose_now(&sim);
+        }
+        next_tick += real_period;
+        let now = Instant::now();
+        if next_tick > now {
+            let _ = wait_until(&ports, next_tick, &stop);
+        } else if next_tick + real_period < now {
+            next_tick = now;
+        }
+    }
+    notifier.stopping();
+    let (filled, unsupported) = device.frames();
+    drop(device);
+    tracing::info!(
+        sim_time_s = sim.time_ns() as f64 * 1e-9,
+        frames = filled,
+        unsupported_format = unsupported,
+        "reach-sim done"
+    );
+    Ok(())
 }

@@ -4,6 +4,8 @@
 //! answering k, apply it, advance.
 
 mod camera_run;
+#[cfg(feature = "gige")]
+mod gige;
 
 use anyhow::Context;
 use clap::Parser;
@@ -106,6 +108,14 @@ struct Args {
     /// on `{ns}/frame`, for reach-cam) or `gige`.
     #[arg(long, value_enum, default_value = "peaks")]
     camera: CameraMode,
+    /// `--camera gige`: the address (or interface name) the GigE Vision
+    /// device listens on.
+    #[arg(long, default_value = "127.0.0.1")]
+    gige_address: String,
+    /// `--camera gige`: the device's serial number (its name to discovery
+    /// is `Aravis-<serial>`).
+    #[arg(long, default_value = "reach-sim")]
+    gige_serial: String,
 }
 
 /// When each command reached the robot side, kept in memory during the run

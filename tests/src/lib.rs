@@ -245,14 +245,39 @@ pub fn binary(name: &str) -> std::path::PathBuf {
     path
 }
 
+/// Whether pkg-config finds Debian's libaravis-0.8 (libaravis-dev), which
+/// the `gige` features of reach-cam and reach-sim link.
+#[must_use]
+pub fn aravis_available() -> bool {
+    std::process::Command::new("pkg-config")
+        .args(["--exists", "aravis-0.8"])
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Whether the binaries under test were built with GigE Vision (reach-cam's
+/// and reach-sim's `gige` features; see [`binary`]).
+#[must_use]
+pub fn gige_built() -> bool {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .expect("target/<profile>");
+    ensure_built(dir)
+}
+
 /// The binaries the process tests start, built once per test process with
 /// the test's own profile, so `cargo test -p reach-tests` alone tests the
 /// current sources. Built as `cargo build --workspace` builds them (the
-/// features of the shipped binaries, not the tests' dev-dependency ones), so
-/// it is a no-op after that build.
-fn ensure_built(dir: &std::path::Path) {
-    static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
-    BUILT.get_or_init(|| {
+/// features of the shipped binaries, not the tests' dev-dependency ones),
+/// with reach-cam's and reach-sim's `gige` features where libaravis is
+/// installed, the same for every test process. Returns whether those
+/// features were built.
+fn ensure_built(dir: &std::path::Path) -> bool {
+    static BUILT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *BUILT.get_or_init(|| {
+        let gige = aravis_available();
         let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
         let mut cmd = std::process::Command::new(cargo);
         // Cargo gives this test process the package's CARGO_PKG_* and
@@ -284,13 +309,19 @@ fn ensure_built(dir: &std::path::Path) {
         if dir.ends_with("release") {
             cmd.arg("--release");
         }
-        match cmd.status() {
-            Ok(s) if s.success() => {}
-            other => eprintln!(
-                "building the binaries under test failed ({other:?}); using what is there"
-            ),
+        if gige {
+            cmd.args(["--features", "reach-cam/gige,reach-sim/gige"]);
         }
-    });
+        match cmd.status() {
+            Ok(s) if s.success() => gige,
+            other => {
+                eprintln!(
+                    "building the binaries under test failed ({other:?}); using what is there"
+                );
+                false
+            }
+        }
+    })
 }
 
 /// A namespace no other test run uses.

@@ -59,6 +59,60 @@ pub struct Roi {
     pub height: u32,
 }
 
+/// `[gige]`: how a GigE Vision camera is driven (unused with `shm`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GigeSettings {
+    /// Sensor region read out: GenICam `OffsetX`/`OffsetY` (the frame is
+    /// `camera.width` × `camera.height` from there; peaks are reported in
+    /// full-sensor pixels).
+    pub offset_x: u32,
+    /// See `offset_x`.
+    pub offset_y: u32,
+    /// Stream buffers in the pool (frames the stream can hold while the
+    /// loop works on one).
+    pub stream_buffers: u32,
+    /// Ask the camera to resend lost packets.
+    pub packet_resend: bool,
+    /// GVSP packet size, bytes; 0: the largest the path carries (negotiated).
+    pub packet_size: u32,
+    /// No frame for this long: the camera is lost, and reach-cam opens it
+    /// again, ms.
+    pub frame_timeout_ms: u64,
+    /// Time between attempts to open a lost camera, ms.
+    pub reconnect_interval_ms: u64,
+    /// `device`: the frame's timestamp is the end of its exposure on the
+    /// camera's clock, which is CLOCK_REALTIME (a PTP-synchronised camera);
+    /// `arrival`: the host's time of the frame's first packet, taken as the
+    /// end of the exposure (late by the read-out and transfer).
+    pub timestamp: Timestamp,
+}
+
+/// Where a GigE frame's time comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Timestamp {
+    /// The camera's clock (CLOCK_REALTIME, PTP-synchronised).
+    Device,
+    /// The host's clock at the first packet.
+    Arrival,
+}
+
+impl Default for GigeSettings {
+    fn default() -> Self {
+        Self {
+            offset_x: 0,
+            offset_y: 0,
+            stream_buffers: 8,
+            packet_resend: true,
+            packet_size: 0,
+            frame_timeout_ms: 1000,
+            reconnect_interval_ms: 500,
+            timestamp: Timestamp::Device,
+        }
+    }
+}
+
 /// `[[sheets]]`: the head's light sheets, in the order reachd knows them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -80,6 +134,8 @@ pub struct CamConfig {
     pub camera: CameraSettings,
     /// The extraction.
     pub extraction: ExtractSettings,
+    /// The GigE Vision camera's stream.
+    pub gige: GigeSettings,
     /// The sheets (the workcell's cross-hair by default).
     pub sheets: Vec<SheetSettings>,
 }
@@ -90,6 +146,7 @@ impl Default for CamConfig {
             source: "shm".into(),
             camera: CameraSettings::default(),
             extraction: ExtractSettings::default(),
+            gige: GigeSettings::default(),
             sheets: vec![
                 SheetSettings {
                     id: 0,
@@ -220,6 +277,39 @@ impl CamConfig {
             1.0,
         )?;
         let _: Estimator = e.estimator;
+        let g = &self.gige;
+        count_in_range(
+            "gige.offset_x",
+            g.offset_x as usize,
+            0,
+            (FRAME_MAX_WIDTH * 4) as usize,
+        )?;
+        count_in_range(
+            "gige.offset_y",
+            g.offset_y as usize,
+            0,
+            (FRAME_MAX_HEIGHT * 4) as usize,
+        )?;
+        count_in_range("gige.stream_buffers", g.stream_buffers as usize, 2, 64)?;
+        count_in_range("gige.packet_size", g.packet_size as usize, 0, 65_536)?;
+        if g.packet_size != 0 && g.packet_size < 576 {
+            return Err(ConfigError::new(
+                "gige.packet_size",
+                "0 (negotiated) or 576…65536 bytes",
+            ));
+        }
+        count_in_range(
+            "gige.frame_timeout_ms",
+            g.frame_timeout_ms as usize,
+            10,
+            60_000,
+        )?;
+        count_in_range(
+            "gige.reconnect_interval_ms",
+            g.reconnect_interval_ms as usize,
+            10,
+            60_000,
+        )?;
         count_in_range("sheets", self.sheets.len(), 1, MAX_SHEETS)?;
         for (i, s) in self.sheets.iter().enumerate() {
             if self.sheets[..i].iter().any(|o| o.id == s.id) {
@@ -273,5 +363,8 @@ mod tests {
             "extraction.estimator"
         );
         assert_eq!(key("[extraction]\nwindwo_px = 3\n"), "extraction.windwo_px");
+        assert_eq!(key("[gige]\nstream_buffers = 1\n"), "gige.stream_buffers");
+        assert_eq!(key("[gige]\npacket_size = 100\n"), "gige.packet_size");
+        assert_eq!(key("[gige]\ntimestamp = \"ptp\"\n"), "gige.timestamp");
     }
 }

@@ -17,7 +17,7 @@
 use anyhow::Context;
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
-use ipc_types::frame::{CamStatus, FRAME_READY_SERVICE, Frame};
+use ipc_types::frame::{CamStatus, FRAME_READY_SERVICE, Frame, FrameInfo};
 use ipc_types::{
     Header, MAX_SHEETS, POINT_WIDTH_UNIT_PX, StripePoint, StripeSample, service as leaf,
 };
@@ -92,15 +92,15 @@ fn main() -> ExitCode {
         }
         return ExitCode::SUCCESS;
     }
-    if source != Source::Shm {
+    if source != Source::Shm && !cfg!(feature = "gige") {
         eprintln!(
-            "reach-cam: source `{}`: GigE Vision is not in this build (only `shm` is)",
+            "reach-cam: source `{}`: GigE Vision is not in this build (build reach-cam with `--features gige`, which needs libaravis-dev; only `shm` is here)",
             config.source
         );
         return ExitCode::from(2);
     }
-    tracing::info!(config = %from, "reach-cam starting");
-    match run(&args, &config) {
+    tracing::info!(config = %from, source = %config.source, "reach-cam starting");
+    match run(&args, &config, &source) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("reach-cam: {e:#}");
@@ -155,12 +155,11 @@ fn region(config: &CamConfig) -> Region {
 /// Writes the extracted profiles into a zeroed stripe sample.
 fn fill_sample(
     out: &mut StripeSample,
-    frame: &Frame,
+    info: &FrameInfo,
     extractor: &Extractor,
     config: &CamConfig,
     full: f32,
 ) {
-    let info = &frame.info;
     out.header = Header::new(
         info.frame_id,
         info.exposure_mid_ns(),
@@ -190,153 +189,375 @@ fn fill_sample(
     }
 }
 
-fn run(args: &Args, config: &CamConfig) -> anyhow::Result<()> {
+/// The outputs and the per-frame work, the same for every source.
+struct Pipeline<'c> {
+    config: &'c CamConfig,
+    stripe: iceoryx2::port::publisher::Publisher<ipc::Service, StripeSample, ()>,
+    sample_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    status: iceoryx2::port::publisher::Publisher<ipc::Service, CamStatus, ()>,
+    extractor: Extractor,
+    expected: Expected,
+    region: Region,
+    full: f32,
+    state: LoopState,
+    heap0: u64,
+    pool0: u64,
+}
+
+use iceoryx2::prelude::ipc;
+
+impl<'c> Pipeline<'c> {
+    fn open(
+        node: &iceoryx2::node::Node<ipc::Service>,
+        namespace: &str,
+        config: &'c CamConfig,
+    ) -> anyhow::Result<Self> {
+        let stripe = service::<StripeSample>(node, namespace, leaf::STRIPE)?
+            .publisher_builder()
+            .create()
+            .context(
+                "stripe publisher (is reach-sim running with --camera peaks on this namespace?)",
+            )?;
+        let sample_ready = event_service(node, namespace, leaf::SAMPLE_READY)?
+            .notifier_builder()
+            .create()
+            .context("sample_ready notifier")?;
+        let status = service::<CamStatus>(node, namespace, ipc_types::frame::CAM_STATUS_SERVICE)?
+            .publisher_builder()
+            .create()
+            .context("cam_status publisher")?;
+        let full = ((1u32 << config.camera.bit_depth) - 1) as f32;
+        let scans: Vec<Scan> = config.sheets.iter().map(|s| s.scan).collect();
+        let _ = stripe.update_connections();
+        let _ = status.update_connections();
+        Ok(Self {
+            config,
+            stripe,
+            sample_ready,
+            status,
+            extractor: Extractor::new(config.extraction, &scans, full),
+            expected: Expected {
+                pixel_format: config.pixel_code(),
+                bit_depth: config.camera.bit_depth,
+                width: config.camera.width,
+                height: config.camera.height,
+            },
+            region: region(config),
+            full,
+            state: LoopState::default(),
+            heap0: 0,
+            pool0: 0,
+        })
+    }
+
+    /// Starts counting the loop's allocations (the calling thread is the loop).
+    fn start_loop(&mut self) {
+        pool_alloc::register_loop_thread();
+        self.heap0 = pool_alloc::heap_allocations_in_loop();
+        self.pool0 = pool_alloc::pool_allocations();
+    }
+
+    /// Checks one frame, extracts and publishes its profiles (nothing for
+    /// an unusable frame, counted under its cause), then the status.
+    fn handle(&mut self, info: &FrameInfo, data: Option<&[u8]>) {
+        let started = thread_cpu_ns();
+        let state = &mut self.state;
+        let extractor = &mut self.extractor;
+        state.counters.frames += 1;
+        let verdict = check::header(info, &self.expected, state.last_frame_id).and_then(|()| {
+            let data = data.ok_or(check::FrameRejection::Size)?;
+            let image = Image::new(
+                data,
+                info.width as usize,
+                info.height as usize,
+                info.stride_bytes as usize,
+                info.bit_depth > 8,
+            )
+            .ok_or(check::FrameRejection::Size)?;
+            let counts = extractor.extract(&image, self.region);
+            state.counters.peaks_too_wide += u64::from(counts.too_wide);
+            state.counters.peaks_ambiguous += u64::from(counts.ambiguous);
+            state.counters.peaks_masked += u64::from(counts.masked);
+            state.peaks = [0; MAX_SHEETS];
+            for (s, n) in state
+                .peaks
+                .iter_mut()
+                .enumerate()
+                .take(self.config.sheets.len())
+            {
+                *n = extractor.peaks(s).len() as u32;
+            }
+            check::peaks(&counts, &self.config.extraction)
+        });
+        match verdict {
+            Ok(()) => {
+                state.last_frame_id = Some(info.frame_id);
+                match self.stripe.loan() {
+                    Ok(mut sample) => {
+                        fill_sample(
+                            sample.payload_mut(),
+                            info,
+                            extractor,
+                            self.config,
+                            self.full,
+                        );
+                        if sample.send().is_ok() {
+                            state.counters.samples_published += 1;
+                            let _ = self.sample_ready.notify();
+                        } else {
+                            state.counters.publish_failures += 1;
+                        }
+                    }
+                    Err(_) => state.counters.publish_failures += 1,
+                }
+            }
+            Err(why) => {
+                if matches!(
+                    why,
+                    check::FrameRejection::Saturated | check::FrameRejection::Empty
+                ) {
+                    state.last_frame_id = Some(info.frame_id);
+                    // The tracks are no longer trustworthy: search whole.
+                    extractor.reset();
+                }
+                why.count(&mut state.counters);
+            }
+        }
+        let took = thread_cpu_ns().saturating_sub(started);
+        state.max_extract_ns = state.max_extract_ns.max(took);
+        self.publish_status(info.frame_id, info.header.sim_time_ns, took);
+    }
+
+    /// Publishes the counters (after a frame, or after a stream event).
+    fn publish_status(&mut self, frame_id: u64, sim_time_ns: u64, took: u64) {
+        let state = &mut self.state;
+        state.counters.loop_heap_allocations = pool_alloc::heap_allocations_in_loop() - self.heap0;
+        state.counters.loop_pool_allocations = pool_alloc::pool_allocations() - self.pool0;
+        state.seq += 1;
+        if let Ok(mut s) = self.status.loan() {
+            *s.payload_mut() = CamStatus {
+                header: Header::new(state.seq, monotonic_ns(), sim_time_ns),
+                frame_id,
+                peaks: state.peaks,
+                extract_ns: took,
+                max_extract_ns: state.max_extract_ns,
+                counters: state.counters,
+            };
+            let _ = s.send();
+        }
+    }
+
+    fn finish(&self) {
+        pool_alloc::unregister_loop_thread();
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+        let c = &self.state.counters;
+        tracing::info!(
+            frames = c.frames,
+            published = c.samples_published,
+            rejected_size = c.rejected_size,
+            rejected_format = c.rejected_format,
+            rejected_saturated = c.rejected_saturated,
+            rejected_empty = c.rejected_empty,
+            rejected_repeated = c.rejected_repeated,
+            incomplete_frames = c.incomplete_frames,
+            dropped_frames = c.dropped_frames,
+            camera_lost = c.camera_lost,
+            reconnects = c.reconnects,
+            feature_refused = c.feature_refused,
+            loop_heap_allocations = c.loop_heap_allocations,
+            loop_pool_allocations = c.loop_pool_allocations,
+            "reach-cam done"
+        );
+    }
+}
+
+fn ready(heartbeat: &Arc<AtomicU64>, what: &str) {
+    spawn_watchdog(Arc::clone(heartbeat));
+    let _ = sd_notify::notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status(what),
+    ]);
+}
+
+fn run(args: &Args, config: &CamConfig, source: &Source) -> anyhow::Result<()> {
     let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
     let _ = reach_ipc::ipc::cleanup_dead_nodes();
     let node = node("reach-cam")?;
-    let frames = frame_service(&node, &namespace)?
+    let pipeline = Pipeline::open(&node, &namespace, config)?;
+    match source {
+        Source::Shm => run_shm(&node, &namespace, pipeline, &stop),
+        #[cfg(feature = "gige")]
+        Source::GigeAddress(_) | Source::GigeName(_) => {
+            run_gige(&namespace, pipeline, source, &stop)
+        }
+        #[cfg(not(feature = "gige"))]
+        _ => anyhow::bail!("GigE Vision is not in this build"),
+    }
+}
+
+/// Frames from `{ns}/frame`, woken by `{ns}/frame_ready`.
+fn run_shm(
+    node: &iceoryx2::node::Node<ipc::Service>,
+    namespace: &str,
+    mut pipeline: Pipeline<'_>,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    let frames = frame_service(node, namespace)?
         .subscriber_builder()
         .buffer_size(reach_ipc::ipc::FRAME_BUFFER)
         .create()
         .context("frame subscriber")?;
-    let frame_ready = event_service(&node, &namespace, FRAME_READY_SERVICE)?
+    let frame_ready = event_service(node, namespace, FRAME_READY_SERVICE)?
         .listener_builder()
         .create()
         .context("frame_ready listener")?;
-    let stripe = service::<StripeSample>(&node, &namespace, leaf::STRIPE)?
-        .publisher_builder()
-        .create()
-        .context(
-            "stripe publisher (is reach-sim running with --camera peaks on this namespace?)",
-        )?;
-    let sample_ready = event_service(&node, &namespace, leaf::SAMPLE_READY)?
-        .notifier_builder()
-        .create()
-        .context("sample_ready notifier")?;
-    let status = service::<CamStatus>(&node, &namespace, ipc_types::frame::CAM_STATUS_SERVICE)?
-        .publisher_builder()
-        .create()
-        .context("cam_status publisher")?;
-
-    let full = ((1u32 << config.camera.bit_depth) - 1) as f32;
-    let scans: Vec<Scan> = config.sheets.iter().map(|s| s.scan).collect();
-    let mut extractor = Extractor::new(config.extraction, &scans, full);
-    let expected = Expected {
-        pixel_format: config.pixel_code(),
-        bit_depth: config.camera.bit_depth,
-        width: config.camera.width,
-        height: config.camera.height,
-    };
-    let region = region(config);
     let heartbeat = Arc::new(AtomicU64::new(0));
-    spawn_watchdog(Arc::clone(&heartbeat));
     let _ = frames.update_connections();
-    let _ = stripe.update_connections();
-    let _ = status.update_connections();
-    let _ = sd_notify::notify(&[
-        sd_notify::NotifyState::Ready,
-        sd_notify::NotifyState::Status("extracting"),
-    ]);
+    ready(&heartbeat, "extracting");
     tracing::info!(namespace = %namespace, "reach-cam: frames from {namespace}/frame, profiles to {namespace}/stripe");
-
-    let mut state = LoopState::default();
-    pool_alloc::register_loop_thread();
-    let (heap0, pool0) = (
-        pool_alloc::heap_allocations_in_loop(),
-        pool_alloc::pool_allocations(),
-    );
+    pipeline.start_loop();
     while !stop.load(Ordering::Acquire) {
         heartbeat.fetch_add(1, Ordering::Relaxed);
         let _ = wait_for_event(&frame_ready, WAKE_BOUND);
         while let Some(frame) = frames.receive().context("receive a frame")? {
-            let started = thread_cpu_ns();
-            let f = frame.payload();
-            state.counters.frames += 1;
-            let verdict = check::header(&f.info, &expected, state.last_frame_id).and_then(|()| {
-                let data = f.data().ok_or(check::FrameRejection::Size)?;
-                let image = Image::new(
-                    data,
-                    f.info.width as usize,
-                    f.info.height as usize,
-                    f.info.stride_bytes as usize,
-                    f.info.bit_depth > 8,
-                )
-                .ok_or(check::FrameRejection::Size)?;
-                let counts = extractor.extract(&image, region);
-                state.counters.peaks_too_wide += u64::from(counts.too_wide);
-                state.counters.peaks_ambiguous += u64::from(counts.ambiguous);
-                state.counters.peaks_masked += u64::from(counts.masked);
-                state.peaks = [0; MAX_SHEETS];
-                for (s, n) in state.peaks.iter_mut().enumerate().take(config.sheets.len()) {
-                    *n = extractor.peaks(s).len() as u32;
-                }
-                check::peaks(&counts, &config.extraction)
-            });
-            match verdict {
-                Ok(()) => {
-                    state.last_frame_id = Some(f.info.frame_id);
-                    match stripe.loan() {
-                        Ok(mut sample) => {
-                            fill_sample(sample.payload_mut(), f, &extractor, config, full);
-                            if sample.send().is_ok() {
-                                state.counters.samples_published += 1;
-                                let _ = sample_ready.notify();
-                            } else {
-                                state.counters.publish_failures += 1;
-                            }
-                        }
-                        Err(_) => state.counters.publish_failures += 1,
-                    }
-                }
-                Err(why) => {
-                    if matches!(
-                        why,
-                        check::FrameRejection::Saturated | check::FrameRejection::Empty
-                    ) {
-                        state.last_frame_id = Some(f.info.frame_id);
-                        // The tracks are no longer trustworthy: search whole.
-                        extractor.reset();
-                    }
-                    why.count(&mut state.counters);
-                }
-            }
-            let took = thread_cpu_ns().saturating_sub(started);
-            state.max_extract_ns = state.max_extract_ns.max(took);
-            state.counters.loop_heap_allocations = pool_alloc::heap_allocations_in_loop() - heap0;
-            state.counters.loop_pool_allocations = pool_alloc::pool_allocations() - pool0;
-            state.seq += 1;
-            if let Ok(mut s) = status.loan() {
-                *s.payload_mut() = CamStatus {
-                    header: Header::new(state.seq, monotonic_ns(), f.info.header.sim_time_ns),
-                    frame_id: f.info.frame_id,
-                    peaks: state.peaks,
-                    extract_ns: took,
-                    max_extract_ns: state.max_extract_ns,
-                    counters: state.counters,
-                };
-                let _ = s.send();
-            }
+            let f: &Frame = frame.payload();
+            pipeline.handle(&f.info, f.data());
         }
     }
-    pool_alloc::unregister_loop_thread();
-    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-    let c = &state.counters;
-    tracing::info!(
-        frames = c.frames,
-        published = c.samples_published,
-        rejected_size = c.rejected_size,
-        rejected_format = c.rejected_format,
-        rejected_saturated = c.rejected_saturated,
-        rejected_empty = c.rejected_empty,
-        loop_heap_allocations = c.loop_heap_allocations,
-        loop_pool_allocations = c.loop_pool_allocations,
-        "reach-cam done"
-    );
+    pipeline.finish();
     Ok(())
 }
+
+/// Frames from a GigE Vision camera (`reach_cam::gige`). A camera that goes
+/// away (control lost, or no frame within `gige.frame_timeout_ms`) is
+/// counted and opened again every `gige.reconnect_interval_ms` until it
+/// returns; meanwhile nothing is published, so reachd halts on staleness.
+/// Opening allocates, so the loop's allocation count pauses while it does.
+#[cfg(feature = "gige")]
+fn run_gige(
+    namespace: &str,
+    mut pipeline: Pipeline<'_>,
+    source: &Source,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    use reach_cam::gige::{GigeCamera, Next};
+    let config = pipeline.config;
+    let open = |counters: &mut ipc_types::frame::CamCounters| match GigeCamera::open(source, config)
+    {
+        Ok(camera) => {
+            for why in camera.refused() {
+                tracing::warn!(camera = %camera.name(), "the camera refused a feature: {why}");
+            }
+            counters.feature_refused += camera.refused().len() as u64;
+            Some(camera)
+        }
+        Err(e) => {
+            tracing::warn!("{e}");
+            None
+        }
+    };
+    // The first open must succeed: a wrong name is a configuration error.
+    let mut camera = Some(
+        GigeCamera::open(source, config)
+            .with_context(|| format!("open the camera of `{}`", config.source))?,
+    );
+    if let Some(c) = &camera {
+        for why in c.refused() {
+            tracing::warn!(camera = %c.name(), "the camera refused a feature: {why}");
+        }
+        pipeline.state.counters.feature_refused += c.refused().len() as u64;
+    }
+    let heartbeat = Arc::new(AtomicU64::new(0));
+    ready(&heartbeat, "extracting");
+    tracing::info!(namespace = %namespace, source = %config.source, "reach-cam: frames from the GigE Vision camera, profiles to {namespace}/stripe");
+    let frame_timeout = Duration::from_millis(config.gige.frame_timeout_ms);
+    let retry = Duration::from_millis(config.gige.reconnect_interval_ms);
+    let mut info = FrameInfo::default();
+    let mut last_frame = monotonic_ns();
+    pipeline.start_loop();
+    while !stop.load(Ordering::Acquire) {
+        heartbeat.fetch_add(1, Ordering::Relaxed);
+        let Some(cam) = camera.as_mut() else {
+            // Lost: open again (allocates; not the extraction loop's).
+            pool_alloc::unregister_loop_thread();
+            std::thread::sleep(retry);
+            camera = open(&mut pipeline.state.counters);
+            if let Some(c) = camera.as_mut() {
+                c.continue_from(pipeline.state.last_frame_id.unwrap_or(0));
+                pipeline.state.counters.reconnects += 1;
+                pipeline.extractor.reset();
+                last_frame = monotonic_ns();
+                tracing::info!(source = %config.source, "the camera is back");
+            }
+            pipeline.start_loop();
+            continue;
+        };
+        let lost = match cam.next(WAKE_BOUND) {
+            Next::Frame(buffer) => {
+                last_frame = monotonic_ns();
+                let data = cam.describe(&buffer, &mut info);
+                info.header = Header::new(info.frame_id, info.exposure_end_ns, 0);
+                pipeline.state.counters.dropped_frames += cam.take_dropped();
+                pipeline.handle(&info, data);
+                cam.give_back(buffer);
+                false
+            }
+            Next::Incomplete(buffer) => {
+                last_frame = monotonic_ns();
+                cam.give_back(buffer);
+                let c = &mut pipeline.state.counters;
+                c.frames += 1;
+                c.incomplete_frames += 1;
+                c.dropped_frames += cam.take_dropped();
+                pipeline.publish_status(info.frame_id, 0, 0);
+                false
+            }
+            Next::Nothing => {
+                monotonic_ns().saturating_sub(last_frame) > frame_timeout.as_nanos() as u64
+            }
+            Next::Lost => true,
+        };
+        if lost {
+            pipeline.state.counters.camera_lost += 1;
+            pipeline.publish_status(info.frame_id, 0, 0);
+            pool_alloc::unregister_loop_thread();
+            tracing::warn!(source = %config.source, "the camera is gone; opening it again every {} ms", config.gige.reconnect_interval_ms);
+            if let Some(mut c) = camera.take() {
+                // Closing a device that does not answer waits out the
+                // protocol's timeouts (about 10 s): off the loop's thread.
+                c.mark_gone();
+                let _ = std::thread::Builder::new()
+                    .name("reach-cam-close".into())
+                    .spawn(move || drop(c));
+            }
+            pipeline.start_loop();
+        }
+    }
+    if let Some(c) = camera {
+        // Asked to stop: tell the camera so, but a camera that has just
+        // gone (not yet noticed) would hold the exit for the protocol's
+        // timeouts; wait for it at most CLOSE_BOUND.
+        let (done, closed) = std::sync::mpsc::channel();
+        let _ = std::thread::Builder::new()
+            .name("reach-cam-close".into())
+            .spawn(move || {
+                drop(c);
+                let _ = done.send(());
+            });
+        if closed.recv_timeout(CLOSE_BOUND).is_err() {
+            tracing::warn!("the camera did not answer the stop within {CLOSE_BOUND:?}");
+        }
+    }
+    pipeline.finish();
+    Ok(())
+}
+
+/// The longest reach-cam waits, when stopping, for the camera to stop.
+#[cfg(feature = "gige")]
+const CLOSE_BOUND: Duration = Duration::from_secs(2);
 
 /// What the loop keeps between frames.
 #[derive(Debug, Default)]

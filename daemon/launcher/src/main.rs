@@ -59,6 +59,13 @@ enum Cmd {
         /// in lockstep, where the sensor sets the pace).
         #[arg(long)]
         trigger: Option<Trigger>,
+        /// Where reachd's stripe comes from: `peaks` (reach-sim's), `shm`
+        /// (reach-sim renders camera frames, reach-cam extracts the
+        /// profiles) or `gige` (the frames through a GigE Vision device on
+        /// 127.0.0.1; real time; reach-sim and reach-cam built with
+        /// `--features gige`).
+        #[arg(long, value_enum, default_value = "peaks")]
+        camera: CameraPath,
     },
     /// Print the reachd config for a scenario (the goal taught at its goal
     /// pose, its sheets, gains and limits) as TOML.
@@ -125,59 +132,65 @@ fn main() -> ExitCode {
         Ok(a) => a,
         Err(code) => return code,
     };
-    let (scenario, controller, intrinsics, seed, out, realtime, trigger) = match args.command {
-        Cmd::Demo {
-            scenario,
-            controller,
-            intrinsics,
-            seed,
-            out,
-            realtime,
-            trigger,
-        } => (
-            scenario, controller, intrinsics, seed, out, realtime, trigger,
-        ),
-        Cmd::Replay { file } => return replay(&file),
-        Cmd::Ctl {
-            action,
-            namespace,
-            remote,
-            cell,
-            zenoh_config,
-            json,
-            timeout,
-        } => {
-            let timeout = match timeout.map(Duration::try_from_secs_f64) {
-                None => None,
-                Some(Ok(t)) if !t.is_zero() => Some(t),
-                Some(_) => {
-                    return fail(2, "--timeout: a positive number of seconds");
-                }
-            };
-            let target = match (remote, cell) {
-                (Some(endpoint), Some(cell)) => ctl::Target::Remote {
-                    endpoint,
-                    cell,
-                    zenoh_config,
-                },
-                _ => ctl::Target::Local(reach_rt::ipc::resolve_namespace(
-                    namespace.as_deref(),
-                    ipc_types::DEFAULT_NAMESPACE,
-                )),
-            };
-            return ctl::run(&action, &target, json, timeout);
-        }
-        Cmd::Config {
-            scenario,
-            controller,
-            intrinsics,
-            seed,
-            namespace,
-        } => return print_config(&scenario, controller, intrinsics, seed, &namespace),
+    let (scenario, controller, intrinsics, seed, out, realtime, trigger, camera) =
+        match args.command {
+            Cmd::Demo {
+                scenario,
+                controller,
+                intrinsics,
+                seed,
+                out,
+                realtime,
+                trigger,
+                camera,
+            } => (
+                scenario, controller, intrinsics, seed, out, realtime, trigger, camera,
+            ),
+            Cmd::Replay { file } => return replay(&file),
+            Cmd::Ctl {
+                action,
+                namespace,
+                remote,
+                cell,
+                zenoh_config,
+                json,
+                timeout,
+            } => {
+                let timeout = match timeout.map(Duration::try_from_secs_f64) {
+                    None => None,
+                    Some(Ok(t)) if !t.is_zero() => Some(t),
+                    Some(_) => {
+                        return fail(2, "--timeout: a positive number of seconds");
+                    }
+                };
+                let target = match (remote, cell) {
+                    (Some(endpoint), Some(cell)) => ctl::Target::Remote {
+                        endpoint,
+                        cell,
+                        zenoh_config,
+                    },
+                    _ => ctl::Target::Local(reach_rt::ipc::resolve_namespace(
+                        namespace.as_deref(),
+                        ipc_types::DEFAULT_NAMESPACE,
+                    )),
+                };
+                return ctl::run(&action, &target, json, timeout);
+            }
+            Cmd::Config {
+                scenario,
+                controller,
+                intrinsics,
+                seed,
+                namespace,
+            } => return print_config(&scenario, controller, intrinsics, seed, &namespace),
+        };
+    let run = DemoRun {
+        out,
+        realtime,
+        trigger,
+        camera,
     };
-    match demo(
-        &scenario, controller, intrinsics, seed, out, realtime, trigger,
-    ) {
+    match demo(&scenario, controller, intrinsics, seed, run) {
         Ok(code) => code,
         Err((code, msg)) => fail(code, &msg),
     }
@@ -240,6 +253,8 @@ fn sibling(name: &str) -> Result<PathBuf, (u8, String)> {
             "reach-sim",
             "--bin",
             "reach-rec",
+            "--bin",
+            "reach-cam",
         ]);
         if release {
             cmd.arg("--release");
@@ -305,15 +320,79 @@ fn terminate(child: &mut Child) -> Option<std::process::ExitStatus> {
     child.wait().ok()
 }
 
+/// Where a demo's stripe comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum CameraPath {
+    /// reach-sim's peaks on `{ns}/stripe`.
+    Peaks,
+    /// Frames on `{ns}/frame`, extracted by reach-cam.
+    Shm,
+    /// Frames from a GigE Vision device, extracted by reach-cam.
+    Gige,
+}
+
+/// How a demo runs (beside what it runs).
+#[derive(Debug)]
+struct DemoRun {
+    out: Option<PathBuf>,
+    realtime: bool,
+    trigger: Option<Trigger>,
+    camera: CameraPath,
+}
+
+/// The GigE Vision device's address in a demo: loopback only.
+const DEMO_GIGE_ADDRESS: &str = "127.0.0.1";
+
+/// reach-cam's config for a scenario's camera and head: its frame size and
+/// format, one sheet per light sheet scanned across its line.
+fn cam_config(scenario: &Scenario, source: &str) -> Result<String, (u8, String)> {
+    use reach_cam::config::{CamConfig, SheetSettings};
+    use reach_cam::extract::Scan;
+    let sim = reach_sim::Simulator::new(scenario.clone()).map_err(|e| (2, e.to_string()))?;
+    let sensor = scenario.camera.sensor.clone().unwrap_or_default();
+    let mut c = CamConfig {
+        source: source.into(),
+        ..CamConfig::default()
+    };
+    c.camera.pixel_format.clone_from(&sensor.pixel_format);
+    c.camera.bit_depth = sensor.bit_depth;
+    c.camera.width = scenario.camera.image_size[0];
+    c.camera.height = scenario.camera.image_size[1];
+    c.camera.exposure_us = sensor.exposure_us;
+    c.sheets = sim
+        .world()
+        .sheets
+        .iter()
+        .enumerate()
+        .map(|(i, sheet)| SheetSettings {
+            id: i as u32,
+            scan: if sheet.scans_rows() {
+                Scan::Rows
+            } else {
+                Scan::Columns
+            },
+        })
+        .collect();
+    c.validate()
+        .map_err(|e| (2, format!("reach-cam for this scenario: {e}")))?;
+    toml::to_string(&c).map_err(|e| (3, e.to_string()))
+}
+
 fn demo(
     name: &str,
     controller: ControllerKind,
     intrinsics: IntrinsicsMode,
     seed: u64,
-    out: Option<PathBuf>,
-    realtime: bool,
-    trigger: Option<Trigger>,
+    run: DemoRun,
 ) -> Result<ExitCode, (u8, String)> {
+    let DemoRun {
+        out,
+        realtime,
+        trigger,
+        camera,
+    } = run;
+    // GigE Vision frames come at the device's own pace: real time.
+    let realtime = realtime || camera == CameraPath::Gige;
     let scenario = Scenario::load(name, Some(seed)).map_err(|e| (2, e.to_string()))?;
     let servo = daemon_config::servo_config(&scenario, controller, intrinsics)
         .map_err(|e| (2, e.to_string()))?;
@@ -406,12 +485,49 @@ fn demo(
     if realtime {
         sim_args.push("--realtime");
     }
+    let cam_source = match camera {
+        CameraPath::Peaks => None,
+        CameraPath::Shm => Some("shm".to_string()),
+        CameraPath::Gige => Some(format!("gige:{DEMO_GIGE_ADDRESS}")),
+    };
+    let cam_config_path = dir.join("cam.toml");
+    let cam_bin = match &cam_source {
+        Some(source) => {
+            std::fs::write(&cam_config_path, cam_config(&scenario, source)?)
+                .map_err(|e| (3, e.to_string()))?;
+            Some(sibling("reach-cam")?)
+        }
+        None => None,
+    };
+    match camera {
+        CameraPath::Peaks => {}
+        CameraPath::Shm => sim_args.extend(["--camera", "shm"]),
+        CameraPath::Gige => {
+            sim_args.extend(["--camera", "gige", "--gige-address", DEMO_GIGE_ADDRESS]);
+        }
+    }
+    let cam_args = [
+        "--config",
+        cam_config_path.to_str().unwrap_or_default(),
+        "--namespace",
+        ns.as_str(),
+    ];
+    // Frames in shared memory: reach-cam subscribes first, so it has
+    // reach-sim's first frame; GigE: the device must be up before
+    // reach-cam opens it (below, after reach-sim is ready).
+    let mut cam = match (&cam_bin, camera) {
+        (Some(bin), CameraPath::Shm) => Some(spawn(bin, &cam_args, &dir.join("reach-cam.log"))?),
+        _ => None,
+    };
     // Connected before reach-sim starts: once it is ready it runs, and the
     // loop below must be draining the truth by then (a subscriber holds 128
     // samples; a connect that takes long under load would lose the first).
     let control =
         reach_launcher::control::ControlClient::connect(&ns).map_err(|e| (3, e.to_string()))?;
     let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
+    if let (Some(bin), CameraPath::Gige) = (&cam_bin, camera) {
+        cam = Some(spawn(bin, &cam_args, &dir.join("reach-cam.log"))?);
+    }
     let mut armed = false;
 
     let (mut truth, mut status) = (Vec::new(), Vec::new());
@@ -492,11 +608,16 @@ fn demo(
             died = Some(format!("reach-rec exited with {s}"));
             break;
         }
+        if let Some(Ok(Some(s))) = cam.as_mut().map(Child::try_wait) {
+            died = Some(format!("reach-cam exited with {s}"));
+            break;
+        }
         if !any {
             std::thread::sleep(Duration::from_micros(200));
         }
     }
     let _ = terminate(&mut sim);
+    let cam_exit = cam.as_mut().and_then(terminate);
     let daemon_exit = terminate(&mut daemon);
     // What the children published while stopping belongs to the run too.
     while let Ok(Some(t)) = truth_sub.receive() {
@@ -510,6 +631,9 @@ fn demo(
     let recorder_exit = terminate(&mut recorder);
     if died.is_none() && !recorder_exit.is_some_and(|s| s.success()) {
         died = Some(format!("reach-rec stopped with {recorder_exit:?}"));
+    }
+    if died.is_none() && cam.is_some() && !cam_exit.is_some_and(|s| s.success()) {
+        died = Some(format!("reach-cam stopped with {cam_exit:?}"));
     }
     if died.is_none() && !daemon_exit.is_some_and(|s| s.success()) {
         died = Some(format!("reachd stopped with {daemon_exit:?}"));
