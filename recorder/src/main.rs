@@ -8,11 +8,13 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::frame::Frame;
 use ipc_types::{
     ControlRecord, RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf,
 };
-use reach_ipc::ipc::service;
-use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS};
+use reach_ipc::ipc::{frame_service, service};
+use reach_rec::camera::{CapturedFrame, Decimator, FRAME_BUFFERS, FrameTally, ImageRate};
+use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS, StreamStats};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -45,6 +47,11 @@ struct Args {
     /// 127.0.0.1:8765, port 0 picks a free one.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     live: Option<String>,
+    /// Camera frames (`{ns}/frame`) recorded per second of the frames' own
+    /// time as `/camera/image`, or `full` for every frame (replay from
+    /// frames needs it). Frames are recorded only where a camera publishes them.
+    #[arg(long, value_name = "HZ|full", default_value = "10")]
+    image_rate: ImageRate,
     /// Test hook: sleep this many µs after each message (a slow disk).
     #[arg(long, hide = true)]
     throttle_us: Option<u64>,
@@ -145,6 +152,8 @@ fn record(args: &Args) -> anyhow::Result<()> {
         tracing::info!(address = %l.address(), "serving live: Foxglove → Open connection → ws://{}", l.address());
     }
     let mut rec = Recorder::create(&args.out, args.max_bytes, info, live)?;
+    let tally = Arc::new(FrameTally::default());
+    rec.set_frame_tally(Arc::clone(&tally));
     // A receive thread drains the subscribers into a bounded queue, so that
     // compressing and writing a chunk (milliseconds) never lets the
     // shared-memory buffers overflow; only a writer that stays behind for
@@ -156,12 +165,23 @@ fn record(args: &Args) -> anyhow::Result<()> {
     let spare = Arc::new(crossbeam_queue::ArrayQueue::<Box<StripeSample>>::new(
         SPARE_STRIPES,
     ));
+    // Frame buffers likewise: at most FRAME_BUFFERS exist, and a due frame
+    // finding none free is counted, not waited for.
+    let spare_frames = Arc::new(crossbeam_queue::ArrayQueue::<Box<CapturedFrame>>::new(
+        FRAME_BUFFERS,
+    ));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
     let receiver = {
-        let (stop, namespace, spare) = (Arc::clone(&stop), namespace.clone(), Arc::clone(&spare));
+        let pools = Pools {
+            stripes: Arc::clone(&spare),
+            frames: Arc::clone(&spare_frames),
+            tally: Arc::clone(&tally),
+            image_rate: args.image_rate,
+        };
+        let (stop, namespace) = (Arc::clone(&stop), namespace.clone());
         std::thread::Builder::new()
             .name("reach-rec-rx".into())
-            .spawn(move || receive(&namespace, &stop, &tx, &ready_tx, &spare))?
+            .spawn(move || receive(&namespace, &stop, &tx, &ready_tx, &pools))?
     };
     ready_rx
         .recv()
@@ -183,6 +203,10 @@ fn record(args: &Args) -> anyhow::Result<()> {
                     Message::Status(s) => rec.status(&s)?,
                     Message::Truth(t) => rec.truth(&t)?,
                     Message::Control(r) => rec.control(&r)?,
+                    Message::Frame(mut f) => {
+                        rec.image(&mut f)?;
+                        let _ = spare_frames.push(f);
+                    }
                 }
                 if let Some(t) = throttle {
                     std::thread::sleep(t);
@@ -201,6 +225,10 @@ fn record(args: &Args) -> anyhow::Result<()> {
     let stats = rec.finish()?;
     for (name, s) in STREAMS.iter().zip(stats) {
         tracing::info!(stream = name, count = s.count, gaps = s.gaps, "recorded");
+    }
+    if tally.seen.load(Ordering::Relaxed) > 0 {
+        let counts = tally.entries();
+        tracing::info!(frames = ?counts, "camera frames");
     }
     tracing::info!(files = ?files, "recording finished");
     Ok(())
@@ -229,6 +257,90 @@ enum Message {
     Truth(SimTruth),
     /// Rare (an operator's request), so boxed.
     Control(Box<ControlRecord>),
+    /// A camera frame due for recording, its pixels copied out.
+    Frame(Box<CapturedFrame>),
+}
+
+/// What the receive thread shares with the writer.
+struct Pools {
+    /// Written stripe boxes, back for reuse.
+    stripes: Arc<crossbeam_queue::ArrayQueue<Box<StripeSample>>>,
+    /// Written frame buffers, back for reuse.
+    frames: Arc<crossbeam_queue::ArrayQueue<Box<CapturedFrame>>>,
+    /// The frames' counts.
+    tally: Arc<FrameTally>,
+    image_rate: ImageRate,
+}
+
+/// The receive thread's side of `{ns}/frame`: which frames are due, how
+/// many buffers exist, the seq range seen.
+struct FrameIntake {
+    decimator: Decimator,
+    buffers: usize,
+    stats: StreamStats,
+}
+
+impl FrameIntake {
+    /// Takes one received frame: counts it, and copies it out if it is due,
+    /// consistent and a buffer is free.
+    fn take(&mut self, frame: &Frame, pools: &Pools) -> Option<Box<CapturedFrame>> {
+        let tally = &pools.tally;
+        tally.seen.fetch_add(1, Ordering::Relaxed);
+        let gap = self.stats.see(frame.info.header.seq);
+        if gap > 0 {
+            tally.gaps.fetch_add(gap, Ordering::Relaxed);
+        }
+        if !self.decimator.take(frame.info.header.sim_time_ns) {
+            tally.skipped.fetch_add(1, Ordering::Relaxed);
+            return None;
+        }
+        if let Err(why) = reach_rec::camera::encoding(&frame.info) {
+            tally.reject(why);
+            return None;
+        }
+        let mut buffer = match pools.frames.pop() {
+            Some(b) => b,
+            None if self.buffers < FRAME_BUFFERS => {
+                self.buffers += 1;
+                Box::default()
+            }
+            None => {
+                tally.dropped_busy.fetch_add(1, Ordering::Relaxed);
+                return None;
+            }
+        };
+        match buffer.copy_from(frame) {
+            Ok(()) => Some(buffer),
+            Err(why) => {
+                tally.reject(why);
+                let _ = pools.frames.push(buffer);
+                None
+            }
+        }
+    }
+}
+
+/// The frame subscriber, or none (with a warning) where the service cannot
+/// be opened: the other streams are recorded all the same.
+fn frame_subscriber(
+    node: &iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
+    namespace: &str,
+) -> Option<iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, Frame, ()>> {
+    let subscriber = frame_service(node, namespace)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .and_then(|s| {
+            s.subscriber_builder()
+                .buffer_size(reach_ipc::ipc::FRAME_BUFFER)
+                .create()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))
+        });
+    match subscriber {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::warn!("camera frames are not recorded: {namespace}/frame: {e}");
+            None
+        }
+    }
 }
 
 /// The receive thread: subscribes to every stream and queues what arrives
@@ -238,7 +350,7 @@ fn receive(
     stop: &AtomicBool,
     tx: &std::sync::mpsc::SyncSender<Message>,
     ready: &std::sync::mpsc::Sender<anyhow::Result<()>>,
-    spare: &crossbeam_queue::ArrayQueue<Box<StripeSample>>,
+    pools: &Pools,
 ) -> anyhow::Result<()> {
     let ports = (|| -> anyhow::Result<_> {
         let node = reach_ipc::ipc::node("reach-rec")?;
@@ -258,9 +370,10 @@ fn receive(
         let status = sub!(ServoStatus, leaf::STATUS, "status");
         let truth = sub!(SimTruth, leaf::TRUTH, "truth");
         let control = sub!(ControlRecord, leaf::CONTROL_LOG, "control_log");
-        Ok((node, stripe, robot, command, status, truth, control))
+        let frames = frame_subscriber(&node, namespace);
+        Ok((node, stripe, robot, command, status, truth, control, frames))
     })();
-    let (_node, stripe, robot, command, status, truth, control) = match ports {
+    let (_node, stripe, robot, command, status, truth, control, frames) = match ports {
         Ok(p) => {
             let _ = ready.send(Ok(()));
             p
@@ -274,12 +387,37 @@ fn receive(
         tx.send(m)
             .map_err(|_| anyhow::anyhow!("the writer stopped"))
     };
+    let mut intake = FrameIntake {
+        decimator: Decimator::new(pools.image_rate),
+        buffers: 0,
+        stats: StreamStats::default(),
+    };
+    // Every frame waiting in the subscriber's queue, each looked at in
+    // shared memory and copied out only if it is recorded.
+    let mut drain_frames = |n: &mut u64| -> anyhow::Result<()> {
+        let Some(frames) = &frames else {
+            return Ok(());
+        };
+        while let Ok(Some(f)) = frames.receive() {
+            *n += 1;
+            if let Some(captured) = intake.take(f.payload(), pools) {
+                drop(f);
+                send(Message::Frame(captured))?;
+            }
+        }
+        Ok(())
+    };
     loop {
         let stopping = stop.load(Ordering::Acquire);
         let mut n = 0u64;
         let _ = stripe.update_connections();
+        drain_frames(&mut n)?;
         while let Ok(Some(s)) = stripe.receive() {
-            let mut b = spare.pop().unwrap_or_default();
+            // reach-cam publishes a frame's sample after the frame reached
+            // every subscriber: taking the frames first keeps each recorded
+            // image ahead of its peaks in the queue.
+            drain_frames(&mut n)?;
+            let mut b = pools.stripes.pop().unwrap_or_default();
             *b = *s.payload();
             send(Message::Stripe(b))?;
             n += 1;

@@ -4,15 +4,20 @@
 //! is the sample's (simulated) time, publish time its monotonic stamp.
 //! Gaps in each stream's seq are counted and written to the file's metadata.
 
+use crate::camera::{self, CapturedFrame, FrameTally};
 use crate::encode::{self, JSON_CHANNELS, Projection};
 use foxglove::Encode;
-use foxglove::messages::{FrameTransform, PointCloud, Quaternion, SceneUpdate, Vector3};
+use foxglove::messages::{
+    CameraCalibration, FrameTransform, ImageAnnotations, PointCloud, Quaternion, RawImage,
+    SceneUpdate, Vector3,
+};
 use ipc_types::{ControlRecord, RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand};
 use mcap::records::MessageHeader;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Most points of the camera path the scene carries: the whole path, at a
@@ -69,6 +74,39 @@ struct Channels {
     scene: u16,
 }
 
+/// Channel ids of the camera's channels, once a frame has been recorded.
+#[derive(Debug, Clone, Copy)]
+struct CameraChannels {
+    image: u16,
+    peaks: u16,
+    /// Only with a scenario (its nominal intrinsics).
+    calibration: Option<u16>,
+}
+
+/// Recorded images waiting for reach-cam's stripe sample of the same frame
+/// id, at most (a frame reach-cam rejected never gets one).
+pub const AWAITING_PEAKS: usize = 64;
+
+/// The camera's part of the recording: channels (added at the first
+/// recorded frame, so a run without frames has none), the receive thread's
+/// counts, and the images whose peaks are still to come.
+#[derive(Debug, Default)]
+struct CameraState {
+    channels: Option<CameraChannels>,
+    tally: Option<Arc<FrameTally>>,
+    /// Frame ids of recorded images, oldest first, whose stripe sample has
+    /// not been seen yet.
+    awaiting: VecDeque<u64>,
+    /// Images written.
+    recorded: u64,
+    /// Images annotated with their peaks.
+    annotated: u64,
+    /// Images whose frame id never came back as a stripe sample.
+    unannotated: u64,
+    /// The encoded image, reused.
+    buffer: Vec<u8>,
+}
+
 /// What the recorder stores besides the streams.
 #[derive(Debug, Clone, Default)]
 pub struct RecordingInfo {
@@ -107,6 +145,7 @@ pub struct Recorder {
     files: Vec<PathBuf>,
     /// `--live`: every channel also served to Foxglove viewers.
     live: Option<crate::live::Live>,
+    camera: CameraState,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -185,6 +224,7 @@ impl Recorder {
             last_stripe: None,
             files: Vec::new(),
             live,
+            camera: CameraState::default(),
         };
         r.open()?;
         Ok(r)
@@ -289,6 +329,110 @@ impl Recorder {
         };
         self.files.push(path);
         self.last_static_ns = None;
+        if self.camera.channels.is_some() {
+            // A rotated file carries the camera's channels from its start.
+            self.camera.channels = Some(self.add_camera_channels()?);
+        }
+        Ok(())
+    }
+
+    /// Adds `/camera/image`, `/camera/peaks` and (with a scenario)
+    /// `/camera/calibration` to the open file, and live.
+    fn add_camera_channels(&mut self) -> anyhow::Result<CameraChannels> {
+        let image = self.add_proto_channel(RawImage::get_schema(), "/camera/image")?;
+        let peaks = self.add_proto_channel(ImageAnnotations::get_schema(), "/camera/peaks")?;
+        let calibration = if self.scenario.is_some() {
+            Some(self.add_proto_channel(CameraCalibration::get_schema(), "/camera/calibration")?)
+        } else {
+            None
+        };
+        Ok(CameraChannels {
+            image,
+            peaks,
+            calibration,
+        })
+    }
+
+    fn add_proto_channel(
+        &mut self,
+        schema: Option<foxglove::Schema>,
+        topic: &'static str,
+    ) -> anyhow::Result<u16> {
+        let s = schema.ok_or_else(|| anyhow::anyhow!("foxglove schema missing"))?;
+        let Some(w) = self.writer.as_mut() else {
+            anyhow::bail!("no open file for {topic}");
+        };
+        let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?;
+        let channel = w
+            .add_channel(id, topic, "protobuf", &BTreeMap::new())
+            .map_err(err)?;
+        if let Some(live) = self.live.as_mut() {
+            live.mirror(channel, topic, "protobuf", s)?;
+        }
+        Ok(channel)
+    }
+
+    /// The receive thread's counts of `{ns}/frame`, for the file's totals.
+    pub fn set_frame_tally(&mut self, tally: Arc<FrameTally>) {
+        self.camera.tally = Some(tally);
+    }
+
+    /// Records a camera frame as `/camera/image` (and `/camera/calibration`);
+    /// its peaks follow when reach-cam's sample for it arrives. The frame's
+    /// pixel buffer is lent to the encoder and handed back.
+    pub fn image(&mut self, frame: &mut CapturedFrame) -> anyhow::Result<()> {
+        let channels = if let Some(c) = self.camera.channels {
+            c
+        } else {
+            let c = self.add_camera_channels()?;
+            self.camera.channels = Some(c);
+            c
+        };
+        let header = frame.info.header;
+        let (log, publish) = (header.sim_time_ns, header.stamp_ns);
+        let mut buf = std::mem::take(&mut self.camera.buffer);
+        camera::raw_image(frame, &mut buf);
+        let written = self.write(channels.image, frame.info.frame_id, log, publish, &buf);
+        self.camera.buffer = buf;
+        written?;
+        if let (Some(id), Some((s, _))) = (channels.calibration, &self.scenario) {
+            let calibration = camera::calibration(s.camera.nominal_intrinsics, &frame.info);
+            self.write(id, frame.info.frame_id, log, publish, &calibration)?;
+        }
+        self.camera.recorded += 1;
+        if self.camera.awaiting.len() >= AWAITING_PEAKS {
+            self.camera.awaiting.pop_front();
+            self.camera.unannotated += 1;
+        }
+        self.camera.awaiting.push_back(frame.info.frame_id);
+        Ok(())
+    }
+
+    /// Writes `/camera/peaks` if `s` is the sample of a recorded image.
+    /// Samples arrive in frame order, and after their frame (the receive
+    /// thread takes the frames first), so an image older than `s` that is
+    /// still waiting never gets its peaks.
+    fn peaks(&mut self, s: &StripeSample) -> anyhow::Result<()> {
+        let Some(channels) = self.camera.channels else {
+            return Ok(());
+        };
+        let seq = s.header.seq;
+        while self.camera.awaiting.front().is_some_and(|&id| id < seq) {
+            self.camera.awaiting.pop_front();
+            self.camera.unannotated += 1;
+        }
+        if self.camera.awaiting.front() == Some(&seq) {
+            self.camera.awaiting.pop_front();
+            let data = camera::peak_annotations(s);
+            self.write(
+                channels.peaks,
+                seq,
+                s.header.sim_time_ns,
+                s.header.stamp_ns,
+                &data,
+            )?;
+            self.camera.annotated += 1;
+        }
         Ok(())
     }
 
@@ -349,7 +493,7 @@ impl Recorder {
             Some(b) => **b = *s,
             None => self.last_stripe = Some(Box::new(*s)),
         }
-        Ok(())
+        self.peaks(s)
     }
 
     /// Records a robot state.
@@ -526,6 +670,24 @@ impl Recorder {
             m.insert(format!("{name}.first_seq"), s.first_seq.to_string());
             m.insert(format!("{name}.last_seq"), s.last_seq.to_string());
             m.insert(format!("{name}.gaps"), s.gaps.to_string());
+        }
+        // Only a namespace with frames has a camera's totals: a peaks run's
+        // file is as it was before frames existed.
+        if let Some(t) = self
+            .camera
+            .tally
+            .as_ref()
+            .filter(|t| t.seen.load(std::sync::atomic::Ordering::Relaxed) > 0)
+        {
+            for (name, n) in t.entries() {
+                m.insert(format!("frame.{name}"), n.to_string());
+            }
+            let c = &self.camera;
+            m.insert("frame.recorded".into(), c.recorded.to_string());
+            m.insert("frame.annotated".into(), c.annotated.to_string());
+            // Images still waiting at the end never got their peaks either.
+            let unannotated = c.unannotated + c.awaiting.len() as u64;
+            m.insert("frame.unannotated".into(), unannotated.to_string());
         }
         m
     }
