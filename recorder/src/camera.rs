@@ -124,6 +124,38 @@ impl Decimator {
     }
 }
 
+/// Frames lost before the recorder took them, from the frame counter: a
+/// camera's counter may advance by more than one per frame (reach-sim in
+/// realtime numbers its frames by simulation step), so the smallest advance
+/// seen is taken as the camera's step and a larger one counts the frames
+/// between. A counter going back (a camera restarted) starts again.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FrameGaps {
+    last: Option<u64>,
+    step: Option<u64>,
+}
+
+impl FrameGaps {
+    /// Accounts frame `seq`; returns how many frames are missing before it.
+    pub fn see(&mut self, seq: u64) -> u64 {
+        let gap = match self.last {
+            Some(last) if seq > last => {
+                let advance = seq - last;
+                let step = self.step.map_or(advance, |s| s.min(advance));
+                self.step = Some(step);
+                (advance / step).saturating_sub(1)
+            }
+            Some(_) => {
+                self.step = None;
+                0
+            }
+            None => 0,
+        };
+        self.last = Some(seq);
+        gap
+    }
+}
+
 /// Why a frame was not recorded although it was due.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum FrameRejection {
@@ -362,6 +394,18 @@ mod tests {
         assert_eq!(n, 70);
         let mut d = Decimator::new(ImageRate::Full);
         assert!((0..5).all(|_| d.take(0)));
+    }
+
+    #[test]
+    fn lost_frames_are_counted_in_the_cameras_own_step() {
+        let count = |seqs: &[u64]| {
+            let mut g = FrameGaps::default();
+            seqs.iter().map(|&s| g.see(s)).sum::<u64>()
+        };
+        assert_eq!(count(&[1, 2, 3, 5, 9]), 4);
+        assert_eq!(count(&[1, 11, 21, 51, 61]), 2);
+        assert_eq!(count(&[1, 11, 21, 3, 4, 6]), 1);
+        assert_eq!(count(&[7]), 0);
     }
 
     fn info(format: u32, bit_depth: u32, width: u32, height: u32, stride: u32) -> FrameInfo {

@@ -13,8 +13,10 @@ use ipc_types::{
     ControlRecord, RobotState, ServoStatus, SimTruth, StripeSample, TwistCommand, service as leaf,
 };
 use reach_ipc::ipc::{frame_service, service};
-use reach_rec::camera::{CapturedFrame, Decimator, FRAME_BUFFERS, FrameTally, ImageRate};
-use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS, StreamStats};
+use reach_rec::camera::{
+    CapturedFrame, Decimator, FRAME_BUFFERS, FrameGaps, FrameTally, ImageRate,
+};
+use reach_rec::recorder::{Recorder, RecordingInfo, STREAMS};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -277,7 +279,7 @@ struct Pools {
 struct FrameIntake {
     decimator: Decimator,
     buffers: usize,
-    stats: StreamStats,
+    gaps: FrameGaps,
 }
 
 impl FrameIntake {
@@ -286,7 +288,7 @@ impl FrameIntake {
     fn take(&mut self, frame: &Frame, pools: &Pools) -> Option<Box<CapturedFrame>> {
         let tally = &pools.tally;
         tally.seen.fetch_add(1, Ordering::Relaxed);
-        let gap = self.stats.see(frame.info.header.seq);
+        let gap = self.gaps.see(frame.info.header.seq);
         if gap > 0 {
             tally.gaps.fetch_add(gap, Ordering::Relaxed);
         }
@@ -390,7 +392,7 @@ fn receive(
     let mut intake = FrameIntake {
         decimator: Decimator::new(pools.image_rate),
         buffers: 0,
-        stats: StreamStats::default(),
+        gaps: FrameGaps::default(),
     };
     // Every frame waiting in the subscriber's queue, each looked at in
     // shared memory and copied out only if it is recorded.
