@@ -639,3 +639,14 @@ fn frames_with_inconsistent_headers_are_counted_under_their_cause_and_not_record
     );
     let _ = std::fs::remove_dir_all(&f.dir);
 }
+
+#[test]
+fn the_foxglove_layout_shows_the_camera_image_with_its_peaks_and_calibration() {
+    let layout: serde_json::Value =
+        serde_json::from_str(include_str!("../../deploy/foxglove/layout.json")).unwrap();
+    let image = &layout["configById"]["Image!camera"]["imageMode"];
+    assert_eq!(image["imageTopic"], "/camera/image");
+    assert_eq!(image["calibrationTopic"], "/camera/calibration");
+    assert_eq!(image["annotations"]["/camera/peaks"]["visible"], true);
+    assert_eq!(layout["layout"]["first"]["second"], "Image!camera");
+}

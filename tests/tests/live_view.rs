@@ -180,3 +180,107 @@ fn a_foxglove_client_sees_the_cell_live_and_a_stalled_one_costs_nothing() {
     drop(stalled);
     let _ = std::fs::remove_file(&out);
 }
+
+/// With a camera on the namespace, `--live` advertises the camera's
+/// channels once the first frame arrives and serves them decimated as the
+/// file is (the default 10 Hz of a 100 Hz camera: images 100 ms of sim time
+/// apart), with the calibration of the scenario's nominal intrinsics.
+#[test]
+fn a_foxglove_client_sees_the_camera_live_decimated_as_recorded() {
+    use foxglove::Decode;
+    let ns = unique_namespace("livecam");
+    let port = free_port();
+    let out = temp_path("reach-live-cam", "mcap");
+    let scenario = temp_path("reach-live-cam", "toml");
+    std::fs::write(
+        &scenario,
+        reach_sim::scenario::Scenario::bundled("workcell").unwrap(),
+    )
+    .unwrap();
+    let addr = format!("127.0.0.1:{port}");
+    let mut rec = Child::start_ready(
+        "reach-rec",
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--namespace",
+            &ns,
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--live",
+            &addr,
+        ],
+        &[],
+    );
+    let mut viewer = connect(port);
+    let mut sim = reach_tests::start_workcell_sim(&ns, "30", &["--camera", "shm", "--rate", "100"]);
+    let topics = ["/camera/image", "/camera/peaks", "/camera/calibration"];
+    let channels = advertised(&mut viewer, &topics);
+    for (topic, schema) in topics.iter().zip([
+        "foxglove.RawImage",
+        "foxglove.ImageAnnotations",
+        "foxglove.CameraCalibration",
+    ]) {
+        assert_eq!(channels[*topic].1["schemaName"], schema, "{topic}");
+        assert_eq!(channels[*topic].1["encoding"], "protobuf", "{topic}");
+    }
+    subscribe(
+        &mut viewer,
+        &[
+            (1, channels["/camera/image"].0),
+            (2, channels["/camera/calibration"].0),
+        ],
+    );
+    let (mut images, mut calibrations) = (Vec::new(), 0usize);
+    let start = Instant::now();
+    while images.len() < 5 || calibrations < 1 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "live: {} images, {calibrations} calibrations",
+            images.len()
+        );
+        let Ok(Message::Binary(data)) = viewer.read() else {
+            continue;
+        };
+        if data.first() != Some(&1) {
+            continue;
+        }
+        let sub = u32::from_le_bytes(data[1..5].try_into().unwrap());
+        let log_ns = u64::from_le_bytes(data[5..13].try_into().unwrap());
+        let payload = &data[13..];
+        match sub {
+            1 => {
+                let image = foxglove::messages::RawImage::decode(payload).unwrap();
+                assert_eq!((image.width, image.height, image.step), (640, 480, 640));
+                assert_eq!(image.encoding, "mono8");
+                assert_eq!(image.data.len(), 640 * 480);
+                assert!(image.data.iter().any(|&p| p > 100), "a laser line");
+                images.push(log_ns);
+            }
+            2 => {
+                let c = foxglove::messages::CameraCalibration::decode(payload).unwrap();
+                assert_eq!(
+                    c.k,
+                    vec![600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0]
+                );
+                calibrations += 1;
+            }
+            other => panic!("subscription {other} was never made"),
+        }
+    }
+    println!("live: images at sim times {images:?} ns");
+    // A slow viewer may lose messages of its own; consecutive ones it got
+    // are whole multiples of the 100 ms grid apart.
+    for w in images.windows(2) {
+        let dt = w[1] - w[0];
+        assert!(
+            dt > 0 && dt.is_multiple_of(100_000_000),
+            "live images {dt} ns apart"
+        );
+    }
+    sim.signal(libc::SIGTERM);
+    let _ = sim.wait_timeout(Duration::from_secs(10));
+    assert!(rec.terminate_cleanly(), "reach-rec exits 0");
+    let _ = std::fs::remove_file(&out);
+    let _ = std::fs::remove_file(&scenario);
+}
