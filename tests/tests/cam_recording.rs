@@ -305,6 +305,17 @@ fn frames_are_recorded_in_full_and_at_ten_hertz_with_their_peaks_and_calibration
         check_peaks(msgs, recorded);
     }
 
+    // The full recording suffices to extract again what reach-cam found:
+    // reach-cam's extractor (with its tracking state) over every recorded
+    // frame in order gives the recorded samples' points, bit for bit.
+    if gaps == 0 && dropped == 0 {
+        let matched = extract_again(&full_images, &stripes(&full_msgs), config);
+        println!("{matched} frames extracted again from the recording: the same points");
+        assert!(matched * 10 >= full_images.len() * 9, "{matched}");
+    } else {
+        println!("frames were lost: no extraction from the recording");
+    }
+
     // The calibration: the scenario's nominal intrinsics.
     let k = s.camera.nominal_intrinsics;
     let calibrations = &full_msgs["/camera/calibration"];
@@ -649,4 +660,65 @@ fn the_foxglove_layout_shows_the_camera_image_with_its_peaks_and_calibration() {
     assert_eq!(image["calibrationTopic"], "/camera/calibration");
     assert_eq!(image["annotations"]["/camera/peaks"]["visible"], true);
     assert_eq!(layout["layout"]["first"]["second"], "Image!camera");
+}
+
+/// Runs reach-cam's extraction (the library the binary runs, with the
+/// config it was given) over every recorded image in frame order, and
+/// checks each frame it accepts against the recorded sample of that frame
+/// id; returns the frames matched.
+fn extract_again(
+    images: &BTreeMap<u64, (u64, RawImage)>,
+    samples: &HashMap<u64, ipc_types::StripeSample>,
+    config: &str,
+) -> usize {
+    use reach_cam::extract::{Extractor, Image, Region, Scan};
+    let cam =
+        reach_cam::config::CamConfig::from_toml(&std::fs::read_to_string(config).unwrap()).unwrap();
+    let full = ((1u32 << cam.camera.bit_depth) - 1) as f32;
+    let scans: Vec<Scan> = cam.sheets.iter().map(|s| s.scan).collect();
+    let mut extractor = Extractor::new(cam.extraction, &scans, full);
+    let r = &cam.camera.roi;
+    assert!(
+        r.x == 0 && r.y == 0 && r.width == 0 && r.height == 0,
+        "the shipped config searches the whole frame"
+    );
+    let mut matched = 0;
+    for (id, (_, raw)) in images {
+        let (w, h) = (raw.width as usize, raw.height as usize);
+        let image = Image::new(&raw.data, w, h, raw.step as usize, raw.encoding == "mono16")
+            .expect("a recorded image is consistent");
+        let region = Region {
+            x0: 0,
+            x1: w,
+            y0: 0,
+            y1: h,
+        };
+        let counts = extractor.extract(&image, region);
+        if reach_cam::check::peaks(&counts, &cam.extraction).is_err() {
+            // As reach-cam: no sample, and the tracks start again.
+            extractor.reset();
+            assert!(
+                !samples.contains_key(id),
+                "frame {id}: reach-cam published a sample"
+            );
+            continue;
+        }
+        let sample = samples
+            .get(id)
+            .unwrap_or_else(|| panic!("frame {id}: usable, but no sample recorded"));
+        for (k, scan) in scans.iter().enumerate() {
+            let recorded = sample.sheets[k].points().unwrap();
+            let again = extractor.peaks(k);
+            assert_eq!(recorded.len(), again.len(), "frame {id} sheet {k}");
+            for (p, q) in recorded.iter().zip(again) {
+                let (u, v) = match scan {
+                    Scan::Columns => (q.scan as f32, q.centre_px),
+                    Scan::Rows => (q.centre_px, q.scan as f32),
+                };
+                assert_eq!((p.u, p.v), (u, v), "frame {id} sheet {k}");
+            }
+        }
+        matched += 1;
+    }
+    matched
 }
