@@ -5,6 +5,9 @@
 //! `reach-bench intrinsics [--cases N] [--seed S]` is unknown intrinsics:
 //! the self-calibration's acquisition time, σ̂ error and Cramér–Rao bound
 //! beside the known-intrinsics run and the paper's adaptive law.
+//! `reach-bench camera [--cases N]` is reach-cam from images (issue 24):
+//! sub-pixel accuracy against the renderer's truth, extraction time against
+//! a memory floor, the closed loop and its latency through real processes.
 //! `reach-bench soak [--minutes M]` runs the cell with the recorder and
 //! reports RSS growth, misses, rejections, recorder gaps and allocations.
 //! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
@@ -15,6 +18,9 @@
 //! subcommands are the other ends it spawns.
 
 mod bridge;
+mod camera;
+mod camera_cell;
+mod camera_report;
 mod compare;
 mod intrinsics;
 mod latency;
@@ -101,6 +107,29 @@ enum Cmd {
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
+    /// reach-cam from images (issue 24): sub-pixel accuracy against the
+    /// renderer's truth, extraction time against a memory floor, realtime
+    /// latency and the closed loop through real processes beside peaks.
+    Camera {
+        /// Random workcell cases of the closed loop (besides `workcell`).
+        #[arg(long, default_value_t = 100)]
+        cases: usize,
+        /// First seed of the random cases.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Rendered frames per accuracy condition.
+        #[arg(long, default_value_t = 40)]
+        frames: usize,
+        /// Seconds of realtime per latency phase (4 phases).
+        #[arg(long, default_value_t = 10.0)]
+        latency_seconds: f64,
+        /// Leave out the closed loop (part 3).
+        #[arg(long)]
+        skip_loop: bool,
+        /// Where camera.md, camera.json and camera.png go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
     /// The far end of the iceoryx2 ping-pong floor.
     #[command(hide = true)]
     PeerIpc {
@@ -183,6 +212,29 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             intrinsics::run(cases, seed, &out)
+        }
+        Cmd::Camera {
+            cases,
+            seed,
+            frames,
+            latency_seconds,
+            skip_loop,
+            out,
+        } => {
+            if !(cases <= 10_000 && (1..=10_000).contains(&frames) && latency_seconds > 1.0) {
+                eprintln!(
+                    "reach-bench: --cases within [0, 10000], --frames within [1, 10000], --latency-seconds > 1"
+                );
+                return ExitCode::from(2);
+            }
+            let opts = camera_report::Options {
+                cases,
+                seed,
+                frames,
+                latency_seconds,
+                skip_loop,
+            };
+            camera_report::run(&opts, &out)
         }
         Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
         Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),

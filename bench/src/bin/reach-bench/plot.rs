@@ -5,7 +5,7 @@ use crate::stats::Series;
 use plotters::prelude::*;
 use std::path::Path;
 
-const COLORS: [RGBColor; 10] = [
+pub const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
