@@ -326,11 +326,12 @@ pub fn accuracy(frames_per: usize, config: &CamConfig) -> Result<Accuracy, Strin
 #[inline(never)]
 fn floor_pass(bytes: &[u8]) -> u64 {
     let bytes = black_box(bytes);
-    // u32 lanes vectorise; a 640×480 frame sums to < 2^32.
-    let mut sum = 0u32;
-    for chunk in bytes.chunks(1 << 16) {
-        sum = sum.wrapping_add(chunk.iter().map(|&b| u32::from(b)).sum::<u32>());
-    }
+    // Wrapping u32 lanes vectorise (the release profile keeps overflow
+    // checks, which would make a plain `sum` a checked, scalar loop); a
+    // 640×480 frame sums to < 2^32.
+    let sum = bytes
+        .iter()
+        .fold(0u32, |acc, &b| acc.wrapping_add(u32::from(b)));
     black_box(u64::from(sum))
 }
 

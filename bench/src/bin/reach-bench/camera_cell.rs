@@ -167,7 +167,11 @@ fn start_cell(
         )?);
     }
     let mut args: Vec<&str> = sim_args.iter().map(String::as_str).collect();
-    args.extend_from_slice(&["--namespace", ns, "--camera", mode.name()]);
+    let camera = match mode {
+        Mode::Peaks => "peaks",
+        Mode::Camera => "shm",
+    };
+    args.extend_from_slice(&["--namespace", ns, "--camera", camera]);
     args.extend_from_slice(sim_extra);
     cell.children
         .push(launch.start("reach-sim", "reach-sim", &args)?);
