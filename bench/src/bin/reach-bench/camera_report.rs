@@ -541,6 +541,9 @@ fn json(r: &Report) -> serde_json::Value {
     })
 }
 
+/// One panel of `camera.png`: title, x label, the sweep, its x value.
+type Panel<'a> = (&'a str, &'a str, &'a [Condition], fn(&Condition) -> f64);
+
 /// `camera.png`: RMS error against SNR and against line width, one line
 /// per estimator, the target dashed.
 fn plot(path: &Path, a: &Accuracy) -> Result<(), String> {
@@ -549,7 +552,7 @@ fn plot(path: &Path, a: &Accuracy) -> Result<(), String> {
     let root = BitMapBackend::new(path, (1400, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let halves = root.split_evenly((1, 2));
-    let panels: [(&str, &str, &[Condition], fn(&Condition) -> f64); 2] = [
+    let panels: [Panel; 2] = [
         (
             "RMS peak error against SNR (line σ 1.5 px)",
             "SNR: peak / read noise σ",
