@@ -136,6 +136,46 @@ impl<'a> Image<'a> {
         self.height
     }
 
+    /// Appends the pixels `lo..hi` of column `x` (`Scan::Columns`) or of
+    /// row `x` (`Scan::Rows`) to `out`, as f32: a row is one contiguous
+    /// slice (converted in one vectorised pass), a column a strided walk
+    /// with the index stepped rather than recomputed.
+    #[inline]
+    fn window_into(&self, scan: Scan, line: usize, lo: usize, hi: usize, out: &mut Vec<f32>) {
+        match (scan, self.wide) {
+            (Scan::Rows, false) => {
+                let row = &self.data[line * self.stride..][lo..hi];
+                out.extend(row.iter().map(|&b| f32::from(b)));
+            }
+            (Scan::Rows, true) => {
+                let row = &self.data[line * self.stride..][2 * lo..2 * hi];
+                out.extend(
+                    row.chunks_exact(2)
+                        .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]]))),
+                );
+            }
+            (Scan::Columns, false) => {
+                let column = &self.data[lo * self.stride + line..];
+                out.extend(
+                    column
+                        .iter()
+                        .step_by(self.stride)
+                        .take(hi - lo)
+                        .map(|&b| f32::from(b)),
+                );
+            }
+            (Scan::Columns, true) => {
+                let column = &self.data[lo * self.stride + 2 * line..];
+                out.extend(
+                    column
+                        .chunks(self.stride)
+                        .take(hi - lo)
+                        .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]]))),
+                );
+            }
+        }
+    }
+
     /// The pixel at column `x`, row `y`.
     #[inline]
     #[must_use]
@@ -296,10 +336,7 @@ fn extract_sheet(
             continue;
         }
         sheet.line.clear();
-        match sheet.scan {
-            Scan::Columns => sheet.line.extend((lo..hi).map(|y| image.at(i, y))),
-            Scan::Rows => sheet.line.extend((lo..hi).map(|x| image.at(x, i))),
-        }
+        image.window_into(sheet.scan, i, lo, hi, &mut sheet.line);
         match find_peak(&sheet.line, settings, full) {
             Ok(Some(mut peak)) => {
                 peak.scan = i as u32;
@@ -337,19 +374,27 @@ fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, 
     let hw = s.half_width_px as usize;
     let (lo, hi) = (rl.max(imax.saturating_sub(hw)), rh.min(imax + hw));
     let second = (s.ambiguity_ratio as f32 * vmax).max(threshold);
-    let outside = p[..rl].iter().chain(&p[rh + 1..]);
-    if outside.clone().any(|&v| v > second) {
+    // One pass over the window outside the run: a second candidate line
+    // (ambiguous), and the background (the pixels more than 2 clear of the
+    // run).
+    let (left, right) = (&p[..rl], &p[rh + 1..]);
+    let (mut brightest, mut sum) = (f32::MIN, 0.0f32);
+    for &v in left {
+        brightest = brightest.max(v);
+        sum += v;
+    }
+    for &v in right {
+        brightest = brightest.max(v);
+        sum += v;
+    }
+    if brightest > second {
         return Err(Drop::Ambiguous);
     }
-    // Background: the window's pixels clear of the run.
-    let (mut sum, mut n) = (0.0f32, 0u32);
-    for (j, &v) in p.iter().enumerate() {
-        if j + 2 < rl || j > rh + 2 {
-            sum += v;
-            n += 1;
-        }
-    }
-    let background = if n > 0 { sum / n as f32 } else { 0.0 };
+    let near_left = &left[left.len().saturating_sub(2)..];
+    let near_right = &right[..right.len().min(2)];
+    let near: f32 = near_left.iter().chain(near_right).sum();
+    let n = left.len() + right.len() - near_left.len() - near_right.len();
+    let background = if n > 0 { (sum - near) / n as f32 } else { 0.0 };
     let saturated = vmax >= full;
     // Thresholded centre of gravity and the support's second moment.
     let (mut w, mut wx) = (0.0f32, 0.0f32);
@@ -366,13 +411,17 @@ fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, 
             p[imax + 1] - background,
         )
     });
-    let gaussian = three.and_then(|(a, b, c)| {
+    // The log-parabola through the three: its curvature
+    // d2 = ln a − 2 ln b + ln c = ln(a·c/b²) gives σ = √(−1/d2) (one
+    // logarithm); its vertex, 0.5·ln(a/c)/d2, only the Gaussian estimator
+    // needs.
+    let curvature = three.and_then(|(a, b, c)| {
         (a > 0.0 && b > 0.0 && c > 0.0).then(|| {
-            let (la, lb, lc) = (a.ln(), b.ln(), c.ln());
-            let d2 = la - 2.0 * lb + lc;
-            (d2 < 0.0).then(|| (0.5 * (la - lc) / d2, (-1.0 / d2).sqrt()))
+            let d2 = (a * c / (b * b)).ln();
+            (d2 < 0.0).then_some((d2, a, c))
         })?
     });
+    let gaussian = curvature.map(|(d2, a, c)| ((a, c, d2), (-1.0 / d2).sqrt()));
     let width = gaussian.map_or_else(
         || {
             let (mut m2, mut wt) = (0.0f32, 0.0f32);
@@ -394,7 +443,9 @@ fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, 
         match s.estimator {
             Estimator::Cog => cog,
             Estimator::Argmax => imax as f32,
-            Estimator::Gaussian => gaussian.map_or(cog, |(d, _)| imax as f32 + d),
+            Estimator::Gaussian => {
+                gaussian.map_or(cog, |((a, c, d2), _)| imax as f32 + 0.5 * (a / c).ln() / d2)
+            }
             Estimator::Parabola => three
                 .and_then(|(a, b, c)| {
                     let d2 = a - 2.0 * b + c;
