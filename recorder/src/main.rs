@@ -44,6 +44,10 @@ struct Args {
     /// reachd's effective config TOML, stored in the file for replay.
     #[arg(long)]
     daemon_config: Option<PathBuf>,
+    /// reach-cam's config TOML, stored in the file: with every frame
+    /// recorded (`--image-rate full`), replay extracts the stripe again.
+    #[arg(long)]
+    cam_config: Option<PathBuf>,
     /// Also serve every channel live over the Foxglove WebSocket protocol
     /// (Foxglove: Open connection → ws://ADDR); ADDR defaults to
     /// 127.0.0.1:8765, port 0 picks a free one.
@@ -105,6 +109,18 @@ fn replay(file: &PathBuf) -> ExitCode {
     let result = reach_rec::replay::read(&bytes).and_then(|r| reach_rec::replay::replay(&r));
     match result {
         Ok(r) => {
+            if r.frames_missing > 0 {
+                println!(
+                    "the recording lacks {} camera frames (record with --image-rate full): its stripe samples are replayed as recorded",
+                    r.frames_missing
+                );
+            }
+            if r.frames > 0 {
+                println!(
+                    "extracted {} recorded frames again: {} stripe samples differ",
+                    r.frames, r.samples_differ
+                );
+            }
             println!("replayed {} ticks: {} commands differ", r.ticks, r.differ);
             println!(
                 "applied {} control requests: {} answers differ",
@@ -139,6 +155,7 @@ fn record(args: &Args) -> anyhow::Result<()> {
     let info = RecordingInfo {
         namespace: namespace.clone(),
         reachd_config: read(&args.daemon_config)?,
+        cam_config: read(&args.cam_config)?,
         scenario: read(&args.scenario)?,
     };
     let stop = Arc::new(AtomicBool::new(false));

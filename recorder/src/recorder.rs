@@ -114,6 +114,8 @@ pub struct RecordingInfo {
     pub namespace: String,
     /// The effective reachd config (TOML), for replay.
     pub reachd_config: Option<String>,
+    /// reach-cam's config TOML (replay from frames).
+    pub cam_config: Option<String>,
     /// The scenario (TOML), for the scene.
     pub scenario: Option<String>,
 }
@@ -307,6 +309,14 @@ impl Recorder {
             let m = BTreeMap::from([("toml".to_string(), cfg.clone())]);
             w.write_metadata(&mcap::records::Metadata {
                 name: "reach.reachd_config".into(),
+                metadata: m,
+            })
+            .map_err(err)?;
+        }
+        if let Some(cfg) = &self.info.cam_config {
+            let m = BTreeMap::from([("toml".to_string(), cfg.clone())]);
+            w.write_metadata(&mcap::records::Metadata {
+                name: "reach.cam_config".into(),
                 metadata: m,
             })
             .map_err(err)?;

@@ -7,6 +7,16 @@
 //! compares every recomputed command with the recorded one, bit for bit,
 //! and every recomputed answer with the recorded answer.
 //!
+//! A recording made with every camera frame (`reach-rec --image-rate full
+//! --cam-config FILE`: the file holds `/camera/image` for every frame the
+//! recorder saw, none lost, and reach-cam's config) is replayed from the
+//! frames: reach-cam's own per-frame work (`reach_cam::frames`: the header
+//! check, the extraction with its tracking windows, the frame's verdict,
+//! the sample) runs again on every frame in order, and the servo steps on
+//! the samples it gives, each compared point for point with the sample
+//! reach-cam published. Without every frame, the recorded samples are
+//! replayed as they are.
+//!
 //! What each tick used is in the file: a command names the sample and the
 //! robot state it answered (`source_seq`, `source_robot_seq`), a command
 //! that answers no new sample was not a step, and a command a safety rule
@@ -14,10 +24,14 @@
 //! and is not compared.
 
 use crate::encode::{DecodeError, RecordedCommand, decode_command, decode_robot, decode_stripe};
-use ipc_types::{ControlRecord, Goal, RobotState, StripeSample};
+use ipc_types::frame::{FrameInfo, PIXEL_MONO8, PIXEL_MONO16};
+use ipc_types::{ControlRecord, Goal, Header, RobotState, StripeSample};
+use reach_cam::config::{CamConfig, Source};
+use reach_cam::frames::FrameExtraction;
 use reach_core::servo::{Inputs, Servo};
 use reach_rt::config::DaemonConfig;
 use reach_rt::control_loop::apply_request;
+use std::collections::BTreeMap;
 use std::collections::HashMap;
 
 /// The outcome of a replay.
@@ -35,13 +49,21 @@ pub struct ReplayResult {
     /// Requests whose recomputed answer (accepted, refusal, armed, goal)
     /// differs from the recorded one.
     pub answers_differ: u64,
+    /// Recorded frames extracted again (0: the samples replayed as recorded).
+    pub frames: u64,
+    /// Frames whose sample from the extraction differs from reach-cam's
+    /// (points, counts, stamps; or one of the two has none).
+    pub samples_differ: u64,
+    /// Frames reach-cam saw (the recording's totals), when the file has
+    /// images and reach-cam's config but not every frame.
+    pub frames_missing: u64,
 }
 
 impl ReplayResult {
     /// Nothing differs and something was replayed.
     #[must_use]
     pub const fn matches(&self) -> bool {
-        self.differ == 0 && self.answers_differ == 0 && self.ticks > 0
+        self.differ == 0 && self.answers_differ == 0 && self.samples_differ == 0 && self.ticks > 0
     }
 }
 
@@ -66,6 +88,29 @@ pub struct Recording {
     pub commands: Vec<RecordedCommand>,
     /// Control requests in the order they were applied.
     pub controls: Vec<ControlRecord>,
+    /// reach-cam's config TOML.
+    pub cam_config: Option<String>,
+    /// `/camera/image` by frame id.
+    pub frames: BTreeMap<u64, RecordedFrame>,
+    /// The file's totals (`reach.totals`).
+    pub totals: BTreeMap<String, String>,
+}
+
+/// One `/camera/image`.
+#[derive(Debug, Clone)]
+pub struct RecordedFrame {
+    /// Sim time of the frame (the image's timestamp), ns.
+    pub sim_time_ns: u64,
+    /// Pixels per row, rows, bytes per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// Bytes per row.
+    pub step: u32,
+    /// `mono8` or `mono16`.
+    pub encoding: String,
+    /// The pixels.
+    pub data: Vec<u8>,
 }
 
 /// Reads a recording with the streaming reader (a file cut short by a crash
@@ -78,6 +123,12 @@ pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
         match record {
             Ok(mcap::records::Record::Metadata(m)) if m.name == "reach.reachd_config" => {
                 rec.config = m.metadata.get("toml").cloned();
+            }
+            Ok(mcap::records::Record::Metadata(m)) if m.name == "reach.cam_config" => {
+                rec.cam_config = m.metadata.get("toml").cloned();
+            }
+            Ok(mcap::records::Record::Metadata(m)) if m.name == "reach.totals" => {
+                rec.totals.extend(m.metadata);
             }
             Ok(_) => {}
             Err(_) => break,
@@ -106,6 +157,25 @@ pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
             "/servo/control" => rec
                 .controls
                 .push(decode_control(&m.data).map_err(|e| bad(&e))?),
+            "/camera/image" => {
+                use foxglove::Decode;
+                let image =
+                    foxglove::messages::RawImage::decode(&m.data[..]).map_err(|e| bad(&e))?;
+                let sim_time_ns = image.timestamp.map_or(0, |t| {
+                    u64::from(t.sec()) * 1_000_000_000 + u64::from(t.nsec())
+                });
+                rec.frames.insert(
+                    u64::from(m.sequence),
+                    RecordedFrame {
+                        sim_time_ns,
+                        width: image.width,
+                        height: image.height,
+                        step: image.step,
+                        encoding: image.encoding,
+                        data: image.data.to_vec(),
+                    },
+                );
+            }
             _ => {}
         }
     }
@@ -136,7 +206,12 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
         overridden: 0,
         requests: 0,
         answers_differ: 0,
+        frames: 0,
+        samples_differ: 0,
+        frames_missing: 0,
     };
+    let extracted = extract_again(rec, &mut result)?;
+    let stripes = extracted.as_ref().unwrap_or(&rec.stripes);
     let mut controls = rec.controls.iter().peekable();
     let mut last_source = 0;
     for c in &rec.commands {
@@ -149,12 +224,102 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
             continue; // a held or waiting command, not a step result
         }
         last_source = c.source_seq;
-        step(&mut servo, rec, c, &mut result);
+        step(&mut servo, rec, stripes, c, &mut result);
     }
     for r in controls {
         apply(&mut servo, r, &mut result);
     }
     Ok(result)
+}
+
+/// The recording's frames extracted again as reach-cam did, when the file
+/// holds every frame and reach-cam's config; the samples by frame id.
+fn extract_again(
+    rec: &Recording,
+    result: &mut ReplayResult,
+) -> Result<Option<HashMap<u64, Box<StripeSample>>>, ReplayError> {
+    let Some(text) = rec.cam_config.as_deref() else {
+        return Ok(None);
+    };
+    if rec.frames.is_empty() {
+        return Ok(None);
+    }
+    let total = |k: &str| rec.totals.get(k).and_then(|v| v.parse::<u64>().ok());
+    let seen = total("frame.seen").unwrap_or(0);
+    let lost = total("frame.gaps").unwrap_or(0);
+    if seen != rec.frames.len() as u64 || lost > 0 {
+        // Not every frame: the tracking windows could not be followed.
+        result.frames_missing = (seen + lost).saturating_sub(rec.frames.len() as u64);
+        return Ok(None);
+    }
+    let config = CamConfig::from_toml(text)
+        .map_err(|e| ReplayError::Unreadable(format!("stored reach-cam config: {e}")))?;
+    let (ox, oy) = match config.source() {
+        Ok(Source::GigeAddress(_) | Source::GigeName(_)) => {
+            (config.gige.offset_x, config.gige.offset_y)
+        }
+        _ => (0, 0),
+    };
+    let mut work = FrameExtraction::new(&config);
+    let mut out = HashMap::new();
+    for (&id, f) in &rec.frames {
+        result.frames += 1;
+        let (pixel_format, bit_depth) = match f.encoding.as_str() {
+            "mono8" => (PIXEL_MONO8, 8),
+            "mono16" => (PIXEL_MONO16, config.camera.bit_depth),
+            _ => (0, 0),
+        };
+        let recorded = rec.stripes.get(&id);
+        // The sample's stamp is the frame's mid-exposure, which the image
+        // does not carry: the published sample's is taken.
+        let stamp = recorded.map_or(0, |s| s.header.stamp_ns);
+        let info = FrameInfo {
+            header: Header::new(id, stamp, f.sim_time_ns),
+            frame_id: id,
+            exposure_start_ns: stamp,
+            exposure_end_ns: stamp,
+            width: f.width,
+            height: f.height,
+            pixel_format,
+            bit_depth,
+            stride_bytes: f.step,
+            offset_x: ox,
+            offset_y: oy,
+            reserved: 0,
+        };
+        let (_, verdict) = work.process(&info, Some(&f.data));
+        match (verdict, recorded) {
+            (Ok(()), Some(r)) => {
+                let mut s = Box::<StripeSample>::default();
+                work.fill_sample(&mut s, &info);
+                if !same_points(&s, r) {
+                    result.samples_differ += 1;
+                }
+                out.insert(id, s);
+            }
+            (Err(_), None) => {}
+            _ => result.samples_differ += 1,
+        }
+    }
+    Ok(Some(out))
+}
+
+/// The same sample as far as the servo reads it: seq, stamps, sheets,
+/// every point's position, bit for bit.
+fn same_points(a: &StripeSample, b: &StripeSample) -> bool {
+    a.header.seq == b.header.seq
+        && a.header.stamp_ns == b.header.stamp_ns
+        && a.header.sim_time_ns == b.header.sim_time_ns
+        && a.sheet_count == b.sheet_count
+        && a.sheets.iter().zip(&b.sheets).all(|(x, y)| {
+            x.sheet_id == y.sheet_id
+                && x.point_count == y.point_count
+                && x.points
+                    .iter()
+                    .zip(&y.points)
+                    .take(x.point_count as usize)
+                    .all(|(p, q)| p.u.to_bits() == q.u.to_bits() && p.v.to_bits() == q.v.to_bits())
+        })
 }
 
 /// Applies one recorded request as the loop did and compares the answer.
@@ -172,9 +337,15 @@ fn apply(servo: &mut Servo, r: &ControlRecord, result: &mut ReplayResult) {
 }
 
 /// Steps on the sample and robot state command `c` answered and compares.
-fn step(servo: &mut Servo, rec: &Recording, c: &RecordedCommand, result: &mut ReplayResult) {
+fn step(
+    servo: &mut Servo,
+    rec: &Recording,
+    stripes: &HashMap<u64, Box<StripeSample>>,
+    c: &RecordedCommand,
+    result: &mut ReplayResult,
+) {
     let (Some(sample), Some(robot)) = (
-        rec.stripes.get(&c.source_seq),
+        stripes.get(&c.source_seq),
         rec.robots.get(&c.source_robot_seq),
     ) else {
         result.differ += 1;

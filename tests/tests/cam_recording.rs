@@ -722,3 +722,123 @@ fn extract_again(
     }
     matched
 }
+
+/// `reach-rec replay FILE` (what `reach replay` runs): exit code and stdout.
+fn replay(path: &Path) -> (Option<i32>, String) {
+    let out = std::process::Command::new(reach_tests::binary("reach-rec"))
+        .arg("replay")
+        .arg(path)
+        .output()
+        .expect("reach-rec replay");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
+    )
+}
+
+/// The first number after `prefix` in `text`.
+fn number_after(text: &str, prefix: &str) -> u64 {
+    let at = text
+        .find(prefix)
+        .unwrap_or_else(|| panic!("`{prefix}` not in: {text}"));
+    text[at + prefix.len()..]
+        .split(|c: char| !c.is_ascii_digit())
+        .find(|s| !s.is_empty())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no number after `{prefix}` in: {text}"))
+}
+
+#[test]
+fn a_recording_with_every_frame_replays_from_the_frames_bit_for_bit() {
+    let ns = unique_namespace("camreplay");
+    let f = files(&ns);
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cam.toml");
+    // The same file reach-cam runs with, and one that extracts otherwise
+    // (a higher threshold: other supports, other centres), which the
+    // replay must notice.
+    let other = f.dir.join("cam-other.toml");
+    std::fs::write(
+        &other,
+        std::fs::read_to_string(shipped)
+            .unwrap()
+            .replace("threshold_dn = 30.0", "threshold_dn = 60.0"),
+    )
+    .unwrap();
+    let paths = [
+        f.dir.join("frames.mcap"),
+        f.dir.join("other.mcap"),
+        f.dir.join("decimated.mcap"),
+    ];
+    let mut recorders = [
+        recorder(
+            &ns,
+            &f,
+            &paths[0],
+            &["--image-rate", "full", "--cam-config", shipped],
+        ),
+        recorder(
+            &ns,
+            &f,
+            &paths[1],
+            &[
+                "--image-rate",
+                "full",
+                "--cam-config",
+                other.to_str().unwrap(),
+            ],
+        ),
+        recorder(&ns, &f, &paths[2], &["--cam-config", shipped]),
+    ];
+    let mut daemon = Child::start_ready(
+        "reachd",
+        &[
+            "--config",
+            f.daemon_config.to_str().unwrap(),
+            "--namespace",
+            &ns,
+        ],
+        &[],
+    );
+    let mut cam = Child::start_ready(
+        "reach-cam",
+        &["--source", "shm", "--namespace", &ns, "--config", shipped],
+        &[],
+    );
+    let mut sim = start_workcell_sim(&ns, "2", &["--camera", "shm", "--rate", "100"]);
+    let status = sim.wait_timeout(Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "reach-sim: {}",
+        sim.stderr()
+    );
+    assert!(cam.terminate_cleanly(), "{}", cam.stderr());
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+    for r in &mut recorders {
+        stop_recorder(r);
+    }
+
+    // Every frame: extracted again as reach-cam did, the servo stepped on
+    // those samples, every command the same bit for bit.
+    let (code, out) = replay(&paths[0]);
+    println!("{out}");
+    assert_eq!(code, Some(0), "{out}");
+    let frames = number_after(&out, "extracted ");
+    assert!(frames >= 150, "frames extracted again: {out}");
+    assert_eq!(number_after(&out, "frames again: "), 0, "{out}");
+    assert!(number_after(&out, "replayed ") >= 100, "{out}");
+    assert_eq!(number_after(&out, "ticks: "), 0, "{out}");
+
+    // Another extraction than reach-cam's: the samples differ, and replay says so.
+    let (code, out) = replay(&paths[1]);
+    println!("{out}");
+    assert_eq!(code, Some(1), "{out}");
+    assert!(number_after(&out, "frames again: ") > 0, "{out}");
+
+    // Not every frame: nothing to follow the tracking windows with; the
+    // recorded samples are replayed as they are, and that is said.
+    let (code, out) = replay(&paths[2]);
+    println!("{out}");
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("lacks"), "{out}");
+    assert!(!out.contains("extracted "), "{out}");
+}

@@ -6,5 +6,6 @@
 pub mod check;
 pub mod config;
 pub mod extract;
+pub mod frames;
 #[cfg(feature = "gige")]
 pub mod gige;

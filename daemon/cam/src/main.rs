@@ -18,13 +18,11 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::frame::{CamStatus, FRAME_READY_SERVICE, Frame, FrameInfo};
-use ipc_types::{
-    Header, MAX_SHEETS, POINT_WIDTH_UNIT_PX, StripePoint, StripeSample, service as leaf,
-};
+use ipc_types::{Header, MAX_SHEETS, StripeSample, service as leaf};
 use reach_alloc as pool_alloc;
-use reach_cam::check::{self, Expected};
+use reach_cam::check;
 use reach_cam::config::{CamConfig, Source};
-use reach_cam::extract::{Extractor, Image, Region, Scan};
+use reach_cam::frames::FrameExtraction;
 use reach_ipc::ipc::{
     event_service, frame_service, monotonic_ns, node, service, thread_cpu_ns, wait_for_event,
 };
@@ -131,74 +129,13 @@ fn spawn_watchdog(heartbeat: Arc<AtomicU64>) {
         });
 }
 
-/// The search region of a config, frame pixels.
-fn region(config: &CamConfig) -> Region {
-    let c = &config.camera;
-    let w = if c.roi.width == 0 {
-        c.width - c.roi.x
-    } else {
-        c.roi.width
-    };
-    let h = if c.roi.height == 0 {
-        c.height - c.roi.y
-    } else {
-        c.roi.height
-    };
-    Region {
-        x0: c.roi.x as usize,
-        x1: (c.roi.x + w) as usize,
-        y0: c.roi.y as usize,
-        y1: (c.roi.y + h) as usize,
-    }
-}
-
-/// Writes the extracted profiles into a zeroed stripe sample.
-fn fill_sample(
-    out: &mut StripeSample,
-    info: &FrameInfo,
-    extractor: &Extractor,
-    config: &CamConfig,
-    full: f32,
-) {
-    out.header = Header::new(
-        info.frame_id,
-        info.exposure_mid_ns(),
-        info.header.sim_time_ns,
-    );
-    out.sheet_count = config.sheets.len() as u32;
-    let (ox, oy) = (info.offset_x as f32, info.offset_y as f32);
-    for (s, sheet) in config.sheets.iter().enumerate().take(MAX_SHEETS) {
-        let profile = &mut out.sheets[s];
-        profile.sheet_id = sheet.id;
-        let peaks = extractor.peaks(s);
-        profile.point_count = peaks.len() as u32;
-        for (dst, p) in profile.points.iter_mut().zip(peaks) {
-            let (u, v) = match sheet.scan {
-                Scan::Columns => (p.scan as f32, p.centre_px),
-                Scan::Rows => (p.centre_px, p.scan as f32),
-            };
-            *dst = StripePoint {
-                u: u + ox,
-                v: v + oy,
-                intensity: (p.intensity_dn / full).clamp(1e-6, 1.0),
-                flags: (p.width_px / POINT_WIDTH_UNIT_PX)
-                    .round()
-                    .clamp(0.0, 65_535.0) as u32,
-            };
-        }
-    }
-}
-
 /// The outputs and the per-frame work, the same for every source.
 struct Pipeline<'c> {
     config: &'c CamConfig,
     stripe: iceoryx2::port::publisher::Publisher<ipc::Service, StripeSample, ()>,
     sample_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
     status: iceoryx2::port::publisher::Publisher<ipc::Service, CamStatus, ()>,
-    extractor: Extractor,
-    expected: Expected,
-    region: Region,
-    full: f32,
+    work: FrameExtraction,
     state: LoopState,
     heap0: u64,
     pool0: u64,
@@ -226,8 +163,6 @@ impl<'c> Pipeline<'c> {
             .publisher_builder()
             .create()
             .context("cam_status publisher")?;
-        let full = ((1u32 << config.camera.bit_depth) - 1) as f32;
-        let scans: Vec<Scan> = config.sheets.iter().map(|s| s.scan).collect();
         let _ = stripe.update_connections();
         let _ = status.update_connections();
         Ok(Self {
@@ -235,15 +170,7 @@ impl<'c> Pipeline<'c> {
             stripe,
             sample_ready,
             status,
-            extractor: Extractor::new(config.extraction, &scans, full),
-            expected: Expected {
-                pixel_format: config.pixel_code(),
-                bit_depth: config.camera.bit_depth,
-                width: config.camera.width,
-                height: config.camera.height,
-            },
-            region: region(config),
-            full,
+            work: FrameExtraction::new(config),
             state: LoopState::default(),
             heap0: 0,
             pool0: 0,
@@ -262,22 +189,15 @@ impl<'c> Pipeline<'c> {
     fn handle(&mut self, info: &FrameInfo, data: Option<&[u8]>) {
         let started = thread_cpu_ns();
         let state = &mut self.state;
-        let extractor = &mut self.extractor;
         state.counters.frames += 1;
-        let verdict = check::header(info, &self.expected, state.last_frame_id).and_then(|()| {
-            let data = data.ok_or(check::FrameRejection::Size)?;
-            let image = Image::new(
-                data,
-                info.width as usize,
-                info.height as usize,
-                info.stride_bytes as usize,
-                info.bit_depth > 8,
-            )
-            .ok_or(check::FrameRejection::Size)?;
-            let counts = extractor.extract(&image, self.region);
-            state.counters.peaks_too_wide += u64::from(counts.too_wide);
-            state.counters.peaks_ambiguous += u64::from(counts.ambiguous);
-            state.counters.peaks_masked += u64::from(counts.masked);
+        let (counts, verdict) = self.work.process(info, data);
+        state.counters.peaks_too_wide += u64::from(counts.too_wide);
+        state.counters.peaks_ambiguous += u64::from(counts.ambiguous);
+        state.counters.peaks_masked += u64::from(counts.masked);
+        if matches!(
+            verdict,
+            Ok(()) | Err(check::FrameRejection::Saturated | check::FrameRejection::Empty)
+        ) {
             state.peaks = [0; MAX_SHEETS];
             for (s, n) in state
                 .peaks
@@ -285,43 +205,23 @@ impl<'c> Pipeline<'c> {
                 .enumerate()
                 .take(self.config.sheets.len())
             {
-                *n = extractor.peaks(s).len() as u32;
+                *n = self.work.extractor().peaks(s).len() as u32;
             }
-            check::peaks(&counts, &self.config.extraction)
-        });
+        }
         match verdict {
-            Ok(()) => {
-                state.last_frame_id = Some(info.frame_id);
-                match self.stripe.loan() {
-                    Ok(mut sample) => {
-                        fill_sample(
-                            sample.payload_mut(),
-                            info,
-                            extractor,
-                            self.config,
-                            self.full,
-                        );
-                        if sample.send().is_ok() {
-                            state.counters.samples_published += 1;
-                            let _ = self.sample_ready.notify();
-                        } else {
-                            state.counters.publish_failures += 1;
-                        }
+            Ok(()) => match self.stripe.loan() {
+                Ok(mut sample) => {
+                    self.work.fill_sample(sample.payload_mut(), info);
+                    if sample.send().is_ok() {
+                        state.counters.samples_published += 1;
+                        let _ = self.sample_ready.notify();
+                    } else {
+                        state.counters.publish_failures += 1;
                     }
-                    Err(_) => state.counters.publish_failures += 1,
                 }
-            }
-            Err(why) => {
-                if matches!(
-                    why,
-                    check::FrameRejection::Saturated | check::FrameRejection::Empty
-                ) {
-                    state.last_frame_id = Some(info.frame_id);
-                    // The tracks are no longer trustworthy: search whole.
-                    extractor.reset();
-                }
-                why.count(&mut state.counters);
-            }
+                Err(_) => state.counters.publish_failures += 1,
+            },
+            Err(why) => why.count(&mut state.counters),
         }
         let took = thread_cpu_ns().saturating_sub(started);
         state.max_extract_ns = state.max_extract_ns.max(took);
@@ -486,9 +386,9 @@ fn run_gige(
             std::thread::sleep(retry);
             camera = open(&mut pipeline.state.counters);
             if let Some(c) = camera.as_mut() {
-                c.continue_from(pipeline.state.last_frame_id.unwrap_or(0));
+                c.continue_from(pipeline.work.last_frame_id().unwrap_or(0));
                 pipeline.state.counters.reconnects += 1;
-                pipeline.extractor.reset();
+                pipeline.work.reset();
                 last_frame = monotonic_ns();
                 tracing::info!(source = %config.source, "the camera is back");
             }
@@ -563,7 +463,6 @@ const CLOSE_BOUND: Duration = Duration::from_secs(2);
 #[derive(Debug, Default)]
 struct LoopState {
     counters: ipc_types::frame::CamCounters,
-    last_frame_id: Option<u64>,
     peaks: [u32; MAX_SHEETS],
     max_extract_ns: u64,
     seq: u64,

@@ -431,8 +431,10 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
 /// and an extractor that falls behind wants the newest, not a backlog.
 pub const FRAME_BUFFER: usize = 2;
 
-/// Subscribers of `{ns}/frame` at once (reach-cam, reach-rec, a viewer).
-pub const FRAME_SUBSCRIBERS: usize = 3;
+/// Subscribers of `{ns}/frame` at once (reach-cam; reach-rec, every frame
+/// for replay and a decimated one for viewing; a viewer). Each costs the
+/// publisher's segment its buffer of 2 MiB frames.
+pub const FRAME_SUBSCRIBERS: usize = 4;
 
 /// Opens (or creates) `{namespace}/frame`: as [`service`], with the small
 /// buffers a 2 MiB payload needs (the shared memory is sized by buffers ×
