@@ -435,23 +435,39 @@ fn demo(
     let scenario_path = dir.join("scenario.toml");
     std::fs::write(&scenario_path, &scenario_text).map_err(|e| (3, e.to_string()))?;
 
+    let cam_source = match camera {
+        CameraPath::Peaks => None,
+        CameraPath::Shm => Some("shm".to_string()),
+        CameraPath::Gige => Some(format!("gige:{DEMO_GIGE_ADDRESS}")),
+    };
+    let cam_config_path = dir.join("cam.toml");
+    let cam_bin = match &cam_source {
+        Some(source) => {
+            std::fs::write(&cam_config_path, cam_config(&scenario, source)?)
+                .map_err(|e| (3, e.to_string()))?;
+            Some(sibling("reach-cam")?)
+        }
+        None => None,
+    };
     let reachd = sibling("reachd")?;
     let rec_bin = sibling("reach-rec")?;
     let mcap_path = dir.join("run.mcap");
-    let mut recorder = spawn(
-        &rec_bin,
-        &[
-            "--out",
-            mcap_path.to_str().unwrap_or_default(),
-            "--namespace",
-            &ns,
-            "--scenario",
-            scenario_path.to_str().unwrap_or_default(),
-            "--daemon-config",
-            config_path.to_str().unwrap_or_default(),
-        ],
-        &dir.join("reach-rec.log"),
-    )?;
+    let mut rec_args = vec![
+        "--out",
+        mcap_path.to_str().unwrap_or_default(),
+        "--namespace",
+        &ns,
+        "--scenario",
+        scenario_path.to_str().unwrap_or_default(),
+        "--daemon-config",
+        config_path.to_str().unwrap_or_default(),
+    ];
+    if cam_bin.is_some() {
+        // Images at the recorder's default rate, for people; replay from
+        // frames wants every frame (`reach-rec --image-rate full`).
+        rec_args.extend(["--cam-config", cam_config_path.to_str().unwrap_or_default()]);
+    }
+    let mut recorder = spawn(&rec_bin, &rec_args, &dir.join("reach-rec.log"))?;
     let node = reach_rt::ipc::node("reach-launcher").map_err(|e| (3, e.to_string()))?;
     let truth_sub = service::<SimTruth>(&node, &ns, leaf::TRUTH)
         .map_err(|e| (3, e.to_string()))?
@@ -485,20 +501,6 @@ fn demo(
     if realtime {
         sim_args.push("--realtime");
     }
-    let cam_source = match camera {
-        CameraPath::Peaks => None,
-        CameraPath::Shm => Some("shm".to_string()),
-        CameraPath::Gige => Some(format!("gige:{DEMO_GIGE_ADDRESS}")),
-    };
-    let cam_config_path = dir.join("cam.toml");
-    let cam_bin = match &cam_source {
-        Some(source) => {
-            std::fs::write(&cam_config_path, cam_config(&scenario, source)?)
-                .map_err(|e| (3, e.to_string()))?;
-            Some(sibling("reach-cam")?)
-        }
-        None => None,
-    };
     match camera {
         CameraPath::Peaks => {}
         CameraPath::Shm => sim_args.extend(["--camera", "shm"]),
