@@ -275,8 +275,11 @@ fn a_camera_that_goes_away_is_counted_and_reach_cam_takes_it_back() {
     // An exposure the device cannot give (at least 10 µs): refused, counted,
     // and the camera streams with its own all the same.
     let config = cam_config("lost", "");
+    // By its device name this time: found by GVCP discovery (on the
+    // namespace's loopback), and found again the same way when it returns.
     let text = std::fs::read_to_string(&config)
         .unwrap()
+        .replace("gige:127.0.0.1", "gige-name:Aravis-reach-sim")
         .replace("exposure_us = 1000.0", "exposure_us = 5.0")
         .replace("frame_timeout_ms = 1000", "frame_timeout_ms = 300")
         .replace("reconnect_interval_ms = 500", "reconnect_interval_ms = 100");
@@ -323,4 +326,22 @@ fn a_camera_that_goes_away_is_counted_and_reach_cam_takes_it_back() {
     assert!(cam.terminate_cleanly(), "{}", cam.stderr());
     sim.signal(libc::SIGTERM);
     let _ = sim.wait_timeout(Duration::from_secs(10));
+}
+
+#[test]
+fn a_camera_no_one_answers_for_is_a_clear_error() {
+    if !can_run() {
+        return;
+    }
+    let net = Netns::new();
+    let ns = unique_namespace("gigenone");
+    let mut cam = Child::start_wrapped(
+        &net.wrapper(),
+        "reach-cam",
+        &["--namespace", &ns, "--source", "gige-name:Nobody-000"],
+        &[],
+    );
+    let exit = cam.wait_timeout(GUARD).expect("reach-cam exits");
+    assert_eq!(exit.code(), Some(3), "{}", cam.stderr());
+    assert!(cam.stderr().contains("Nobody-000"), "{}", cam.stderr());
 }

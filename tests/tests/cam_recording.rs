@@ -158,32 +158,9 @@ fn frames_are_recorded_in_full_and_at_ten_hertz_with_their_peaks_and_calibration
     let default_path = f.dir.join("default.mcap");
     let mut full = recorder(&ns, &f, &full_path, &["--image-rate", "full"]);
     let mut default = recorder(&ns, &f, &default_path, &[]);
-    let mut daemon = Child::start_ready(
-        "reachd",
-        &[
-            "--config",
-            f.daemon_config.to_str().unwrap(),
-            "--namespace",
-            &ns,
-        ],
-        &[],
-    );
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cam.toml");
-    let mut cam = Child::start_ready(
-        "reach-cam",
-        &["--source", "shm", "--namespace", &ns, "--config", config],
-        &[],
-    );
     // 3 s of sim time from a 100 Hz camera: 300 frames, 10 ms of sim time apart.
-    let mut sim = start_workcell_sim(&ns, "3", &["--camera", "shm", "--rate", "100"]);
-    let status = sim.wait_timeout(Duration::from_secs(120));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "reach-sim: {}",
-        sim.stderr()
-    );
-    assert!(cam.terminate_cleanly(), "{}", cam.stderr());
-    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+    run_camera_cell(&ns, &f, config, "3");
     stop_recorder(&mut full);
     stop_recorder(&mut default);
 
@@ -723,6 +700,37 @@ fn extract_again(
     matched
 }
 
+/// reachd, `reach-cam --source shm` with `cam_config`, and `reach-sim
+/// --camera shm` at 100 frames/s in real time for `duration_s` of sim
+/// time, each on its READY=1; returns once reach-sim has finished and the
+/// other two have stopped cleanly.
+fn run_camera_cell(ns: &str, f: &Files, cam_config: &str, duration_s: &str) {
+    let mut daemon = Child::start_ready(
+        "reachd",
+        &[
+            "--config",
+            f.daemon_config.to_str().unwrap(),
+            "--namespace",
+            ns,
+        ],
+        &[],
+    );
+    let mut cam = Child::start_ready(
+        "reach-cam",
+        &["--source", "shm", "--namespace", ns, "--config", cam_config],
+        &[],
+    );
+    let mut sim = start_workcell_sim(ns, duration_s, &["--camera", "shm", "--rate", "100"]);
+    let status = sim.wait_timeout(Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "reach-sim: {}",
+        sim.stderr()
+    );
+    assert!(cam.terminate_cleanly(), "{}", cam.stderr());
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+}
+
 /// `reach-rec replay FILE` (what `reach replay` runs): exit code and stdout.
 fn replay(path: &Path) -> (Option<i32>, String) {
     let out = std::process::Command::new(reach_tests::binary("reach-rec"))
@@ -789,30 +797,7 @@ fn a_recording_with_every_frame_replays_from_the_frames_bit_for_bit() {
         ),
         recorder(&ns, &f, &paths[2], &["--cam-config", shipped]),
     ];
-    let mut daemon = Child::start_ready(
-        "reachd",
-        &[
-            "--config",
-            f.daemon_config.to_str().unwrap(),
-            "--namespace",
-            &ns,
-        ],
-        &[],
-    );
-    let mut cam = Child::start_ready(
-        "reach-cam",
-        &["--source", "shm", "--namespace", &ns, "--config", shipped],
-        &[],
-    );
-    let mut sim = start_workcell_sim(&ns, "2", &["--camera", "shm", "--rate", "100"]);
-    let status = sim.wait_timeout(Duration::from_secs(120));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "reach-sim: {}",
-        sim.stderr()
-    );
-    assert!(cam.terminate_cleanly(), "{}", cam.stderr());
-    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+    run_camera_cell(&ns, &f, shipped, "2");
     for r in &mut recorders {
         stop_recorder(r);
     }
