@@ -194,13 +194,19 @@ fn apply(sim: &mut Simulator, c: &TwistCommand) {
     );
 }
 
-fn run(args: &Args, mut sim: Simulator, mut renderer: FrameRenderer) -> anyhow::Result<()> {
+/// The namespace, the stop flag (SIGTERM, SIGINT) and the camera modes' ports.
+fn open_ports(args: &Args) -> anyhow::Result<(String, Arc<AtomicBool>, Ports)> {
     let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
     let _ = reach_ipc::ipc::cleanup_dead_nodes();
     let ports = Ports::open(&namespace)?;
+    Ok((namespace, stop, ports))
+}
+
+fn run(args: &Args, mut sim: Simulator, mut renderer: FrameRenderer) -> anyhow::Result<()> {
+    let (namespace, stop, ports) = open_ports(args)?;
     let duration_ns = (sim.scenario().duration_s * 1e9) as u64;
     let real_period = Duration::from_secs_f64(1.0 / args.rate.unwrap_or(DEFAULT_FRAME_RATE_HZ));
     let steps_per_frame = sim.steps_per_tick(args.realtime, args.time_scale, real_period);
@@ -285,12 +291,7 @@ fn wait_until(ports: &Ports, deadline: Instant, stop: &AtomicBool) -> bool {
 fn run_gige(args: &Args, mut sim: Simulator, renderer: FrameRenderer) -> anyhow::Result<()> {
     use crate::gige::{GigeDevice, Pose};
     use std::sync::Mutex;
-    let namespace = reach_ipc::ipc::namespace(args.namespace.as_deref());
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))?;
-    let _ = reach_ipc::ipc::cleanup_dead_nodes();
-    let ports = Ports::open(&namespace)?;
+    let (namespace, stop, ports) = open_ports(args)?;
     let pose_now = |sim: &Simulator| Pose {
         orientation: sim.robot().orientation,
         position: sim.robot().position,

@@ -253,17 +253,12 @@ impl GigeCamera {
         info: &mut FrameInfo,
     ) -> Option<&'b [u8]> {
         let wire_id = buffer.frame_id();
-        self.frame_count += match self.last_wire_id {
-            None => 1,
-            // 16-bit ids that skip 0: the step from the last, 0 if repeated.
-            Some(last) if wire_id > last => wire_id - last,
-            Some(last) if wire_id == last => 0,
-            Some(last) => (wire_id + 0xffff - last) % 0xffff,
-        };
-        if let Some(last) = self.last_wire_id {
-            let step = (wire_id + 0xffff - last) % 0xffff;
-            self.gaps += step.saturating_sub(1);
-        }
+        // 16-bit ids that skip 0: the step from the last (0 if repeated).
+        let step = self
+            .last_wire_id
+            .map_or(1, |last| (wire_id + 0xffff - last) % 0xffff);
+        self.frame_count += step;
+        self.gaps += step.saturating_sub(1);
         self.last_wire_id = Some(wire_id);
         let pixel_format = buffer.image_pixel_format().raw();
         let bpp = match pixel_format {

@@ -345,13 +345,17 @@ fn run_gige(
 ) -> anyhow::Result<()> {
     use reach_cam::gige::{GigeCamera, Next};
     let config = pipeline.config;
+    // Each refused feature is logged by name and counted, at every open.
+    let note_refused = |camera: &GigeCamera, counters: &mut ipc_types::frame::CamCounters| {
+        for why in camera.refused() {
+            tracing::warn!(camera = %camera.name(), "the camera refused a feature: {why}");
+        }
+        counters.feature_refused += camera.refused().len() as u64;
+    };
     let open = |counters: &mut ipc_types::frame::CamCounters| match GigeCamera::open(source, config)
     {
         Ok(camera) => {
-            for why in camera.refused() {
-                tracing::warn!(camera = %camera.name(), "the camera refused a feature: {why}");
-            }
-            counters.feature_refused += camera.refused().len() as u64;
+            note_refused(&camera, counters);
             Some(camera)
         }
         Err(e) => {
@@ -360,16 +364,10 @@ fn run_gige(
         }
     };
     // The first open must succeed: a wrong name is a configuration error.
-    let mut camera = Some(
-        GigeCamera::open(source, config)
-            .with_context(|| format!("open the camera of `{}`", config.source))?,
-    );
-    if let Some(c) = &camera {
-        for why in c.refused() {
-            tracing::warn!(camera = %c.name(), "the camera refused a feature: {why}");
-        }
-        pipeline.state.counters.feature_refused += c.refused().len() as u64;
-    }
+    let first = GigeCamera::open(source, config)
+        .with_context(|| format!("open the camera of `{}`", config.source))?;
+    note_refused(&first, &mut pipeline.state.counters);
+    let mut camera = Some(first);
     let heartbeat = Arc::new(AtomicU64::new(0));
     ready(&heartbeat, "extracting");
     tracing::info!(namespace = %namespace, source = %config.source, "reach-cam: frames from the GigE Vision camera, profiles to {namespace}/stripe");
