@@ -137,32 +137,29 @@ impl<'a> Image<'a> {
     }
 
     /// Appends the pixels `lo..hi` of column `x` (`Scan::Columns`) or of
-    /// row `x` (`Scan::Rows`) to `out`, as f32: a row is one contiguous
-    /// slice (converted in one vectorised pass), a column a strided walk
-    /// with the index stepped rather than recomputed.
+    /// row `x` (`Scan::Rows`) to `out`, as integers: a row is one
+    /// contiguous slice (widened in one vectorised pass), a column a
+    /// strided walk with the index stepped rather than recomputed.
     #[inline]
-    fn window_into(&self, scan: Scan, line: usize, lo: usize, hi: usize, out: &mut Vec<f32>) {
+    fn window_into(&self, scan: Scan, line: usize, lo: usize, hi: usize, out: &mut Vec<u16>) {
         match (scan, self.wide) {
             (Scan::Rows, false) => {
                 let row = &self.data[line * self.stride..][lo..hi];
-                out.extend(row.iter().map(|&b| f32::from(b)));
+                out.extend(row.iter().map(|&b| u16::from(b)));
             }
             (Scan::Rows, true) => {
                 let row = &self.data[line * self.stride..][2 * lo..2 * hi];
                 out.extend(
                     row.chunks_exact(2)
-                        .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]]))),
+                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
                 );
             }
             (Scan::Columns, false) => {
-                let column = &self.data[lo * self.stride + line..];
-                out.extend(
-                    column
-                        .iter()
-                        .step_by(self.stride)
-                        .take(hi - lo)
-                        .map(|&b| f32::from(b)),
-                );
+                // Indexed from a range (a trusted length: no capacity check
+                // per pixel), the column's last pixel checked once.
+                let (first, stride) = (lo * self.stride + line, self.stride);
+                let column = &self.data[first..=first + (hi - lo - 1) * stride];
+                out.extend((0..hi - lo).map(|k| u16::from(column[k * stride])));
             }
             (Scan::Columns, true) => {
                 let column = &self.data[lo * self.stride + 2 * line..];
@@ -170,7 +167,7 @@ impl<'a> Image<'a> {
                     column
                         .chunks(self.stride)
                         .take(hi - lo)
-                        .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]]))),
+                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
                 );
             }
         }
@@ -245,7 +242,7 @@ struct SheetState {
     scan: Scan,
     previous: Vec<f32>,
     peaks: Vec<Peak>,
-    line: Vec<f32>,
+    line: Vec<u16>,
 }
 
 /// The extractor of a head's sheets.
@@ -294,6 +291,14 @@ impl Extractor {
     pub fn extract(&mut self, image: &Image<'_>, region: Region) -> PeakCounts {
         let mut counts = PeakCounts::default();
         let (settings, full) = (self.settings, self.full_scale);
+        // The frame is new to this core's caches: its windows' cache lines
+        // are requested first, all at once, so that their misses overlap
+        // instead of stalling the extraction one scan line at a time.
+        let mut touched = 0u8;
+        for sheet in &self.sheets {
+            touched ^= touch_windows(sheet, image, region, &settings);
+        }
+        std::hint::black_box(touched);
         for sheet in &mut self.sheets {
             extract_sheet(sheet, image, region, &settings, full, &mut counts);
         }
@@ -308,6 +313,75 @@ impl Extractor {
     }
 }
 
+/// The scan line's search range along it: ±`window` around the previous
+/// peak (the whole of `along` when there is none).
+#[inline]
+fn search_range(previous: f32, window: f32, along: (usize, usize)) -> (usize, usize) {
+    if previous.is_finite() {
+        // floor and ceil of non-negative values by truncation (the library
+        // calls they would be otherwise cost more than the rest of this).
+        let lo = (previous - window).max(along.0 as f32) as usize;
+        let top = (previous + window).max(0.0);
+        let t = top as usize;
+        let ceil = if (t as f32) < top { t + 1 } else { t };
+        (lo, (ceil + 1).min(along.1))
+    } else {
+        along
+    }
+}
+
+/// The scan and along ranges of `region` for a sheet scanned as `scan`.
+const fn ranges(scan: Scan, region: Region) -> ((usize, usize), (usize, usize)) {
+    match scan {
+        Scan::Columns => ((region.x0, region.x1), (region.y0, region.y1)),
+        Scan::Rows => ((region.y0, region.y1), (region.x0, region.x1)),
+    }
+}
+
+/// Reads one byte of each cache line the sheet's tracking windows cover
+/// (of every 8th column for a sheet scanned by columns: a line holds 64),
+/// and returns their XOR. The loads do not depend on each other.
+fn touch_windows(
+    sheet: &SheetState,
+    image: &Image<'_>,
+    region: Region,
+    settings: &ExtractSettings,
+) -> u8 {
+    let (scans, along) = ranges(sheet.scan, region);
+    let window = settings.window_px as f32;
+    let bytes = if image.wide { 2 } else { 1 };
+    let mut x = 0u8;
+    for i in scans.0..scans.1.min(MAX_POINTS) {
+        let previous = sheet.previous[i];
+        if !previous.is_finite() {
+            continue;
+        }
+        let (lo, hi) = search_range(previous, window, along);
+        if hi <= lo {
+            continue;
+        }
+        match sheet.scan {
+            Scan::Rows => {
+                let row = i * image.stride;
+                let (first, last) = (row + bytes * lo, row + bytes * hi - 1);
+                let mut at = first;
+                while at < last {
+                    x ^= image.data[at];
+                    at += 64;
+                }
+                x ^= image.data[last];
+            }
+            Scan::Columns if i % 8 == 0 => {
+                for r in lo..hi {
+                    x ^= image.data[r * image.stride + bytes * i];
+                }
+            }
+            Scan::Columns => {}
+        }
+    }
+    x
+}
+
 fn extract_sheet(
     sheet: &mut SheetState,
     image: &Image<'_>,
@@ -317,27 +391,19 @@ fn extract_sheet(
     counts: &mut PeakCounts,
 ) {
     sheet.peaks.clear();
-    let (scans, along) = match sheet.scan {
-        Scan::Columns => ((region.x0, region.x1), (region.y0, region.y1)),
-        Scan::Rows => ((region.y0, region.y1), (region.x0, region.x1)),
-    };
+    let (scans, along) = ranges(sheet.scan, region);
     let window = settings.window_px as f32;
+    let threshold = Threshold::new(settings.threshold_dn);
     for i in scans.0..scans.1.min(MAX_POINTS) {
         let previous = sheet.previous[i];
-        let (lo, hi) = if previous.is_finite() {
-            let lo = (previous - window).floor().max(along.0 as f32) as usize;
-            let hi = ((previous + window).ceil() as usize + 1).min(along.1);
-            (lo, hi)
-        } else {
-            along
-        };
+        let (lo, hi) = search_range(previous, window, along);
         sheet.previous[i] = f32::NAN;
         if hi <= lo + 2 {
             continue;
         }
         sheet.line.clear();
         image.window_into(sheet.scan, i, lo, hi, &mut sheet.line);
-        match find_peak(&sheet.line, settings, full) {
+        match find_peak(&sheet.line, settings, threshold, full) {
             Ok(Some(mut peak)) => {
                 peak.scan = i as u32;
                 peak.centre_px += lo as f32;
@@ -345,70 +411,127 @@ fn extract_sheet(
                 sheet.peaks.push(peak);
             }
             Ok(None) => {}
-            Err(Drop::TooWide) => counts.too_wide += 1,
-            Err(Drop::Ambiguous) => counts.ambiguous += 1,
+            Err(drop) => {
+                match drop {
+                    Drop::TooWide => counts.too_wide += 1,
+                    Drop::Ambiguous => counts.ambiguous += 1,
+                }
+                // Something bright is on this scan line (where a
+                // cross-hair's other line runs along it, say): the next
+                // frame searches around it rather than the whole line
+                // again.
+                sheet.previous[i] = (lo + brightest(&sheet.line)) as f32;
+            }
         }
     }
 }
 
-/// The peak of one scan line's window `p` (centre relative to `p[0]`).
-fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, Drop> {
-    let threshold = s.threshold_dn as f32;
-    let (mut imax, mut vmax) = (0, f32::MIN);
+/// The index of the first brightest pixel of `p`.
+fn brightest(p: &[u16]) -> usize {
+    let (mut imax, mut vmax) = (0, 0u16);
     for (i, &v) in p.iter().enumerate() {
         if v > vmax {
             (imax, vmax) = (i, v);
         }
     }
-    if vmax <= threshold {
+    imax
+}
+
+/// `threshold_dn` (> 0, checked by the config) for integer pixels:
+/// `v > dn` exactly when `v > above`, since v > t ⇔ v > ⌊t⌋ for an integer.
+#[derive(Debug, Clone, Copy)]
+struct Threshold {
+    dn: f32,
+    above: u16,
+}
+
+impl Threshold {
+    fn new(dn: f64) -> Self {
+        Self {
+            dn: dn as f32,
+            above: dn.floor().clamp(0.0, f64::from(u16::MAX)) as u16,
+        }
+    }
+}
+
+/// The peak of one scan line's window `p` (centre relative to `p[0]`).
+///
+/// On integer pixels: the search, the run, the outside pass and the sums
+/// of the centre of gravity are integer arithmetic (short dependency
+/// chains, vectorised reductions); only the centre, the background and
+/// the width are floating point.
+fn find_peak(
+    p: &[u16],
+    s: &ExtractSettings,
+    threshold: Threshold,
+    full: f32,
+) -> Result<Option<Peak>, Drop> {
+    let imax = brightest(p);
+    let vmax = p.get(imax).copied().unwrap_or(0);
+    let above = |v: u16| v > threshold.above;
+    if !above(vmax) {
         return Ok(None);
     }
     // The whole run above the threshold, and the support inside it.
     let (mut rl, mut rh) = (imax, imax);
-    while rl > 0 && p[rl - 1] > threshold {
+    while rl > 0 && above(p[rl - 1]) {
         rl -= 1;
     }
-    while rh + 1 < p.len() && p[rh + 1] > threshold {
+    while rh + 1 < p.len() && above(p[rh + 1]) {
         rh += 1;
     }
     let hw = s.half_width_px as usize;
     let (lo, hi) = (rl.max(imax.saturating_sub(hw)), rh.min(imax + hw));
-    let second = (s.ambiguity_ratio as f32 * vmax).max(threshold);
+    let vmax_dn = f32::from(vmax);
+    let second = (s.ambiguity_ratio as f32 * vmax_dn).max(threshold.dn);
     // One pass over the window outside the run: a second candidate line
     // (ambiguous), and the background (the pixels more than 2 clear of the
     // run).
     let (left, right) = (&p[..rl], &p[rh + 1..]);
-    let (mut brightest, mut sum) = (f32::MIN, 0.0f32);
-    for &v in left {
-        brightest = brightest.max(v);
-        sum += v;
-    }
-    for &v in right {
-        brightest = brightest.max(v);
-        sum += v;
-    }
-    if brightest > second {
+    // A window is at most a frame's width or height (≤ 1024, checked by
+    // the config) of 16-bit values: the sums fit in u32 and cannot wrap
+    // (wrapping adds keep the loops free of the release profile's
+    // overflow branches).
+    let side = |q: &[u16]| {
+        q.iter().fold((0u16, 0u32), |(m, sum), &v| {
+            (m.max(v), sum.wrapping_add(u32::from(v)))
+        })
+    };
+    let ((bl, sl), (br, sr)) = (side(left), side(right));
+    if f32::from(bl.max(br)) > second {
         return Err(Drop::Ambiguous);
     }
     let near_left = &left[left.len().saturating_sub(2)..];
     let near_right = &right[..right.len().min(2)];
-    let near: f32 = near_left.iter().chain(near_right).sum();
+    let near: u32 = near_left
+        .iter()
+        .chain(near_right)
+        .map(|&v| u32::from(v))
+        .sum();
     let n = left.len() + right.len() - near_left.len() - near_right.len();
-    let background = if n > 0 { (sum - near) / n as f32 } else { 0.0 };
-    let saturated = vmax >= full;
-    // Thresholded centre of gravity and the support's second moment.
-    let (mut w, mut wx) = (0.0f32, 0.0f32);
-    for (j, &v) in p.iter().enumerate().take(hi + 1).skip(lo) {
-        let weight = v - threshold;
-        w += weight;
-        wx += weight * j as f32;
+    let background = if n > 0 {
+        (sl + sr - near) as f32 / n as f32
+    } else {
+        0.0
+    };
+    let saturated = vmax_dn >= full;
+    // Thresholded centre of gravity, lo + Σ(v − t)·k / Σ(v − t) over the
+    // support's pixels k = 0…, from the exact integer sums Σv and Σv·k
+    // (k ≤ 2·half_width_px ≤ 128: Σv·k < 2³² of 16-bit values).
+    let (mut sv, mut svk) = (0u32, 0u32);
+    for (k, &v) in p[lo..=hi].iter().enumerate() {
+        sv = sv.wrapping_add(u32::from(v));
+        svk = svk.wrapping_add(u32::from(v).wrapping_mul(k as u32));
     }
-    let cog = wx / w;
+    let count = (hi + 1 - lo) as f64;
+    let sk = (count - 1.0) * count / 2.0;
+    let t = f64::from(threshold.dn);
+    let cog = (lo as f64 + (f64::from(svk) - t * sk) / (f64::from(sv) - t * count)) as f32;
     let three = (imax > 0 && imax + 1 < p.len()).then(|| {
         (
-            p[imax - 1] - background,
-            p[imax] - background,
-            p[imax + 1] - background,
+            f32::from(p[imax - 1]) - background,
+            vmax_dn - background,
+            f32::from(p[imax + 1]) - background,
         )
     });
     // The log-parabola through the three: its curvature
@@ -426,7 +549,7 @@ fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, 
         || {
             let (mut m2, mut wt) = (0.0f32, 0.0f32);
             for (j, &v) in p.iter().enumerate().take(hi + 1).skip(lo) {
-                let weight = v - background;
+                let weight = f32::from(v) - background;
                 m2 += weight * (j as f32 - cog).powi(2);
                 wt += weight;
             }
@@ -457,7 +580,7 @@ fn find_peak(p: &[f32], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, 
     Ok(Some(Peak {
         scan: 0,
         centre_px: centre,
-        intensity_dn: vmax,
+        intensity_dn: vmax_dn,
         width_px: width,
         saturated,
     }))
@@ -521,14 +644,19 @@ fn mask_crossings(sheets: &mut [SheetState], mask_px: f64, counts: &mut PeakCoun
 mod tests {
     use super::*;
 
-    /// A pixel-integrated Gaussian of peak `amp` at `c`, σ, over `bg`.
-    fn profile(len: usize, c: f32, sigma: f32, amp: f32, bg: f32) -> Vec<f32> {
+    /// A sampled Gaussian of peak `amp` at `c`, σ, over `bg`, rounded to
+    /// counts.
+    fn profile(len: usize, c: f32, sigma: f32, amp: f32, bg: f32) -> Vec<u16> {
         (0..len)
             .map(|j| {
                 let x = j as f32 - c;
-                bg + amp * (-x * x / (2.0 * sigma * sigma)).exp()
+                (bg + amp * (-x * x / (2.0 * sigma * sigma)).exp()).round() as u16
             })
             .collect()
+    }
+
+    fn peak_of(p: &[u16], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, Drop> {
+        find_peak(p, s, Threshold::new(s.threshold_dn), full)
     }
 
     #[test]
@@ -537,12 +665,44 @@ mod tests {
             estimator: Estimator::Gaussian,
             ..ExtractSettings::default()
         };
+        // 16-bit counts: rounding to whole counts moves the centre by
+        // less than 1e-4 px at this peak.
         for c in [10.0, 10.25, 10.5, 11.9] {
-            let p = profile(25, c, 1.5, 200.0, 0.0);
-            let peak = find_peak(&p, &s, 255.0).ok().flatten().unwrap();
+            let p = profile(25, c, 1.5, 60_000.0, 0.0);
+            let peak = peak_of(&p, &s, 65_535.0).ok().flatten().unwrap();
             assert!((peak.centre_px - c).abs() < 1e-3, "{c}: {}", peak.centre_px);
             assert!((peak.width_px - 1.5).abs() < 1e-2, "{}", peak.width_px);
         }
+    }
+
+    #[test]
+    fn the_centre_of_gravity_weighs_each_pixel_by_its_excess_over_the_threshold() {
+        // Weights 35 − 30, 100 − 30, 60 − 30 at 1, 2, 3: (5 + 140 + 90) / 105.
+        let s = ExtractSettings::default();
+        let p = [0, 35, 100, 60, 0, 0, 0, 0];
+        let peak = peak_of(&p, &s, 255.0).ok().flatten().unwrap();
+        assert!(
+            (peak.centre_px - 235.0 / 105.0).abs() < 1e-5,
+            "{}",
+            peak.centre_px
+        );
+        assert_eq!(peak.intensity_dn, 100.0);
+        // A pixel at the threshold is not above it; one count more is.
+        let at = [0, 30, 100, 30, 0];
+        let peak = peak_of(&at, &s, 255.0).ok().flatten().unwrap();
+        assert!((peak.centre_px - 2.0).abs() < 1e-6);
+        let half = ExtractSettings {
+            threshold_dn: 30.5,
+            ..s
+        };
+        let p = [0, 31, 100, 0, 0];
+        let peak = peak_of(&p, &half, 255.0).ok().flatten().unwrap();
+        let expected = (0.5 + 2.0 * 69.5) / 70.0;
+        assert!(
+            (peak.centre_px - expected).abs() < 1e-5,
+            "{}",
+            peak.centre_px
+        );
     }
 
     #[test]
@@ -552,10 +712,10 @@ mod tests {
         for (x, y) in p.iter_mut().zip(profile(40, 28.0, 1.5, 150.0, 0.0)) {
             *x += y;
         }
-        assert!(matches!(find_peak(&p, &s, 255.0), Err(Drop::Ambiguous)));
+        assert!(matches!(peak_of(&p, &s, 255.0), Err(Drop::Ambiguous)));
         let wide = profile(60, 30.0, 8.0, 200.0, 10.0);
-        assert!(matches!(find_peak(&wide, &s, 255.0), Err(Drop::TooWide)));
+        assert!(matches!(peak_of(&wide, &s, 255.0), Err(Drop::TooWide)));
         let dark = profile(40, 10.0, 1.5, 15.0, 10.0);
-        assert!(matches!(find_peak(&dark, &s, 255.0), Ok(None)));
+        assert!(matches!(peak_of(&dark, &s, 255.0), Ok(None)));
     }
 }

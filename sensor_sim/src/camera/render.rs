@@ -61,8 +61,9 @@ struct Normals {
 }
 
 impl Normals {
+    /// The next 12 random bits: a table entry.
     #[inline]
-    fn next(&mut self, rng: &mut Rng) -> f32 {
+    fn index(&mut self, rng: &mut Rng) -> usize {
         if self.left == 0 {
             self.bits = rng.next_u64();
             self.left = 5;
@@ -70,6 +71,12 @@ impl Normals {
         let k = (self.bits & (NORMAL_TABLE as u64 - 1)) as usize;
         self.bits >>= 12;
         self.left -= 1;
+        k
+    }
+
+    #[inline]
+    fn next(&mut self, rng: &mut Rng) -> f32 {
+        let k = self.index(rng);
         self.table[k]
     }
 }
@@ -88,6 +95,8 @@ pub struct FrameRenderer {
     peaks: Vec<Peak>,
     rng: Rng,
     normals: Normals,
+    /// An unlit pixel's count per entry of the normal table.
+    dark: Vec<u16>,
     lines: Box<[LineTruth; MAX_SHEETS]>,
 }
 
@@ -107,6 +116,8 @@ impl FrameRenderer {
                 format!("camera frames hold at most {FRAME_MAX_WIDTH} × {FRAME_MAX_HEIGHT} pixels"),
             ));
         }
+        let table = normal_table();
+        let dark = Exposure::of(&laser, &sensor).dark_counts(&table);
         Ok(Self {
             laser,
             sensor,
@@ -117,10 +128,11 @@ impl FrameRenderer {
             peaks: Vec::with_capacity(MAX_POINTS),
             rng: Rng::new(seed ^ 0xca3e_7a00),
             normals: Normals {
-                table: normal_table(),
+                table,
                 bits: 0,
                 left: 0,
             },
+            dark,
             lines: Box::new([LineTruth::NONE; MAX_SHEETS]),
         })
     }
@@ -144,6 +156,7 @@ impl FrameRenderer {
         sensor: SensorConfig,
     ) -> Result<(), ConfigError> {
         validate(&laser, &sensor)?;
+        self.dark = Exposure::of(&laser, &sensor).dark_counts(&self.normals.table);
         self.laser = laser;
         self.sensor = sensor;
         Ok(())
@@ -189,7 +202,7 @@ impl FrameRenderer {
         position: &Vector3<f64>,
         pixels: &mut [u8],
     ) {
-        self.signal.fill(0.0);
+        // `signal` is zero here: `expose` clears it as it reads it.
         for s in 0..MAX_SHEETS {
             self.lines[s] = LineTruth::NONE;
             if s < world.sheets.len() {
@@ -275,28 +288,107 @@ impl FrameRenderer {
     }
 
     /// Light to counts: speckle, ambient, shot and read noise, rounding and
-    /// saturation, into the frame's pixel bytes.
+    /// saturation, into the frame's pixel bytes; leaves `signal` zero for
+    /// the next frame (cleared as it is read, not in a pass of its own).
     fn expose(&mut self, pixels: &mut [u8]) {
-        let full = self.sensor.full_scale() as f32;
-        let ambient = self.sensor.ambient_dn as f32;
-        let read = self.sensor.read_noise_dn as f32;
-        let speckle = self.laser.speckle_contrast as f32;
-        let shot =
-            (self.sensor.electrons_per_dn > 0.0).then(|| 1.0 / self.sensor.electrons_per_dn as f32);
+        let noise = Exposure::of(&self.laser, &self.sensor);
         let wide = self.bytes_per_pixel() == 2;
-        let (rng, normals) = (&mut self.rng, &mut self.normals);
-        for (idx, &laser) in self.signal.iter().enumerate() {
-            let mut light = laser;
-            if speckle > 0.0 && light > 0.0 {
-                light *= speckle.mul_add(normals.next(rng), 1.0).max(0.0);
+        let (speckle, shot) = (noise.speckle > 0.0, noise.per_electron > 0.0);
+        let (signal, rng, normals) = (&mut self.signal, &mut self.rng, &mut self.normals);
+        let dark = &self.dark;
+        // One loop per combination, so that the per-pixel work has no
+        // branches on the configuration.
+        let run: ExposeFn = match (wide, speckle, shot) {
+            (false, false, false) => Exposure::run::<false, false, false>,
+            (false, false, true) => Exposure::run::<false, false, true>,
+            (false, true, false) => Exposure::run::<false, true, false>,
+            (false, true, true) => Exposure::run::<false, true, true>,
+            (true, false, false) => Exposure::run::<true, false, false>,
+            (true, false, true) => Exposure::run::<true, false, true>,
+            (true, true, false) => Exposure::run::<true, true, false>,
+            (true, true, true) => Exposure::run::<true, true, true>,
+        };
+        run(noise, signal, dark, rng, normals, pixels);
+    }
+}
+
+/// One of [`Exposure::run`]'s loops.
+type ExposeFn = fn(Exposure, &mut [f32], &[u16], &mut Rng, &mut Normals, &mut [u8]);
+
+/// The sensor's response, DN: full scale, ambient light, read noise,
+/// speckle contrast, and DN per electron (0: no shot noise).
+#[derive(Debug, Clone, Copy)]
+struct Exposure {
+    full: f32,
+    ambient: f32,
+    read: f32,
+    speckle: f32,
+    per_electron: f32,
+}
+
+impl Exposure {
+    fn of(laser: &LaserImage, sensor: &SensorConfig) -> Self {
+        Self {
+            full: sensor.full_scale() as f32,
+            ambient: sensor.ambient_dn as f32,
+            read: sensor.read_noise_dn as f32,
+            speckle: laser.speckle_contrast as f32,
+            per_electron: if sensor.electrons_per_dn > 0.0 {
+                1.0 / sensor.electrons_per_dn as f32
+            } else {
+                0.0
+            },
+        }
+    }
+
+    /// The count of an unlit pixel for each entry of the normal table: its
+    /// value is ambient plus read noise and the ambient's shot noise, one
+    /// normal deviate of the two variances' sum, rounded and clamped.
+    fn dark_counts(self, table: &[f32]) -> Vec<u16> {
+        let sigma = self
+            .read
+            .mul_add(self.read, self.ambient * self.per_electron)
+            .sqrt();
+        table
+            .iter()
+            .map(|&n| (sigma.mul_add(n, self.ambient).clamp(0.0, self.full) + 0.5) as u16)
+            .collect()
+    }
+
+    #[inline]
+    fn run<const WIDE: bool, const SPECKLE: bool, const SHOT: bool>(
+        self,
+        signal: &mut [f32],
+        dark: &[u16],
+        rng: &mut Rng,
+        normals: &mut Normals,
+        pixels: &mut [u8],
+    ) {
+        for (idx, laser) in signal.iter_mut().enumerate() {
+            let mut light = core::mem::take(laser);
+            // Most of a frame is unlit: its count is one draw from a table.
+            if light == 0.0 {
+                let count = dark[normals.index(rng)];
+                if WIDE {
+                    pixels[2 * idx..2 * idx + 2].copy_from_slice(&count.to_le_bytes());
+                } else {
+                    pixels[idx] = count as u8;
+                }
+                continue;
             }
-            let mean = ambient + light;
-            let mut value = read.mul_add(normals.next(rng), mean);
-            if let Some(per_e) = shot {
-                value += (mean * per_e).sqrt() * normals.next(rng);
+            if SPECKLE && light > 0.0 {
+                light *= (self.speckle * normals.next(rng) + 1.0).max(0.0);
             }
-            let count = value.round().clamp(0.0, full) as u16;
-            if wide {
+            let mean = self.ambient + light;
+            // Plain products, not `mul_add`, and rounding by truncation of
+            // the clamped value plus ½: without FMA and SSE4.1 in the
+            // target both would be library calls per pixel.
+            let mut value = self.read * normals.next(rng) + mean;
+            if SHOT {
+                value += (mean * self.per_electron).sqrt() * normals.next(rng);
+            }
+            let count = (value.clamp(0.0, self.full) + 0.5) as u16;
+            if WIDE {
                 pixels[2 * idx..2 * idx + 2].copy_from_slice(&count.to_le_bytes());
             } else {
                 pixels[idx] = count as u8;
