@@ -142,7 +142,8 @@ fn main() -> ExitCode {
         Arc::clone(&shared),
         Arc::clone(&events),
         relay.relay(),
-    );
+    )
+    .with_pairing(&config.pairing);
     control_loop::run(
         &ports,
         &mut control,

@@ -22,7 +22,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 7;
+pub const LAYOUT_VERSION: u32 = 8;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -112,7 +112,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v7")]
+#[type_name("reach.Header.v8")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -143,7 +143,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v7")]
+#[type_name("reach.StripePoint.v8")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -161,7 +161,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v7")]
+#[type_name("reach.SheetProfile.v8")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -195,7 +195,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v7")]
+#[type_name("reach.StripeSample.v8")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -222,7 +222,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v7")]
+#[type_name("reach.Pose.v8")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -242,7 +242,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v7")]
+#[type_name("reach.Twist.v8")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -262,7 +262,7 @@ impl Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v7")]
+#[type_name("reach.RobotState.v8")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -285,7 +285,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v7")]
+#[type_name("reach.TwistCommand.v8")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -378,7 +378,7 @@ impl ServoState {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
 #[repr(C)]
-#[type_name("reach.Counters.v7")]
+#[type_name("reach.Counters.v8")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -445,6 +445,11 @@ pub struct Counters {
     /// publishing). Subscribers of `status` and control clients are the
     /// relay thread's and never count here.
     pub connection_ticks: u64,
+    /// Samples reachd could not pair with a robot pose (`[pairing] mode =
+    /// "interpolate"`: no two states bracket the sample's stamp within
+    /// `max_gap_s`, or none at or after it came within `max_wait_s`); not
+    /// stepped on.
+    pub unpaired_samples: u64,
 }
 
 impl Counters {
@@ -474,7 +479,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v7")]
+#[type_name("reach.ServoStatus.v8")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -517,7 +522,7 @@ pub struct ServoStatus {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
 #[repr(C)]
-#[type_name("reach.LoopTiming.v7")]
+#[type_name("reach.LoopTiming.v8")]
 pub struct LoopTiming {
     /// Time spent in `Servo::step`, ns.
     pub step_ns: u64,
@@ -539,7 +544,7 @@ pub struct LoopTiming {
 /// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Goal.v7")]
+#[type_name("reach.Goal.v8")]
 pub struct Goal {
     /// Goal face distance r*, metres.
     pub distance_m: f64,
@@ -585,7 +590,7 @@ impl ControlKind {
 /// A request on `{ns}/control`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRequest.v7")]
+#[type_name("reach.ControlRequest.v8")]
 pub struct ControlRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -635,7 +640,7 @@ pub mod refusal {
 /// The answer to every [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlResponse.v7")]
+#[type_name("reach.ControlResponse.v8")]
 pub struct ControlResponse {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -656,7 +661,7 @@ pub struct ControlResponse {
 /// applies it at the same tick and must give the same answer.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRecord.v7")]
+#[type_name("reach.ControlRecord.v8")]
 pub struct ControlRecord {
     /// seq per record; stamp when applied; sim time of the last sample stepped.
     pub header: Header,
@@ -678,7 +683,7 @@ pub struct ControlRecord {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v7")]
+#[type_name("reach.SimTruth.v8")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,

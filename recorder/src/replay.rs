@@ -31,6 +31,7 @@ use reach_cam::frames::FrameExtraction;
 use reach_core::servo::{Inputs, Servo};
 use reach_rt::config::DaemonConfig;
 use reach_rt::control_loop::apply_request;
+use reach_rt::pairing::{PairingMode, RING, between};
 use std::collections::BTreeMap;
 use std::collections::HashMap;
 
@@ -224,7 +225,14 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
             continue; // a held or waiting command, not a step result
         }
         last_source = c.source_seq;
-        step(&mut servo, rec, stripes, c, &mut result);
+        step(
+            &mut servo,
+            rec,
+            stripes,
+            c,
+            config.pairing.mode,
+            &mut result,
+        );
     }
     for r in controls {
         apply(&mut servo, r, &mut result);
@@ -336,22 +344,46 @@ fn apply(servo: &mut Servo, r: &ControlRecord, result: &mut ReplayResult) {
     }
 }
 
+/// The robot state reachd paired `sample` with, from the recorded state
+/// `seq` it named: that state (`latest`, or a state at the sample's very
+/// stamp), else the pose between it and the next recorded state that
+/// advances on it, by reachd's own rule (`reach_rt::pairing::between`).
+fn paired(
+    rec: &Recording,
+    seq: u64,
+    sample: &StripeSample,
+    pairing: PairingMode,
+) -> Option<RobotState> {
+    let a = rec.robots.get(&seq)?;
+    let stamp = sample.header.stamp_ns;
+    if pairing == PairingMode::Latest || a.header.stamp_ns == stamp {
+        return Some(*a);
+    }
+    let b = (seq + 1..seq + 1 + 4 * RING as u64)
+        .filter_map(|k| rec.robots.get(&k))
+        .find(|b| b.header.stamp_ns > a.header.stamp_ns)?;
+    Some(between(a, b, stamp))
+}
+
 /// Steps on the sample and robot state command `c` answered and compares.
 fn step(
     servo: &mut Servo,
     rec: &Recording,
     stripes: &HashMap<u64, Box<StripeSample>>,
     c: &RecordedCommand,
+    pairing: PairingMode,
     result: &mut ReplayResult,
 ) {
-    let (Some(sample), Some(robot)) = (
-        stripes.get(&c.source_seq),
-        rec.robots.get(&c.source_robot_seq),
-    ) else {
+    let sample = stripes.get(&c.source_seq);
+    let robot = sample.and_then(|sample| paired(rec, c.source_robot_seq, sample, pairing));
+    let (Some(sample), Some(robot)) = (sample, robot) else {
         result.differ += 1;
         return;
     };
-    let out = servo.step(&Inputs { sample, robot });
+    let out = servo.step(&Inputs {
+        sample,
+        robot: &robot,
+    });
     result.ticks += 1;
     if c.safety_override {
         result.overridden += 1;

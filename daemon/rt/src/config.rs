@@ -44,6 +44,10 @@ pub struct DaemonConfig {
     /// Real-time options.
     #[serde(default)]
     pub realtime: RealtimeConfig,
+    /// How each sample is paired with the robot's pose
+    /// ([`crate::pairing`]).
+    #[serde(default)]
+    pub pairing: crate::pairing::PairingConfig,
     /// The servo.
     pub servo: ServoConfig,
 }
@@ -81,6 +85,7 @@ impl DaemonConfig {
             max_consecutive_misses: default_misses(),
             trigger: crate::control_loop::Trigger::Timer,
             realtime: RealtimeConfig::default(),
+            pairing: crate::pairing::PairingConfig::default(),
             servo: ServoConfig::workcell(goal),
         }
     }
@@ -123,6 +128,7 @@ impl DaemonConfig {
                 cpus.max(1024) - 1,
             )?;
         }
+        self.pairing.validate("pairing")?;
         self.servo.validate("servo")
     }
 

@@ -30,6 +30,7 @@ pub use ports::{LoopPorts, OpenError, Ports};
 pub use trigger::{Trigger, UnknownTrigger};
 
 use crate::ipc::monotonic_ns;
+use crate::pairing::{PairingConfig, PairingMode, PoseRing, Unpaired};
 use crate::relay::Relay;
 use crossbeam_queue::ArrayQueue;
 use ipc_types::{
@@ -146,6 +147,17 @@ pub struct ControlLoop {
     max_consecutive_misses: u32,
     robot: RobotState,
     have_robot: bool,
+    /// `PairingMode::Interpolate`: the recent states, and the sample that
+    /// waits for a state at or after its stamp (allocated once).
+    pairing: PairingMode,
+    ring: PoseRing,
+    max_wait_ns: u64,
+    /// Always `Some` but while it is stepped on (taken out and put back:
+    /// no allocation).
+    pending: Option<Box<StripeSample>>,
+    have_pending: bool,
+    /// The robot state the last step was paired with.
+    paired: RobotState,
     last_arrival_ns: Option<u64>,
     last_sample: Option<(u64, u64)>,
     last_output: Option<Output>,
@@ -184,6 +196,12 @@ impl ControlLoop {
             max_consecutive_misses,
             robot: RobotState::default(),
             have_robot: false,
+            pairing: PairingMode::Latest,
+            ring: PoseRing::new(PairingConfig::default().max_gap_s),
+            max_wait_ns: 0,
+            pending: Some(Box::default()),
+            have_pending: false,
+            paired: RobotState::default(),
             last_arrival_ns: None,
             last_sample: None,
             last_output: None,
@@ -219,6 +237,16 @@ impl ControlLoop {
             Arc::new(ArrayQueue::new(EVENT_QUEUE)),
             Relay::in_process(),
         )
+    }
+
+    /// Pairs samples with robot states as `config` says (the default is
+    /// `latest`, the emulator's exact pairing; see [`crate::pairing`]).
+    #[must_use]
+    pub fn with_pairing(mut self, config: &PairingConfig) -> Self {
+        self.pairing = config.mode;
+        self.ring = PoseRing::new(config.max_gap_s);
+        self.max_wait_ns = (config.max_wait_s * 1e9) as u64;
+        self
     }
 
     /// The relay the loop meets (for an in-process harness: submit requests,
@@ -271,6 +299,13 @@ impl ControlLoop {
         self.last_output.as_ref()
     }
 
+    /// The robot state the last step used: the newest state (`latest`) or
+    /// the pose interpolated at the sample's stamp (`interpolate`).
+    #[must_use]
+    pub const fn paired_robot(&self) -> &RobotState {
+        &self.paired
+    }
+
     /// The status of the last tick, as handed to the relay.
     #[must_use]
     pub const fn last_status(&self) -> &ServoStatus {
@@ -294,13 +329,22 @@ impl ControlLoop {
         while let Some(robot) = ports.next_robot() {
             self.robot = robot;
             self.have_robot = true;
+            if self.pairing == PairingMode::Interpolate {
+                self.ring.push(&robot);
+            }
         }
         self.serve_control(timing.wake_ns);
-        if let Some(sample) = newest.as_deref() {
+        let fresh = newest.as_deref().filter(|sample| {
             let judged = self.judge(sample, timing.wake_ns);
-            if self.have_robot && !judged.repeated && !judged.foreign {
-                self.step_on(sample, timing, &mut late_ns);
+            !judged.repeated && !judged.foreign
+        });
+        match (self.pairing, fresh) {
+            (PairingMode::Latest, Some(sample)) if self.have_robot => {
+                let robot = self.robot;
+                self.step_on(sample, &robot, timing, &mut late_ns);
             }
+            (PairingMode::Latest, _) => {}
+            (PairingMode::Interpolate, fresh) => self.pair_and_step(fresh, timing, &mut late_ns),
         }
         drop(newest);
         let decision = self.safety(timing.wake_ns);
@@ -351,24 +395,77 @@ impl ControlLoop {
         Judged { repeated, foreign }
     }
 
-    /// `Servo::step` on a fresh sample and the robot state received with it.
-    fn step_on(&mut self, sample: &StripeSample, timing: TickTiming, late_ns: &mut i64) {
+    /// `PairingMode::Interpolate`: steps on the fresh sample with the pose
+    /// at its stamp, or on the waiting one once a state at or after its
+    /// stamp has come; a fresh sample that cannot be paired yet waits in
+    /// its place (the older one, if it still cannot be paired, is passed
+    /// over and counted unpaired). One step per tick at most.
+    fn pair_and_step(&mut self, fresh: Option<&StripeSample>, timing: TickTiming, late: &mut i64) {
+        if let Some(sample) = fresh {
+            match self.ring.at_stamp(sample.header.stamp_ns) {
+                Ok(robot) => {
+                    self.have_pending = false;
+                    self.step_on(sample, &robot, timing, late);
+                    return;
+                }
+                Err(Unpaired::NotYet) => {
+                    // The waiting sample may have been paired since; it is
+                    // stepped on first, the fresh one waits.
+                    if self.have_pending && !self.step_on_pending(timing, late) {
+                        // Passed over for the fresh one, never paired.
+                        self.counters.unpaired_samples += 1;
+                    }
+                    if let Some(p) = self.pending.as_deref_mut() {
+                        *p = *sample;
+                        self.have_pending = true;
+                    }
+                    return;
+                }
+                Err(Unpaired::Never) => self.counters.unpaired_samples += 1,
+            }
+        }
+        if self.have_pending && !self.step_on_pending(timing, late) {
+            let stamp = self.pending.as_ref().map_or(0, |p| p.header.stamp_ns);
+            let waited = timing.wake_ns.saturating_sub(stamp);
+            if waited > self.max_wait_ns || self.ring.at_stamp(stamp) == Err(Unpaired::Never) {
+                self.have_pending = false;
+                self.counters.unpaired_samples += 1;
+            }
+        }
+    }
+
+    /// Steps on the waiting sample if it pairs now; whether it did.
+    fn step_on_pending(&mut self, timing: TickTiming, late: &mut i64) -> bool {
+        let Some(pending) = self.pending.take() else {
+            return false;
+        };
+        let paired = self.ring.at_stamp(pending.header.stamp_ns);
+        if let Ok(robot) = paired {
+            self.have_pending = false;
+            self.step_on(&pending, &robot, timing, late);
+        }
+        self.pending = Some(pending);
+        paired.is_ok()
+    }
+
+    /// `Servo::step` on a fresh sample and the robot state paired with it.
+    fn step_on(
+        &mut self,
+        sample: &StripeSample,
+        robot: &RobotState,
+        timing: TickTiming,
+        late_ns: &mut i64,
+    ) {
         self.last_arrival_ns = Some(timing.wake_ns);
         self.last_sample = Some((sample.header.seq, sample.header.stamp_ns));
         if !timing.by_deadline {
             *late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
         }
         let start = monotonic_ns();
-        let out = self.servo.step(&Inputs {
-            sample,
-            robot: &self.robot,
-        });
+        let out = self.servo.step(&Inputs { sample, robot });
+        self.paired = *robot;
         self.last_step_ns = monotonic_ns().saturating_sub(start);
-        self.source = (
-            sample.header.seq,
-            sample.header.stamp_ns,
-            self.robot.header.seq,
-        );
+        self.source = (sample.header.seq, sample.header.stamp_ns, robot.header.seq);
         self.last_sim_time_ns = sample.header.sim_time_ns;
         if let Some(why) = out.rejection {
             self.event(Event::Rejected(why));

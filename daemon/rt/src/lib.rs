@@ -12,6 +12,7 @@ pub use reach_ipc::{cli, ipc, notify};
 pub mod config;
 pub mod control_loop;
 pub mod helper;
+pub mod pairing;
 /// The loop allocator, in its own crate so other hot loops (reach-cam) use
 /// it without the rest of reach-rt.
 pub use reach_alloc as pool_alloc;

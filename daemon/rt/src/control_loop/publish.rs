@@ -92,6 +92,7 @@ impl ControlLoop {
             halts: l.halts,
             overruns: l.overruns,
             connection_ticks: l.connection_ticks,
+            unpaired_samples: l.unpaired_samples,
             publish_failures: l.publish_failures + dropped + relay_failures,
             rejected_layout: l.rejected_layout,
             rejected_repeated: l.rejected_repeated,
