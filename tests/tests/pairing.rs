@@ -5,7 +5,8 @@
 //! and each sample arriving 3 ms after its stamp (a camera's exposure
 //! mid-time, read out and extracted). Graded by the emulator's truth: the
 //! pose each step used against the robot's exact pose at the sample's
-//! stamp, and the reach itself.
+//! stamp, and the reach itself. Each tick runs registered with reachd's
+//! loop allocator: it allocates nothing.
 
 use ipc_types::{RobotState, SimTruth, StripeSample, TwistCommand};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -14,10 +15,21 @@ use reach_core::servo::Servo;
 use reach_launcher::lockstep::Limits;
 use reach_rt::control_loop::{ControlLoop, LoopPorts, TickTiming};
 use reach_rt::pairing::{PairingConfig, PairingMode};
+use reach_rt::pool_alloc::{
+    LoopAllocator, heap_allocations_in_loop, pool_allocations, register_loop_thread,
+    unregister_loop_thread,
+};
 use reach_sim::{Simulator, metrics};
 use reach_tests::{scenario, servo_config};
 use std::cell::{Cell, RefCell};
 use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+
+#[global_allocator]
+static GLOBAL: LoopAllocator = LoopAllocator;
+
+/// The allocator watches one thread: one run at a time.
+static ONE_LOOP: Mutex<()> = Mutex::new(());
 
 /// The loop's ports in memory.
 #[derive(Default)]
@@ -58,6 +70,8 @@ struct Outcome {
     /// Per step: the pose error, mm and degrees.
     errors: Vec<(f64, f64)>,
     steps: u64,
+    /// Allocations the ticks made (heap or pool).
+    heap_allocations: u64,
     control: ControlLoop,
 }
 
@@ -79,6 +93,7 @@ fn fly(seconds: f64, states_until_s: f64) -> Outcome {
         servo_start_ns: None,
         errors: Vec::new(),
         steps: 0,
+        heap_allocations: 0,
         control: ControlLoop::in_process(
             Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap(),
             0.05,
@@ -86,6 +101,10 @@ fn fly(seconds: f64, states_until_s: f64) -> Outcome {
         ),
     };
     let steps = (seconds * s.control.rate_hz) as usize;
+    let _one = ONE_LOOP
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let before = (heap_allocations_in_loop(), pool_allocations());
     let mut last_source = 0;
     for k in 0..steps {
         let clock = OFFSET_NS + sim.time_ns();
@@ -103,6 +122,9 @@ fn fly(seconds: f64, states_until_s: f64) -> Outcome {
         if delayed.len() > SAMPLE_DELAY {
             *ports.sample.borrow_mut() = delayed.pop_front();
         }
+        // Only the tick on the loop allocator's books (the harness around
+        // it allocates).
+        register_loop_thread();
         let state = control.tick(
             &ports,
             TickTiming {
@@ -112,6 +134,7 @@ fn fly(seconds: f64, states_until_s: f64) -> Outcome {
                 by_deadline: true,
             },
         );
+        unregister_loop_thread();
         let relay = control.relay();
         while relay.take_status().is_some() || relay.take_record().is_some() {}
         while control.take_event().is_some() {}
@@ -143,6 +166,9 @@ fn fly(seconds: f64, states_until_s: f64) -> Outcome {
         }
         sim.advance();
     }
+    // In-memory ports loan nothing: neither the heap nor the pool served
+    // the ticks anything.
+    out.heap_allocations = heap_allocations_in_loop() - before.0 + (pool_allocations() - before.1);
     out.control = control;
     out
 }
@@ -181,6 +207,7 @@ fn states_at_500_hz_out_of_step_with_late_samples_pair_within_the_target_and_the
     // up to Δv·Δt/4 (0.25 m/s: 0.125 mm), which a real arm's limited
     // acceleration does not produce: the largest error is reported, and
     // held to that bound.
+    assert_eq!(run.heap_allocations, 0, "the ticks allocated");
     assert!(mm99 < 0.05 && d99 < 0.01, "p99 {mm99:.4} mm, {d99:.5}°");
     assert!(
         mm_max < 0.13 && d_max < 0.05,
@@ -224,5 +251,6 @@ fn when_the_robot_states_stop_samples_go_unpaired_counted_and_the_loop_halts() {
         status.counters
     );
     assert_eq!(status.state, ipc_types::ServoState::Halted as u32);
+    assert_eq!(run.heap_allocations, 0, "the ticks allocated");
     assert!(status.counters.stale_ticks > 1900, "{:?}", status.counters);
 }
