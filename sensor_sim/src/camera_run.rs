@@ -45,17 +45,7 @@ pub fn main(args: &Args, sim: Simulator) -> ExitCode {
         );
         return ExitCode::from(2);
     }
-    let faults = [
-        args.stall_at,
-        args.freeze_at,
-        args.occlude_at,
-        args.exit_at,
-        args.nan_at,
-        args.empty_at,
-        args.overcapacity_at,
-        args.time_jump_at,
-    ];
-    if faults.iter().any(Option::is_some) || args.latency_log.is_some() {
+    if crate::has_faults(args) || args.latency_log.is_some() {
         eprintln!(
             "reach-sim: the fault-injection flags and --latency-log act on peaks; they are not available with --camera shm"
         );

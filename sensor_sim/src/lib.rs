@@ -288,6 +288,22 @@ impl Simulator {
         }
     }
 
+    /// Puts the camera where an external robot reports it (`reach-sim
+    /// --robot external`): its pose and twist, and the command it applied;
+    /// the next sample and truth are taken there. The clock moves to the
+    /// state's own time (`header.sim_time_ns` counted from the first state
+    /// by the caller).
+    pub fn place(&mut self, state: &RobotState, time_ns: u64) {
+        let [w, x, y, z] = state.camera_in_world.orientation_wxyz;
+        self.robot.orientation =
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        self.robot.position = Vector3::from(state.camera_in_world.position_m);
+        self.robot.v = Vector3::from(state.twist_in_camera.linear_m_s);
+        self.robot.w = Vector3::from(state.twist_in_camera.angular_rad_s);
+        self.robot.applied_seq = state.applied_command_seq;
+        self.tick = time_ns / self.dt_ns.max(1);
+    }
+
     /// Hands the robot a command (it applies after its delay).
     pub fn command(&mut self, v: [f64; 3], w: [f64; 3], halt: bool, seq: u64) {
         let received_s = self.time_ns() as f64 * 1e-9;

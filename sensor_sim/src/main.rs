@@ -4,6 +4,7 @@
 //! answering k, apply it, advance.
 
 mod camera_run;
+mod external_run;
 #[cfg(feature = "gige")]
 mod gige;
 
@@ -29,6 +30,16 @@ enum CameraMode {
     Shm,
     /// Rendered frames served as a GigE Vision device (the `gige` feature).
     Gige,
+}
+
+/// Where the robot is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum RobotMode {
+    /// The emulator's own robot integrates reachd's commands.
+    Sim,
+    /// An external robot (reach-ros's `{ns}/robot_state`): the stripe is
+    /// rendered at the poses it reports; reach-sim reads no commands.
+    External,
 }
 
 /// Reach's camera-laser head and robot emulator.
@@ -108,6 +119,10 @@ struct Args {
     /// on `{ns}/frame`, for reach-cam) or `gige`.
     #[arg(long, value_enum, default_value = "peaks")]
     camera: CameraMode,
+    /// `sim` (the emulator's robot) or `external` (render at the poses on
+    /// `{ns}/robot_state`, from reach-ros; peaks only; real time by nature).
+    #[arg(long, value_enum, default_value_t = RobotMode::Sim)]
+    robot: RobotMode,
     /// `--camera gige`: the address (or interface name) the GigE Vision
     /// device listens on.
     #[arg(long, default_value = "127.0.0.1")]
@@ -148,6 +163,18 @@ impl LatencyLog {
         }
         out.flush()
     }
+}
+
+/// Any fault injection asked for.
+const fn has_faults(args: &Args) -> bool {
+    args.stall_at.is_some()
+        || args.freeze_at.is_some()
+        || args.occlude_at.is_some()
+        || args.exit_at.is_some()
+        || args.nan_at.is_some()
+        || args.empty_at.is_some()
+        || args.overcapacity_at.is_some()
+        || args.time_jump_at.is_some()
 }
 
 fn load_scenario(args: &Args) -> Result<Scenario, String> {
@@ -195,6 +222,15 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if args.robot == RobotMode::External {
+        if args.camera != CameraMode::Peaks || args.latency_log.is_some() || has_faults(&args) {
+            eprintln!(
+                "reach-sim: --robot external renders peaks at the robot's poses: it takes neither --camera shm|gige, fault injection nor --latency-log"
+            );
+            return ExitCode::from(2);
+        }
+        return external_run::main(args.namespace.as_deref(), sim);
+    }
     if args.camera != CameraMode::Peaks {
         return camera_run::main(&args, sim);
     }
