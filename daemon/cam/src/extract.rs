@@ -411,17 +411,8 @@ fn extract_sheet(
                 sheet.peaks.push(peak);
             }
             Ok(None) => {}
-            Err(drop) => {
-                match drop {
-                    Drop::TooWide => counts.too_wide += 1,
-                    Drop::Ambiguous => counts.ambiguous += 1,
-                }
-                // Something bright is on this scan line (where a
-                // cross-hair's other line runs along it, say): the next
-                // frame searches around it rather than the whole line
-                // again.
-                sheet.previous[i] = (lo + brightest(&sheet.line)) as f32;
-            }
+            Err(Drop::TooWide) => counts.too_wide += 1,
+            Err(Drop::Ambiguous) => counts.ambiguous += 1,
         }
     }
 }
