@@ -349,7 +349,7 @@ fn frame_subscriber(
         .map_err(|e| anyhow::anyhow!("{e}"))
         .and_then(|s| {
             s.subscriber_builder()
-                .buffer_size(reach_ipc::ipc::FRAME_BUFFER)
+                .buffer_size(reach_ipc::ipc::FRAME_BUFFER_RECORDER)
                 .create()
                 .map_err(|e| anyhow::anyhow!("{e:?}"))
         });

@@ -427,9 +427,16 @@ pub fn service<T: Debug + ZeroCopySend + 'static>(
         .map_err(|e| pubsub_failure(e).into_error(full, namespace, &e))
 }
 
-/// Frames a subscriber of `{ns}/frame` can hold unread: a frame is 2 MiB,
-/// and an extractor that falls behind wants the newest, not a backlog.
+/// Frames an extractor's subscriber of `{ns}/frame` holds unread: one that
+/// falls behind wants the newest, not a backlog.
 pub const FRAME_BUFFER: usize = 2;
+
+/// Frames a recorder's subscriber of `{ns}/frame` holds unread: a recorder
+/// that keeps every frame (for replay) rides out a stall of 8 frame
+/// periods (80 ms at 100 frames/s) on a busy machine. The most any
+/// subscriber may ask for; the shared memory is sized by it (frames of
+/// 2 MiB × 9 × [`FRAME_SUBSCRIBERS`]).
+pub const FRAME_BUFFER_RECORDER: usize = 8;
 
 /// Subscribers of `{ns}/frame` at once (reach-cam; reach-rec, every frame
 /// for replay and a decimated one for viewing; a viewer). Each costs the
@@ -447,7 +454,7 @@ pub fn frame_service(
     let (full, name) = service_name(namespace, ipc_types::frame::FRAME_SERVICE)?;
     node.service_builder(&name)
         .publish_subscribe::<ipc_types::frame::Frame>()
-        .subscriber_max_buffer_size(FRAME_BUFFER)
+        .subscriber_max_buffer_size(FRAME_BUFFER_RECORDER)
         .subscriber_max_borrowed_samples(1)
         .history_size(0)
         .max_subscribers(FRAME_SUBSCRIBERS)
