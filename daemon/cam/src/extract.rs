@@ -417,17 +417,6 @@ fn extract_sheet(
     }
 }
 
-/// The index of the first brightest pixel of `p`.
-fn brightest(p: &[u16]) -> usize {
-    let (mut imax, mut vmax) = (0, 0u16);
-    for (i, &v) in p.iter().enumerate() {
-        if v > vmax {
-            (imax, vmax) = (i, v);
-        }
-    }
-    imax
-}
-
 /// `threshold_dn` (> 0, checked by the config) for integer pixels:
 /// `v > dn` exactly when `v > above`, since v > t ⇔ v > ⌊t⌋ for an integer.
 #[derive(Debug, Clone, Copy)]
@@ -457,8 +446,13 @@ fn find_peak(
     threshold: Threshold,
     full: f32,
 ) -> Result<Option<Peak>, Drop> {
-    let imax = brightest(p);
-    let vmax = p.get(imax).copied().unwrap_or(0);
+    // The brightest pixel (the first of equals).
+    let (mut imax, mut vmax) = (0, 0u16);
+    for (i, &v) in p.iter().enumerate() {
+        if v > vmax {
+            (imax, vmax) = (i, v);
+        }
+    }
     let above = |v: u16| v > threshold.above;
     if !above(vmax) {
         return Ok(None);
