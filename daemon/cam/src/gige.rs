@@ -71,6 +71,7 @@ pub struct GigeCamera {
     lost: Arc<AtomicBool>,
     name: String,
     exposure_ns: u64,
+    frame_rate_hz: f64,
     timestamp: Timestamp,
     /// The last GVSP frame id, and the 64-bit count it maps to.
     last_wire_id: Option<u64>,
@@ -164,6 +165,9 @@ impl GigeCamera {
             refuse("GevSCPSPacketSize", r);
         }
         let exposure_us = camera.exposure_time().unwrap_or(c.exposure_us);
+        // What the camera says it runs at (it may round or clamp the rate
+        // it was given).
+        let frame_rate_hz = camera.frame_rate().unwrap_or(c.frame_rate_hz);
         let lost = Arc::new(AtomicBool::new(false));
         if let Some(device) = camera.device() {
             let flag = Arc::clone(&lost);
@@ -195,6 +199,7 @@ impl GigeCamera {
             lost,
             name,
             exposure_ns: (exposure_us * 1e3) as u64,
+            frame_rate_hz,
             timestamp: g.timestamp,
             last_wire_id: None,
             frame_count: 0,
@@ -209,6 +214,19 @@ impl GigeCamera {
     #[must_use]
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The frame rate the camera reports (`AcquisitionFrameRate` read back
+    /// after it was set), frames per second.
+    #[must_use]
+    pub const fn frame_rate_hz(&self) -> f64 {
+        self.frame_rate_hz
+    }
+
+    /// The exposure time the camera reports, ns.
+    #[must_use]
+    pub const fn exposure_ns(&self) -> u64 {
+        self.exposure_ns
     }
 
     /// The features the camera refused at start-up, each with its reason.

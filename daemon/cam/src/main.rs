@@ -350,6 +350,12 @@ fn run_gige(
         for why in camera.refused() {
             tracing::warn!(camera = %camera.name(), "the camera refused a feature: {why}");
         }
+        tracing::info!(
+            camera = %camera.name(),
+            frame_rate_hz = camera.frame_rate_hz(),
+            exposure_us = camera.exposure_ns() as f64 * 1e-3,
+            "the camera is streaming"
+        );
         counters.feature_refused += camera.refused().len() as u64;
     };
     let open = |counters: &mut ipc_types::frame::CamCounters| match GigeCamera::open(source, config)

@@ -141,6 +141,9 @@ pub struct Errors {
     pub spurious: usize,
     /// Drawn scan lines (outside the crossing mask) that got a peak.
     pub found_fraction: f64,
+    /// The largest mean signed error over tenths of the drawn centre's
+    /// sub-pixel phase (pixel locking): the error a line at rest keeps.
+    pub phase_bias_px: f64,
 }
 
 /// Where the two drawn lines cross, (u, v), if they do.
@@ -161,6 +164,9 @@ fn errors(frames: &[Frame], settings: ExtractSettings, scans: &[Scan]) -> Errors
     let mut extractor = Extractor::new(settings, scans, 255.0);
     let exclude = settings.crossing_mask_px + 2.0;
     let mut e: Vec<f64> = Vec::new();
+    // Signed errors by the drawn centre's sub-pixel phase (tenths of a
+    // pixel): the part of the error that does not average away.
+    let mut by_phase = [(0.0f64, 0usize); PHASE_BINS];
     let (mut drawn, mut found, mut spurious) = (0usize, 0usize, 0usize);
     for frame in frames {
         let Some(image) = Image::new(&frame.pixels, WIDTH, HEIGHT, WIDTH, false) else {
@@ -188,7 +194,13 @@ fn errors(frames: &[Frame], settings: ExtractSettings, scans: &[Scan]) -> Errors
                 let t = truth.centre_px[i];
                 if t.is_finite() {
                     found += 1;
-                    e.push(f64::from(p.centre_px - t).abs());
+                    let d = f64::from(p.centre_px - t);
+                    e.push(d.abs());
+                    let phase = f64::from(t + 0.5) - f64::from(t + 0.5).floor();
+                    let bin =
+                        &mut by_phase[((phase * PHASE_BINS as f64) as usize).min(PHASE_BINS - 1)];
+                    bin.0 += d;
+                    bin.1 += 1;
                 } else {
                     spurious += 1;
                 }
@@ -208,8 +220,16 @@ fn errors(frames: &[Frame], settings: ExtractSettings, scans: &[Scan]) -> Errors
         peaks: e.len(),
         spurious,
         found_fraction: found as f64 / drawn.max(1) as f64,
+        phase_bias_px: by_phase
+            .iter()
+            .filter(|b| b.1 > 0)
+            .map(|b| (b.0 / b.1 as f64).abs())
+            .fold(0.0, f64::max),
     }
 }
+
+/// Sub-pixel phase bins of the bias measure.
+const PHASE_BINS: usize = 10;
 
 /// The estimators compared: the shipped one first.
 pub fn estimators(shipped: Estimator) -> Vec<Estimator> {
@@ -219,6 +239,7 @@ pub fn estimators(shipped: Estimator) -> Vec<Estimator> {
         Estimator::Parabola,
         Estimator::Gaussian,
         Estimator::Cog,
+        Estimator::Refined,
     ] {
         if !v.contains(&e) {
             v.push(e);
@@ -229,6 +250,7 @@ pub fn estimators(shipped: Estimator) -> Vec<Estimator> {
 
 pub fn estimator_name(e: Estimator) -> &'static str {
     match e {
+        Estimator::Refined => "refined",
         Estimator::Cog => "cog",
         Estimator::Gaussian => "gaussian",
         Estimator::Parabola => "parabola",

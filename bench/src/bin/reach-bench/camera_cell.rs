@@ -100,7 +100,7 @@ pub fn cases(n: usize, seed: u64) -> Result<Vec<Case>, String> {
 }
 
 /// reachd's config for `scenario` on `ns` with `trigger`, into `dir`.
-fn daemon_config(
+pub fn daemon_config(
     dir: &Path,
     scenario: &Scenario,
     ns: &str,
@@ -184,11 +184,52 @@ pub struct Flight {
     pub case: String,
     pub mode: Mode,
     pub evaluation: Option<Evaluation>,
+    /// RMS errors by truth over the last `STEADY_WINDOW_S` before the final
+    /// error's instant (the run's steady state, at rest on the goal).
+    pub steady: Option<Steady>,
     /// Ground-truth samples this process missed (its buffer overflowed).
     pub truth_gaps: u64,
     pub sim_time_s: f64,
     pub wall_s: f64,
     pub error: Option<String>,
+}
+
+/// The steady-state window: the last second before the final error's
+/// instant (5/λ_t after convergence), 1000 truth samples in lockstep.
+pub const STEADY_WINDOW_S: f64 = 1.0;
+
+/// RMS of the truth's errors over a window.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Steady {
+    pub samples: usize,
+    pub position_m: f64,
+    pub normal_angle_rad: f64,
+}
+
+/// The RMS of the final errors (`metrics::final_error`, by truth) over the
+/// `STEADY_WINDOW_S` that end at `e.final_at_s`.
+pub fn steady(
+    truth: &[SimTruth],
+    e: &Evaluation,
+    n_goal: &nalgebra::Vector3<f64>,
+) -> Option<Steady> {
+    let end = (e.final_at_s * 1e9) as u64;
+    let start = end.saturating_sub((STEADY_WINDOW_S * 1e9) as u64);
+    let (mut n, mut p2, mut a2) = (0usize, 0.0, 0.0);
+    for t in truth
+        .iter()
+        .filter(|t| t.header.sim_time_ns > start && t.header.sim_time_ns <= end)
+    {
+        let f = metrics::final_error(t, n_goal);
+        n += 1;
+        p2 += f.position_m * f.position_m;
+        a2 += f.normal_angle_rad * f.normal_angle_rad;
+    }
+    (n > 0).then(|| Steady {
+        samples: n,
+        position_m: (p2 / n as f64).sqrt(),
+        normal_angle_rad: (a2 / n as f64).sqrt(),
+    })
 }
 
 /// Flies `case` in lockstep in `mode`; logs under `dir`.
@@ -198,6 +239,7 @@ pub fn fly(case: &Case, mode: Mode, dir: &Path) -> Flight {
         case: case.name.clone(),
         mode,
         evaluation: None,
+        steady: None,
         truth_gaps: 0,
         sim_time_s: 0.0,
         wall_s: 0.0,
@@ -223,6 +265,10 @@ pub fn fly(case: &Case, mode: Mode, dir: &Path) -> Flight {
                 &n_goal,
                 &limits.criteria(&case.scenario),
             );
+            flight.steady = flight
+                .evaluation
+                .as_ref()
+                .and_then(|e| steady(&truth, e, &n_goal));
             flight.truth_gaps = truth
                 .windows(2)
                 .map(|w| w[1].header.seq.saturating_sub(w[0].header.seq + 1))

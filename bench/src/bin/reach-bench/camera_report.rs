@@ -6,6 +6,7 @@
 
 use crate::camera::{self, Accuracy, Condition, RegionTiming};
 use crate::camera_cell::{self, Flight, LatencyPhase, Mode};
+use crate::camera_gige::{self, GigeRun};
 use crate::stats::{Series, TABLE_HEADER};
 use plotters::prelude::*;
 use reach_rt::control_loop::Trigger;
@@ -36,6 +37,7 @@ struct Report {
     accuracy: Option<Accuracy>,
     timing: Vec<RegionTiming>,
     latency: Vec<LatencyPhase>,
+    gige: Option<GigeRun>,
     /// (peaks, camera) per case.
     flights: Vec<(Flight, Flight)>,
     cases_planned: usize,
@@ -90,6 +92,12 @@ pub fn run(opts: &Options, out: &Path) -> Result<(), String> {
         }
     }
     report.seconds.push(("latency", t.elapsed().as_secs_f64()));
+
+    let t = Instant::now();
+    eprintln!("camera: the GigE Vision path, realtime…");
+    report.gige = Some(camera_gige::run(&runs));
+    report.seconds.push(("gige", t.elapsed().as_secs_f64()));
+    write(&report, out)?;
 
     if !opts.skip_loop {
         let t = Instant::now();
@@ -222,8 +230,11 @@ fn markdown(r: &Report) -> String {
              change only `estimator`).\n\n\
              **Default SNR** (line σ {} px, peak {} DN over {} DN ambient, read noise {} DN): \
              shipped `{}` RMS **{:.4} px** (p50 {:.4}, p95 {:.4}, max {:.4}; {} peaks, {:.1} % of \
-             drawn scan lines found, {} spurious): target ≤ {RMS_TARGET_PX} px **{}**.\n\n\
-             | estimator | RMS (px) | p50 | p95 | max | peaks | found | spurious |\n|---|---|---|---|---|---|---|---|",
+             drawn scan lines found, {} spurious): target ≤ {RMS_TARGET_PX} px **{}**. \
+             \"Phase bias\" is the largest mean signed error over tenths of the drawn centre's \
+             sub-pixel phase: the error that does not average away over frames (pixel locking) \
+             and so stays in the pose a servo converges to.\n\n\
+             | estimator | RMS (px) | p50 | p95 | max | phase bias (px) | peaks | found | spurious |\n|---|---|---|---|---|---|---|---|---|",
             d.frames,
             a.shipped,
             d.width_px,
@@ -243,11 +254,12 @@ fn markdown(r: &Report) -> String {
         for (n, e) in &d.errors {
             let _ = writeln!(
                 md,
-                "| {n} | {:.4} | {:.4} | {:.4} | {:.4} | {} | {:.1} % | {} |",
+                "| {n} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {} | {:.1} % | {} |",
                 e.rms_px,
                 e.p50_px,
                 e.p95_px,
                 e.max_px,
+                e.phase_bias_px,
                 e.peaks,
                 100.0 * e.found_fraction,
                 e.spurious
@@ -353,13 +365,80 @@ fn markdown(r: &Report) -> String {
         }
         let _ = writeln!(md);
     }
+    if let Some(g) = &r.gige {
+        gige_md(&mut md, g);
+    }
     if r.cases_planned > 0 || !r.flights.is_empty() {
         closed_loop_md(&mut md, r);
     }
     md
 }
 
+/// Camera / peaks of the steady-state errors (RMS over the last second
+/// before the final instant): what the 1.5× target judges.
+fn gige_md(md: &mut String, g: &GigeRun) {
+    let _ = writeln!(
+        md,
+        "## 5. The GigE Vision path, real time\n\n\
+         The workcell: `reach-sim --camera gige --gige-address 127.0.0.1` serves its rendered \
+         frames as a GigE Vision device (Aravis's fake camera), `reach-cam --source \
+         gige:127.0.0.1` with the shipped `config/cam.toml` discovers it (GVCP), sets its \
+         GenICam features and streams it (GVSP); both inside one private network namespace with \
+         only loopback (`unshare -n`, joined with `nsenter`); reachd on its 1 kHz timer outside \
+         it. Judged by the truth with the rule of part 3; the run stops after the settle time \
+         inside the tolerance.\n"
+    );
+    if let Some(why) = &g.skipped {
+        let _ = writeln!(md, "**Not run here**: {why}\n");
+        return;
+    }
+    if let Some(e) = &g.error {
+        let _ = writeln!(md, "**Failed**: {e}\n");
+    }
+    let e = g.evaluation.as_ref();
+    let _ = writeln!(
+        md,
+        "- converged by truth: **{}** at {} s of real time (time limit {} s); steady-state \
+         errors (RMS over the last second): position {:.3} mm, normal {:.4}°\n\
+         - frame rate: the camera reports **{} Hz** (`AcquisitionFrameRate` read back; {} Hz \
+         configured); the samples' exposure stamps come at {:.2} Hz (interval p50 {:.0} µs, p99 \
+         {:.0} µs)\n\
+         - reach-cam: {} frames, {} samples published, {} incomplete, {} dropped, {} features \
+         refused, {} heap allocations in its loop; reachd: {} deadline misses over {:.1} s\n",
+        e.is_some_and(|e| e.success),
+        e.and_then(|e| e.convergence_time_s)
+            .map_or("–".into(), |t| format!("{t:.2}")),
+        g.time_limit_s,
+        g.steady.map_or(f64::NAN, |s| s.position_m * 1e3),
+        g.steady
+            .map_or(f64::NAN, |s| s.normal_angle_rad.to_degrees()),
+        g.reported_rate_hz
+            .map_or("(not in reach-cam's log)".into(), |r| format!("{r}")),
+        g.configured_rate_hz,
+        g.measured_rate_hz,
+        g.interval_p50_us,
+        g.interval_p99_us,
+        g.frames,
+        g.samples_published,
+        g.incomplete_frames,
+        g.dropped_frames,
+        g.feature_refused,
+        g.loop_heap_allocations,
+        g.deadline_misses,
+        g.sim_time_s,
+    );
+}
+
 fn final_ratio(p: &Flight, c: &Flight) -> Option<(f64, f64)> {
+    let (ps, cs) = (p.steady?, c.steady?);
+    Some((
+        cs.position_m / ps.position_m,
+        cs.normal_angle_rad / ps.normal_angle_rad,
+    ))
+}
+
+/// Camera / peaks of the errors at the final instant alone.
+fn instant_ratio(p: &Flight, c: &Flight) -> Option<(f64, f64)> {
     let (pe, ce) = (p.evaluation?, c.evaluation?);
     Some((
         ce.final_error.position_m / pe.final_error.position_m,
@@ -388,6 +467,13 @@ fn closed_loop_md(md: &mut String, r: &Report) {
         .iter()
         .filter(|(a, b)| *a <= ERROR_RATIO_TARGET && *b <= ERROR_RATIO_TARGET)
         .count();
+    let instant_within = r
+        .flights
+        .iter()
+        .filter(|(p, c)| ok(p) && ok(c))
+        .filter_map(|(p, c)| instant_ratio(p, c))
+        .filter(|(a, b)| *a <= ERROR_RATIO_TARGET && *b <= ERROR_RATIO_TARGET)
+        .count();
     let mut pos: Vec<f64> = both.iter().map(|x| x.0).collect();
     let mut nrm: Vec<f64> = both.iter().map(|x| x.1).collect();
     pos.sort_by(f64::total_cmp);
@@ -411,15 +497,19 @@ fn closed_loop_md(md: &mut String, r: &Report) {
          (`reach_sim::metrics::evaluate`, `Limits::for_scenario`): converged and held, not \
          diverged, before the scenario's time limit; the run stops after the settle time (5/λ_t) \
          inside the tolerance. The stripe-lost cause needs the simulator's face hits, which the \
-         processes do not publish: a lost stripe shows as a time-out or divergence. Final errors \
-         are taken 5/λ_t after convergence.\n\n\
+         processes do not publish: a lost stripe shows as a time-out or divergence. The final \
+         error of a run is its steady state: the RMS, by truth, of the position error and of the \
+         normal's angle over the last second before the instant 5/λ_t after convergence (1000 \
+         samples at rest on the goal). The error at that instant alone is a single draw of the \
+         noise (normal angles of 0.001–0.02°) and is listed beside it.\n\n\
          **{} of {} cases done** (workcell + random seeds from {}), {:.0} s of wall time \
          (camera runs: {:.0} s each on average).\n\n\
          - camera path succeeded: **{cam_ok}/{n}** (random cases {random_cam_ok}/{}): target ≥ 99/100 **{}**{}\n\
          - peaks path succeeded: {peaks_ok}/{n}\n\
-         - final errors, camera / peaks, over the {} cases both paths succeeded: position p50 \
-         {:.2}×, p90 {:.2}×, max {:.2}×; normal angle p50 {:.2}×, p90 {:.2}×, max {:.2}×; both \
-         within {ERROR_RATIO_TARGET}×: **{within}/{}** ({})\n",
+         - final (steady-state) errors, camera / peaks, over the {} cases both paths succeeded: \
+         position p50 {:.2}×, p90 {:.2}×, max {:.2}×; normal angle p50 {:.2}×, p90 {:.2}×, max \
+         {:.2}×; both within {ERROR_RATIO_TARGET}×: **{within}/{}** ({}); at the final instant \
+         alone: {instant_within}/{}\n",
         n,
         r.cases_planned,
         r.flights.get(1).map_or("–".into(), |(p, _)| p
@@ -446,10 +536,11 @@ fn closed_loop_md(md: &mut String, r: &Report) {
         q(&nrm, 1.0),
         both.len(),
         verdict(within == both.len() && !both.is_empty()),
+        both.len(),
     );
     let _ = writeln!(
         md,
-        "| case | peaks | camera | final position peaks / camera (mm) | final normal peaks / camera (°) | ratio pos | ratio normal | convergence peaks / camera (s) | camera wall (s) |\n|---|---|---|---|---|---|---|---|---|"
+        "| case | peaks | camera | steady position peaks / camera (mm RMS) | steady normal peaks / camera (° RMS) | ratio pos | ratio normal | at the instant: position (mm), normal (°) peaks / camera | convergence peaks / camera (s) | camera wall (s) |\n|---|---|---|---|---|---|---|---|---|---|"
     );
     for (p, c) in &r.flights {
         let fe = |f: &Flight| {
@@ -461,12 +552,18 @@ fn closed_loop_md(md: &mut String, r: &Report) {
                 )
             })
         };
+        let st = |f: &Flight| {
+            f.steady.map_or((f64::NAN, f64::NAN), |s| {
+                (s.position_m * 1e3, s.normal_angle_rad.to_degrees())
+            })
+        };
         let (pp, pn, pt) = fe(p);
         let (cp, cn, ct) = fe(c);
+        let ((sp, sn), (tp, tn)) = (st(p), st(c));
         let (rp, rn) = final_ratio(p, c).unwrap_or((f64::NAN, f64::NAN));
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {pp:.3} / {cp:.3} | {pn:.4} / {cn:.4} | {rp:.2} | {rn:.2} | {pt:.2} / {ct:.2} | {:.0} |",
+            "| {} | {} | {} | {sp:.3} / {tp:.3} | {sn:.4} / {tn:.4} | {rp:.2} | {rn:.2} | {pp:.3}, {pn:.4} / {cp:.3}, {cn:.4} | {pt:.2} / {ct:.2} | {:.0} |",
             p.case,
             outcome(p),
             outcome(c),
@@ -537,6 +634,7 @@ fn json(r: &Report) -> serde_json::Value {
         "accuracy": r.accuracy,
         "extraction_time": timing,
         "latency": latency,
+        "gige": r.gige,
         "closed_loop": { "cases_planned": r.cases_planned, "runs": flights },
     })
 }

@@ -20,6 +20,7 @@
 mod bridge;
 mod camera;
 mod camera_cell;
+mod camera_gige;
 mod camera_report;
 mod compare;
 mod intrinsics;
