@@ -19,10 +19,23 @@ and writes one JSON event per line on stdout:
   {"op": "call", "service": "arm"}            -> {"event": "reply", ...}
   twist received                              -> {"event": "twist", ...}
   status received                             -> {"event": "status", ...}
+  {"op": "robot", "rate_hz": R, "base": B, "ee": E, "camera": C,
+   "t": [x, y, z], "q": [x, y, z, w],                (E in B at the start)
+   "mount_t": [...], "mount_q": [...],               (C in E, on /tf_static)
+   "timeout_s": T}                            -> {"event": "robot_started"}
+  {"op": "robot_stop"}                        -> {"event": "robot_stopped", ...}
+
+`robot` makes this peer the arm as MoveIt Servo drives it: every 1/R s of
+the wall clock it applies the newest twist (the velocity of E's origin and
+E's angular velocity, both expressed in the twist's header frame, E or B,
+as Servo reads `~/delta_twist_cmds`) for that period, holds still when the
+newest twist is older than T (Servo's `incoming_command_timeout`), and
+publishes E in B on /tf stamped now; twists are no longer echoed as events.
 """
 
 import ctypes
 import json
+import math
 import os
 import select
 import signal
@@ -130,6 +143,79 @@ class TriggerResponse(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Response
     message: str
 
 
+def q_mul(a, b):
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return [aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz]
+
+
+def q_rotate(q, v):
+    x, y, z, w = q
+    r = q_mul(q_mul(q, [v[0], v[1], v[2], 0.0]), [-x, -y, -z, w])
+    return r[:3]
+
+
+def q_exp(w, dt):
+    """The rotation by the angular velocity `w` for `dt`."""
+    a = [c * dt for c in w]
+    angle = math.sqrt(sum(c * c for c in a))
+    if angle < 1e-12:
+        return [0.5 * a[0], 0.5 * a[1], 0.5 * a[2], 1.0]
+    s = math.sin(0.5 * angle) / angle
+    return [a[0] * s, a[1] * s, a[2] * s, math.cos(0.5 * angle)]
+
+
+def q_normalise(q):
+    n = math.sqrt(sum(c * c for c in q))
+    return [c / n for c in q]
+
+
+class Robot:
+    """The arm under MoveIt Servo, integrated on the wall clock."""
+
+    def __init__(self, cmd):
+        self.period = 1.0 / cmd["rate_hz"]
+        self.base, self.ee = cmd["base"], cmd["ee"]
+        self.t, self.q = list(cmd["t"]), q_normalise(list(cmd["q"]))
+        self.timeout = cmd.get("timeout_s", 0.1)
+        self.twist = None          # (frame, linear, angular, received)
+        self.next = time.monotonic()
+        self.last = None
+        self.twists = 0
+        self.published = 0
+        self.unknown_frames = 0
+
+    def take(self, s):
+        self.twists += 1
+        t = s.twist
+        self.twist = (s.header.frame_id, [t.linear.x, t.linear.y, t.linear.z],
+                      [t.angular.x, t.angular.y, t.angular.z], time.monotonic())
+
+    def tick(self, now):
+        """Moves over the time since the last tick; True when it is time to publish."""
+        if now < self.next:
+            return False
+        dt = 0.0 if self.last is None else now - self.last
+        self.last = now
+        self.next += self.period
+        if self.next < now:
+            self.next = now + self.period
+        if self.twist is not None and now - self.twist[3] <= self.timeout and dt > 0.0:
+            frame, v, w, _ = self.twist
+            if frame == self.ee:
+                self.t = [p + d * dt for p, d in zip(self.t, q_rotate(self.q, v))]
+                self.q = q_normalise(q_mul(self.q, q_exp(w, dt)))
+            elif frame == self.base:
+                self.t = [p + d * dt for p, d in zip(self.t, v)]
+                self.q = q_normalise(q_mul(q_exp(w, dt), self.q))
+            else:
+                self.unknown_frames += 1
+        return True
+
+
 def emit(doc):
     sys.stdout.write(json.dumps(doc) + "\n")
     sys.stdout.flush()
@@ -167,11 +253,15 @@ def main():
         services[name] = (rq, rr)
     guid = list(os.urandom(8))
     seq = 0
+    robot = None
     child = start_reach_ros(argv)
     emit({"event": "spawned", "pid": child.pid})
 
     def drain():
         for s in twist_reader.take(N=100):
+            if robot is not None:
+                robot.take(s)
+                continue
             h, t = s.header, s.twist
             emit({
                 "event": "twist",
@@ -217,8 +307,15 @@ def main():
 
     buffered = b""
     while True:
-        ready, _, _ = select.select([sys.stdin.buffer], [], [], 0.002)
+        timeout = 0.002
+        if robot is not None:
+            timeout = max(0.0, min(timeout, robot.next - time.monotonic()))
+        ready, _, _ = select.select([sys.stdin.buffer], [], [], timeout)
         drain()
+        if robot is not None and robot.tick(time.monotonic()):
+            m, _ = tf_message({"parent": robot.base, "child": robot.ee, "t": robot.t, "q": robot.q})
+            tf_writer.write(m)
+            robot.published += 1
         if child.poll() is not None:
             emit({"event": "exited", "code": child.returncode})
             return
@@ -277,6 +374,17 @@ def main():
                 wait(answered, f"the answer to {cmd['service']}")
                 emit({"event": "reply", "service": cmd["service"], "attempts": len(sent),
                       "success": answer[0].success, "message": answer[0].message})
+            elif op == "robot":
+                mount = {"parent": cmd["ee"], "child": cmd["camera"],
+                         "t": cmd["mount_t"], "q": cmd["mount_q"]}
+                tf_static_writer.write(tf_message(mount)[0])
+                robot = Robot(cmd)
+                emit({"event": "robot_started"})
+            elif op == "robot_stop":
+                r, robot = robot, None
+                emit({"event": "robot_stopped", "twists": r.twists if r else 0,
+                      "published": r.published if r else 0,
+                      "unknown_frames": r.unknown_frames if r else 0})
             else:
                 emit({"event": "error", "what": f"unknown op {op}"})
 

@@ -511,3 +511,124 @@ fn a_bad_config_key_exits_2_naming_it() {
         Some("/servo_node/delta_twist_cmds")
     );
 }
+
+/// The whole cell with its robot on ROS 2: the peer is the arm under MoveIt
+/// Servo (it integrates each TwistStamped on `/servo_node/delta_twist_cmds`
+/// as the velocity of tool0's origin in the twist's frame, at 250 Hz of the
+/// wall clock, and publishes base_link → tool0 on `/tf`; the mount tool0 →
+/// camera_optical_frame on `/tf_static`); reach-ros turns TF into
+/// `{ns}/robot_state` and reachd's camera twists into tool0 twists;
+/// `reach-sim --robot external` renders the stripe at each pose reach-ros
+/// reports; reachd interpolates the pose at each sample. Graded by
+/// reach-sim's truth at those poses: converged, and the camera (not
+/// tool0) on a straight line, which holds only if reach-ros took the
+/// mount's lever arm out of the twist (v_ee = v_cam − ω × r: here r is
+/// 16 cm, and the reach turns the camera by about 0.3 rad, so a twist sent
+/// as is would bend the path by centimetres).
+#[test]
+fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    use reach_core::control::ControllerKind;
+    use reach_rt::pairing::PairingMode;
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("roscell");
+    let s = reach_tests::scenario("workcell");
+    let mut cfg = reach_rt::config::DaemonConfig::defaults();
+    cfg.servo = reach_tests::servo_config(&s, ControllerKind::Quaternion);
+    cfg.pairing.mode = PairingMode::Interpolate;
+    let path = reach_tests::temp_path("roscell-reachd", "toml");
+    std::fs::write(&path, reach_rt::config::to_toml(&cfg)).unwrap();
+    let probe = reach_tests::Probe::new(&ns);
+    let mut daemon = reach_tests::Child::start_ready(
+        "reachd",
+        &["--config", path.to_str().unwrap(), "--namespace", &ns],
+        &[],
+    );
+    let mut sim = reach_tests::Child::start_ready(
+        "reach-sim",
+        &[
+            "--robot",
+            "external",
+            "--scenario",
+            "workcell",
+            "--namespace",
+            &ns,
+        ],
+        &[],
+    );
+    let mut peer = Peer::start(&ns);
+    // The mount: the camera 4 cm along tool0's x and 15 cm along its z,
+    // turned 0.4 rad about tool0's y.
+    let mount_q = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.4, 0.0));
+    let mount_t = Vector3::new(0.04, 0.0, 0.15);
+    // tool0 where the scenario's camera starts: R_ee = R_cam R_m⁻¹,
+    // p_ee = p_cam − R_ee t_m.
+    let world = reach_sim::Simulator::new(s.clone()).unwrap();
+    let (q_cam, p_cam) = world.world().start;
+    let q_ee = q_cam * mount_q.inverse();
+    let p_ee = p_cam - q_ee * mount_t;
+    let xyzw = |q: &UnitQuaternion<f64>| {
+        let q: &Quaternion<f64> = q.as_ref();
+        [q.i, q.j, q.k, q.w]
+    };
+    peer.send(&json!({
+        "op": "robot", "rate_hz": 250.0, "timeout_s": 0.1,
+        "base": "base_link", "ee": "tool0", "camera": "camera_optical_frame",
+        "t": [p_ee.x, p_ee.y, p_ee.z], "q": xyzw(&q_ee),
+        "mount_t": [mount_t.x, mount_t.y, mount_t.z], "mount_q": xyzw(&mount_q),
+    }));
+    peer.next("robot_started");
+    // Until converged by truth and held 2 s (a hang guard of 60 s).
+    let (truth, statuses, _) = probe.collect(GUARD, |t, _, _| {
+        reach_tests::converged_by_truth(&s, t).is_some_and(|at| {
+            t.last()
+                .is_some_and(|l| l.header.sim_time_ns as f64 * 1e-9 > at + 2.0)
+        })
+    });
+    peer.send(&json!({"op": "robot_stop"}));
+    let arm = peer.next("robot_stopped");
+    assert!(sim.terminate_cleanly(), "reach-sim: {}", sim.stderr());
+    assert!(daemon.terminate_cleanly(), "reachd: {}", daemon.stderr());
+    let _ = std::fs::remove_file(&path);
+    let converged = reach_tests::converged_by_truth(&s, &truth);
+    let last = statuses.last().expect("statuses").counters;
+    let servo_start = statuses
+        .iter()
+        .find(|st| {
+            matches!(
+                ipc_types::ServoState::from_u32(st.state),
+                ipc_types::ServoState::Servoing
+            )
+        })
+        .map_or(0, |st| st.header.sim_time_ns);
+    let servoing: Vec<_> = truth
+        .iter()
+        .copied()
+        .filter(|t| t.header.sim_time_ns >= servo_start)
+        .collect();
+    let path_metrics = reach_sim::metrics::path(&servoing);
+    eprintln!(
+        "arm: {arm}; {} truths; converged at {converged:?} s; camera path: segment {:.1} mm, \
+         max deviation {:.3} mm, mean {:.3} mm; samples used {}, unpaired {}, rejected {}",
+        truth.len(),
+        path_metrics.segment_m * 1e3,
+        path_metrics.max_deviation_m * 1e3,
+        path_metrics.mean_deviation_m * 1e3,
+        last.samples_used,
+        last.unpaired_samples,
+        last.rejected_samples()
+    );
+    assert!(converged.is_some(), "not converged by truth");
+    assert_eq!(arm["unknown_frames"], 0, "{arm}");
+    assert!(arm["twists"].as_u64().unwrap() > 1000, "{arm}");
+    assert!(last.samples_used > 1000, "{last:?}");
+    let end = truth.last().unwrap();
+    assert!((end.tau - 1.0).abs() < 0.02, "τ at the end {}", end.tau);
+    assert!(
+        path_metrics.max_deviation_m < 0.005,
+        "the camera left the straight line by {:.1} mm",
+        path_metrics.max_deviation_m * 1e3
+    );
+}
