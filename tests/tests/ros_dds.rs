@@ -151,6 +151,23 @@ impl Peer {
         }
     }
 
+    /// The next event of `kind` within `wait`, if one comes (status events
+    /// are kept aside).
+    fn next_within(&mut self, kind: &str, wait: Duration) -> Option<Value> {
+        let give_up = Instant::now() + wait;
+        loop {
+            let left = give_up.saturating_duration_since(Instant::now());
+            let v = self.events.recv_timeout(left).ok()?;
+            assert_ne!(v["event"], "error", "{v}");
+            if v["event"] == "status" {
+                self.statuses.push(v.clone());
+            }
+            if v["event"] == kind {
+                return Some(v);
+            }
+        }
+    }
+
     /// The first status whose `values[key]` parses to at least `at_least`.
     fn status_with(&mut self, key: &str, at_least: u64) -> Value {
         let hit = |s: &Value| {
@@ -317,9 +334,38 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     // R = Rx(180°): R v = (0.01, −0.02, −0.03), R ω = (0.1, 0, 0); the lever
     // arm r = (0, 0.05, 0.1): ω × r = (0, −0.1·0.1, 0.1·0.05) = (0, −0.01, 0.005);
     // v_ee = R v − ω × r = (0.01, −0.01, −0.035).
+    //
+    // DDS discovery is not symmetric: the peer's reader can match reach-ros's
+    // writer before reach-ros's writer has matched the reader, and a
+    // VOLATILE sample written in between reaches no one. So, as a ROS node
+    // does before it relies on a subscription, zero twists go out (fresh
+    // seqs, 20 ms apart) until one arrives; the twists below are checked
+    // after them (one writer to one reader, RELIABLE: in order).
+    let give_up = Instant::now() + GUARD;
+    let mut base = 0u64;
+    loop {
+        base += 1;
+        send(base, COMMAND_VALID, [0.0; 3], [0.0; 3]);
+        if peer
+            .next_within("twist", Duration::from_millis(20))
+            .is_some()
+        {
+            break;
+        }
+        assert!(
+            Instant::now() < give_up,
+            "hang guard: no twist reached the peer"
+        );
+    }
     let before = monotonic_ns() as i64;
-    send(1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
-    let twist = peer.next("twist");
+    send(base + 1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    // The warm-up's zero twists still in flight come first.
+    let twist = loop {
+        let t = peer.next("twist");
+        if floats(&t["linear"]).iter().any(|v| *v != 0.0) {
+            break t;
+        }
+    };
     assert_eq!(twist["frame_id"], "tool0", "{twist}");
     assert!(
         close(&floats(&twist["linear"]), &[0.01, -0.01, -0.035], 1e-12),
@@ -337,14 +383,14 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
         "TwistStamped stamp {stamp} (monotonic) against the command's {before}"
     );
 
-    // Two halts: one zero twist. Then a fresh command, the old seq 1 again
+    // Two halts: one zero twist. Then a fresh command, the old seq base + 1 again
     // (never sent again), and another fresh one. R v for v = (0, 0, 0.02)
     // is (0, 0, −0.02); for v = (0.03, 0, 0) it is (0.03, 0, 0).
-    send(2, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
-    send(3, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
-    send(4, COMMAND_VALID, [0.0, 0.0, 0.02], [0.0; 3]);
-    send(1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
-    send(5, COMMAND_VALID, [0.03, 0.0, 0.0], [0.0; 3]);
+    send(base + 2, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
+    send(base + 3, COMMAND_VALID | COMMAND_HALT, [0.0; 3], [0.0; 3]);
+    send(base + 4, COMMAND_VALID, [0.0, 0.0, 0.02], [0.0; 3]);
+    send(base + 1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    send(base + 5, COMMAND_VALID, [0.03, 0.0, 0.0], [0.0; 3]);
     let seen: Vec<(Vec<f64>, Vec<f64>)> = (0..3)
         .map(|_| {
             let t = peer.next("twist");
@@ -364,7 +410,8 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     }
     let s = peer.status_with("commands_old", 1);
     assert_eq!(s["values"]["halts_sent"], "1", "{s}");
-    assert_eq!(s["values"]["twists_sent"], "3", "{s}");
+    // The warm-up's `base` zero twists, then base + 1, + 4 and + 5.
+    assert_eq!(s["values"]["twists_sent"], (base + 3).to_string(), "{s}");
 
     // A stale transform (10 s old) and a malformed one (a quaternion of
     // norm 2) publish nothing: the next robot state is the fresh pose after
@@ -408,7 +455,7 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
             .iter()
             .any(|v| v.abs() > 0.0)
     );
-    assert_eq!(fresh.applied_command_seq, 5, "the last command sent");
+    assert_eq!(fresh.applied_command_seq, base + 5, "the last command sent");
     // No reachd on this namespace: a service call says so, never hangs.
     peer.send(&json!({"op": "call", "service": "arm"}));
     let r = peer.next("reply");
