@@ -135,3 +135,57 @@ pub fn status_subscriber(
         .create()
         .map_err(|e| err("status subscriber", format!("{e:?}")))
 }
+
+/// A private network namespace with only loopback (multicast routed on it
+/// when asked, as DDS discovery needs), held open by a sleeping process;
+/// programs join it through `nsenter`. GigE Vision and DDS discover by
+/// broadcast and multicast: their benches run inside one.
+#[derive(Debug)]
+pub struct Netns {
+    holder: Child,
+    net: String,
+}
+
+impl Netns {
+    /// A new namespace; an error when `unshare -n` is not allowed here.
+    pub fn new(multicast: bool) -> Result<Self, String> {
+        let script = if multicast {
+            "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo \
+             && echo up && exec sleep 100000"
+        } else {
+            "ip link set lo up && echo up && exec sleep 100000"
+        };
+        let mut holder = Command::new("unshare")
+            .args(["-n", "--", "sh", "-c", script])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| err("unshare -n", e))?;
+        let mut line = String::new();
+        if let Some(out) = holder.stdout.take() {
+            let _ = std::io::BufRead::read_line(&mut std::io::BufReader::new(out), &mut line);
+        }
+        if line.trim() != "up" {
+            let _ = holder.kill();
+            let _ = holder.wait();
+            return Err("`unshare -n` (root or CAP_SYS_ADMIN) did not bring up a loopback".into());
+        }
+        let net = format!("--net=/proc/{}/ns/net", holder.id());
+        Ok(Self { holder, net })
+    }
+
+    /// `program` to be run inside the namespace.
+    #[must_use]
+    pub fn command(&self, program: &Path) -> Command {
+        let mut c = Command::new("nsenter");
+        c.arg(&self.net).arg("--").arg(program);
+        c
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = self.holder.kill();
+        let _ = self.holder.wait();
+    }
+}

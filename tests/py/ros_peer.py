@@ -24,6 +24,8 @@ and writes one JSON event per line on stdout:
    "mount_t": [...], "mount_q": [...],               (C in E, on /tf_static)
    "timeout_s": T}                            -> {"event": "robot_started"}
   {"op": "robot_stop"}                        -> {"event": "robot_stopped", ...}
+      (twists taken, transforms published, twists in an unknown frame, and
+      each twist's CLOCK_REALTIME at arrival minus its header stamp, ns)
 
 `robot` makes this peer the arm as MoveIt Servo drives it: every 1/R s of
 the wall clock it applies the newest twist (the velocity of E's origin and
@@ -187,9 +189,12 @@ class Robot:
         self.twists = 0
         self.published = 0
         self.unknown_frames = 0
+        self.latencies = []        # CLOCK_REALTIME at arrival - header stamp, ns
 
     def take(self, s):
         self.twists += 1
+        st = s.header.stamp
+        self.latencies.append(time.time_ns() - (st.sec * 1_000_000_000 + st.nanosec))
         t = s.twist
         self.twist = (s.header.frame_id, [t.linear.x, t.linear.y, t.linear.z],
                       [t.angular.x, t.angular.y, t.angular.z], time.monotonic())
@@ -384,7 +389,8 @@ def main():
                 r, robot = robot, None
                 emit({"event": "robot_stopped", "twists": r.twists if r else 0,
                       "published": r.published if r else 0,
-                      "unknown_frames": r.unknown_frames if r else 0})
+                      "unknown_frames": r.unknown_frames if r else 0,
+                      "latencies_ns": r.latencies if r else []})
             else:
                 emit({"event": "error", "what": f"unknown op {op}"})
 

@@ -16,14 +16,13 @@ use crate::stats::Series;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::frame::{CAM_STATUS_SERVICE, CamCounters, CamStatus};
 use ipc_types::{ServoState, ServoStatus, SimTruth, StripeSample, service as leaf};
-use reach_bench::cell::{Launch, err, sibling, status_subscriber, stop};
+use reach_bench::cell::{Launch, Netns, err, sibling, status_subscriber, stop};
 use reach_rt::control_loop::Trigger;
 use reach_rt::ipc::{node, service};
 use reach_sim::metrics::{self, Evaluation};
 use reach_sim::scenario::Scenario;
-use std::io::BufRead;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 /// The GigE run, judged.
@@ -58,54 +57,6 @@ pub struct GigeRun {
     /// Why the run could not be made here (no `unshare -n`, no `gige` build).
     pub skipped: Option<String>,
     pub error: Option<String>,
-}
-
-/// A private network namespace with only loopback, held open by a sleeping
-/// process; programs join it through `nsenter`.
-struct Netns {
-    holder: Child,
-    net: String,
-}
-
-impl Netns {
-    fn new() -> Result<Self, String> {
-        let mut holder = Command::new("unshare")
-            .args([
-                "-n",
-                "--",
-                "sh",
-                "-c",
-                "ip link set lo up && echo up && exec sleep 100000",
-            ])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .map_err(|e| err("unshare -n", e))?;
-        let mut line = String::new();
-        if let Some(out) = holder.stdout.take() {
-            let _ = std::io::BufReader::new(out).read_line(&mut line);
-        }
-        if line.trim() != "up" {
-            let _ = holder.kill();
-            let _ = holder.wait();
-            return Err("`unshare -n` (root or CAP_SYS_ADMIN) did not bring up a loopback".into());
-        }
-        let net = format!("--net=/proc/{}/ns/net", holder.id());
-        Ok(Self { holder, net })
-    }
-
-    fn command(&self, name: &str) -> Result<Command, String> {
-        let mut c = Command::new("nsenter");
-        c.arg(&self.net).arg("--").arg(sibling(name)?);
-        Ok(c)
-    }
-}
-
-impl Drop for Netns {
-    fn drop(&mut self) {
-        let _ = self.holder.kill();
-        let _ = self.holder.wait();
-    }
 }
 
 /// reach-cam's shipped config with the GigE source.
@@ -163,7 +114,7 @@ pub fn run(dir: &Path) -> GigeRun {
         out.error = Some(err("run dir", e));
         return out;
     }
-    let net = match Netns::new() {
+    let net = match Netns::new(false) {
         Ok(n) => n,
         Err(e) => {
             out.skipped = Some(e);
@@ -235,7 +186,7 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
     // Past the time limit by the settle time: a run converging at the limit
     // is still seen settled.
     let duration = format!("{}", scenario.duration_s + limits.settle_s + 1.0);
-    let mut sim = net.command("reach-sim")?;
+    let mut sim = net.command(&sibling("reach-sim")?);
     sim.args([
         "--scenario",
         "workcell",
@@ -250,7 +201,7 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
     ]);
     cell.0
         .push(launch.start_command(sim, "reach-sim", "reach-sim")?);
-    let mut cam = net.command("reach-cam")?;
+    let mut cam = net.command(&sibling("reach-cam")?);
     cam.args([
         "--namespace",
         &ns,

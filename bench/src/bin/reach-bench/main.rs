@@ -28,6 +28,7 @@ mod latency;
 mod peers;
 mod plot;
 mod pool;
+mod ros;
 mod soak;
 mod stats;
 
@@ -128,6 +129,17 @@ enum Cmd {
         #[arg(long)]
         skip_loop: bool,
         /// Where camera.md, camera.json and camera.png go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// reach-ros against Cyclone DDS (issue 25): command → TwistStamped
+    /// beside the Cyclone floor and reach-bridge's Zenoh, TF → RobotState,
+    /// reach-ros's CPU, and reachd's loop with and without it.
+    Ros {
+        /// Seconds per measured phase.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Where ros.md and ros.json go.
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -236,6 +248,13 @@ fn main() -> ExitCode {
                 skip_loop,
             };
             camera_report::run(&opts, &out)
+        }
+        Cmd::Ros { seconds, out } => {
+            if !(seconds > 1.0 && seconds <= 3600.0) {
+                eprintln!("reach-bench: --seconds must be within (1, 3600]");
+                return ExitCode::from(2);
+            }
+            ros::run(seconds, &out)
         }
         Cmd::PeerIpc { namespace, spin } => peers::ipc_peer(&namespace, spin),
         Cmd::PeerUds { socket, reply } => peers::uds_peer(&socket, &reply),
