@@ -60,6 +60,22 @@ fn cpu_s(pid: u32) -> Option<f64> {
     Some(ticks / hz)
 }
 
+/// A started process, stopped (SIGTERM, then SIGKILL) when dropped, so an
+/// error part-way through a phase leaves nothing running.
+struct Guard(Child);
+
+impl Guard {
+    fn id(&self) -> u32 {
+        self.0.id()
+    }
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        stop(&mut self.0);
+    }
+}
+
 /// A peer process (`ros_bench_peer.py ROLE ...`) in the namespace.
 struct Py {
     child: Child,
@@ -246,7 +262,8 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
     // 2. reach-ros alone.
     eprintln!("ros: reach-ros, 1 kHz commands and 500 Hz TF…");
     let ns = format!("bros{}", std::process::id());
-    let mut ros = start_reach_ros(&net, &dir, &ns, "reach-ros-alone")?;
+    let ros = start_reach_ros(&net, &dir, &ns, "reach-ros-alone")?;
+    let ros = Guard(ros);
     let tf_secs = format!("{}", seconds + 10.0);
     let mut tf = Py::start(
         &net,
@@ -329,7 +346,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         &twist_out,
         "TwistCommand on {ns}/command → TwistStamped at a Cyclone reader via reach-ros, 1 kHz",
     )?;
-    stop(&mut ros);
+    drop(ros);
     drop(tf);
     let mut m = Measured {
         floor_sent: floor.values_ns.len(),
@@ -511,21 +528,23 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
         let ns = format!("brosq{}", std::process::id());
         let config_path = crate::latency::workcell_config_file(dir, &ns)?;
         let status = status_subscriber(&node, &ns)?;
-        let mut daemon = launch.start(
+        let daemon = launch.start(
             "reachd",
             "reachd-alone",
             &["--config", config_path.to_str().unwrap_or_default()],
         )?;
+        let daemon = Guard(daemon);
         let duration = format!("{}", seconds + 30.0);
-        let mut sim = launch.start(
+        let sim = launch.start(
             "reach-sim",
             "reach-sim-alone",
             &realtime_workcell(&ns, &duration),
         )?;
+        let sim = Guard(sim);
         let a = latest_status(&status, Duration::from_secs(1))?;
         let b = latest_status(&status, Duration::from_secs_f64(seconds))?;
-        stop(&mut sim);
-        stop(&mut daemon);
+        drop(sim);
+        drop(daemon);
         (a, b)
     };
     // The ROS cell: reachd interpolating, reach-sim --robot external, the
@@ -545,7 +564,7 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
     std::fs::write(&config_path, reach_rt::config::to_toml(&config))
         .map_err(|e| err("config", e))?;
     let status = status_subscriber(&node, &ns)?;
-    let mut daemon = launch.start(
+    let daemon = launch.start(
         "reachd",
         "reachd-ros",
         &[
@@ -555,7 +574,8 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
             &ns,
         ],
     )?;
-    let mut sim = launch.start(
+    let daemon = Guard(daemon);
+    let sim = launch.start(
         "reach-sim",
         "reach-sim-external",
         &[
@@ -567,6 +587,7 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
             &ns,
         ],
     )?;
+    let sim = Guard(sim);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map_err(|e| err("free port", e))?
@@ -580,11 +601,12 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
         ),
     )
     .map_err(|e| err("bridge config", e))?;
-    let mut bridge = launch.start(
+    let bridge = launch.start(
         "reach-bridge",
         "reach-bridge",
         &["--config", cfg.to_str().unwrap_or_default()],
     )?;
+    let bridge = Guard(bridge);
     let session = ZenohSettings {
         mode: "client".into(),
         connect: vec![format!("tcp/127.0.0.1:{port}")],
@@ -686,9 +708,9 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
         zenoh.push(*now as i64 - *stamp as i64);
     }
     drop(arm);
-    stop(&mut bridge);
-    stop(&mut sim);
-    stop(&mut daemon);
+    drop(bridge);
+    drop(sim);
+    drop(daemon);
     Ok(Beside {
         quiet,
         with: (w0, w1),
