@@ -66,6 +66,25 @@ fn advertised(ws: &mut Ws, topics: &[&str]) -> HashMap<String, (u64, serde_json:
     channels
 }
 
+/// The next binary message, or `None` for anything else. The foxglove
+/// server enqueues a channel's advertisement before it records the channel
+/// as advertised to that client, so a client that subscribes at once can be
+/// told "Unknown channel ID" for a channel it was just shown (more likely
+/// on a loaded machine); as a real viewer would, it subscribes again (an
+/// already made subscription is ignored with a warning).
+fn read_data(ws: &mut Ws, subs: &[(u64, u64)]) -> Option<Vec<u8>> {
+    match ws.read() {
+        Ok(Message::Binary(data)) => Some(data.to_vec()),
+        Ok(Message::Text(text)) => {
+            if text.contains("Unknown channel ID") {
+                subscribe(ws, subs);
+            }
+            None
+        }
+        _ => None,
+    }
+}
+
 fn subscribe(ws: &mut Ws, subs: &[(u64, u64)]) {
     let subscriptions: Vec<serde_json::Value> = subs
         .iter()
@@ -113,7 +132,8 @@ fn a_foxglove_client_sees_the_cell_live_and_a_stalled_one_costs_nothing() {
     let schema: serde_json::Value =
         serde_json::from_str(status["schema"].as_str().unwrap()).unwrap();
     let properties = schema["properties"].as_object().expect("a JSON schema");
-    subscribe(&mut viewer, &[(1, tf_id), (2, status_id)]);
+    let subs = [(1, tf_id), (2, status_id)];
+    subscribe(&mut viewer, &subs);
     // The stalled viewer subscribes to everything, then never reads again.
     let stalled_channels = advertised(&mut stalled, &topics);
     let all: Vec<(u64, u64)> = stalled_channels
@@ -130,7 +150,7 @@ fn a_foxglove_client_sees_the_cell_live_and_a_stalled_one_costs_nothing() {
             start.elapsed() < Duration::from_secs(60),
             "live: {frames} /tf, {statuses} /servo/status"
         );
-        let Ok(Message::Binary(data)) = viewer.read() else {
+        let Some(data) = read_data(&mut viewer, &subs) else {
             continue;
         };
         // Message data: opcode 1, subscription id (u32 LE), log time (u64 LE), payload.
@@ -224,13 +244,11 @@ fn a_foxglove_client_sees_the_camera_live_decimated_as_recorded() {
         assert_eq!(channels[*topic].1["schemaName"], schema, "{topic}");
         assert_eq!(channels[*topic].1["encoding"], "protobuf", "{topic}");
     }
-    subscribe(
-        &mut viewer,
-        &[
-            (1, channels["/camera/image"].0),
-            (2, channels["/camera/calibration"].0),
-        ],
-    );
+    let subs = [
+        (1, channels["/camera/image"].0),
+        (2, channels["/camera/calibration"].0),
+    ];
+    subscribe(&mut viewer, &subs);
     let (mut images, mut calibrations) = (Vec::new(), 0usize);
     let start = Instant::now();
     while images.len() < 5 || calibrations < 1 {
@@ -239,7 +257,7 @@ fn a_foxglove_client_sees_the_camera_live_decimated_as_recorded() {
             "live: {} images, {calibrations} calibrations",
             images.len()
         );
-        let Ok(Message::Binary(data)) = viewer.read() else {
+        let Some(data) = read_data(&mut viewer, &subs) else {
             continue;
         };
         if data.first() != Some(&1) {
