@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The Cyclone DDS side of `reach-bench ros` (PyPI `cyclonedds`), written
 from the ROS 2 DDS conventions (topics `rt/<name>`, types
-`pkg::msg::dds_::Name_`), not from reach-ros.
+`pkg::msg::dds_::Name_`), not from reach-ros; the message types and the QoS
+are the test peer's (`tests/py/ros_peer.py`).
 
 Roles (one per process; run inside the bench's private network namespace):
 
@@ -21,86 +22,25 @@ Roles (one per process; run inside the bench's private network namespace):
 import argparse
 import json
 import math
+import os
 import sys
 import time
-from dataclasses import dataclass
 
-from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import DomainParticipant
-from cyclonedds.idl import IdlStruct
-from cyclonedds.idl import types
 from cyclonedds.pub import DataWriter
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-
-@dataclass
-class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-    sec: types.int32
-    nanosec: types.uint32
-
-
-@dataclass
-class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-    stamp: Time
-    frame_id: str
-
-
-@dataclass
-class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
-    x: types.float64
-    y: types.float64
-    z: types.float64
-
-
-@dataclass
-class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
-    x: types.float64
-    y: types.float64
-    z: types.float64
-    w: types.float64
-
-
-@dataclass
-class Twist(IdlStruct, typename="geometry_msgs::msg::dds_::Twist_"):
-    linear: Vector3
-    angular: Vector3
-
-
-@dataclass
-class TwistStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TwistStamped_"):
-    header: Header
-    twist: Twist
-
-
-@dataclass
-class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
-    translation: Vector3
-    rotation: Quaternion
-
-
-@dataclass
-class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
-    header: Header
-    child_frame_id: str
-    transform: Transform
-
-
-@dataclass
-class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
-    transforms: types.sequence[TransformStamped]
+# The ROS 2 message types (and the QoS helper) as the test peer defines them.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests", "py"))
+from ros_peer import (  # noqa: E402
+    Header, Quaternion, TFMessage, Time, Transform, TransformStamped, Twist, TwistStamped,
+    Vector3, reliable,
+)
 
 
 TWIST_TOPIC = "rt/servo_node/delta_twist_cmds"
-
-
-def qos(depth, transient_local=False):
-    return Qos(
-        Policy.Reliability.Reliable(duration(seconds=1)),
-        Policy.Durability.TransientLocal if transient_local else Policy.Durability.Volatile,
-        Policy.History.KeepLast(depth),
-    )
 
 
 def stamp_now():
@@ -115,7 +55,7 @@ def say(line):
 
 def sub(args):
     dp = DomainParticipant(0)
-    reader = DataReader(dp, Topic(dp, TWIST_TOPIC, TwistStamped), qos=qos(1000))
+    reader = DataReader(dp, Topic(dp, TWIST_TOPIC, TwistStamped), qos=reliable(1000))
     while reader.get_subscription_matched_status().current_count == 0:
         time.sleep(0.001)
     say("matched")
@@ -142,7 +82,7 @@ def sub(args):
 
 def floor_pub(args):
     dp = DomainParticipant(0)
-    writer = DataWriter(dp, Topic(dp, TWIST_TOPIC, TwistStamped), qos=qos(1000))
+    writer = DataWriter(dp, Topic(dp, TWIST_TOPIC, TwistStamped), qos=reliable(1000))
     while writer.get_publication_matched_status().current_count == 0:
         time.sleep(0.001)
     time.sleep(0.5)
@@ -161,8 +101,8 @@ def floor_pub(args):
 
 def tf(args):
     dp = DomainParticipant(0)
-    tf_writer = DataWriter(dp, Topic(dp, "rt/tf", TFMessage), qos=qos(100))
-    static_writer = DataWriter(dp, Topic(dp, "rt/tf_static", TFMessage), qos=qos(1, transient_local=True))
+    tf_writer = DataWriter(dp, Topic(dp, "rt/tf", TFMessage), qos=reliable(100))
+    static_writer = DataWriter(dp, Topic(dp, "rt/tf_static", TFMessage), qos=reliable(1, transient_local=True))
 
     def transform(parent, child, t, q):
         return TFMessage(transforms=[TransformStamped(

@@ -67,6 +67,18 @@ pub fn stop(child: &mut Child) {
     let _ = child.wait();
 }
 
+/// utime + stime of process `pid` so far, seconds (from /proc).
+#[must_use]
+pub fn cpu_seconds(pid: u32) -> Option<f64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (which is in parentheses).
+    let rest = text.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    let hz = f64::from(rustix::param::clock_ticks_per_second() as u32);
+    Some(ticks / hz)
+}
+
 /// The run folder the cell's logs and readiness sockets live in.
 #[derive(Debug)]
 pub struct Launch<'a> {

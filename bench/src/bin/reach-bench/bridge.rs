@@ -9,27 +9,15 @@
 
 use crate::stats::{Series, TABLE_HEADER};
 use ipc_types::{ServoStatus, service as leaf};
-use reach_bench::cell::{Launch, err, realtime_workcell, stop};
+use reach_bench::cell::{Launch, cpu_seconds, err, realtime_workcell, stop};
 use reach_launcher::remote::{ZenohSettings, telemetry_key};
 use reach_rt::ipc::{monotonic_ns, service};
 use std::fmt::Write as _;
 use std::path::Path;
-use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
-
-/// utime + stime of a process, seconds.
-fn cpu_s(child: &Child) -> Option<f64> {
-    let text = std::fs::read_to_string(format!("/proc/{}/stat", child.id())).ok()?;
-    // Fields after the command name (which is in parentheses).
-    let rest = text.rsplit_once(')')?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    let hz = f64::from(rustix::param::clock_ticks_per_second() as u32);
-    Some(ticks / hz)
-}
 
 /// The status latencies over iceoryx2, measured on a thread of its own,
 /// woken by reachd's `status_ready` like the bridge.
@@ -234,11 +222,11 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         // Warm-up: connections made, first messages through.
         std::thread::sleep(Duration::from_secs(2));
         arrivals.lock().map_err(|_| "arrivals")?.clear();
-        let cpu0 = cpu_s(&bridge).ok_or("bridge CPU")?;
+        let cpu0 = cpu_seconds(bridge.id()).ok_or("bridge CPU")?;
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
         let wall = t0.elapsed().as_secs_f64();
-        let cpu1 = cpu_s(&bridge).ok_or("bridge CPU")?;
+        let cpu1 = cpu_seconds(bridge.id()).ok_or("bridge CPU")?;
         drop(sub);
         let mut series = Series::new(&format!(
             "status → Zenoh subscriber via reach-bridge ({label})"

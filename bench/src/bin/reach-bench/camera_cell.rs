@@ -120,8 +120,8 @@ pub fn daemon_config(
 }
 
 /// The processes of one run, stopped (SIGTERM) in reverse order on drop.
-struct Cell {
-    children: Vec<Child>,
+pub struct Cell {
+    pub children: Vec<Child>,
 }
 
 impl Drop for Cell {

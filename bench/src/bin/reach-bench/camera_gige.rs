@@ -11,18 +11,17 @@
 //! rate is the one the camera reports (`AcquisitionFrameRate` read back,
 //! from reach-cam's log) beside the one measured from the samples' stamps.
 
-use crate::camera_cell::{Steady, daemon_config, steady};
+use crate::camera_cell::{Cell, Steady, daemon_config, steady};
 use crate::stats::Series;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::frame::{CAM_STATUS_SERVICE, CamCounters, CamStatus};
 use ipc_types::{ServoState, ServoStatus, SimTruth, StripeSample, service as leaf};
-use reach_bench::cell::{Launch, Netns, err, sibling, status_subscriber, stop};
+use reach_bench::cell::{Launch, Netns, err, sibling, status_subscriber};
 use reach_rt::control_loop::Trigger;
 use reach_rt::ipc::{node, service};
 use reach_sim::metrics::{self, Evaluation};
 use reach_sim::scenario::Scenario;
 use std::path::Path;
-use std::process::Child;
 use std::time::{Duration, Instant};
 
 /// The GigE run, judged.
@@ -136,17 +135,6 @@ pub fn run(dir: &Path) -> GigeRun {
     out
 }
 
-/// The processes of the run, stopped (SIGTERM) in reverse order on drop.
-struct Cell(Vec<Child>);
-
-impl Drop for Cell {
-    fn drop(&mut self) {
-        while let Some(mut c) = self.0.pop() {
-            stop(&mut c);
-        }
-    }
-}
-
 fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
     let ns = format!("camgige{}", std::process::id());
     let scenario = Scenario::load("workcell", None).map_err(|e| e.to_string())?;
@@ -174,9 +162,11 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
         .create()
         .map_err(|e| err("cam status subscriber", format!("{e:?}")))?;
     let launch = Launch { dir };
-    let mut cell = Cell(Vec::new());
+    let mut cell = Cell {
+        children: Vec::new(),
+    };
     let daemon = daemon.to_str().unwrap_or_default();
-    cell.0.push(launch.start(
+    cell.children.push(launch.start(
         "reachd",
         "reachd",
         &["--config", daemon, "--namespace", &ns],
@@ -199,7 +189,7 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
         "--duration",
         &duration,
     ]);
-    cell.0
+    cell.children
         .push(launch.start_command(sim, "reach-sim", "reach-sim")?);
     let mut cam = net.command(&sibling("reach-cam")?);
     cam.args([
@@ -208,7 +198,7 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
         "--config",
         cam_config.to_str().unwrap_or_default(),
     ]);
-    cell.0
+    cell.children
         .push(launch.start_command(cam, "reach-cam", "reach-cam")?);
 
     let criteria = limits.criteria(&scenario);
@@ -258,13 +248,13 @@ fn run_inner(dir: &Path, net: &Netns, out: &mut GigeRun) -> Result<(), String> {
             break;
         }
         // reach-sim (started second) ends at its duration: the run ends.
-        if let Ok(Some(s)) = cell.0[1].try_wait() {
+        if let Ok(Some(s)) = cell.children[1].try_wait() {
             if !s.success() {
                 return Err(format!("reach-sim exited with {s}"));
             }
             break;
         }
-        for c in &mut cell.0 {
+        for c in &mut cell.children {
             if let Ok(Some(s)) = c.try_wait() {
                 return Err(format!("a process of the cell exited with {s}"));
             }

@@ -30,7 +30,9 @@ use crate::stats::{Series, TABLE_HEADER};
 use ipc_types::{
     COMMAND_VALID, Header, RobotState, ServoStatus, Twist, TwistCommand, service as leaf,
 };
-use reach_bench::cell::{Launch, Netns, err, realtime_workcell, sibling, status_subscriber, stop};
+use reach_bench::cell::{
+    Launch, Netns, cpu_seconds, err, realtime_workcell, sibling, status_subscriber, stop,
+};
 use reach_launcher::remote::{ZenohSettings, telemetry_key};
 use reach_rt::ipc::{event_service, monotonic_ns, node, service};
 use std::fmt::Write as _;
@@ -48,16 +50,6 @@ const CYCLONE_LO: &str = "<CycloneDDS><Domain><General><Interfaces>\
 
 fn peer_script() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_bench_peer.py"))
-}
-
-/// utime + stime of a process, seconds.
-fn cpu_s(pid: u32) -> Option<f64> {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = text.rsplit_once(')')?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    let hz = f64::from(rustix::param::clock_ticks_per_second() as u32);
-    Some(ticks / hz)
 }
 
 /// A started process, stopped (SIGTERM, then SIGKILL) when dropped, so an
@@ -308,7 +300,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
     // Let reach-ros see the tree and the command publisher.
     std::thread::sleep(Duration::from_millis(500));
     while let Ok(Some(_)) = states.receive() {}
-    let cpu0 = cpu_s(ros.id()).ok_or("reach-ros CPU")?;
+    let cpu0 = cpu_seconds(ros.id()).ok_or("reach-ros CPU")?;
     let t0 = Instant::now();
     let period = Duration::from_millis(1);
     let (mut next, mut seq) = (Instant::now(), 0u64);
@@ -340,7 +332,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         }
     }
     let wall = t0.elapsed().as_secs_f64();
-    let cpu1 = cpu_s(ros.id()).ok_or("reach-ros CPU")?;
+    let cpu1 = cpu_seconds(ros.id()).ok_or("reach-ros CPU")?;
     reader.wait(Duration::from_secs(60))?;
     let (alone_twist, alone_frames) = latencies(
         &twist_out,
@@ -676,11 +668,11 @@ fn beside(net: &Netns, dir: &Path, seconds: f64) -> Result<Beside, String> {
     }))?;
     arm.next("robot_started")?;
     let w0 = latest_status(&status, Duration::from_millis(1))?;
-    let cpu0 = cpu_s(arm.ros_pid).ok_or("reach-ros CPU")?;
+    let cpu0 = cpu_seconds(arm.ros_pid).ok_or("reach-ros CPU")?;
     let t0 = Instant::now();
     let w1 = latest_status(&status, Duration::from_secs_f64(seconds))?;
     let wall = t0.elapsed().as_secs_f64();
-    let cpu1 = cpu_s(arm.ros_pid).ok_or("reach-ros CPU")?;
+    let cpu1 = cpu_seconds(arm.ros_pid).ok_or("reach-ros CPU")?;
     collecting.store(false, Ordering::Release);
     arm.send(&serde_json::json!({"op": "robot_stop"}))?;
     let stopped = arm.next("robot_stopped")?;
