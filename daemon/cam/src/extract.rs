@@ -150,71 +150,6 @@ impl<'a> Image<'a> {
         self.height
     }
 
-    /// Appends the pixels `lo..hi` of column `x` (`Scan::Columns`) or of
-    /// row `x` (`Scan::Rows`) to `out`, as integers: a row is one
-    /// contiguous slice (widened in one vectorised pass), a column a
-    /// strided walk with the index stepped rather than recomputed.
-    #[inline]
-    fn window_into(&self, scan: Scan, line: usize, lo: usize, hi: usize, out: &mut Vec<u16>) {
-        match (scan, self.wide) {
-            (Scan::Rows, false) => {
-                let row = &self.data[line * self.stride..][lo..hi];
-                out.extend(row.iter().map(|&b| u16::from(b)));
-            }
-            (Scan::Rows, true) => {
-                let row = &self.data[line * self.stride..][2 * lo..2 * hi];
-                out.extend(
-                    row.chunks_exact(2)
-                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
-                );
-            }
-            (Scan::Columns, false) => {
-                // A strided walk: no index multiplied (and overflow-checked)
-                // per pixel.
-                let column = &self.data[lo * self.stride + line..];
-                out.extend(
-                    column
-                        .iter()
-                        .step_by(self.stride)
-                        .take(hi - lo)
-                        .map(|&b| u16::from(b)),
-                );
-            }
-            (Scan::Columns, true) => {
-                let column = &self.data[lo * self.stride + 2 * line..];
-                out.extend(
-                    column
-                        .chunks(self.stride)
-                        .take(hi - lo)
-                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
-                );
-            }
-        }
-    }
-
-    /// The brightest pixel of each of the columns `first..first + out.len()`
-    /// over the rows `rows`, into `out`: row by row, each row's stretch one
-    /// contiguous slice.
-    fn column_max(&self, first: usize, rows: (usize, usize), out: &mut [u16]) {
-        out.fill(0);
-        let n = out.len();
-        for y in rows.0..rows.1 {
-            let row = &self.data[y * self.stride..];
-            if self.wide {
-                for (m, b) in out
-                    .iter_mut()
-                    .zip(row[2 * first..2 * (first + n)].chunks_exact(2))
-                {
-                    *m = (*m).max(u16::from_le_bytes([b[0], b[1]]));
-                }
-            } else {
-                for (m, &b) in out.iter_mut().zip(&row[first..first + n]) {
-                    *m = (*m).max(u16::from(b));
-                }
-            }
-        }
-    }
-
     /// The pixel at column `x`, row `y`.
     #[inline]
     #[must_use]
@@ -271,12 +206,6 @@ pub struct PeakCounts {
     pub masked: u32,
 }
 
-/// Why one scan line has no peak.
-enum Drop {
-    TooWide,
-    Ambiguous,
-}
-
 /// One sheet's state: its scan direction, the previous frame's peaks (the
 /// tracking windows), this frame's peaks, a scan-line buffer.
 #[derive(Debug, Clone)]
@@ -286,15 +215,18 @@ struct SheetState {
     /// centre, floored), or `NO_PEAK`.
     previous: Vec<u32>,
     peaks: Vec<Peak>,
-    line: Vec<u16>,
-    /// The brightest pixel of each column searched whole (`Scan::Columns`).
-    column_max: Vec<u16>,
+    /// A block of scan lines' pixels (up to one row per position along
+    /// them).
+    block: Vec<U16s>,
+    /// The block rows' running maxima and sums.
+    scans: Vec<Scans>,
 }
 
 /// The extractor of a head's sheets.
 #[derive(Debug, Clone)]
 pub struct Extractor {
     settings: ExtractSettings,
+    code: Code,
     full_scale: f32,
     sheets: Vec<SheetState>,
 }
@@ -310,15 +242,27 @@ impl Extractor {
                 scan,
                 previous: vec![NO_PEAK; MAX_POINTS],
                 peaks: Vec::with_capacity(MAX_POINTS),
-                line: Vec::with_capacity(MAX_POINTS),
-                column_max: vec![0; MAX_POINTS],
+                block: vec![U16s([0; LANES]); MAX_POINTS],
+                scans: vec![Scans::ZERO; MAX_POINTS],
             })
             .collect();
         Self {
             settings,
+            code: Code::detect(),
             full_scale,
             sheets,
         }
+    }
+
+    /// The same extractor running the code compiled for the target's
+    /// baseline instruction set whatever the CPU. Its results are the same
+    /// bit for bit: the vector code differs only in the width of the
+    /// integer passes, and no floating-point operation is reordered or
+    /// fused.
+    #[must_use]
+    pub fn on_baseline_code(mut self) -> Self {
+        self.code = Code::Baseline;
+        self
     }
 
     /// Forgets the tracking windows (the next frame is searched whole).
@@ -346,8 +290,24 @@ impl Extractor {
             touched ^= touch_windows(sheet, image, region, &settings);
         }
         std::hint::black_box(touched);
-        for sheet in &mut self.sheets {
-            extract_sheet(sheet, image, region, &settings, full, &mut counts);
+        let kernel = Kernel {
+            settings,
+            threshold: Threshold::new(settings.threshold_dn),
+            full,
+        };
+        match self.code {
+            Code::Baseline => {
+                for sheet in &mut self.sheets {
+                    extract_sheet(sheet, image, region, &kernel, &mut counts);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[allow(unsafe_code)]
+            // SAFETY: `Code::Avx2` is chosen only on a CPU that reports
+            // AVX2 (`Code::detect`).
+            Code::Avx2 => unsafe {
+                extract_sheets_avx2(&mut self.sheets, image, region, &kernel, &mut counts);
+            },
         }
         if settings.crossing_mask_px > 0.0 {
             mask_crossings(&mut self.sheets, settings.crossing_mask_px, &mut counts);
@@ -431,64 +391,625 @@ fn touch_windows(
     x
 }
 
+/// Scan lines extracted side by side: a block of this many adjacent scan
+/// lines is one set of lanes, each pass over the block one vector
+/// operation per position along the lines.
+const LANES: usize = 16;
+
+/// One 16-bit value per lane (aligned, so that a pass keeps its lanes in
+/// one vector register).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(C, align(32))]
+struct U16s([u16; LANES]);
+
+/// One 32-bit value per lane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(C, align(64))]
+struct U32s([u32; LANES]);
+
+/// The instruction set the extraction's passes run on, chosen once per
+/// extractor from what the CPU reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Code {
+    /// The target's baseline (SSE2 on x86-64).
+    Baseline,
+    /// AVX2: a block's 16 lanes of 16 bits in one register, with the
+    /// unsigned 16-bit minimum and maximum that SSE2 lacks.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl Code {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return Self::Avx2;
+        }
+        Self::Baseline
+    }
+}
+
+/// What a block's peaks are found with: the settings, the threshold and
+/// the frame's full scale.
+#[derive(Debug, Clone, Copy)]
+struct Kernel {
+    settings: ExtractSettings,
+    threshold: Threshold,
+    full: f32,
+}
+
+/// [`extract_sheet`] on every sheet, compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn extract_sheets_avx2(
+    sheets: &mut [SheetState],
+    image: &Image<'_>,
+    region: Region,
+    kernel: &Kernel,
+    counts: &mut PeakCounts,
+) {
+    for sheet in sheets {
+        extract_sheet(sheet, image, region, kernel, counts);
+    }
+}
+
+/// One sheet's peaks, a block of [`LANES`] adjacent scan lines at a time.
+// This and what it calls are inlined into each instruction set's caller,
+// so that all of it is compiled for that set.
+#[allow(clippy::inline_always)]
+#[inline(always)]
 fn extract_sheet(
     sheet: &mut SheetState,
     image: &Image<'_>,
     region: Region,
-    settings: &ExtractSettings,
-    full: f32,
+    kernel: &Kernel,
     counts: &mut PeakCounts,
 ) {
     sheet.peaks.clear();
     let (scans, along) = ranges(sheet.scan, region);
-    let window = settings.window_px as usize;
-    let threshold = Threshold::new(settings.threshold_dn);
+    let along = (along.0.min(MAX_POINTS), along.1.min(MAX_POINTS));
+    let window = kernel.settings.window_px as usize;
     let end = scans.1.min(MAX_POINTS);
-    if sheet.scan == Scan::Columns {
-        // Columns without last frame's peak are searched whole: their
-        // brightest pixels first, row by row over each run of such columns
-        // (contiguous, vectorised reads instead of a strided walk down each
-        // column); a column with nothing above the threshold has no peak
-        // and is not walked at all.
-        let mut k = scans.0;
-        while k < end {
-            if sheet.previous[k] != NO_PEAK {
-                k += 1;
-                continue;
+    let mut first = scans.0;
+    while first < end {
+        let n = (end - first).min(LANES);
+        // Each lane's search window wlo..whi along its scan line (empty:
+        // the lane is idle); the block covers the union of them.
+        let (mut wlo, mut whi) = (U16s([0; LANES]), U16s([0; LANES]));
+        let (mut r0, mut r1) = (usize::MAX, 0);
+        for j in 0..n {
+            let i = first + j;
+            let (lo, hi) = search_range(sheet.previous[i], window, along);
+            sheet.previous[i] = NO_PEAK;
+            if hi > lo + 2 {
+                (wlo.0[j], whi.0[j]) = (lo as u16, hi as u16);
+                (r0, r1) = (r0.min(lo), r1.max(hi));
             }
-            let start = k;
-            while k < end && sheet.previous[k] == NO_PEAK {
-                k += 1;
+        }
+        if r1 > r0 {
+            let rows = &mut sheet.block[..r1 - r0];
+            fill_block(image, sheet.scan, first, n, r0, &wlo, &whi, rows);
+            let bounds = (r0 as u16, wlo, whi);
+            block_peaks(
+                rows,
+                &mut sheet.scans,
+                bounds,
+                kernel,
+                first,
+                &mut sheet.peaks,
+                counts,
+            );
+        }
+        first += n;
+    }
+    for peak in &sheet.peaks {
+        // Centres are non-negative: floor by truncation.
+        sheet.previous[peak.scan as usize] = peak.centre_px.max(0.0) as u32;
+    }
+}
+
+/// The pixels of the scan lines `first..first + n` at the positions
+/// `r0..r0 + rows.len()` along them into `rows` (row k, lane j: position
+/// r0 + k of scan line first + j), zero outside each lane's window
+/// `wlo..whi` and in the lanes past `n`. Scanned by columns, a block row
+/// is a stretch of one image row; by rows, the block is the image's
+/// transpose.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fill_block(
+    image: &Image<'_>,
+    scan: Scan,
+    first: usize,
+    n: usize,
+    r0: usize,
+    wlo: &U16s,
+    whi: &U16s,
+    rows: &mut [U16s],
+) {
+    match scan {
+        Scan::Columns => {
+            for (row, r) in rows.iter_mut().zip(r0..) {
+                let mut v = [0u16; LANES];
+                let start = r * image.stride;
+                if image.wide {
+                    let bytes = &image.data[start + 2 * first..][..2 * n];
+                    for (v, b) in v.iter_mut().zip(bytes.chunks_exact(2)) {
+                        *v = u16::from_le_bytes([b[0], b[1]]);
+                    }
+                } else {
+                    for (v, &b) in v.iter_mut().zip(&image.data[start + first..][..n]) {
+                        *v = u16::from(b);
+                    }
+                }
+                let r = r as u16;
+                for j in 0..LANES {
+                    let inside = (r >= wlo.0[j]) & (r < whi.0[j]);
+                    row.0[j] = if inside { v[j] } else { 0 };
+                }
             }
-            image.column_max(start, along, &mut sheet.column_max[start..k]);
+        }
+        Scan::Rows => {
+            rows.fill(U16s([0; LANES]));
+            for j in 0..n {
+                let (lo, hi) = (usize::from(wlo.0[j]), usize::from(whi.0[j]));
+                if hi <= lo {
+                    continue;
+                }
+                let start = (first + j) * image.stride;
+                let rows = &mut rows[lo - r0..hi - r0];
+                if image.wide {
+                    let bytes = &image.data[start + 2 * lo..][..2 * (hi - lo)];
+                    for (row, b) in rows.iter_mut().zip(bytes.chunks_exact(2)) {
+                        row.0[j] = u16::from_le_bytes([b[0], b[1]]);
+                    }
+                } else {
+                    for (row, &b) in rows.iter_mut().zip(&image.data[start + lo..hi + start]) {
+                        row.0[j] = u16::from(b);
+                    }
+                }
+            }
         }
     }
-    for i in scans.0..end {
-        let previous = sheet.previous[i];
-        let (lo, hi) = search_range(previous, window, along);
-        sheet.previous[i] = NO_PEAK;
-        if hi <= lo + 2 {
+}
+
+/// A block of scan lines: `rows[k].0[j]` is the pixel at position
+/// `r0 + k` along lane j's scan line, zero outside its window `wlo..whi`;
+/// with, from the passes over it, each lane's running maximum from either
+/// end and running sums (`scans`).
+struct Block<'a> {
+    rows: &'a [U16s],
+    scans: &'a [Scans],
+    r0: u16,
+    wlo: U16s,
+    whi: U16s,
+}
+
+/// One block row's running values, per lane: the maximum of the pixels
+/// up to it (`before`) and from it on (`after`), and Σv and Σv·k over the
+/// rows k up to it (block rows; wrapping, so a difference of two is exact
+/// whenever the sum it stands for fits in 32 bits).
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Scans {
+    before: U16s,
+    after: U16s,
+    sum: U32s,
+    moment: U32s,
+}
+
+impl Scans {
+    const ZERO: Self = Self {
+        before: U16s([0; LANES]),
+        after: U16s([0; LANES]),
+        sum: U32s([0; LANES]),
+        moment: U32s([0; LANES]),
+    };
+}
+
+impl Block<'_> {
+    /// The pixel at position `r` along lane `j` (inside the block).
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn at(&self, r: u16, j: usize) -> u16 {
+        self.rows[usize::from(r - self.r0)].0[j]
+    }
+
+    /// Σv and Σv·(r − a) over lane `j`'s pixels at positions a..=b (inside
+    /// the block, a ≤ b + 1): two differences of running sums, exact as
+    /// integers (Σv·(r − a) over at most 129 pixels of 16 bits with
+    /// r − a ≤ 128 fits in 32 bits).
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn sums(&self, j: usize, a: u16, b: u16) -> (u32, u32) {
+        let (a, b) = (usize::from(a - self.r0), usize::from(b + 1 - self.r0));
+        let upto = |k: usize| {
+            k.checked_sub(1).map_or((0, 0), |k| {
+                (self.scans[k].sum.0[j], self.scans[k].moment.0[j])
+            })
+        };
+        let ((s0a, s1a), (s0b, s1b)) = (upto(a), upto(b));
+        let sum = s0b.wrapping_sub(s0a);
+        let moment = s1b
+            .wrapping_sub(s1a)
+            .wrapping_sub((a as u32).wrapping_mul(sum));
+        (sum, moment)
+    }
+
+    /// The brightest of lane `j`'s pixels outside the positions rl..=rh.
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn max_outside(&self, j: usize, rl: u16, rh: u16) -> u16 {
+        let (rl, rh) = (usize::from(rl - self.r0), usize::from(rh - self.r0));
+        let before = rl.checked_sub(1).map_or(0, |k| self.scans[k].before.0[j]);
+        let after = self.scans.get(rh + 1).map_or(0, |s| s.after.0[j]);
+        before.max(after)
+    }
+}
+
+/// The running maxima and sums of a block's rows into `scans`, and each
+/// lane's brightest pixel and where it first is (block rows): two passes
+/// over the rows, forwards and backwards, each computing every lane at
+/// once (the lanes' conditions combined with `&` and `|`, not `&&` and
+/// `||`, as a branch per lane would keep a pass scalar).
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn scan_block(rows: &[U16s], scans: &mut [Scans]) -> ([u16; LANES], [u16; LANES]) {
+    let (mut vmax, mut imax) = ([0u16; LANES], [0u16; LANES]);
+    let (mut sum, mut moment) = (U32s([0; LANES]), U32s([0; LANES]));
+    let mut k = 0u16;
+    for (row, out) in rows.iter().zip(scans.iter_mut()) {
+        for j in 0..LANES {
+            let v = row.0[j];
+            imax[j] = if v > vmax[j] { k } else { imax[j] };
+            vmax[j] = vmax[j].max(v);
+            sum.0[j] = sum.0[j].wrapping_add(u32::from(v));
+            moment.0[j] = moment.0[j].wrapping_add(u32::from(v).wrapping_mul(u32::from(k)));
+        }
+        out.before = U16s(vmax);
+        out.sum = sum;
+        out.moment = moment;
+        k = k.wrapping_add(1);
+    }
+    let mut after = [0u16; LANES];
+    for (row, out) in rows.iter().zip(scans.iter_mut()).rev() {
+        for j in 0..LANES {
+            after[j] = after[j].max(row.0[j]);
+        }
+        out.after = U16s(after);
+    }
+    (vmax, imax)
+}
+
+/// The peaks of a block's lanes (the scan lines `first`…) appended to
+/// `peaks` in scan order, the lanes dropped counted in `counts`.
+///
+/// Per lane, as for one scan line alone: the brightest pixel (the first of
+/// equals) seeds the peak; the run above the threshold around it,
+/// rl..=rh, bounded by the window; the support lo..=hi, the run within
+/// ±`half_width_px` of the brightest; outside the run, a second candidate
+/// line and the background (the pixels more than 2 clear of the run).
+/// The block's rows are passed over three times, every lane at once (the
+/// running maxima and sums, then the run); each lane's maxima and sums
+/// over any stretch are then differences of running values, and the
+/// support's, the background's and the refinement's sums cost the same
+/// whatever their length. On integer pixels: the search, the run, the
+/// outside maximum and the sums of the centres of gravity are exact
+/// integer arithmetic; only each lane's centre, background and width are
+/// floating point.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn block_peaks(
+    rows: &[U16s],
+    scans: &mut [Scans],
+    (r0, wlo, whi): (u16, U16s, U16s),
+    kernel: &Kernel,
+    first: usize,
+    peaks: &mut Vec<Peak>,
+    counts: &mut PeakCounts,
+) {
+    let t = kernel.threshold.above;
+    let scans = &mut scans[..rows.len()];
+    let (vmax, imax) = scan_block(rows, scans);
+    if vmax.iter().all(|&v| v <= t) {
+        return;
+    }
+    // The run: one past the last pixel at or below the threshold before
+    // the brightest, one short of the first after it (pixels outside the
+    // window are zero, at or below any threshold). Block rows.
+    let (mut rl, mut rh) = ([0u16; LANES], [u16::MAX; LANES]);
+    let mut k = 0u16;
+    for row in rows {
+        for j in 0..LANES {
+            let low = row.0[j] <= t;
+            let before = if (k < imax[j]) & low {
+                k.wrapping_add(1)
+            } else {
+                0
+            };
+            let after = if (k > imax[j]) & low {
+                k.wrapping_sub(1)
+            } else {
+                u16::MAX
+            };
+            rl[j] = rl[j].max(before);
+            rh[j] = rh[j].min(after);
+        }
+        k = k.wrapping_add(1);
+    }
+    let block = Block {
+        rows,
+        scans,
+        r0,
+        wlo,
+        whi,
+    };
+    lane_peaks(
+        &block,
+        (&vmax, &imax, &rl, &rh),
+        kernel,
+        first,
+        peaks,
+        counts,
+    );
+}
+
+/// Each lane's peak from its brightest pixel and run (block rows), in
+/// phases over all lanes: the integer sums, the floating-point centre of
+/// gravity and three-point values, their logarithms, the widths and
+/// centres, the refinement. Each phase's lanes are independent, so that
+/// they overlap (or vectorise) instead of one lane's chain of divisions,
+/// logarithm, square root and conversions waiting on the last's.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn lane_peaks(
+    block: &Block<'_>,
+    (vmax, imax, rl, rh): (&[u16; LANES], &[u16; LANES], &[u16; LANES], &[u16; LANES]),
+    kernel: &Kernel,
+    first: usize,
+    peaks: &mut Vec<Peak>,
+    counts: &mut PeakCounts,
+) {
+    let (s, threshold) = (&kernel.settings, kernel.threshold);
+    let (r0, last) = (block.r0, block.rows.len() as u16 - 1);
+    let hw = s.half_width_px.min(u32::from(u16::MAX)) as u16;
+    // Integer sums: the lanes with a peak not ambiguous (`live`), their
+    // brightest pixel, support lo..=hi with Σv and Σv·(r − lo), and
+    // background sum and count. Positions along the scan line.
+    let mut live = [false; LANES];
+    let (mut top, mut lo, mut hi) = ([0u16; LANES], [0u16; LANES], [0u16; LANES]);
+    let (mut sv, mut svk, mut bg_sum, mut bg_n) =
+        ([0u32; LANES], [0u32; LANES], [0u32; LANES], [0u16; LANES]);
+    for j in 0..LANES {
+        if vmax[j] <= threshold.above {
             continue;
         }
-        if previous == NO_PEAK
-            && sheet.scan == Scan::Columns
-            && sheet.column_max[i] <= threshold.above
-        {
+        let (im, rl, rh) = (imax[j] + r0, rl[j] + r0, rh[j].min(last) + r0);
+        let second = (s.ambiguity_ratio as f32 * f32::from(vmax[j])).max(threshold.dn);
+        if f32::from(block.max_outside(j, rl, rh)) > second {
+            counts.ambiguous += 1;
             continue;
         }
-        sheet.line.clear();
-        image.window_into(sheet.scan, i, lo, hi, &mut sheet.line);
-        match find_peak(&sheet.line, settings, threshold, full) {
-            Ok(Some(mut peak)) => {
-                peak.scan = i as u32;
-                peak.centre_px += lo as f32;
-                // Centres are non-negative: floor by truncation.
-                sheet.previous[i] = peak.centre_px.max(0.0) as u32;
-                sheet.peaks.push(peak);
+        live[j] = true;
+        top[j] = im;
+        // The background: the window less rl − 2…rh + 2 (which overlaps
+        // it, as rl…rh is inside it).
+        let (w0, w1) = (block.wlo.0[j], block.whi.0[j] - 1);
+        let (n0, n1) = (rl.saturating_sub(2).max(w0), rh.saturating_add(2).min(w1));
+        bg_n[j] = (w1 + 1 - w0) - (n1 + 1 - n0);
+        bg_sum[j] = block.sums(j, w0, w1).0 - block.sums(j, n0, n1).0;
+        lo[j] = rl.max(im.saturating_sub(hw));
+        hi[j] = rh.min(im.saturating_add(hw));
+        (sv[j], svk[j]) = block.sums(j, lo[j], hi[j]);
+    }
+    // The background, the thresholded centre of gravity
+    // lo + Σ(v − t)·k / Σ(v − t) over the support's pixels k = 0…, and the
+    // three pixels about the brightest less the background, with the
+    // log-parabola's argument a·c/b² where all three are positive.
+    let tdn = threshold.dn;
+    let (mut background, mut cog) = ([0.0f32; LANES], [0.0f32; LANES]);
+    let (mut three, mut has_three) = ([(0.0f32, 0.0f32, 0.0f32); LANES], [false; LANES]);
+    let mut curvature_of = [1.0f32; LANES];
+    for j in 0..LANES {
+        if !live[j] {
+            continue;
+        }
+        let bg = if bg_n[j] > 0 {
+            bg_sum[j] as f32 / f32::from(bg_n[j])
+        } else {
+            0.0
+        };
+        background[j] = bg;
+        let count = f32::from(hi[j] + 1 - lo[j]);
+        let sk = (count - 1.0) * count / 2.0;
+        // (In f64: Σv·k of 16-bit pixels is exact there, and the
+        // differences with the threshold's share do not lose it.)
+        let t = f64::from(tdn);
+        cog[j] = (f64::from(lo[j])
+            + (f64::from(svk[j]) - t * f64::from(sk)) / (f64::from(sv[j]) - t * f64::from(count)))
+            as f32;
+        let im = top[j];
+        if im > block.wlo.0[j] && im + 1 < block.whi.0[j] {
+            let (a, b, c) = (
+                f32::from(block.at(im - 1, j)) - bg,
+                f32::from(vmax[j]) - bg,
+                f32::from(block.at(im + 1, j)) - bg,
+            );
+            three[j] = (a, b, c);
+            has_three[j] = true;
+            if a > 0.0 && b > 0.0 && c > 0.0 {
+                curvature_of[j] = a * c / (b * b);
             }
-            Ok(None) => {}
-            Err(Drop::TooWide) => counts.too_wide += 1,
-            Err(Drop::Ambiguous) => counts.ambiguous += 1,
+        }
+    }
+    // The log-parabola's curvature d2 = ln a − 2 ln b + ln c = ln(a·c/b²)
+    // gives σ = √(−1/d2); its vertex, 0.5·ln(a/c)/d2, only the Gaussian
+    // estimator needs.
+    let d2 = ln_lanes(&curvature_of);
+    let vertex_of = if s.estimator == Estimator::Gaussian {
+        let mut ratio = [1.0f32; LANES];
+        for j in 0..LANES {
+            let (a, _, c) = three[j];
+            if curvature_of[j] != 1.0 {
+                ratio[j] = a / c;
+            }
+        }
+        ln_lanes(&ratio)
+    } else {
+        [0.0; LANES]
+    };
+    // Widths, the too-wide lines, the centres; the refinement's windows.
+    let mut found: [Option<Peak>; LANES] = [None; LANES];
+    let mut windows = [None::<RefineWindow>; LANES];
+    for j in 0..LANES {
+        if !live[j] {
+            continue;
+        }
+        let bg = background[j];
+        let gaussian = curvature_of[j] != 1.0 && d2[j] < 0.0;
+        let width = if gaussian {
+            (-1.0 / d2[j]).sqrt()
+        } else {
+            // No three-point fit: the support's second moment.
+            let (mut m2, mut wt) = (0.0f32, 0.0f32);
+            for r in lo[j]..=hi[j] {
+                let weight = f32::from(block.at(r, j)) - bg;
+                m2 += weight * (f32::from(r) - cog[j]).powi(2);
+                wt += weight;
+            }
+            (m2 / wt.max(f32::MIN_POSITIVE)).sqrt()
+        };
+        let vmax_dn = f32::from(vmax[j]);
+        let saturated = vmax_dn >= kernel.full;
+        if !saturated && width > s.max_width_px as f32 {
+            counts.too_wide += 1;
+            continue;
+        }
+        let imax_px = f32::from(top[j]);
+        let centre = if saturated {
+            // A flat top keeps the centre of gravity, whatever the
+            // estimator.
+            cog[j]
+        } else {
+            match s.estimator {
+                Estimator::Refined => {
+                    // ±2.5σ in whole half pixels: a window spanning a whole
+                    // number of pixels keeps its ends' weights
+                    // complementary, and the centroid unbiased (a
+                    // fractional span is biased by up to 0.01 px with the
+                    // phase). Rounded by truncation (the width is
+                    // non-negative).
+                    let half = ((5.0 * width + 0.5) as u32) as f32 / 2.0;
+                    let half = half.max(3.0).min(f32::from(hw));
+                    windows[j] = RefineWindow::new(cog[j], half, block.wlo.0[j], block.whi.0[j]);
+                    cog[j]
+                }
+                Estimator::Cog => cog[j],
+                Estimator::Argmax => imax_px,
+                Estimator::Gaussian if gaussian => imax_px + 0.5 * vertex_of[j] / d2[j],
+                Estimator::Gaussian => cog[j],
+                Estimator::Parabola => {
+                    let (a, b, c) = three[j];
+                    let d2 = a - 2.0 * b + c;
+                    if has_three[j] && d2 < 0.0 {
+                        imax_px + 0.5 * (a - c) / d2
+                    } else {
+                        cog[j]
+                    }
+                }
+            }
+        };
+        found[j] = Some(Peak {
+            scan: (first + j) as u32,
+            centre_px: centre,
+            intensity_dn: vmax_dn,
+            width_px: width,
+            saturated,
+        });
+    }
+    for j in 0..LANES {
+        if let (Some(w), Some(peak)) = (windows[j], found[j].as_mut()) {
+            peak.centre_px = w.centre(block, j, background[j], peak.centre_px);
+        }
+    }
+    peaks.extend(found.into_iter().flatten());
+}
+
+/// The natural logarithm of each lane's positive, normal `x`, to about
+/// 1e-7 (its exponent and a series in s = (m − 1)/(m + 1) for the mantissa
+/// m in [√½, √2)); arithmetic only, so that the lanes vectorise where a
+/// library call per lane would not.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn ln_lanes(x: &[f32; LANES]) -> [f32; LANES] {
+    let mut out = [0.0f32; LANES];
+    for j in 0..LANES {
+        let bits = x[j].to_bits();
+        let mantissa = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+        let big = mantissa > std::f32::consts::SQRT_2;
+        let m = if big { mantissa * 0.5 } else { mantissa };
+        let e = ((bits >> 23) & 0xff) as i32 - 127 + i32::from(big);
+        let s = (m - 1.0) / (m + 1.0);
+        let s2 = s * s;
+        let series = 1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 / 9.0)));
+        out[j] = e as f32 * std::f32::consts::LN_2 + 2.0 * s * series;
+    }
+    out
+}
+
+/// The refinement's window `c ± half` about the thresholded centre `c`:
+/// the pixels wholly inside, `first..=last`, and the two reaching in from
+/// either side by `wl` and `wr` (pixel k covers k − ½…k + ½ and weighs by
+/// its overlap with the window).
+#[derive(Debug, Clone, Copy)]
+struct RefineWindow {
+    first: u16,
+    last: u16,
+    wl: f32,
+    wr: f32,
+}
+
+impl RefineWindow {
+    /// `None` (the centre stays `c`) when the window reaches past the
+    /// search window `wlo..whi`.
+    #[inline(always)]
+    fn new(c: f32, half: f32, wlo: u16, whi: u16) -> Option<Self> {
+        let (a, b) = (c - half, c + half);
+        if a < f32::from(wlo) + 0.5 || b + 1.5 > f32::from(whi) {
+            return None;
+        }
+        // ceil(a + ½) and floor(b − ½), of positive values, by truncation
+        // (in i32: cheap conversions both ways).
+        let t = a + 0.5;
+        let floor = t as i32;
+        let first = floor + i32::from((floor as f32) < t);
+        let last = (b - 0.5) as i32;
+        (last >= first).then(|| Self {
+            first: first as u16,
+            last: last as u16,
+            wl: (first as f32 - 0.5) - a,
+            wr: b - (last as f32 + 0.5),
+        })
+    }
+
+    /// The centroid of lane `j`'s pixels less `background` over the
+    /// window, from Σv and Σv·(r − first) over its inside; `c` if it holds
+    /// no signal. For a profile symmetric about its centre the window's
+    /// centroid is that centre whatever the sampling phase, which a
+    /// support cut at the threshold is not.
+    #[inline(always)]
+    fn centre(self, block: &Block<'_>, j: usize, background: f32, c: f32) -> f32 {
+        let (sv, svj) = block.sums(j, self.first, self.last);
+        let n = f32::from(self.last + 1 - self.first);
+        let el = self.wl * (f32::from(block.at(self.first - 1, j)) - background);
+        let er = self.wr * (f32::from(block.at(self.last + 1, j)) - background);
+        let sw = sv as f32 - background * n + el + er;
+        // Moments about `first`: the left end pixel is at −1, the right at n.
+        let swj = svj as f32 - background * n * (n - 1.0) / 2.0 - el + er * n;
+        if sw > 0.0 {
+            f32::from(self.first) + swj / sw
+        } else {
+            c
         }
     }
 }
@@ -508,193 +1029,6 @@ impl Threshold {
             above: dn.floor().clamp(0.0, f64::from(u16::MAX)) as u16,
         }
     }
-}
-
-/// The peak of one scan line's window `p` (centre relative to `p[0]`).
-///
-/// On integer pixels: the search, the run, the outside pass and the sums
-/// of the centre of gravity are integer arithmetic (short dependency
-/// chains, vectorised reductions); only the centre, the background and
-/// the width are floating point.
-fn find_peak(
-    p: &[u16],
-    s: &ExtractSettings,
-    threshold: Threshold,
-    full: f32,
-) -> Result<Option<Peak>, Drop> {
-    // The brightest pixel (the first of equals): the maximum in one
-    // vectorised pass, then where it first is.
-    let vmax = p.iter().fold(0u16, |m, &v| m.max(v));
-    let above = |v: u16| v > threshold.above;
-    if !above(vmax) {
-        return Ok(None);
-    }
-    let imax = p.iter().position(|&v| v == vmax).unwrap_or(0);
-    // The whole run above the threshold, and the support inside it.
-    let (mut rl, mut rh) = (imax, imax);
-    while rl > 0 && above(p[rl - 1]) {
-        rl -= 1;
-    }
-    while rh + 1 < p.len() && above(p[rh + 1]) {
-        rh += 1;
-    }
-    let hw = s.half_width_px as usize;
-    let (lo, hi) = (rl.max(imax.saturating_sub(hw)), rh.min(imax + hw));
-    let vmax_dn = f32::from(vmax);
-    let second = (s.ambiguity_ratio as f32 * vmax_dn).max(threshold.dn);
-    // One pass over the window outside the run: a second candidate line
-    // (ambiguous), and the background (the pixels more than 2 clear of the
-    // run).
-    let (left, right) = (&p[..rl], &p[rh + 1..]);
-    // A window is at most a frame's width or height (≤ 1024, checked by
-    // the config) of 16-bit values: the sums fit in u32 and cannot wrap
-    // (wrapping adds keep the loops free of the release profile's
-    // overflow branches).
-    let side = |q: &[u16]| {
-        q.iter().fold((0u16, 0u32), |(m, sum), &v| {
-            (m.max(v), sum.wrapping_add(u32::from(v)))
-        })
-    };
-    let ((bl, sl), (br, sr)) = (side(left), side(right));
-    if f32::from(bl.max(br)) > second {
-        return Err(Drop::Ambiguous);
-    }
-    let near_left = &left[left.len().saturating_sub(2)..];
-    let near_right = &right[..right.len().min(2)];
-    let near: u32 = near_left
-        .iter()
-        .chain(near_right)
-        .map(|&v| u32::from(v))
-        .sum();
-    let n = left.len() + right.len() - near_left.len() - near_right.len();
-    let background = if n > 0 {
-        (sl + sr - near) as f32 / n as f32
-    } else {
-        0.0
-    };
-    let saturated = vmax_dn >= full;
-    // Thresholded centre of gravity, lo + Σ(v − t)·k / Σ(v − t) over the
-    // support's pixels k = 0…, from the exact integer sums Σv and Σv·k
-    // (k ≤ 2·half_width_px ≤ 128: Σv·k < 2³² of 16-bit values).
-    let (mut sv, mut svk) = (0u32, 0u32);
-    for (k, &v) in p[lo..=hi].iter().enumerate() {
-        sv = sv.wrapping_add(u32::from(v));
-        svk = svk.wrapping_add(u32::from(v).wrapping_mul(k as u32));
-    }
-    let count = (hi + 1 - lo) as f64;
-    let sk = (count - 1.0) * count / 2.0;
-    let t = f64::from(threshold.dn);
-    let cog = (lo as f64 + (f64::from(svk) - t * sk) / (f64::from(sv) - t * count)) as f32;
-    let three = (imax > 0 && imax + 1 < p.len()).then(|| {
-        (
-            f32::from(p[imax - 1]) - background,
-            vmax_dn - background,
-            f32::from(p[imax + 1]) - background,
-        )
-    });
-    // The log-parabola through the three: its curvature
-    // d2 = ln a − 2 ln b + ln c = ln(a·c/b²) gives σ = √(−1/d2) (one
-    // logarithm); its vertex, 0.5·ln(a/c)/d2, only the Gaussian estimator
-    // needs.
-    let curvature = three.and_then(|(a, b, c)| {
-        (a > 0.0 && b > 0.0 && c > 0.0).then(|| {
-            let d2 = (a * c / (b * b)).ln();
-            (d2 < 0.0).then_some((d2, a, c))
-        })?
-    });
-    let gaussian = curvature.map(|(d2, a, c)| ((a, c, d2), (-1.0 / d2).sqrt()));
-    let width = gaussian.map_or_else(
-        || {
-            let (mut m2, mut wt) = (0.0f32, 0.0f32);
-            for (j, &v) in p.iter().enumerate().take(hi + 1).skip(lo) {
-                let weight = f32::from(v) - background;
-                m2 += weight * (j as f32 - cog).powi(2);
-                wt += weight;
-            }
-            (m2 / wt.max(f32::MIN_POSITIVE)).sqrt()
-        },
-        |(_, sigma)| sigma,
-    );
-    if !saturated && width > s.max_width_px as f32 {
-        return Err(Drop::TooWide);
-    }
-    let centre = if saturated {
-        cog
-    } else {
-        match s.estimator {
-            Estimator::Refined => {
-                // ±2.5σ in whole half pixels: a window spanning a whole
-                // number of pixels keeps its ends' weights complementary,
-                // and the centroid unbiased (a fractional span is biased by
-                // up to 0.01 px with the phase). Rounded by truncation (the
-                // width is non-negative).
-                let half = ((5.0 * width + 0.5) as u32) as f32 / 2.0;
-                refine(p, background, cog, half.max(3.0).min(hw as f32))
-            }
-            Estimator::Cog => cog,
-            Estimator::Argmax => imax as f32,
-            Estimator::Gaussian => {
-                gaussian.map_or(cog, |((a, c, d2), _)| imax as f32 + 0.5 * (a / c).ln() / d2)
-            }
-            Estimator::Parabola => three
-                .and_then(|(a, b, c)| {
-                    let d2 = a - 2.0 * b + c;
-                    (d2 < 0.0).then(|| imax as f32 + 0.5 * (a - c) / d2)
-                })
-                .unwrap_or(cog),
-        }
-    };
-    Ok(Some(Peak {
-        scan: 0,
-        centre_px: centre,
-        intensity_dn: vmax_dn,
-        width_px: width,
-        saturated,
-    }))
-}
-
-/// The centroid of `p` less `background` over the window `c ± half`
-/// (pixel k covers k − ½…k + ½ and weighs by its overlap with the window),
-/// recentred on the result and taken again; `c` if a window holds no
-/// signal. For a profile symmetric about its centre the window's centroid
-/// is that centre whatever the sampling phase, which a support cut at the
-/// threshold is not.
-fn refine(p: &[u16], background: f32, c: f32, half: f32) -> f32 {
-    let (a, b) = (c - half, c + half);
-    // A window past the scan line's ends keeps the estimate it has.
-    if a < 0.5 || b + 1.5 > p.len() as f32 {
-        return c;
-    }
-    // The pixels wholly inside, first..=last, and the two reaching in from
-    // either side by `wl` and `wr`: ceil(a + ½) and floor(b − ½), of
-    // positive values, by truncation (in i32: cheap conversions both ways).
-    let t = a + 0.5;
-    let floor = t as i32;
-    let first = floor + i32::from((floor as f32) < t);
-    let last = (b - 0.5) as i32;
-    if last < first {
-        return c;
-    }
-    let wl = (first as f32 - 0.5) - a;
-    let wr = b - (last as f32 + 0.5);
-    let (first, last) = (first as usize, last as usize);
-    let inside = &p[first - 1..=last + 1];
-    // Σv and Σv·j over the inside, j = k − first: exact integers (at most
-    // 2·half_width_px + 1 pixels of 16 bits).
-    let (mut sv, mut svj) = (0u32, 0u32);
-    let mut j = 0u32;
-    for &v in &inside[1..inside.len() - 1] {
-        sv = sv.wrapping_add(u32::from(v));
-        svj = svj.wrapping_add(u32::from(v).wrapping_mul(j));
-        j += 1;
-    }
-    let n = j as f32;
-    let el = wl * (f32::from(inside[0]) - background);
-    let er = wr * (f32::from(inside[inside.len() - 1]) - background);
-    let sw = sv as f32 - background * n + el + er;
-    // Moments about `first`: the left end pixel is at −1, the right at n.
-    let swj = svj as f32 - background * n * (n - 1.0) / 2.0 - el + er * n;
-    if sw > 0.0 { first as f32 + swj / sw } else { c }
 }
 
 /// A straight fit `centre = a + b · scan` of a sheet's peaks, trimmed once
@@ -755,6 +1089,13 @@ fn mask_crossings(sheets: &mut [SheetState], mask_px: f64, counts: &mut PeakCoun
 mod tests {
     use super::*;
 
+    /// Why one scan line has no peak.
+    #[derive(Debug)]
+    enum Drop {
+        TooWide,
+        Ambiguous,
+    }
+
     /// A sampled Gaussian of peak `amp` at `c`, σ, over `bg`, rounded to
     /// counts.
     fn profile(len: usize, c: f32, sigma: f32, amp: f32, bg: f32) -> Vec<u16> {
@@ -790,8 +1131,62 @@ mod tests {
             .collect()
     }
 
+    /// The peak of the scan line `p` searched whole, as the extractor
+    /// finds it: `p` as a one-pixel-wide column (16-bit pixels when `full`
+    /// is above 255), and as a one-pixel-high row, on the vector code and
+    /// on the baseline code; all four agree bit for bit.
     fn peak_of(p: &[u16], s: &ExtractSettings, full: f32) -> Result<Option<Peak>, Drop> {
-        find_peak(p, s, Threshold::new(s.threshold_dn), full)
+        let wide = full > 255.0;
+        let data: Vec<u8> = if wide {
+            p.iter().flat_map(|v| v.to_le_bytes()).collect()
+        } else {
+            p.iter().map(|&v| u8::try_from(v).unwrap()).collect()
+        };
+        let bytes = if wide { 2 } else { 1 };
+        let column = Image::new(&data, 1, p.len(), bytes, wide).unwrap();
+        let row = Image::new(&data, p.len(), 1, bytes * p.len(), wide).unwrap();
+        let mut results = vec![];
+        for (image, scan, region) in [
+            (
+                column,
+                Scan::Columns,
+                Region {
+                    x0: 0,
+                    x1: 1,
+                    y0: 0,
+                    y1: p.len(),
+                },
+            ),
+            (
+                row,
+                Scan::Rows,
+                Region {
+                    x0: 0,
+                    x1: p.len(),
+                    y0: 0,
+                    y1: 1,
+                },
+            ),
+        ] {
+            for baseline in [false, true] {
+                let mut extractor = Extractor::new(*s, &[scan], full);
+                if baseline {
+                    extractor = extractor.on_baseline_code();
+                }
+                let counts = extractor.extract(&image, region);
+                let peak = extractor.peaks(0).first().map(|p| Peak { scan: 0, ..*p });
+                results.push((counts, peak));
+            }
+        }
+        assert!(results.iter().all(|r| *r == results[0]), "{results:?}");
+        let (counts, peak) = results[0];
+        if counts.ambiguous > 0 {
+            Err(Drop::Ambiguous)
+        } else if counts.too_wide > 0 {
+            Err(Drop::TooWide)
+        } else {
+            Ok(peak)
+        }
     }
 
     #[test]
