@@ -282,14 +282,6 @@ impl Extractor {
     pub fn extract(&mut self, image: &Image<'_>, region: Region) -> PeakCounts {
         let mut counts = PeakCounts::default();
         let (settings, full) = (self.settings, self.full_scale);
-        // The frame is new to this core's caches: its windows' cache lines
-        // are requested first, all at once, so that their misses overlap
-        // instead of stalling the extraction one scan line at a time.
-        let mut touched = 0u8;
-        for sheet in &self.sheets {
-            touched ^= touch_windows(sheet, image, region, &settings);
-        }
-        std::hint::black_box(touched);
         let kernel = Kernel {
             settings,
             threshold: Threshold::new(settings.threshold_dn),
@@ -297,6 +289,18 @@ impl Extractor {
         };
         match self.code {
             Code::Baseline => {
+                // The frame is new to this core's caches: its windows'
+                // cache lines are requested first, all at once (loads
+                // that nothing waits on), so that their misses overlap
+                // instead of stalling the extraction one scan line at a
+                // time.
+                let mut touched = 0u8;
+                for sheet in &self.sheets {
+                    window_lines(sheet, image, region, &settings, |at| {
+                        touched ^= image.data[at];
+                    });
+                }
+                std::hint::black_box(touched);
                 for sheet in &mut self.sheets {
                     extract_sheet(sheet, image, region, &kernel, &mut counts);
                 }
@@ -347,48 +351,59 @@ const fn ranges(scan: Scan, region: Region) -> ((usize, usize), (usize, usize)) 
     }
 }
 
-/// Reads one byte of each cache line the sheet's tracking windows cover
-/// (of every 8th column for a sheet scanned by columns: a line holds 64),
-/// and returns their XOR. The loads do not depend on each other.
-fn touch_windows(
+/// Calls `each` with the offset in the frame of a byte of each cache line
+/// the sheet's tracking windows cover: of each row's window (a sheet
+/// scanned by rows), or, scanned by columns, of the first and last columns
+/// of each 64 bytes' worth over the rows their windows span.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn window_lines(
     sheet: &SheetState,
     image: &Image<'_>,
     region: Region,
     settings: &ExtractSettings,
-) -> u8 {
+    mut each: impl FnMut(usize),
+) {
     let (scans, along) = ranges(sheet.scan, region);
     let window = settings.window_px as usize;
     let bytes = if image.wide { 2 } else { 1 };
-    let mut x = 0u8;
-    for i in scans.0..scans.1.min(MAX_POINTS) {
-        let previous = sheet.previous[i];
-        if previous == NO_PEAK {
-            continue;
-        }
-        let (lo, hi) = search_range(previous, window, along);
-        if hi <= lo {
-            continue;
-        }
-        match sheet.scan {
-            Scan::Rows => {
+    let end = scans.1.min(MAX_POINTS);
+    match sheet.scan {
+        Scan::Rows => {
+            for i in scans.0..end {
+                let previous = sheet.previous[i];
+                let (lo, hi) = search_range(previous, window, along);
+                if previous == NO_PEAK || hi <= lo {
+                    continue;
+                }
                 let row = i * image.stride;
                 let (first, last) = (row + bytes * lo, row + bytes * hi - 1);
-                let mut at = first;
-                while at < last {
-                    x ^= image.data[at];
-                    at += 64;
+                for at in (first..last).step_by(64) {
+                    each(at);
                 }
-                x ^= image.data[last];
+                each(last);
             }
-            Scan::Columns if i % 8 == 0 => {
+        }
+        Scan::Columns => {
+            let group = 64 / bytes;
+            let mut c0 = scans.0;
+            while c0 < end {
+                let c1 = (c0 + group).min(end);
+                let (mut lo, mut hi) = (usize::MAX, 0);
+                for &previous in &sheet.previous[c0..c1] {
+                    if previous != NO_PEAK {
+                        let (l, h) = search_range(previous, window, along);
+                        (lo, hi) = (lo.min(l), hi.max(h));
+                    }
+                }
                 for r in lo..hi {
-                    x ^= image.data[r * image.stride + bytes * i];
+                    each(r * image.stride + bytes * c0);
+                    each(r * image.stride + bytes * (c1 - 1));
                 }
+                c0 = c1;
             }
-            Scan::Columns => {}
         }
     }
-    x
 }
 
 /// Scan lines extracted side by side: a block of this many adjacent scan
@@ -448,6 +463,14 @@ fn extract_sheets_avx2(
     kernel: &Kernel,
     counts: &mut PeakCounts,
 ) {
+    use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+    // The windows' cache lines prefetched first (as the baseline code
+    // touches them, but without holding the pipeline on their misses).
+    for sheet in sheets.iter() {
+        window_lines(sheet, image, region, &kernel.settings, |at| {
+            _mm_prefetch::<_MM_HINT_T0>(image.data[at..].as_ptr().cast());
+        });
+    }
     for sheet in sheets {
         extract_sheet(sheet, image, region, kernel, counts);
     }
@@ -802,137 +825,199 @@ fn lane_peaks(
         hi[j] = rh.min(im.saturating_add(hw));
         (sv[j], svk[j]) = block.sums(j, lo[j], hi[j]);
     }
-    // The background, the thresholded centre of gravity
-    // lo + Σ(v − t)·k / Σ(v − t) over the support's pixels k = 0…, and the
-    // three pixels about the brightest less the background, with the
-    // log-parabola's argument a·c/b² where all three are positive.
-    let tdn = threshold.dn;
+    // From here on, every phase is one pass over all the lanes without a
+    // branch per lane (the lanes that are not live compute values that
+    // are never used; their positions are clamped into the block).
+    let t = f64::from(threshold.dn);
+    // The background, and the thresholded centre of gravity
+    // lo + Σ(v − t)·k / Σ(v − t) over the support's pixels k = 0… (in
+    // f64: Σv·k of 16-bit pixels is exact there, and the differences with
+    // the threshold's share do not lose it).
     let (mut background, mut cog) = ([0.0f32; LANES], [0.0f32; LANES]);
-    let (mut three, mut has_three) = ([(0.0f32, 0.0f32, 0.0f32); LANES], [false; LANES]);
-    let mut curvature_of = [1.0f32; LANES];
     for j in 0..LANES {
-        if !live[j] {
-            continue;
-        }
-        let bg = if bg_n[j] > 0 {
-            bg_sum[j] as f32 / f32::from(bg_n[j])
-        } else {
-            0.0
-        };
-        background[j] = bg;
-        let count = f32::from(hi[j] + 1 - lo[j]);
+        let n = bg_n[j];
+        let bg = bg_sum[j] as f32 / f32::from(n.max(1));
+        background[j] = if n > 0 { bg } else { 0.0 };
+        let count = f64::from(hi[j].wrapping_sub(lo[j]).wrapping_add(1));
         let sk = (count - 1.0) * count / 2.0;
-        // (In f64: Σv·k of 16-bit pixels is exact there, and the
-        // differences with the threshold's share do not lose it.)
-        let t = f64::from(tdn);
-        cog[j] = (f64::from(lo[j])
-            + (f64::from(svk[j]) - t * f64::from(sk)) / (f64::from(sv[j]) - t * f64::from(count)))
-            as f32;
+        let ratio = (f64::from(svk[j]) - t * sk) / (f64::from(sv[j]) - t * count);
+        cog[j] = (f64::from(lo[j]) + ratio) as f32;
+    }
+    // The three pixels about the brightest less the background (where the
+    // brightest is inside the window), and the log-parabola's argument
+    // a·c/b² where all three are positive (1 elsewhere: ln 1 = 0).
+    let top_row = r0 + last;
+    let (mut three, mut has_three) = ([(0.0f32, 0.0f32, 0.0f32); LANES], [false; LANES]);
+    let (mut fits, mut curvature_of) = ([false; LANES], [1.0f32; LANES]);
+    for j in 0..LANES {
         let im = top[j];
-        if im > block.wlo.0[j] && im + 1 < block.whi.0[j] {
-            let (a, b, c) = (
-                f32::from(block.at(im - 1, j)) - bg,
-                f32::from(vmax[j]) - bg,
-                f32::from(block.at(im + 1, j)) - bg,
-            );
-            three[j] = (a, b, c);
-            has_three[j] = true;
-            if a > 0.0 && b > 0.0 && c > 0.0 {
-                curvature_of[j] = a * c / (b * b);
-            }
-        }
+        let below = block.at(im.saturating_sub(1).clamp(r0, top_row), j);
+        let above = block.at(im.saturating_add(1).clamp(r0, top_row), j);
+        let bg = background[j];
+        let (a, b, c) = (
+            f32::from(below) - bg,
+            f32::from(vmax[j]) - bg,
+            f32::from(above) - bg,
+        );
+        let inside = live[j] & (im > block.wlo.0[j]) & (im.saturating_add(1) < block.whi.0[j]);
+        let positive = inside & (a > 0.0) & (b > 0.0) & (c > 0.0);
+        three[j] = (a, b, c);
+        has_three[j] = inside;
+        fits[j] = positive;
+        curvature_of[j] = if positive { a * c / (b * b) } else { 1.0 };
     }
     // The log-parabola's curvature d2 = ln a − 2 ln b + ln c = ln(a·c/b²)
-    // gives σ = √(−1/d2); its vertex, 0.5·ln(a/c)/d2, only the Gaussian
-    // estimator needs.
+    // gives σ = √(−1/d2).
     let d2 = ln_lanes(&curvature_of);
-    let vertex_of = if s.estimator == Estimator::Gaussian {
-        let mut ratio = [1.0f32; LANES];
-        for j in 0..LANES {
-            let (a, _, c) = three[j];
-            if curvature_of[j] != 1.0 {
-                ratio[j] = a / c;
-            }
-        }
-        ln_lanes(&ratio)
-    } else {
-        [0.0; LANES]
-    };
-    // Widths, the too-wide lines, the centres; the refinement's windows.
-    let mut found: [Option<Peak>; LANES] = [None; LANES];
-    let mut windows = [None::<RefineWindow>; LANES];
+    let mut gaussian = [false; LANES];
+    let mut width = [0.0f32; LANES];
     for j in 0..LANES {
-        if !live[j] {
-            continue;
-        }
-        let bg = background[j];
-        let gaussian = curvature_of[j] != 1.0 && d2[j] < 0.0;
-        let width = if gaussian {
-            (-1.0 / d2[j]).sqrt()
-        } else {
+        gaussian[j] = fits[j] & (d2[j] < 0.0);
+        let q = if gaussian[j] { -1.0 / d2[j] } else { 0.0 };
+        width[j] = q.sqrt();
+    }
+    for j in 0..LANES {
+        if live[j] && !gaussian[j] {
             // No three-point fit: the support's second moment.
             let (mut m2, mut wt) = (0.0f32, 0.0f32);
             for r in lo[j]..=hi[j] {
-                let weight = f32::from(block.at(r, j)) - bg;
+                let weight = f32::from(block.at(r, j)) - background[j];
                 m2 += weight * (f32::from(r) - cog[j]).powi(2);
                 wt += weight;
             }
-            (m2 / wt.max(f32::MIN_POSITIVE)).sqrt()
-        };
-        let vmax_dn = f32::from(vmax[j]);
-        let saturated = vmax_dn >= kernel.full;
-        if !saturated && width > s.max_width_px as f32 {
-            counts.too_wide += 1;
-            continue;
+            width[j] = (m2 / wt.max(f32::MIN_POSITIVE)).sqrt();
         }
-        let imax_px = f32::from(top[j]);
-        let centre = if saturated {
-            // A flat top keeps the centre of gravity, whatever the
-            // estimator.
-            cog[j]
-        } else {
-            match s.estimator {
-                Estimator::Refined => {
-                    // ±2.5σ in whole half pixels: a window spanning a whole
-                    // number of pixels keeps its ends' weights
-                    // complementary, and the centroid unbiased (a
-                    // fractional span is biased by up to 0.01 px with the
-                    // phase). Rounded by truncation (the width is
-                    // non-negative).
-                    let half = ((5.0 * width + 0.5) as u32) as f32 / 2.0;
-                    let half = half.max(3.0).min(f32::from(hw));
-                    windows[j] = RefineWindow::new(cog[j], half, block.wlo.0[j], block.whi.0[j]);
-                    cog[j]
-                }
-                Estimator::Cog => cog[j],
-                Estimator::Argmax => imax_px,
-                Estimator::Gaussian if gaussian => imax_px + 0.5 * vertex_of[j] / d2[j],
-                Estimator::Gaussian => cog[j],
-                Estimator::Parabola => {
-                    let (a, b, c) = three[j];
-                    let d2 = a - 2.0 * b + c;
-                    if has_three[j] && d2 < 0.0 {
-                        imax_px + 0.5 * (a - c) / d2
-                    } else {
-                        cog[j]
-                    }
-                }
+    }
+    // The lines too wide (a saturated peak, its top flat, skips the
+    // check) and the centres.
+    let (mut saturated, mut kept) = ([false; LANES], [false; LANES]);
+    let max_width = s.max_width_px as f32;
+    for j in 0..LANES {
+        saturated[j] = f32::from(vmax[j]) >= kernel.full;
+        let wide = !saturated[j] & (width[j] > max_width);
+        counts.too_wide += u32::from(live[j] & wide);
+        kept[j] = live[j] & !wide;
+    }
+    let mut centre = cog;
+    match s.estimator {
+        Estimator::Refined => refine_lanes(block, &cog, &width, &background, hw, &mut centre),
+        Estimator::Cog => {}
+        Estimator::Argmax => {
+            for j in 0..LANES {
+                centre[j] = f32::from(top[j]);
             }
-        };
-        found[j] = Some(Peak {
-            scan: (first + j) as u32,
-            centre_px: centre,
-            intensity_dn: vmax_dn,
-            width_px: width,
-            saturated,
-        });
+        }
+        Estimator::Gaussian => {
+            // The vertex: 0.5·ln(a/c)/d2.
+            let mut ratio = [1.0f32; LANES];
+            for j in 0..LANES {
+                let (a, _, c) = three[j];
+                ratio[j] = if gaussian[j] { a / c } else { 1.0 };
+            }
+            let ln_ratio = ln_lanes(&ratio);
+            for j in 0..LANES {
+                let vertex = f32::from(top[j]) + 0.5 * ln_ratio[j] / d2[j];
+                centre[j] = if gaussian[j] { vertex } else { cog[j] };
+            }
+        }
+        Estimator::Parabola => {
+            for j in 0..LANES {
+                let (a, b, c) = three[j];
+                let d2 = a - 2.0 * b + c;
+                let vertex = f32::from(top[j]) + 0.5 * (a - c) / d2;
+                centre[j] = if has_three[j] & (d2 < 0.0) {
+                    vertex
+                } else {
+                    cog[j]
+                };
+            }
+        }
     }
     for j in 0..LANES {
-        if let (Some(w), Some(peak)) = (windows[j], found[j].as_mut()) {
-            peak.centre_px = w.centre(block, j, background[j], peak.centre_px);
+        if kept[j] {
+            peaks.push(Peak {
+                scan: (first + j) as u32,
+                // A flat top keeps the centre of gravity, whatever the
+                // estimator.
+                centre_px: if saturated[j] { cog[j] } else { centre[j] },
+                intensity_dn: f32::from(vmax[j]),
+                width_px: width[j],
+                saturated: saturated[j],
+            });
         }
     }
-    peaks.extend(found.into_iter().flatten());
+}
+
+/// The refined centres: each lane's centroid of its pixels less the
+/// background over the window c ± half about its thresholded centre c,
+/// half = 2.5σ in whole half pixels (at least 3, at most
+/// `half_width_px`), into `centre` (left at c where the window reaches
+/// past the search window or holds no signal).
+///
+/// Pixel k covers k − ½…k + ½ and weighs by its overlap with the window:
+/// the pixels wholly inside, first..=last, weigh 1, the two reaching in
+/// from either side `wl` and `wr`. A window spanning a whole number of
+/// pixels keeps its ends' weights complementary, and the centroid
+/// unbiased (a fractional span is biased by up to 0.01 px with the
+/// phase); for a profile symmetric about its centre the window's centroid
+/// is that centre whatever the sampling phase, which a support cut at the
+/// threshold is not.
+#[allow(clippy::inline_always)]
+#[inline(always)]
+fn refine_lanes(
+    block: &Block<'_>,
+    cog: &[f32; LANES],
+    width: &[f32; LANES],
+    background: &[f32; LANES],
+    hw: u16,
+    centre: &mut [f32; LANES],
+) {
+    let (r0, top_row) = (block.r0, block.r0 + block.rows.len() as u16 - 1);
+    let (mut first, mut last) = ([0u16; LANES], [0u16; LANES]);
+    let (mut wl, mut wr, mut valid) = ([0.0f32; LANES], [0.0f32; LANES], [false; LANES]);
+    for j in 0..LANES {
+        // Rounded by truncation (the width is non-negative).
+        let half = ((5.0 * width[j] + 0.5) as u32) as f32 / 2.0;
+        let half = half.max(3.0).min(f32::from(hw));
+        let (a, b) = (cog[j] - half, cog[j] + half);
+        // ceil(a + ½) and floor(b − ½) by truncation (in i32: cheap
+        // conversions both ways; inside the search window they are
+        // positive).
+        let t = a + 0.5;
+        let floor = t as i32;
+        let f = floor + i32::from((floor as f32) < t);
+        let l = (b - 0.5) as i32;
+        let inside =
+            (a >= f32::from(block.wlo.0[j]) + 0.5) & (b + 1.5 <= f32::from(block.whi.0[j]));
+        valid[j] = inside & (l >= f);
+        // Clamped into the block (the lanes not valid keep their centre).
+        first[j] = f.clamp(i32::from(r0) + 1, i32::from(top_row) - 1) as u16;
+        last[j] = l.clamp(i32::from(first[j]) - 1, i32::from(top_row) - 1) as u16;
+        wl[j] = (f as f32 - 0.5) - a;
+        wr[j] = b - (l as f32 + 0.5);
+    }
+    let (mut sv, mut svj) = ([0u32; LANES], [0u32; LANES]);
+    let (mut left, mut right) = ([0.0f32; LANES], [0.0f32; LANES]);
+    for j in 0..LANES {
+        (sv[j], svj[j]) = block.sums(j, first[j], last[j]);
+        left[j] = f32::from(block.at(first[j] - 1, j));
+        right[j] = f32::from(block.at(last[j] + 1, j));
+    }
+    for j in 0..LANES {
+        let bg = background[j];
+        let n = f32::from(last[j].wrapping_add(1).wrapping_sub(first[j]));
+        let el = wl[j] * (left[j] - bg);
+        let er = wr[j] * (right[j] - bg);
+        let sw = sv[j] as f32 - bg * n + el + er;
+        // Moments about `first`: the left end pixel is at −1, the right at n.
+        let swj = svj[j] as f32 - bg * n * (n - 1.0) / 2.0 - el + er * n;
+        let refined = f32::from(first[j]) + swj / sw;
+        centre[j] = if valid[j] & (sw > 0.0) {
+            refined
+        } else {
+            cog[j]
+        };
+    }
 }
 
 /// The natural logarithm of each lane's positive, normal `x`, to about
@@ -955,63 +1040,6 @@ fn ln_lanes(x: &[f32; LANES]) -> [f32; LANES] {
         out[j] = e as f32 * std::f32::consts::LN_2 + 2.0 * s * series;
     }
     out
-}
-
-/// The refinement's window `c ± half` about the thresholded centre `c`:
-/// the pixels wholly inside, `first..=last`, and the two reaching in from
-/// either side by `wl` and `wr` (pixel k covers k − ½…k + ½ and weighs by
-/// its overlap with the window).
-#[derive(Debug, Clone, Copy)]
-struct RefineWindow {
-    first: u16,
-    last: u16,
-    wl: f32,
-    wr: f32,
-}
-
-impl RefineWindow {
-    /// `None` (the centre stays `c`) when the window reaches past the
-    /// search window `wlo..whi`.
-    #[inline(always)]
-    fn new(c: f32, half: f32, wlo: u16, whi: u16) -> Option<Self> {
-        let (a, b) = (c - half, c + half);
-        if a < f32::from(wlo) + 0.5 || b + 1.5 > f32::from(whi) {
-            return None;
-        }
-        // ceil(a + ½) and floor(b − ½), of positive values, by truncation
-        // (in i32: cheap conversions both ways).
-        let t = a + 0.5;
-        let floor = t as i32;
-        let first = floor + i32::from((floor as f32) < t);
-        let last = (b - 0.5) as i32;
-        (last >= first).then(|| Self {
-            first: first as u16,
-            last: last as u16,
-            wl: (first as f32 - 0.5) - a,
-            wr: b - (last as f32 + 0.5),
-        })
-    }
-
-    /// The centroid of lane `j`'s pixels less `background` over the
-    /// window, from Σv and Σv·(r − first) over its inside; `c` if it holds
-    /// no signal. For a profile symmetric about its centre the window's
-    /// centroid is that centre whatever the sampling phase, which a
-    /// support cut at the threshold is not.
-    #[inline(always)]
-    fn centre(self, block: &Block<'_>, j: usize, background: f32, c: f32) -> f32 {
-        let (sv, svj) = block.sums(j, self.first, self.last);
-        let n = f32::from(self.last + 1 - self.first);
-        let el = self.wl * (f32::from(block.at(self.first - 1, j)) - background);
-        let er = self.wr * (f32::from(block.at(self.last + 1, j)) - background);
-        let sw = sv as f32 - background * n + el + er;
-        // Moments about `first`: the left end pixel is at −1, the right at n.
-        let swj = svj as f32 - background * n * (n - 1.0) / 2.0 - el + er * n;
-        if sw > 0.0 {
-            f32::from(self.first) + swj / sw
-        } else {
-            c
-        }
-    }
 }
 
 /// `threshold_dn` (> 0, checked by the config) for integer pixels:
