@@ -243,7 +243,7 @@ impl Extractor {
                 previous: vec![NO_PEAK; MAX_POINTS],
                 peaks: Vec::with_capacity(MAX_POINTS),
                 block: vec![U16s([0; LANES]); MAX_POINTS],
-                scans: vec![Scans::ZERO; MAX_POINTS],
+                scans: vec![Scans::ZERO; MAX_POINTS + 1],
             })
             .collect();
         Self {
@@ -608,10 +608,11 @@ struct Block<'a> {
     whi: U16s,
 }
 
-/// One block row's running values, per lane: the maximum of the pixels
-/// up to it (`before`) and from it on (`after`), and Σv and Σv·k over the
-/// rows k up to it (block rows; wrapping, so a difference of two is exact
-/// whenever the sum it stands for fits in 32 bits).
+/// The running values at one block row k, per lane: the maximum of the
+/// pixels before it (`before`) and from it on (`after`), and Σv and Σv·k
+/// over the rows before it (wrapping, so a difference of two is exact
+/// whenever the sum it stands for fits in 32 bits). A block of n rows has
+/// n + 1 of them, the last the totals.
 #[derive(Debug, Clone, Copy)]
 #[repr(C, align(64))]
 struct Scans {
@@ -646,17 +647,19 @@ impl Block<'_> {
     #[inline(always)]
     fn sums(&self, j: usize, a: u16, b: u16) -> (u32, u32) {
         let (a, b) = (usize::from(a - self.r0), usize::from(b + 1 - self.r0));
-        let upto = |k: usize| {
-            k.checked_sub(1).map_or((0, 0), |k| {
-                (self.scans[k].sum.0[j], self.scans[k].moment.0[j])
-            })
-        };
-        let ((s0a, s1a), (s0b, s1b)) = (upto(a), upto(b));
-        let sum = s0b.wrapping_sub(s0a);
-        let moment = s1b
-            .wrapping_sub(s1a)
+        let (from, to) = (&self.scans[a], &self.scans[b]);
+        let sum = to.sum.0[j].wrapping_sub(from.sum.0[j]);
+        let moment = to.moment.0[j]
+            .wrapping_sub(from.moment.0[j])
             .wrapping_sub((a as u32).wrapping_mul(sum));
         (sum, moment)
+    }
+
+    /// Σv over all of lane `j`'s pixels (its window: it is zero outside).
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn total(&self, j: usize) -> u32 {
+        self.scans[self.rows.len()].sum.0[j]
     }
 
     /// The brightest of lane `j`'s pixels outside the positions rl..=rh.
@@ -664,9 +667,7 @@ impl Block<'_> {
     #[inline(always)]
     fn max_outside(&self, j: usize, rl: u16, rh: u16) -> u16 {
         let (rl, rh) = (usize::from(rl - self.r0), usize::from(rh - self.r0));
-        let before = rl.checked_sub(1).map_or(0, |k| self.scans[k].before.0[j]);
-        let after = self.scans.get(rh + 1).map_or(0, |s| s.after.0[j]);
-        before.max(after)
+        self.scans[rl].before.0[j].max(self.scans[rh + 1].after.0[j])
     }
 }
 
@@ -682,6 +683,9 @@ fn scan_block(rows: &[U16s], scans: &mut [Scans]) -> ([u16; LANES], [u16; LANES]
     let (mut sum, mut moment) = (U32s([0; LANES]), U32s([0; LANES]));
     let mut k = 0u16;
     for (row, out) in rows.iter().zip(scans.iter_mut()) {
+        out.before = U16s(vmax);
+        out.sum = sum;
+        out.moment = moment;
         for j in 0..LANES {
             let v = row.0[j];
             imax[j] = if v > vmax[j] { k } else { imax[j] };
@@ -689,11 +693,10 @@ fn scan_block(rows: &[U16s], scans: &mut [Scans]) -> ([u16; LANES], [u16; LANES]
             sum.0[j] = sum.0[j].wrapping_add(u32::from(v));
             moment.0[j] = moment.0[j].wrapping_add(u32::from(v).wrapping_mul(u32::from(k)));
         }
-        out.before = U16s(vmax);
-        out.sum = sum;
-        out.moment = moment;
         k = k.wrapping_add(1);
     }
+    let end = &mut scans[rows.len()];
+    (end.before, end.sum, end.moment, end.after) = (U16s(vmax), sum, moment, U16s([0; LANES]));
     let mut after = [0u16; LANES];
     for (row, out) in rows.iter().zip(scans.iter_mut()).rev() {
         for j in 0..LANES {
@@ -732,7 +735,7 @@ fn block_peaks(
     counts: &mut PeakCounts,
 ) {
     let t = kernel.threshold.above;
-    let scans = &mut scans[..rows.len()];
+    let scans = &mut scans[..=rows.len()];
     let (vmax, imax) = scan_block(rows, scans);
     if vmax.iter().all(|&v| v <= t) {
         return;
@@ -820,7 +823,7 @@ fn lane_peaks(
         let (w0, w1) = (block.wlo.0[j], block.whi.0[j] - 1);
         let (n0, n1) = (rl.saturating_sub(2).max(w0), rh.saturating_add(2).min(w1));
         bg_n[j] = (w1 + 1 - w0) - (n1 + 1 - n0);
-        bg_sum[j] = block.sums(j, w0, w1).0 - block.sums(j, n0, n1).0;
+        bg_sum[j] = block.total(j) - block.sums(j, n0, n1).0;
         lo[j] = rl.max(im.saturating_sub(hw));
         hi[j] = rh.min(im.saturating_add(hw));
         (sv[j], svk[j]) = block.sums(j, lo[j], hi[j]);
