@@ -976,28 +976,28 @@ fn refine_lanes(
     centre: &mut [f32; LANES],
 ) {
     let (r0, top_row) = (block.r0, block.r0 + block.rows.len() as u16 - 1);
-    let (mut first, mut last) = ([0u16; LANES], [0u16; LANES]);
+    // (Rounded with `floor` and `ceil` rather than by integer conversion,
+    // which the compiler keeps scalar.)
+    let (mut from, mut to) = ([0.0f32; LANES], [0.0f32; LANES]);
     let (mut wl, mut wr, mut valid) = ([0.0f32; LANES], [0.0f32; LANES], [false; LANES]);
     for j in 0..LANES {
-        // Rounded by truncation (the width is non-negative).
-        let half = ((5.0 * width[j] + 0.5) as u32) as f32 / 2.0;
+        let half = (5.0 * width[j] + 0.5).floor() / 2.0;
         let half = half.max(3.0).min(f32::from(hw));
         let (a, b) = (cog[j] - half, cog[j] + half);
-        // ceil(a + ½) and floor(b − ½) by truncation (in i32: cheap
-        // conversions both ways; inside the search window they are
-        // positive).
-        let t = a + 0.5;
-        let floor = t as i32;
-        let f = floor + i32::from((floor as f32) < t);
-        let l = (b - 0.5) as i32;
-        let inside =
-            (a >= f32::from(block.wlo.0[j]) + 0.5) & (b + 1.5 <= f32::from(block.whi.0[j]));
+        // The pixels wholly inside: ceil(a + ½)…floor(b − ½).
+        let (f, l) = ((a + 0.5).ceil(), (b - 0.5).floor());
+        let inside = (a >= f32::from(block.wlo.0[j]) + 0.5) & (b + 1.5 <= f32::from(block.whi.0[j]));
         valid[j] = inside & (l >= f);
-        // Clamped into the block (the lanes not valid keep their centre).
-        first[j] = f.clamp(i32::from(r0) + 1, i32::from(top_row) - 1) as u16;
-        last[j] = l.clamp(i32::from(first[j]) - 1, i32::from(top_row) - 1) as u16;
-        wl[j] = (f as f32 - 0.5) - a;
-        wr[j] = b - (l as f32 + 0.5);
+        (from[j], to[j]) = (f, l);
+        wl[j] = (f - 0.5) - a;
+        wr[j] = b - (l + 0.5);
+    }
+    // Clamped into the block (the lanes not valid keep their centre).
+    let (mut first, mut last) = ([0u16; LANES], [0u16; LANES]);
+    for j in 0..LANES {
+        let f = (from[j] as i32).clamp(i32::from(r0) + 1, i32::from(top_row) - 1);
+        first[j] = f as u16;
+        last[j] = (to[j] as i32).clamp(f - 1, i32::from(top_row) - 1) as u16;
     }
     let (mut sv, mut svj) = ([0u32; LANES], [0u32; LANES]);
     let (mut left, mut right) = ([0.0f32; LANES], [0.0f32; LANES]);
