@@ -296,13 +296,13 @@ impl Extractor {
                 // time.
                 let mut touched = 0u8;
                 for sheet in &self.sheets {
-                    window_lines(sheet, image, region, &settings, |at| {
+                    window_lines(sheet, image, region, &settings, (0, MAX_POINTS), |at| {
                         touched ^= image.data[at];
                     });
                 }
                 std::hint::black_box(touched);
                 for sheet in &mut self.sheets {
-                    extract_sheet(sheet, image, region, &kernel, &mut counts);
+                    extract_sheet(sheet, image, region, &kernel, &mut counts, |_| {});
                 }
             }
             #[cfg(target_arch = "x86_64")]
@@ -352,9 +352,9 @@ const fn ranges(scan: Scan, region: Region) -> ((usize, usize), (usize, usize)) 
 }
 
 /// Calls `each` with the offset in the frame of a byte of each cache line
-/// the sheet's tracking windows cover: of each row's window (a sheet
-/// scanned by rows), or, scanned by columns, of the first and last columns
-/// of each 64 bytes' worth over the rows their windows span.
+/// the tracking windows of the sheet's scan lines `lines` cover: of each
+/// row's window (a sheet scanned by rows), or, scanned by columns, of the
+/// first and last of the columns over the rows their windows span.
 #[allow(clippy::inline_always)]
 #[inline(always)]
 fn window_lines(
@@ -362,15 +362,19 @@ fn window_lines(
     image: &Image<'_>,
     region: Region,
     settings: &ExtractSettings,
+    lines: (usize, usize),
     mut each: impl FnMut(usize),
 ) {
     let (scans, along) = ranges(sheet.scan, region);
     let window = settings.window_px as usize;
     let bytes = if image.wide { 2 } else { 1 };
-    let end = scans.1.min(MAX_POINTS);
+    let (start, end) = (lines.0.max(scans.0), lines.1.min(scans.1).min(MAX_POINTS));
+    if start >= end {
+        return;
+    }
     match sheet.scan {
         Scan::Rows => {
-            for i in scans.0..end {
+            for i in start..end {
                 let previous = sheet.previous[i];
                 let (lo, hi) = search_range(previous, window, along);
                 if previous == NO_PEAK || hi <= lo {
@@ -385,22 +389,22 @@ fn window_lines(
             }
         }
         Scan::Columns => {
-            let group = 64 / bytes;
-            let mut c0 = scans.0;
-            while c0 < end {
-                let c1 = (c0 + group).min(end);
-                let (mut lo, mut hi) = (usize::MAX, 0);
-                for &previous in &sheet.previous[c0..c1] {
-                    if previous != NO_PEAK {
-                        let (l, h) = search_range(previous, window, along);
-                        (lo, hi) = (lo.min(l), hi.max(h));
-                    }
+            let (mut lo, mut hi) = (usize::MAX, 0);
+            for &previous in &sheet.previous[start..end] {
+                if previous != NO_PEAK {
+                    let (l, h) = search_range(previous, window, along);
+                    (lo, hi) = (lo.min(l), hi.max(h));
                 }
-                for r in lo..hi {
-                    each(r * image.stride + bytes * c0);
-                    each(r * image.stride + bytes * (c1 - 1));
+            }
+            // The second column's line, where it is another.
+            let base = image.data.as_ptr() as usize;
+            let (c0, c1) = (bytes * start, bytes * end - 1);
+            let other = (base + c0) / 64 != (base + c1) / 64;
+            for r in lo..hi {
+                each(r * image.stride + c0);
+                if other {
+                    each(r * image.stride + c1);
                 }
-                c0 = c1;
             }
         }
     }
@@ -464,15 +468,13 @@ fn extract_sheets_avx2(
     counts: &mut PeakCounts,
 ) {
     use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-    // The windows' cache lines prefetched first (as the baseline code
-    // touches them, but without holding the pipeline on their misses).
-    for sheet in sheets.iter() {
-        window_lines(sheet, image, region, &kernel.settings, |at| {
+    for sheet in sheets {
+        // The cache lines of the windows two blocks ahead are prefetched
+        // while a block is extracted (as the baseline code touches them
+        // all first, but without holding the pipeline on their misses).
+        extract_sheet(sheet, image, region, kernel, counts, |at| {
             _mm_prefetch::<_MM_HINT_T0>(image.data[at..].as_ptr().cast());
         });
-    }
-    for sheet in sheets {
-        extract_sheet(sheet, image, region, kernel, counts);
     }
 }
 
@@ -487,14 +489,33 @@ fn extract_sheet(
     region: Region,
     kernel: &Kernel,
     counts: &mut PeakCounts,
+    mut prefetch: impl FnMut(usize),
 ) {
     sheet.peaks.clear();
     let (scans, along) = ranges(sheet.scan, region);
+    let ahead = 2 * LANES;
+    window_lines(
+        sheet,
+        image,
+        region,
+        &kernel.settings,
+        (scans.0, scans.0 + ahead),
+        &mut prefetch,
+    );
     let along = (along.0.min(MAX_POINTS), along.1.min(MAX_POINTS));
     let window = kernel.settings.window_px as usize;
     let end = scans.1.min(MAX_POINTS);
     let mut first = scans.0;
     while first < end {
+        let next = first + ahead;
+        window_lines(
+            sheet,
+            image,
+            region,
+            &kernel.settings,
+            (next, next + LANES),
+            &mut prefetch,
+        );
         let n = (end - first).min(LANES);
         // Each lane's search window wlo..whi along its scan line (empty:
         // the lane is idle); the block covers the union of them.
@@ -986,7 +1007,8 @@ fn refine_lanes(
         let (a, b) = (cog[j] - half, cog[j] + half);
         // The pixels wholly inside: ceil(a + ½)…floor(b − ½).
         let (f, l) = ((a + 0.5).ceil(), (b - 0.5).floor());
-        let inside = (a >= f32::from(block.wlo.0[j]) + 0.5) & (b + 1.5 <= f32::from(block.whi.0[j]));
+        let inside =
+            (a >= f32::from(block.wlo.0[j]) + 0.5) & (b + 1.5 <= f32::from(block.whi.0[j]));
         valid[j] = inside & (l >= f);
         (from[j], to[j]) = (f, l);
         wl[j] = (f - 0.5) - a;
