@@ -396,13 +396,18 @@ fn window_lines(
                     (lo, hi) = (lo.min(l), hi.max(h));
                 }
             }
-            // The second column's line, where it is another.
+            // A row's stretch of these columns lies in one or two cache
+            // lines; the first is skipped where the columns before these
+            // began in it (its block requested it).
             let base = image.data.as_ptr() as usize;
             let (c0, c1) = (bytes * start, bytes * end - 1);
-            let other = (base + c0) / 64 != (base + c1) / 64;
+            let line = |r: usize, c: usize| (base + r * image.stride + c) / 64;
             for r in lo..hi {
-                each(r * image.stride + c0);
-                if other {
+                let (first, last) = (line(r, c0), line(r, c1));
+                if start == scans.0 || line(r, c0 - bytes) != first {
+                    each(r * image.stride + c0);
+                }
+                if last != first {
                     each(r * image.stride + c1);
                 }
             }
@@ -1087,24 +1092,32 @@ impl Threshold {
 /// A straight fit `centre = a + b · scan` of a sheet's peaks, trimmed once
 /// of peaks more than 2 px off; `None` with fewer than 4 peaks.
 fn trimmed_fit(peaks: &[Peak]) -> Option<(f64, f64)> {
-    let fit = |keep: &dyn Fn(&Peak) -> bool| {
-        let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for p in peaks.iter().filter(|p| keep(p)) {
-            let (x, y) = (f64::from(p.scan), f64::from(p.centre_px));
-            n += 1.0;
-            sx += x;
-            sy += y;
-            sxx += x * x;
-            sxy += x * y;
-        }
-        let det = n * sxx - sx * sx;
-        (n >= 4.0 && det.abs() > 1e-9).then(|| {
-            let b = (n * sxy - sx * sy) / det;
-            ((sy - b * sx) / n, b)
-        })
-    };
-    let (a, b) = fit(&|_| true)?;
-    fit(&|p| (f64::from(p.centre_px) - (a + b * f64::from(p.scan))).abs() < 2.0).or(Some((a, b)))
+    let (a, b) = fit_line(peaks, |_| true)?;
+    fit_line(peaks, |p| {
+        (f64::from(p.centre_px) - (a + b * f64::from(p.scan))).abs() < 2.0
+    })
+    .or(Some((a, b)))
+}
+
+/// The least-squares line `centre = a + b · scan` through the peaks `keep`
+/// accepts (each weighed 1 or 0: one pass without a branch per peak);
+/// `None` with fewer than 4.
+fn fit_line(peaks: &[Peak], keep: impl Fn(&Peak) -> bool) -> Option<(f64, f64)> {
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for p in peaks {
+        let w = f64::from(u8::from(keep(p)));
+        let (x, y) = (f64::from(p.scan), f64::from(p.centre_px));
+        n += w;
+        sx += w * x;
+        sy += w * y;
+        sxx += w * x * x;
+        sxy += w * x * y;
+    }
+    let det = n * sxx - sx * sx;
+    (n >= 4.0 && det.abs() > 1e-9).then(|| {
+        let b = (n * sxy - sx * sy) / det;
+        ((sy - b * sx) / n, b)
+    })
 }
 
 /// Drops the peaks of each (columns, rows) pair of sheets near where their
