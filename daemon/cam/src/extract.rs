@@ -32,6 +32,10 @@
 //! All buffers are sized at construction; [`Extractor::extract`] allocates
 //! nothing.
 
+// The passes over a block's lanes combine conditions with `&` and `|`:
+// the lazy operators branch per lane, which keeps a pass scalar.
+#![allow(clippy::needless_bitwise_bool)]
+
 use ipc_types::MAX_POINTS;
 
 /// How a sheet's line is scanned.
@@ -263,6 +267,17 @@ impl Extractor {
     pub fn on_baseline_code(mut self) -> Self {
         self.code = Code::Baseline;
         self
+    }
+
+    /// The instruction set the extraction runs on: `"avx2"` or
+    /// `"baseline"`.
+    #[must_use]
+    pub fn instruction_set(&self) -> &'static str {
+        match self.code {
+            Code::Baseline => "baseline",
+            #[cfg(target_arch = "x86_64")]
+            Code::Avx2 => "avx2",
+        }
     }
 
     /// Forgets the tracking windows (the next frame is searched whole).
@@ -1253,6 +1268,27 @@ mod tests {
         } else {
             Ok(peak)
         }
+    }
+
+    #[test]
+    fn the_lanes_logarithm_is_within_2e_7_of_the_library_one() {
+        // Over the arguments the curvature and the vertex take (a·c/b² and
+        // a/c of a line's three pixels: about 1e-4…1e4) and beyond.
+        let mut worst = 0.0f64;
+        let mut x = 1e-6f32;
+        while x < 1e6 {
+            let mut lanes = [0.0f32; LANES];
+            for (j, l) in lanes.iter_mut().enumerate() {
+                *l = x * (1.0 + j as f32 / 16.0);
+            }
+            let ln = ln_lanes(&lanes);
+            for j in 0..LANES {
+                let exact = f64::from(lanes[j]).ln();
+                worst = worst.max((f64::from(ln[j]) - exact).abs() / exact.abs().max(1.0));
+            }
+            x *= 1.37;
+        }
+        assert!(worst < 2e-7, "{worst}");
     }
 
     #[test]

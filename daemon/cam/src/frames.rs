@@ -23,6 +23,12 @@ pub struct FrameExtraction {
 }
 
 impl FrameExtraction {
+    /// The instruction set the extraction runs on (`Extractor::instruction_set`).
+    #[must_use]
+    pub fn instruction_set(&self) -> &'static str {
+        self.extractor.instruction_set()
+    }
+
     /// The extraction `config` asks for.
     #[must_use]
     pub fn new(config: &CamConfig) -> Self {

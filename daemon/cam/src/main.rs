@@ -165,12 +165,18 @@ impl<'c> Pipeline<'c> {
             .context("cam_status publisher")?;
         let _ = stripe.update_connections();
         let _ = status.update_connections();
+        let work = FrameExtraction::new(config);
+        tracing::info!(
+            instruction_set = work.instruction_set(),
+            "the extraction runs on {}",
+            work.instruction_set()
+        );
         Ok(Self {
             config,
             stripe,
             sample_ready,
             status,
-            work: FrameExtraction::new(config),
+            work,
             state: LoopState::default(),
             heap0: 0,
             pool0: 0,
