@@ -272,6 +272,8 @@ impl<'c> Pipeline<'c> {
             feature_refused = c.feature_refused,
             loop_heap_allocations = c.loop_heap_allocations,
             loop_pool_allocations = c.loop_pool_allocations,
+            publish_failures = c.publish_failures,
+            max_extract_us = self.state.max_extract_ns / 1000,
             "reach-cam done"
         );
     }
