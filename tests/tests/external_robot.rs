@@ -96,11 +96,14 @@ fn the_loop_closes_through_a_robot_that_is_not_reach_sims() {
     );
     let stop = Arc::new(AtomicBool::new(false));
     let robot = arm(ns.clone(), Arc::clone(&stop), 4);
-    // Until converged by truth and held 2 s of the arm's time (60 s at most).
+    // Until converged by truth and held 5 s of the arm's time (60 s at
+    // most): the features converge before the distance ratio τ does (at
+    // λ_t = 0.5/s a τ 5 % off at convergence is 1.8 % off 2 s later, and
+    // one run under load ended at 2.0 %), so τ is judged 5 s on.
     let (truth, statuses, _) = probe.collect(Duration::from_secs(60), |t, _, _| {
         converged_by_truth(&s, t).is_some_and(|at| {
             t.last()
-                .is_some_and(|l| l.header.sim_time_ns as f64 * 1e-9 > at + 2.0)
+                .is_some_and(|l| l.header.sim_time_ns as f64 * 1e-9 > at + 5.0)
         })
     });
     stop.store(true, Ordering::Release);
