@@ -356,13 +356,24 @@ fn fly_inner(
             }
             break;
         }
-        for c in &mut cell.children {
-            if let Ok(Some(s)) = c.try_wait() {
+        let mut ended = false;
+        for k in 0..cell.children.len() {
+            if let Ok(Some(s)) = cell.children[k].try_wait() {
+                // reach-cam stops cleanly when reach-sim's frames end: at the
+                // scenario's duration it can be seen gone before reach-sim,
+                // which is then the end of the run, not a fault.
+                if s.success() && sim_ends_cleanly(&mut cell.children, Duration::from_secs(10)) {
+                    ended = true;
+                    break;
+                }
                 return Err(format!(
                     "a child exited with {s}; logs in {}",
                     dir.display()
                 ));
             }
+        }
+        if ended {
+            break;
         }
         if watchdog.elapsed() > give_up {
             return Err(format!(
@@ -502,4 +513,19 @@ pub fn latency(
         phase.at_robot = Some(s);
     }
     Ok(phase)
+}
+
+/// Whether reach-sim (the last child) exits with success within `within`.
+fn sim_ends_cleanly(children: &mut [Child], within: Duration) -> bool {
+    let Some(sim) = children.last_mut() else {
+        return false;
+    };
+    let started = Instant::now();
+    loop {
+        match sim.try_wait() {
+            Ok(Some(s)) => return s.success(),
+            Ok(None) if started.elapsed() < within => std::thread::sleep(Duration::from_millis(5)),
+            _ => return false,
+        }
+    }
 }
