@@ -580,7 +580,6 @@ fn extract_sheet(
 /// transpose.
 #[allow(clippy::inline_always)]
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fill_block(
     image: &Image<'_>,
     scan: Scan,
