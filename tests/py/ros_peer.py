@@ -9,7 +9,7 @@ It stands in for MoveIt Servo (subscribes to the twist input), for the
 robot (publishes /tf and /tf_static) and for an operator (`ros2 service
 call /reach/arm std_srvs/srv/Trigger`, `ros2 topic echo /reach/status`).
 
-Usage: ros_peer.py -- REACH_ROS [ARGS...]: starts reach-ros as its child
+Usage: ros_peer.py [--servo-silent] -- REACH_ROS [ARGS...]: starts reach-ros as its child
 (sent SIGTERM when this process dies), then reads one JSON command per line on stdin
 and writes one JSON event per line on stdout:
 
@@ -26,6 +26,20 @@ and writes one JSON event per line on stdout:
   {"op": "robot_stop"}                        -> {"event": "robot_stopped", ...}
       (twists taken, transforms published, twists in an unknown frame, and
       each twist's CLOCK_REALTIME at arrival minus its header stamp, ns)
+  {"op": "servo", "answer": bool}             -> {"event": "servo_set"}
+  request to /servo_node/switch_command_type or /servo_node/pause_servo
+      -> {"event": "servo_call", "service": S, "command_type"|"data": V,
+          "answered": bool}
+
+The peer also serves MoveIt Servo's `~/switch_command_type`
+(`moveit_msgs/srv/ServoCommandType`) and `~/pause_servo`
+(`std_srvs/srv/SetBool`) as `servo_node`: it answers success while
+`answer` is true (the default) and ignores requests while it is false, and
+keeps Servo's state (the command type, paused or not); `--servo-silent`
+starts it ignoring requests. A `robot` started
+with `"servo_strict": true` applies twists only as a stock Servo does: when
+TWIST is the command type and Servo is not paused; others are counted in
+`robot_stopped` as `refused`.
 
 `robot` makes this peer the arm as MoveIt Servo drives it: every 1/R s of
 the wall clock it applies the newest twist (the velocity of E's origin and
@@ -145,6 +159,51 @@ class TriggerResponse(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Response
     message: str
 
 
+@dataclass
+class ServoCommandTypeRequest(IdlStruct, typename="moveit_msgs::srv::dds_::ServoCommandType_Request_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    command_type: types.int8
+
+
+@dataclass
+class ServoCommandTypeResponse(IdlStruct, typename="moveit_msgs::srv::dds_::ServoCommandType_Response_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    success: bool
+
+
+@dataclass
+class SetBoolRequest(IdlStruct, typename="std_srvs::srv::dds_::SetBool_Request_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    data: bool
+
+
+@dataclass
+class SetBoolResponse(IdlStruct, typename="std_srvs::srv::dds_::SetBool_Response_"):
+    client_guid: types.array[types.uint8, 8]
+    seq: types.int64
+    success: bool
+    message: str
+
+
+# MoveIt Servo's ServoCommandType constants.
+JOINT_JOG, TWIST, POSE = 0, 1, 2
+
+
+class Servo:
+    """What MoveIt Servo's two services set, as this peer serves them."""
+
+    def __init__(self):
+        self.answer = True
+        self.command_type = JOINT_JOG
+        self.paused = False
+
+    def accepts_twists(self):
+        return self.command_type == TWIST and not self.paused
+
+
 def q_mul(a, b):
     ax, ay, az, aw = a
     bx, by, bz, bw = b
@@ -178,7 +237,9 @@ def q_normalise(q):
 class Robot:
     """The arm under MoveIt Servo, integrated on the wall clock."""
 
-    def __init__(self, cmd):
+    def __init__(self, cmd, servo):
+        self.servo = servo if cmd.get("servo_strict") else None
+        self.refused = 0
         self.period = 1.0 / cmd["rate_hz"]
         self.base, self.ee = cmd["base"], cmd["ee"]
         self.t, self.q = list(cmd["t"]), q_normalise(list(cmd["q"]))
@@ -192,6 +253,9 @@ class Robot:
         self.latencies = []        # CLOCK_REALTIME at arrival - header stamp, ns
 
     def take(self, s):
+        if self.servo is not None and not self.servo.accepts_twists():
+            self.refused += 1
+            return
         self.twists += 1
         st = s.header.stamp
         self.latencies.append(time.time_ns() - (st.sec * 1_000_000_000 + st.nanosec))
@@ -245,7 +309,8 @@ def start_reach_ros(argv):
 
 
 def main():
-    argv = sys.argv[sys.argv.index("--") + 1:]
+    split = sys.argv.index("--")
+    argv = sys.argv[split + 1:]
     dp = DomainParticipant(0)
     twist_reader = DataReader(dp, Topic(dp, "rt/servo_node/delta_twist_cmds", TwistStamped), qos=reliable(100))
     status_reader = DataReader(dp, Topic(dp, "rt/reach/status", DiagnosticStatus), qos=reliable(10))
@@ -256,6 +321,20 @@ def main():
         rq = DataWriter(dp, Topic(dp, f"rq/reach/{name}Request", TriggerRequest), qos=reliable(10))
         rr = DataReader(dp, Topic(dp, f"rr/reach/{name}Reply", TriggerResponse), qos=reliable(10))
         services[name] = (rq, rr)
+    servo = Servo()
+    servo.answer = "--servo-silent" not in sys.argv[1:split]
+    servo_rq = {
+        "switch_command_type": (
+            DataReader(dp, Topic(dp, "rq/servo_node/switch_command_typeRequest", ServoCommandTypeRequest),
+                       qos=reliable(10)),
+            DataWriter(dp, Topic(dp, "rr/servo_node/switch_command_typeReply", ServoCommandTypeResponse),
+                       qos=reliable(10)),
+        ),
+        "pause_servo": (
+            DataReader(dp, Topic(dp, "rq/servo_node/pause_servoRequest", SetBoolRequest), qos=reliable(10)),
+            DataWriter(dp, Topic(dp, "rr/servo_node/pause_servoReply", SetBoolResponse), qos=reliable(10)),
+        ),
+    }
     guid = list(os.urandom(8))
     seq = 0
     robot = None
@@ -275,6 +354,21 @@ def main():
                 "linear": [t.linear.x, t.linear.y, t.linear.z],
                 "angular": [t.angular.x, t.angular.y, t.angular.z],
             })
+        reader, writer = servo_rq["switch_command_type"]
+        for r in reader.take(N=10):
+            emit({"event": "servo_call", "service": "switch_command_type",
+                  "command_type": r.command_type, "answered": servo.answer})
+            if servo.answer:
+                servo.command_type = r.command_type
+                writer.write(ServoCommandTypeResponse(client_guid=r.client_guid, seq=r.seq, success=True))
+        reader, writer = servo_rq["pause_servo"]
+        for r in reader.take(N=10):
+            emit({"event": "servo_call", "service": "pause_servo", "data": r.data,
+                  "answered": servo.answer})
+            if servo.answer:
+                servo.paused = r.data
+                writer.write(SetBoolResponse(client_guid=r.client_guid, seq=r.seq, success=True,
+                                             message="Servo paused" if r.data else "Servo unpaused"))
         for s in status_reader.take(N=100):
             emit({
                 "event": "status",
@@ -383,14 +477,18 @@ def main():
                 mount = {"parent": cmd["ee"], "child": cmd["camera"],
                          "t": cmd["mount_t"], "q": cmd["mount_q"]}
                 tf_static_writer.write(tf_message(mount)[0])
-                robot = Robot(cmd)
+                robot = Robot(cmd, servo)
                 emit({"event": "robot_started"})
             elif op == "robot_stop":
                 r, robot = robot, None
                 emit({"event": "robot_stopped", "twists": r.twists if r else 0,
                       "published": r.published if r else 0,
                       "unknown_frames": r.unknown_frames if r else 0,
+                      "refused": r.refused if r else 0,
                       "latencies_ns": r.latencies if r else []})
+            elif op == "servo":
+                servo.answer = bool(cmd["answer"])
+                emit({"event": "servo_set"})
             else:
                 emit({"event": "error", "what": f"unknown op {op}"})
 

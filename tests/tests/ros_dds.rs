@@ -1,6 +1,8 @@
-//! reach-ros (issue 25) against an independent DDS: Eclipse Cyclone DDS
-//! (PyPI `cyclonedds`, `tests/py/ros_peer.py`) as MoveIt Servo, the robot's
-//! TF and an operator. Each test runs reach-ros and the peer inside one
+//! reach-ros (issue 25) against independent DDS implementations: Eclipse
+//! Cyclone DDS (PyPI `cyclonedds`, `tests/py/ros_peer.py`) as MoveIt Servo
+//! (its twist input and its two services), the robot's TF and an operator;
+//! eProsima Fast DDS (Debian's libfastrtps 2.9, `tests/fastdds/`) for the
+//! twist, TF and Trigger wire as ROS 2's default RMW speaks it. Each test runs reach-ros and the peer inside one
 //! private network namespace (`unshare -n`, loopback up, multicast routed
 //! on it), so no DDS traffic leaves the test; iceoryx2 works across that
 //! boundary, so the test process feeds `{ns}/command` and reads
@@ -50,37 +52,64 @@ fn can_run() -> bool {
     unshare && cyclone
 }
 
-/// The Cyclone DDS peer with reach-ros as its child, both in a fresh
-/// network namespace.
+/// A DDS peer with reach-ros as its child, both in a fresh network
+/// namespace: the Cyclone DDS one (JSON commands) or the Fast DDS one (text
+/// commands); both answer in JSON events.
 struct Peer {
+    /// The Fast DDS peer (`tests/fastdds/ros_peer_fastdds.cpp`).
+    fast: bool,
     child: std::process::Child,
     stdin: std::process::ChildStdin,
     events: mpsc::Receiver<Value>,
     /// Every status event seen so far.
     statuses: Vec<Value>,
+    /// Every `servo_call` event seen so far (MoveIt Servo's services).
+    servo_calls: Vec<Value>,
     log: std::path::PathBuf,
 }
 
 impl Peer {
     fn start(namespace: &str) -> Self {
+        Self::start_with(namespace, "", true)
+    }
+
+    /// The peer with reach-ros's config extended by `extra` (TOML tables);
+    /// its MoveIt Servo answers from the start if `servo_answers`.
+    fn start_with(namespace: &str, extra: &str, servo_answers: bool) -> Self {
+        // The peer speaks rmw_cyclonedds's service mapping.
+        let extra = format!("[node]\nservice_mapping = \"cyclone\"\n{extra}");
+        let peer = concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_peer.py");
+        let program = format!(
+            "python3 {peer} {}",
+            if servo_answers { "" } else { "--servo-silent" }
+        );
+        Self::launch(namespace, &extra, &program, false)
+    }
+
+    /// The Fast DDS peer, with reach-ros on its defaults (the `enhanced`
+    /// service mapping of ROS 2's default RMW) but for the namespace and ages.
+    fn start_fast(namespace: &str, program: &std::path::Path) -> Self {
+        Self::launch(namespace, "", &program.display().to_string(), true)
+    }
+
+    fn launch(namespace: &str, extra: &str, program: &str, fast: bool) -> Self {
         let config = std::env::temp_dir().join(format!("ros-{namespace}.toml"));
-        // The peer speaks rmw_cyclonedds's service mapping. Generous ages:
-        // the tests check what is refused with stamps far beyond them.
+        // Generous ages: the tests check what is refused with stamps far
+        // beyond them.
         std::fs::write(
             &config,
             format!(
-                "namespace = \"{namespace}\"\n[node]\nservice_mapping = \"cyclone\"\n\
-                 [timing]\ntf_max_age_s = 2.0\ncommand_max_age_s = 1.0\nstatus_hz = 50.0\n"
+                "namespace = \"{namespace}\"\n\
+                 [timing]\ntf_max_age_s = 2.0\ncommand_max_age_s = 1.0\nstatus_hz = 50.0\n{extra}"
             ),
         )
         .expect("write config");
         let sock = reach_tests::temp_path("reach-ros-ready", "sock");
         let ready = ReadySocket::bind(&sock).expect("notify socket");
         let log = reach_tests::temp_path("reach-ros-peer", "log");
-        let peer = concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_peer.py");
         let script = format!(
             "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo \
-             && exec python3 {peer} -- {} --config {}",
+             && exec {program} -- {} --config {}",
             binary("reach-ros").display(),
             config.display()
         );
@@ -114,23 +143,44 @@ impl Peer {
         }
         let stdin = child.stdin.take().expect("stdin");
         let mut peer = Self {
+            fast,
             child,
             stdin,
             events,
             statuses: Vec::new(),
+            servo_calls: Vec::new(),
             log,
         };
-        peer.send(&json!({"op": "wait_matched"}));
+        peer.send_line(if fast {
+            "wait_matched".into()
+        } else {
+            json!({"op": "wait_matched"}).to_string()
+        });
         peer.next("matched");
         peer
     }
 
     fn send(&mut self, cmd: &Value) {
-        writeln!(self.stdin, "{cmd}").expect("write to the peer");
+        assert!(!self.fast, "JSON commands are the Cyclone peer's");
+        self.send_line(cmd.to_string());
+    }
+
+    fn send_line(&mut self, line: String) {
+        writeln!(self.stdin, "{line}").expect("write to the peer");
         self.stdin.flush().expect("flush");
     }
 
-    /// The next event of `kind` (status events are kept aside).
+    /// A Trigger service call (`arm`, `disarm`, `teach`); the reply.
+    fn call(&mut self, service: &str) -> Value {
+        self.send_line(if self.fast {
+            format!("call {service}")
+        } else {
+            json!({"op": "call", "service": service}).to_string()
+        });
+        self.next("reply")
+    }
+
+    /// The next event of `kind` (status and servo_call events are kept aside).
     fn next(&mut self, kind: &str) -> Value {
         let give_up = Instant::now() + GUARD;
         loop {
@@ -145,14 +195,17 @@ impl Peer {
             if v["event"] == "status" {
                 self.statuses.push(v.clone());
             }
+            if v["event"] == "servo_call" {
+                self.servo_calls.push(v.clone());
+            }
             if v["event"] == kind {
                 return v;
             }
         }
     }
 
-    /// The next event of `kind` within `wait`, if one comes (status events
-    /// are kept aside).
+    /// The next event of `kind` within `wait`, if one comes (status and
+    /// servo_call events are kept aside).
     fn next_within(&mut self, kind: &str, wait: Duration) -> Option<Value> {
         let give_up = Instant::now() + wait;
         loop {
@@ -161,6 +214,9 @@ impl Peer {
             assert_ne!(v["event"], "error", "{v}");
             if v["event"] == "status" {
                 self.statuses.push(v.clone());
+            }
+            if v["event"] == "servo_call" {
+                self.servo_calls.push(v.clone());
             }
             if v["event"] == kind {
                 return Some(v);
@@ -196,10 +252,26 @@ impl Peer {
         q_xyzw: [f64; 4],
         age_s: f64,
     ) -> i64 {
-        self.send(&json!({
-            "op": "tf", "static": is_static, "parent": parent, "child": child,
-            "t": t, "q": q_xyzw, "age_s": age_s
-        }));
+        self.send_line(if self.fast {
+            let n = |v: &[f64]| {
+                v.iter()
+                    .map(|x| format!("{x:e}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            };
+            format!(
+                "tf {} {parent} {child} {} {} {age_s:e}",
+                u8::from(is_static),
+                n(&t),
+                n(&q_xyzw)
+            )
+        } else {
+            json!({
+                "op": "tf", "static": is_static, "parent": parent, "child": child,
+                "t": t, "q": q_xyzw, "age_s": age_s
+            })
+            .to_string()
+        });
         self.next("tf_sent")["stamp_ns"].as_i64().expect("stamp")
     }
 }
@@ -243,7 +315,65 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     if !can_run() {
         return;
     }
-    let ns = reach_tests::unique_namespace("rosdds");
+    twists_and_tf_through(&reach_tests::unique_namespace("rosdds"), Peer::start);
+}
+
+/// The same wire checks with eProsima Fast DDS (Debian's libfastrtps 2.9,
+/// the DDS under ROS 2's default RMW) on the other side: its reader matches
+/// reach-ros's TwistStamped (type name, topic, RELIABLE) and decodes its
+/// fields, its `/tf` and `/tf_static` become the robot state, and a Trigger
+/// call made as rmw_fastrtps makes it (reach-ros on its default `enhanced`
+/// service mapping) is answered, the reply naming the request.
+#[test]
+fn twists_reach_a_fast_dds_servo_and_fast_dds_tf_becomes_the_robot_state() {
+    if !can_run() {
+        return;
+    }
+    let Some(program) = fast_dds_peer() else {
+        return;
+    };
+    twists_and_tf_through(&reach_tests::unique_namespace("rosfast"), |ns| {
+        Peer::start_fast(ns, &program)
+    });
+}
+
+/// The Fast DDS peer, built once per test process from
+/// `tests/fastdds/ros_peer_fastdds.cpp` with g++ against Debian's
+/// libfastrtps-dev (which `.ci/setup` installs); `None`, said loudly,
+/// without them.
+fn fast_dds_peer() -> Option<std::path::PathBuf> {
+    static BUILT: std::sync::OnceLock<Option<std::path::PathBuf>> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let source = concat!(env!("CARGO_MANIFEST_DIR"), "/fastdds/ros_peer_fastdds.cpp");
+            let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("ros_peer_fastdds");
+            let have =
+                std::path::Path::new("/usr/include/fastdds/dds/domain/DomainParticipant.hpp")
+                    .exists();
+            let built = have
+                && Command::new("g++")
+                    .args(["-std=c++17", "-O1", "-o"])
+                    .arg(&out)
+                    .arg(source)
+                    .args(["-lfastrtps", "-lfastcdr"])
+                    .status()
+                    .is_ok_and(|s| s.success());
+            if !built {
+                eprintln!(
+                    "\n\n*** SKIPPED: the Fast DDS peer needs g++ and Debian's libfastrtps-dev \
+                     (in .ci/setup; headers present: {have}) ***\n\n"
+                );
+            }
+            built.then_some(out)
+        })
+        .clone()
+}
+
+/// Twists out and TF in through reach-ros, against the peer `start` makes
+/// (no reachd on `ns`: the test feeds `{ns}/command` and reads
+/// `{ns}/robot_state` itself).
+fn twists_and_tf_through(ns: &str, start: impl FnOnce(&str) -> Peer) {
+    let ns = ns.to_string();
     let node = reach_ipc::ipc::node("test-ros").expect("node");
     let commands = service::<TwistCommand>(&node, &ns, ipc_types::service::COMMAND)
         .unwrap()
@@ -261,7 +391,7 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
         .buffer_size(128)
         .create()
         .unwrap();
-    let mut peer = Peer::start(&ns);
+    let mut peer = start(&ns);
     let next_robot = || -> RobotState {
         let give_up = Instant::now() + GUARD;
         loop {
@@ -408,10 +538,13 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
             "twists in order {seen:?}, expected {expected:?}"
         );
     }
-    let s = peer.status_with("commands_old", 1);
-    assert_eq!(s["values"]["halts_sent"], "1", "{s}");
-    // The warm-up's `base` zero twists, then base + 1, + 4 and + 5.
-    assert_eq!(s["values"]["twists_sent"], (base + 3).to_string(), "{s}");
+    if !peer.fast {
+        // The counters, in `/reach/status` (which the Cyclone peer reads).
+        let s = peer.status_with("commands_old", 1);
+        assert_eq!(s["values"]["halts_sent"], "1", "{s}");
+        // The warm-up's `base` zero twists, then base + 1, + 4 and + 5.
+        assert_eq!(s["values"]["twists_sent"], (base + 3).to_string(), "{s}");
+    }
 
     // A stale transform (10 s old) and a malformed one (a quaternion of
     // norm 2) publish nothing: the next robot state is the fresh pose after
@@ -457,8 +590,7 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
     );
     assert_eq!(fresh.applied_command_seq, base + 5, "the last command sent");
     // No reachd on this namespace: a service call says so, never hangs.
-    peer.send(&json!({"op": "call", "service": "arm"}));
-    let r = peer.next("reply");
+    let r = peer.call("arm");
     assert_eq!(r["success"], false, "{r}");
     assert!(
         r["message"]
@@ -467,6 +599,9 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
             .contains(&format!("no reachd on namespace `{ns}`")),
         "{r}"
     );
+    if peer.fast {
+        return;
+    }
     let s = peer.status_with("tf_malformed", 1);
     assert_eq!(s["level"], 3, "no status from reachd is STALE: {s}");
     assert!(
@@ -500,8 +635,7 @@ fn trigger_services_answer_with_reachds_answer() {
         ("teach", false, no_sensor.as_str()),
         ("disarm", true, "accepted; armed: false"),
     ] {
-        peer.send(&json!({"op": "call", "service": service}));
-        let r = peer.next("reply");
+        let r = peer.call(service);
         assert_eq!(r["service"], service);
         assert_eq!(r["success"], success, "{r}");
         assert!(
@@ -520,6 +654,46 @@ fn trigger_services_answer_with_reachds_answer() {
     assert_eq!(s["level"], 0, "{s}");
     assert_eq!(s["hardware_id"], ns.as_str(), "{s}");
     assert_eq!(s["name"], "/reach", "{s}");
+    drop(peer);
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+}
+
+/// `servo.integration`: a Servo that does not answer is asked again until it
+/// does, each failed call counted in `/reach/status`; a reachd
+/// that is disarmed when reach-ros starts leaves the Servo it found running
+/// alone (no pause call).
+#[test]
+fn servo_integration_asks_until_servo_answers() {
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("rosservo");
+    let mut daemon = reach_tests::start_disarmed_daemon(&ns);
+    let mut peer = Peer::start_with(&ns, "[servo]\nintegration = true\n", false);
+    let switch = |c: &Value, answered: bool| {
+        c["service"] == "switch_command_type" && c["command_type"] == 1 && c["answered"] == answered
+    };
+    // A whole call unanswered (each request sent again while it waits):
+    // one failure counted. Then Servo answers, and the next call succeeds.
+    let failed = peer.status_with("servo_call_failures", 1);
+    assert_eq!(failed["values"]["servo_calls"], "0", "{failed}");
+    assert!(
+        peer.servo_calls.iter().filter(|c| switch(c, false)).count() >= 2,
+        "a request not sent again: {:?}",
+        peer.servo_calls
+    );
+    peer.send(&json!({"op": "servo", "answer": true}));
+    peer.next("servo_set");
+    while !peer.servo_calls.iter().any(|c| switch(c, true)) {
+        peer.next("servo_call");
+    }
+    let s = peer.status_with("servo_calls", 1);
+    assert_eq!(s["values"]["servo_calls"], "1", "{s}");
+    let calls = peer.servo_calls.clone();
+    assert!(
+        calls.iter().all(|c| c["service"] == "switch_command_type"),
+        "a pause call for a reachd disarmed from the start: {calls:?}"
+    );
     drop(peer);
     assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
 }
@@ -605,7 +779,9 @@ fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
         ],
         &[],
     );
-    let mut peer = Peer::start(&ns);
+    // reach-ros selects TWIST in Servo and resumes it (reachd starts armed):
+    // the peer's arm, as a stock Servo, moves for no twist before that.
+    let mut peer = Peer::start_with(&ns, "[servo]\nintegration = true\n", true);
     // The mount: the camera 4 cm along tool0's x and 15 cm along its z,
     // turned 0.4 rad about tool0's y.
     let mount_q = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.4, 0.0));
@@ -621,7 +797,7 @@ fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
         [q.i, q.j, q.k, q.w]
     };
     peer.send(&json!({
-        "op": "robot", "rate_hz": 250.0, "timeout_s": 0.1,
+        "op": "robot", "rate_hz": 250.0, "timeout_s": 0.1, "servo_strict": true,
         "base": "base_link", "ee": "tool0", "camera": "camera_optical_frame",
         "t": [p_ee.x, p_ee.y, p_ee.z], "q": xyzw(&q_ee),
         "mount_t": [mount_t.x, mount_t.y, mount_t.z], "mount_q": xyzw(&mount_q),
@@ -636,6 +812,41 @@ fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
     });
     peer.send(&json!({"op": "robot_stop"}));
     let arm = peer.next("robot_stopped");
+    // Servo's calls so far: TWIST selected, then resumed for the armed
+    // reachd (each perhaps more than once: a request sent before discovery
+    // matched is lost and asked again).
+    let calls = peer.servo_calls.clone();
+    // Disarmed: reach-ros pauses Servo.
+    let r = peer.call("disarm");
+    assert_eq!(r["success"], true, "{r}");
+    let is_pause = |c: &Value| c["service"] == "pause_servo" && c["data"] == true;
+    while !peer.servo_calls.iter().any(is_pause) {
+        peer.next("servo_call");
+    }
+    let pause = peer
+        .servo_calls
+        .iter()
+        .find(|c| is_pause(c))
+        .unwrap()
+        .clone();
+    let answered = |service: &str, key: &str, value: Value| {
+        calls
+            .iter()
+            .any(|c| c["service"] == service && c[key] == value && c["answered"] == true)
+    };
+    assert!(
+        answered("switch_command_type", "command_type", json!(1)),
+        "TWIST was never selected: {calls:?}"
+    );
+    assert!(
+        answered("pause_servo", "data", json!(false)),
+        "Servo was never resumed for the armed reachd: {calls:?}"
+    );
+    assert!(
+        !calls.iter().any(is_pause),
+        "Servo paused while reachd was armed: {calls:?}"
+    );
+    assert_eq!(pause["answered"], true, "{pause}");
     assert!(sim.terminate_cleanly(), "reach-sim: {}", sim.stderr());
     assert!(daemon.terminate_cleanly(), "reachd: {}", daemon.stderr());
     let _ = std::fs::remove_file(&path);
@@ -657,7 +868,7 @@ fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
         .collect();
     let path_metrics = reach_sim::metrics::path(&servoing);
     eprintln!(
-        "arm: {arm}; {} truths; converged at {converged:?} s; camera path: segment {:.1} mm, \
+        "servo calls: {calls:?}, then {pause}; arm: {arm}; {} truths; converged at {converged:?} s; camera path: segment {:.1} mm, \
          max deviation {:.3} mm, mean {:.3} mm; samples used {}, unpaired {}, rejected {}",
         truth.len(),
         path_metrics.segment_m * 1e3,

@@ -148,9 +148,9 @@ impl Default for Services {
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Servo {
-    /// Call Servo's `~/switch_command_type` (TWIST) at start and
-    /// `~/pause_servo` on disarm. Not implemented in this version: `true`
-    /// is refused at start rather than silently ignored.
+    /// Call Servo's `~/switch_command_type` (TWIST) at start and keep its
+    /// `~/pause_servo` in step with reachd's arming (paused on disarm,
+    /// resumed on arm).
     pub integration: bool,
     /// Servo's node (for its services).
     pub node: String,
@@ -369,12 +369,6 @@ impl RosConfig {
             0.0,
             60.0,
         )?;
-        if self.servo.integration {
-            return Err(ConfigError::new(
-                "servo.integration",
-                "true is not supported yet (switch_command_type / pause_servo are not called by this version); select TWIST in MoveIt Servo yourself and leave this false",
-            ));
-        }
         if !ros_name_ok(&self.servo.node, true) {
             return Err(ConfigError::new(
                 "servo.node",

@@ -42,17 +42,21 @@ pub enum Event {
     ControlRequest,
     /// A service request reachd did not answer (down, or no answer in time).
     ControlFailed,
+    /// A call to MoveIt Servo (`servo.integration`) that Servo answered with success.
+    ServoCall,
+    /// A call to MoveIt Servo that failed: no answer in time, or `success: false`.
+    ServoCallFailed,
 }
 
 /// The counters, shared by reach-ros's threads.
 #[derive(Debug, Default)]
 pub struct Counters {
-    n: [AtomicU64; 17],
+    n: [AtomicU64; 19],
 }
 
 impl Counters {
     /// Their names, as `/reach/status` lists them.
-    pub const NAMES: [&'static str; 17] = [
+    pub const NAMES: [&'static str; 19] = [
         "twists_sent",
         "halts_sent",
         "commands_old",
@@ -70,6 +74,8 @@ impl Counters {
         "tf_future",
         "control_requests",
         "control_failures",
+        "servo_calls",
+        "servo_call_failures",
     ];
 
     /// Counts `event`; logs `why` the first time a refusal of this kind happens.
@@ -77,7 +83,11 @@ impl Counters {
         let before = self.n[event as usize].fetch_add(1, Ordering::Relaxed);
         let normal = matches!(
             event,
-            Event::TwistSent | Event::HaltSent | Event::RobotState | Event::ControlRequest
+            Event::TwistSent
+                | Event::HaltSent
+                | Event::RobotState
+                | Event::ControlRequest
+                | Event::ServoCall
         );
         if before == 0 && !normal {
             tracing::warn!(

@@ -11,12 +11,15 @@ use reach_ros::command::{Forwarder, Mount, Out};
 use reach_ros::config::RosConfig;
 use reach_ros::counters::{Counters, Event};
 use reach_ros::geometry::{Rigid, body_twist};
-use reach_ros::msg::{self, TfMessage, TriggerRequest, TriggerResponse, TwistStamped};
+use reach_ros::msg::{
+    self, ServoCommandTypeRequest, ServoCommandTypeResponse, SetBoolRequest, SetBoolResponse,
+    TfMessage, TriggerRequest, TriggerResponse, TwistStamped,
+};
 use reach_ros::tf::{TfError, TfTree};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
+    Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
     QosProfile, Server, ServiceTypeName, Subscription,
 };
 use std::path::PathBuf;
@@ -139,6 +142,39 @@ fn topic(
 
 type Trigger = Server<TriggerRequest, TriggerResponse>;
 
+/// MoveIt Servo's two services, as `servo.integration` calls them.
+struct ServoClients {
+    switch_command_type: Client<ServoCommandTypeRequest, ServoCommandTypeResponse>,
+    pause_servo: Client<SetBoolRequest, SetBoolResponse>,
+}
+
+fn servo_clients(node: &mut Node, config: &RosConfig) -> anyhow::Result<ServoClients> {
+    let q = qos(10, Durability::Volatile);
+    let servo = config.servo.node.trim_end_matches('/');
+    let switch = format!("{servo}/switch_command_type");
+    let pause = format!("{servo}/pause_servo");
+    Ok(ServoClients {
+        switch_command_type: node
+            .create_client(
+                config.service_mapping(),
+                &ros_name(&switch)?,
+                &ServiceTypeName::new(msg::SERVO_COMMAND_TYPE.0, msg::SERVO_COMMAND_TYPE.1),
+                q.clone(),
+                q.clone(),
+            )
+            .map_err(|e| anyhow!("service client {switch}: {e:?}"))?,
+        pause_servo: node
+            .create_client(
+                config.service_mapping(),
+                &ros_name(&pause)?,
+                &ServiceTypeName::new(msg::SET_BOOL.0, msg::SET_BOOL.1),
+                q.clone(),
+                q,
+            )
+            .map_err(|e| anyhow!("service client {pause}: {e:?}"))?,
+    })
+}
+
 fn run(config: &RosConfig) -> anyhow::Result<()> {
     reach_ipc::ipc::setup_config()?;
     let shared = Arc::new(Shared {
@@ -231,19 +267,48 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
         }
     }
 
+    let servo = if config.servo.integration {
+        Some(servo_clients(&mut node, config)?)
+    } else {
+        None
+    };
+    let (engaged_tx, engaged_rx) = std::sync::mpsc::channel::<Arming>();
+    let servo_thread = match servo {
+        Some(clients) => {
+            let shared = Arc::clone(&shared);
+            Some(
+                std::thread::Builder::new()
+                    .name("ros-servo".into())
+                    .spawn(move || servo_integration(&shared, clients, &engaged_rx))?,
+            )
+        }
+        None => None,
+    };
+    let engaged_tx = servo_thread.as_ref().map(|_| engaged_tx);
+    let disarmed_tx = engaged_tx.clone();
+
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
     let out = {
         let (shared, ready) = (Arc::clone(&shared), ready_tx.clone());
         let name = node.fully_qualified_name();
         std::thread::Builder::new()
             .name("ros-command".into())
-            .spawn(move || commands_out(&shared, &twist_pub, status_pub.as_ref(), &name, &ready))?
+            .spawn(move || {
+                commands_out(
+                    &shared,
+                    &twist_pub,
+                    status_pub.as_ref(),
+                    engaged_tx.as_ref(),
+                    &name,
+                    &ready,
+                );
+            })?
     };
     let control = {
         let (shared, ready) = (Arc::clone(&shared), ready_tx);
         std::thread::Builder::new()
             .name("ros-control".into())
-            .spawn(move || serve_control(&shared, &mut servers, &ready))?
+            .spawn(move || serve_control(&shared, &mut servers, disarmed_tx.as_ref(), &ready))?
     };
     let result = (|| {
         for _ in 0..2 {
@@ -257,6 +322,9 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
     shared.stop.store(true, Ordering::Release);
     let _ = out.join();
     let _ = control.join();
+    if let Some(t) = servo_thread {
+        let _ = t.join();
+    }
     let snapshot = shared.counters.snapshot();
     tracing::info!(counters = ?snapshot, "reach-ros stopped");
     drop(node);
@@ -462,10 +530,12 @@ fn commands_out(
     shared: &Shared,
     twist_pub: &Publisher<TwistStamped>,
     status_pub: Option<&Publisher<msg::DiagnosticStatus>>,
+    engaged_tx: Option<&std::sync::mpsc::Sender<Arming>>,
     node_name: &str,
     ready: &std::sync::mpsc::Sender<Result<(), String>>,
 ) {
     let c = &shared.config;
+    let mut engaged: Option<bool> = None;
     let ports = (|| -> Result<_, reach_ipc::ipc::IpcError> {
         let node = reach_ipc::ipc::node("reach-ros-command")?;
         let buffer = reach_ipc::ipc::SUBSCRIBER_MAX_BUFFER;
@@ -551,7 +621,17 @@ fn commands_out(
             }
         }
         while let Ok(Some(s)) = status.receive() {
-            latest_status = Some(*s.payload());
+            let st = *s.payload();
+            // Servo's pause follows reachd's arming (servo.integration).
+            if let Some(now_engaged) = servo_engaged(ServoState::from_u32(st.state)) {
+                if let Some(tx) = engaged_tx
+                    && engaged != Some(now_engaged)
+                {
+                    let _ = tx.send(Arming::Observed(now_engaged));
+                }
+                engaged = Some(now_engaged);
+            }
+            latest_status = Some(st);
         }
         let now = monotonic_ns();
         if let Some(p) = status_pub
@@ -581,6 +661,209 @@ fn commands_out(
     }
 }
 
+/// What reachd's state says of its arming: armed in the states only an
+/// armed servo reaches (Acquiring, Servoing, Converged, NotIdentifiable),
+/// disarmed in Disarmed, nothing in the others (Starting, WaitingForSensor,
+/// Halted and Fault are reported armed or not). A halt or a fault keeps
+/// Servo running: reach-ros sends a zero twist and Servo's own timeout
+/// holds the arm.
+fn servo_engaged(state: ServoState) -> Option<bool> {
+    match state {
+        ServoState::Acquiring
+        | ServoState::Servoing
+        | ServoState::Converged
+        | ServoState::NotIdentifiable => Some(true),
+        ServoState::Disarmed => Some(false),
+        _ => None,
+    }
+}
+
+/// What the servo thread hears of reachd's arming.
+enum Arming {
+    /// reachd's status changed to a state that says armed (true) or
+    /// disarmed (false).
+    Observed(bool),
+    /// reachd accepted a `/reach/disarm`.
+    DisarmAccepted,
+}
+
+/// How long to wait before asking Servo again after a call failed.
+const SERVO_RETRY: Duration = Duration::from_secs(1);
+
+/// The `servo.integration` thread. Selects TWIST input with
+/// `~/switch_command_type` at start (asked again a second after each
+/// failure, until Servo answers with success), and keeps `~/pause_servo` in step with reachd's arming:
+/// paused when reachd becomes Disarmed, resumed when it is armed (and at
+/// reach-ros's start if reachd is already armed). A failed call is counted,
+/// logged once, and made again a second later while it is still wanted.
+fn servo_integration(
+    shared: &Shared,
+    mut clients: ServoClients,
+    engaged_rx: &std::sync::mpsc::Receiver<Arming>,
+) {
+    let poll = (|| -> std::io::Result<Poll> {
+        let poll = Poll::new()?;
+        let r = poll.registry();
+        r.register(
+            &mut clients.switch_command_type,
+            Token(0),
+            Interest::READABLE,
+        )?;
+        r.register(&mut clients.pause_servo, Token(1), Interest::READABLE)?;
+        Ok(poll)
+    })();
+    let mut poll = match poll {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!(
+                "servo.integration: no poll for Servo's answers ({e}): Servo is not called"
+            );
+            return;
+        }
+    };
+    let timeout = Duration::from_secs_f64(shared.config.timing.control_timeout_s);
+    let servo = &shared.config.servo.node;
+    let mut type_selected = false;
+    let mut switch_retry = std::time::Instant::now();
+    // What pause state reachd's arming wants, and what Servo last confirmed.
+    let (mut want_paused, mut confirmed): (Option<bool>, Option<bool>) = (None, None);
+    let mut first = true;
+    let mut pause_retry = std::time::Instant::now();
+    while !shared.stop.load(Ordering::Acquire) {
+        if !type_selected && std::time::Instant::now() >= switch_retry {
+            let request = ServoCommandTypeRequest {
+                command_type: ServoCommandTypeRequest::TWIST,
+            };
+            match call(
+                &clients.switch_command_type,
+                &mut poll,
+                &request,
+                timeout,
+                &shared.stop,
+            ) {
+                Ok(r) if r.success => {
+                    type_selected = true;
+                    shared.counters.tick(Event::ServoCall);
+                    tracing::info!("{servo}/switch_command_type: TWIST selected");
+                }
+                other => {
+                    let why = match other {
+                        Ok(_) => "Servo answered success: false".to_string(),
+                        Err(e) => e,
+                    };
+                    shared.counters.count(Event::ServoCallFailed, || {
+                        format!(
+                            "{servo}/switch_command_type (TWIST): {why}; asked again a second after each failure"
+                        )
+                    });
+                    switch_retry = std::time::Instant::now() + SERVO_RETRY;
+                }
+            }
+        }
+        if let (Some(want), true) = (want_paused, std::time::Instant::now() >= pause_retry)
+            && confirmed != Some(want)
+        {
+            match call(
+                &clients.pause_servo,
+                &mut poll,
+                &SetBoolRequest { data: want },
+                timeout,
+                &shared.stop,
+            ) {
+                Ok(r) if r.success => {
+                    confirmed = Some(want);
+                    shared.counters.tick(Event::ServoCall);
+                    tracing::info!(paused = want, message = %r.message, "{servo}/pause_servo");
+                }
+                other => {
+                    let why = match other {
+                        Ok(r) => format!("Servo answered success: false ({})", r.message),
+                        Err(e) => e,
+                    };
+                    shared.counters.count(Event::ServoCallFailed, || {
+                        format!(
+                            "{servo}/pause_servo (data: {want}): {why}; asked again a second after each failure"
+                        )
+                    });
+                    pause_retry = std::time::Instant::now() + SERVO_RETRY;
+                }
+            }
+        }
+        match engaged_rx.recv_timeout(IDLE * 5) {
+            Ok(Arming::Observed(engaged)) => {
+                // At the first status only an armed reachd changes anything:
+                // reach-ros does not pause a Servo it found running.
+                if !first || engaged {
+                    want_paused = Some(!engaged);
+                    pause_retry = std::time::Instant::now();
+                }
+                first = false;
+            }
+            Ok(Arming::DisarmAccepted) => {
+                want_paused = Some(true);
+                pause_retry = std::time::Instant::now();
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+}
+
+/// How often a service request is sent again while its call waits.
+const RESEND: Duration = Duration::from_millis(250);
+
+/// One service call: the request, sent again every [`RESEND`] until one of
+/// the copies is answered or `timeout` passes (an answer to any other
+/// request is passed over). DDS discovery is not symmetric: a request
+/// written before this client's writer has matched the server's reader is
+/// lost, and the request and reply are VOLATILE. Servo's two calls are
+/// idempotent (select TWIST; set paused), so a copy answered twice does no
+/// harm.
+fn call<Req, Resp>(
+    client: &Client<Req, Resp>,
+    poll: &mut Poll,
+    request: &Req,
+    timeout: Duration,
+    stop: &AtomicBool,
+) -> Result<Resp, String>
+where
+    Req: ros2_client::Message + Clone + 'static,
+    Resp: ros2_client::Message + 'static,
+{
+    let start = std::time::Instant::now();
+    let deadline = start + timeout;
+    let mut sent = Vec::with_capacity(8);
+    let mut next_send = start;
+    let mut events = Events::with_capacity(4);
+    loop {
+        let now = std::time::Instant::now();
+        if now >= next_send {
+            sent.push(
+                client
+                    .send_request(request.clone())
+                    .map_err(|e| format!("the request could not be sent: {e:?}"))?,
+            );
+            next_send = now + RESEND;
+        }
+        match client.receive_response() {
+            Ok(Some((rid, r))) if sent.contains(&rid) => return Ok(r),
+            Ok(Some(_)) => continue,
+            Ok(None) => {}
+            Err(e) => return Err(format!("the answer could not be read: {e:?}")),
+        }
+        let now = std::time::Instant::now();
+        if now >= deadline || stop.load(Ordering::Acquire) {
+            break Err(format!(
+                "no answer in {:.1} s to {} requests (is Servo running?)",
+                timeout.as_secs_f64(),
+                sent.len()
+            ));
+        }
+        let wait = deadline.min(next_send).saturating_duration_since(now);
+        let _ = poll.poll(&mut events, Some(wait.min(IDLE)));
+    }
+}
+
 fn describe(why: Event, cmd: &TwistCommand) -> String {
     let seq = cmd.header.seq;
     match why {
@@ -601,6 +884,7 @@ fn describe(why: Event, cmd: &TwistCommand) -> String {
 fn serve_control(
     shared: &Shared,
     servers: &mut [(ControlKind, Trigger)],
+    disarmed_tx: Option<&std::sync::mpsc::Sender<Arming>>,
     ready: &std::sync::mpsc::Sender<Result<(), String>>,
 ) {
     let setup = (|| -> std::io::Result<Poll> {
@@ -638,6 +922,14 @@ fn serve_control(
                 shared.counters.tick(Event::ControlRequest);
                 let answer = forward(shared, &mut client, *kind, timeout);
                 tracing::info!(request = ?kind, success = answer.success, message = %answer.message, "control request");
+                // A disarm reachd accepted pauses Servo at once
+                // (servo.integration), whatever the state then says.
+                if *kind == ControlKind::Disarm
+                    && answer.success
+                    && let Some(tx) = disarmed_tx
+                {
+                    let _ = tx.send(Arming::DisarmAccepted);
+                }
                 if let Err(e) = server.send_response(id, answer) {
                     tracing::warn!("answering a {kind:?} request: {e:?}");
                 }

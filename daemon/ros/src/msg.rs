@@ -179,6 +179,56 @@ impl ros2_client::Message for TriggerResponse {}
 /// The type name of the Trigger service.
 pub const TRIGGER: TypeName = ("std_srvs", "Trigger");
 
+/// `moveit_msgs/srv/ServoCommandType` request: the command type MoveIt
+/// Servo is to accept (its constants: JOINT_JOG 0, TWIST 1, POSE 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ServoCommandTypeRequest {
+    /// One of the constants below.
+    pub command_type: i8,
+}
+
+impl ServoCommandTypeRequest {
+    /// `TWIST`: `geometry_msgs/TwistStamped` on `~/delta_twist_cmds`.
+    pub const TWIST: i8 = 1;
+}
+
+impl ros2_client::Message for ServoCommandTypeRequest {}
+
+/// `moveit_msgs/srv/ServoCommandType` response.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ServoCommandTypeResponse {
+    /// Whether Servo switched.
+    pub success: bool,
+}
+
+impl ros2_client::Message for ServoCommandTypeResponse {}
+
+/// The type name of Servo's `~/switch_command_type`.
+pub const SERVO_COMMAND_TYPE: TypeName = ("moveit_msgs", "ServoCommandType");
+
+/// `std_srvs/srv/SetBool` request (Servo's `~/pause_servo`: true pauses).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct SetBoolRequest {
+    /// The value to set.
+    pub data: bool,
+}
+
+impl ros2_client::Message for SetBoolRequest {}
+
+/// `std_srvs/srv/SetBool` response.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct SetBoolResponse {
+    /// Whether the server did it.
+    pub success: bool,
+    /// The server's word on it.
+    pub message: String,
+}
+
+impl ros2_client::Message for SetBoolResponse {}
+
+/// The type name of `std_srvs/srv/SetBool`.
+pub const SET_BOOL: TypeName = ("std_srvs", "SetBool");
+
 /// `diagnostic_msgs/msg/KeyValue`.
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct KeyValue {

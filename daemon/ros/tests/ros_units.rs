@@ -261,7 +261,7 @@ mod config {
             ),
             ("[services]\ncontrol = 1", "services.control"),
             ("[services]\nstatus = \"yes\"", "services.status"),
-            ("[servo]\nintegration = true", "servo.integration"),
+            ("[servo]\nintegration = 1", "servo.integration"),
             ("[servo]\nnode = \"x\"", "servo.node"),
             ("colour = 1", "colour"),
             ("[node]\nport = 1", "node.port"),
