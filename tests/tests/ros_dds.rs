@@ -151,7 +151,7 @@ impl Peer {
             servo_calls: Vec::new(),
             log,
         };
-        peer.send_line(if fast {
+        peer.send_line(&if fast {
             "wait_matched".into()
         } else {
             json!({"op": "wait_matched"}).to_string()
@@ -162,17 +162,17 @@ impl Peer {
 
     fn send(&mut self, cmd: &Value) {
         assert!(!self.fast, "JSON commands are the Cyclone peer's");
-        self.send_line(cmd.to_string());
+        self.send_line(&cmd.to_string());
     }
 
-    fn send_line(&mut self, line: String) {
+    fn send_line(&mut self, line: &str) {
         writeln!(self.stdin, "{line}").expect("write to the peer");
         self.stdin.flush().expect("flush");
     }
 
     /// A Trigger service call (`arm`, `disarm`, `teach`); the reply.
     fn call(&mut self, service: &str) -> Value {
-        self.send_line(if self.fast {
+        self.send_line(&if self.fast {
             format!("call {service}")
         } else {
             json!({"op": "call", "service": service}).to_string()
@@ -252,7 +252,7 @@ impl Peer {
         q_xyzw: [f64; 4],
         age_s: f64,
     ) -> i64 {
-        self.send_line(if self.fast {
+        self.send_line(&if self.fast {
             let n = |v: &[f64]| {
                 v.iter()
                     .map(|x| format!("{x:e}"))
