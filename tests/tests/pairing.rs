@@ -8,21 +8,15 @@
 //! stamp, and the reach itself. Each tick runs registered with reachd's
 //! loop allocator: it allocates nothing.
 
-use ipc_types::{RobotState, SimTruth, StripeSample, TwistCommand};
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use reach_core::control::ControllerKind;
-use reach_core::servo::Servo;
+use nalgebra::Vector3;
 use reach_launcher::lockstep::Limits;
-use reach_rt::control_loop::{ControlLoop, LoopPorts, TickTiming};
-use reach_rt::pairing::{PairingConfig, PairingMode};
+use reach_launcher::pairing_flight::{Flight, fly};
 use reach_rt::pool_alloc::{
     LoopAllocator, heap_allocations_in_loop, pool_allocations, register_loop_thread,
     unregister_loop_thread,
 };
-use reach_sim::{Simulator, metrics};
-use reach_tests::{scenario, servo_config};
-use std::cell::{Cell, RefCell};
-use std::collections::{HashMap, VecDeque};
+use reach_sim::metrics;
+use reach_tests::scenario;
 use std::sync::Mutex;
 
 #[global_allocator]
@@ -31,146 +25,25 @@ static GLOBAL: LoopAllocator = LoopAllocator;
 /// The allocator watches one thread: one run at a time.
 static ONE_LOOP: Mutex<()> = Mutex::new(());
 
-/// The loop's ports in memory.
-#[derive(Default)]
-struct Mem {
-    sample: RefCell<Option<Box<StripeSample>>>,
-    robots: RefCell<VecDeque<RobotState>>,
-    command: Cell<Option<TwistCommand>>,
-}
-
-impl LoopPorts for Mem {
-    type Stripe<'a> = Box<StripeSample>;
-
-    fn newest_stripe(&self) -> Option<Box<StripeSample>> {
-        self.sample.borrow_mut().take()
-    }
-
-    fn next_robot(&self) -> Option<RobotState> {
-        self.robots.borrow_mut().pop_front()
-    }
-
-    fn send_command(&self, command: TwistCommand) -> bool {
-        self.command.set(Some(command));
-        true
-    }
-}
-
-const OFFSET_NS: u64 = 1_000_000_000;
-const STATE_EVERY: usize = 2;
-const SAMPLE_DELAY: usize = 3;
-
-fn rotation(wxyz: [f64; 4]) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_quaternion(Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]))
-}
-
-struct Outcome {
-    truth: Vec<SimTruth>,
-    servo_start_ns: Option<u64>,
-    /// Per step: the pose error, mm and degrees.
-    errors: Vec<(f64, f64)>,
-    steps: u64,
-    /// Allocations the ticks made (heap or pool).
-    heap_allocations: u64,
-    control: ControlLoop,
-}
-
-/// The workcell for `seconds`, robot states delivered until `states_until_s`.
-fn fly(seconds: f64, states_until_s: f64) -> Outcome {
-    let s = scenario("workcell");
-    let servo = Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap();
-    let mut control = ControlLoop::in_process(servo, 0.05, 10).with_pairing(&PairingConfig {
-        mode: PairingMode::Interpolate,
-        ..PairingConfig::default()
-    });
-    let mut sim = Simulator::new(s.clone()).unwrap();
-    let ports = Mem::default();
-    let period_ns = (1e9 / s.control.rate_hz).round() as u64;
-    let mut delayed: VecDeque<Box<StripeSample>> = VecDeque::new();
-    let mut exact: HashMap<u64, RobotState> = HashMap::new();
-    let mut out = Outcome {
-        truth: Vec::new(),
-        servo_start_ns: None,
-        errors: Vec::new(),
-        steps: 0,
-        heap_allocations: 0,
-        control: ControlLoop::in_process(
-            Servo::new(&servo_config(&s, ControllerKind::Quaternion)).unwrap(),
-            0.05,
-            10,
-        ),
-    };
-    let steps = (seconds * s.control.rate_hz) as usize;
+/// The workcell's flight (reach_launcher::pairing_flight, which reach-bench
+/// ros flies too) for `seconds`, robot states delivered until
+/// `states_until_s`, with the allocations its ticks made (heap or pool; the
+/// harness around them allocates, off the loop allocator's books).
+fn flown(seconds: f64, states_until_s: f64) -> (Flight, u64) {
     let _one = ONE_LOOP
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let before = (heap_allocations_in_loop(), pool_allocations());
-    let mut last_source = 0;
-    for k in 0..steps {
-        let clock = OFFSET_NS + sim.time_ns();
-        let mut sample = Box::<StripeSample>::default();
-        sim.sample(clock, &mut sample);
-        delayed.push_back(sample);
-        let mut robot = RobotState::default();
-        sim.robot_state(clock, &mut robot);
-        exact.insert(clock, robot);
-        let mut t = SimTruth::default();
-        sim.truth(clock, &mut t);
-        if k % STATE_EVERY == 1 && (sim.time_ns() as f64) * 1e-9 < states_until_s {
-            ports.robots.borrow_mut().push_back(robot);
-        }
-        if delayed.len() > SAMPLE_DELAY {
-            *ports.sample.borrow_mut() = delayed.pop_front();
-        }
-        // Only the tick on the loop allocator's books (the harness around
-        // it allocates).
+    let flight = fly(&scenario("workcell"), seconds, states_until_s, |tick| {
         register_loop_thread();
-        let state = control.tick(
-            &ports,
-            TickTiming {
-                wake_ns: clock,
-                deadline_ns: clock,
-                period_ns,
-                by_deadline: true,
-            },
-        );
+        tick();
         unregister_loop_thread();
-        let relay = control.relay();
-        while relay.take_status().is_some() || relay.take_record().is_some() {}
-        while control.take_event().is_some() {}
-        // Each new step: its pose against the robot's exact pose then.
-        let status = control.last_status();
-        if status.counters.samples_used + status.counters.rejected_samples() > last_source {
-            last_source = status.counters.samples_used + status.counters.rejected_samples();
-            let used = control.paired_robot();
-            let truth = exact[&used.header.stamp_ns];
-            let dp = Vector3::from(used.camera_in_world.position_m)
-                - Vector3::from(truth.camera_in_world.position_m);
-            let dq = rotation(used.camera_in_world.orientation_wxyz)
-                .angle_to(&rotation(truth.camera_in_world.orientation_wxyz));
-            out.errors.push((dp.norm() * 1e3, dq.to_degrees()));
-            out.steps += 1;
-        }
-        if out.servo_start_ns.is_none()
-            && matches!(
-                state,
-                ipc_types::ServoState::Servoing | ipc_types::ServoState::Converged
-            )
-        {
-            out.servo_start_ns = Some(t.header.sim_time_ns);
-        }
-        out.truth.push(t);
-        if let Some(c) = ports.command.take() {
-            let w = c.twist_in_camera;
-            sim.command(w.linear_m_s, w.angular_rad_s, c.is_halt(), c.header.seq);
-        }
-        sim.advance();
-    }
+    })
+    .expect("the flight starts");
     // In-memory ports loan nothing: neither the heap nor the pool served
     // the ticks anything.
-    out.heap_allocations = heap_allocations_in_loop() - before.0 + (pool_allocations() - before.1);
-    out.control = control;
-    out
+    let allocations = heap_allocations_in_loop() - before.0 + (pool_allocations() - before.1);
+    (flight, allocations)
 }
 
 /// The `q` quantile of `v`.
@@ -182,7 +55,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 #[test]
 fn states_at_500_hz_out_of_step_with_late_samples_pair_within_the_target_and_the_reach_converges() {
     let s = scenario("workcell");
-    let run = fly(s.duration_s, f64::INFINITY);
+    let (run, allocations) = flown(s.duration_s, f64::INFINITY);
     let counters = run.control.last_status().counters;
     let mut mm: Vec<f64> = run.errors.iter().map(|e| e.0).collect();
     let mut deg: Vec<f64> = run.errors.iter().map(|e| e.1).collect();
@@ -207,7 +80,7 @@ fn states_at_500_hz_out_of_step_with_late_samples_pair_within_the_target_and_the
     // up to Δv·Δt/4 (0.25 m/s: 0.125 mm), which a real arm's limited
     // acceleration does not produce: the largest error is reported, and
     // held to that bound.
-    assert_eq!(run.heap_allocations, 0, "the ticks allocated");
+    assert_eq!(allocations, 0, "the ticks allocated");
     assert!(mm99 < 0.05 && d99 < 0.01, "p99 {mm99:.4} mm, {d99:.5}°");
     assert!(
         mm_max < 0.13 && d_max < 0.05,
@@ -241,7 +114,7 @@ fn states_at_500_hz_out_of_step_with_late_samples_pair_within_the_target_and_the
 
 #[test]
 fn when_the_robot_states_stop_samples_go_unpaired_counted_and_the_loop_halts() {
-    let run = fly(3.0, 1.0);
+    let (run, allocations) = flown(3.0, 1.0);
     let status = run.control.last_status();
     // 2 s without states: every sample of them waits, is passed over for
     // the next or times out, and is counted unpaired; none is stepped on.
@@ -251,6 +124,6 @@ fn when_the_robot_states_stop_samples_go_unpaired_counted_and_the_loop_halts() {
         status.counters
     );
     assert_eq!(status.state, ipc_types::ServoState::Halted as u32);
-    assert_eq!(run.heap_allocations, 0, "the ticks allocated");
+    assert_eq!(allocations, 0, "the ticks allocated");
     assert!(status.counters.stale_ticks > 1900, "{:?}", status.counters);
 }

@@ -7,4 +7,5 @@ pub mod control;
 pub mod daemon_config;
 pub mod fonts;
 pub mod lockstep;
+pub mod pairing_flight;
 pub mod remote;

@@ -22,6 +22,12 @@
 //!    subscriber: the same commands to DDS and to Zenoh, and reachd's
 //!    deadline misses and loop allocations in both windows.
 //!
+//! 4. The pose reachd pairs with each sample: reachd's own tick in lockstep
+//!    (reach_launcher::pairing_flight) on the workcell, robot states at
+//!    500 Hz out of step with 1 kHz samples that arrive 3 ms after their
+//!    stamp, each step's pose against the emulator's exact pose at the
+//!    sample's stamp.
+//!
 //! The DDS figures are CLOCK_REALTIME at arrival minus a CLOCK_REALTIME
 //! stamp; the iceoryx2 and Zenoh figures CLOCK_MONOTONIC minus
 //! CLOCK_MONOTONIC; one machine, so both are one clock's differences.
@@ -195,6 +201,54 @@ struct Measured {
     ros_cpu_pct: f64,
     ros_seconds: f64,
     beside: Option<Beside>,
+    pairing: Option<Pairing>,
+}
+
+/// Part 4: the used pose's error at each step, against the exact pose.
+struct Pairing {
+    /// p50, p99, max: mm.
+    mm: [f64; 3],
+    /// p50, p99, max: degrees.
+    deg: [f64; 3],
+    steps: u64,
+    samples_used: u64,
+    unpaired: u64,
+    converged_s: Option<f64>,
+}
+
+/// Flies the workcell through reachd's tick with 500 Hz states and late
+/// samples (reach_launcher::pairing_flight) and grades the poses it paired.
+fn pairing() -> Result<Pairing, String> {
+    let s = reach_sim::scenario::Scenario::load("workcell", None).map_err(|e| format!("{e:?}"))?;
+    let f = reach_launcher::pairing_flight::fly(&s, s.duration_s, f64::INFINITY, |tick| tick())?;
+    let q = |mut v: Vec<f64>| -> [f64; 3] {
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        if v.is_empty() {
+            [f64::NAN; 3]
+        } else {
+            [at(0.5), at(0.99), at(1.0)]
+        }
+    };
+    let counters = f.control.last_status().counters;
+    let limits = reach_launcher::lockstep::Limits::for_scenario(&s);
+    let n_goal = nalgebra::Vector3::from(s.goal.normal_in_goal).normalize();
+    let e = reach_sim::metrics::evaluate(
+        &f.truth,
+        f.servo_start_ns,
+        None,
+        &n_goal,
+        &limits.criteria(&s),
+    )
+    .ok_or("the pairing flight has no truth to evaluate")?;
+    Ok(Pairing {
+        mm: q(f.errors.iter().map(|e| e.0).collect()),
+        deg: q(f.errors.iter().map(|e| e.1).collect()),
+        steps: f.steps,
+        samples_used: counters.samples_used,
+        unpaired: counters.unpaired_samples,
+        converged_s: e.success.then_some(e.convergence_time_s).flatten(),
+    })
 }
 
 struct Beside {
@@ -350,12 +404,17 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         ros_cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
         ros_seconds: wall,
         beside: None,
+        pairing: None,
     };
 
     // 3. Beside reachd.
     eprintln!("ros: beside reachd, alone then with reach-ros and reach-bridge…");
     m.beside = Some(beside(&net, &dir, seconds)?);
     drop(net);
+
+    // 4. The pose used at each sample's time.
+    eprintln!("ros: the pose paired with each sample, in lockstep…");
+    m.pairing = Some(pairing()?);
 
     let md = markdown(&m, seconds);
     std::fs::write(out.join("ros.md"), &md).map_err(|e| err("ros.md", e))?;
@@ -371,6 +430,12 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
             "dds": b.dds.json(), "zenoh": b.zenoh.json(), "at_arm": b.at_arm.json(), "reach_ros_cpu_pct": b.ros_cpu_pct,
             "quiet": counters(&b.quiet), "with_ros": counters(&b.with), "seconds": b.seconds,
             "converged": b.converged,
+        })),
+        "pairing": m.pairing.as_ref().map(|p| serde_json::json!({
+            "scenario": "workcell", "state_rate_hz": 500, "sample_rate_hz": 1000,
+            "sample_delay_ms": 3, "error_mm_p50_p99_max": p.mm, "error_deg_p50_p99_max": p.deg,
+            "steps": p.steps, "samples_used": p.samples_used, "unpaired": p.unpaired,
+            "converged_s": p.converged_s,
         })),
     });
     std::fs::write(
@@ -765,6 +830,28 @@ fn markdown(m: &Measured, seconds: f64) -> String {
             row(&b.with),
             b.ros_cpu_pct,
             b.converged
+        );
+    }
+    if let Some(p) = &m.pairing {
+        let _ = writeln!(
+            md,
+            "- The pose reachd pairs with each sample (reachd's tick in lockstep on the workcell, \
+             robot states at 500 Hz out of step with 1 kHz samples that arrive 3 ms after their \
+             stamp; each step's interpolated pose against the emulator's exact pose at the \
+             sample's stamp): p50 {:.5} mm / {:.6}°, **p99 {:.5} mm / {:.6}°** (target 0.05 mm / \
+             0.01°), max {:.4} mm / {:.5}° (where the emulated robot takes a new velocity at \
+             once); {} steps, {} samples used, {} unpaired; converged by truth at {}.\n",
+            p.mm[0],
+            p.deg[0],
+            p.mm[1],
+            p.deg[1],
+            p.mm[2],
+            p.deg[2],
+            p.steps,
+            p.samples_used,
+            p.unpaired,
+            p.converged_s
+                .map_or_else(|| "— (not converged)".to_string(), |t| format!("{t:.2} s"))
         );
     }
     md
