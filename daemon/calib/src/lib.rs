@@ -1,0 +1,17 @@
+//! reach-calib (issue 27): the rig's geometry from what the head sees of a
+//! flat surface while the robot moves it. The measurement model, the
+//! unknowns, the gauge and the bounds are written down in
+//! `docs/calibration.md`; this crate is that document in code.
+//!
+//! - [`model`]: the unknowns ([`model::Rig`], [`model::Plane`]), one
+//!   observation ([`model::Observation`]: a flange pose and a sheet's image
+//!   segment), the predicted image line and the residuals, with their
+//!   analytic Jacobian.
+//! - [`solve`]: Levenberg–Marquardt from several starts, with Huber
+//!   weights; the Fisher information at the solution, each parameter's
+//!   Cramér–Rao bound, and which parameters the data did not determine.
+//!
+//! Offline code (it allocates); never linked into reachd's loop.
+
+pub mod model;
+pub mod solve;

@@ -1,0 +1,307 @@
+//! The calibration model and solver against finite differences and a
+//! noisy synthetic rig whose errors are compared with their bounds.
+
+use nalgebra::{DVector, Unit, UnitQuaternion, Vector3};
+use reach_calib::model::{Observation, Plane, Rig, State};
+use reach_calib::solve::{Options, solve};
+
+/// SplitMix64 and Box–Muller: reproducible noise without a dependency.
+struct Noise(u64);
+
+impl Noise {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn gauss(&mut self) -> f64 {
+        let (a, b) = (self.next().max(1e-300), self.next());
+        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+    }
+    fn uniform(&mut self, half: f64) -> f64 {
+        (2.0 * self.next() - 1.0) * half
+    }
+}
+
+const WIDTH: f64 = 640.0;
+const HEIGHT: f64 = 480.0;
+
+/// A cross-hair head like the workcell's: sheets n_s = (−6, 0, 1) and
+/// (0, −6, 1) at z0 = 0.3 m (a = n_s / z0), the camera 4 cm along the
+/// flange's x and 15 cm along its z, turned 2° about x; the surface the
+/// base frame's z = 0, seen from above (its normal points away from the
+/// camera: down).
+fn truth() -> State {
+    State {
+        rig: Rig {
+            sheets: vec![
+                Vector3::new(-6.0, 0.0, 1.0) / 0.3,
+                Vector3::new(0.0, -6.0, 1.0) / 0.3,
+            ],
+            hand_eye_rotation: UnitQuaternion::from_scaled_axis(Vector3::new(
+                2f64.to_radians(),
+                0.0,
+                0.0,
+            )),
+            hand_eye_translation_m: Vector3::new(0.04, 0.0, 0.15),
+            intrinsics: [800.0, 790.0, 322.0, 238.0],
+        },
+        plane: Plane {
+            normal: Unit::new_normalize(Vector3::new(0.0, 0.0, -1.0)),
+            distance_m: 0.0,
+        },
+    }
+}
+
+/// Flange poses over the surface: the camera looking down from 0.22–0.34 m,
+/// tilted up to ±`tilt` about x and y and rolled up to ±`roll`, moved up to
+/// ±5 cm sideways. With `tilt = roll = 0` only the translation changes.
+fn poses(
+    noise: &mut Noise,
+    n: usize,
+    tilt: f64,
+    roll: f64,
+) -> Vec<(UnitQuaternion<f64>, Vector3<f64>)> {
+    let s = truth();
+    // The camera looking down: its z along the base's −z.
+    let down = UnitQuaternion::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
+    (0..n)
+        .map(|_| {
+            let turn = UnitQuaternion::from_scaled_axis(Vector3::new(
+                noise.uniform(tilt),
+                noise.uniform(tilt),
+                noise.uniform(roll),
+            ));
+            let rc = down * turn;
+            let tc = Vector3::new(
+                noise.uniform(0.05),
+                noise.uniform(0.05),
+                0.22 + noise.next() * 0.12,
+            );
+            // R_F = R_C R_X⁻¹, t_F = t_C − R_F t_X.
+            let rf = rc * s.rig.hand_eye_rotation.inverse();
+            let tf = tc - rf * s.rig.hand_eye_translation_m;
+            (rf, tf)
+        })
+        .collect()
+}
+
+/// Each sheet's stripe at each pose: the segment of its true line ±150 px
+/// about the point nearest the image centre, each end moved across the line
+/// by Gaussian noise of `sigma_px`; segments leaving the image are dropped.
+fn observe(
+    s: &State,
+    poses: &[(UnitQuaternion<f64>, Vector3<f64>)],
+    sigma_px: f64,
+    noise: &mut Noise,
+) -> Vec<Observation> {
+    let mut out = Vec::new();
+    for (rf, tf) in poses {
+        for sheet in 0..s.rig.sheets.len() {
+            let mut o = Observation {
+                flange_rotation: *rf,
+                flange_translation_m: *tf,
+                sheet,
+                ends_px: [[0.0; 2]; 2],
+            };
+            let Some(l) = s.predicted_line(&o) else {
+                continue;
+            };
+            let h = l.x.hypot(l.y);
+            let (nx, ny, c) = (l.x / h, l.y / h, l.z / h);
+            // The foot of the image centre on the line, and the direction.
+            let (cx, cy) = (WIDTH / 2.0, HEIGHT / 2.0);
+            let dist = nx * cx + ny * cy + c;
+            let (fx, fy) = (cx - dist * nx, cy - dist * ny);
+            let (dx, dy) = (-ny, nx);
+            let mut inside = true;
+            for (k, t) in [-150.0, 150.0].iter().enumerate() {
+                let e = sigma_px * noise.gauss();
+                let (u, v) = (fx + t * dx + e * nx, fy + t * dy + e * ny);
+                inside &= (0.0..WIDTH).contains(&u) && (0.0..HEIGHT).contains(&v);
+                o.ends_px[k] = [u, v];
+            }
+            if inside {
+                out.push(o);
+            }
+        }
+    }
+    out
+}
+
+/// The nominal rig a user would write down: sheets a few degrees and a few
+/// per cent off, the hand–eye 2° and 8 mm off, the intrinsics 8 % off, the
+/// surface 2 cm off.
+fn nominal() -> State {
+    let t = truth();
+    let mut n = t.clone();
+    n.rig.sheets[0] = Vector3::new(-6.3, 0.2, 1.0) / 0.31;
+    n.rig.sheets[1] = Vector3::new(0.15, -5.8, 1.0) / 0.285;
+    n.rig.hand_eye_rotation = UnitQuaternion::from_scaled_axis(Vector3::new(
+        0.0,
+        1f64.to_radians(),
+        -1.5f64.to_radians(),
+    ));
+    n.rig.hand_eye_translation_m += Vector3::new(0.006, -0.005, 0.003);
+    n.rig.intrinsics = [740.0, 850.0, 300.0, 255.0];
+    n.plane.distance_m = 0.02;
+    n
+}
+
+#[test]
+fn the_analytic_jacobian_matches_finite_differences() {
+    let mut noise = Noise(7);
+    let s = nominal();
+    let obs = observe(&truth(), &poses(&mut noise, 12, 0.2, 0.3), 0.1, &mut noise);
+    assert!(obs.len() >= 20, "{} observations", obs.len());
+    let (_, j) = s.residuals(&obs, true).expect("predicted");
+    let j = j.expect("jacobian");
+    let n = s.layout().len();
+    let mut worst: f64 = 0.0;
+    for k in 0..n {
+        // Steps scaled to each parameter's size.
+        let h = match k {
+            _ if k < s.layout().rotation() => 1e-4,
+            _ if k >= s.layout().intrinsics() && k < s.layout().plane_normal() => 1e-3,
+            _ => 1e-6,
+        };
+        let mut d = DVector::zeros(n);
+        d[k] = h;
+        let (rp, _) = s.retract(&d).residuals(&obs, false).unwrap();
+        d[k] = -h;
+        let (rm, _) = s.retract(&d).residuals(&obs, false).unwrap();
+        let fd = (rp - rm) / (2.0 * h);
+        let col = j.column(k);
+        let scale = fd.amax().max(col.amax()).max(1e-9);
+        let err = (fd - col).amax() / scale;
+        worst = worst.max(err);
+        assert!(
+            err < 1e-5,
+            "column {k} ({}): relative error {err:e}",
+            s.layout().names()[k]
+        );
+    }
+    eprintln!(
+        "worst relative Jacobian error {worst:e} over {n} columns, {} rows",
+        j.nrows()
+    );
+}
+
+#[test]
+fn a_noisy_rig_is_found_within_its_bounds() {
+    let mut noise = Noise(2026);
+    let sigma = 0.05;
+    let truth = truth();
+    let obs = observe(
+        &truth,
+        &poses(&mut noise, 400, 0.25, 0.4),
+        sigma,
+        &mut noise,
+    );
+    let options = Options {
+        noise_px: sigma,
+        ..Options::default()
+    };
+    let sol = solve(&[nominal()], &obs, &options).expect("solved");
+    assert!(
+        sol.undetermined().is_empty(),
+        "undetermined: {:?}",
+        sol.undetermined()
+    );
+    // The error of each parameter in its increment's coordinates: what
+    // retract would have to add to the estimate to reach the truth, to
+    // first order (computed by differences, not by the solver).
+    let e = &sol.state;
+    let lay = e.layout();
+    let mut err = DVector::zeros(lay.len());
+    for j in 0..2 {
+        err.fixed_rows_mut::<3>(lay.sheet(j))
+            .copy_from(&(truth.rig.sheets[j] - e.rig.sheets[j]));
+    }
+    let dr = (e.rig.hand_eye_rotation.inverse() * truth.rig.hand_eye_rotation).scaled_axis();
+    err.fixed_rows_mut::<3>(lay.rotation()).copy_from(&dr);
+    err.fixed_rows_mut::<3>(lay.translation())
+        .copy_from(&(truth.rig.hand_eye_translation_m - e.rig.hand_eye_translation_m));
+    for k in 0..4 {
+        err[lay.intrinsics() + k] = truth.rig.intrinsics[k] - e.rig.intrinsics[k];
+    }
+    let (t1, t2) = reach_calib::model::tangent_basis(&e.plane.normal);
+    err[lay.plane_normal()] = truth.plane.normal.dot(&t1);
+    err[lay.plane_normal() + 1] = truth.plane.normal.dot(&t2);
+    err[lay.plane_distance()] = truth.plane.distance_m - e.plane.distance_m;
+    let mut chi2 = 0.0;
+    for k in 0..lay.len() {
+        let std = sol.std[k].expect("determined");
+        let z = err[k] / std;
+        chi2 += z * z;
+        eprintln!(
+            "{:28} error {:+.3e}  bound {:.3e}  ({:+.2} σ)",
+            sol.names[k], err[k], std, z
+        );
+        assert!(z.abs() < 4.0, "{}: {z:.2} σ", sol.names[k]);
+    }
+    // The normalised errors' sum of squares, against its χ² with one
+    // degree per parameter (mean 25 for 25; 2.5 × is far out in the tail).
+    eprintln!(
+        "{} observations, rms {:.4} px, χ² {chi2:.1} for {} parameters",
+        obs.len(),
+        sol.rms_px,
+        lay.len()
+    );
+    assert!(chi2 < 2.5 * lay.len() as f64, "χ² {chi2:.1}");
+    assert!(
+        (sol.rms_px - sigma).abs() < 0.2 * sigma,
+        "rms {}",
+        sol.rms_px
+    );
+    // How far this design is from issue 27's targets (0.05°, 0.2 mm,
+    // 0.2 %): printed, not judged here; `reach-bench calibrate`'s designed
+    // motion is what they are for.
+    let dt = (truth.rig.hand_eye_translation_m - e.rig.hand_eye_translation_m).norm();
+    let worst_k = (0..4)
+        .map(|k| (truth.rig.intrinsics[k] - e.rig.intrinsics[k]).abs() / truth.rig.intrinsics[k])
+        .fold(0.0, f64::max);
+    eprintln!(
+        "hand–eye off by {:.4}° and {:.3} mm, intrinsics by {:.3} % at worst",
+        dr.norm().to_degrees(),
+        dt * 1e3,
+        worst_k * 100.0
+    );
+}
+
+#[test]
+fn translations_alone_leave_part_of_the_hand_eye_undetermined() {
+    // With the flange's orientation fixed, the robot's translations show
+    // the surface's normal in the base frame (the distance changes along
+    // it) and the stripes show it in the camera frame, which fixes the
+    // hand–eye rotation but for a turn about that normal (here about the
+    // camera's optical axis, which looks straight down at the surface).
+    // The translation of the camera on the flange is seen only through the
+    // distance to the plane: its parts within the plane never, its part
+    // along the normal only against the plane's own offset. No value is
+    // given for parameters in those directions.
+    let mut noise = Noise(11);
+    let truth = truth();
+    let obs = observe(&truth, &poses(&mut noise, 60, 0.0, 0.0), 0.05, &mut noise);
+    let sol = solve(&[nominal()], &obs, &Options::default()).expect("solved");
+    let undetermined = sol.undetermined();
+    eprintln!("undetermined: {undetermined:?}");
+    for name in [
+        "hand_eye.rotation_z",
+        "hand_eye.translation_x",
+        "hand_eye.translation_y",
+        "hand_eye.translation_z",
+        "surface.distance",
+    ] {
+        assert!(
+            undetermined.contains(&name),
+            "{name} given a value: {undetermined:?}"
+        );
+    }
+    assert!(
+        !undetermined.contains(&"hand_eye.rotation_x"),
+        "the tilt of the camera on the flange is seen: {undetermined:?}"
+    );
+}
