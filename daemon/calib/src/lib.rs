@@ -7,11 +7,14 @@
 //!   observation ([`model::Observation`]: a flange pose and a sheet's image
 //!   segment), the predicted image line and the residuals, with their
 //!   analytic Jacobian.
+//! - [`design`]: the motion, flange poses chosen within the limits so
+//!   that the information grows fastest, each stripe in the image.
 //! - [`solve`]: Levenberg–Marquardt from several starts, with Huber
 //!   weights; the Fisher information at the solution, each parameter's
 //!   Cramér–Rao bound, and which parameters the data did not determine.
 //!
 //! Offline code (it allocates); never linked into reachd's loop.
 
+pub mod design;
 pub mod model;
 pub mod solve;

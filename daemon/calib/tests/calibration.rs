@@ -305,3 +305,100 @@ fn translations_alone_leave_part_of_the_hand_eye_undetermined() {
         "the tilt of the camera on the flange is seen: {undetermined:?}"
     );
 }
+
+/// Each parameter's bound from noiseless data at the truth, for `poses`
+/// each observed `samples` times with `sigma` per segment end.
+fn bounds(
+    poses: &[(UnitQuaternion<f64>, Vector3<f64>)],
+    samples: usize,
+    sigma: f64,
+) -> Vec<Option<f64>> {
+    let truth = truth();
+    let mut quiet = Noise(1);
+    let obs = observe(&truth, poses, 0.0, &mut quiet);
+    let options = Options {
+        noise_px: sigma / (samples as f64).sqrt(),
+        ..Options::default()
+    };
+    solve(&[truth], &obs, &options).expect("solved").std
+}
+
+#[test]
+fn a_designed_motion_tells_more_than_a_random_one_of_the_same_length() {
+    use reach_calib::design::{Image, Reach, candidates, design};
+    let nominal = nominal();
+    // The camera 0.28 m above the surface, looking straight down.
+    let start = (
+        UnitQuaternion::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0)),
+        Vector3::new(0.0, 0.0, 0.28),
+    );
+    let reach = Reach {
+        tilt_rad: 0.25,
+        roll_rad: 0.4,
+        depth_m: 0.05,
+        lateral_m: 0.04,
+        steps: 3,
+    };
+    let image = Image {
+        width: WIDTH,
+        height: HEIGHT,
+        half_length_px: 150.0,
+        margin_px: 5.0,
+    };
+    // Prior scales: the nominal's uncertainty (0.05 in a, 3° and 10 mm,
+    // 10 % of K, 2° and 2 cm of the surface).
+    let lay = nominal.layout();
+    let mut prior = vec![0.05; lay.len()];
+    for k in 0..3 {
+        prior[lay.rotation() + k] = 3f64.to_radians();
+        prior[lay.translation() + k] = 0.01;
+    }
+    for (k, v) in nominal.rig.intrinsics.iter().enumerate() {
+        prior[lay.intrinsics() + k] = 0.1 * v;
+    }
+    prior[lay.plane_normal()] = 2f64.to_radians();
+    prior[lay.plane_normal() + 1] = 2f64.to_radians();
+    prior[lay.plane_distance()] = 0.02;
+    let cands = candidates(&nominal, &start, &reach);
+    let count = 24;
+    let designed = design(&nominal, &cands, &image, count, &prior);
+    assert_eq!(designed.len(), count);
+    let mut noise = Noise(5);
+    let random = poses(&mut noise, count, 0.25, 0.4);
+    // 50 samples at each pose (half a second at 100 Hz), 0.05 px per end.
+    let (d, r) = (bounds(&designed, 50, 0.05), bounds(&random, 50, 0.05));
+    let names = lay.names();
+    let mut better = 0;
+    for k in 0..lay.len() {
+        let (dk, rk) = (
+            d[k].expect("designed: determined"),
+            r[k].unwrap_or(f64::INFINITY),
+        );
+        eprintln!("{:28} designed {dk:.3e}  random {rk:.3e}", names[k]);
+        better += usize::from(dk < rk);
+    }
+    // log det of the bounds' product, both ways: the design's is smaller.
+    let volume = |b: &[Option<f64>]| {
+        b.iter()
+            .map(|s| s.unwrap_or(f64::INFINITY).ln())
+            .sum::<f64>()
+    };
+    eprintln!(
+        "{better}/{} bounds smaller designed; log volume {:.2} against {:.2}",
+        lay.len(),
+        volume(&d),
+        volume(&r)
+    );
+    assert!(volume(&d) < volume(&r));
+    let rot = (0..3)
+        .map(|c| d[lay.rotation() + c].unwrap())
+        .fold(0.0, f64::max);
+    let tr = (0..3)
+        .map(|c| d[lay.translation() + c].unwrap())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "designed: hand–eye rotation bound {:.4}°, translation {:.3} mm",
+        rot.to_degrees(),
+        tr * 1e3
+    );
+}
