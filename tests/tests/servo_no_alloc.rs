@@ -42,6 +42,10 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The count is global: one test at a time, or one's armed allocations
+/// (the first test's probe) land in the other's window.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn count_step_allocations(name: &str, controller: ControllerKind) -> u64 {
     let s = scenario(name);
     let mut sim = Simulator::new(s.clone()).expect("sim");
@@ -67,6 +71,9 @@ fn count_step_allocations(name: &str, controller: ControllerKind) -> u64 {
 
 #[test]
 fn step_allocates_nothing_over_ten_thousand_warm_calls() {
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     // The counter must see allocations at all, or the test proves nothing.
     ARMED.with(|a| a.set(true));
     let probe = std::hint::black_box(vec![1u8; 16]);
@@ -86,4 +93,33 @@ fn step_allocates_nothing_over_ten_thousand_warm_calls() {
             controller.name()
         );
     }
+}
+
+#[test]
+fn the_face_motion_filter_allocates_nothing() {
+    use nalgebra::Vector3;
+    use reach_core::face_motion::{FaceMotion, FaceMotionConfig};
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let mut f = FaceMotion::new(FaceMotionConfig::default());
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    ARMED.with(|a| a.set(true));
+    let mut seen = 0usize;
+    for k in 0..5_000u32 {
+        let t = f64::from(k) * 1e-3;
+        // A face approaching at 0.1 m/s and turning slowly; one outlier,
+        // then a jump of 5 cm for good.
+        let jump = if k == 2_000 || k >= 3_000 { 0.05 } else { 0.0 };
+        let n = Vector3::new(0.2 + 0.01 * t, -0.1, 1.0);
+        let _ = f.update(t, &n, 0.6 - 0.1 * t + jump, 0.0005, 0.002);
+        seen += usize::from(f.estimate().is_some()) + usize::from(f.predict(0.05).is_some());
+    }
+    ARMED.with(|a| a.set(false));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed) - before, 0);
+    assert!(
+        seen > 9_000 && f.resets() == 1,
+        "{seen} estimates, {} resets",
+        f.resets()
+    );
 }

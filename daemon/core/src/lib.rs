@@ -10,6 +10,7 @@
 
 pub mod camera;
 pub mod control;
+pub mod face_motion;
 pub mod geometry;
 pub mod intrinsics;
 pub mod jacobian;

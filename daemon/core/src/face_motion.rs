@@ -1,0 +1,446 @@
+//! The face's motion, estimated from the stripe (issue 26; the method is in
+//! `docs/moving.md`). Each step the servo knows the face in the camera
+//! frame (its normal and distance) and the camera's pose in the world;
+//! together they give the face's plane in the world, `n_Wᵀ X = d_W` with
+//! `d_W = r + n_Wᵀ c_W`, which is where the camera's own motion drops out.
+//! A constant-velocity Kalman filter on that plane estimates how it moves:
+//! the offset's rate `ḋ` (the face's velocity along its normal, m/s) and
+//! the normal's angular velocity `Ω ⟂ n` (rad/s). The face's sliding within
+//! its own plane does not change the plane: it is not observable here, and
+//! [`Estimate::sliding_observable`] says so.
+//!
+//! Three channels, each a position and a rate: the offset, and the
+//! normal's two tangent angles about a basis carried with the estimate.
+//! Fixed-size state, no allocation: it runs inside reachd's loop.
+
+use nalgebra::{Matrix2, Unit, UnitQuaternion, Vector2, Vector3};
+
+/// The filter's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaceMotionConfig {
+    /// White-acceleration density of the offset, m/s² (how far from
+    /// constant velocity the face may move).
+    pub accel_m_s2: f64,
+    /// The same for the normal's angle, rad/s².
+    pub angular_accel_rad_s2: f64,
+    /// An innovation whose normalised square (χ² with three degrees of
+    /// freedom) exceeds this is implausible: the measurement is rejected.
+    pub gate_chi2: f64,
+    /// This many implausible measurements in a row reset the filter: the
+    /// face jumped (stopped dead, reversed, or another face is in view).
+    pub reset_after: u32,
+    /// Before this many updates since (re)start the estimate is not
+    /// reported: its rates are not yet measured.
+    pub settle_updates: u32,
+}
+
+impl Default for FaceMotionConfig {
+    fn default() -> Self {
+        Self {
+            // A conveyor's or a second robot's part: nearly constant
+            // velocity; a stop or a start is a jump the gate resets on.
+            accel_m_s2: 0.05,
+            angular_accel_rad_s2: 0.1,
+            // χ²(3) exceeds 30.7 with probability 10⁻⁶.
+            gate_chi2: 30.7,
+            reset_after: 3,
+            settle_updates: 20,
+        }
+    }
+}
+
+/// One position-and-rate channel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Channel {
+    x: Vector2<f64>,
+    p: Matrix2<f64>,
+}
+
+impl Channel {
+    fn start(value: f64, value_var: f64, rate_var: f64) -> Self {
+        Self {
+            x: Vector2::new(value, 0.0),
+            p: Matrix2::new(value_var, 0.0, 0.0, rate_var),
+        }
+    }
+
+    /// Constant velocity over `dt` with white acceleration of density `q`.
+    fn predict(&mut self, dt: f64, q: f64) {
+        let f = Matrix2::new(1.0, dt, 0.0, 1.0);
+        let qm = Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * (q * q);
+        self.x = f * self.x;
+        self.p = f * self.p * f.transpose() + qm;
+    }
+
+    /// The innovation of a measurement of the position and its variance.
+    fn innovation(&self, z: f64, r: f64) -> (f64, f64) {
+        (z - self.x[0], self.p[(0, 0)] + r)
+    }
+
+    fn update(&mut self, y: f64, s: f64) {
+        let k = Vector2::new(self.p[(0, 0)], self.p[(1, 0)]) / s;
+        self.x += k * y;
+        let row = Vector2::new(self.p[(0, 0)], self.p[(0, 1)]);
+        self.p -= k * row.transpose();
+        // Keep it symmetric against rounding.
+        let off = 0.5 * (self.p[(0, 1)] + self.p[(1, 0)]);
+        self.p[(0, 1)] = off;
+        self.p[(1, 0)] = off;
+    }
+}
+
+/// What an update did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Update {
+    /// The first measurement (or the first after [`FaceMotion::clear`]).
+    Started,
+    /// Folded in.
+    Updated,
+    /// The innovation failed the gate: the measurement was left out
+    /// (counted in [`FaceMotion::rejected`]).
+    Rejected,
+    /// The innovation failed the gate [`FaceMotionConfig::reset_after`]
+    /// times in a row: the filter started again from this measurement
+    /// (counted in [`FaceMotion::resets`]).
+    Reset,
+    /// A measurement that is not finite, or a time that does not advance:
+    /// ignored.
+    Refused,
+}
+
+/// The face's plane and its motion, world frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// The normal (unit, pointing away from the camera).
+    pub normal: Vector3<f64>,
+    /// The offset `d` of `normalᵀ X = d`, m.
+    pub offset_m: f64,
+    /// `ḋ`: the face's velocity along its normal, m/s.
+    pub normal_velocity_m_s: f64,
+    /// Its standard deviation, m/s.
+    pub normal_velocity_std_m_s: f64,
+    /// The normal's angular velocity (perpendicular to it), rad/s.
+    pub angular_velocity_rad_s: Vector3<f64>,
+    /// The standard deviation of each of its two components, rad/s.
+    pub angular_velocity_std_rad_s: [f64; 2],
+    /// Whether the face's sliding within its plane is estimated (never by
+    /// this filter: the plane does not change when the face slides).
+    pub sliding_observable: bool,
+}
+
+/// The filter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FaceMotion {
+    config: FaceMotionConfig,
+    /// The normal the tangent angles are measured from.
+    anchor: Unit<Vector3<f64>>,
+    /// Its tangent basis.
+    basis: (Vector3<f64>, Vector3<f64>),
+    offset: Channel,
+    tilt: [Channel; 2],
+    time_s: f64,
+    started: bool,
+    updates: u32,
+    in_a_row: u32,
+    rejected: u64,
+    resets: u64,
+}
+
+fn tangent_basis(n: &Unit<Vector3<f64>>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let t1 = n.cross(&helper).normalize();
+    (t1, n.cross(&t1))
+}
+
+/// The rate variance a (re)started filter assumes: a face moving at up to
+/// about 0.3 m/s, or turning at 0.5 rad/s.
+const START_RATE_VAR: f64 = 0.1;
+const START_ANGULAR_RATE_VAR: f64 = 0.25;
+
+impl FaceMotion {
+    /// A filter with no measurement yet.
+    #[must_use]
+    pub fn new(config: FaceMotionConfig) -> Self {
+        let anchor = Vector3::z_axis();
+        Self {
+            config,
+            anchor,
+            basis: tangent_basis(&anchor),
+            offset: Channel::start(0.0, 1.0, START_RATE_VAR),
+            tilt: [Channel::start(0.0, 1.0, START_ANGULAR_RATE_VAR); 2],
+            time_s: 0.0,
+            started: false,
+            updates: 0,
+            in_a_row: 0,
+            rejected: 0,
+            resets: 0,
+        }
+    }
+
+    /// Forgets everything but the count of resets (the face was lost).
+    pub fn clear(&mut self) {
+        self.started = false;
+        self.updates = 0;
+    }
+
+    /// Resets so far.
+    #[must_use]
+    pub const fn resets(&self) -> u64 {
+        self.resets
+    }
+
+    /// Measurements rejected by the gate so far (resets included).
+    #[must_use]
+    pub const fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    fn restart(&mut self, time_s: f64, n: Unit<Vector3<f64>>, d: f64, var_d: f64, var_n: f64) {
+        self.anchor = n;
+        self.basis = tangent_basis(&n);
+        self.offset = Channel::start(d, var_d, START_RATE_VAR);
+        self.tilt = [Channel::start(0.0, var_n, START_ANGULAR_RATE_VAR); 2];
+        self.time_s = time_s;
+        self.started = true;
+        self.updates = 1;
+        self.in_a_row = 0;
+    }
+
+    /// Folds in one measurement of the face's plane in the world at
+    /// `time_s`: its normal `n_w` (any length; normalised here) and offset
+    /// `d_w`, with standard deviations `std_d_m` and `std_n_rad` (the
+    /// normal's angular error about each tangent axis).
+    pub fn update(
+        &mut self,
+        time_s: f64,
+        n_w: &Vector3<f64>,
+        d_w: f64,
+        std_d_m: f64,
+        std_n_rad: f64,
+    ) -> Update {
+        let finite = time_s.is_finite()
+            && d_w.is_finite()
+            && n_w.iter().all(|v| v.is_finite())
+            && std_d_m.is_finite()
+            && std_n_rad.is_finite()
+            && std_d_m > 0.0
+            && std_n_rad > 0.0;
+        let Some(n) = Unit::try_new(*n_w, 1e-9).filter(|_| finite) else {
+            return Update::Refused;
+        };
+        let (var_d, var_n) = (std_d_m * std_d_m, std_n_rad * std_n_rad);
+        if !self.started {
+            self.restart(time_s, n, d_w, var_d, var_n);
+            return Update::Started;
+        }
+        let dt = time_s - self.time_s;
+        if dt <= 0.0 {
+            return Update::Refused;
+        }
+        let saved = (self.offset, self.tilt);
+        self.offset.predict(dt, self.config.accel_m_s2);
+        for c in &mut self.tilt {
+            c.predict(dt, self.config.angular_accel_rad_s2);
+        }
+        // The measured normal's tangent angles about the anchor: n ≈
+        // anchor + φ × anchor for small φ, φ = anchor × n.
+        let phi = self.anchor.cross(&n);
+        let z = [phi.dot(&self.basis.0), phi.dot(&self.basis.1)];
+        let (yd, sd) = self.offset.innovation(d_w, var_d);
+        let (y1, s1) = self.tilt[0].innovation(z[0], var_n);
+        let (y2, s2) = self.tilt[1].innovation(z[1], var_n);
+        let chi2 = yd * yd / sd + y1 * y1 / s1 + y2 * y2 / s2;
+        if chi2.is_nan() || chi2 > self.config.gate_chi2 {
+            self.rejected += 1;
+            self.in_a_row += 1;
+            if self.in_a_row >= self.config.reset_after {
+                self.resets += 1;
+                self.restart(time_s, n, d_w, var_d, var_n);
+                return Update::Reset;
+            }
+            // Left out: the state goes back to the last update's (the
+            // prediction is made again from there next time).
+            self.offset = saved.0;
+            self.tilt = saved.1;
+            return Update::Rejected;
+        }
+        self.in_a_row = 0;
+        self.offset.update(yd, sd);
+        self.tilt[0].update(y1, s1);
+        self.tilt[1].update(y2, s2);
+        self.time_s = time_s;
+        self.updates = self.updates.saturating_add(1);
+        self.reanchor();
+        Update::Updated
+    }
+
+    /// Moves the anchor to the estimated normal, carrying the rates into
+    /// the new tangent basis, so the angles stay small.
+    fn reanchor(&mut self) {
+        let (t1, t2) = self.basis;
+        let phi = t1 * self.tilt[0].x[0] + t2 * self.tilt[1].x[0];
+        let omega = t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1];
+        let turn = UnitQuaternion::from_scaled_axis(phi);
+        let anchor = Unit::new_normalize(turn * self.anchor.into_inner());
+        let basis = (turn * t1, turn * t2);
+        // The turned basis is tangent to the turned anchor; keep it (a
+        // fixed rule would spin the basis and mix the channels' rates).
+        self.anchor = anchor;
+        self.basis = basis;
+        let omega = turn * omega;
+        for (k, b) in [basis.0, basis.1].iter().enumerate() {
+            self.tilt[k].x = Vector2::new(0.0, omega.dot(b));
+        }
+    }
+
+    /// The estimate now, once settled; `None` before.
+    #[must_use]
+    pub fn estimate(&self) -> Option<Estimate> {
+        if !self.started || self.updates < self.config.settle_updates {
+            return None;
+        }
+        let (t1, t2) = self.basis;
+        let omega = t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1];
+        Some(Estimate {
+            normal: self.anchor.into_inner(),
+            offset_m: self.offset.x[0],
+            normal_velocity_m_s: self.offset.x[1],
+            normal_velocity_std_m_s: self.offset.p[(1, 1)].sqrt(),
+            angular_velocity_rad_s: omega,
+            angular_velocity_std_rad_s: [
+                self.tilt[0].p[(1, 1)].sqrt(),
+                self.tilt[1].p[(1, 1)].sqrt(),
+            ],
+            sliding_observable: false,
+        })
+    }
+
+    /// The plane predicted `ahead_s` after the last update (the feed-forward
+    /// a tracking law uses): (normal, offset); `None` before settling.
+    #[must_use]
+    pub fn predict(&self, ahead_s: f64) -> Option<(Vector3<f64>, f64)> {
+        let e = self.estimate()?;
+        let turn = UnitQuaternion::from_scaled_axis(e.angular_velocity_rad_s * ahead_s);
+        Some((
+            turn * e.normal,
+            e.offset_m + e.normal_velocity_m_s * ahead_s,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SplitMix64 and Box–Muller.
+    struct Noise(u64);
+    impl Noise {
+        fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            let (a, b) = (self.next().max(1e-300), self.next());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        }
+    }
+
+    const STD_D: f64 = 0.0005;
+    const STD_N: f64 = 0.002;
+
+    /// A face whose plane at time t is `n(t)ᵀX = d0 + v t`, n turning at
+    /// `w` about an axis perpendicular to it, measured at 1 kHz for
+    /// `seconds` with the noise above.
+    fn fly(v: f64, w: Vector3<f64>, seconds: f64, seed: u64) -> FaceMotion {
+        let mut f = FaceMotion::new(FaceMotionConfig::default());
+        let mut noise = Noise(seed);
+        let n0 = Vector3::new(0.2, -0.1, 1.0).normalize();
+        for k in 0..(seconds * 1000.0) as usize {
+            let t = k as f64 * 1e-3;
+            let n = UnitQuaternion::from_scaled_axis(w * t) * n0;
+            let d = 0.6 + v * t + STD_D * noise.gauss();
+            let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
+            let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
+            let measured = UnitQuaternion::from_scaled_axis(e) * n;
+            let u = f.update(t, &measured, d, STD_D, STD_N);
+            assert!(
+                matches!(u, Update::Started | Update::Updated),
+                "step {k}: {u:?}"
+            );
+        }
+        f
+    }
+
+    #[test]
+    fn a_face_at_rest_has_no_velocity_within_its_bound() {
+        let e = fly(0.0, Vector3::zeros(), 2.0, 1).estimate().unwrap();
+        assert!(
+            e.normal_velocity_m_s.abs() < 3.0 * e.normal_velocity_std_m_s,
+            "{e:?}"
+        );
+        assert!(e.normal_velocity_std_m_s < 0.01, "{e:?}");
+        assert!(!e.sliding_observable);
+    }
+
+    #[test]
+    fn a_face_approaching_at_a_tenth_of_a_metre_per_second_is_measured() {
+        let f = fly(-0.1, Vector3::zeros(), 2.0, 2);
+        let e = f.estimate().unwrap();
+        let err = e.normal_velocity_m_s + 0.1;
+        assert!(err.abs() < 3.0 * e.normal_velocity_std_m_s, "{e:?}");
+        assert!(err.abs() < 0.01, "{e:?}");
+        // The plane predicted 0.1 s ahead: 1 cm nearer.
+        let (_, d) = f.predict(0.1).unwrap();
+        assert!((d - (0.6 - 0.1 * 2.099)).abs() < 0.002, "{d}");
+        assert_eq!(f.resets(), 0);
+    }
+
+    #[test]
+    fn a_turning_face_gives_its_angular_velocity() {
+        let n0 = Vector3::new(0.2, -0.1, 1.0).normalize();
+        let axis = n0.cross(&Vector3::x()).normalize();
+        let w = axis * 0.2;
+        let e = fly(0.0, w, 3.0, 3).estimate().unwrap();
+        let err = e.angular_velocity_rad_s - w;
+        let bound = 3.0 * e.angular_velocity_std_rad_s[0].max(e.angular_velocity_std_rad_s[1]);
+        assert!(err.norm() < bound.max(0.005), "{e:?} against {w:?}");
+        assert!(e.angular_velocity_rad_s.dot(&e.normal).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_outlier_is_rejected_a_jump_resets_and_bad_input_is_refused() {
+        let mut f = fly(0.0, Vector3::zeros(), 1.0, 4);
+        let n = Vector3::new(0.2, -0.1, 1.0);
+        // One implausible sample: left out, the track goes on.
+        assert_eq!(f.update(1.0, &n, 0.65, STD_D, STD_N), Update::Rejected);
+        assert_eq!(f.update(1.001, &n, 0.6, STD_D, STD_N), Update::Updated);
+        assert!(f.estimate().is_some());
+        // The face 5 cm away for good: rejected twice, then a reset.
+        assert_eq!(f.update(1.002, &n, 0.65, STD_D, STD_N), Update::Rejected);
+        assert_eq!(f.update(1.003, &n, 0.65, STD_D, STD_N), Update::Rejected);
+        assert_eq!(f.update(1.004, &n, 0.65, STD_D, STD_N), Update::Reset);
+        assert_eq!((f.resets(), f.rejected()), (1, 4));
+        assert!(
+            f.estimate().is_none(),
+            "a restarted filter has no rates yet"
+        );
+        assert_eq!(
+            f.update(1.005, &Vector3::zeros(), 0.65, STD_D, STD_N),
+            Update::Refused
+        );
+        assert_eq!(f.update(1.005, &n, f64::NAN, STD_D, STD_N), Update::Refused);
+        assert_eq!(
+            f.update(0.5, &n, 0.65, STD_D, STD_N),
+            Update::Refused,
+            "time going back"
+        );
+        assert_eq!(f.update(1.005, &n, 0.65, STD_D, STD_N), Update::Updated);
+    }
+}
