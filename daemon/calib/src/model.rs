@@ -292,19 +292,9 @@ impl State {
     }
 }
 
-/// K⁻ᵀ for (α_u, α_v, u0, v0).
+/// K⁻ᵀ for (α_u, α_v, u0, v0): reach-core's, which maps normalised line
+/// coefficients to pixel ones.
 #[must_use]
 pub fn k_inv_t(k: &[f64; 4]) -> Matrix3<f64> {
-    let [au, av, u0, v0] = *k;
-    Matrix3::new(
-        1.0 / au,
-        0.0,
-        0.0,
-        0.0,
-        1.0 / av,
-        0.0,
-        -u0 / au,
-        -v0 / av,
-        1.0,
-    )
+    reach_core::camera::Intrinsics::from_array(*k).inverse_transpose()
 }

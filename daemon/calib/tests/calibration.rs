@@ -5,23 +5,21 @@ use nalgebra::{DVector, Unit, UnitQuaternion, Vector3};
 use reach_calib::model::{Observation, Plane, Rig, State};
 use reach_calib::solve::{Options, solve};
 
-/// SplitMix64 and Box–Muller: reproducible noise without a dependency.
-struct Noise(u64);
+/// The emulator's seeded generator, with a symmetric uniform draw.
+struct Noise(reach_sim::rng::Rng);
 
 impl Noise {
+    fn new(seed: u64) -> Self {
+        Self(reach_sim::rng::Rng::new(seed))
+    }
     fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        self.0.uniform()
     }
     fn gauss(&mut self) -> f64 {
-        let (a, b) = (self.next().max(1e-300), self.next());
-        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        self.0.gauss()
     }
     fn uniform(&mut self, half: f64) -> f64 {
-        (2.0 * self.next() - 1.0) * half
+        self.0.range(-half, half)
     }
 }
 
@@ -152,7 +150,7 @@ fn nominal() -> State {
 
 #[test]
 fn the_analytic_jacobian_matches_finite_differences() {
-    let mut noise = Noise(7);
+    let mut noise = Noise::new(7);
     let s = nominal();
     let obs = observe(&truth(), &poses(&mut noise, 12, 0.2, 0.3), 0.1, &mut noise);
     assert!(obs.len() >= 20, "{} observations", obs.len());
@@ -191,7 +189,7 @@ fn the_analytic_jacobian_matches_finite_differences() {
 
 #[test]
 fn a_noisy_rig_is_found_within_its_bounds() {
-    let mut noise = Noise(2026);
+    let mut noise = Noise::new(2026);
     let sigma = 0.05;
     let truth = truth();
     let obs = observe(
@@ -282,7 +280,7 @@ fn translations_alone_leave_part_of_the_hand_eye_undetermined() {
     // distance to the plane: its parts within the plane never, its part
     // along the normal only against the plane's own offset. No value is
     // given for parameters in those directions.
-    let mut noise = Noise(11);
+    let mut noise = Noise::new(11);
     let truth = truth();
     let obs = observe(&truth, &poses(&mut noise, 60, 0.0, 0.0), 0.05, &mut noise);
     let sol = solve(&[nominal()], &obs, &Options::default()).expect("solved");
@@ -314,7 +312,7 @@ fn bounds(
     sigma: f64,
 ) -> Vec<Option<f64>> {
     let truth = truth();
-    let mut quiet = Noise(1);
+    let mut quiet = Noise::new(1);
     let obs = observe(&truth, poses, 0.0, &mut quiet);
     let options = Options {
         noise_px: sigma / (samples as f64).sqrt(),
@@ -363,7 +361,7 @@ fn a_designed_motion_tells_more_than_a_random_one_of_the_same_length() {
     let count = 24;
     let designed = design(&nominal, &cands, &image, count, &prior);
     assert_eq!(designed.len(), count);
-    let mut noise = Noise(5);
+    let mut noise = Noise::new(5);
     let random = poses(&mut noise, count, 0.25, 0.4);
     // 50 samples at each pose (half a second at 100 Hz), 0.05 px per end.
     let (d, r) = (bounds(&designed, 50, 0.05), bounds(&random, 50, 0.05));
