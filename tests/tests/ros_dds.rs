@@ -673,15 +673,14 @@ fn servo_integration_asks_until_servo_answers() {
     let switch = |c: &Value, answered: bool| {
         c["service"] == "switch_command_type" && c["command_type"] == 1 && c["answered"] == answered
     };
-    // A whole call unanswered (each request sent again while it waits):
-    // one failure counted. Then Servo answers, and the next call succeeds.
+    // Unanswered, the request is sent again (within a call, and by the
+    // next call), and a whole call unanswered counts one failure. Then
+    // Servo answers, and the next call succeeds.
+    while peer.servo_calls.iter().filter(|c| switch(c, false)).count() < 2 {
+        peer.next("servo_call");
+    }
     let failed = peer.status_with("servo_call_failures", 1);
     assert_eq!(failed["values"]["servo_calls"], "0", "{failed}");
-    assert!(
-        peer.servo_calls.iter().filter(|c| switch(c, false)).count() >= 2,
-        "a request not sent again: {:?}",
-        peer.servo_calls
-    );
     peer.send(&json!({"op": "servo", "answer": true}));
     peer.next("servo_set");
     while !peer.servo_calls.iter().any(|c| switch(c, true)) {
