@@ -9,6 +9,8 @@
 //!   analytic Jacobian.
 //! - [`design`]: the motion, flange poses chosen within the limits so
 //!   that the information grows fastest, each stripe in the image.
+//! - [`report`]: `calibration.toml` (the config's forms; never a value the
+//!   data did not determine) and `report.json`.
 //! - [`solve`]: Levenberg–Marquardt from several starts, with Huber
 //!   weights; the Fisher information at the solution, each parameter's
 //!   Cramér–Rao bound, and which parameters the data did not determine.
@@ -17,4 +19,5 @@
 
 pub mod design;
 pub mod model;
+pub mod report;
 pub mod solve;

@@ -302,6 +302,21 @@ fn translations_alone_leave_part_of_the_hand_eye_undetermined() {
         !undetermined.contains(&"hand_eye.rotation_x"),
         "the tilt of the camera on the flange is seen: {undetermined:?}"
     );
+    // No calibration file with those values: the writer refuses, naming them.
+    match reach_calib::report::calibration_toml(&sol) {
+        Err(reach_calib::report::WriteError::Undetermined(names)) => {
+            assert!(
+                names.iter().any(|n| n == "hand_eye.rotation_z"),
+                "{names:?}"
+            );
+        }
+        other => panic!("a calibration.toml from an undetermined rig: {other:?}"),
+    }
+    let report = reach_calib::report::report_json(&sol);
+    let params = report["parameters"].as_array().unwrap();
+    assert!(params.iter().any(|p| p["name"] == "hand_eye.rotation_z"
+        && p["value"].is_null()
+        && p["bound"].is_null()));
 }
 
 /// Each parameter's bound from noiseless data at the truth, for `poses`

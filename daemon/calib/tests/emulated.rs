@@ -242,4 +242,42 @@ fn the_emulated_workcell_rig_is_found_within_its_bounds() {
         dt.norm() * 1e3
     );
     assert!(worst < 4.5, "an error of {worst:.2} of its bounds");
+
+    // What a calibration writes: the config's forms, read back.
+    let written =
+        reach_calib::report::calibration_toml(&sol).expect("every rig parameter determined");
+    let doc: toml::Value = toml::from_str(&written).expect("calibration.toml is TOML");
+    let sheets = doc["servo"]["sheets"].as_array().expect("servo.sheets");
+    assert_eq!(sheets.len(), world.sheets.len());
+    for (j, (w, sheet)) in sheets.iter().zip(&world.sheets).enumerate() {
+        let n: Vec<f64> = w["normal"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_float().unwrap())
+            .collect();
+        let n = Vector3::new(n[0], n[1], n[2]);
+        // The same plane in unit form, against the emulator's (unit normal, z0).
+        let z0 = w["z0_m"].as_float().unwrap() / n.norm();
+        let angle = n.normalize().angle(&sheet.normal);
+        let z0_rel = (z0 - sheet.z0).abs() / sheet.z0;
+        eprintln!(
+            "sheet {j}: normal {:.4}° off, z0 {:.4} % off",
+            angle.to_degrees(),
+            z0_rel * 100.0
+        );
+        assert!(
+            angle.to_degrees() < 0.05 && z0_rel < 0.001,
+            "sheet {j}: {w}"
+        );
+    }
+    let k = doc["servo"]["intrinsics"].as_array().unwrap();
+    for (c, v) in k.iter().enumerate() {
+        let rel = (v.as_float().unwrap() - true_rig.intrinsics[c]).abs() / true_rig.intrinsics[c];
+        assert!(rel < 0.002, "intrinsic {c} {rel:e} off");
+    }
+    assert!(doc["rig"]["hand_eye"]["rotation_wxyz"].as_array().is_some());
+    let report = reach_calib::report::report_json(&sol);
+    assert_eq!(report["undetermined"].as_array().unwrap().len(), 0);
+    assert_eq!(report["parameters"].as_array().unwrap().len(), lay.len());
 }
