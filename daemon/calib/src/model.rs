@@ -19,6 +19,7 @@
 //! correlated).
 
 use nalgebra::{DMatrix, DVector, Matrix3, Unit, UnitQuaternion, Vector3};
+use reach_core::geometry::skew;
 
 /// The rig: what a calibration finds.
 #[derive(Debug, Clone, PartialEq)]
@@ -144,22 +145,12 @@ impl Layout {
     }
 }
 
-/// Two unit vectors completing `n` to an orthonormal basis (a fixed choice
-/// for each `n`).
+/// The plane normal's tangent basis: reach-core's (the face model of the
+/// intrinsics estimator uses the same), as two vectors.
 #[must_use]
 pub fn tangent_basis(n: &Unit<Vector3<f64>>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if n.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let t1 = n.cross(&helper).normalize();
-    let t2 = n.cross(&t1);
-    (t1, t2)
-}
-
-fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+    let b = reach_core::intrinsics::model::tangent_basis(n);
+    (b.column(0).into(), b.column(1).into())
 }
 
 impl State {

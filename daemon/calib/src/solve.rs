@@ -127,21 +127,24 @@ fn robust_cost(r: &DVector<f64>, c: f64) -> f64 {
         .sum()
 }
 
+/// The Huber-weighted normal equations at residuals `r` with Jacobian `j`:
+/// `(Jᵀ W J, Jᵀ W r)`.
+fn normal_equations(j: &DMatrix<f64>, r: &DVector<f64>, c: f64) -> (DMatrix<f64>, DVector<f64>) {
+    let w = huber_weights(r, c);
+    let jw = DMatrix::from_fn(j.nrows(), j.ncols(), |a, b| j[(a, b)] * w[a]);
+    (jw.transpose() * j, jw.transpose() * r)
+}
+
 /// One start's descent: the state, its robust cost, iterations.
 fn descend(start: &State, obs: &[Observation], o: &Options) -> Option<(State, f64, usize)> {
     let mut x = start.clone();
-    let (mut r, _) = x.residuals(obs, false)?;
-    let mut cost = robust_cost(&r, o.huber_px);
+    let mut cost = robust_cost(&x.residuals(obs, false)?.0, o.huber_px);
     let mut mu = 1e-3;
     let mut it = 0;
     while it < o.max_iterations {
         it += 1;
-        let (_, j) = x.residuals(obs, true)?;
-        let j = j?;
-        let w = huber_weights(&r, o.huber_px);
-        let jw = DMatrix::from_fn(j.nrows(), j.ncols(), |a, b| j[(a, b)] * w[a]);
-        let h = jw.transpose() * &j;
-        let g = jw.transpose() * &r;
+        let (r, j) = x.residuals(obs, true)?;
+        let (h, g) = normal_equations(&j?, &r, o.huber_px);
         let mut improved = false;
         for _ in 0..20 {
             let mut hd = h.clone();
@@ -159,7 +162,6 @@ fn descend(start: &State, obs: &[Observation], o: &Options) -> Option<(State, f6
                     let small =
                         (cost - new_cost) <= 1e-14 * cost.max(1e-300) || step.norm() < 1e-13;
                     x = trial;
-                    r = rt;
                     cost = new_cost;
                     mu = (mu / 3.0).max(1e-12);
                     improved = !small;
@@ -195,9 +197,8 @@ pub fn solve(starts: &[State], obs: &[Observation], o: &Options) -> Result<Solut
     let (start, (state, _, iterations)) = best;
     let (r, j) = state.residuals(obs, true).ok_or(SolveError::NoStart)?;
     let j = j.ok_or(SolveError::NoStart)?;
-    let w = huber_weights(&r, o.huber_px);
-    let jw = DMatrix::from_fn(j.nrows(), j.ncols(), |a, b| j[(a, b)] * w[a]);
-    let info = jw.transpose() * &j / (o.noise_px * o.noise_px);
+    let (h, _) = normal_equations(&j, &r, o.huber_px);
+    let info = h / (o.noise_px * o.noise_px);
     let (covariance, determined) = bounded_inverse(&info, o);
     let std = (0..parameters)
         .map(|k| determined[k].then(|| covariance[(k, k)].sqrt()))

@@ -146,14 +146,10 @@ pub struct FaceMotion {
     resets: u64,
 }
 
+/// The intrinsics estimator's tangent basis of a normal, as two vectors.
 fn tangent_basis(n: &Unit<Vector3<f64>>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if n.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let t1 = n.cross(&helper).normalize();
-    (t1, n.cross(&t1))
+    let b = crate::intrinsics::model::tangent_basis(n);
+    (b.column(0).into(), b.column(1).into())
 }
 
 /// The rate variance a (re)started filter assumes: a face moving at up to
@@ -278,22 +274,19 @@ impl FaceMotion {
         Update::Updated
     }
 
-    /// Moves the anchor to the estimated normal, carrying the rates into
-    /// the new tangent basis, so the angles stay small.
+    /// Moves the anchor to the estimated normal, the basis turned with it,
+    /// so the angles stay small. A rate about a basis vector is the same
+    /// number about the turned vector, so the rates carry over as they are.
     fn reanchor(&mut self) {
         let (t1, t2) = self.basis;
-        let phi = t1 * self.tilt[0].x[0] + t2 * self.tilt[1].x[0];
-        let omega = t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1];
-        let turn = UnitQuaternion::from_scaled_axis(phi);
-        let anchor = Unit::new_normalize(turn * self.anchor.into_inner());
-        let basis = (turn * t1, turn * t2);
-        // The turned basis is tangent to the turned anchor; keep it (a
-        // fixed rule would spin the basis and mix the channels' rates).
-        self.anchor = anchor;
-        self.basis = basis;
-        let omega = turn * omega;
-        for (k, b) in [basis.0, basis.1].iter().enumerate() {
-            self.tilt[k].x = Vector2::new(0.0, omega.dot(b));
+        let turn =
+            UnitQuaternion::from_scaled_axis(t1 * self.tilt[0].x[0] + t2 * self.tilt[1].x[0]);
+        self.anchor = Unit::new_normalize(turn * self.anchor.into_inner());
+        // Turned, not chosen afresh: a fixed rule would spin the basis and
+        // mix the channels' rates.
+        self.basis = (turn * t1, turn * t2);
+        for c in &mut self.tilt {
+            c.x[0] = 0.0;
         }
     }
 

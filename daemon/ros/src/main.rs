@@ -149,29 +149,30 @@ struct ServoClients {
 }
 
 fn servo_clients(node: &mut Node, config: &RosConfig) -> anyhow::Result<ServoClients> {
-    let q = qos(10, Durability::Volatile);
-    let servo = config.servo.node.trim_end_matches('/');
-    let switch = format!("{servo}/switch_command_type");
-    let pause = format!("{servo}/pause_servo");
+    fn client<Req, Resp>(
+        node: &mut Node,
+        config: &RosConfig,
+        leaf: &str,
+        t: msg::TypeName,
+    ) -> anyhow::Result<Client<Req, Resp>>
+    where
+        Req: ros2_client::Message + Clone + 'static,
+        Resp: ros2_client::Message + 'static,
+    {
+        let q = qos(10, Durability::Volatile);
+        let name = format!("{}/{leaf}", config.servo.node.trim_end_matches('/'));
+        node.create_client(
+            config.service_mapping(),
+            &ros_name(&name)?,
+            &ServiceTypeName::new(t.0, t.1),
+            q.clone(),
+            q,
+        )
+        .map_err(|e| anyhow!("service client {name}: {e:?}"))
+    }
     Ok(ServoClients {
-        switch_command_type: node
-            .create_client(
-                config.service_mapping(),
-                &ros_name(&switch)?,
-                &ServiceTypeName::new(msg::SERVO_COMMAND_TYPE.0, msg::SERVO_COMMAND_TYPE.1),
-                q.clone(),
-                q.clone(),
-            )
-            .map_err(|e| anyhow!("service client {switch}: {e:?}"))?,
-        pause_servo: node
-            .create_client(
-                config.service_mapping(),
-                &ros_name(&pause)?,
-                &ServiceTypeName::new(msg::SET_BOOL.0, msg::SET_BOOL.1),
-                q.clone(),
-                q,
-            )
-            .map_err(|e| anyhow!("service client {pause}: {e:?}"))?,
+        switch_command_type: client(node, config, "switch_command_type", msg::SERVO_COMMAND_TYPE)?,
+        pause_servo: client(node, config, "pause_servo", msg::SET_BOOL)?,
     })
 }
 
@@ -691,11 +692,11 @@ enum Arming {
 const SERVO_RETRY: Duration = Duration::from_secs(1);
 
 /// The `servo.integration` thread. Selects TWIST input with
-/// `~/switch_command_type` at start (asked again a second after each
-/// failure, until Servo answers with success), and keeps `~/pause_servo` in step with reachd's arming:
-/// paused when reachd becomes Disarmed, resumed when it is armed (and at
-/// reach-ros's start if reachd is already armed). A failed call is counted,
-/// logged once, and made again a second later while it is still wanted.
+/// `~/switch_command_type` at start, and keeps `~/pause_servo` in step with
+/// reachd's arming: paused when reachd becomes Disarmed, resumed when it is
+/// armed (and at reach-ros's start if reachd is already armed). A failed
+/// call is counted, logged once, and made again a second later while it is
+/// still wanted.
 fn servo_integration(
     shared: &Shared,
     mut clients: ServoClients,
@@ -734,59 +735,50 @@ fn servo_integration(
             let request = ServoCommandTypeRequest {
                 command_type: ServoCommandTypeRequest::TWIST,
             };
-            match call(
+            let answer = call(
                 &clients.switch_command_type,
                 &mut poll,
                 &request,
                 timeout,
                 &shared.stop,
-            ) {
-                Ok(r) if r.success => {
-                    type_selected = true;
-                    shared.counters.tick(Event::ServoCall);
-                    tracing::info!("{servo}/switch_command_type: TWIST selected");
+            )
+            .and_then(|r| {
+                if r.success {
+                    Ok(())
+                } else {
+                    Err("Servo answered success: false".into())
                 }
-                other => {
-                    let why = match other {
-                        Ok(_) => "Servo answered success: false".to_string(),
-                        Err(e) => e,
-                    };
-                    shared.counters.count(Event::ServoCallFailed, || {
-                        format!(
-                            "{servo}/switch_command_type (TWIST): {why}; asked again a second after each failure"
-                        )
-                    });
-                    switch_retry = std::time::Instant::now() + SERVO_RETRY;
-                }
+            });
+            type_selected = counted(shared, answer, &mut switch_retry, || {
+                format!("{servo}/switch_command_type (TWIST)")
+            });
+            if type_selected {
+                tracing::info!("{servo}/switch_command_type: TWIST selected");
             }
         }
         if let (Some(want), true) = (want_paused, std::time::Instant::now() >= pause_retry)
             && confirmed != Some(want)
         {
-            match call(
+            let request = SetBoolRequest { data: want };
+            let answer = call(
                 &clients.pause_servo,
                 &mut poll,
-                &SetBoolRequest { data: want },
+                &request,
                 timeout,
                 &shared.stop,
-            ) {
-                Ok(r) if r.success => {
-                    confirmed = Some(want);
-                    shared.counters.tick(Event::ServoCall);
+            )
+            .and_then(|r| {
+                if r.success {
                     tracing::info!(paused = want, message = %r.message, "{servo}/pause_servo");
+                    Ok(())
+                } else {
+                    Err(format!("Servo answered success: false ({})", r.message))
                 }
-                other => {
-                    let why = match other {
-                        Ok(r) => format!("Servo answered success: false ({})", r.message),
-                        Err(e) => e,
-                    };
-                    shared.counters.count(Event::ServoCallFailed, || {
-                        format!(
-                            "{servo}/pause_servo (data: {want}): {why}; asked again a second after each failure"
-                        )
-                    });
-                    pause_retry = std::time::Instant::now() + SERVO_RETRY;
-                }
+            });
+            if counted(shared, answer, &mut pause_retry, || {
+                format!("{servo}/pause_servo (data: {want})")
+            }) {
+                confirmed = Some(want);
             }
         }
         match engaged_rx.recv_timeout(IDLE * 5) {
@@ -805,6 +797,29 @@ fn servo_integration(
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+}
+
+/// Counts a call to Servo: a success, or a failure (logged once, naming
+/// `what`) after which `retry` is a second away. Whether it succeeded.
+fn counted(
+    shared: &Shared,
+    answer: Result<(), String>,
+    retry: &mut std::time::Instant,
+    what: impl FnOnce() -> String,
+) -> bool {
+    match answer {
+        Ok(()) => {
+            shared.counters.tick(Event::ServoCall);
+            true
+        }
+        Err(why) => {
+            shared.counters.count(Event::ServoCallFailed, || {
+                format!("{}: {why}; asked again a second after each failure", what())
+            });
+            *retry = std::time::Instant::now() + SERVO_RETRY;
+            false
         }
     }
 }
