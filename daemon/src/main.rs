@@ -37,6 +37,10 @@ struct Args {
     /// What wakes the loop (overrides the config's `trigger`).
     #[arg(long)]
     trigger: Option<Trigger>,
+    /// A `calibration.toml` from `reach calibrate`: its sheets, intrinsics
+    /// and hand–eye replace the config's.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -57,6 +61,19 @@ fn main() -> ExitCode {
         reach_rt::ipc::resolve_namespace(args.namespace.as_deref(), &config.namespace);
     if let Some(t) = args.trigger {
         config.trigger = t;
+    }
+    if let Some(path) = &args.calibration {
+        let applied = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read calibration {}: {e}", path.display()))
+            .and_then(|text| {
+                reach_rt::config::Calibration::from_toml(&text)
+                    .and_then(|c| config.apply_calibration(&c))
+                    .map_err(|e| format!("invalid calibration {}: {e}", path.display()))
+            });
+        if let Err(e) = applied {
+            eprintln!("reachd: {e}");
+            return ExitCode::from(2);
+        }
     }
     if let Err(e) = config.validate() {
         eprintln!("reachd: {e}");
@@ -143,7 +160,8 @@ fn main() -> ExitCode {
         Arc::clone(&events),
         relay.relay(),
     )
-    .with_pairing(&config.pairing);
+    .with_pairing(&config.pairing)
+    .with_hand_eye(&config.rig.hand_eye);
     control_loop::run(
         &ports,
         &mut control,

@@ -571,6 +571,62 @@ pub enum ControlKind {
     Teach = 3,
     /// Only the status.
     GetStatus = 4,
+    /// Move the camera to a pose in the robot's base frame, by the robot's
+    /// own kinematics, not the stripe (`reach calibrate`'s motion): the
+    /// pose is carried in the request's goal fields, see [`MoveTarget`].
+    /// Only while disarmed; a Disarm ends it.
+    MoveTo = 5,
+}
+
+/// [`ControlKind::MoveTo`]'s target: the camera's pose in the robot's base
+/// frame. It rides in [`ControlRequest::goal`] (six numbers, no new
+/// layout): `features[0..3]` the position (m), `features[3]`, `distance_m`
+/// and `tau` the orientation as a rotation vector (rad); `sheet_count` 0.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MoveTarget {
+    /// Camera centre, base frame, metres.
+    pub position_m: [f64; 3],
+    /// R_WC as a rotation vector (axis × angle), radians.
+    pub rotation_vector_rad: [f64; 3],
+}
+
+impl MoveTarget {
+    /// The request that asks for this target.
+    #[must_use]
+    pub fn request(&self) -> ControlRequest {
+        let [x, y, z] = self.position_m;
+        let [a, b, c] = self.rotation_vector_rad;
+        ControlRequest {
+            layout_version: LAYOUT_VERSION,
+            kind: ControlKind::MoveTo as u32,
+            use_current_goal: 0,
+            reserved: 0,
+            goal: Goal {
+                distance_m: b,
+                tau: c,
+                sheet_count: 0,
+                reserved: 0,
+                features: [x, y, z, a],
+            },
+        }
+    }
+
+    /// The target a MoveTo request carries (`None`: another kind, or a
+    /// number that is not finite).
+    #[must_use]
+    pub fn of(request: &ControlRequest) -> Option<Self> {
+        let g = &request.goal;
+        let t = Self {
+            position_m: [g.features[0], g.features[1], g.features[2]],
+            rotation_vector_rad: [g.features[3], g.distance_m, g.tau],
+        };
+        let finite = t
+            .position_m
+            .iter()
+            .chain(&t.rotation_vector_rad)
+            .all(|v| v.is_finite());
+        (request.kind == ControlKind::MoveTo as u32 && finite).then_some(t)
+    }
 }
 
 impl ControlKind {
@@ -582,6 +638,7 @@ impl ControlKind {
             2 => Some(Self::Disarm),
             3 => Some(Self::Teach),
             4 => Some(Self::GetStatus),
+            5 => Some(Self::MoveTo),
             _ => None,
         }
     }

@@ -25,9 +25,10 @@
 
 use crate::encode::{DecodeError, RecordedCommand, decode_command, decode_robot, decode_stripe};
 use ipc_types::frame::{FrameInfo, PIXEL_MONO8, PIXEL_MONO16};
-use ipc_types::{ControlRecord, Goal, Header, RobotState, StripeSample};
+use ipc_types::{ControlRecord, Goal, Header, RobotState, StripeSample, Twist};
 use reach_cam::config::{CamConfig, Source};
 use reach_cam::frames::FrameExtraction;
+use reach_core::rig::HandEye;
 use reach_core::servo::{Inputs, Servo};
 use reach_rt::config::DaemonConfig;
 use reach_rt::control_loop::apply_request;
@@ -213,6 +214,10 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
     };
     let extracted = extract_again(rec, &mut result)?;
     let stripes = extracted.as_ref().unwrap_or(&rec.stripes);
+    // reachd's own mapping of flange states and camera twists
+    // (`[rig] hand_eye`; none for the identity).
+    let mount =
+        (!config.rig.hand_eye.is_identity()).then(|| HandEye::from_spec(&config.rig.hand_eye));
     let mut controls = rec.controls.iter().peekable();
     let mut last_source = 0;
     for c in &rec.commands {
@@ -230,7 +235,7 @@ pub fn replay(rec: &Recording) -> Result<ReplayResult, ReplayError> {
             rec,
             stripes,
             c,
-            config.pairing.mode,
+            (config.pairing.mode, mount.as_ref()),
             &mut result,
         );
     }
@@ -371,11 +376,13 @@ fn step(
     rec: &Recording,
     stripes: &HashMap<u64, Box<StripeSample>>,
     c: &RecordedCommand,
-    pairing: PairingMode,
+    (pairing, mount): (PairingMode, Option<&HandEye>),
     result: &mut ReplayResult,
 ) {
     let sample = stripes.get(&c.source_seq);
-    let robot = sample.and_then(|sample| paired(rec, c.source_robot_seq, sample, pairing));
+    let robot = sample
+        .and_then(|sample| paired(rec, c.source_robot_seq, sample, pairing))
+        .map(|r| mount.map_or(r, |x| x.camera_state(&r)));
     let (Some(sample), Some(robot)) = (sample, robot) else {
         result.differ += 1;
         return;
@@ -392,7 +399,12 @@ fn step(
     let (v, w): ([f64; 3], [f64; 3]) = if out.halt {
         ([0.0; 3], [0.0; 3])
     } else {
-        (out.twist.v.into(), out.twist.w.into())
+        let camera = Twist {
+            linear_m_s: out.twist.v.into(),
+            angular_rad_s: out.twist.w.into(),
+        };
+        let t = mount.map_or(camera, |x| x.flange_twist(&camera));
+        (t.linear_m_s, t.angular_rad_s)
     };
     let same = out.halt == c.halt
         && v.iter().zip(&c.v).all(|(a, b)| a.to_bits() == b.to_bits())

@@ -230,11 +230,13 @@ impl Simulator {
         self.on_face
     }
 
-    /// The robot's report at the current pose (with encoder noise if configured).
+    /// The robot's report at the current pose (with encoder noise if
+    /// configured): its flange, which carries the camera through the
+    /// rig's true hand–eye (`[rig]`; the camera itself for the identity).
     pub fn robot_state(&mut self, stamp_ns: u64, out: &mut RobotState) {
         let cfg = &self.scenario.robot;
-        let mut q = self.robot.orientation;
-        let mut c = self.robot.position;
+        let (mut q, mut c) = self.flange_pose();
+        let (v, w) = self.flange_twist();
         if cfg.rotation_noise_rad > 0.0 {
             let e = Vector3::new(
                 self.encoder_rng.gauss(),
@@ -254,11 +256,35 @@ impl Simulator {
             header: Header::new(self.tick + 1, stamp_ns, self.time_ns()),
             camera_in_world: pose_of(&q, &c),
             twist_in_camera: Twist {
-                linear_m_s: self.robot.v.into(),
-                angular_rad_s: self.robot.w.into(),
+                linear_m_s: v.into(),
+                angular_rad_s: w.into(),
             },
             applied_command_seq: self.robot.applied_seq,
         };
+    }
+
+    /// The flange's true pose: `R_WF = R_WC R_Xᵀ`, `p_WF = c − R_WF p_X`.
+    #[must_use]
+    pub fn flange_pose(&self) -> (UnitQuaternion<f64>, Vector3<f64>) {
+        let (r_x, p_x) = &self.world.hand_eye;
+        let q = self.robot.orientation * r_x.inverse();
+        (q, self.robot.position - q * p_x)
+    }
+
+    /// The flange's body twist while the camera moves by the robot's:
+    /// `ω_f = R_X ω_c`, `v_f = R_X v_c − ω_f × p_X`.
+    fn flange_twist(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let (r_x, p_x) = &self.world.hand_eye;
+        let w = r_x * self.robot.w;
+        (r_x * self.robot.v - w.cross(p_x), w)
+    }
+
+    /// The camera's body twist a flange twist makes:
+    /// `ω_c = R_Xᵀ ω_f`, `v_c = R_Xᵀ (v_f + ω_f × p_X)`.
+    fn camera_twist(&self, v: [f64; 3], w: [f64; 3]) -> (Vector3<f64>, Vector3<f64>) {
+        let (r_x, p_x) = &self.world.hand_eye;
+        let (v, w) = (Vector3::from(v), Vector3::from(w));
+        (r_x.inverse() * (v + w.cross(p_x)), r_x.inverse() * w)
     }
 
     /// Ground truth at the current pose.
@@ -288,18 +314,24 @@ impl Simulator {
         }
     }
 
-    /// Puts the camera where an external robot reports it (`reach-sim
-    /// --robot external`): its pose and twist, and the command it applied;
+    /// Puts the flange where an external robot reports it (`reach-sim
+    /// --robot external`), the camera on it through the rig's true mount:
+    /// its pose and twist, and the command it applied;
     /// the next sample and truth are taken there. The clock moves to the
     /// state's own time (`header.sim_time_ns` counted from the first state
     /// by the caller).
     pub fn place(&mut self, state: &RobotState, time_ns: u64) {
         let [w, x, y, z] = state.camera_in_world.orientation_wxyz;
-        self.robot.orientation =
-            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-        self.robot.position = Vector3::from(state.camera_in_world.position_m);
-        self.robot.v = Vector3::from(state.twist_in_camera.linear_m_s);
-        self.robot.w = Vector3::from(state.twist_in_camera.angular_rad_s);
+        let r_wf = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let (r_x, p_x) = self.world.hand_eye;
+        self.robot.orientation = r_wf * r_x;
+        self.robot.position = Vector3::from(state.camera_in_world.position_m) + r_wf * p_x;
+        let (v, w) = self.camera_twist(
+            state.twist_in_camera.linear_m_s,
+            state.twist_in_camera.angular_rad_s,
+        );
+        self.robot.v = v;
+        self.robot.w = w;
         self.robot.applied_seq = state.applied_command_seq;
         self.tick = time_ns / self.dt_ns.max(1);
     }
@@ -307,9 +339,12 @@ impl Simulator {
     /// Hands the robot a command (it applies after its delay).
     pub fn command(&mut self, v: [f64; 3], w: [f64; 3], halt: bool, seq: u64) {
         let received_s = self.time_ns() as f64 * 1e-9;
+        // The robot takes its flange's twist; the camera moves by it
+        // through the rig's true mount.
+        let (v, w) = self.camera_twist(v, w);
         self.robot.command(Command {
-            v: Vector3::from(v),
-            w: Vector3::from(w),
+            v,
+            w,
             halt,
             received_s,
             seq,

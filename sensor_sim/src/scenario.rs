@@ -14,7 +14,15 @@ use crate::robot::RobotConfig;
 use crate::scene::Renderer;
 use crate::scene::{Face, NoiseConfig, box_faces};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
-use reach_config::{ConfigError, count_in_range, in_range, in_range_open_low, positive_or_inf};
+use reach_config::{
+    ConfigError, HandEyeSpec, count_in_range, in_range, in_range_open_low, positive_or_inf,
+};
+
+fn quat(wxyz: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        wxyz[0], wxyz[1], wxyz[2], wxyz[3],
+    ))
+}
 
 /// The camera.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -192,6 +200,55 @@ pub struct Scenario {
     pub robot: RobotConfig,
     /// What the daemon is configured with.
     pub control: ScenarioControl,
+    /// `[rig]`: the mount, nominal and true.
+    #[serde(default, skip_serializing_if = "RigConfig::is_default")]
+    pub rig: RigConfig,
+}
+
+impl RigConfig {
+    /// Whether the table says nothing.
+    #[must_use]
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// `[rig]`: how the camera rides on the robot, as the user's config says
+/// (`hand_eye`), and how the emulated rig really is (`[rig.truth]`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigConfig {
+    /// The nominal camera in the flange frame (the identity when absent:
+    /// the robot reports the camera itself).
+    #[serde(default, skip_serializing_if = "HandEyeSpec::is_identity")]
+    pub hand_eye: HandEyeSpec,
+    /// The true rig's offsets from the nominal one (none: the nominal rig
+    /// is exact).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<RigTruth>,
+}
+
+/// `[rig.truth]`: what the emulated rig really is, as offsets from the
+/// nominal values the daemon is told. The true intrinsics are
+/// `camera.intrinsics` (the nominal ones `camera.nominal_intrinsics`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigTruth {
+    /// Per sheet, the rotation (vector, radians, camera frame) that takes
+    /// the nominal sheet's normal to the true one, about the camera centre.
+    #[serde(default)]
+    pub sheet_rotation_rad: Vec<[f64; 3]>,
+    /// Per sheet, the true `z0_m` as a fraction off the nominal
+    /// (`z0_true = z0 (1 + f)`).
+    #[serde(default)]
+    pub sheet_z0_fraction: Vec<f64>,
+    /// The true hand–eye rotation, as a rotation vector (radians) applied
+    /// after the nominal: `R_true = R_nominal · exp(δ)`.
+    #[serde(default)]
+    pub hand_eye_rotation_rad: [f64; 3],
+    /// The true camera centre in the flange frame less the nominal, metres.
+    #[serde(default)]
+    pub hand_eye_translation_m: [f64; 3],
 }
 
 /// The built scene of a scenario.
@@ -209,6 +266,9 @@ pub struct World {
     pub start: (UnitQuaternion<f64>, Vector3<f64>),
     /// The true camera.
     pub intrinsics: Camera,
+    /// The true camera in the flange frame: rotation R_X (camera axes into
+    /// the flange's) and the camera centre in the flange frame.
+    pub hand_eye: (UnitQuaternion<f64>, Vector3<f64>),
 }
 
 /// Why [`Scenario::load`] has no scenario.
@@ -281,6 +341,58 @@ impl Scenario {
         )?;
         for (i, s) in self.sheets.iter().enumerate() {
             build_sheet(s, &format!("sheets[{i}]"))?;
+        }
+        self.rig.hand_eye.validate("rig.hand_eye")?;
+        if let Some(t) = &self.rig.truth {
+            let n = self.sheets.len();
+            for (key, len) in [
+                ("rig.truth.sheet_rotation_rad", t.sheet_rotation_rad.len()),
+                ("rig.truth.sheet_z0_fraction", t.sheet_z0_fraction.len()),
+            ] {
+                if len != 0 && len != n {
+                    return Err(ConfigError::new(
+                        key,
+                        format!("one entry per sheet ({n}), or none"),
+                    ));
+                }
+            }
+            for (i, r) in t.sheet_rotation_rad.iter().enumerate() {
+                for (c, v) in r.iter().enumerate() {
+                    in_range(
+                        &format!("rig.truth.sheet_rotation_rad[{i}][{c}]"),
+                        *v,
+                        -0.5,
+                        0.5,
+                    )?;
+                }
+            }
+            for (i, f) in t.sheet_z0_fraction.iter().enumerate() {
+                in_range(&format!("rig.truth.sheet_z0_fraction[{i}]"), *f, -0.5, 0.5)?;
+            }
+            for c in 0..3 {
+                in_range(
+                    &format!("rig.truth.hand_eye_rotation_rad[{c}]"),
+                    t.hand_eye_rotation_rad[c],
+                    -0.5,
+                    0.5,
+                )?;
+                in_range(
+                    &format!("rig.truth.hand_eye_translation_m[{c}]"),
+                    t.hand_eye_translation_m[c],
+                    -0.2,
+                    0.2,
+                )?;
+            }
+            let offsets = !t.sheet_rotation_rad.is_empty() || !t.sheet_z0_fraction.is_empty();
+            if offsets && self.sheets.iter().any(|s| s.normal.is_none()) {
+                return Err(ConfigError::new(
+                    "rig.truth",
+                    "sheet offsets need every sheet in the plane form (normal, z0_m)",
+                ));
+            }
+            for (i, s) in self.true_sheets().iter().enumerate() {
+                build_sheet(s, &format!("rig.truth (sheet {i})"))?;
+            }
         }
         if !matches!(self.object.kind.as_str(), "box" | "plane") {
             return Err(ConfigError::new(
@@ -406,11 +518,12 @@ impl Scenario {
             box_faces(&(n * r), &n, self.object.face_size_m, self.object.depth_m)
         };
         let sheets = self
-            .sheets
+            .true_sheets()
             .iter()
             .enumerate()
             .map(|(i, s)| build_sheet(s, &format!("sheets[{i}]")))
             .collect::<Result<Vec<_>, _>>()?;
+        let hand_eye = self.true_hand_eye();
         let axis = Unit::new_normalize(Vector3::from(self.start.axis));
         let orientation = UnitQuaternion::from_axis_angle(&axis, self.start.angle_rad);
         let centre = -n * ((self.start.tau - 1.0) * r);
@@ -421,7 +534,95 @@ impl Scenario {
             face_offset: r,
             start: (orientation, centre),
             intrinsics: Camera::from_array(self.camera.intrinsics),
+            hand_eye: (
+                quat(hand_eye.rotation_wxyz),
+                Vector3::from(hand_eye.translation_m),
+            ),
         })
+    }
+
+    /// The sheets the emulated head really has: the nominal `sheets` with
+    /// `[rig.truth]`'s offsets (the nominal ones without it).
+    #[must_use]
+    pub fn true_sheets(&self) -> Vec<SheetSpec> {
+        let Some(t) = &self.rig.truth else {
+            return self.sheets.clone();
+        };
+        self.sheets
+            .iter()
+            .enumerate()
+            .map(|(i, s)| match (s.normal, s.z0_m) {
+                (Some(n), Some(z0)) => {
+                    let r = t.sheet_rotation_rad.get(i).copied().unwrap_or_default();
+                    let f = t.sheet_z0_fraction.get(i).copied().unwrap_or_default();
+                    let n = UnitQuaternion::from_scaled_axis(Vector3::from(r)) * Vector3::from(n);
+                    SheetSpec::plane(n.into(), z0 * (1.0 + f))
+                }
+                _ => *s,
+            })
+            .collect()
+    }
+
+    /// The camera's true mount on the flange: the nominal `rig.hand_eye`
+    /// with `[rig.truth]`'s offsets.
+    #[must_use]
+    pub fn true_hand_eye(&self) -> HandEyeSpec {
+        let nominal = self.rig.hand_eye;
+        let Some(t) = &self.rig.truth else {
+            return nominal;
+        };
+        let r = quat(nominal.rotation_wxyz)
+            * UnitQuaternion::from_scaled_axis(Vector3::from(t.hand_eye_rotation_rad));
+        let q = r.quaternion();
+        HandEyeSpec {
+            rotation_wxyz: [q.w, q.i, q.j, q.k],
+            translation_m: (Vector3::from(nominal.translation_m)
+                + Vector3::from(t.hand_eye_translation_m))
+            .into(),
+        }
+    }
+
+    /// Draws a rig's `[rig.truth]` as issue 27's random rigs have them:
+    /// each sheet turned up to 5° and its `z0_m` up to 10 % off, the
+    /// hand–eye up to 3° and 10 mm off, the nominal intrinsics up to 10 %
+    /// off the true ones (each component uniform in its range; the
+    /// rotations about a uniform axis).
+    pub fn draw_rig_truth(&mut self, rng: &mut Rng) {
+        let rotation = |rng: &mut Rng, max: f64| -> [f64; 3] {
+            let axis = loop {
+                let v = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                );
+                let n = v.norm();
+                if n > 1e-3 && n <= 1.0 {
+                    break v / n;
+                }
+            };
+            (axis * rng.range(0.0, max)).into()
+        };
+        let sheets = self.sheets.len();
+        let sheet_rotation_rad = (0..sheets)
+            .map(|_| rotation(rng, 5f64.to_radians()))
+            .collect();
+        let sheet_z0_fraction = (0..sheets).map(|_| rng.range(-0.1, 0.1)).collect();
+        let hand_eye_rotation_rad = rotation(rng, 3f64.to_radians());
+        let hand_eye_translation_m = [
+            rng.range(-0.01, 0.01),
+            rng.range(-0.01, 0.01),
+            rng.range(-0.01, 0.01),
+        ];
+        self.rig.truth = Some(RigTruth {
+            sheet_rotation_rad,
+            sheet_z0_fraction,
+            hand_eye_rotation_rad,
+            hand_eye_translation_m,
+        });
+        let k = self.camera.intrinsics;
+        for (n, t) in self.camera.nominal_intrinsics.iter_mut().zip(k) {
+            *n = t * (1.0 + rng.range(-0.1, 0.1));
+        }
     }
 
     /// True pixel (θ, ρ) per sheet at a camera pose: the image of the 3D
@@ -485,7 +686,7 @@ impl Scenario {
     /// workcell-like case) or TOML file, with an optional seed override.
     pub fn load(spec: &str, seed: Option<u64>) -> Result<Self, ScenarioError> {
         let mut scenario = if spec == "random" {
-            Self::random_workcell(seed.unwrap_or(0))
+            Self::random_rig(seed.unwrap_or(0))
         } else if let Some(text) = Self::bundled(spec) {
             Self::from_toml(text).map_err(|source| ScenarioError::Bundled {
                 name: spec.to_owned(),
@@ -523,6 +724,16 @@ impl Scenario {
             rng.range(-1.0, 1.0),
         ];
         s.start.tau = rng.range(1.0, 3.0);
+        s
+    }
+
+    /// `--scenario random`: [`Self::random_workcell`] on a rig whose
+    /// truth is drawn by [`Self::draw_rig_truth`] (its own stream of the
+    /// seed, so the case's scene is the same with or without it).
+    #[must_use]
+    pub fn random_rig(seed: u64) -> Self {
+        let mut s = Self::random_workcell(seed);
+        s.draw_rig_truth(&mut Rng::new(seed ^ 0x0019_0027_0000_0000));
         s
     }
 

@@ -11,6 +11,7 @@
 //!   that the information grows fastest, each stripe in the image.
 //! - [`report`]: `calibration.toml` (the config's forms; never a value the
 //!   data did not determine) and `report.json`.
+//! - [`segment`]: a stripe's peaks as a line and the segment they span.
 //! - [`solve`]: Levenberg–Marquardt from several starts, with Huber
 //!   weights; the Fisher information at the solution, each parameter's
 //!   Cramér–Rao bound, and which parameters the data did not determine.
@@ -20,4 +21,5 @@
 pub mod design;
 pub mod model;
 pub mod report;
+pub mod segment;
 pub mod solve;

@@ -9,63 +9,16 @@
 //! hand–eye, in units of its own Cramér–Rao bounds.
 
 use ipc_types::{Pose, RobotState, SimTruth, StripeSample};
-use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use reach_calib::design::{Image, Reach, candidates, design};
 use reach_calib::model::{Observation, Plane, Rig, State};
+use reach_calib::segment::segment;
 use reach_calib::solve::{Options, solve};
 use reach_sim::Simulator;
 use reach_sim::scenario::Scenario;
 
 fn quat(wxyz: [f64; 4]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]))
-}
-
-/// A total-least-squares line through the peaks, refitted without those
-/// beyond 3 robust deviations; its segment: the outermost kept peaks
-/// projected on it. `None` with fewer than 20 peaks.
-fn segment(points: &[[f64; 2]]) -> Option<[[f64; 2]; 2]> {
-    let fit = |pts: &[[f64; 2]]| -> Option<(Vector2<f64>, Vector2<f64>)> {
-        if pts.len() < 20 {
-            return None;
-        }
-        let n = pts.len() as f64;
-        let c = pts
-            .iter()
-            .fold(Vector2::zeros(), |s, p| s + Vector2::new(p[0], p[1]))
-            / n;
-        let mut m = nalgebra::Matrix2::zeros();
-        for p in pts {
-            let d = Vector2::new(p[0], p[1]) - c;
-            m += d * d.transpose();
-        }
-        let e = m.symmetric_eigen();
-        let k = usize::from(e.eigenvalues[1] > e.eigenvalues[0]);
-        Some((c, e.eigenvectors.column(k).into()))
-    };
-    let (c, d) = fit(points)?;
-    let normal = Vector2::new(-d.y, d.x);
-    let dist: Vec<f64> = points
-        .iter()
-        .map(|p| (Vector2::new(p[0], p[1]) - c).dot(&normal))
-        .collect();
-    let mut abs: Vec<f64> = dist.iter().map(|x| x.abs()).collect();
-    abs.sort_by(f64::total_cmp);
-    let mad = abs[abs.len() / 2].max(1e-3);
-    let kept: Vec<[f64; 2]> = points
-        .iter()
-        .zip(&dist)
-        .filter(|(_, e)| e.abs() < 3.0 * 1.4826 * mad)
-        .map(|(p, _)| *p)
-        .collect();
-    let (c, d) = fit(&kept)?;
-    let along: Vec<f64> = kept
-        .iter()
-        .map(|p| (Vector2::new(p[0], p[1]) - c).dot(&d))
-        .collect();
-    let lo = along.iter().copied().fold(f64::INFINITY, f64::min);
-    let hi = along.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let (a, b) = (c + d * lo, c + d * hi);
-    Some([[a.x, a.y], [b.x, b.y]])
 }
 
 #[test]
@@ -173,12 +126,12 @@ fn the_emulated_workcell_rig_is_found_within_its_bounds() {
                     .filter(|p| p.intensity > 0.0)
                     .map(|p| [f64::from(p.u), f64::from(p.v)])
                     .collect();
-                if let Some(ends) = segment(&pts) {
+                if let Some(seg) = segment(&pts) {
                     obs.push(Observation {
                         flange_rotation: *rf,
                         flange_translation_m: *tf,
                         sheet: profile.sheet_id as usize,
-                        ends_px: ends,
+                        ends_px: seg.ends_px,
                     });
                 }
             }

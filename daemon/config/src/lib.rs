@@ -5,7 +5,9 @@
 
 use core::fmt;
 
+pub mod rig;
 pub mod sheet;
+pub use rig::{HandEyeSpec, RigSpec};
 pub use sheet::{SheetGeometry, SheetSpec};
 
 /// A config value outside what reach accepts.

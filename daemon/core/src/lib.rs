@@ -17,5 +17,6 @@ pub mod jacobian;
 pub mod linalg;
 pub mod normal;
 pub mod profile;
+pub mod rig;
 pub mod servo;
 pub mod sheet;

@@ -6,7 +6,7 @@
 use reach_config::ConfigError;
 use reach_core::control::ControllerKind;
 use reach_core::servo::{Gains, GoalConfig, IntrinsicsMode, ServoConfig};
-use reach_rt::config::DaemonConfig;
+use reach_rt::config::{Calibration, DaemonConfig};
 use reach_sim::scenario::Scenario;
 
 /// The servo config for `scenario`, `controller` and intrinsics `mode`:
@@ -27,8 +27,9 @@ pub fn servo_config(
     } else {
         scenario.camera.nominal_intrinsics
     };
-    // The head is described once, with the same keys on both sides.
-    cfg.sheets.clone_from(&scenario.sheets);
+    // The head is described once, with the same keys on both sides: here
+    // the emulated rig's true sheets (the reference run; see [`Geometry`]).
+    cfg.sheets = scenario.true_sheets();
     cfg.goal = GoalConfig {
         distance_m: scenario.goal.distance_m,
         tau: 1.0,
@@ -60,6 +61,138 @@ pub fn servo_config(
     Ok(cfg)
 }
 
+/// Where the daemon's rig geometry (sheets, intrinsics, hand–eye) comes
+/// from (`reach demo --calibration`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Geometry {
+    /// What the user wrote down: the scenario's `sheets`, `rig.hand_eye`
+    /// and `camera.nominal_intrinsics` (the intrinsics in every mode).
+    Nominal,
+    /// The emulated rig's own: the reference run.
+    True,
+    /// A `calibration.toml` (from `reach calibrate`).
+    File(Box<Calibration>),
+}
+
+impl Geometry {
+    /// `nominal`, `true` or a `calibration.toml` path.
+    ///
+    /// # Errors
+    /// The file cannot be read or is not a calibration (the key named).
+    pub fn parse(spec: &str) -> Result<Self, String> {
+        match spec {
+            "nominal" => Ok(Self::Nominal),
+            "true" => Ok(Self::True),
+            path => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| format!("calibration {path}: {e}"))?;
+                Calibration::from_toml(&text)
+                    .map(|c| Self::File(Box::new(c)))
+                    .map_err(|e| format!("calibration {path}: {e}"))
+            }
+        }
+    }
+
+    /// The default for `scenario`: nominal when its rig has `[rig.truth]`
+    /// offsets (a user's config is all they have), else the true rig (the
+    /// nominal one is exact).
+    #[must_use]
+    pub fn default_for(scenario: &Scenario) -> Self {
+        if scenario.rig.truth.is_some() {
+            Self::Nominal
+        } else {
+            Self::True
+        }
+    }
+
+    /// The name in reports: `nominal`, `true` or `file`.
+    #[must_use]
+    pub const fn name(&self) -> &'static str {
+        match self {
+            Self::Nominal => "nominal",
+            Self::True => "true",
+            Self::File(_) => "file",
+        }
+    }
+
+    /// Lays this geometry over `config` (built by [`daemon_config`], the
+    /// true rig) for `scenario`.
+    ///
+    /// # Errors
+    /// The result does not validate (a calibration for another head).
+    pub fn apply(&self, scenario: &Scenario, config: &mut DaemonConfig) -> Result<(), ConfigError> {
+        match self {
+            Self::True => {
+                config.rig.hand_eye = scenario.true_hand_eye();
+            }
+            Self::Nominal => {
+                config.servo.sheets.clone_from(&scenario.sheets);
+                config.servo.intrinsics = scenario.camera.nominal_intrinsics;
+                config.rig.hand_eye = scenario.rig.hand_eye;
+            }
+            Self::File(c) => config.apply_calibration(c)?,
+        }
+        // The goal is taught at the goal pose: its features are what the
+        // camera shows there, its distance what the daemon's own geometry
+        // makes of them (as `reach ctl teach` takes it).
+        if !matches!(self, Self::True)
+            && let Some(r) = taught_distance(&config.servo)
+        {
+            config.servo.goal.distance_m = r;
+        }
+        config.validate()
+    }
+}
+
+/// The face distance a teach at the configured goal features gives under
+/// the configured sheets and intrinsics (two sheets; `None` with one, or
+/// when the lines do not cross in front of the camera). Each sheet `j`
+/// shows its line `ℓ_j` (normalised) on the face `nᵀP = r` when
+/// `r n_j − z0_j n = k_j ℓ_j` (method.md §3); equating the two sheets' `n`
+/// is three linear equations in `(r, k_0, k_1)`, solved in least squares
+/// (the smallest singular vector), scaled so that `|n| = 1`.
+#[must_use]
+pub fn taught_distance(cfg: &ServoConfig) -> Option<f64> {
+    use nalgebra::{Matrix3, Vector3};
+    use reach_core::camera::Intrinsics;
+    use reach_core::geometry::ImageLine;
+    use reach_core::sheet::LightSheet;
+    if cfg.sheets.len() != 2 || cfg.goal.features.len() != 2 {
+        return None;
+    }
+    let k = Intrinsics::from_array(cfg.intrinsics);
+    let mut sheets = Vec::new();
+    let mut lines = Vec::new();
+    for (j, (spec, f)) in cfg.sheets.iter().zip(&cfg.goal.features).enumerate() {
+        let sheet = LightSheet::from_spec(spec, &format!("servo.sheets[{j}]")).ok()?;
+        let line = k.line_to_normalised(&ImageLine {
+            theta: f[0],
+            rho: f[1],
+        })?;
+        sheets.push(sheet);
+        lines.push(line.homogeneous());
+    }
+    let (a, b) = (&sheets[0], &sheets[1]);
+    let m = Matrix3::from_columns(&[
+        a.normal / a.z0 - b.normal / b.z0,
+        -lines[0] / a.z0,
+        lines[1] / b.z0,
+    ]);
+    let svd = m.svd(false, true);
+    let v_t = svd.v_t?;
+    let smallest =
+        (0..3).min_by(|&i, &j| svd.singular_values[i].total_cmp(&svd.singular_values[j]))?;
+    let x: Vector3<f64> = v_t.row(smallest).transpose();
+    let n0 = (a.normal * x[0] - lines[0] * x[1]) / a.z0;
+    let n1 = (b.normal * x[0] - lines[1] * x[2]) / b.z0;
+    let n = (n0 + n1) / 2.0;
+    let r = x[0] / n.norm();
+    // The face is in front: its normal points away from the camera (n_z > 0
+    // with r > 0); the singular vector's sign is arbitrary.
+    let r = if n.z * x[0] < 0.0 { -r } else { r };
+    (r.is_finite() && r > 0.0).then_some(r.abs())
+}
+
 /// A whole reachd config for the scenario: the defaults of `reachd.toml`
 /// with [`servo_config`], the scenario's control rate and `namespace`.
 pub fn daemon_config(
@@ -71,6 +204,28 @@ pub fn daemon_config(
     let mut cfg = DaemonConfig::defaults();
     cfg.servo = servo_config(scenario, controller, mode)?;
     cfg.rate_hz = scenario.control.rate_hz;
+    cfg.rig.hand_eye = scenario.true_hand_eye();
     namespace.clone_into(&mut cfg.namespace);
     Ok(cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// On the emulated rig's own geometry the taught distance is the
+    /// scenario's goal distance: the features were rendered there.
+    #[test]
+    fn the_true_geometry_teaches_the_goal_distance() {
+        for seed in 0..5 {
+            let s = Scenario::random_workcell(seed);
+            let cfg = servo_config(&s, ControllerKind::Quaternion, IntrinsicsMode::Known).unwrap();
+            let r = taught_distance(&cfg).expect("two sheets");
+            assert!(
+                (r - s.goal.distance_m).abs() < 1e-3 * s.goal.distance_m,
+                "{r} vs {}",
+                s.goal.distance_m
+            );
+        }
+    }
 }

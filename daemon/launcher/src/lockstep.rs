@@ -69,6 +69,9 @@ pub struct Limits {
     /// sample at or after this sim time, as an operator's Arm does; `None`:
     /// as configured (`start_armed`).
     pub arm_at_ns: Option<u64>,
+    /// The daemon's `[rig] hand_eye` (what it believes the mount is; the
+    /// scenario's true mount by default, the reference run).
+    pub hand_eye: reach_config::HandEyeSpec,
 }
 
 impl Limits {
@@ -80,6 +83,7 @@ impl Limits {
             settle_s: 5.0 / scenario.control.gains.translation_per_s,
             stripe_lost_after_s: 0.1,
             arm_at_ns: None,
+            hand_eye: scenario.true_hand_eye(),
         }
     }
 
@@ -268,7 +272,8 @@ fn build(
     .map_err(|e| LockstepError::Config(e.to_string()))?;
     let daemon = reach_rt::config::DaemonConfig::defaults();
     let control =
-        ControlLoop::in_process(servo, daemon.stale_after_s, daemon.max_consecutive_misses);
+        ControlLoop::in_process(servo, daemon.stale_after_s, daemon.max_consecutive_misses)
+            .with_hand_eye(&limits.hand_eye);
     let sim =
         Simulator::new(scenario.clone()).map_err(|e| LockstepError::Scenario(e.to_string()))?;
     Ok((control, sim))

@@ -6,6 +6,7 @@
 //! writes `summary.json` into the run folder. Exit codes: 0 done, 2 bad
 //! usage, 3 a child died or a port could not be created.
 
+mod calibrate;
 mod ctl;
 mod plots;
 
@@ -66,6 +67,12 @@ enum Cmd {
         /// `--features gige`).
         #[arg(long, value_enum, default_value = "peaks")]
         camera: CameraPath,
+        /// The daemon's rig geometry (sheets, intrinsics, hand–eye):
+        /// `nominal` (the scenario's, as a user wrote them down; the default
+        /// when the scenario has `[rig.truth]` offsets), `true` (the
+        /// emulator's own: the reference run) or a `calibration.toml`.
+        #[arg(long)]
+        calibration: Option<String>,
     },
     /// Print the reachd config for a scenario (the goal taught at its goal
     /// pose, its sheets, gains and limits) as TOML.
@@ -115,6 +122,36 @@ enum Cmd {
         )]
         timeout: Option<f64>,
     },
+    /// Calibrate the rig (light sheets, hand–eye, intrinsics): move the head
+    /// over a flat surface through designed poses and solve; writes
+    /// OUT/calibration.toml (only when every rig parameter is determined)
+    /// and OUT/report.json. Exit 5: not calibrated (the report says why).
+    Calibrate {
+        /// Run the emulated cell of this scenario (`workcell`, `random`, a file).
+        #[arg(long, conflicts_with = "live", required_unless_present = "live")]
+        scenario: Option<String>,
+        /// The case (`--scenario random`) or the noise seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Drive the running reachd of a real cell instead.
+        #[arg(long)]
+        live: bool,
+        /// Namespace of the running reachd (--live).
+        #[arg(long, requires = "live")]
+        namespace: Option<String>,
+        /// reachd's config (--live): the nominal rig (default: reachd's search order).
+        #[arg(long, requires = "live")]
+        config: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Designed poses to visit.
+        #[arg(long, default_value_t = 24)]
+        poses: usize,
+        /// Samples taken at each pose.
+        #[arg(long, default_value_t = 20)]
+        hold_samples: usize,
+    },
     /// Replay a recording through the servo and compare every command bit for bit.
     Replay {
         /// The recording (`run.mcap` of a demo).
@@ -132,7 +169,7 @@ fn main() -> ExitCode {
         Ok(a) => a,
         Err(code) => return code,
     };
-    let (scenario, controller, intrinsics, seed, out, realtime, trigger, camera) =
+    let (scenario, controller, intrinsics, seed, out, realtime, trigger, camera, calibration) =
         match args.command {
             Cmd::Demo {
                 scenario,
@@ -143,10 +180,40 @@ fn main() -> ExitCode {
                 realtime,
                 trigger,
                 camera,
+                calibration,
             } => (
-                scenario, controller, intrinsics, seed, out, realtime, trigger, camera,
+                scenario,
+                controller,
+                intrinsics,
+                seed,
+                out,
+                realtime,
+                trigger,
+                camera,
+                calibration,
             ),
             Cmd::Replay { file } => return replay(&file),
+            Cmd::Calibrate {
+                scenario,
+                seed,
+                live: _,
+                namespace,
+                config,
+                out,
+                poses,
+                hold_samples,
+            } => {
+                let request = calibrate::Request {
+                    scenario,
+                    seed,
+                    namespace,
+                    config,
+                    out,
+                    poses,
+                    hold_samples,
+                };
+                return calibrate::run(&request).unwrap_or_else(|(code, msg)| fail(code, &msg));
+            }
             Cmd::Ctl {
                 action,
                 namespace,
@@ -189,6 +256,7 @@ fn main() -> ExitCode {
         realtime,
         trigger,
         camera,
+        calibration,
     };
     match demo(&scenario, controller, intrinsics, seed, run) {
         Ok(code) => code,
@@ -338,6 +406,7 @@ struct DemoRun {
     realtime: bool,
     trigger: Option<Trigger>,
     camera: CameraPath,
+    calibration: Option<String>,
 }
 
 /// The GigE Vision device's address in a demo: loopback only.
@@ -390,6 +459,7 @@ fn demo(
         realtime,
         trigger,
         camera,
+        calibration,
     } = run;
     // GigE Vision frames come at the device's own pace: real time.
     let realtime = realtime || camera == CameraPath::Gige;
@@ -411,6 +481,24 @@ fn demo(
     std::fs::create_dir_all(&dir).map_err(|e| (3, format!("{}: {e}", dir.display())))?;
     let mut config = reach_rt::config::DaemonConfig::defaults();
     config.servo = servo;
+    let geometry = match &calibration {
+        Some(spec) => daemon_config::Geometry::parse(spec).map_err(|e| (2, e))?,
+        None => daemon_config::Geometry::default_for(&scenario),
+    };
+    geometry
+        .apply(&scenario, &mut config)
+        .map_err(|e| (2, format!("--calibration: {e}")))?;
+    if let Err(e) = reach_core::servo::Servo::new(&config.servo) {
+        return Err((
+            2,
+            format!(
+                "--calibration {}: {e}: the daemon's rig geometry cannot explain the goal \
+                 taught at the goal pose (its sheets say no face shows those lines); \
+                 calibrate the rig first (reach calibrate) or run --calibration true",
+                geometry.name()
+            ),
+        ));
+    }
     // Lockstep results do not depend on the loop rate or the trigger (the
     // servo uses sample time); by default lockstep wakes on each sample, so
     // long scenarios finish quickly, and realtime runs the fixed-rate timer.
@@ -661,6 +749,7 @@ fn demo(
         summary["loop_overruns_not_realtime"] = overruns;
     }
     summary["intrinsics"] = serde_json::Value::String(intrinsics.name().to_string());
+    summary["calibration"] = serde_json::Value::String(geometry.name().to_string());
     if intrinsics != IntrinsicsMode::Known
         && let Some(last) = status.last()
     {

@@ -50,6 +50,10 @@ pub struct DaemonConfig {
     pub pairing: crate::pairing::PairingConfig,
     /// The servo.
     pub servo: ServoConfig,
+    /// `[rig]`: the camera's mount on the flange (`hand_eye`; the identity
+    /// when absent: the robot reports the camera itself).
+    #[serde(default, skip_serializing_if = "reach_config::RigSpec::is_default")]
+    pub rig: reach_config::RigSpec,
 }
 
 fn default_namespace() -> String {
@@ -87,6 +91,7 @@ impl DaemonConfig {
             realtime: RealtimeConfig::default(),
             pairing: crate::pairing::PairingConfig::default(),
             servo: ServoConfig::workcell(goal),
+            rig: reach_config::RigSpec::default(),
         }
     }
 
@@ -129,6 +134,7 @@ impl DaemonConfig {
             )?;
         }
         self.pairing.validate("pairing")?;
+        self.rig.validate("rig")?;
         self.servo.validate("servo")
     }
 
@@ -143,6 +149,63 @@ impl DaemonConfig {
             .map_err(|e| LoadError::Read(path.clone(), e.to_string()))?;
         let cfg = Self::from_toml(&text).map_err(|e| LoadError::Invalid(path.clone(), e))?;
         Ok((cfg, Some(path)))
+    }
+}
+
+/// `calibration.toml` (what `reach calibrate` writes): the rig's
+/// geometry, in the config's own forms, laid over a config by
+/// [`DaemonConfig::apply_calibration`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// `[servo]`: the intrinsics and the sheets.
+    pub servo: CalibratedServo,
+    /// `[rig]`: the hand–eye.
+    pub rig: reach_config::RigSpec,
+}
+
+/// `calibration.toml`'s `[servo]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibratedServo {
+    /// (α_u, α_v, u0, v0), pixels.
+    pub intrinsics: [f64; 4],
+    /// One entry per sheet, in the config's order.
+    pub sheets: Vec<reach_config::SheetSpec>,
+}
+
+impl Calibration {
+    /// Parses a `calibration.toml`; an error names the key at fault.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let c: Self = reach_config::parse_toml(text)?;
+        c.rig.validate("rig")?;
+        for (i, s) in c.servo.sheets.iter().enumerate() {
+            s.geometry(&format!("servo.sheets[{i}]"))?;
+        }
+        Ok(c)
+    }
+}
+
+impl DaemonConfig {
+    /// Lays a calibration over this config: its intrinsics, sheets and
+    /// hand–eye replace the config's, and the whole is checked again (a
+    /// sheet count that differs from the goal's is an error naming
+    /// `servo.sheets`).
+    pub fn apply_calibration(&mut self, c: &Calibration) -> Result<(), ConfigError> {
+        if c.servo.sheets.len() != self.servo.sheets.len() {
+            return Err(ConfigError::new(
+                "servo.sheets",
+                format!(
+                    "the calibration has {} sheets, the config {}",
+                    c.servo.sheets.len(),
+                    self.servo.sheets.len()
+                ),
+            ));
+        }
+        self.servo.intrinsics = c.servo.intrinsics;
+        self.servo.sheets.clone_from(&c.servo.sheets);
+        self.rig = c.rig;
+        self.validate()
     }
 }
 

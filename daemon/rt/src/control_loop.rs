@@ -36,6 +36,7 @@ use crossbeam_queue::ArrayQueue;
 use ipc_types::{
     Counters, LAYOUT_VERSION, RobotState, ServoState, ServoStatus, StripeSample, Twist,
 };
+use reach_core::rig::HandEye;
 use reach_core::servo::{Inputs, Output, Rejection, Servo};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -158,6 +159,9 @@ pub struct ControlLoop {
     have_pending: bool,
     /// The robot state the last step was paired with.
     paired: RobotState,
+    /// The camera on the flange (`[rig] hand_eye`); `None`: the robot
+    /// reports the camera itself.
+    hand_eye: Option<HandEye>,
     last_arrival_ns: Option<u64>,
     last_sample: Option<(u64, u64)>,
     last_output: Option<Output>,
@@ -202,6 +206,7 @@ impl ControlLoop {
             pending: Some(Box::default()),
             have_pending: false,
             paired: RobotState::default(),
+            hand_eye: None,
             last_arrival_ns: None,
             last_sample: None,
             last_output: None,
@@ -237,6 +242,16 @@ impl ControlLoop {
             Arc::new(ArrayQueue::new(EVENT_QUEUE)),
             Relay::in_process(),
         )
+    }
+
+    /// The camera rides on the flange through `spec` (`[rig] hand_eye`):
+    /// the robot's flange states are mapped to the camera's before the
+    /// servo sees them, and the servo's camera twist to the flange's on
+    /// the way out. The identity leaves both as they are.
+    #[must_use]
+    pub fn with_hand_eye(mut self, spec: &reach_config::HandEyeSpec) -> Self {
+        self.hand_eye = (!spec.is_identity()).then(|| HandEye::from_spec(spec));
+        self
     }
 
     /// Pairs samples with robot states as `config` says (the default is
@@ -462,6 +477,14 @@ impl ControlLoop {
             *late_ns = timing.wake_ns as i64 - sample.header.stamp_ns as i64;
         }
         let start = monotonic_ns();
+        let mapped;
+        let robot = match &self.hand_eye {
+            Some(x) => {
+                mapped = x.camera_state(robot);
+                &mapped
+            }
+            None => robot,
+        };
         let out = self.servo.step(&Inputs { sample, robot });
         self.paired = *robot;
         self.last_step_ns = monotonic_ns().saturating_sub(start);

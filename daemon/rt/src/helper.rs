@@ -147,6 +147,7 @@ fn log(event: &Event) {
                 Some(ipc_types::ControlKind::Disarm) => "disarm",
                 Some(ipc_types::ControlKind::Teach) => "teach",
                 Some(ipc_types::ControlKind::GetStatus) => "status",
+                Some(ipc_types::ControlKind::MoveTo) => "move_to",
                 None => "unknown",
             };
             if *refusal == ipc_types::refusal::NONE {

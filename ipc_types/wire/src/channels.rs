@@ -689,6 +689,7 @@ const fn control_kind_name(kind: u32) -> &'static str {
         Some(ipc_types::ControlKind::Disarm) => "disarm",
         Some(ipc_types::ControlKind::Teach) => "teach",
         Some(ipc_types::ControlKind::GetStatus) => "status",
+        Some(ipc_types::ControlKind::MoveTo) => "move_to",
         None => "unknown",
     }
 }

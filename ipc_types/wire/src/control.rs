@@ -39,6 +39,10 @@ pub enum Kind {
     Teach,
     /// Stop servoing.
     Disarm,
+    /// Move the camera to a pose (`reach calibrate`; shown in records,
+    /// not taken from the wire).
+    #[serde(rename = "move_to")]
+    MoveTo,
 }
 
 impl Kind {
@@ -50,6 +54,7 @@ impl Kind {
             ControlKind::Disarm => Self::Disarm,
             ControlKind::Teach => Self::Teach,
             ControlKind::GetStatus => Self::Status,
+            ControlKind::MoveTo => Self::MoveTo,
         }
     }
 
@@ -59,6 +64,7 @@ impl Kind {
             Self::Arm => ControlKind::Arm,
             Self::Teach => ControlKind::Teach,
             Self::Disarm => ControlKind::Disarm,
+            Self::MoveTo => ControlKind::MoveTo,
         }
     }
 }
@@ -130,6 +136,9 @@ pub enum RequestError {
     /// Features that are not θ, ρ pairs of at most the sheets a head has.
     #[error("goal.features: {0} values; give θ, ρ for each sheet (at most {MAX_FEATURES})")]
     Features(usize),
+    /// A kind only a local client may send (move_to: robot motion by pose).
+    #[error("{0} is not taken from the wire")]
+    LocalOnly(&'static str),
 }
 
 /// The control request `kind` with `goal` (for arm: `None` is the goal the
@@ -162,6 +171,7 @@ impl Request {
     /// A goal on another kind than arm, or features that are not pairs.
     pub fn to_request(&self) -> Result<ControlRequest, RequestError> {
         match (&self.goal, self.kind) {
+            (_, Kind::MoveTo) => Err(RequestError::LocalOnly("move_to")),
             (None, kind) => Ok(control_request(kind.control(), None)),
             (Some(g), Kind::Arm) => Ok(control_request(ControlKind::Arm, Some(g.to_goal()?))),
             (Some(_), _) => Err(RequestError::GoalWithoutArm),

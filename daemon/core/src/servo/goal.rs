@@ -7,7 +7,7 @@ use super::mode::{Convergence, Mode};
 use super::{Refusal, Rejection, Servo};
 use crate::control::{CameraTwist, Interaction, LineFeatures, saturate};
 use crate::geometry::ImageLine;
-use ipc_types::MAX_SHEETS;
+use ipc_types::{MAX_SHEETS, ServoState};
 use nalgebra::Vector3;
 
 /// Where the servo is told to go: the goal features, τ* and r*, and the
@@ -51,6 +51,10 @@ impl Limits {
 }
 
 /// A pixel line from a configured (θ, ρ).
+/// MoveTo's gain, per second: a pose error decays as `e^(−2t)` (inside
+/// the velocity limits), 0.1 mm from 5 cm in about 3 s.
+pub const MOVE_GAIN_PER_S: f64 = 2.0;
+
 pub(super) const fn pixel_line(f: &[f64; 2]) -> ImageLine {
     ImageLine {
         theta: f[0],
@@ -74,9 +78,66 @@ impl Servo {
         g
     }
 
-    /// Disarms: the next step commands halt (state Disarmed).
+    /// Disarms: the next step commands halt (state Disarmed); ends a MoveTo.
     pub const fn disarm(&mut self) {
         self.armed = false;
+        self.move_target = None;
+    }
+
+    /// Starts a MoveTo: the camera driven to `target` (base frame) by the
+    /// robot's pose alone, each step `v = λ R_WCᵀ (c* − c)`,
+    /// `ω = λ log(R_WCᵀ R*)` with λ = [`MOVE_GAIN_PER_S`] (camera frame,
+    /// saturated at the configured limits), a straight line
+    /// for the centre and a geodesic for the orientation; `Converged`
+    /// within 0.1 mm and 0.01°. Only while disarmed (refused armed, or
+    /// without a live sensor: the loop still halts on stale input).
+    pub fn move_to(
+        &mut self,
+        target: &ipc_types::MoveTarget,
+        sensor_ok: bool,
+    ) -> Result<(), Refusal> {
+        if !sensor_ok || self.counters.samples_used == 0 {
+            return Err(Refusal::NoSensor);
+        }
+        if self.armed && self.move_target.is_none() {
+            return Err(Refusal::AlreadyArmed);
+        }
+        self.move_target = Some((
+            nalgebra::UnitQuaternion::from_scaled_axis(Vector3::from(target.rotation_vector_rad)),
+            Vector3::from(target.position_m),
+        ));
+        self.armed = true;
+        self.mode = Mode::Servoing;
+        self.law.interrupt();
+        Ok(())
+    }
+
+    /// One MoveTo step (see [`Self::move_to`]).
+    pub(super) fn moving(
+        &mut self,
+        checked: &super::measure::Checked<'_>,
+        target: &(nalgebra::UnitQuaternion<f64>, Vector3<f64>),
+    ) -> super::output::Command {
+        let pose = checked.pose();
+        let inv = pose.orientation.inverse();
+        let dp = inv * (target.1 - pose.centre);
+        let dr = (inv * target.0).scaled_axis();
+        let twist = CameraTwist {
+            v: dp * MOVE_GAIN_PER_S,
+            w: dr * MOVE_GAIN_PER_S,
+        };
+        let arrived = dp.norm() < 1e-4 && dr.norm() < 0.01f64.to_radians();
+        self.mode = if arrived {
+            Mode::Converged
+        } else {
+            Mode::Servoing
+        };
+        let state = if arrived {
+            ServoState::Converged
+        } else {
+            ServoState::Servoing
+        };
+        super::output::Command::Move(self.limits.saturated(twist), state)
     }
 
     /// Arms toward `goal` (`None`: the goal it holds). `sensor_ok` is the

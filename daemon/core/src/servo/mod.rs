@@ -88,6 +88,8 @@ pub struct Servo {
     on_converged: OnConverged,
     /// Whether the face distance was measured on the latest sample (Teach).
     distance_fresh: bool,
+    /// `MoveTo`'s target camera pose (R_WC, centre), while it runs.
+    move_target: Option<(nalgebra::UnitQuaternion<f64>, Vector3<f64>)>,
 }
 
 /// The configured head's sheets (the rest unused).
@@ -189,6 +191,7 @@ impl Servo {
             armed: config.start_armed,
             on_converged: config.on_converged,
             distance_fresh: false,
+            move_target: None,
         };
         servo.explain_goal()?;
         Ok(servo)
@@ -313,6 +316,12 @@ impl Servo {
     /// stage's value; `trace` records what each produced for the report.
     fn pipeline(&mut self, inputs: &Inputs<'_>, trace: &mut Trace) -> Result<Command, Rejection> {
         let checked = self.measure.check(inputs.sample, inputs.robot)?;
+        if let Some(target) = self.move_target {
+            // A MoveTo goes by the robot's pose alone: a stripe off the
+            // surface does not stop it (a stale sample still does, in the loop).
+            self.measure.accept(&checked);
+            return Ok(self.moving(&checked, &target));
+        }
         let lines = self.measure.fit_lines(&checked)?;
         trace.line_covariance = Some(core::array::from_fn(|s| {
             lines.fits[s].map_or_else(nalgebra::Matrix2::zeros, |f| f.covariance)

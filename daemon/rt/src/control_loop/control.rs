@@ -34,6 +34,13 @@ pub fn apply_request(servo: &mut Servo, request: &ControlRequest, sensor_live: b
             .err()
             .map_or(refusal::NONE, reach_core::servo::Refusal::code),
         Some(ControlKind::GetStatus) => refusal::NONE,
+        Some(ControlKind::MoveTo) => match ipc_types::MoveTarget::of(request) {
+            Some(target) => servo
+                .move_to(&target, sensor_live)
+                .err()
+                .map_or(refusal::NONE, reach_core::servo::Refusal::code),
+            None => refusal::BAD_REQUEST,
+        },
         None => refusal::BAD_REQUEST,
     }
 }

@@ -35,7 +35,12 @@ impl ControlLoop {
             source_seq: self.source.0,
             source_stamp_ns: self.source.1,
             source_robot_seq: self.source.2,
-            twist_in_camera: if d.halt { Twist::default() } else { d.twist },
+            // The robot takes its flange's twist (`[rig] hand_eye`).
+            twist_in_camera: match (d.halt, &self.hand_eye) {
+                (true, _) => Twist::default(),
+                (false, None) => d.twist,
+                (false, Some(x)) => x.flange_twist(&d.twist),
+            },
             flags: if d.halt { COMMAND_HALT } else { COMMAND_VALID }
                 | if d.overridden {
                     COMMAND_SAFETY_OVERRIDE
@@ -69,7 +74,11 @@ impl ControlLoop {
             status.intrinsics = report.intrinsics;
         }
         status.state = state as u32;
-        status.twist_in_camera = command.twist_in_camera;
+        // The status speaks of the camera, whatever frame the robot takes.
+        status.twist_in_camera = match &self.hand_eye {
+            None => command.twist_in_camera,
+            Some(x) => x.camera_twist(&command.twist_in_camera),
+        };
         status.timing.step_ns = self.last_step_ns;
         status.timing.late_ns = late_ns;
         status.timing.work_ns = self.last_work_ns;

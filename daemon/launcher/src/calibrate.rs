@@ -1,0 +1,908 @@
+//! `reach calibrate` (issue 27; docs/calibration.md, "The procedure"): the
+//! robot moves the head over a flat surface through designed poses, the
+//! stripes' segments and the flange poses are collected there, and
+//! reach-calib solves for the light sheets, the hand–eye, the intrinsics
+//! and the surface, writing `calibration.toml` (only when every rig
+//! parameter is determined) and `report.json`.
+//!
+//! The motion goes through reachd's control service: each designed pose is
+//! a goal (the stripe features and face distance the nominal rig predicts
+//! there), armed, reached (`Converged`), held while samples are taken, and
+//! disarmed. A pose the daemon refuses, does not reach, or where a stripe
+//! is missing or bent (not on one plane) is dropped and counted by cause.
+
+use crate::{sibling, spawn, terminate};
+use ipc_types::{
+    ControlKind, Goal, MAX_FEATURES, RobotState, ServoState, ServoStatus, StripeSample,
+    service as leaf,
+};
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
+use reach_calib::design::{Image, Pose, Reach, candidates, design};
+use reach_calib::model::{Observation, Plane, Rig, State};
+use reach_calib::segment::segment;
+use reach_calib::solve::{Options, Solution, solve};
+use reach_core::geometry::ImageLine;
+use reach_launcher::control::ControlClient;
+use reach_launcher::daemon_config::{self, Geometry};
+use reach_rt::config::DaemonConfig;
+use reach_rt::ipc::service;
+use reach_sim::scenario::Scenario;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Child, ExitCode};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Exit code when the data leave a rig parameter undetermined (no
+/// `calibration.toml` is written) or too few poses were usable.
+pub const EXIT_NOT_CALIBRATED: u8 = 5;
+
+/// What `reach calibrate` was asked.
+#[derive(Debug, Clone)]
+pub struct Request {
+    /// `--scenario`: run the emulated cell; `None` with `--live`.
+    pub scenario: Option<String>,
+    /// `--seed`.
+    pub seed: Option<u64>,
+    /// `--namespace` (live).
+    pub namespace: Option<String>,
+    /// `--config` (live): the nominal rig, as reachd is configured.
+    pub config: Option<PathBuf>,
+    /// `--out`.
+    pub out: PathBuf,
+    /// `--poses`: designed poses to visit.
+    pub poses: usize,
+    /// `--hold-samples`: samples taken at each pose.
+    pub hold_samples: usize,
+}
+
+/// How the motion may move the head about where it starts (the reached
+/// working pose), and how long a pose may take.
+#[derive(Debug, Clone, Copy)]
+struct Motion {
+    reach: Reach,
+    image: Image,
+    /// A pose not converged this long after its arm is dropped, seconds
+    /// (the daemon's own time: sim time in the emulator).
+    reach_timeout_s: f64,
+    /// A segment with a larger RMS distance from its line is not on one
+    /// plane, pixels.
+    max_segment_rms_px: f64,
+    /// The head is still below these speeds (m/s, rad/s).
+    still_m_s: f64,
+    still_rad_s: f64,
+    /// Samples waited for it to settle (or for a sample's robot state)
+    /// before the pose is dropped.
+    settle_samples: u32,
+}
+
+/// Why poses were dropped.
+#[derive(Debug, Default, Clone, serde::Serialize)]
+struct Dropped {
+    refused: u32,
+    not_reached: u32,
+    stripe_missing: u32,
+    not_flat: u32,
+    robot_moving: u32,
+}
+
+/// What the motion collected.
+struct Collected {
+    observations: Vec<Observation>,
+    visited: usize,
+    used: usize,
+    dropped: Dropped,
+    duration_s: f64,
+}
+
+/// Children of an emulated run, watched while the motion runs.
+struct Cell {
+    children: Vec<(&'static str, Child)>,
+}
+
+impl Cell {
+    fn check(&mut self) -> Result<(), String> {
+        for (name, c) in &mut self.children {
+            if let Ok(Some(s)) = c.try_wait() {
+                return Err(format!("{name} exited with {s}"));
+            }
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self) {
+        while let Some((_, mut c)) = self.children.pop() {
+            let _ = terminate(&mut c);
+        }
+    }
+}
+
+fn quat(wxyz: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]))
+}
+
+/// The nominal rig as reachd's config gives it (`a = n_s / z0`).
+fn nominal_rig(config: &DaemonConfig) -> Result<Rig, String> {
+    let mut sheets = Vec::new();
+    for (i, s) in config.servo.sheets.iter().enumerate() {
+        let sheet = reach_core::sheet::LightSheet::from_spec(s, &format!("servo.sheets[{i}]"))
+            .map_err(|e| e.to_string())?;
+        sheets.push(sheet.normal / sheet.z0);
+    }
+    let h = &config.rig.hand_eye;
+    Ok(Rig {
+        sheets,
+        hand_eye_rotation: quat(h.rotation_wxyz),
+        hand_eye_translation_m: Vector3::from(h.translation_m),
+        intrinsics: config.servo.intrinsics,
+    })
+}
+
+/// The goal the nominal rig predicts on the surface `(n, r)` (camera
+/// frame): each sheet's line `K⁻ᵀ (a r − n)` as (θ, ρ) in pixels.
+fn goal_for(rig: &Rig, n: &Vector3<f64>, r: f64) -> Option<Goal> {
+    let mut goal = Goal {
+        distance_m: r,
+        tau: 1.0,
+        sheet_count: u32::try_from(rig.sheets.len()).ok()?,
+        ..Goal::default()
+    };
+    if 2 * rig.sheets.len() > MAX_FEATURES {
+        return None;
+    }
+    let k = reach_core::camera::Intrinsics::from_array(rig.intrinsics);
+    for (j, a) in rig.sheets.iter().enumerate() {
+        let l = k.line_to_pixel_homogeneous(&(a * r - n));
+        let (line, _) = ImageLine::from_homogeneous(&l)?;
+        goal.features[2 * j] = line.theta;
+        goal.features[2 * j + 1] = line.rho;
+    }
+    Some(goal)
+}
+
+/// The ports the procedure reads and the control client it drives with.
+struct Link {
+    status:
+        iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, ServoStatus, ()>,
+    stripe:
+        iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, StripeSample, ()>,
+    robot: iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, RobotState, ()>,
+    control: ControlClient,
+    last: Option<ServoStatus>,
+    robots: VecDeque<RobotState>,
+    stop: Arc<AtomicBool>,
+    _node: iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
+}
+
+impl Link {
+    fn open(ns: &str) -> Result<Self, String> {
+        let node = reach_rt::ipc::node("reach-calibrate").map_err(|e| e.to_string())?;
+        let status = service::<ServoStatus>(&node, ns, leaf::STATUS)
+            .map_err(|e| e.to_string())?
+            .subscriber_builder()
+            .buffer_size(128)
+            .create()
+            .map_err(|e| format!("{e:?}"))?;
+        let stripe = service::<StripeSample>(&node, ns, leaf::STRIPE)
+            .map_err(|e| e.to_string())?
+            .subscriber_builder()
+            .buffer_size(128)
+            .create()
+            .map_err(|e| format!("{e:?}"))?;
+        let robot = service::<RobotState>(&node, ns, leaf::ROBOT_STATE)
+            .map_err(|e| e.to_string())?
+            .subscriber_builder()
+            .buffer_size(128)
+            .create()
+            .map_err(|e| format!("{e:?}"))?;
+        let control = ControlClient::connect(ns).map_err(|e| e.to_string())?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let _ = signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop));
+        let _ = signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop));
+        Ok(Self {
+            status,
+            stripe,
+            robot,
+            control,
+            last: None,
+            robots: VecDeque::with_capacity(512),
+            stop,
+            _node: node,
+        })
+    }
+
+    /// Drains status and robot states; the newest status.
+    fn poll(&mut self) -> Option<ServoStatus> {
+        while let Ok(Some(s)) = self.status.receive() {
+            self.last = Some(*s.payload());
+        }
+        while let Ok(Some(r)) = self.robot.receive() {
+            if self.robots.len() == 512 {
+                self.robots.pop_front();
+            }
+            self.robots.push_back(*r.payload());
+        }
+        self.last
+    }
+
+    /// The robot state nearest `stamp_ns` (within 2 ms).
+    fn robot_at(&self, stamp_ns: u64) -> Option<RobotState> {
+        self.robots
+            .iter()
+            .min_by_key(|r| r.header.stamp_ns.abs_diff(stamp_ns))
+            .filter(|r| r.header.stamp_ns.abs_diff(stamp_ns) <= 2_000_000)
+            .copied()
+    }
+
+    fn request(
+        &self,
+        request: &ipc_types::ControlRequest,
+    ) -> Result<ipc_types::ControlResponse, String> {
+        self.control
+            .request(request, Duration::from_secs(5))
+            .map_err(|e| e.to_string())
+    }
+
+    /// Waits until `done(status)` or `timeout_s` of the daemon's time, with
+    /// the cell checked; `Ok(false)` on the timeout.
+    fn wait(
+        &mut self,
+        cell: &mut Option<&mut Cell>,
+        timeout_s: f64,
+        done: impl Fn(&ServoStatus) -> bool,
+    ) -> Result<bool, String> {
+        let mut since: Option<u64> = None;
+        let wall = Instant::now();
+        loop {
+            if self.stop.load(Ordering::Acquire) {
+                return Err("interrupted".into());
+            }
+            if let Some(c) = cell.as_deref_mut() {
+                c.check()?;
+            }
+            // A guard against a cell that stops publishing, not a deadline
+            // the procedure is judged by.
+            if wall.elapsed() > Duration::from_secs(300) {
+                return Err("no status from reachd for 300 s".into());
+            }
+            // Stripe samples taken while waiting are not wanted.
+            while let Ok(Some(_)) = self.stripe.receive() {}
+            if let Some(s) = self.poll() {
+                if done(&s) {
+                    return Ok(true);
+                }
+                let t = s.header.sim_time_ns;
+                let start = *since.get_or_insert(t);
+                if t.saturating_sub(start) as f64 * 1e-9 > timeout_s {
+                    return Ok(false);
+                }
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    /// Moves the camera to `target` (base frame) with MoveTo and waits for
+    /// it to arrive; `Ok(false)` when it has not within `timeout_s`;
+    /// `Err("refused: …")` when reachd refuses.
+    fn move_to(
+        &mut self,
+        cell: &mut Option<&mut Cell>,
+        target: &Pose,
+        timeout_s: f64,
+    ) -> Result<bool, String> {
+        let request = ipc_types::MoveTarget {
+            position_m: target.1.into(),
+            rotation_vector_rad: target.0.scaled_axis().into(),
+        }
+        .request();
+        let answer = self.request(&request)?;
+        if answer.accepted != 1 {
+            return Err(format!(
+                "refused: {}",
+                ipc_types::refusal::text(answer.refusal)
+            ));
+        }
+        // A status from before the request may still say Converged.
+        let after = answer.status.header.seq;
+        self.wait(cell, timeout_s, |s| {
+            s.header.seq > after + 1 && converged(s)
+        })
+    }
+
+    /// The camera pose now (the newest robot state through the nominal
+    /// hand–eye) and the surface the daemon's estimate puts in the base
+    /// frame.
+    fn surface(&mut self, rig: &Rig) -> Result<(Pose, Plane), String> {
+        let s = self.poll().ok_or("no status from reachd")?;
+        let robot = *self.robots.back().ok_or("no robot state")?;
+        let flange = (
+            quat(robot.camera_in_world.orientation_wxyz),
+            Vector3::from(robot.camera_in_world.position_m),
+        );
+        let camera = (
+            flange.0 * rig.hand_eye_rotation,
+            flange.0 * rig.hand_eye_translation_m + flange.1,
+        );
+        let n_c = Vector3::from(s.normal_in_camera);
+        if !(n_c.norm() > 0.5 && s.distance_m > 0.0) {
+            return Err("the daemon has no surface estimate: is the stripe on it?".into());
+        }
+        let normal = Unit::new_normalize(camera.0 * n_c);
+        let distance_m = s.distance_m + normal.dot(&camera.1);
+        Ok((camera, Plane { normal, distance_m }))
+    }
+
+    /// Disarms and waits for the daemon to say so.
+    fn disarm(&mut self, cell: &mut Option<&mut Cell>) -> Result<(), String> {
+        self.request(&ControlClient::simple(ControlKind::Disarm))?;
+        self.wait(cell, 5.0, |s| {
+            ServoState::from_u32(s.state) == ServoState::Disarmed
+        })?;
+        Ok(())
+    }
+
+    /// Takes `count` samples at a held pose: each sheet's segment with the
+    /// flange pose of the sample's time. `Err(cause)` when a sheet's stripe
+    /// is missing, bent or the robot moves.
+    fn hold(
+        &mut self,
+        cell: &mut Option<&mut Cell>,
+        count: usize,
+        motion: &Motion,
+        sheets: usize,
+    ) -> Result<Result<Vec<Observation>, &'static str>, String> {
+        let mut out = Vec::new();
+        let mut taken = 0;
+        let mut waited = 0u32;
+        let wall = Instant::now();
+        while taken < count {
+            if let Some(c) = cell.as_deref_mut() {
+                c.check()?;
+            }
+            if wall.elapsed() > Duration::from_secs(300) {
+                return Err("no stripe samples for 300 s".into());
+            }
+            self.poll();
+            let Ok(Some(sample)) = self.stripe.receive() else {
+                std::thread::sleep(Duration::from_micros(200));
+                continue;
+            };
+            let sample: &StripeSample = sample.payload();
+            self.poll();
+            let Some(robot) = self.robot_at(sample.header.stamp_ns) else {
+                // Its robot state has not come yet, or was passed over.
+                waited += 1;
+                if waited > motion.settle_samples {
+                    return Ok(Err("robot_moving"));
+                }
+                continue;
+            };
+            // Converged is within the servo's tolerance, not at rest: the
+            // samples are taken once the head has settled.
+            let v = Vector3::from(robot.twist_in_camera.linear_m_s).norm();
+            let w = Vector3::from(robot.twist_in_camera.angular_rad_s).norm();
+            if v > motion.still_m_s || w > motion.still_rad_s {
+                waited += 1;
+                if waited > motion.settle_samples {
+                    return Ok(Err("robot_moving"));
+                }
+                continue;
+            }
+            let flange = (
+                quat(robot.camera_in_world.orientation_wxyz),
+                Vector3::from(robot.camera_in_world.position_m),
+            );
+            for s in 0..sheets {
+                let Some(points) = sample.sheets.get(s).and_then(|p| p.points()) else {
+                    return Ok(Err("stripe_missing"));
+                };
+                let pts: Vec<[f64; 2]> = points
+                    .iter()
+                    .filter(|p| p.intensity > 0.0)
+                    .map(|p| [f64::from(p.u), f64::from(p.v)])
+                    .collect();
+                let Some(seg) = segment(&pts) else {
+                    return Ok(Err("stripe_missing"));
+                };
+                if seg.rms_px > motion.max_segment_rms_px {
+                    return Ok(Err("not_flat"));
+                }
+                out.push(Observation {
+                    flange_rotation: flange.0,
+                    flange_translation_m: flange.1,
+                    sheet: sample.sheets[s].sheet_id as usize,
+                    ends_px: seg.ends_px,
+                });
+            }
+            taken += 1;
+        }
+        Ok(Ok(out))
+    }
+}
+
+fn converged(s: &ServoStatus) -> bool {
+    ServoState::from_u32(s.state) == ServoState::Converged
+}
+
+/// Flies the motion: the working pose first (the configured goal), then
+/// the designed poses; returns what was collected and the nominal state
+/// the design used.
+fn fly(
+    link: &mut Link,
+    mut cell: Option<&mut Cell>,
+    config: &DaemonConfig,
+    motion: &Motion,
+    request: &Request,
+) -> Result<(Collected, State), String> {
+    let rig = nominal_rig(config)?;
+    let sheets = rig.sheets.len();
+    // The daemon's first samples: refused to arm until it has one.
+    let first = link.wait(&mut cell, 30.0, |s| {
+        !matches!(
+            ServoState::from_u32(s.state),
+            ServoState::Starting | ServoState::WaitingForSensor
+        )
+    })?;
+    if !first {
+        return Err("reachd has no usable stripe: is the stripe on the surface?".into());
+    }
+    let start_sim = link.last.map_or(0, |s| s.header.sim_time_ns);
+    // The working pose: the head moved along the surface's normal (as the
+    // nominal rig sees it) to the configured goal distance.
+    let (camera, plane) = link.surface(&rig)?;
+    let r_goal = config.servo.goal.distance_m;
+    let r_now = plane.distance_m - plane.normal.dot(&camera.1);
+    let working = (
+        camera.0,
+        camera.1 + plane.normal.into_inner() * (r_now - r_goal),
+    );
+    if !link.move_to(&mut cell, &working, motion.reach_timeout_s * 3.0)? {
+        return Err("the working pose was not reached".into());
+    }
+    // The surface as the nominal rig sees it there (base frame).
+    let (camera, plane) = link.surface(&rig)?;
+    let nominal = State { rig, plane };
+    link.disarm(&mut cell)?;
+    let lay = nominal.layout();
+    let mut prior = vec![0.5; lay.len()];
+    for c in 0..3 {
+        prior[lay.rotation() + c] = 3f64.to_radians();
+        prior[lay.translation() + c] = 0.01;
+    }
+    for c in 0..4 {
+        prior[lay.intrinsics() + c] = 0.1 * nominal.rig.intrinsics[c.min(1)];
+    }
+    let poses = design(
+        &nominal,
+        &candidates(&nominal, &camera, &motion.reach),
+        &motion.image,
+        request.poses,
+        &prior,
+    );
+    // A pose chosen again counts as more samples there.
+    let mut visits: Vec<(Pose, usize)> = Vec::new();
+    for p in poses {
+        match visits.iter_mut().find(|(q, _)| q.0 == p.0 && q.1 == p.1) {
+            Some((_, k)) => *k += 1,
+            None => visits.push((p, 1)),
+        }
+    }
+    let mut collected = Collected {
+        observations: Vec::new(),
+        visited: 0,
+        used: 0,
+        dropped: Dropped::default(),
+        duration_s: 0.0,
+    };
+    for (k, (pose, times)) in visits.iter().enumerate() {
+        collected.visited += 1;
+        eprintln!(
+            "reach calibrate: pose {}/{} (used {}, dropped {})",
+            k + 1,
+            visits.len(),
+            collected.used,
+            collected.visited - 1 - collected.used
+        );
+        let target = (
+            pose.0 * nominal.rig.hand_eye_rotation,
+            pose.0 * nominal.rig.hand_eye_translation_m + pose.1,
+        );
+        match link.move_to(&mut cell, &target, motion.reach_timeout_s) {
+            Ok(true) => {}
+            Ok(false) => {
+                collected.dropped.not_reached += 1;
+                link.disarm(&mut cell)?;
+                continue;
+            }
+            Err(e) if e.starts_with("refused") => {
+                collected.dropped.refused += 1;
+                continue;
+            }
+            Err(e) => return Err(e),
+        }
+        match link.hold(&mut cell, request.hold_samples * times, motion, sheets)? {
+            Ok(obs) => {
+                collected.used += 1;
+                collected.observations.extend(obs);
+            }
+            Err("not_flat") => collected.dropped.not_flat += 1,
+            Err("robot_moving") => collected.dropped.robot_moving += 1,
+            Err(_) => collected.dropped.stripe_missing += 1,
+        }
+        link.disarm(&mut cell)?;
+    }
+    let end_sim = link.last.map_or(start_sim, |s| s.header.sim_time_ns);
+    collected.duration_s = end_sim.saturating_sub(start_sim) as f64 * 1e-9;
+    Ok((collected, nominal))
+}
+
+/// Solves from the nominal state and perturbed starts: first for the
+/// estimate and the residuals' size, then again at that noise for the
+/// bounds.
+fn solve_all(nominal: &State, obs: &[Observation]) -> Result<Solution, String> {
+    let mut starts = vec![nominal.clone()];
+    for k in 0..4 {
+        let mut s = nominal.clone();
+        let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+        for c in 0..4 {
+            s.rig.intrinsics[c] *= 1.0 + sign * 0.05 * if c < 2 { 1.0 } else { 0.0 };
+        }
+        let axis = [Vector3::x(), Vector3::y(), Vector3::z(), Vector3::x()][k];
+        s.rig.hand_eye_rotation *= UnitQuaternion::from_scaled_axis(axis * (sign * 0.03));
+        starts.push(s);
+    }
+    let first = solve(&starts, obs, &Options::default()).map_err(|e| format!("{e:?}"))?;
+    let options = Options {
+        noise_px: first.rms_px.max(1e-3),
+        ..Options::default()
+    };
+    solve(&[first.state], obs, &options).map_err(|e| format!("{e:?}"))
+}
+
+/// The errors against the emulator's true rig, each in units of its bound.
+fn against_truth(scenario: &Scenario, sol: &Solution) -> serde_json::Value {
+    let sheets = scenario.true_sheets();
+    let mut rows = Vec::new();
+    let e = &sol.state;
+    let lay = e.layout();
+    for (j, spec) in sheets.iter().enumerate() {
+        let Ok(t) = reach_core::sheet::LightSheet::from_spec(spec, "sheet") else {
+            continue;
+        };
+        let a_true = t.normal / t.z0;
+        let a = e.rig.sheets[j];
+        let angle = a.angle(&a_true).to_degrees();
+        let z0 = ((1.0 / a.norm()) / (1.0 / a_true.norm()) - 1.0) * 100.0;
+        let sigmas: Vec<Option<f64>> = (0..3)
+            .map(|c| sol.std[3 * j + c].map(|s| (a[c] - a_true[c]).abs() / s))
+            .collect();
+        rows.push(serde_json::json!({
+            "name": format!("sheet[{j}]"), "normal_error_deg": angle,
+            "z0_error_percent": z0, "errors_in_bounds": sigmas,
+        }));
+    }
+    let he = scenario.true_hand_eye();
+    let (r_t, p_t) = (quat(he.rotation_wxyz), Vector3::from(he.translation_m));
+    let d_rot = (r_t.inverse() * e.rig.hand_eye_rotation).scaled_axis();
+    let d_p = e.rig.hand_eye_translation_m - p_t;
+    let k_t = scenario.camera.intrinsics;
+    let k_err: Vec<f64> = (0..4)
+        .map(|c| (e.rig.intrinsics[c] - k_t[c]) / k_t[c] * 100.0)
+        .collect();
+    let in_bounds = |k: usize, err: f64| sol.std[k].map(|s| err.abs() / s);
+    let worst = (0..lay.plane_normal())
+        .filter_map(|k| {
+            let err = if k < lay.rotation() {
+                let j = k / 3;
+                let spec = &sheets[j];
+                let t = reach_core::sheet::LightSheet::from_spec(spec, "sheet").ok()?;
+                e.rig.sheets[j][k % 3] - (t.normal / t.z0)[k % 3]
+            } else if k < lay.translation() {
+                d_rot[k - lay.rotation()]
+            } else if k < lay.intrinsics() {
+                d_p[k - lay.translation()]
+            } else {
+                e.rig.intrinsics[k - lay.intrinsics()] - k_t[k - lay.intrinsics()]
+            };
+            in_bounds(k, err)
+        })
+        .fold(0.0_f64, f64::max);
+    serde_json::json!({
+        "sheets": rows,
+        "hand_eye_rotation_error_deg": d_rot.norm().to_degrees(),
+        "hand_eye_translation_error_mm": d_p.norm() * 1e3,
+        "intrinsics_error_percent": k_err,
+        "worst_error_in_bounds": worst,
+    })
+}
+
+/// The residual histogram, for people.
+fn residual_png(path: &Path, sol: &Solution) -> Result<(), String> {
+    use plotters::prelude::*;
+    if !reach_launcher::fonts::register_plot_font() {
+        return Err("no TrueType font for the labels".into());
+    }
+    let r: Vec<f64> = sol.residuals.iter().copied().collect();
+    let lim = r.iter().fold(0.0_f64, |m, x| m.max(x.abs())).max(1e-3);
+    let bins = 60usize;
+    let mut counts = vec![0u32; bins];
+    for x in &r {
+        let k = (((x + lim) / (2.0 * lim)) * bins as f64).floor() as usize;
+        counts[k.min(bins - 1)] += 1;
+    }
+    let top = f64::from(counts.iter().copied().max().unwrap_or(1));
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "segment-end residuals: {} rows, RMS {:.4} px",
+                r.len(),
+                sol.rms_px
+            ),
+            ("sans-serif", 20),
+        )
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(-lim..lim, 0.0..top * 1.05)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_desc("residual, px")
+        .y_desc("count")
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let w = 2.0 * lim / bins as f64;
+    chart
+        .draw_series(counts.iter().enumerate().map(|(k, c)| {
+            let x0 = -lim + k as f64 * w;
+            Rectangle::new([(x0, 0.0), (x0 + w, f64::from(*c))], BLUE.filled())
+        }))
+        .map_err(|e| e.to_string())?;
+    root.present().map_err(|e| e.to_string())
+}
+
+/// Solves and writes the outputs; the exit code.
+fn finish(
+    request: &Request,
+    collected: &Collected,
+    nominal: &State,
+    scenario: Option<&Scenario>,
+    wall_s: f64,
+) -> Result<ExitCode, (u8, String)> {
+    let out = &request.out;
+    let procedure = serde_json::json!({
+        "poses_designed": request.poses,
+        "poses_visited": collected.visited,
+        "poses_used": collected.used,
+        "dropped": collected.dropped,
+        "segments": collected.observations.len(),
+        "duration_s": collected.duration_s,
+        "wall_s": wall_s,
+    });
+    let write = |name: &str, text: &str| {
+        std::fs::write(out.join(name), text)
+            .map_err(|e| (3, format!("{}: {e}", out.join(name).display())))
+    };
+    let solved = if collected.used < 6 {
+        Err(format!(
+            "only {} of {} poses were usable (dropped: {:?}); too few to calibrate",
+            collected.used, collected.visited, collected.dropped
+        ))
+    } else {
+        solve_all(nominal, &collected.observations)
+    };
+    let sol = match solved {
+        Ok(s) => s,
+        Err(why) => {
+            let report = serde_json::json!({ "procedure": procedure, "error": why });
+            write(
+                "report.json",
+                &serde_json::to_string_pretty(&report).unwrap_or_default(),
+            )?;
+            eprintln!("reach calibrate: {why}; no calibration.toml written");
+            return Ok(ExitCode::from(EXIT_NOT_CALIBRATED));
+        }
+    };
+    let mut report = reach_calib::report::report_json(&sol);
+    report["procedure"] = procedure;
+    if let Some(s) = scenario {
+        report["emulator_truth"] = against_truth(s, &sol);
+    }
+    let toml = reach_calib::report::calibration_toml(&sol);
+    report["calibration_toml"] = serde_json::Value::Bool(toml.is_ok());
+    write(
+        "report.json",
+        &serde_json::to_string_pretty(&report).unwrap_or_default(),
+    )?;
+    if let Err(e) = residual_png(&out.join("residuals.png"), &sol) {
+        eprintln!("reach calibrate: residuals.png not written: {e}");
+    }
+    let mut text = format!(
+        "reach calibrate: {} poses used of {} visited, {} segments, residual RMS {:.4} px, {:.1} s\n",
+        collected.used,
+        collected.visited,
+        collected.observations.len(),
+        sol.rms_px,
+        collected.duration_s
+    );
+    for (k, name) in sol.names.iter().enumerate() {
+        match sol.std[k] {
+            Some(s) => text += &format!("  {name:<28} bound {s:.3e}\n"),
+            None => text += &format!("  {name:<28} NOT DETERMINED\n"),
+        }
+    }
+    match &toml {
+        Ok(t) => {
+            write("calibration.toml", t)?;
+            text += &format!("written: {}\n", out.join("calibration.toml").display());
+        }
+        Err(e) => text += &format!("no calibration.toml: {e}\n"),
+    }
+    write("report.txt", &text)?;
+    print!("{text}");
+    Ok(if toml.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_NOT_CALIBRATED)
+    })
+}
+
+fn motion_for(width: u32, height: u32) -> Motion {
+    Motion {
+        reach: Reach {
+            tilt_rad: 0.2,
+            roll_rad: 0.4,
+            depth_m: 0.04,
+            lateral_m: 0.03,
+            steps: 3,
+        },
+        image: Image {
+            width: f64::from(width),
+            height: f64::from(height),
+            half_length_px: 120.0,
+            margin_px: 20.0,
+        },
+        reach_timeout_s: 8.0,
+        max_segment_rms_px: 1.0,
+        still_m_s: 0.5e-3,
+        still_rad_s: 2e-3,
+        settle_samples: 5000,
+    }
+}
+
+/// `reach calibrate`.
+pub fn run(request: &Request) -> Result<ExitCode, (u8, String)> {
+    std::fs::create_dir_all(&request.out)
+        .map_err(|e| (3, format!("{}: {e}", request.out.display())))?;
+    if request.poses < 6 || request.poses > 200 {
+        return Err((2, "--poses: between 6 and 200".into()));
+    }
+    if request.hold_samples == 0 || request.hold_samples > 1000 {
+        return Err((2, "--hold-samples: between 1 and 1000".into()));
+    }
+    let wall = Instant::now();
+    match &request.scenario {
+        Some(name) => emulated(request, name, wall),
+        None => live(request, wall),
+    }
+}
+
+/// On a running cell: the nominal rig from reachd's config, the motion
+/// through its control service.
+fn live(request: &Request, wall: Instant) -> Result<ExitCode, (u8, String)> {
+    let (config, _) =
+        DaemonConfig::load(request.config.as_deref()).map_err(|e| (2, e.to_string()))?;
+    let ns = reach_rt::ipc::resolve_namespace(request.namespace.as_deref(), &config.namespace);
+    let mut link = Link::open(&ns).map_err(|e| (3, e))?;
+    // The image size is the camera's; reach-cam's frames give it on a real
+    // cell, the emulator's 640 × 480 otherwise.
+    let motion = motion_for(640, 480);
+    let (collected, nominal) =
+        fly(&mut link, None, &config, &motion, request).map_err(|e| (3, e))?;
+    finish(
+        request,
+        &collected,
+        &nominal,
+        None,
+        wall.elapsed().as_secs_f64(),
+    )
+}
+
+/// The emulated cell of `scenario` (as `reach demo` runs it, lockstep),
+/// reachd configured with the scenario's nominal rig.
+fn emulated(request: &Request, name: &str, wall: Instant) -> Result<ExitCode, (u8, String)> {
+    let scenario = Scenario::load(name, request.seed).map_err(|e| (2, e.to_string()))?;
+    let ns = format!(
+        "calib{}x{}",
+        std::process::id(),
+        wall.elapsed().as_nanos() % 1_000_000
+    );
+    let mut config = daemon_config::daemon_config(
+        &scenario,
+        reach_core::control::ControllerKind::Quaternion,
+        reach_core::servo::IntrinsicsMode::Known,
+        &ns,
+    )
+    .map_err(|e| (2, e.to_string()))?;
+    Geometry::Nominal
+        .apply(&scenario, &mut config)
+        .map_err(|e| (2, e.to_string()))?;
+    if reach_core::servo::Servo::new(&config.servo).is_err() {
+        // The taught goal is one the nominal rig cannot explain (its sheets
+        // say no face shows those lines): the working pose is then the one
+        // it predicts at the goal pose.
+        let rig = nominal_rig(&config).map_err(|e| (2, e))?;
+        let n = Vector3::from(scenario.goal.normal_in_goal).normalize();
+        let goal = goal_for(&rig, &n, scenario.goal.distance_m).ok_or((
+            2,
+            "the nominal rig predicts no stripe at the goal pose".to_string(),
+        ))?;
+        config.servo.goal.distance_m = goal.distance_m;
+        for (j, f) in config.servo.goal.features.iter_mut().enumerate() {
+            *f = [goal.features[2 * j], goal.features[2 * j + 1]];
+        }
+    }
+    config.servo.start_armed = false;
+    config.trigger = reach_rt::control_loop::Trigger::Sample;
+    let dir = &request.out;
+    let config_path = dir.join("reachd.toml");
+    std::fs::write(&config_path, reach_rt::config::to_toml(&config))
+        .map_err(|e| (3, e.to_string()))?;
+    let scenario_path = dir.join("scenario.toml");
+    std::fs::write(
+        &scenario_path,
+        toml::to_string(&scenario).map_err(|e| (3, e.to_string()))?,
+    )
+    .map_err(|e| (3, e.to_string()))?;
+    let reachd = sibling("reachd")?;
+    let sim_bin = sibling("reach-sim")?;
+    let mut cell = Cell {
+        children: Vec::new(),
+    };
+    let daemon = spawn(
+        &reachd,
+        &["--config", config_path.to_str().unwrap_or_default()],
+        &dir.join("reachd.log"),
+    )?;
+    cell.children.push(("reachd", daemon));
+    let result = (|| {
+        let mut link = Link::open(&ns).map_err(|e| (3, e))?;
+        // Long enough for any motion: the procedure ends the run.
+        let mut long = scenario.clone();
+        long.duration_s = 3600.0;
+        let long_path = dir.join("scenario-run.toml");
+        std::fs::write(
+            &long_path,
+            toml::to_string(&long).map_err(|e| (3, e.to_string()))?,
+        )
+        .map_err(|e| (3, e.to_string()))?;
+        let sim = spawn(
+            &sim_bin,
+            &[
+                "--scenario",
+                long_path.to_str().unwrap_or_default(),
+                "--namespace",
+                &ns,
+            ],
+            &dir.join("reach-sim.log"),
+        )?;
+        cell.children.push(("reach-sim", sim));
+        let motion = motion_for(scenario.camera.image_size[0], scenario.camera.image_size[1]);
+        let flown = fly(&mut link, Some(&mut cell), &config, &motion, request);
+        cell.stop();
+        let (collected, nominal) =
+            flown.map_err(|e| (3, format!("{e}; logs in {}", dir.display())))?;
+        finish(
+            request,
+            &collected,
+            &nominal,
+            Some(&scenario),
+            wall.elapsed().as_secs_f64(),
+        )
+    })();
+    cell.stop();
+    result
+}
