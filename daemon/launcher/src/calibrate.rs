@@ -363,6 +363,9 @@ impl Link {
             if wall.elapsed() > Duration::from_secs(300) {
                 return Err("no stripe samples for 300 s".into());
             }
+            if self.stop.load(Ordering::Acquire) {
+                return Err("interrupted".into());
+            }
             self.poll();
             let Ok(Some(sample)) = self.stripe.receive() else {
                 std::thread::sleep(Duration::from_micros(200));
@@ -448,19 +451,45 @@ fn fly(
         return Err("reachd has no usable stripe: is the stripe on the surface?".into());
     }
     let start_sim = link.last.map_or(0, |s| s.header.sim_time_ns);
-    // The working pose: the head moved along the surface's normal (as the
-    // nominal rig sees it) to the configured goal distance.
-    let (camera, plane) = link.surface(&rig)?;
+    // The working pose: the head stepped along its optical axis toward
+    // the surface (orientation kept, so the stripes stay where they are on
+    // it) until the nominal rig puts it near the configured goal distance;
+    // a step after which a stripe is missing or bent is undone and ends
+    // the approach. The nominal rig's depths may be off by tens of per
+    // cent (a sheet a few degrees off): the approach goes by steps and
+    // looks after each one.
     let r_goal = config.servo.goal.distance_m;
-    let r_now = plane.distance_m - plane.normal.dot(&camera.1);
-    let working = (
-        camera.0,
-        camera.1 + plane.normal.into_inner() * (r_now - r_goal),
-    );
-    if !link.move_to(&mut cell, &working, motion.reach_timeout_s * 3.0)? {
-        return Err("the working pose was not reached".into());
+    for _ in 0..8 {
+        let (camera, plane) = link.surface(&rig)?;
+        let n = plane.normal.into_inner();
+        let r_now = plane.distance_m - n.dot(&camera.1);
+        if r_now <= 1.1 * r_goal {
+            break;
+        }
+        let axis = camera.0 * Vector3::z();
+        let along = n.dot(&axis);
+        if along < 0.3 {
+            break;
+        }
+        let step = (r_now - r_goal).min(0.1) / along;
+        let next = (camera.0, camera.1 + axis * step);
+        if !link.move_to(&mut cell, &next, motion.reach_timeout_s)? {
+            return Err("the approach to the surface did not converge".into());
+        }
+        link.disarm(&mut cell)?;
+        if link.hold(&mut cell, 1, motion, sheets)?.is_err() {
+            // The stripe left the surface: back to where it was on it.
+            if !link.move_to(&mut cell, &camera, motion.reach_timeout_s)? {
+                return Err("the approach could not step back".into());
+            }
+            link.disarm(&mut cell)?;
+            break;
+        }
+        let after = link.last.map_or(0, |s| s.header.seq);
+        link.wait(&mut cell, 1.0, |s| {
+            s.header.seq > after + 10 && s.distance_m > 0.0
+        })?;
     }
-    // The surface as the nominal rig sees it there (base frame).
     let (camera, plane) = link.surface(&rig)?;
     let nominal = State { rig, plane };
     link.disarm(&mut cell)?;
@@ -473,9 +502,16 @@ fn fly(
     for c in 0..4 {
         prior[lay.intrinsics() + c] = 0.1 * nominal.rig.intrinsics[c.min(1)];
     }
+    // Tilts move the stripes by about r·tilt on the surface: kept within
+    // 5 cm at the working distance.
+    let r_work = nominal.plane.distance_m - nominal.plane.normal.dot(&camera.1);
+    let reach = Reach {
+        tilt_rad: motion.reach.tilt_rad.min(0.05 / r_work.max(1e-3)),
+        ..motion.reach
+    };
     let poses = design(
         &nominal,
-        &candidates(&nominal, &camera, &motion.reach),
+        &candidates(&nominal, &camera, &reach),
         &motion.image,
         request.poses,
         &prior,

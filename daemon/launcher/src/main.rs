@@ -574,11 +574,15 @@ fn demo(
     let _ = signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop));
     let _ = signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop));
     let wall = Instant::now();
+    // A child that does not come up takes those already started with it.
     let mut daemon = spawn(
         &reachd,
         &["--config", config_path.to_str().unwrap_or_default()],
         &dir.join("reachd.log"),
-    )?;
+    )
+    .inspect_err(|_| {
+        let _ = terminate(&mut recorder);
+    })?;
     let scenario_arg = scenario_path.to_str().unwrap_or_default().to_string();
     let mut sim_args = vec![
         "--scenario",
@@ -614,7 +618,10 @@ fn demo(
     // samples; a connect that takes long under load would lose the first).
     let control =
         reach_launcher::control::ControlClient::connect(&ns).map_err(|e| (3, e.to_string()))?;
-    let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log"))?;
+    let mut sim = spawn(&sim_bin, &sim_args, &dir.join("reach-sim.log")).inspect_err(|_| {
+        let _ = terminate(&mut daemon);
+        let _ = terminate(&mut recorder);
+    })?;
     if let (Some(bin), CameraPath::Gige) = (&cam_bin, camera) {
         cam = Some(spawn(bin, &cam_args, &dir.join("reach-cam.log"))?);
     }

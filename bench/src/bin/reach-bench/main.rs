@@ -8,6 +8,8 @@
 //! `reach-bench camera [--cases N]` is reach-cam from images (issue 24):
 //! sub-pixel accuracy against the renderer's truth, extraction time against
 //! a memory floor, the closed loop and its latency through real processes.
+//! `reach-bench calibrate [--rigs N]` is `reach calibrate` on random rigs
+//! (issue 27), graded against the emulator's truth, with reaches after it.
 //! `reach-bench soak [--minutes M]` runs the cell with the recorder and
 //! reports RSS growth, misses, rejections, recorder gaps and allocations.
 //! `reach-bench latency [--seconds S] [--rate HZ] [--trigger timer|sample|spin]`
@@ -18,6 +20,7 @@
 //! subcommands are the other ends it spawns.
 
 mod bridge;
+mod calibrate;
 mod camera;
 mod camera_cell;
 mod camera_gige;
@@ -129,6 +132,19 @@ enum Cmd {
         #[arg(long)]
         skip_loop: bool,
         /// Where camera.md, camera.json and camera.png go.
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// `reach calibrate` on random rigs (issue 27), graded against the
+    /// emulator's truth, and reaches on the calibrated, true and nominal rigs.
+    Calibrate {
+        /// Random rigs.
+        #[arg(long, default_value_t = 20)]
+        rigs: usize,
+        /// First seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where calibrate.md and calibrate.json go (runs under calibrate-runs/).
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -248,6 +264,14 @@ fn main() -> ExitCode {
                 skip_loop,
             };
             camera_report::run(&opts, &out)
+        }
+        Cmd::Calibrate { rigs, seed, out } => {
+            if !(1..=1000).contains(&rigs) {
+                eprintln!("reach-bench: --rigs within [1, 1000]");
+                return ExitCode::from(2);
+            }
+
+            calibrate::run(rigs, seed, &out)
         }
         Cmd::Ros { seconds, out } => {
             if !(seconds > 1.0 && seconds <= 3600.0) {
