@@ -729,11 +729,23 @@ impl Scenario {
 
     /// `--scenario random`: [`Self::random_workcell`] on a rig whose
     /// truth is drawn by [`Self::draw_rig_truth`] (its own stream of the
-    /// seed, so the case's scene is the same with or without it).
+    /// seed, so the case's scene is the same with or without it), drawn
+    /// again while the true rig's stripes miss the face at the start.
     #[must_use]
     pub fn random_rig(seed: u64) -> Self {
-        let mut s = Self::random_workcell(seed);
-        s.draw_rig_truth(&mut Rng::new(seed ^ 0x0019_0027_0000_0000));
+        let base = Self::random_workcell(seed);
+        let mut rng = Rng::new(seed ^ 0x0019_0027_0000_0000);
+        // A true rig whose stripes miss the face at the start is drawn
+        // again (the case's scene is kept): a user starts with the stripe
+        // on the surface.
+        let mut s = base.clone();
+        for _ in 0..50 {
+            s = base.clone();
+            s.draw_rig_truth(&mut rng);
+            if crate::Simulator::new(s.clone()).is_ok() {
+                break;
+            }
+        }
         s
     }
 
