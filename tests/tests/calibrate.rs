@@ -71,6 +71,10 @@ fn reach_calibrate_finds_a_random_rig_and_the_demo_reaches_on_it() {
     .expect("reachd reads it");
     let report = json(&dir.join("report.json"));
     assert_eq!(report["undetermined"], serde_json::json!([]));
+    // The motion went through reachd's loop, which allocated nothing.
+    let daemon = &report["procedure"]["reachd"];
+    assert!(daemon["ticks"].as_u64().unwrap() > 10_000, "{daemon}");
+    assert_eq!(daemon["loop_heap_allocations"], 0, "{daemon}");
     let bound = |name: &str| -> f64 {
         report["parameters"]
             .as_array()
@@ -330,4 +334,69 @@ fn move_to_is_refused_armed_without_a_sensor_or_with_a_bad_target() {
     let r2 = r * UnitQuaternion::from_scaled_axis(out.twist.w * dt);
     assert!((c_goal - c2).norm() < (c_goal - c).norm());
     assert!(r2.angle_to(&r_goal) < r.angle_to(&r_goal));
+}
+
+/// `reach calibrate --live` against a cell started here as a user starts
+/// theirs: reachd on the rig's nominal config and reach-sim as the robot
+/// and head, both on their own; the procedure drives the running reachd.
+#[test]
+fn reach_calibrate_live_drives_a_running_reachd() {
+    let seed = 2;
+    let ns = reach_tests::unique_namespace("callive");
+    let mut scenario = Scenario::load("random", Some(seed)).expect("random");
+    scenario.duration_s = 3600.0;
+    let config = reach_launcher::daemon_config::calibration_config(&scenario, &ns).unwrap();
+    let config_path = temp_path("callive-reachd", "toml");
+    std::fs::write(&config_path, reach_rt::config::to_toml(&config)).unwrap();
+    let scenario_path = temp_path("callive-scenario", "toml");
+    std::fs::write(&scenario_path, toml::to_string(&scenario).unwrap()).unwrap();
+    let mut daemon = reach_tests::Child::start_ready(
+        "reachd",
+        &["--config", config_path.to_str().unwrap()],
+        &[],
+    );
+    let mut sim = reach_tests::Child::start_ready(
+        "reach-sim",
+        &[
+            "--scenario",
+            scenario_path.to_str().unwrap(),
+            "--namespace",
+            &ns,
+        ],
+        &[],
+    );
+    let dir = temp_path("callive", "d");
+    let out = Command::new(binary("reach"))
+        .args(["calibrate", "--live", "--namespace", &ns, "--config"])
+        .arg(&config_path)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .expect("reach calibrate --live");
+    let text = String::from_utf8_lossy(&out.stdout);
+    println!("{text}");
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cal =
+        Calibration::from_toml(&std::fs::read_to_string(dir.join("calibration.toml")).unwrap())
+            .unwrap();
+    let he = scenario.true_hand_eye();
+    let d = quat(cal.rig.hand_eye.rotation_wxyz).angle_to(&quat(he.rotation_wxyz));
+    let dp =
+        (Vector3::from(cal.rig.hand_eye.translation_m) - Vector3::from(he.translation_m)).norm();
+    println!(
+        "hand–eye off by {:.4}° and {:.4} mm",
+        d.to_degrees(),
+        dp * 1e3
+    );
+    assert!(d.to_degrees() < 0.1 && dp < 0.5e-3);
+    let report = json(&dir.join("report.json"));
+    assert_eq!(report["procedure"]["reachd"]["loop_heap_allocations"], 0);
+    // The running cell is left running, disarmed.
+    assert!(sim.terminate_cleanly());
+    assert!(daemon.terminate_cleanly());
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -132,6 +132,23 @@ pub fn predicted(nominal: &State, pose: &Pose, image: &Image) -> Option<Vec<Obse
         .collect()
 }
 
+/// How far off a nominal rig may be, per parameter, the scale [`design`]
+/// weighs the information by: each sheet's `a` 0.5 /m, the hand–eye 3° and
+/// 1 cm, the intrinsics 10 % of the nominal focal lengths, the surface 0.5.
+#[must_use]
+pub fn prior_std(nominal: &State) -> Vec<f64> {
+    let lay = nominal.layout();
+    let mut prior = vec![0.5; lay.len()];
+    for c in 0..3 {
+        prior[lay.rotation() + c] = 3f64.to_radians();
+        prior[lay.translation() + c] = 0.01;
+    }
+    for c in 0..4 {
+        prior[lay.intrinsics() + c] = 0.1 * nominal.rig.intrinsics[c.min(1)];
+    }
+    prior
+}
+
 /// Chooses `count` poses from `candidates` greedily, each the one that
 /// adds most to the log-determinant of the information (on the nominal rig,
 /// its parameters scaled to unit prior `prior_std`), among those whose

@@ -10,7 +10,7 @@
 
 use ipc_types::{Pose, RobotState, SimTruth, StripeSample};
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
-use reach_calib::design::{Image, Reach, candidates, design};
+use reach_calib::design::{Image, Reach, candidates, design, prior_std};
 use reach_calib::model::{Observation, Plane, Rig, State};
 use reach_calib::segment::segment;
 use reach_calib::solve::{Options, solve};
@@ -78,14 +78,7 @@ fn the_emulated_workcell_rig_is_found_within_its_bounds() {
         steps: 3,
     };
     let lay = nominal.layout();
-    let mut prior = vec![0.5; lay.len()];
-    for c in 0..3 {
-        prior[lay.rotation() + c] = 3f64.to_radians();
-        prior[lay.translation() + c] = 0.01;
-    }
-    for c in 0..4 {
-        prior[lay.intrinsics() + c] = 60.0;
-    }
+    let prior = prior_std(&nominal);
     let poses = design(
         &nominal,
         &candidates(&nominal, &goal, &reach),

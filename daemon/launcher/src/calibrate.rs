@@ -12,22 +12,19 @@
 //! is missing or bent (not on one plane) is dropped and counted by cause.
 
 use crate::{sibling, spawn, terminate};
-use ipc_types::{
-    ControlKind, Goal, MAX_FEATURES, RobotState, ServoState, ServoStatus, StripeSample,
-    service as leaf,
-};
+use ipc_types::{ControlKind, RobotState, ServoState, ServoStatus, StripeSample, service as leaf};
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
-use reach_calib::design::{Image, Pose, Reach, candidates, design};
+use reach_calib::design::{Image, Pose, Reach, candidates, design, prior_std};
 use reach_calib::model::{Observation, Plane, Rig, State};
 use reach_calib::segment::segment;
 use reach_calib::solve::{Options, Solution, solve};
-use reach_core::geometry::ImageLine;
 use reach_launcher::control::ControlClient;
-use reach_launcher::daemon_config::{self, Geometry};
+use reach_launcher::daemon_config::{self, nominal_rig};
 use reach_rt::config::DaemonConfig;
 use reach_rt::ipc::service;
 use reach_sim::scenario::Scenario;
 use std::collections::VecDeque;
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ExitCode};
 use std::sync::Arc;
@@ -94,6 +91,8 @@ struct Collected {
     used: usize,
     dropped: Dropped,
     duration_s: f64,
+    /// reachd's own counters at the end (its last status).
+    daemon: serde_json::Value,
 }
 
 /// Children of an emulated run, watched while the motion runs.
@@ -120,45 +119,6 @@ impl Cell {
 
 fn quat(wxyz: [f64; 4]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]))
-}
-
-/// The nominal rig as reachd's config gives it (`a = n_s / z0`).
-fn nominal_rig(config: &DaemonConfig) -> Result<Rig, String> {
-    let mut sheets = Vec::new();
-    for (i, s) in config.servo.sheets.iter().enumerate() {
-        let sheet = reach_core::sheet::LightSheet::from_spec(s, &format!("servo.sheets[{i}]"))
-            .map_err(|e| e.to_string())?;
-        sheets.push(sheet.normal / sheet.z0);
-    }
-    let h = &config.rig.hand_eye;
-    Ok(Rig {
-        sheets,
-        hand_eye_rotation: quat(h.rotation_wxyz),
-        hand_eye_translation_m: Vector3::from(h.translation_m),
-        intrinsics: config.servo.intrinsics,
-    })
-}
-
-/// The goal the nominal rig predicts on the surface `(n, r)` (camera
-/// frame): each sheet's line `K⁻ᵀ (a r − n)` as (θ, ρ) in pixels.
-fn goal_for(rig: &Rig, n: &Vector3<f64>, r: f64) -> Option<Goal> {
-    let mut goal = Goal {
-        distance_m: r,
-        tau: 1.0,
-        sheet_count: u32::try_from(rig.sheets.len()).ok()?,
-        ..Goal::default()
-    };
-    if 2 * rig.sheets.len() > MAX_FEATURES {
-        return None;
-    }
-    let k = reach_core::camera::Intrinsics::from_array(rig.intrinsics);
-    for (j, a) in rig.sheets.iter().enumerate() {
-        let l = k.line_to_pixel_homogeneous(&(a * r - n));
-        let (line, _) = ImageLine::from_homogeneous(&l)?;
-        goal.features[2 * j] = line.theta;
-        goal.features[2 * j + 1] = line.rho;
-    }
-    Some(goal)
 }
 
 /// The ports the procedure reads and the control client it drives with.
@@ -451,6 +411,18 @@ fn fly(
         return Err("reachd has no usable stripe: is the stripe on the surface?".into());
     }
     let start_sim = link.last.map_or(0, |s| s.header.sim_time_ns);
+    // Refused unless the stripes lie on one plane where the head starts.
+    if let Err(why) = link.hold(&mut cell, 1, motion, sheets)? {
+        return Err(format!(
+            "refusing to start: at the start {} (point the head at a flat surface, \
+             every stripe on it, the robot still)",
+            match why {
+                "not_flat" => "a stripe is not on one plane",
+                "stripe_missing" => "a stripe is missing",
+                _ => "the robot is moving",
+            }
+        ));
+    }
     // The working pose: the head stepped along its optical axis toward
     // the surface (orientation kept, so the stripes stay where they are on
     // it) until the nominal rig puts it near the configured goal distance;
@@ -493,15 +465,7 @@ fn fly(
     let (camera, plane) = link.surface(&rig)?;
     let nominal = State { rig, plane };
     link.disarm(&mut cell)?;
-    let lay = nominal.layout();
-    let mut prior = vec![0.5; lay.len()];
-    for c in 0..3 {
-        prior[lay.rotation() + c] = 3f64.to_radians();
-        prior[lay.translation() + c] = 0.01;
-    }
-    for c in 0..4 {
-        prior[lay.intrinsics() + c] = 0.1 * nominal.rig.intrinsics[c.min(1)];
-    }
+    let prior = prior_std(&nominal);
     // Tilts move the stripes by about r·tilt on the surface: kept within
     // 5 cm at the working distance.
     let r_work = nominal.plane.distance_m - nominal.plane.normal.dot(&camera.1);
@@ -530,6 +494,7 @@ fn fly(
         used: 0,
         dropped: Dropped::default(),
         duration_s: 0.0,
+        daemon: serde_json::Value::Null,
     };
     for (k, (pose, times)) in visits.iter().enumerate() {
         collected.visited += 1;
@@ -570,6 +535,16 @@ fn fly(
     }
     let end_sim = link.last.map_or(start_sim, |s| s.header.sim_time_ns);
     collected.duration_s = end_sim.saturating_sub(start_sim) as f64 * 1e-9;
+    if let Some(c) = link.last.map(|s| s.counters) {
+        collected.daemon = serde_json::json!({
+            "ticks": c.ticks,
+            "samples_used": c.samples_used,
+            "rejected_profile": c.rejected_profile,
+            "stale_ticks": c.stale_ticks,
+            "halts": c.halts,
+            "loop_heap_allocations": c.loop_heap_allocations,
+        });
+    }
     Ok((collected, nominal))
 }
 
@@ -717,6 +692,7 @@ fn finish(
         "segments": collected.observations.len(),
         "duration_s": collected.duration_s,
         "wall_s": wall_s,
+        "reachd": collected.daemon,
     });
     let write = |name: &str, text: &str| {
         std::fs::write(out.join(name), text)
@@ -766,16 +742,22 @@ fn finish(
     );
     for (k, name) in sol.names.iter().enumerate() {
         match sol.std[k] {
-            Some(s) => text += &format!("  {name:<28} bound {s:.3e}\n"),
-            None => text += &format!("  {name:<28} NOT DETERMINED\n"),
+            Some(s) => {
+                let _ = writeln!(text, "  {name:<28} bound {s:.3e}");
+            }
+            None => {
+                let _ = writeln!(text, "  {name:<28} NOT DETERMINED");
+            }
         }
     }
     match &toml {
         Ok(t) => {
             write("calibration.toml", t)?;
-            text += &format!("written: {}\n", out.join("calibration.toml").display());
+            let _ = writeln!(text, "written: {}", out.join("calibration.toml").display());
         }
-        Err(e) => text += &format!("no calibration.toml: {e}\n"),
+        Err(e) => {
+            let _ = writeln!(text, "no calibration.toml: {e}");
+        }
     }
     write("report.txt", &text)?;
     print!("{text}");
@@ -856,33 +838,7 @@ fn emulated(request: &Request, name: &str, wall: Instant) -> Result<ExitCode, (u
         std::process::id(),
         wall.elapsed().as_nanos() % 1_000_000
     );
-    let mut config = daemon_config::daemon_config(
-        &scenario,
-        reach_core::control::ControllerKind::Quaternion,
-        reach_core::servo::IntrinsicsMode::Known,
-        &ns,
-    )
-    .map_err(|e| (2, e.to_string()))?;
-    Geometry::Nominal
-        .apply(&scenario, &mut config)
-        .map_err(|e| (2, e.to_string()))?;
-    if reach_core::servo::Servo::new(&config.servo).is_err() {
-        // The taught goal is one the nominal rig cannot explain (its sheets
-        // say no face shows those lines): the working pose is then the one
-        // it predicts at the goal pose.
-        let rig = nominal_rig(&config).map_err(|e| (2, e))?;
-        let n = Vector3::from(scenario.goal.normal_in_goal).normalize();
-        let goal = goal_for(&rig, &n, scenario.goal.distance_m).ok_or((
-            2,
-            "the nominal rig predicts no stripe at the goal pose".to_string(),
-        ))?;
-        config.servo.goal.distance_m = goal.distance_m;
-        for (j, f) in config.servo.goal.features.iter_mut().enumerate() {
-            *f = [goal.features[2 * j], goal.features[2 * j + 1]];
-        }
-    }
-    config.servo.start_armed = false;
-    config.trigger = reach_rt::control_loop::Trigger::Sample;
+    let config = daemon_config::calibration_config(&scenario, &ns).map_err(|e| (2, e))?;
     let dir = &request.out;
     let config_path = dir.join("reachd.toml");
     std::fs::write(&config_path, reach_rt::config::to_toml(&config))

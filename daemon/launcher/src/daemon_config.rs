@@ -3,8 +3,12 @@
 //! scenario's goal pose (the goal features the emulator's camera shows
 //! there), with the scenario's sheets, gains, limits and tolerances.
 
+use ipc_types::{Goal, MAX_FEATURES};
+use nalgebra::Vector3;
+use reach_calib::model::Rig;
 use reach_config::ConfigError;
 use reach_core::control::ControllerKind;
+use reach_core::geometry::ImageLine;
 use reach_core::servo::{Gains, GoalConfig, IntrinsicsMode, ServoConfig};
 use reach_rt::config::{Calibration, DaemonConfig};
 use reach_sim::scenario::Scenario;
@@ -191,6 +195,85 @@ pub fn taught_distance(cfg: &ServoConfig) -> Option<f64> {
     // with r > 0); the singular vector's sign is arbitrary.
     let r = if n.z * x[0] < 0.0 { -r } else { r };
     (r.is_finite() && r > 0.0).then_some(r.abs())
+}
+
+/// reachd's config for `reach calibrate` on the emulated cell of
+/// `scenario`: the scenario's nominal rig (what a user wrote down), started
+/// disarmed, woken by each sample. When the nominal rig cannot explain the
+/// goal taught at the goal pose (its sheets say no face shows those
+/// lines), the configured goal is the one it predicts there instead.
+///
+/// # Errors
+/// The scenario does not give a valid config.
+pub fn calibration_config(scenario: &Scenario, namespace: &str) -> Result<DaemonConfig, String> {
+    let mut config = daemon_config(
+        scenario,
+        ControllerKind::Quaternion,
+        IntrinsicsMode::Known,
+        namespace,
+    )
+    .map_err(|e| e.to_string())?;
+    Geometry::Nominal
+        .apply(scenario, &mut config)
+        .map_err(|e| e.to_string())?;
+    if reach_core::servo::Servo::new(&config.servo).is_err() {
+        let rig = nominal_rig(&config)?;
+        let n = Vector3::from(scenario.goal.normal_in_goal).normalize();
+        let goal = goal_for(&rig, &n, scenario.goal.distance_m)
+            .ok_or("the nominal rig predicts no stripe at the goal pose")?;
+        config.servo.goal.distance_m = goal.distance_m;
+        for (j, f) in config.servo.goal.features.iter_mut().enumerate() {
+            *f = [goal.features[2 * j], goal.features[2 * j + 1]];
+        }
+    }
+    config.servo.start_armed = false;
+    config.trigger = reach_rt::control_loop::Trigger::Sample;
+    config.validate().map_err(|e| e.to_string())?;
+    Ok(config)
+}
+
+/// The nominal rig as reachd's config gives it (`a = n_s / z0`), for
+/// reach-calib.
+///
+/// # Errors
+/// A sheet entry that is not valid (its key named).
+pub fn nominal_rig(config: &DaemonConfig) -> Result<Rig, String> {
+    let mut sheets = Vec::new();
+    for (i, s) in config.servo.sheets.iter().enumerate() {
+        let sheet = reach_core::sheet::LightSheet::from_spec(s, &format!("servo.sheets[{i}]"))
+            .map_err(|e| e.to_string())?;
+        sheets.push(sheet.normal / sheet.z0);
+    }
+    let h = &config.rig.hand_eye;
+    Ok(Rig {
+        sheets,
+        hand_eye_rotation: reach_core::rig::HandEye::from_spec(h).rotation,
+        hand_eye_translation_m: Vector3::from(h.translation_m),
+        intrinsics: config.servo.intrinsics,
+    })
+}
+
+/// The goal the nominal rig predicts on the surface `(n, r)` (camera
+/// frame): each sheet's line `K⁻ᵀ (a r − n)` as (θ, ρ) in pixels.
+#[must_use]
+pub fn goal_for(rig: &Rig, n: &Vector3<f64>, r: f64) -> Option<Goal> {
+    let mut goal = Goal {
+        distance_m: r,
+        tau: 1.0,
+        sheet_count: u32::try_from(rig.sheets.len()).ok()?,
+        ..Goal::default()
+    };
+    if 2 * rig.sheets.len() > MAX_FEATURES {
+        return None;
+    }
+    let k = reach_core::camera::Intrinsics::from_array(rig.intrinsics);
+    for (j, a) in rig.sheets.iter().enumerate() {
+        let l = k.line_to_pixel_homogeneous(&(a * r - n));
+        let (line, _) = ImageLine::from_homogeneous(&l)?;
+        goal.features[2 * j] = line.theta;
+        goal.features[2 * j + 1] = line.rho;
+    }
+    Some(goal)
 }
 
 /// A whole reachd config for the scenario: the defaults of `reachd.toml`

@@ -390,6 +390,12 @@ mod tests {
                 "invalid type",
             ),
             (json!({"kind": "arm", "speed": 2}), "speed"),
+            // Robot motion by pose is for a local client only.
+            (json!({"kind": "move_to"}), "not taken from the wire"),
+            (
+                json!({"kind": "move_to", "goal": {"distance_m": 0, "tau": 0, "features": [0, 0, 0, 0]}}),
+                "not taken from the wire",
+            ),
         ] {
             let e = request_from_json(&doc).unwrap_err().to_string();
             assert!(e.contains(says), "{doc}: {e}");
