@@ -89,6 +89,8 @@ struct Collected {
     observations: Vec<Observation>,
     visited: usize,
     used: usize,
+    /// Designs flown (the first, and redesigns while too few were usable).
+    rounds: usize,
     dropped: Dropped,
     duration_s: f64,
     /// reachd's own counters at the end (its last status).
@@ -411,17 +413,14 @@ fn fly(
         return Err("reachd has no usable stripe: is the stripe on the surface?".into());
     }
     let start_sim = link.last.map_or(0, |s| s.header.sim_time_ns);
-    // Refused unless the stripes lie on one plane where the head starts.
-    if let Err(why) = link.hold(&mut cell, 1, motion, sheets)? {
-        return Err(format!(
-            "refusing to start: at the start {} (point the head at a flat surface, \
-             every stripe on it, the robot still)",
-            match why {
-                "not_flat" => "a stripe is not on one plane",
-                "stripe_missing" => "a stripe is missing",
-                _ => "the robot is moving",
-            }
-        ));
+    // Refused when a stripe where the head starts is not on one plane (a
+    // stripe too short to measure there may still grow on the approach).
+    if let Err("not_flat") = link.hold(&mut cell, 1, motion, sheets)? {
+        return Err(
+            "refusing to start: at the start a stripe is not on one plane (point the head \
+             at a flat surface, every stripe on it)"
+                .into(),
+        );
     }
     // The working pose: the head stepped along its optical axis toward
     // the surface (orientation kept, so the stripes stay where they are on
@@ -469,69 +468,90 @@ fn fly(
     // Tilts move the stripes by about r·tilt on the surface: kept within
     // 5 cm at the working distance.
     let r_work = nominal.plane.distance_m - nominal.plane.normal.dot(&camera.1);
-    let reach = Reach {
+    let mut reach = Reach {
         tilt_rad: motion.reach.tilt_rad.min(0.05 / r_work.max(1e-3)),
         ..motion.reach
     };
-    let poses = design(
-        &nominal,
-        &candidates(&nominal, &camera, &reach),
-        &motion.image,
-        request.poses,
-        &prior,
-    );
-    // A pose chosen again counts as more samples there.
-    let mut visits: Vec<(Pose, usize)> = Vec::new();
-    for p in poses {
-        match visits.iter_mut().find(|(q, _)| q.0 == p.0 && q.1 == p.1) {
-            Some((_, k)) => *k += 1,
-            None => visits.push((p, 1)),
-        }
-    }
     let mut collected = Collected {
         observations: Vec::new(),
         visited: 0,
         used: 0,
+        rounds: 0,
         dropped: Dropped::default(),
         duration_s: 0.0,
         daemon: serde_json::Value::Null,
     };
-    for (k, (pose, times)) in visits.iter().enumerate() {
-        collected.visited += 1;
-        eprintln!(
-            "reach calibrate: pose {}/{} (used {}, dropped {})",
-            k + 1,
-            visits.len(),
-            collected.used,
-            collected.visited - 1 - collected.used
+    let mut tried: Vec<Pose> = Vec::new();
+    // Redesigned while too few poses were usable: the poses already tried
+    // left out, the motion's reach halved (stripes that left the surface
+    // stay on it nearer the working pose).
+    while collected.rounds < 3 && collected.used < request.poses / 2 {
+        collected.rounds += 1;
+        let fresh: Vec<Pose> = candidates(&nominal, &camera, &reach)
+            .into_iter()
+            .filter(|p| !tried.contains(p))
+            .collect();
+        let poses = design(
+            &nominal,
+            &fresh,
+            &motion.image,
+            request.poses.saturating_sub(collected.used),
+            &prior,
         );
-        let target = (
-            pose.0 * nominal.rig.hand_eye_rotation,
-            pose.0 * nominal.rig.hand_eye_translation_m + pose.1,
-        );
-        match link.move_to(&mut cell, &target, motion.reach_timeout_s) {
-            Ok(true) => {}
-            Ok(false) => {
-                collected.dropped.not_reached += 1;
-                link.disarm(&mut cell)?;
-                continue;
+        // A pose chosen again counts as more samples there.
+        let mut visits: Vec<(Pose, usize)> = Vec::new();
+        for p in poses {
+            match visits.iter_mut().find(|(q, _)| q.0 == p.0 && q.1 == p.1) {
+                Some((_, k)) => *k += 1,
+                None => visits.push((p, 1)),
             }
-            Err(e) if e.starts_with("refused") => {
-                collected.dropped.refused += 1;
-                continue;
-            }
-            Err(e) => return Err(e),
         }
-        match link.hold(&mut cell, request.hold_samples * times, motion, sheets)? {
-            Ok(obs) => {
-                collected.used += 1;
-                collected.observations.extend(obs);
+        for (k, (pose, times)) in visits.iter().enumerate() {
+            tried.push(*pose);
+            collected.visited += 1;
+            eprintln!(
+                "reach calibrate: round {}, pose {}/{} (used {}, dropped {})",
+                collected.rounds,
+                k + 1,
+                visits.len(),
+                collected.used,
+                collected.visited - 1 - collected.used
+            );
+            let target = (
+                pose.0 * nominal.rig.hand_eye_rotation,
+                pose.0 * nominal.rig.hand_eye_translation_m + pose.1,
+            );
+            match link.move_to(&mut cell, &target, motion.reach_timeout_s) {
+                Ok(true) => {}
+                Ok(false) => {
+                    collected.dropped.not_reached += 1;
+                    link.disarm(&mut cell)?;
+                    continue;
+                }
+                Err(e) if e.starts_with("refused") => {
+                    collected.dropped.refused += 1;
+                    continue;
+                }
+                Err(e) => return Err(e),
             }
-            Err("not_flat") => collected.dropped.not_flat += 1,
-            Err("robot_moving") => collected.dropped.robot_moving += 1,
-            Err(_) => collected.dropped.stripe_missing += 1,
+            match link.hold(&mut cell, request.hold_samples * times, motion, sheets)? {
+                Ok(obs) => {
+                    collected.used += 1;
+                    collected.observations.extend(obs);
+                }
+                Err("not_flat") => collected.dropped.not_flat += 1,
+                Err("robot_moving") => collected.dropped.robot_moving += 1,
+                Err(_) => collected.dropped.stripe_missing += 1,
+            }
+            link.disarm(&mut cell)?;
         }
-        link.disarm(&mut cell)?;
+        reach = Reach {
+            tilt_rad: reach.tilt_rad / 2.0,
+            roll_rad: reach.roll_rad / 2.0,
+            depth_m: reach.depth_m / 2.0,
+            lateral_m: reach.lateral_m / 2.0,
+            steps: reach.steps,
+        };
     }
     let end_sim = link.last.map_or(start_sim, |s| s.header.sim_time_ns);
     collected.duration_s = end_sim.saturating_sub(start_sim) as f64 * 1e-9;
@@ -688,6 +708,7 @@ fn finish(
         "poses_designed": request.poses,
         "poses_visited": collected.visited,
         "poses_used": collected.used,
+        "design_rounds": collected.rounds,
         "dropped": collected.dropped,
         "segments": collected.observations.len(),
         "duration_s": collected.duration_s,

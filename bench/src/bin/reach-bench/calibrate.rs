@@ -170,8 +170,20 @@ pub fn run(rigs: usize, first_seed: u64, out: &Path) -> Result<(), String> {
     let work = out.join("calibrate-runs");
     let _ = std::fs::create_dir_all(&work);
     let mut rows = Vec::new();
-    for k in 0..rigs as u64 {
-        let seed = first_seed + k;
+    let mut skipped = Vec::new();
+    let mut seed = first_seed;
+    while rows.len() < rigs {
+        let this = seed;
+        seed += 1;
+        // A case whose scene shows no stripe at the start (for any rig) is
+        // not a rig to calibrate: skipped, and said.
+        let scenario = Scenario::load("random", Some(this)).map_err(|e| e.to_string())?;
+        if let Err(e) = reach_sim::Simulator::new(scenario.clone()) {
+            eprintln!("case {this} skipped: {e}");
+            skipped.push(json!({ "seed": this, "why": e.to_string() }));
+            continue;
+        }
+        let seed = this;
         let dir = work.join(format!("rig{seed}"));
         let _ = std::fs::remove_dir_all(&dir);
         let status = Command::new(&reach_bin)
@@ -186,7 +198,6 @@ pub fn run(rigs: usize, first_seed: u64, out: &Path) -> Result<(), String> {
             .arg(&dir)
             .stderr(std::process::Stdio::null())
             .status();
-        let scenario = Scenario::load("random", Some(seed)).map_err(|e| e.to_string())?;
         let graded = grade(seed, &scenario, &dir).unwrap_or_else(|e| Graded {
             seed,
             why_not: Some(format!("{e} (exit {status:?})")),
@@ -261,6 +272,7 @@ pub fn run(rigs: usize, first_seed: u64, out: &Path) -> Result<(), String> {
     let worst = |key: &str| median_and_max(pick(key)).1;
     let summary = json!({
         "rigs": n,
+        "skipped_cases": skipped,
         "calibrated": calibrated,
         "within_3_bounds": within_bounds,
         "all_targets_met": targets,
@@ -291,6 +303,17 @@ pub fn run(rigs: usize, first_seed: u64, out: &Path) -> Result<(), String> {
          here against the emulator's true rig; then `reach demo --scenario random --seed k` with \
          `--calibration` the written file, `true` and `nominal`.\n"
     );
+    if !skipped.is_empty() {
+        let _ = writeln!(
+            md,
+            "Cases skipped (their scene shows no stripe at the start, on any rig): {}.\n",
+            skipped
+                .iter()
+                .map(|c| c["seed"].to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     let _ = writeln!(md, "| | result | target |\n|---|---|---|");
     let _ = writeln!(
         md,
