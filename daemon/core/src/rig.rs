@@ -10,6 +10,7 @@
 //! Twists are each frame's own (body) twist: the velocity of its origin and
 //! its angular velocity, in its own axes. Allocation-free.
 
+use crate::geometry::quaternion_from_wxyz;
 use ipc_types::{Pose, RobotState, Twist};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use reach_config::HandEyeSpec;
@@ -79,10 +80,14 @@ impl HandEye {
         }
     }
 
-    /// The camera's pose from the flange's.
+    /// The camera's pose from the flange's. A flange rotation that is not
+    /// a finite unit quaternion (within 1e-6) is passed on as it came, so
+    /// the servo's own check rejects the state as it would without a mount.
     #[must_use]
     pub fn camera_pose(&self, flange: &Pose) -> Pose {
-        let r_wf = quat(flange.orientation_wxyz);
+        let Some(r_wf) = quaternion_from_wxyz(&flange.orientation_wxyz) else {
+            return *flange;
+        };
         let r_wc = r_wf * self.rotation;
         let c = Vector3::from(flange.position_m) + r_wf * self.translation_m;
         let q = r_wc.quaternion();
@@ -115,6 +120,17 @@ mod tests {
         }
     }
 
+    /// A broken report stays broken: the servo rejects it as without a mount.
+    #[test]
+    fn a_flange_rotation_that_is_not_unit_is_passed_on_unchanged() {
+        let bad = Pose {
+            orientation_wxyz: [1.0, 0.3, 0.0, 0.0],
+            position_m: [0.1, 0.2, 0.3],
+        };
+        assert_eq!(mount().camera_pose(&bad), bad);
+        assert!(crate::geometry::quaternion_from_wxyz(&bad.orientation_wxyz).is_none());
+    }
+
     #[test]
     fn the_two_twist_maps_invert_each_other() {
         let x = mount();
@@ -141,7 +157,11 @@ mod tests {
         let f = x.flange_twist(&cam);
         let dt = 1e-6;
         let flange0 = Pose {
-            orientation_wxyz: [0.9, 0.1, -0.3, 0.2],
+            // [0.9, 0.1, -0.3, 0.2] normalised: a robot reports unit rotations.
+            orientation_wxyz: {
+                let n = (0.9f64 * 0.9 + 0.1 * 0.1 + 0.3 * 0.3 + 0.2 * 0.2).sqrt();
+                [0.9 / n, 0.1 / n, -0.3 / n, 0.2 / n]
+            },
             position_m: [0.5, 0.2, 0.1],
         };
         let mut q0 = quat(flange0.orientation_wxyz);
