@@ -160,7 +160,7 @@ fn frames_are_recorded_in_full_and_at_ten_hertz_with_their_peaks_and_calibration
     let mut default = recorder(&ns, &f, &default_path, &[]);
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cam.toml");
     // 3 s of sim time from a 100 Hz camera: 300 frames, 10 ms of sim time apart.
-    run_camera_cell(&ns, &f, config, "3");
+    run_camera_cell(&ns, &f, config, "3", "100");
     stop_recorder(&mut full);
     stop_recorder(&mut default);
 
@@ -704,7 +704,7 @@ fn extract_again(
 /// --camera shm` at 100 frames/s in real time for `duration_s` of sim
 /// time, each on its READY=1; returns once reach-sim has finished and the
 /// other two have stopped cleanly.
-fn run_camera_cell(ns: &str, f: &Files, cam_config: &str, duration_s: &str) {
+fn run_camera_cell(ns: &str, f: &Files, cam_config: &str, duration_s: &str, rate_hz: &str) {
     let mut daemon = Child::start_ready(
         "reachd",
         &[
@@ -720,7 +720,7 @@ fn run_camera_cell(ns: &str, f: &Files, cam_config: &str, duration_s: &str) {
         &["--source", "shm", "--namespace", ns, "--config", cam_config],
         &[],
     );
-    let mut sim = start_workcell_sim(ns, duration_s, &["--camera", "shm", "--rate", "100"]);
+    let mut sim = start_workcell_sim(ns, duration_s, &["--camera", "shm", "--rate", rate_hz]);
     let status = sim.wait_timeout(Duration::from_secs(120));
     assert!(
         status.is_some_and(|s| s.success()),
@@ -797,7 +797,10 @@ fn a_recording_with_every_frame_replays_from_the_frames_bit_for_bit() {
         ),
         recorder(&ns, &f, &paths[2], &["--cam-config", shipped]),
     ];
-    run_camera_cell(&ns, &f, shipped, "2");
+    // Three recorders on every frame at once: at 50 frames/s a recorder's
+    // 8-frame buffer rides out a 160 ms stall of a loaded machine (the test
+    // is of the replay, not of the recorder's speed).
+    run_camera_cell(&ns, &f, shipped, "4", "50");
     for r in &mut recorders {
         stop_recorder(r);
     }

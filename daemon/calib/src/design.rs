@@ -71,11 +71,29 @@ pub struct Reach {
 /// A flange pose: orientation and origin in the base frame.
 pub type Pose = (UnitQuaternion<f64>, Vector3<f64>);
 
+/// How a candidate moves the camera from where it starts, in the camera's
+/// own frame: tilts about x and y, the roll about z (radians), then the
+/// offset along x, y and z (metres).
+pub type Offset = [f64; 6];
+
 /// The candidate flange poses: the camera moved from `start_camera` (its
 /// pose in the base frame) over a grid of tilts, rolls and offsets in its
-/// own frame, each mapped to the flange through the nominal hand–eye.
+/// own frame, each mapped to the flange through `state`'s hand–eye.
 #[must_use]
-pub fn candidates(nominal: &State, start_camera: &Pose, reach: &Reach) -> Vec<Pose> {
+pub fn candidates(state: &State, start_camera: &Pose, reach: &Reach) -> Vec<Pose> {
+    candidates_with_offsets(state, start_camera, reach)
+        .into_iter()
+        .map(|(p, _)| p)
+        .collect()
+}
+
+/// [`candidates`], each with its [`Offset`] from the start.
+#[must_use]
+pub fn candidates_with_offsets(
+    state: &State,
+    start_camera: &Pose,
+    reach: &Reach,
+) -> Vec<(Pose, Offset)> {
     let steps = reach.steps.max(1);
     let grid = |half: f64| -> Vec<f64> {
         if steps == 1 {
@@ -102,9 +120,9 @@ pub fn candidates(nominal: &State, start_camera: &Pose, reach: &Reach) -> Vec<Po
                             let turn = UnitQuaternion::from_scaled_axis(Vector3::new(tx, ty, rz));
                             let rc = rc0 * turn;
                             let tc = tc0 + rc0 * Vector3::new(dx, dy, dz);
-                            let rf = rc * nominal.rig.hand_eye_rotation.inverse();
-                            let tf = tc - rf * nominal.rig.hand_eye_translation_m;
-                            out.push((rf, tf));
+                            let rf = rc * state.rig.hand_eye_rotation.inverse();
+                            let tf = tc - rf * state.rig.hand_eye_translation_m;
+                            out.push(((rf, tf), [tx, ty, rz, dx, dy, dz]));
                         }
                     }
                 }
@@ -162,23 +180,59 @@ pub fn design(
     count: usize,
     prior_std: &[f64],
 ) -> Vec<Pose> {
-    let n = nominal.layout().len();
-    // Each usable candidate's rows, scaled by the prior.
+    design_after(nominal, candidates, image, count, prior_std, &[])
+}
+
+/// [`design`] continued after the poses already `taken`: their information
+/// (predicted on `state`, as a designed pose's) is counted before the first
+/// choice, so the new poses add what those lack.
+#[must_use]
+pub fn design_after(
+    state: &State,
+    candidates: &[Pose],
+    image: &Image,
+    count: usize,
+    prior_std: &[f64],
+    taken: &[Pose],
+) -> Vec<Pose> {
+    let n = state.layout().len();
+    // A pose's rows, scaled by the prior; `None` where a stripe would leave
+    // the image.
+    let rows_at = |p: &Pose| -> Option<DMatrix<f64>> {
+        let obs = predicted(state, p, image)?;
+        let (_, j) = state.residuals(&obs, true)?;
+        let mut j = j?;
+        for c in 0..n {
+            let s = prior_std.get(c).copied().unwrap_or(1.0);
+            j.column_mut(c).scale_mut(s);
+        }
+        Some(j)
+    };
     let rows: Vec<(usize, DMatrix<f64>)> = candidates
         .iter()
         .enumerate()
-        .filter_map(|(k, p)| {
-            let obs = predicted(nominal, p, image)?;
-            let (_, j) = nominal.residuals(&obs, true)?;
-            let mut j = j?;
-            for c in 0..n {
-                let s = prior_std.get(c).copied().unwrap_or(1.0);
-                j.column_mut(c).scale_mut(s);
-            }
-            Some((k, j))
-        })
+        .filter_map(|(k, p)| Some((k, rows_at(p)?)))
         .collect();
     let mut info = DMatrix::<f64>::identity(n, n);
+    // The poses taken are where the stripes were seen: counted with the
+    // image's margin waived.
+    let seen = Image {
+        margin_px: f64::NEG_INFINITY,
+        ..*image
+    };
+    for p in taken {
+        let Some(obs) = predicted(state, p, &seen) else {
+            continue;
+        };
+        let Some((_, Some(mut j))) = state.residuals(&obs, true) else {
+            continue;
+        };
+        for c in 0..n {
+            let s = prior_std.get(c).copied().unwrap_or(1.0);
+            j.column_mut(c).scale_mut(s);
+        }
+        info += j.transpose() * &j;
+    }
     let mut chosen = Vec::with_capacity(count);
     for _ in 0..count {
         let Some(inv) = info.clone().try_inverse() else {

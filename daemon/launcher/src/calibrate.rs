@@ -14,9 +14,11 @@
 use crate::{sibling, spawn, terminate};
 use ipc_types::{ControlKind, RobotState, ServoState, ServoStatus, StripeSample, service as leaf};
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
-use reach_calib::design::{Image, Pose, Reach, candidates, design, prior_std};
+use reach_calib::design::{
+    Image, Offset, Pose, Reach, candidates_with_offsets, design_after, prior_std,
+};
 use reach_calib::model::{Observation, Plane, Rig, State};
-use reach_calib::segment::segment;
+use reach_calib::segment::{on_surface, segment};
 use reach_calib::solve::{Options, Solution, solve};
 use reach_launcher::control::ControlClient;
 use reach_launcher::daemon_config::{self, nominal_rig};
@@ -82,16 +84,25 @@ struct Dropped {
     stripe_missing: u32,
     not_flat: u32,
     robot_moving: u32,
+    /// Straight stripes that the solved rig put off the surface (another
+    /// face, seen whole): their poses' residuals many times the others'.
+    off_surface: u32,
 }
 
 /// What the motion collected.
 struct Collected {
     observations: Vec<Observation>,
+    /// The flange pose of each pose used (its first sample's).
+    poses: Vec<Pose>,
+    /// Which of `poses` each observation was taken at.
+    pose_of: Vec<usize>,
     visited: usize,
     used: usize,
     /// Designs flown (the first, and redesigns while too few were usable).
     rounds: usize,
     dropped: Dropped,
+    /// Segments cut to their part on the surface.
+    trimmed: usize,
     duration_s: f64,
     /// reachd's own counters at the end (its last status).
     daemon: serde_json::Value,
@@ -133,6 +144,8 @@ struct Link {
     control: ControlClient,
     last: Option<ServoStatus>,
     robots: VecDeque<RobotState>,
+    /// Segments cut to the part on the surface (a stripe over an edge).
+    trimmed: usize,
     stop: Arc<AtomicBool>,
     _node: iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
 }
@@ -169,6 +182,7 @@ impl Link {
             control,
             last: None,
             robots: VecDeque::with_capacity(512),
+            trimmed: 0,
             stop,
             _node: node,
         })
@@ -313,6 +327,7 @@ impl Link {
         count: usize,
         motion: &Motion,
         sheets: usize,
+        expect: Option<&State>,
     ) -> Result<Result<Vec<Observation>, &'static str>, String> {
         let mut out = Vec::new();
         let mut taken = 0;
@@ -367,12 +382,29 @@ impl Link {
                     .filter(|p| p.intensity > 0.0)
                     .map(|p| [f64::from(p.u), f64::from(p.v)])
                     .collect();
-                let Some(seg) = segment(&pts) else {
+                let Some(whole) = segment(&pts) else {
                     return Ok(Err("stripe_missing"));
                 };
-                if seg.rms_px > motion.max_segment_rms_px {
-                    return Ok(Err("not_flat"));
-                }
+                // Over an edge onto another face: the piece on the surface,
+                // where the rig as known puts it.
+                let seg = if whole.rms_px <= motion.max_segment_rms_px {
+                    whole
+                } else {
+                    let on = expect.and_then(|state| {
+                        let line = state.predicted_line(&Observation {
+                            flange_rotation: flange.0,
+                            flange_translation_m: flange.1,
+                            sheet: sample.sheets[s].sheet_id as usize,
+                            ends_px: [[0.0; 2]; 2],
+                        })?;
+                        on_surface(&pts, &line, motion.max_segment_rms_px)
+                    });
+                    let Some(piece) = on else {
+                        return Ok(Err("not_flat"));
+                    };
+                    self.trimmed += 1;
+                    piece
+                };
                 out.push(Observation {
                     flange_rotation: flange.0,
                     flange_translation_m: flange.1,
@@ -388,6 +420,77 @@ impl Link {
 
 fn converged(s: &ServoStatus) -> bool {
     ServoState::from_u32(s.state) == ServoState::Converged
+}
+
+/// The camera pose that looks squarely at the middle of the stripes
+/// collected (their segments' ends triangulated by `state`'s rig: the
+/// surface they showed) from `distance_m`, in the base frame; `None`
+/// without a point.
+fn working_pose(state: &State, collected: &Collected, distance_m: f64) -> Option<Pose> {
+    let k = state.rig.intrinsics;
+    let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+    for o in &collected.observations {
+        let a = state.rig.sheets.get(o.sheet)?;
+        let rc = o.flange_rotation * state.rig.hand_eye_rotation;
+        let tc = o.flange_rotation * state.rig.hand_eye_translation_m + o.flange_translation_m;
+        for e in &o.ends_px {
+            let ray = Vector3::new((e[0] - k[2]) / k[0], (e[1] - k[3]) / k[1], 1.0);
+            let along = a.dot(&ray);
+            if along > 1e-9 {
+                sum += rc * (ray / along) + tc;
+                count += 1;
+            }
+        }
+    }
+    if count == 0 {
+        return None;
+    }
+    let middle = sum / count as f64;
+    let n = state.plane.normal.into_inner();
+    // The surface's foot of the middle, and the turn that brings the
+    // optical axis of the first pose along the normal.
+    let middle = middle - n * (n.dot(&middle) - state.plane.distance_m);
+    let first = collected.observations.first()?;
+    let r0 = first.flange_rotation * state.rig.hand_eye_rotation;
+    let turn = UnitQuaternion::rotation_between(&(r0 * Vector3::z()), &n)?;
+    let pose = (turn * r0, middle - n * distance_m);
+    pose.1.iter().all(|c| c.is_finite()).then_some(pose)
+}
+
+/// Flies the camera from `from` to `to` by steps of at most 20° and 10 cm,
+/// looking after each that the stripes are still there (by `state`);
+/// a step that loses them is undone and ends it. The pose it ends at.
+fn fly_to(
+    link: &mut Link,
+    cell: &mut Option<&mut Cell>,
+    from: &Pose,
+    to: &Pose,
+    motion: &Motion,
+    sheets: usize,
+    state: &State,
+) -> Result<Pose, String> {
+    let angle = (from.0.inverse() * to.0).angle();
+    let dist = (to.1 - from.1).norm();
+    let steps = ((angle / 0.35).max(dist / 0.1).ceil() as usize).max(1);
+    let mut at = *from;
+    for k in 1..=steps {
+        let f = k as f64 / steps as f64;
+        let next = (from.0.slerp(&to.0, f), from.1 + (to.1 - from.1) * f);
+        if !link.move_to(cell, &next, motion.reach_timeout_s)? {
+            return Err("the move to the working pose did not converge".into());
+        }
+        link.disarm(cell)?;
+        if let Err(why) = link.hold(cell, 1, motion, sheets, Some(state))? {
+            eprintln!("reach calibrate: to the working pose: {why}; stepped back");
+            if !link.move_to(cell, &at, motion.reach_timeout_s)? {
+                return Err("could not step back".into());
+            }
+            link.disarm(cell)?;
+            return Ok(at);
+        }
+        at = next;
+    }
+    Ok(at)
 }
 
 /// Flies the motion: the working pose first (the configured goal), then
@@ -415,7 +518,7 @@ fn fly(
     let start_sim = link.last.map_or(0, |s| s.header.sim_time_ns);
     // Refused when a stripe where the head starts is not on one plane (a
     // stripe too short to measure there may still grow on the approach).
-    if let Err("not_flat") = link.hold(&mut cell, 1, motion, sheets)? {
+    if let Err("not_flat") = link.hold(&mut cell, 1, motion, sheets, None)? {
         return Err(
             "refusing to start: at the start a stripe is not on one plane (point the head \
              at a flat surface, every stripe on it)"
@@ -448,7 +551,7 @@ fn fly(
             return Err("the approach to the surface did not converge".into());
         }
         link.disarm(&mut cell)?;
-        if link.hold(&mut cell, 1, motion, sheets)?.is_err() {
+        if link.hold(&mut cell, 1, motion, sheets, None)?.is_err() {
             // The stripe left the surface: back to where it was on it.
             if !link.move_to(&mut cell, &camera, motion.reach_timeout_s)? {
                 return Err("the approach could not step back".into());
@@ -467,37 +570,114 @@ fn fly(
     let prior = prior_std(&nominal);
     // Tilts move the stripes by about r·tilt on the surface: kept within
     // 5 cm at the working distance.
-    let r_work = nominal.plane.distance_m - nominal.plane.normal.dot(&camera.1);
-    let mut reach = Reach {
-        tilt_rad: motion.reach.tilt_rad.min(0.05 / r_work.max(1e-3)),
-        ..motion.reach
+    let reach_at = |state: &State, camera: &Pose| -> Reach {
+        let r = state.plane.distance_m - state.plane.normal.dot(&camera.1);
+        Reach {
+            tilt_rad: motion.reach.tilt_rad.min(0.05 / r.max(1e-3)),
+            steps: 5,
+            ..motion.reach
+        }
     };
+    let mut camera = camera;
+    let mut reach = reach_at(&nominal, &camera);
     let mut collected = Collected {
         observations: Vec::new(),
+        poses: Vec::new(),
+        pose_of: Vec::new(),
         visited: 0,
         used: 0,
         rounds: 0,
         dropped: Dropped::default(),
+        trimmed: 0,
         duration_s: 0.0,
         daemon: serde_json::Value::Null,
     };
-    let mut tried: Vec<Pose> = Vec::new();
-    // Redesigned while too few poses were usable: the poses already tried
-    // left out, the motion's reach halved (stripes that left the surface
-    // stay on it nearer the working pose).
-    while collected.rounds < 3 && collected.used < request.poses / 2 {
+    // The motion is flown in rounds. The first is designed on the nominal
+    // rig, whose predictions may be tens of pixels off: half the reach,
+    // the stripes kept well inside the image. After each round the rig is
+    // solved from what was taken (poses whose residuals say their stripes
+    // were on another face dropped), the head is moved to the working pose
+    // that rig gives (at most twice), and the next round is designed on
+    // that estimate about it, counting the information of the poses
+    // already used. A pose whose stripe went missing or off the surface
+    // rules out the candidates that go at least as far its way. It ends
+    // when enough poses were used, four times `--poses` were visited, or
+    // no candidate is left.
+    let norm = motion.reach;
+    let scale = |o: &Offset| -> [f64; 6] {
+        let s = [
+            norm.tilt_rad,
+            norm.tilt_rad,
+            norm.roll_rad,
+            norm.lateral_m,
+            norm.lateral_m,
+            norm.depth_m,
+        ];
+        std::array::from_fn(|k| o[k] / s[k].max(1e-9))
+    };
+    let beyond = |g: &[f64; 6], f: &[f64; 6]| {
+        let ff: f64 = f.iter().map(|x| x * x).sum();
+        let gf: f64 = g.iter().zip(f).map(|(x, y)| x * y).sum();
+        ff > 1e-9 && gf >= 0.8 * ff
+    };
+    let mut estimate = nominal.clone();
+    let mut tried: Vec<[f64; 6]> = Vec::new();
+    let mut failed: Vec<[f64; 6]> = Vec::new();
+    let mut taken: Vec<Pose> = Vec::new();
+    let batch = (request.poses / 3).max(6);
+    let mut relocations = 0;
+    // Poses to use: `--poses`, and after a move to a new working pose two
+    // thirds as many again about it (at most twice `--poses` in all).
+    let mut to_use = request.poses;
+    while collected.used < to_use && collected.visited < 4 * request.poses {
         collected.rounds += 1;
-        let fresh: Vec<Pose> = candidates(&nominal, &camera, &reach)
-            .into_iter()
-            .filter(|p| !tried.contains(p))
-            .collect();
-        let poses = design(
-            &nominal,
-            &fresh,
-            &motion.image,
-            request.poses.saturating_sub(collected.used),
-            &prior,
+        let first = collected.rounds == 1;
+        eprintln!(
+            "reach calibrate: round {}: tilts to {:.3} rad, rolls to {:.3} rad",
+            collected.rounds, reach.tilt_rad, reach.roll_rad
         );
+        let (round_reach, image) = if first {
+            (
+                Reach {
+                    tilt_rad: reach.tilt_rad / 2.0,
+                    roll_rad: reach.roll_rad / 2.0,
+                    depth_m: reach.depth_m / 2.0,
+                    lateral_m: reach.lateral_m / 2.0,
+                    steps: reach.steps,
+                },
+                Image {
+                    margin_px: 4.0 * motion.image.margin_px,
+                    ..motion.image
+                },
+            )
+        } else {
+            (reach, motion.image)
+        };
+        let mut offsets = Vec::new();
+        let fresh: Vec<Pose> = candidates_with_offsets(&estimate, &camera, &round_reach)
+            .into_iter()
+            .filter_map(|(p, o)| {
+                let g = scale(&o);
+                let new = !tried
+                    .iter()
+                    .any(|t| t.iter().zip(&g).all(|(a, b)| (a - b).abs() < 1e-6));
+                (new && !failed.iter().any(|f| beyond(&g, f))).then(|| {
+                    offsets.push(g);
+                    p
+                })
+            })
+            .collect();
+        let poses = design_after(
+            &estimate,
+            &fresh,
+            &image,
+            batch.min(to_use - collected.used),
+            &prior,
+            &taken,
+        );
+        if poses.is_empty() {
+            break;
+        }
         // A pose chosen again counts as more samples there.
         let mut visits: Vec<(Pose, usize)> = Vec::new();
         for p in poses {
@@ -507,19 +687,30 @@ fn fly(
             }
         }
         for (k, (pose, times)) in visits.iter().enumerate() {
-            tried.push(*pose);
+            let g = fresh
+                .iter()
+                .position(|q| q.0 == pose.0 && q.1 == pose.1)
+                .map_or([0.0; 6], |i| offsets[i]);
+            tried.push(g);
             collected.visited += 1;
             eprintln!(
-                "reach calibrate: round {}, pose {}/{} (used {}, dropped {})",
+                "reach calibrate: round {}, pose {}/{} (used {}, dropped {}): tilt {:+.2} {:+.2}, \
+                 roll {:+.2} of its reach, across {:+.2} {:+.2}, along {:+.2}",
                 collected.rounds,
                 k + 1,
                 visits.len(),
                 collected.used,
-                collected.visited - 1 - collected.used
+                collected.visited - 1 - collected.used,
+                g[0],
+                g[1],
+                g[2],
+                g[3],
+                g[4],
+                g[5]
             );
             let target = (
-                pose.0 * nominal.rig.hand_eye_rotation,
-                pose.0 * nominal.rig.hand_eye_translation_m + pose.1,
+                pose.0 * estimate.rig.hand_eye_rotation,
+                pose.0 * estimate.rig.hand_eye_translation_m + pose.1,
             );
             match link.move_to(&mut cell, &target, motion.reach_timeout_s) {
                 Ok(true) => {}
@@ -534,27 +725,80 @@ fn fly(
                 }
                 Err(e) => return Err(e),
             }
-            match link.hold(&mut cell, request.hold_samples * times, motion, sheets)? {
-                Ok(obs) => {
+            match link.hold(
+                &mut cell,
+                request.hold_samples * times,
+                motion,
+                sheets,
+                Some(&estimate),
+            )? {
+                Ok(obs) if !obs.is_empty() => {
                     collected.used += 1;
+                    collected
+                        .poses
+                        .push((obs[0].flange_rotation, obs[0].flange_translation_m));
+                    collected
+                        .pose_of
+                        .extend(std::iter::repeat_n(collected.poses.len() - 1, obs.len()));
                     collected.observations.extend(obs);
+                    taken.push(*pose);
                 }
-                Err("not_flat") => collected.dropped.not_flat += 1,
+                Err("not_flat") => {
+                    collected.dropped.not_flat += 1;
+                    failed.push(g);
+                }
                 Err("robot_moving") => collected.dropped.robot_moving += 1,
-                Err(_) => collected.dropped.stripe_missing += 1,
+                Ok(_) | Err(_) => {
+                    collected.dropped.stripe_missing += 1;
+                    failed.push(g);
+                }
             }
             link.disarm(&mut cell)?;
         }
-        reach = Reach {
-            tilt_rad: reach.tilt_rad / 2.0,
-            roll_rad: reach.roll_rad / 2.0,
-            depth_m: reach.depth_m / 2.0,
-            lateral_m: reach.lateral_m / 2.0,
-            steps: reach.steps,
-        };
+        // The next round's design: the rig as solved so far, when the
+        // data fit it.
+        if let Some(sol) = solve_clean(&estimate, &mut collected, &mut taken)
+            && sol.rms_px < motion.max_segment_rms_px
+        {
+            estimate = sol.state;
+            // The working pose again, by the rig as solved (the nominal
+            // one's depths and tilts may be far off): looking squarely at
+            // the middle of what the stripes showed of the surface, from
+            // the goal distance. The next rounds are designed about it.
+            if relocations < 2
+                && let Some(work) =
+                    working_pose(&estimate, &collected, config.servo.goal.distance_m)
+            {
+                let (da, dp) = (
+                    (camera.0.inverse() * work.0).angle(),
+                    (work.1 - camera.1).norm(),
+                );
+                if da > 3f64.to_radians() || dp > 0.02 {
+                    relocations += 1;
+                    eprintln!(
+                        "reach calibrate: to the working pose by the rig as solved: {:.1}°, {:.1} mm",
+                        da.to_degrees(),
+                        dp * 1e3
+                    );
+                    let at = fly_to(link, &mut cell, &camera, &work, motion, sheets, &estimate)?;
+                    if at != camera {
+                        camera = at;
+                        to_use = (collected.used + 2 * request.poses / 3)
+                            .clamp(to_use, 2 * request.poses);
+                        reach = reach_at(&estimate, &camera);
+                        tried.clear();
+                        failed.clear();
+                    }
+                }
+            }
+        }
+    }
+    if let Some(sol) = solve_clean(&estimate, &mut collected, &mut taken) {
+        estimate = sol.state;
     }
     let end_sim = link.last.map_or(start_sim, |s| s.header.sim_time_ns);
     collected.duration_s = end_sim.saturating_sub(start_sim) as f64 * 1e-9;
+    collected.trimmed = link.trimmed;
     if let Some(c) = link.last.map(|s| s.counters) {
         collected.daemon = serde_json::json!({
             "ticks": c.ticks,
@@ -565,7 +809,80 @@ fn fly(
             "loop_heap_allocations": c.loop_heap_allocations,
         });
     }
-    Ok((collected, nominal))
+    // The last estimate starts the final solve.
+    Ok((collected, estimate))
+}
+
+/// Solves from `start` with the poses whose residuals are many times the
+/// others' (a straight stripe on another face than the surface) dropped,
+/// counted as `off_surface`, and solved again; `None` with fewer than 6
+/// poses or no solution. `taken` (the designed poses used, one per pose)
+/// loses the same poses.
+fn solve_clean(
+    start: &State,
+    collected: &mut Collected,
+    taken: &mut Vec<Pose>,
+) -> Option<Solution> {
+    for _ in 0..3 {
+        if collected.used < 6 {
+            return None;
+        }
+        let sol = solve_all(start, &collected.observations).ok()?;
+        let poses = collected.poses.len();
+        let mut ss = vec![0.0; poses];
+        let mut rows = vec![0usize; poses];
+        for (i, &p) in collected.pose_of.iter().enumerate() {
+            for k in 0..reach_calib::model::ROWS_PER_OBSERVATION {
+                let e = sol.residuals[reach_calib::model::ROWS_PER_OBSERVATION * i + k];
+                ss[p] += e * e;
+                rows[p] += 1;
+            }
+        }
+        let rms: Vec<f64> = ss
+            .iter()
+            .zip(&rows)
+            .map(|(s, &n)| (s / n.max(1) as f64).sqrt())
+            .collect();
+        let mut sorted = rms.clone();
+        sorted.sort_by(f64::total_cmp);
+        let limit = (10.0 * sorted[sorted.len() / 2]).max(0.2);
+        let off: Vec<bool> = rms.iter().map(|&r| r > limit).collect();
+        let dropped = off.iter().filter(|&&o| o).count();
+        if dropped == 0 {
+            return Some(sol);
+        }
+        // Renumbered without the poses dropped.
+        let mut new_index = vec![usize::MAX; poses];
+        let mut next = 0;
+        for p in 0..poses {
+            if !off[p] {
+                new_index[p] = next;
+                next += 1;
+            }
+        }
+        let mut observations = Vec::new();
+        let mut pose_of = Vec::new();
+        for (o, &p) in collected.observations.iter().zip(&collected.pose_of) {
+            if !off[p] {
+                observations.push(*o);
+                pose_of.push(new_index[p]);
+            }
+        }
+        let keep = |v: &mut Vec<Pose>| {
+            let mut k = 0;
+            v.retain(|_| {
+                k += 1;
+                !off.get(k - 1).copied().unwrap_or(false)
+            });
+        };
+        keep(&mut collected.poses);
+        keep(taken);
+        collected.observations = observations;
+        collected.pose_of = pose_of;
+        collected.used -= dropped;
+        collected.dropped.off_surface += u32::try_from(dropped).unwrap_or(u32::MAX);
+    }
+    None
 }
 
 /// Solves from the nominal state and perturbed starts: first for the
@@ -711,6 +1028,7 @@ fn finish(
         "design_rounds": collected.rounds,
         "dropped": collected.dropped,
         "segments": collected.observations.len(),
+        "segments_trimmed_at_edges": collected.trimmed,
         "duration_s": collected.duration_s,
         "wall_s": wall_s,
         "reachd": collected.daemon,
@@ -741,6 +1059,17 @@ fn finish(
     };
     let mut report = reach_calib::report::report_json(&sol);
     report["procedure"] = procedure;
+    report["poses"] = collected
+        .poses
+        .iter()
+        .map(|(r, t)| {
+            let q = r.quaternion();
+            serde_json::json!({
+                "flange_rotation_wxyz": [q.w, q.i, q.j, q.k],
+                "flange_translation_m": [t.x, t.y, t.z],
+            })
+        })
+        .collect();
     if let Some(s) = scenario {
         report["emulator_truth"] = against_truth(s, &sol);
     }
