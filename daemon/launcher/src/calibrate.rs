@@ -48,6 +48,8 @@ pub struct Request {
     pub namespace: Option<String>,
     /// `--config` (live): the nominal rig, as reachd is configured.
     pub config: Option<PathBuf>,
+    /// `--image` (live): the camera's image size, pixels.
+    pub image: (u32, u32),
     /// `--out`.
     pub out: PathBuf,
     /// `--poses`: designed poses to visit.
@@ -1141,6 +1143,20 @@ fn motion_for(width: u32, height: u32) -> Motion {
     }
 }
 
+/// `--image WIDTHxHEIGHT`: both from 16 to 65536 pixels.
+pub fn parse_image(text: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("--image: `{text}` is not WIDTHxHEIGHT in pixels (e.g. 1280x1024)");
+    let (w, h) = text.split_once(['x', 'X']).ok_or_else(bad)?;
+    let (w, h): (u32, u32) = (
+        w.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    );
+    if !(16..=65536).contains(&w) || !(16..=65536).contains(&h) {
+        return Err(bad());
+    }
+    Ok((w, h))
+}
+
 /// `reach calibrate`.
 pub fn run(request: &Request) -> Result<ExitCode, (u8, String)> {
     std::fs::create_dir_all(&request.out)
@@ -1165,9 +1181,8 @@ fn live(request: &Request, wall: Instant) -> Result<ExitCode, (u8, String)> {
         DaemonConfig::load(request.config.as_deref()).map_err(|e| (2, e.to_string()))?;
     let ns = reach_rt::ipc::resolve_namespace(request.namespace.as_deref(), &config.namespace);
     let mut link = Link::open(&ns).map_err(|e| (3, e))?;
-    // The image size is the camera's; reach-cam's frames give it on a real
-    // cell, the emulator's 640 × 480 otherwise.
-    let motion = motion_for(640, 480);
+    // The camera's image size (`--image`).
+    let motion = motion_for(request.image.0, request.image.1);
     let (collected, nominal) =
         fly(&mut link, None, &config, &motion, request).map_err(|e| (3, e))?;
     finish(
@@ -1247,4 +1262,27 @@ fn emulated(request: &Request, name: &str, wall: Instant) -> Result<ExitCode, (u
     })();
     cell.stop();
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_image;
+
+    #[test]
+    fn the_image_size_is_width_by_height_and_a_bad_one_is_named() {
+        assert_eq!(parse_image("1280x1024"), Ok((1280, 1024)));
+        assert_eq!(parse_image("640X480"), Ok((640, 480)));
+        for bad in [
+            "640",
+            "x480",
+            "640x",
+            "0x480",
+            "640x480x3",
+            "-1x5",
+            "99999x10",
+        ] {
+            let e = parse_image(bad).expect_err(bad);
+            assert!(e.starts_with("--image:") && e.contains(bad), "{e}");
+        }
+    }
 }

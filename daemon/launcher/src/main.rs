@@ -142,6 +142,11 @@ enum Cmd {
         /// reachd's config (--live): the nominal rig (default: reachd's search order).
         #[arg(long, requires = "live")]
         config: Option<PathBuf>,
+        /// The camera's image, WIDTHxHEIGHT pixels (--live; the emulated
+        /// cell's comes from its scenario): the stripes the design plans
+        /// are kept inside it.
+        #[arg(long, requires = "live", default_value = "640x480")]
+        image: String,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -199,15 +204,21 @@ fn main() -> ExitCode {
                 live: _,
                 namespace,
                 config,
+                image,
                 out,
                 poses,
                 hold_samples,
             } => {
+                let image = match calibrate::parse_image(&image) {
+                    Ok(i) => i,
+                    Err(msg) => return fail(2, &msg),
+                };
                 let request = calibrate::Request {
                     scenario,
                     seed,
                     namespace,
                     config,
+                    image,
                     out,
                     poses,
                     hold_samples,
