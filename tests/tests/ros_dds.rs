@@ -1,10 +1,16 @@
-//! reach-ros (issue 25) against independent DDS implementations: Eclipse
-//! Cyclone DDS (PyPI `cyclonedds`, `tests/py/ros_peer.py`) as MoveIt Servo
-//! (its twist input and its two services), the robot's TF and an operator;
-//! eProsima Fast DDS (Debian's libfastrtps 2.9, `tests/fastdds/`) for the
-//! twist, TF and Trigger wire as ROS 2's default RMW speaks it. Each test runs reach-ros and the peer inside one
-//! private network namespace (`unshare -n`, loopback up, multicast routed
-//! on it), so no DDS traffic leaves the test; iceoryx2 works across that
+//! reach-ros (issue 25) against independent ROS 2 middleware
+//! implementations: Eclipse Cyclone DDS (PyPI `cyclonedds`,
+//! `tests/py/ros_peer.py`) as MoveIt Servo (its twist input and its two
+//! services), the robot's TF and an operator; eProsima Fast DDS (Debian's
+//! libfastrtps 2.9, `tests/fastdds/`) for the twist, TF and Trigger wire as
+//! ROS 2's default RMW speaks it; and rmw_zenoh's wire format
+//! (`node.middleware = "zenoh"`) against Eclipse Zenoh's Python binding
+//! with `rosbags` and `xxhash` (`tests/py/ros_zenoh_peer.py`: keys, type
+//! hashes, liveliness tokens, attachments and GIDs computed there, the
+//! router and a TRANSIENT_LOCAL cache from zenoh itself). Each test runs
+//! reach-ros and the peer inside one private network namespace (`unshare
+//! -n`, loopback up, multicast routed on it), so no DDS or Zenoh traffic
+//! leaves the test; iceoryx2 works across that
 //! boundary, so the test process feeds `{ns}/command` and reads
 //! `{ns}/robot_state` from outside it. Everything starts on readiness
 //! (READY=1, endpoints matched, first message); expectations are computed
@@ -52,6 +58,28 @@ fn can_run() -> bool {
     unshare && cyclone
 }
 
+/// Whether this host can run the rmw_zenoh peer: `unshare -n` and the
+/// `zenoh`, `rosbags` and `xxhash` modules (and `cyclonedds`, whose peer
+/// shares its robot with it). `.ci/setup` installs them.
+fn can_run_zenoh() -> bool {
+    if !can_run() {
+        return false;
+    }
+    let ok = Command::new("python3")
+        .args(["-c", "import zenoh, zenoh.ext, rosbags, xxhash"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        eprintln!(
+            "\n\n*** SKIPPED: the rmw_zenoh tests need Python's eclipse-zenoh, rosbags and xxhash \
+             (in .ci/setup) ***\n\n"
+        );
+    }
+    ok
+}
+
 /// A DDS peer with reach-ros as its child, both in a fresh network
 /// namespace: the Cyclone DDS one (JSON commands) or the Fast DDS one (text
 /// commands); both answer in JSON events.
@@ -92,6 +120,29 @@ impl Peer {
         Self::launch(namespace, "", &program.display().to_string(), true)
     }
 
+    /// The rmw_zenoh peer (it is also the Zenoh router, on 127.0.0.1:7447),
+    /// with reach-ros on `node.middleware = "zenoh"` and its config
+    /// extended by `extra`; `static_tf` ("P C x y z qx qy qz qw") is
+    /// published on `/tf_static` before reach-ros starts.
+    fn start_zenoh(
+        namespace: &str,
+        extra: &str,
+        servo_answers: bool,
+        static_tf: Option<&str>,
+    ) -> Self {
+        let extra = format!(
+            "[node]\nmiddleware = \"zenoh\"\n[zenoh]\nconnect = [\"tcp/127.0.0.1:7447\"]\n\
+             listen = [\"tcp/127.0.0.1:0\"]\n{extra}"
+        );
+        let peer = concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_zenoh_peer.py");
+        let program = format!(
+            "python3 {peer} {} {}",
+            if servo_answers { "" } else { "--servo-silent" },
+            static_tf.map_or(String::new(), |t| format!("--static {t}"))
+        );
+        Self::launch(namespace, &extra, &program, false)
+    }
+
     fn launch(namespace: &str, extra: &str, program: &str, fast: bool) -> Self {
         let config = std::env::temp_dir().join(format!("ros-{namespace}.toml"));
         // Generous ages: the tests check what is refused with stamps far
@@ -117,7 +168,7 @@ impl Peer {
             .args(["-n", "--", "sh", "-c", &script])
             .env("NOTIFY_SOCKET", &sock)
             .env("CYCLONEDDS_URI", CYCLONE_LO)
-            .env("REACH_LOG", "info,rustdds=warn,ros2_client=warn")
+            .env("REACH_LOG", "info,rustdds=warn,ros2_client=warn,zenoh=warn")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(std::fs::File::create(&log).expect("log"))
@@ -324,6 +375,114 @@ fn twists_reach_a_cyclone_servo_and_cyclone_tf_becomes_the_robot_state() {
 /// fields, its `/tf` and `/tf_static` become the robot state, and a Trigger
 /// call made as rmw_fastrtps makes it (reach-ros on its default `enhanced`
 /// service mapping) is answered, the reply naming the request.
+#[test]
+fn twists_reach_an_rmw_zenoh_servo_and_zenoh_tf_becomes_the_robot_state() {
+    if !can_run_zenoh() {
+        return;
+    }
+    twists_and_tf_through(&reach_tests::unique_namespace("roszenoh"), |ns| {
+        Peer::start_zenoh(ns, "", true, None)
+    });
+}
+
+/// TRANSIENT_LOCAL over rmw_zenoh: the mount, published on `/tf_static`
+/// through zenoh-ext's advanced publisher with a cache (as rmw_zenoh
+/// publishes it) before reach-ros exists, still reaches it: the first
+/// dynamic transform after it composes into a robot state. The peer has
+/// also checked reach-ros's liveliness tokens on the graph (`matched`): the
+/// node, and each endpoint's kind, topic, type name, RIHS01 hash (rosbags)
+/// and QoS.
+#[test]
+fn a_late_reach_ros_fetches_tf_static_from_an_rmw_zenoh_cache() {
+    if !can_run_zenoh() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("roszlate");
+    let node = reach_ipc::ipc::node("test-ros-late").expect("node");
+    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(16)
+        .create()
+        .unwrap();
+    // The mount of twists_and_tf_through: 5 cm along y, 10 cm along z,
+    // 180° about x.
+    let mut peer = Peer::start_zenoh(
+        &ns,
+        "",
+        true,
+        Some("tool0 camera_optical_frame 0 0.05 0.1 1 0 0 0"),
+    );
+    peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [0.4, 0.1, 0.5],
+        [0.0, 0.0, H, H],
+        0.0,
+    );
+    let give_up = Instant::now() + GUARD;
+    let state = loop {
+        let _ = robot.update_connections();
+        if let Ok(Some(s)) = robot.receive() {
+            break *s.payload();
+        }
+        assert!(Instant::now() < give_up, "hang guard: no robot state");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    // By hand, as in twists_and_tf_through: (0.4 − 0.05, 0.1, 0.5 + 0.1).
+    assert!(
+        close(&state.camera_in_world.position_m, &[0.35, 0.1, 0.6], 1e-12),
+        "{state:?}"
+    );
+}
+
+/// rmw_zenoh's services both ways: `/reach/{arm,disarm}` answered with
+/// reachd's answer (the reply's attachment carries the request's sequence
+/// number and the client's GID, which the peer checks), and Servo's
+/// `switch_command_type` and `pause_servo` called with reach-ros's client
+/// GID (XXH3-128 of its `SC` token).
+#[test]
+fn rmw_zenoh_services_answer_and_servo_is_called() {
+    if !can_run_zenoh() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("roszsrv");
+    let mut daemon = reach_tests::start_disarmed_daemon(&ns);
+    let mut peer = Peer::start_zenoh(&ns, "[servo]\nintegration = true\n", true, None);
+    let no_sensor = format!(
+        "refused: {}",
+        ipc_types::refusal::text(ipc_types::refusal::NO_SENSOR)
+    );
+    let r = peer.call("arm");
+    assert_eq!(r["success"], false, "{r}");
+    assert!(
+        r["message"].as_str().unwrap().starts_with(&no_sensor),
+        "{r}"
+    );
+    let is_switch = |c: &Value| {
+        c["service"] == "switch_command_type" && c["command_type"] == 1 && c["answered"] == true
+    };
+    while !peer.servo_calls.iter().any(is_switch) {
+        peer.next("servo_call");
+    }
+    let r = peer.call("disarm");
+    assert_eq!(r["success"], true, "{r}");
+    let is_pause = |c: &Value| c["service"] == "pause_servo" && c["data"] == true;
+    while !peer.servo_calls.iter().any(is_pause) {
+        peer.next("servo_call");
+    }
+    let calls = peer.servo_calls.clone();
+    assert!(
+        calls.iter().all(|c| c["client_gid_ok"] == true),
+        "a Servo request without reach-ros's client GID: {calls:?}"
+    );
+    let s = peer.status_with("servo_calls", 2);
+    assert_eq!(s["values"]["control_requests"], "2", "{s}");
+    drop(peer);
+    assert!(daemon.terminate_cleanly(), "{}", daemon.stderr());
+}
+
 #[test]
 fn twists_reach_a_fast_dds_servo_and_fast_dds_tf_becomes_the_robot_state() {
     if !can_run() {
@@ -706,6 +865,12 @@ fn a_bad_config_key_exits_2_naming_it() {
         ("[topics]\ntwist = \"servo\"\n", "topics.twist"),
         ("[qos]\ndepth = 0\n", "qos.depth"),
         ("[services]\narm = true\n", "services.arm"),
+        ("[node]\nmiddleware = \"mqtt\"\n", "node.middleware"),
+        ("[zenoh]\nconnect = [\"nowhere\"]\n", "zenoh.connect"),
+        (
+            "[node]\nmiddleware = \"zenoh\"\n[zenoh]\nconnect = []\nlisten = []\n",
+            "zenoh.connect",
+        ),
     ] {
         let path = reach_tests::temp_path("ros-bad", "toml");
         std::fs::write(&path, text).unwrap();
@@ -747,13 +912,31 @@ fn a_bad_config_key_exits_2_naming_it() {
 /// as is would bend the path by centimetres).
 #[test]
 fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
-    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-    use reach_core::control::ControllerKind;
-    use reach_rt::pairing::PairingMode;
     if !can_run() {
         return;
     }
-    let ns = reach_tests::unique_namespace("roscell");
+    cell_closes_through("roscell", |ns| {
+        Peer::start_with(ns, "[servo]\nintegration = true\n", true)
+    });
+}
+
+/// The same cell with its robot on an rmw_zenoh ROS 2: the arm, Servo's
+/// services and TF (the mount from a TRANSIENT_LOCAL cache) on Zenoh.
+#[test]
+fn the_cell_closes_through_moveit_servo_and_tf_on_rmw_zenoh() {
+    if !can_run_zenoh() {
+        return;
+    }
+    cell_closes_through("roszcell", |ns| {
+        Peer::start_zenoh(ns, "[servo]\nintegration = true\n", true, None)
+    });
+}
+
+fn cell_closes_through(prefix: &str, start: impl FnOnce(&str) -> Peer) {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    use reach_core::control::ControllerKind;
+    use reach_rt::pairing::PairingMode;
+    let ns = reach_tests::unique_namespace(prefix);
     let s = reach_tests::scenario("workcell");
     let mut cfg = reach_rt::config::DaemonConfig::defaults();
     cfg.servo = reach_tests::servo_config(&s, ControllerKind::Quaternion);
@@ -780,7 +963,7 @@ fn the_cell_closes_through_moveit_servo_and_tf_on_cyclone_dds() {
     );
     // reach-ros selects TWIST in Servo and resumes it (reachd starts armed):
     // the peer's arm, as a stock Servo, moves for no twist before that.
-    let mut peer = Peer::start_with(&ns, "[servo]\nintegration = true\n", true);
+    let mut peer = start(&ns);
     // The mount: the camera 4 cm along tool0's x and 15 cm along its z,
     // turned 0.4 rad about tool0's y.
     let mount_q = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.4, 0.0));

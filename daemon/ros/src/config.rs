@@ -5,6 +5,7 @@
 //! `camera_optical_frame`.
 
 use reach_config::ConfigError;
+use reach_wire::zenoh::ZenohSettings;
 use std::path::{Path, PathBuf};
 
 /// Where the installed config lives.
@@ -23,6 +24,20 @@ pub struct NodeSection {
     /// How services map to DDS: `enhanced` (Fast DDS, ROS 2's default RMW),
     /// `cyclone` (rmw_cyclonedds), `basic`.
     pub service_mapping: String,
+    /// The ROS 2 middleware the cell runs: `dds` (rmw_fastrtps_cpp,
+    /// rmw_cyclonedds_cpp) or `zenoh` (rmw_zenoh_cpp; `[zenoh]` says where
+    /// its router is).
+    pub middleware: Middleware,
+}
+
+/// `node.middleware`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Middleware {
+    /// DDS (RTPS over UDP), as ROS 2's default RMWs.
+    Dds,
+    /// rmw_zenoh's wire format over a Zenoh session.
+    Zenoh,
 }
 
 impl Default for NodeSection {
@@ -32,6 +47,7 @@ impl Default for NodeSection {
             ros_namespace: "/".into(),
             domain_id: 0,
             service_mapping: "enhanced".into(),
+            middleware: Middleware::Dds,
         }
     }
 }
@@ -165,6 +181,22 @@ impl Default for Servo {
     }
 }
 
+/// `[zenoh]` (reach-bridge's keys) with rmw_zenoh's own session defaults:
+/// a peer that connects to the Zenoh router on this host (`ros2 run
+/// rmw_zenoh_cpp rmw_zenohd`) and listens on loopback for the peers the
+/// router introduces, no multicast scouting. Used when `node.middleware =
+/// "zenoh"`.
+#[must_use]
+pub fn rmw_zenoh_session() -> ZenohSettings {
+    ZenohSettings {
+        mode: "peer".into(),
+        connect: vec!["tcp/localhost:7447".into()],
+        listen: vec!["tcp/localhost:0".into()],
+        multicast_scouting: false,
+        ..ZenohSettings::default()
+    }
+}
+
 /// The whole reach-ros config.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -185,6 +217,8 @@ pub struct RosConfig {
     pub services: Services,
     /// `[servo]`.
     pub servo: Servo,
+    /// `[zenoh]`: the session, when `node.middleware = "zenoh"`.
+    pub zenoh: ZenohSettings,
 }
 
 impl Default for RosConfig {
@@ -198,6 +232,7 @@ impl Default for RosConfig {
             timing: Timing::default(),
             services: Services::default(),
             servo: Servo::default(),
+            zenoh: rmw_zenoh_session(),
         }
     }
 }
@@ -369,6 +404,18 @@ impl RosConfig {
             0.0,
             60.0,
         )?;
+        let z = &self.zenoh;
+        z.validate("zenoh")?;
+        if self.node.middleware == Middleware::Zenoh
+            && z.config_file.as_os_str().is_empty()
+            && z.connect.is_empty()
+            && z.listen.is_empty()
+        {
+            return Err(ConfigError::new(
+                "zenoh.connect",
+                "empty, and so is zenoh.listen: the session could reach no one",
+            ));
+        }
         if !ros_name_ok(&self.servo.node, true) {
             return Err(ConfigError::new(
                 "servo.node",

@@ -1,6 +1,7 @@
 //! reach-ros (issue 25; architecture.md, "Processes beyond the emulated
-//! cell"): reach on a ROS 2 cell, as a ROS 2 node over DDS (ros2-client on
-//! RustDDS) that stock ROS 2 nodes see as one of their own.
+//! cell"): reach on a ROS 2 cell, as a ROS 2 node that stock ROS 2 nodes
+//! see as one of their own: over DDS (ros2-client on RustDDS), or over
+//! rmw_zenoh's wire format on a Zenoh session ([`rmw_zenoh`]).
 //!
 //! - `{ns}/command` → `geometry_msgs/TwistStamped` on MoveIt Servo's input:
 //!   the end-effector twist that moves the camera as reachd commanded,
@@ -23,5 +24,6 @@ pub mod config;
 pub mod counters;
 pub mod geometry;
 pub mod msg;
+pub mod rmw_zenoh;
 pub mod status;
 pub mod tf;

@@ -1,6 +1,16 @@
 //! reach-ros: see the crate docs (lib.rs). Exit codes: 0 stopped by a
-//! signal, 2 bad usage or config, 3 runtime failure (DDS or iceoryx2
+//! signal, 2 bad usage or config, 3 runtime failure (DDS, Zenoh or iceoryx2
 //! refused, `{ns}/robot_state` already has a publisher).
+//!
+//! The translation (TF → `RobotState`, commands → twists, status, control
+//! and Servo's services) is written once here, over four small traits that
+//! each middleware implements: DDS (`backend_dds.rs`) and rmw_zenoh
+//! (`backend_zenoh.rs`).
+
+#[path = "backend_dds.rs"]
+mod dds;
+#[path = "backend_zenoh.rs"]
+mod zenoh_rmw;
 
 use anyhow::anyhow;
 use clap::Parser;
@@ -8,20 +18,15 @@ use ipc_types::{ControlKind, RobotState, ServoState, ServoStatus, TwistCommand, 
 use reach_ipc::control::ControlClient;
 use reach_ipc::ipc::{monotonic_ns, service};
 use reach_ros::command::{Forwarder, Mount, Out};
+use reach_ros::config::Middleware;
 use reach_ros::config::RosConfig;
 use reach_ros::counters::{Counters, Event};
 use reach_ros::geometry::{Rigid, body_twist};
 use reach_ros::msg::{
     self, ServoCommandTypeRequest, ServoCommandTypeResponse, SetBoolRequest, SetBoolResponse,
-    TfMessage, TriggerRequest, TriggerResponse, TwistStamped,
+    TfMessage, TriggerResponse, TwistStamped,
 };
 use reach_ros::tf::{TfError, TfTree};
-use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
-use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{
-    Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
-    QosProfile, Server, ServiceTypeName, Subscription,
-};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -94,10 +99,11 @@ fn main() -> ExitCode {
     }
 }
 
-/// reach's stderr logger, with RustDDS and ros2-client at `warn` unless
-/// `REACH_LOG` says otherwise: at `info` they log every discovery step.
+/// reach's stderr logger, with RustDDS, ros2-client and Zenoh at `warn`
+/// unless `REACH_LOG` says otherwise: at `info` they log every discovery
+/// step.
 fn init_logging() {
-    reach_ipc::cli::init_logging_with("info,rustdds=warn,ros2_client=warn");
+    reach_ipc::cli::init_logging_with("info,rustdds=warn,ros2_client=warn,zenoh=warn");
 }
 
 /// CLOCK_REALTIME now, ns: ROS time.
@@ -117,63 +123,65 @@ struct Shared {
     last_sent_seq: AtomicU64,
 }
 
-fn qos(depth: usize, durability: Durability) -> QosProfile {
-    QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
-        .durability(durability)
-        .history(History::KeepLast { depth })
+/// `/reach/arm`, `/reach/disarm`, `/reach/teach`: the request each forwards.
+const CONTROL_SERVICES: [(ControlKind, &str); 3] = [
+    (ControlKind::Arm, "arm"),
+    (ControlKind::Disarm, "disarm"),
+    (ControlKind::Teach, "teach"),
+];
+
+/// How often a service request to Servo is sent again while its call waits.
+const RESEND: Duration = Duration::from_millis(250);
+
+/// What reach-ros publishes: the twists to MoveIt Servo and its status.
+trait Outlet: Send + 'static {
+    /// Publishes one twist.
+    fn twist(&self, m: TwistStamped) -> Result<(), String>;
+    /// Publishes `/reach/status` (nothing when `services.status` is off).
+    fn status(&self, m: msg::DiagnosticStatus) -> Result<(), String>;
+    /// Whether `/reach/status` is published.
+    fn has_status(&self) -> bool;
 }
 
-fn ros_name(full: &str) -> anyhow::Result<Name> {
-    let (ns, base) = full.rsplit_once('/').unwrap_or(("", full));
-    let ns = if ns.is_empty() { "/" } else { ns };
-    Name::new(ns, base).map_err(|e| anyhow!("ROS name `{full}`: {e:?}"))
+/// `/tf` and `/tf_static` in.
+trait TfInlet {
+    /// Waits up to `timeout` for TF, then hands over every message received
+    /// (an undecodable one as its error), with whether it came on
+    /// `/tf_static`.
+    fn next(
+        &mut self,
+        timeout: Duration,
+        each: &mut dyn FnMut(Result<TfMessage, String>, bool),
+    ) -> std::io::Result<()>;
 }
 
-fn topic(
-    node: &Node,
-    name: &str,
-    t: msg::TypeName,
-    q: &QosProfile,
-) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
-    node.create_topic(&ros_name(name)?, MessageTypeName::new(t.0, t.1), q)
-        .map_err(|e| anyhow!("DDS topic {name}: {e:?}"))
+/// The `std_srvs/Trigger` servers of [`CONTROL_SERVICES`].
+trait TriggerServers: Send + 'static {
+    /// What identifies a request to its answer.
+    type Id;
+    /// The next request, waiting up to `timeout` for one.
+    fn next(&mut self, timeout: Duration) -> Option<(ControlKind, Self::Id)>;
+    /// Answers a request.
+    fn respond(&mut self, id: Self::Id, answer: TriggerResponse) -> Result<(), String>;
 }
 
-type Trigger = Server<TriggerRequest, TriggerResponse>;
-
-/// MoveIt Servo's two services, as `servo.integration` calls them.
-struct ServoClients {
-    switch_command_type: Client<ServoCommandTypeRequest, ServoCommandTypeResponse>,
-    pause_servo: Client<SetBoolRequest, SetBoolResponse>,
-}
-
-fn servo_clients(node: &mut Node, config: &RosConfig) -> anyhow::Result<ServoClients> {
-    fn client<Req, Resp>(
-        node: &mut Node,
-        config: &RosConfig,
-        leaf: &str,
-        t: msg::TypeName,
-    ) -> anyhow::Result<Client<Req, Resp>>
-    where
-        Req: ros2_client::Message + Clone + 'static,
-        Resp: ros2_client::Message + 'static,
-    {
-        let q = qos(10, Durability::Volatile);
-        let name = format!("{}/{leaf}", config.servo.node.trim_end_matches('/'));
-        node.create_client(
-            config.service_mapping(),
-            &ros_name(&name)?,
-            &ServiceTypeName::new(t.0, t.1),
-            q.clone(),
-            q,
-        )
-        .map_err(|e| anyhow!("service client {name}: {e:?}"))
-    }
-    Ok(ServoClients {
-        switch_command_type: client(node, config, "switch_command_type", msg::SERVO_COMMAND_TYPE)?,
-        pause_servo: client(node, config, "pause_servo", msg::SET_BOOL)?,
-    })
+/// MoveIt Servo's two services (`servo.integration`). Each call sends its
+/// request again every [`RESEND`] until it is answered or `timeout` passes.
+trait ServoCalls: Send + 'static {
+    /// `~/switch_command_type`.
+    fn switch_command_type(
+        &mut self,
+        request: ServoCommandTypeRequest,
+        timeout: Duration,
+        stop: &AtomicBool,
+    ) -> Result<ServoCommandTypeResponse, String>;
+    /// `~/pause_servo`.
+    fn pause_servo(
+        &mut self,
+        request: SetBoolRequest,
+        timeout: Duration,
+        stop: &AtomicBool,
+    ) -> Result<SetBoolResponse, String>;
 }
 
 fn run(config: &RosConfig) -> anyhow::Result<()> {
@@ -190,93 +198,52 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
     for s in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(s, Arc::clone(&signalled))?;
     }
-
-    let context = Context::with_options(ContextOptions::new().domain_id(config.node.domain_id))
-        .map_err(|e| anyhow!("DDS participant on domain {}: {e:?}", config.node.domain_id))?;
-    let mut node = context
-        .new_node(
-            NodeName::new(&config.node.ros_namespace, &config.node.name)
-                .map_err(|e| anyhow!("node name: {e:?}"))?,
-            NodeOptions::new().enable_rosout(false),
-        )
-        .map_err(|e| anyhow!("ROS node: {e:?}"))?;
-    let depth = config.qos.depth;
-    let twist_topic = topic(
-        &node,
-        &config.topics.twist,
-        msg::TWIST_STAMPED,
-        &qos(depth, Durability::Volatile),
-    )?;
-    let twist_pub: Publisher<TwistStamped> = node
-        .create_publisher(&twist_topic, None)
-        .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.twist))?;
-    let status_pub = if config.services.status {
-        let t = topic(
-            &node,
-            &config.topics.status,
-            msg::DIAGNOSTIC_STATUS,
-            &qos(1, Durability::Volatile),
-        )?;
-        Some(
-            node.create_publisher::<msg::DiagnosticStatus>(&t, None)
-                .map_err(|e| anyhow!("publisher {}: {e:?}", config.topics.status))?,
-        )
-    } else {
-        None
-    };
-    let tf_topic = topic(
-        &node,
-        &config.topics.tf,
-        msg::TF_MESSAGE,
-        &qos(depth.max(100), Durability::Volatile),
-    )?;
-    let mut tf_sub: Subscription<TfMessage> = node
-        .create_subscription(&tf_topic, None)
-        .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf))?;
-    let tf_static_topic = topic(
-        &node,
-        &config.topics.tf_static,
-        msg::TF_MESSAGE,
-        &qos(depth.max(100), Durability::TransientLocal),
-    )?;
-    let mut tf_static_sub: Subscription<TfMessage> = node
-        .create_subscription(&tf_static_topic, None)
-        .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf_static))?;
-    let mut servers: Vec<(ControlKind, Trigger)> = Vec::new();
-    if config.services.control {
-        let service_qos = qos(10, Durability::Volatile);
-        for (kind, leaf) in [
-            (ControlKind::Arm, "arm"),
-            (ControlKind::Disarm, "disarm"),
-            (ControlKind::Teach, "teach"),
-        ] {
-            let fq = format!(
-                "{}/{}",
-                node.fully_qualified_name().trim_end_matches('/'),
-                leaf
+    let name = node_name(config);
+    match config.node.middleware {
+        Middleware::Dds => {
+            let d = dds::open(config)?;
+            let result = serve(
+                &shared, &signalled, &name, d.outlet, d.tf, d.servers, d.servo,
             );
-            let s = node
-                .create_server::<TriggerRequest, TriggerResponse>(
-                    config.service_mapping(),
-                    &ros_name(&fq)?,
-                    &ServiceTypeName::new(msg::TRIGGER.0, msg::TRIGGER.1),
-                    service_qos.clone(),
-                    service_qos.clone(),
-                )
-                .map_err(|e| anyhow!("service {fq}: {e:?}"))?;
-            servers.push((kind, s));
+            drop(d.node);
+            result
+        }
+        Middleware::Zenoh => {
+            let mut z = zenoh_rmw::open(config)?;
+            let (outlet, tf, servers, servo) = (z.outlet(), z.tf(), z.servers(), z.servo());
+            let result = serve(&shared, &signalled, &name, outlet, tf, servers, servo);
+            z.close();
+            result
         }
     }
+}
 
-    let servo = if config.servo.integration {
-        Some(servo_clients(&mut node, config)?)
-    } else {
-        None
-    };
+/// The node's fully qualified name (`/reach`, `/cell1/reach`).
+fn node_name(config: &RosConfig) -> String {
+    let ns = config.node.ros_namespace.trim_end_matches('/');
+    format!("{ns}/{}", config.node.name)
+}
+
+/// Runs the threads over one middleware's endpoints until a signal.
+fn serve<O, T, S, C>(
+    shared: &Arc<Shared>,
+    signalled: &AtomicBool,
+    name: &str,
+    outlet: O,
+    mut tf: T,
+    mut servers: S,
+    servo: Option<C>,
+) -> anyhow::Result<()>
+where
+    O: Outlet,
+    T: TfInlet,
+    S: TriggerServers,
+    C: ServoCalls,
+{
     let (engaged_tx, engaged_rx) = std::sync::mpsc::channel::<Arming>();
     let servo_thread = match servo {
         Some(clients) => {
-            let shared = Arc::clone(&shared);
+            let shared = Arc::clone(shared);
             Some(
                 std::thread::Builder::new()
                     .name("ros-servo".into())
@@ -290,26 +257,25 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
 
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
     let out = {
-        let (shared, ready) = (Arc::clone(&shared), ready_tx.clone());
-        let name = node.fully_qualified_name();
+        let (shared, ready) = (Arc::clone(shared), ready_tx.clone());
+        let name = name.to_string();
         std::thread::Builder::new()
             .name("ros-command".into())
             .spawn(move || {
-                commands_out(
-                    &shared,
-                    &twist_pub,
-                    status_pub.as_ref(),
-                    engaged_tx.as_ref(),
-                    &name,
-                    &ready,
-                );
+                commands_out(&shared, &outlet, engaged_tx.as_ref(), &name, &ready);
             })?
     };
     let control = {
-        let (shared, ready) = (Arc::clone(&shared), ready_tx);
+        let (shared, ready) = (Arc::clone(shared), ready_tx);
+        let enabled = shared.config.services.control;
         std::thread::Builder::new()
             .name("ros-control".into())
-            .spawn(move || serve_control(&shared, &mut servers, disarmed_tx.as_ref(), &ready))?
+            .spawn(move || {
+                let _ = ready.send(Ok(()));
+                if enabled {
+                    serve_control(&shared, &mut servers, disarmed_tx.as_ref());
+                }
+            })?
     };
     let result = (|| {
         for _ in 0..2 {
@@ -318,7 +284,7 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
                 .map_err(|_| anyhow!("a reach-ros thread died while starting"))?
                 .map_err(|e| anyhow!(e))?;
         }
-        tf_in(&shared, &signalled, &mut tf_sub, &mut tf_static_sub)
+        tf_in(shared, signalled, &mut tf)
     })();
     shared.stop.store(true, Ordering::Release);
     let _ = out.join();
@@ -328,18 +294,12 @@ fn run(config: &RosConfig) -> anyhow::Result<()> {
     }
     let snapshot = shared.counters.snapshot();
     tracing::info!(counters = ?snapshot, "reach-ros stopped");
-    drop(node);
     result
 }
 
 /// The main thread: TF in, `RobotState` out. Sends READY=1 once every port
 /// exists.
-fn tf_in(
-    shared: &Shared,
-    signalled: &AtomicBool,
-    tf_sub: &mut Subscription<TfMessage>,
-    tf_static_sub: &mut Subscription<TfMessage>,
-) -> anyhow::Result<()> {
+fn tf_in(shared: &Shared, signalled: &AtomicBool, tf: &mut impl TfInlet) -> anyhow::Result<()> {
     let c = &shared.config;
     let _ = reach_ipc::ipc::cleanup_dead_nodes();
     let node = reach_ipc::ipc::node("reach-ros")?;
@@ -353,16 +313,11 @@ fn tf_in(
                 c.namespace
             )
         })?;
-    let mut poll = Poll::new()?;
-    poll.registry()
-        .register(tf_sub, Token(1), Interest::READABLE)?;
-    poll.registry()
-        .register(tf_static_sub, Token(2), Interest::READABLE)?;
-    let mut events = Events::with_capacity(8);
     let mut notifier = reach_ipc::notify::Notifier::ready("bridging ROS 2");
     tracing::info!(
         namespace = %c.namespace,
         domain = c.node.domain_id,
+        middleware = ?c.node.middleware,
         twist = %c.topics.twist,
         base = %c.frames.base,
         camera = %c.frames.camera,
@@ -373,26 +328,14 @@ fn tf_in(
     let mut last: Option<(Rigid, i64)> = None;
     while !signalled.load(Ordering::Acquire) && !shared.stop.load(Ordering::Acquire) {
         notifier.tick();
-        if let Err(e) = poll.poll(&mut events, Some(IDLE))
-            && e.kind() != std::io::ErrorKind::Interrupted
-        {
-            return Err(e.into());
-        }
-        // Edge-triggered: take everything, from both, before composing.
+        // Take everything, from both, before composing.
         let mut fresh = false;
-        for (sub, is_static) in [(&*tf_static_sub, true), (&*tf_sub, false)] {
-            loop {
-                match sub.take() {
-                    Ok(Some((m, _))) => {
-                        fresh |= store(shared, &m, is_static);
-                    }
-                    Ok(None) => break,
-                    Err(e) => shared.counters.count(Event::TfUndecodable, || {
-                        format!("a TF message could not be read: {e:?}")
-                    }),
-                }
-            }
-        }
+        tf.next(IDLE, &mut |m, is_static| match m {
+            Ok(m) => fresh |= store(shared, &m, is_static),
+            Err(e) => shared.counters.count(Event::TfUndecodable, || {
+                format!("a TF message could not be read: {e}")
+            }),
+        })?;
         if !fresh {
             continue;
         }
@@ -452,7 +395,6 @@ fn tf_in(
     notifier.stopping();
     Ok(())
 }
-
 /// Stores a TF message's transforms; whether any was taken. A dynamic
 /// transform already older than the age limit, or stamped that far in the
 /// future, never enters the tree.
@@ -529,8 +471,7 @@ fn mount(shared: &Shared, now_real: i64) -> Result<Mount, TfError> {
 /// `/reach/status`. Woken by reachd's `command_ready` after each command.
 fn commands_out(
     shared: &Shared,
-    twist_pub: &Publisher<TwistStamped>,
-    status_pub: Option<&Publisher<msg::DiagnosticStatus>>,
+    outlet: &impl Outlet,
     engaged_tx: Option<&std::sync::mpsc::Sender<Arming>>,
     node_name: &str,
     ready: &std::sync::mpsc::Sender<Result<(), String>>,
@@ -602,7 +543,7 @@ fn commands_out(
                     angular: w.into(),
                 },
             };
-            match twist_pub.publish(message) {
+            match outlet.twist(message) {
                 Ok(()) => {
                     shared
                         .last_sent_seq
@@ -616,9 +557,9 @@ fn commands_out(
                         }
                     }
                 }
-                Err(e) => shared.counters.count(Event::PublishFailed, || {
-                    format!("{}: {e:?}", c.topics.twist)
-                }),
+                Err(e) => shared
+                    .counters
+                    .count(Event::PublishFailed, || format!("{}: {e}", c.topics.twist)),
             }
         }
         while let Ok(Some(s)) = status.receive() {
@@ -635,24 +576,22 @@ fn commands_out(
             latest_status = Some(st);
         }
         let now = monotonic_ns();
-        if let Some(p) = status_pub
-            && now >= next_status_ns
-        {
+        if outlet.has_status() && now >= next_status_ns {
             next_status_ns = now + status_period_ns;
             let fresh = latest_status
                 .as_ref()
                 .filter(|s| now.saturating_sub(s.header.stamp_ns) < STATUS_STALE_NS);
             let d = reach_ros::status::diagnostic(node_name, &c.namespace, fresh, &shared.counters);
-            if let Err(e) = p.publish(d) {
-                shared.counters.count(Event::PublishFailed, || {
-                    format!("{}: {e:?}", c.topics.status)
-                });
+            if let Err(e) = outlet.status(d) {
+                shared
+                    .counters
+                    .count(Event::PublishFailed, || format!("{}: {e}", c.topics.status));
             }
         }
     }
     // Stopping: a last zero twist unless the arm was already told to halt.
     if !forwarder.halted() && shared.counters.get(Event::TwistSent) > 0 {
-        let _ = twist_pub.publish(TwistStamped {
+        let _ = outlet.twist(TwistStamped {
             header: msg::Header {
                 stamp: msg::Time::from_ns(realtime_ns()),
                 frame_id: c.frames.command.clone(),
@@ -687,7 +626,6 @@ enum Arming {
     /// reachd accepted a `/reach/disarm`.
     DisarmAccepted,
 }
-
 /// How long to wait before asking Servo again after a call failed.
 const SERVO_RETRY: Duration = Duration::from_secs(1);
 
@@ -699,29 +637,9 @@ const SERVO_RETRY: Duration = Duration::from_secs(1);
 /// still wanted.
 fn servo_integration(
     shared: &Shared,
-    mut clients: ServoClients,
+    mut clients: impl ServoCalls,
     engaged_rx: &std::sync::mpsc::Receiver<Arming>,
 ) {
-    let poll = (|| -> std::io::Result<Poll> {
-        let poll = Poll::new()?;
-        let r = poll.registry();
-        r.register(
-            &mut clients.switch_command_type,
-            Token(0),
-            Interest::READABLE,
-        )?;
-        r.register(&mut clients.pause_servo, Token(1), Interest::READABLE)?;
-        Ok(poll)
-    })();
-    let mut poll = match poll {
-        Ok(p) => p,
-        Err(e) => {
-            tracing::error!(
-                "servo.integration: no poll for Servo's answers ({e}): Servo is not called"
-            );
-            return;
-        }
-    };
     let timeout = Duration::from_secs_f64(shared.config.timing.control_timeout_s);
     let servo = &shared.config.servo.node;
     let mut type_selected = false;
@@ -735,20 +653,15 @@ fn servo_integration(
             let request = ServoCommandTypeRequest {
                 command_type: ServoCommandTypeRequest::TWIST,
             };
-            let answer = call(
-                &clients.switch_command_type,
-                &mut poll,
-                &request,
-                timeout,
-                &shared.stop,
-            )
-            .and_then(|r| {
-                if r.success {
-                    Ok(())
-                } else {
-                    Err("Servo answered success: false".into())
-                }
-            });
+            let answer = clients
+                .switch_command_type(request, timeout, &shared.stop)
+                .and_then(|r| {
+                    if r.success {
+                        Ok(())
+                    } else {
+                        Err("Servo answered success: false".into())
+                    }
+                });
             type_selected = counted(shared, answer, &mut switch_retry, || {
                 format!("{servo}/switch_command_type (TWIST)")
             });
@@ -760,21 +673,16 @@ fn servo_integration(
             && confirmed != Some(want)
         {
             let request = SetBoolRequest { data: want };
-            let answer = call(
-                &clients.pause_servo,
-                &mut poll,
-                &request,
-                timeout,
-                &shared.stop,
-            )
-            .and_then(|r| {
-                if r.success {
-                    tracing::info!(paused = want, message = %r.message, "{servo}/pause_servo");
-                    Ok(())
-                } else {
-                    Err(format!("Servo answered success: false ({})", r.message))
-                }
-            });
+            let answer = clients
+                .pause_servo(request, timeout, &shared.stop)
+                .and_then(|r| {
+                    if r.success {
+                        tracing::info!(paused = want, message = %r.message, "{servo}/pause_servo");
+                        Ok(())
+                    } else {
+                        Err(format!("Servo answered success: false ({})", r.message))
+                    }
+                });
             if counted(shared, answer, &mut pause_retry, || {
                 format!("{servo}/pause_servo (data: {want})")
             }) {
@@ -800,7 +708,6 @@ fn servo_integration(
         }
     }
 }
-
 /// Counts a call to Servo: a success, or a failure (logged once, naming
 /// `what`) after which `retry` is a second away. Whether it succeeded.
 fn counted(
@@ -824,61 +731,6 @@ fn counted(
     }
 }
 
-/// How often a service request is sent again while its call waits.
-const RESEND: Duration = Duration::from_millis(250);
-
-/// One service call: the request, sent again every [`RESEND`] until one of
-/// the copies is answered or `timeout` passes (an answer to any other
-/// request is passed over). DDS discovery is not symmetric: a request
-/// written before this client's writer has matched the server's reader is
-/// lost, and the request and reply are VOLATILE. Servo's two calls are
-/// idempotent (select TWIST; set paused), so a copy answered twice does no
-/// harm.
-fn call<Req, Resp>(
-    client: &Client<Req, Resp>,
-    poll: &mut Poll,
-    request: &Req,
-    timeout: Duration,
-    stop: &AtomicBool,
-) -> Result<Resp, String>
-where
-    Req: ros2_client::Message + Clone + 'static,
-    Resp: ros2_client::Message + 'static,
-{
-    let start = std::time::Instant::now();
-    let deadline = start + timeout;
-    let mut sent = Vec::with_capacity(8);
-    let mut next_send = start;
-    let mut events = Events::with_capacity(4);
-    loop {
-        let now = std::time::Instant::now();
-        if now >= next_send {
-            sent.push(
-                client
-                    .send_request(request.clone())
-                    .map_err(|e| format!("the request could not be sent: {e:?}"))?,
-            );
-            next_send = now + RESEND;
-        }
-        match client.receive_response() {
-            Ok(Some((rid, r))) if sent.contains(&rid) => return Ok(r),
-            Ok(Some(_)) => continue,
-            Ok(None) => {}
-            Err(e) => return Err(format!("the answer could not be read: {e:?}")),
-        }
-        let now = std::time::Instant::now();
-        if now >= deadline || stop.load(Ordering::Acquire) {
-            break Err(format!(
-                "no answer in {:.1} s to {} requests (is Servo running?)",
-                timeout.as_secs_f64(),
-                sent.len()
-            ));
-        }
-        let wait = deadline.min(next_send).saturating_duration_since(now);
-        let _ = poll.poll(&mut events, Some(wait.min(IDLE)));
-    }
-}
-
 fn describe(why: Event, cmd: &TwistCommand) -> String {
     let seq = cmd.header.seq;
     match why {
@@ -893,62 +745,32 @@ fn describe(why: Event, cmd: &TwistCommand) -> String {
         _ => format!("command seq {seq}"),
     }
 }
-
 /// The control thread: each Trigger request is one request to
 /// `{ns}/control`, answered with reachd's answer in `message`.
-fn serve_control(
+fn serve_control<S: TriggerServers>(
     shared: &Shared,
-    servers: &mut [(ControlKind, Trigger)],
+    servers: &mut S,
     disarmed_tx: Option<&std::sync::mpsc::Sender<Arming>>,
-    ready: &std::sync::mpsc::Sender<Result<(), String>>,
 ) {
-    let setup = (|| -> std::io::Result<Poll> {
-        let poll = Poll::new()?;
-        for (i, (_, s)) in servers.iter_mut().enumerate() {
-            poll.registry().register(s, Token(i), Interest::READABLE)?;
-        }
-        Ok(poll)
-    })();
-    let mut poll = match setup {
-        Ok(p) => {
-            let _ = ready.send(Ok(()));
-            p
-        }
-        Err(e) => {
-            let _ = ready.send(Err(format!("service poll: {e}")));
-            return;
-        }
-    };
     let timeout = Duration::from_secs_f64(shared.config.timing.control_timeout_s);
-    let mut events = Events::with_capacity(8);
     let mut client: Option<ControlClient> = None;
     while !shared.stop.load(Ordering::Acquire) {
-        let _ = poll.poll(&mut events, Some(IDLE * 5));
-        for (kind, server) in &*servers {
-            loop {
-                let (id, _) = match server.receive_request() {
-                    Ok(Some(r)) => r,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!("a {kind:?} request could not be read: {e:?}");
-                        break;
-                    }
-                };
-                shared.counters.tick(Event::ControlRequest);
-                let answer = forward(shared, &mut client, *kind, timeout);
-                tracing::info!(request = ?kind, success = answer.success, message = %answer.message, "control request");
-                // A disarm reachd accepted pauses Servo at once
-                // (servo.integration), whatever the state then says.
-                if *kind == ControlKind::Disarm
-                    && answer.success
-                    && let Some(tx) = disarmed_tx
-                {
-                    let _ = tx.send(Arming::DisarmAccepted);
-                }
-                if let Err(e) = server.send_response(id, answer) {
-                    tracing::warn!("answering a {kind:?} request: {e:?}");
-                }
-            }
+        let Some((kind, id)) = servers.next(IDLE * 5) else {
+            continue;
+        };
+        shared.counters.tick(Event::ControlRequest);
+        let answer = forward(shared, &mut client, kind, timeout);
+        tracing::info!(request = ?kind, success = answer.success, message = %answer.message, "control request");
+        // A disarm reachd accepted pauses Servo at once
+        // (servo.integration), whatever the state then says.
+        if kind == ControlKind::Disarm
+            && answer.success
+            && let Some(tx) = disarmed_tx
+        {
+            let _ = tx.send(Arming::DisarmAccepted);
+        }
+        if let Err(e) = servers.respond(id, answer) {
+            tracing::warn!("answering a {kind:?} request: {e}");
         }
     }
 }

@@ -54,8 +54,34 @@ use zenoh::Wait;
 const CYCLONE_LO: &str = "<CycloneDDS><Domain><General><Interfaces>\
     <NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces></General></Domain></CycloneDDS>";
 
-fn peer_script() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_bench_peer.py"))
+/// The two peers: Cyclone DDS, and rmw_zenoh on Eclipse Zenoh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    Dds,
+    Zenoh,
+}
+
+impl Side {
+    fn script(self) -> PathBuf {
+        PathBuf::from(match self {
+            Side::Dds => concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_bench_peer.py"),
+            Side::Zenoh => concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_zenoh_bench_peer.py"),
+        })
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Side::Dds => "Cyclone DDS",
+            Side::Zenoh => "rmw_zenoh (Eclipse Zenoh)",
+        }
+    }
+
+    fn short(self) -> &'static str {
+        match self {
+            Side::Dds => "Cyclone",
+            Side::Zenoh => "Zenoh",
+        }
+    }
 }
 
 /// A started process, stopped (SIGTERM, then SIGKILL) when dropped, so an
@@ -74,7 +100,8 @@ impl Drop for Guard {
     }
 }
 
-/// A peer process (`ros_bench_peer.py ROLE ...`) in the namespace.
+/// A peer process (`ros_bench_peer.py ROLE ...` or
+/// `ros_zenoh_bench_peer.py ROLE ...`) in the namespace.
 struct Py {
     child: Child,
     lines: std::sync::mpsc::Receiver<String>,
@@ -83,8 +110,18 @@ struct Py {
 
 impl Py {
     fn start(net: &Netns, dir: &Path, name: &str, args: &[&str]) -> Result<Self, String> {
+        Self::start_on(Side::Dds, net, dir, name, args)
+    }
+
+    fn start_on(
+        side: Side,
+        net: &Netns,
+        dir: &Path,
+        name: &str,
+        args: &[&str],
+    ) -> Result<Self, String> {
         let mut c = net.command(Path::new("python3"));
-        c.arg(peer_script())
+        c.arg(side.script())
             .args(args)
             .env("CYCLONEDDS_URI", CYCLONE_LO)
             .stdout(Stdio::piped())
@@ -170,36 +207,60 @@ fn latencies(path: &Path, name: &str) -> Result<(Series, serde_json::Value), Str
     Ok((s, doc["frame_ids"].clone()))
 }
 
-fn reach_ros_config(dir: &Path, ns: &str) -> Result<PathBuf, String> {
+fn reach_ros_config(dir: &Path, ns: &str, side: Side) -> Result<PathBuf, String> {
     let path = dir.join(format!("ros-{ns}.toml"));
+    let middleware = match side {
+        Side::Dds => "service_mapping = \"cyclone\"\n",
+        Side::Zenoh => "middleware = \"zenoh\"\n",
+    };
+    let zenoh = match side {
+        Side::Dds => "",
+        Side::Zenoh => {
+            "[zenoh]\nconnect = [\"tcp/127.0.0.1:7447\"]\nlisten = [\"tcp/127.0.0.1:0\"]\n"
+        }
+    };
     std::fs::write(
         &path,
         format!(
-            "namespace = \"{ns}\"\n[node]\nservice_mapping = \"cyclone\"\n\
-             [timing]\ntf_max_age_s = 0.5\ncommand_max_age_s = 0.5\n"
+            "namespace = \"{ns}\"\n[node]\n{middleware}\
+             [timing]\ntf_max_age_s = 0.5\ncommand_max_age_s = 0.5\n{zenoh}"
         ),
     )
     .map_err(|e| err("reach-ros config", e))?;
     Ok(path)
 }
 
-fn start_reach_ros(net: &Netns, dir: &Path, ns: &str, tag: &str) -> Result<Child, String> {
-    let config = reach_ros_config(dir, ns)?;
+fn start_reach_ros(
+    net: &Netns,
+    dir: &Path,
+    ns: &str,
+    tag: &str,
+    side: Side,
+) -> Result<Child, String> {
+    let config = reach_ros_config(dir, ns, side)?;
     let mut c = net.command(&sibling("reach-ros")?);
     c.args(["--config", config.to_str().unwrap_or_default()])
-        .env("REACH_LOG", "info,rustdds=warn,ros2_client=warn");
+        .env("REACH_LOG", "info,rustdds=warn,ros2_client=warn,zenoh=warn");
     Launch { dir }.start_command(c, "reach-ros", tag)
 }
 
-struct Measured {
+/// One middleware's floor and reach-ros alone on it.
+struct Alone {
+    side: Side,
     floor: Series,
     floor_sent: usize,
-    alone_twist: Series,
-    alone_commands: u64,
-    alone_frames: serde_json::Value,
+    twist: Series,
+    commands: u64,
+    frames: serde_json::Value,
     tf_to_state: Series,
     ros_cpu_pct: f64,
     ros_seconds: f64,
+}
+
+struct Measured {
+    dds: Alone,
+    /// None when the rmw_zenoh peer's modules are missing.
+    zenoh: Option<Alone>,
     beside: Option<Beside>,
     pairing: Option<Pairing>,
 }
@@ -263,65 +324,77 @@ struct Beside {
     converged: bool,
 }
 
-pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
-    let dir = std::env::temp_dir().join(format!("reach-bench-ros-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
-    std::fs::create_dir_all(out).map_err(|e| err("out dir", e))?;
-    let available = std::process::Command::new("python3")
-        .args(["-c", "import cyclonedds.domain"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !available {
-        return Err("Python's cyclonedds is missing (`pip install cyclonedds`, .ci/setup)".into());
-    }
-    let net = Netns::new(true)?;
+/// The floor, then reach-ros alone, on one peer's middleware.
+fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, String> {
     let secs = format!("{seconds}");
-
-    // 1. Cyclone → Cyclone.
-    eprintln!("ros: the DDS floor…");
+    // 1. The floor: the peer's middleware to itself.
+    eprintln!("ros: the {} floor…", side.name());
+    // rmw_zenoh's sessions find each other through a router.
+    let _router = match side {
+        Side::Dds => None,
+        Side::Zenoh => {
+            let mut r = Py::start_on(side, net, dir, "zenoh-router", &["router"])?;
+            r.matched()?;
+            Some(r)
+        }
+    };
+    let floor_writer = match side {
+        Side::Dds => "",
+        Side::Zenoh => "bench_floor",
+    };
     let floor_out = dir.join("floor.json");
-    let mut reader = Py::start(
-        &net,
-        &dir,
-        "floor-sub",
-        &[
-            "sub",
-            "--seconds",
-            &secs,
-            "--out",
-            floor_out.to_str().unwrap_or_default(),
-        ],
-    )?;
-    let mut writer = Py::start(
-        &net,
-        &dir,
+    let mut floor_args = vec![
+        "sub",
+        "--seconds",
+        &secs,
+        "--out",
+        floor_out.to_str().unwrap_or_default(),
+    ];
+    if side == Side::Zenoh {
+        floor_args.extend(["--writer", floor_writer]);
+    }
+    let mut reader = Py::start_on(side, net, dir, "floor-sub", &floor_args)?;
+    let mut writer = Py::start_on(
+        side,
+        net,
+        dir,
         "floor-pub",
         &["floor-pub", "--rate", "1000", "--seconds", &secs],
     )?;
     reader.matched()?;
     writer.wait(Duration::from_secs_f64(seconds + 60.0))?;
     reader.wait(Duration::from_secs(30))?;
-    let (floor, _) = latencies(&floor_out, "TwistStamped Cyclone → Cyclone (floor), 1 kHz")?;
+    let (floor, _) = latencies(
+        &floor_out,
+        &format!(
+            "TwistStamped {} → {} (floor), 1 kHz",
+            side.short(),
+            side.short()
+        ),
+    )?;
 
     // 2. reach-ros alone.
-    eprintln!("ros: reach-ros, 1 kHz commands and 500 Hz TF…");
-    let ns = format!("bros{}", std::process::id());
-    let ros = start_reach_ros(&net, &dir, &ns, "reach-ros-alone")?;
+    eprintln!(
+        "ros: reach-ros on {}, 1 kHz commands and 500 Hz TF…",
+        side.name()
+    );
+    let ns = format!("bros{}{}", side.short().to_lowercase(), std::process::id());
+    let ros = start_reach_ros(net, dir, &ns, &format!("reach-ros-{}", side.short()), side)?;
     let ros = Guard(ros);
     let tf_secs = format!("{}", seconds + 10.0);
-    let mut tf = Py::start(
-        &net,
-        &dir,
+    let mut tf = Py::start_on(
+        side,
+        net,
+        dir,
         "tf-500",
         &["tf", "--rate", "500", "--seconds", &tf_secs],
     )?;
     tf.matched()?;
     let twist_out = dir.join("alone.json");
-    let mut reader = Py::start(
-        &net,
-        &dir,
+    let mut reader = Py::start_on(
+        side,
+        net,
+        dir,
         "alone-sub",
         &[
             "sub",
@@ -349,8 +422,10 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
         .buffer_size(reach_rt::ipc::SUBSCRIBER_MAX_BUFFER)
         .create()
         .map_err(|e| err("robot state subscriber", format!("{e:?}")))?;
-    let mut tf_to_state =
-        Series::new("TF published (Cyclone, 500 Hz) → RobotState on {ns}/robot_state");
+    let mut tf_to_state = Series::new(&format!(
+        "TF published ({}, 500 Hz) → RobotState on {{ns}}/robot_state",
+        side.short()
+    ));
     // Let reach-ros see the tree and the command publisher.
     std::thread::sleep(Duration::from_millis(500));
     while let Ok(Some(_)) = states.receive() {}
@@ -388,21 +463,67 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
     let wall = t0.elapsed().as_secs_f64();
     let cpu1 = cpu_seconds(ros.id()).ok_or("reach-ros CPU")?;
     reader.wait(Duration::from_secs(60))?;
-    let (alone_twist, alone_frames) = latencies(
+    let (twist, frames) = latencies(
         &twist_out,
-        "TwistCommand on {ns}/command → TwistStamped at a Cyclone reader via reach-ros, 1 kHz",
+        &format!(
+            "TwistCommand on {{ns}}/command → TwistStamped at a {} reader via reach-ros, 1 kHz",
+            side.short()
+        ),
     )?;
     drop(ros);
     drop(tf);
-    let mut m = Measured {
+    Ok(Alone {
+        side,
         floor_sent: floor.values_ns.len(),
         floor,
-        alone_twist,
-        alone_commands: seq,
-        alone_frames,
+        twist,
+        commands: seq,
+        frames,
         tf_to_state,
         ros_cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
         ros_seconds: wall,
+    })
+}
+
+/// Whether the rmw_zenoh peer can run.
+fn zenoh_available() -> bool {
+    std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import zenoh, zenoh.ext, rosbags, xxhash, cyclonedds.domain",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|st| st.success())
+}
+
+pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
+    let dir = std::env::temp_dir().join(format!("reach-bench-ros-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| err("run dir", e))?;
+    std::fs::create_dir_all(out).map_err(|e| err("out dir", e))?;
+    let available = std::process::Command::new("python3")
+        .args(["-c", "import cyclonedds.domain"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !available {
+        return Err("Python's cyclonedds is missing (`pip install cyclonedds`, .ci/setup)".into());
+    }
+    let net = Netns::new(true)?;
+    let dds = alone(&net, &dir, seconds, Side::Dds)?;
+    let zenoh = if zenoh_available() {
+        Some(alone(&net, &dir, seconds, Side::Zenoh)?)
+    } else {
+        eprintln!(
+            "ros: Python's eclipse-zenoh, rosbags or xxhash is missing: no rmw_zenoh figures"
+        );
+        None
+    };
+    let mut m = Measured {
+        dds,
+        zenoh,
         beside: None,
         pairing: None,
     };
@@ -418,14 +539,20 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
 
     let md = markdown(&m, seconds);
     std::fs::write(out.join("ros.md"), &md).map_err(|e| err("ros.md", e))?;
+    let alone_json = |a: &Alone| {
+        serde_json::json!({
+            "floor": a.floor.json(),
+            "command_to_twist": a.twist.json(),
+            "commands_sent": a.commands,
+            "twist_frame_ids": a.frames,
+            "tf_to_robot_state": a.tf_to_state.json(),
+            "reach_ros_cpu_pct": a.ros_cpu_pct,
+        })
+    };
     let json = serde_json::json!({
         "command": format!("reach-bench ros --seconds {seconds}"),
-        "floor": m.floor.json(),
-        "command_to_twist": m.alone_twist.json(),
-        "commands_sent": m.alone_commands,
-        "twist_frame_ids": m.alone_frames,
-        "tf_to_robot_state": m.tf_to_state.json(),
-        "reach_ros_cpu_pct": m.ros_cpu_pct,
+        "dds": alone_json(&m.dds),
+        "rmw_zenoh": m.zenoh.as_ref().map(alone_json),
         "beside_reachd": m.beside.as_ref().map(|b| serde_json::json!({
             "dds": b.dds.json(), "zenoh": b.zenoh.json(), "at_arm": b.at_arm.json(), "reach_ros_cpu_pct": b.ros_cpu_pct,
             "quiet": counters(&b.quiet), "with_ros": counters(&b.with), "seconds": b.seconds,
@@ -495,7 +622,7 @@ struct Arm {
 
 impl Arm {
     fn start(net: &Netns, dir: &Path, ns: &str) -> Result<Self, String> {
-        let config = reach_ros_config(dir, ns)?;
+        let config = reach_ros_config(dir, ns, Side::Dds)?;
         let script = PathBuf::from(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../tests/py/ros_peer.py"
@@ -784,28 +911,40 @@ fn markdown(m: &Measured, seconds: f64) -> String {
     let mut md = String::new();
     let _ = writeln!(
         md,
-        "# reach-ros against Cyclone DDS (issue 25): `reach-bench ros --seconds {seconds}`\n\n\
+        "# reach-ros against Cyclone DDS and rmw_zenoh (issue 25): `reach-bench ros --seconds {seconds}`\n\n\
          One run on this 2-core machine; every figure below is from it. The DDS side is Eclipse \
-         Cyclone DDS (PyPI `cyclonedds`, `bench/py/ros_bench_peer.py`), each role its own process, \
-         all inside one private network namespace with only loopback; its reader stamps each \
+         Cyclone DDS (PyPI `cyclonedds`, `bench/py/ros_bench_peer.py`); the rmw_zenoh side is \
+         Eclipse Zenoh's Python binding with a Zenoh router (`bench/py/ros_zenoh_bench_peer.py`, \
+         reach-ros on `node.middleware = \"zenoh\"`); each role its own process, \
+         all inside one private network namespace with only loopback; the readers stamp each \
          TwistStamped's arrival on CLOCK_REALTIME against the header stamp (the floor's writer \
          stamps at write; reach-ros stamps with its command's own time in ROS time), so the \
-         Python reader's own wake-up is in every DDS figure alike.\n\n{TABLE_HEADER}"
+         Python reader's own wake-up is in every figure alike.\n\n{TABLE_HEADER}"
     );
-    let _ = writeln!(md, "{}", m.floor.row());
-    let _ = writeln!(md, "{}", m.alone_twist.row());
-    let _ = writeln!(md, "{}", m.tf_to_state.row());
+    for a in std::iter::once(&m.dds).chain(&m.zenoh) {
+        let _ = writeln!(md, "{}", a.floor.row());
+        let _ = writeln!(md, "{}", a.twist.row());
+        let _ = writeln!(md, "{}", a.tf_to_state.row());
+    }
     if let Some(b) = &m.beside {
         let _ = writeln!(md, "{}", b.dds.row());
         let _ = writeln!(md, "{}", b.zenoh.row());
         let _ = writeln!(md, "{}", b.at_arm.row());
     }
-    let _ = writeln!(
-        md,
-        "\n- reach-ros alone, {} commands at 1 kHz and TF at 500 Hz for {:.1} s: **{:.1} % of one \
-         core** (target ≤ 10 %); twists received by frame: {}; Cyclone floor: {} messages.",
-        m.alone_commands, m.ros_seconds, m.ros_cpu_pct, m.alone_frames, m.floor_sent
-    );
+    let _ = writeln!(md);
+    for a in std::iter::once(&m.dds).chain(&m.zenoh) {
+        let _ = writeln!(
+            md,
+            "- reach-ros alone on {}, {} commands at 1 kHz and TF at 500 Hz for {:.1} s: **{:.1} % \
+             of one core** (target ≤ 10 %); twists received by frame: {}; floor: {} messages.",
+            a.side.name(),
+            a.commands,
+            a.ros_seconds,
+            a.ros_cpu_pct,
+            a.frames,
+            a.floor_sent
+        );
+    }
     if let Some(b) = &m.beside {
         let row = |w: &(ServoStatus, ServoStatus)| {
             let (a, z) = (&w.0.counters, &w.1.counters);
