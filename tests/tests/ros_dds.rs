@@ -437,6 +437,105 @@ fn a_late_reach_ros_fetches_tf_static_from_an_rmw_zenoh_cache() {
     );
 }
 
+/// A calibrated rig (reachd's `[rig.hand_eye]`): reach-ros's camera frame
+/// set to the flange, so reachd applies the mount once. The robot state is
+/// tool0's pose as TF has it, and a command (the flange's twist, from
+/// reachd) goes out unchanged in tool0: no mount, no lever arm.
+#[test]
+fn with_the_camera_frame_on_the_flange_reach_ros_reports_and_drives_the_flange() {
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("rosflange");
+    let node = reach_ipc::ipc::node("test-ros-flange").expect("node");
+    let commands = service::<TwistCommand>(&node, &ns, ipc_types::service::COMMAND)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let command_ready = event_service(&node, &ns, ipc_types::service::COMMAND_READY)
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
+        .unwrap()
+        .subscriber_builder()
+        .buffer_size(16)
+        .create()
+        .unwrap();
+    let mut peer = Peer::start_with(&ns, "[frames]\ncamera = \"tool0\"\n", true);
+    peer.tf(
+        false,
+        "base_link",
+        "tool0",
+        [0.4, 0.1, 0.5],
+        [0.0, 0.0, H, H],
+        0.0,
+    );
+    let give_up = Instant::now() + GUARD;
+    let state = loop {
+        let _ = robot.update_connections();
+        if let Ok(Some(s)) = robot.receive() {
+            break *s.payload();
+        }
+        assert!(Instant::now() < give_up, "hang guard: no robot state");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert!(
+        close(&state.camera_in_world.position_m, &[0.4, 0.1, 0.5], 1e-12),
+        "{state:?}"
+    );
+    let q = state.camera_in_world.orientation_wxyz;
+    let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
+    assert!(
+        close(&q.map(|x| x * sign), &[H, 0.0, 0.0, H], 1e-12),
+        "{q:?}"
+    );
+    let send = |seq: u64, v: [f64; 3], w: [f64; 3]| {
+        let _ = commands.update_connections();
+        commands
+            .send_copy(TwistCommand {
+                header: Header::new(seq, monotonic_ns(), 0),
+                twist_in_camera: Twist {
+                    linear_m_s: v,
+                    angular_rad_s: w,
+                },
+                flags: COMMAND_VALID,
+                ..TwistCommand::default()
+            })
+            .expect("send a command");
+        command_ready.notify().expect("notify");
+    };
+    // Zero twists until one arrives (DDS discovery is not symmetric; see
+    // twists_and_tf_through), then the command.
+    let mut seq = 0;
+    loop {
+        seq += 1;
+        send(seq, [0.0; 3], [0.0; 3]);
+        if peer
+            .next_within("twist", Duration::from_millis(20))
+            .is_some()
+        {
+            break;
+        }
+        assert!(Instant::now() < give_up, "hang guard: no twist");
+    }
+    send(seq + 1, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    let twist = loop {
+        let t = peer.next("twist");
+        if floats(&t["linear"]).iter().any(|v| *v != 0.0) {
+            break t;
+        }
+    };
+    assert_eq!(twist["frame_id"], "tool0", "{twist}");
+    assert!(
+        close(&floats(&twist["linear"]), &[0.01, 0.02, 0.03], 1e-12)
+            && close(&floats(&twist["angular"]), &[0.1, 0.0, 0.0], 1e-12),
+        "{twist}"
+    );
+}
+
 /// rmw_zenoh's services both ways: `/reach/{arm,disarm}` answered with
 /// reachd's answer (the reply's attachment carries the request's sequence
 /// number and the client's GID, which the peer checks), and Servo's

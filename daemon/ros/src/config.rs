@@ -382,10 +382,13 @@ impl RosConfig {
                 ));
             }
         }
-        if f.camera == f.end_effector || f.base == f.camera {
+        // The camera may be the end effector itself: reachd then applies
+        // the mount (`[rig.hand_eye]`, a `reach calibrate` result) and
+        // reach-ros reports and drives the flange.
+        if f.base == f.camera {
             return Err(ConfigError::new(
                 "frames.camera",
-                "must differ from frames.base and frames.end_effector",
+                "must differ from frames.base",
             ));
         }
         reach_config::count_in_range("qos.depth", self.qos.depth, 1, 1000)?;

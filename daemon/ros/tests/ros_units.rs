@@ -246,7 +246,7 @@ mod config {
             ("[topics]\nstatus = \"/s/\"", "topics.status"),
             ("[frames]\nbase = \"\"", "frames.base"),
             ("[frames]\nend_effector = \"a b\"", "frames.end_effector"),
-            ("[frames]\ncamera = \"tool0\"", "frames.camera"),
+            ("[frames]\ncamera = \"base_link\"", "frames.camera"),
             ("[frames]\ncommand = \"\"", "frames.command"),
             ("[qos]\ndepth = 0", "qos.depth"),
             ("[timing]\ntf_max_age_s = 0", "timing.tf_max_age_s"),
