@@ -336,6 +336,111 @@ impl Drop for Peer {
     }
 }
 
+/// The test's ends of reach-ros's iceoryx2 services: reachd's commands in,
+/// robot states out.
+struct Ports {
+    _node: iceoryx2::node::Node<Ipc>,
+    commands: iceoryx2::port::publisher::Publisher<Ipc, TwistCommand, ()>,
+    command_ready: iceoryx2::port::notifier::Notifier<Ipc>,
+    robot: iceoryx2::port::subscriber::Subscriber<Ipc, RobotState, ()>,
+}
+
+type Ipc = iceoryx2::service::ipc::Service;
+
+impl Ports {
+    fn open(ns: &str) -> Self {
+        let node = reach_ipc::ipc::node("test-ros").expect("node");
+        let commands = service::<TwistCommand>(&node, ns, ipc_types::service::COMMAND)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        let command_ready = event_service(&node, ns, ipc_types::service::COMMAND_READY)
+            .unwrap()
+            .notifier_builder()
+            .create()
+            .unwrap();
+        let robot = service::<RobotState>(&node, ns, ipc_types::service::ROBOT_STATE)
+            .unwrap()
+            .subscriber_builder()
+            .buffer_size(128)
+            .create()
+            .unwrap();
+        Self {
+            _node: node,
+            commands,
+            command_ready,
+            robot,
+        }
+    }
+
+    /// The next robot state reach-ros publishes.
+    fn next_robot(&self) -> RobotState {
+        let give_up = Instant::now() + GUARD;
+        loop {
+            let _ = self.robot.update_connections();
+            if let Ok(Some(s)) = self.robot.receive() {
+                return *s.payload();
+            }
+            assert!(Instant::now() < give_up, "hang guard: no robot state");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// One command, as reachd publishes it (stamped now), and its wake-up.
+    fn send(&self, seq: u64, flags: u32, v: [f64; 3], w: [f64; 3]) {
+        let _ = self.commands.update_connections();
+        self.commands
+            .send_copy(TwistCommand {
+                header: Header::new(seq, monotonic_ns(), 0),
+                twist_in_camera: Twist {
+                    linear_m_s: v,
+                    angular_rad_s: w,
+                },
+                flags,
+                ..TwistCommand::default()
+            })
+            .expect("send a command");
+        self.command_ready.notify().expect("notify");
+    }
+
+    /// Zero twists with fresh seqs (1, 2, …), 20 ms apart, until one reaches
+    /// the peer; the last seq sent. DDS discovery is not symmetric: the
+    /// peer's reader can match reach-ros's writer before reach-ros's writer
+    /// has matched the reader, and a VOLATILE sample written in between
+    /// reaches no one; so, as a ROS node does before it relies on a
+    /// subscription, this waits for one to arrive.
+    fn warm_up(&self, peer: &mut Peer) -> u64 {
+        let give_up = Instant::now() + GUARD;
+        let mut seq = 0u64;
+        loop {
+            seq += 1;
+            self.send(seq, COMMAND_VALID, [0.0; 3], [0.0; 3]);
+            if peer
+                .next_within("twist", Duration::from_millis(20))
+                .is_some()
+            {
+                return seq;
+            }
+            assert!(
+                Instant::now() < give_up,
+                "hang guard: no twist reached the peer"
+            );
+        }
+    }
+}
+
+/// The next twist with a nonzero linear part (the warm-up's zero twists
+/// still in flight come first).
+fn next_moving_twist(peer: &mut Peer) -> Value {
+    loop {
+        let t = peer.next("twist");
+        if floats(&t["linear"]).iter().any(|v| *v != 0.0) {
+            return t;
+        }
+    }
+}
+
 /// CLOCK_REALTIME − CLOCK_MONOTONIC now, ns, as this process reads them.
 fn clock_offset_ns() -> i64 {
     let now = std::time::SystemTime::now()
@@ -398,13 +503,7 @@ fn a_late_reach_ros_fetches_tf_static_from_an_rmw_zenoh_cache() {
         return;
     }
     let ns = reach_tests::unique_namespace("roszlate");
-    let node = reach_ipc::ipc::node("test-ros-late").expect("node");
-    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(16)
-        .create()
-        .unwrap();
+    let ports = Ports::open(&ns);
     // The mount of twists_and_tf_through: 5 cm along y, 10 cm along z,
     // 180° about x.
     let mut peer = Peer::start_zenoh(
@@ -421,15 +520,7 @@ fn a_late_reach_ros_fetches_tf_static_from_an_rmw_zenoh_cache() {
         [0.0, 0.0, H, H],
         0.0,
     );
-    let give_up = Instant::now() + GUARD;
-    let state = loop {
-        let _ = robot.update_connections();
-        if let Ok(Some(s)) = robot.receive() {
-            break *s.payload();
-        }
-        assert!(Instant::now() < give_up, "hang guard: no robot state");
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let state = ports.next_robot();
     // By hand, as in twists_and_tf_through: (0.4 − 0.05, 0.1, 0.5 + 0.1).
     assert!(
         close(&state.camera_in_world.position_m, &[0.35, 0.1, 0.6], 1e-12),
@@ -447,23 +538,7 @@ fn with_the_camera_frame_on_the_flange_reach_ros_reports_and_drives_the_flange()
         return;
     }
     let ns = reach_tests::unique_namespace("rosflange");
-    let node = reach_ipc::ipc::node("test-ros-flange").expect("node");
-    let commands = service::<TwistCommand>(&node, &ns, ipc_types::service::COMMAND)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let command_ready = event_service(&node, &ns, ipc_types::service::COMMAND_READY)
-        .unwrap()
-        .notifier_builder()
-        .create()
-        .unwrap();
-    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(16)
-        .create()
-        .unwrap();
+    let ports = Ports::open(&ns);
     let mut peer = Peer::start_with(&ns, "[frames]\ncamera = \"tool0\"\n", true);
     peer.tf(
         false,
@@ -473,15 +548,7 @@ fn with_the_camera_frame_on_the_flange_reach_ros_reports_and_drives_the_flange()
         [0.0, 0.0, H, H],
         0.0,
     );
-    let give_up = Instant::now() + GUARD;
-    let state = loop {
-        let _ = robot.update_connections();
-        if let Ok(Some(s)) = robot.receive() {
-            break *s.payload();
-        }
-        assert!(Instant::now() < give_up, "hang guard: no robot state");
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let state = ports.next_robot();
     assert!(
         close(&state.camera_in_world.position_m, &[0.4, 0.1, 0.5], 1e-12),
         "{state:?}"
@@ -492,42 +559,9 @@ fn with_the_camera_frame_on_the_flange_reach_ros_reports_and_drives_the_flange()
         close(&q.map(|x| x * sign), &[H, 0.0, 0.0, H], 1e-12),
         "{q:?}"
     );
-    let send = |seq: u64, v: [f64; 3], w: [f64; 3]| {
-        let _ = commands.update_connections();
-        commands
-            .send_copy(TwistCommand {
-                header: Header::new(seq, monotonic_ns(), 0),
-                twist_in_camera: Twist {
-                    linear_m_s: v,
-                    angular_rad_s: w,
-                },
-                flags: COMMAND_VALID,
-                ..TwistCommand::default()
-            })
-            .expect("send a command");
-        command_ready.notify().expect("notify");
-    };
-    // Zero twists until one arrives (DDS discovery is not symmetric; see
-    // twists_and_tf_through), then the command.
-    let mut seq = 0;
-    loop {
-        seq += 1;
-        send(seq, [0.0; 3], [0.0; 3]);
-        if peer
-            .next_within("twist", Duration::from_millis(20))
-            .is_some()
-        {
-            break;
-        }
-        assert!(Instant::now() < give_up, "hang guard: no twist");
-    }
-    send(seq + 1, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
-    let twist = loop {
-        let t = peer.next("twist");
-        if floats(&t["linear"]).iter().any(|v| *v != 0.0) {
-            break t;
-        }
-    };
+    let seq = ports.warm_up(&mut peer);
+    ports.send(seq + 1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
+    let twist = next_moving_twist(&mut peer);
     assert_eq!(twist["frame_id"], "tool0", "{twist}");
     assert!(
         close(&floats(&twist["linear"]), &[0.01, 0.02, 0.03], 1e-12)
@@ -631,51 +665,11 @@ fn fast_dds_peer() -> Option<std::path::PathBuf> {
 /// (no reachd on `ns`: the test feeds `{ns}/command` and reads
 /// `{ns}/robot_state` itself).
 fn twists_and_tf_through(ns: &str, start: impl FnOnce(&str) -> Peer) {
+    let ports = Ports::open(ns);
     let ns = ns.to_string();
-    let node = reach_ipc::ipc::node("test-ros").expect("node");
-    let commands = service::<TwistCommand>(&node, &ns, ipc_types::service::COMMAND)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let command_ready = event_service(&node, &ns, ipc_types::service::COMMAND_READY)
-        .unwrap()
-        .notifier_builder()
-        .create()
-        .unwrap();
-    let robot = service::<RobotState>(&node, &ns, ipc_types::service::ROBOT_STATE)
-        .unwrap()
-        .subscriber_builder()
-        .buffer_size(128)
-        .create()
-        .unwrap();
     let mut peer = start(&ns);
-    let next_robot = || -> RobotState {
-        let give_up = Instant::now() + GUARD;
-        loop {
-            let _ = robot.update_connections();
-            if let Ok(Some(s)) = robot.receive() {
-                return *s.payload();
-            }
-            assert!(Instant::now() < give_up, "hang guard: no robot state");
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    };
-    let send = |seq: u64, flags: u32, v: [f64; 3], w: [f64; 3]| {
-        let _ = commands.update_connections();
-        commands
-            .send_copy(TwistCommand {
-                header: Header::new(seq, monotonic_ns(), 0),
-                twist_in_camera: Twist {
-                    linear_m_s: v,
-                    angular_rad_s: w,
-                },
-                flags,
-                ..TwistCommand::default()
-            })
-            .expect("send a command");
-        command_ready.notify().expect("notify");
-    };
+    let next_robot = || ports.next_robot();
+    let send = |seq, flags, v, w| ports.send(seq, flags, v, w);
 
     // The mount, static: camera 5 cm along tool0's y and 10 cm along its z,
     // turned 180° about x (q = (x 1, y 0, z 0, w 0)). The arm, dynamic:
@@ -723,37 +717,12 @@ fn twists_and_tf_through(ns: &str, start: impl FnOnce(&str) -> Peer) {
     // arm r = (0, 0.05, 0.1): ω × r = (0, −0.1·0.1, 0.1·0.05) = (0, −0.01, 0.005);
     // v_ee = R v − ω × r = (0.01, −0.01, −0.035).
     //
-    // DDS discovery is not symmetric: the peer's reader can match reach-ros's
-    // writer before reach-ros's writer has matched the reader, and a
-    // VOLATILE sample written in between reaches no one. So, as a ROS node
-    // does before it relies on a subscription, zero twists go out (fresh
-    // seqs, 20 ms apart) until one arrives; the twists below are checked
-    // after them (one writer to one reader, RELIABLE: in order).
-    let give_up = Instant::now() + GUARD;
-    let mut base = 0u64;
-    loop {
-        base += 1;
-        send(base, COMMAND_VALID, [0.0; 3], [0.0; 3]);
-        if peer
-            .next_within("twist", Duration::from_millis(20))
-            .is_some()
-        {
-            break;
-        }
-        assert!(
-            Instant::now() < give_up,
-            "hang guard: no twist reached the peer"
-        );
-    }
+    // The twists below are checked after a warm-up of zero twists
+    // (`Ports::warm_up`; one writer to one reader, RELIABLE: in order).
+    let base = ports.warm_up(&mut peer);
     let before = monotonic_ns() as i64;
     send(base + 1, COMMAND_VALID, [0.01, 0.02, 0.03], [0.1, 0.0, 0.0]);
-    // The warm-up's zero twists still in flight come first.
-    let twist = loop {
-        let t = peer.next("twist");
-        if floats(&t["linear"]).iter().any(|v| *v != 0.0) {
-            break t;
-        }
-    };
+    let twist = next_moving_twist(&mut peer);
     assert_eq!(twist["frame_id"], "tool0", "{twist}");
     assert!(
         close(&floats(&twist["linear"]), &[0.01, -0.01, -0.035], 1e-12),
