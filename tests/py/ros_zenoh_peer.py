@@ -33,6 +33,10 @@ Usage: ros_zenoh_peer.py [--servo-silent] [--static P C X Y Z QX QY QZ QW]
   status received                   -> {"event": "status", ...}
   {"op": "robot", ...}, {"op": "robot_stop"}, {"op": "servo", "answer": b}
                                     as ros_peer.py
+  {"op": "tf_raw", "hex": H}        H's bytes on /tf -> {"event": "tf_raw_sent"}
+  {"op": "call_raw", "service": S, "attachment": b, "payload": b}
+      a query on S's key, with or without either
+                                    -> {"event": "raw_reply", "ok": N, "errors": [...]}
   a request to Servo's services     -> {"event": "servo_call", ...}
   a sample or reply whose attachment or key is not rmw_zenoh's
                                     -> {"event": "error", "what": ...}
@@ -410,6 +414,30 @@ def main():
                     continue
                 emit({"event": "reply", "service": name, "attempts": 1,
                       "success": bool(answer.success), "message": answer.message})
+            elif op == "tf_raw":
+                # Bytes that are not a TFMessage, on /tf's key, with an
+                # attachment as rmw_zenoh sends it.
+                seqs["tf"] += 1
+                tf_pub.put(bytes.fromhex(cmd["hex"]), attachment=attachment(seqs["tf"], tf_gid))
+                emit({"event": "tf_raw_sent"})
+            elif op == "call_raw":
+                # A query on the service's key that is no ROS call: without
+                # the attachment, or without the request.
+                kw = {"target": zenoh.QueryTarget.ALL_COMPLETE, "timeout": 30.0}
+                if cmd.get("attachment", False):
+                    seqs["call"] += 1
+                    kw["attachment"] = attachment(seqs["call"], call_gids[cmd["service"]])
+                if cmd.get("payload", False):
+                    kw["payload"] = bytes(TS.serialize_cdr(
+                        msg("std_srvs/srv/Trigger_Request", structure_needs_at_least_one_member=0),
+                        "std_srvs/srv/Trigger_Request"))
+                oks, errors = 0, []
+                for reply in z.get(key(f"/reach/{cmd['service']}", "std_srvs/srv/Trigger"), **kw):
+                    if reply.ok is not None:
+                        oks += 1
+                    else:
+                        errors.append(reply.err.payload.to_string())
+                emit({"event": "raw_reply", "ok": oks, "errors": errors})
             elif op == "robot":
                 mount = {"parent": cmd["ee"], "child": cmd["camera"], "t": cmd["mount_t"], "q": cmd["mount_q"]}
                 publish_tf(mount, True)

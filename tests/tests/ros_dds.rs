@@ -528,6 +528,44 @@ fn a_late_reach_ros_fetches_tf_static_from_an_rmw_zenoh_cache() {
     );
 }
 
+/// Bad input over rmw_zenoh: bytes on `/tf`'s key that are no TFMessage
+/// are counted (`tf_undecodable`) and publish nothing; a query on a Trigger
+/// service's key that is no ROS call (no attachment, or no request) is
+/// answered with an error reply, never forwarded to reachd
+/// (`control_requests` stays 0), and a real call after them is answered.
+#[test]
+fn rmw_zenoh_bad_input_is_refused_and_counted() {
+    if !can_run_zenoh() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("roszbad");
+    let ports = Ports::open(&ns);
+    let mut peer = Peer::start_zenoh(&ns, "", true, None);
+    // A CDR header, then a sequence length of 2³¹: no TFMessage.
+    peer.send(&json!({"op": "tf_raw", "hex": "0001000000000080"}));
+    peer.next("tf_raw_sent");
+    let s = peer.status_with("tf_undecodable", 1);
+    assert_eq!(s["values"]["robot_states"], "0", "{s}");
+    for (attachment, payload) in [(false, true), (true, false), (false, false)] {
+        peer.send(&json!({
+            "op": "call_raw", "service": "arm", "attachment": attachment, "payload": payload
+        }));
+        let r = peer.next("raw_reply");
+        assert_eq!(r["ok"], 0, "{r}");
+        assert!(
+            r["errors"][0]
+                .as_str()
+                .is_some_and(|e| e.contains("not a std_srvs/Trigger request")),
+            "{r}"
+        );
+    }
+    let r = peer.call("arm");
+    assert_eq!(r["success"], false, "no reachd: {r}");
+    let s = peer.status_with("control_requests", 1);
+    assert_eq!(s["values"]["control_requests"], "1", "{s}");
+    assert!(ports.robot.receive().unwrap().is_none(), "a robot state");
+}
+
 /// A calibrated rig (reachd's `[rig.hand_eye]`): reach-ros's camera frame
 /// set to the flange, so reachd applies the mount once. The robot state is
 /// tool0's pose as TF has it, and a command (the flange's twist, from
