@@ -187,6 +187,10 @@ impl Peer {
             }
         });
         if let Err(e) = ready.wait(&mut child, GUARD) {
+            // The peer (and with it reach-ros, its child) must not outlive
+            // the test: there is no Peer yet to drop.
+            let _ = child.kill();
+            let _ = child.wait();
             panic!(
                 "reach-ros {e}: {}",
                 std::fs::read_to_string(&log).unwrap_or_default()
