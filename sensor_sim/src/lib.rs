@@ -59,6 +59,9 @@ pub struct Simulator {
     tick: u64,
     dt_ns: u64,
     goal_features: Vec<[f64; 2]>,
+    /// With `[object.motion]`: the faces and the grasping face's plane as
+    /// built (at t = 0), which each step displaces to the object's pose now.
+    still: Option<(Vec<scene::Face>, Vector3<f64>, f64)>,
 }
 
 fn pose_of(q: &UnitQuaternion<f64>, c: &Vector3<f64>) -> Pose {
@@ -90,7 +93,12 @@ impl Simulator {
             tick: 0,
             dt_ns,
             goal_features,
+            still: None,
         };
+        if sim.scenario.object.motion.is_some() {
+            let w = &sim.world;
+            sim.still = Some((w.faces.clone(), w.face_normal, w.face_offset));
+        }
         for sheet in 0..sim.world.sheets.len() {
             let points = sim
                 .render_sheet_noise_free(sheet)
@@ -334,6 +342,7 @@ impl Simulator {
         self.robot.w = w;
         self.robot.applied_seq = state.applied_command_seq;
         self.tick = time_ns / self.dt_ns.max(1);
+        self.move_object();
     }
 
     /// Hands the robot a command (it applies after its delay).
@@ -351,11 +360,52 @@ impl Simulator {
         });
     }
 
-    /// Advances the robot by one control period.
+    /// Advances the robot by one control period (and a moving object with
+    /// it).
     pub fn advance(&mut self) {
         let now = self.time_ns() as f64 * 1e-9;
         self.robot.step(now, self.dt_ns as f64 * 1e-9);
         self.tick += 1;
+        self.move_object();
+    }
+
+    /// Puts a moving object (`[object.motion]`) where it is at the sim time
+    /// now: each face of the object as built, displaced by X ↦ R X + p
+    /// (n ↦ R n, offset ↦ offset + (R n)ᵀ p, vertices ↦ R v + p). No
+    /// allocation: the faces keep their vertex buffers.
+    fn move_object(&mut self) {
+        let (Some(motion), Some((faces, normal, offset))) =
+            (&self.scenario.object.motion, &self.still)
+        else {
+            return;
+        };
+        let (r, p) = motion.displacement(self.time_ns() as f64 * 1e-9);
+        for (now, built) in self.world.faces.iter_mut().zip(faces) {
+            now.normal = r * built.normal;
+            now.offset = built.offset + now.normal.dot(&p);
+            for (v, b) in now.vertices.iter_mut().zip(&built.vertices) {
+                *v = r * b + p;
+            }
+        }
+        self.world.face_normal = r * normal;
+        self.world.face_offset = offset + self.world.face_normal.dot(&p);
+    }
+
+    /// A moving object's velocity now (`[object.motion]`): the linear
+    /// velocity of the point of the object at `x` and the angular velocity,
+    /// world frame; zero for an object that stands still.
+    #[must_use]
+    pub fn object_velocity_at(&self, x: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let Some(m) = &self.scenario.object.motion else {
+            return (Vector3::zeros(), Vector3::zeros());
+        };
+        let t = self.time_ns() as f64 * 1e-9;
+        let f = m.rate(t);
+        let (r, p) = m.displacement(t);
+        let w = Vector3::from(m.angular_velocity_rad_s) * f;
+        // The pivot has moved with the object's translation.
+        let pivot = r * Vector3::from(m.pivot_m) + p;
+        (Vector3::from(m.velocity_m_s) * f + w.cross(&(x - pivot)), w)
     }
 }
 
@@ -501,5 +551,147 @@ mod tests {
         s.start.axis = [1.0, 0.0, 0.0];
         let err = Simulator::new(s).unwrap_err();
         assert!(err.to_string().contains("stripe"), "{err}");
+    }
+
+    fn motion(profile: &str) -> scenario::MotionConfig {
+        scenario::MotionConfig {
+            profile: profile.into(),
+            start_s: 1.0,
+            ramp_s: 1.0,
+            period_s: 4.0,
+            ..scenario::MotionConfig::default()
+        }
+    }
+
+    #[test]
+    fn each_motion_profile_travels_as_worked_out_by_hand() {
+        // (profile, t, travel s(t), speed fraction f(t)); the motion starts
+        // at 1 s, ramps over 1 s, has a period of 4 s.
+        let cases = [
+            ("constant", 0.5, 0.0, 0.0),
+            ("constant", 3.0, 2.0, 1.0),
+            // Ramp: ½ t²/T while ramping, then t − T/2.
+            ("ramp", 1.5, 0.125, 0.5),
+            ("ramp", 4.0, 2.5, 1.0),
+            // Stop and go: moving 2 s, standing 2 s.
+            ("stop_and_go", 2.0, 1.0, 1.0),
+            ("stop_and_go", 4.0, 2.0, 0.0),
+            ("stop_and_go", 6.0, 3.0, 1.0),
+            ("stop_and_go", 8.0, 4.0, 0.0),
+            // Sinusoid: P/2π (1 − cos 2πt/P); at half a period 4/π, at a
+            // whole one back to 0.
+            ("sinusoid", 3.0, 4.0 / std::f64::consts::PI, 0.0),
+            ("sinusoid", 5.0, 0.0, 0.0),
+            ("sinusoid", 2.0, 2.0 / std::f64::consts::PI, 1.0),
+        ];
+        for (profile, t, travel, rate) in cases {
+            let m = motion(profile);
+            assert!(
+                (m.travel(t) - travel).abs() < 1e-12,
+                "{profile} travel at {t}: {} against {travel}",
+                m.travel(t)
+            );
+            assert!(
+                (m.rate(t) - rate).abs() < 1e-12,
+                "{profile} rate at {t}: {} against {rate}",
+                m.rate(t)
+            );
+        }
+    }
+
+    #[test]
+    fn a_moving_face_comes_towards_a_still_camera_at_its_speed() {
+        let mut s = scenario("workcell");
+        let still = Simulator::new(s.clone()).unwrap();
+        let n = still.world().face_normal;
+        // The grasping face's normal points away from the camera (the
+        // plane is nᵀX = r* seen from the goal): moving the object against
+        // it at 0.05 m/s brings the face 0.05 m/s closer.
+        let v = -n * 0.05;
+        s.object.motion = Some(scenario::MotionConfig {
+            velocity_m_s: v.into(),
+            start_s: 0.0,
+            ..scenario::MotionConfig::default()
+        });
+        let mut sim = Simulator::new(s).unwrap();
+        let mut before = SimTruth::default();
+        sim.truth(0, &mut before);
+        let vertex0 = sim.world().faces[0].vertices[0];
+        for _ in 0..1000 {
+            sim.advance();
+        }
+        let t = sim.time_ns() as f64 * 1e-9;
+        let mut after = SimTruth::default();
+        sim.truth(0, &mut after);
+        let camera_moved = (Vector3::from(after.camera_in_world.position_m)
+            - Vector3::from(before.camera_in_world.position_m))
+        .norm();
+        assert!(camera_moved < 1e-12, "the camera stood still");
+        assert!(
+            (before.distance_m - after.distance_m - 0.05 * t).abs() < 1e-9,
+            "distance {} then {} after {t} s",
+            before.distance_m,
+            after.distance_m
+        );
+        let moved = sim.world().faces[0].vertices[0] - vertex0;
+        assert!((moved - v * t).norm() < 1e-12, "{moved:?}");
+        let (vel, w) = sim.object_velocity_at(&sim.world().faces[0].vertices[0]);
+        assert!((vel - v).norm() < 1e-12 && w.norm() == 0.0, "{vel:?} {w:?}");
+    }
+
+    #[test]
+    fn a_turning_object_turns_its_face_about_the_pivot() {
+        let mut s = scenario("workcell");
+        let still = Simulator::new(s.clone()).unwrap();
+        let n0 = still.world().face_normal;
+        let pivot = still.world().faces[0].vertices[0];
+        // 0.2 rad/s about an axis in the face's plane, through one of its
+        // corners: after 1 s the normal has turned by 0.2 rad and the
+        // corner has not moved.
+        let axis = n0.cross(&Vector3::x()).normalize();
+        s.object.motion = Some(scenario::MotionConfig {
+            angular_velocity_rad_s: (axis * 0.2).into(),
+            pivot_m: pivot.into(),
+            ..scenario::MotionConfig::default()
+        });
+        let mut sim = Simulator::new(s).unwrap();
+        let steps = (1e9 / sim.period_ns() as f64).round() as usize;
+        for _ in 0..steps {
+            sim.advance();
+        }
+        let n1 = sim.world().face_normal;
+        assert!((n0.angle(&n1) - 0.2).abs() < 1e-9, "{}", n0.angle(&n1));
+        assert!((sim.world().faces[0].vertices[0] - pivot).norm() < 1e-12);
+        // The face's plane still holds its (displaced) vertices.
+        let f = &sim.world().faces[0];
+        for v in &f.vertices {
+            assert!((f.normal.dot(v) - f.offset).abs() < 1e-12);
+        }
+        let (vel, w) = sim.object_velocity_at(&pivot);
+        assert!(vel.norm() < 1e-12 && (w - axis * 0.2).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_bad_motion_key_is_named() {
+        for (toml_motion, key) in [
+            ("profile = \"jerk\"", "object.motion.profile"),
+            (
+                "velocity_m_s = [5.0, 0.0, 0.0]",
+                "object.motion.velocity_m_s[0]",
+            ),
+            (
+                "angular_velocity_rad_s = [0.0, 0.0, nan]",
+                "object.motion.angular_velocity_rad_s[2]",
+            ),
+            ("period_s = 0.0", "object.motion.period_s"),
+            ("speed = 1.0", "object.motion.speed"),
+        ] {
+            let text = format!(
+                "{}\n[object.motion]\n{toml_motion}\n",
+                Scenario::bundled("workcell").unwrap()
+            );
+            let err = Scenario::from_toml(&text).unwrap_err();
+            assert!(err.key.contains(key), "{toml_motion}: {err}");
+        }
     }
 }

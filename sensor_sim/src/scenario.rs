@@ -56,6 +56,158 @@ pub struct ObjectConfig {
     /// Depth of the box, metres.
     #[serde(default = "default_depth")]
     pub depth_m: f64,
+    /// `[object.motion]`: how the object moves (absent: it stands still).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<MotionConfig>,
+}
+
+/// `[object.motion]`: the object's rigid motion in the world (issue 26,
+/// docs/moving.md, "The emulator's moving object"). Every point X of the
+/// object moves to `R(t) (X − pivot) + pivot + velocity · s(t)` with
+/// `R(t) = exp([angular_velocity · s(t)]×)`: a translation along
+/// `velocity_m_s` and a rotation about the axis through `pivot_m`, both
+/// scaled by one profile's travel `s(t) = ∫ f`, f the speed's fraction of
+/// its full value:
+///
+/// - `constant`: f = 1 from `start_s` on;
+/// - `ramp`: f rises linearly from 0 to 1 over `ramp_s`, then stays 1;
+/// - `stop_and_go`: f = 1 for the first half of each `period_s`, 0 for the
+///   second (velocity steps);
+/// - `sinusoid`: f = sin(2π (t − start) / period_s): the object sways about
+///   where it started.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionConfig {
+    /// Full linear velocity, world frame, m/s.
+    pub velocity_m_s: [f64; 3],
+    /// Full angular velocity, world frame, rad/s.
+    pub angular_velocity_rad_s: [f64; 3],
+    /// The point the rotation is about, world frame, metres.
+    pub pivot_m: [f64; 3],
+    /// `constant`, `ramp`, `stop_and_go` or `sinusoid`.
+    pub profile: String,
+    /// When the motion starts, sim seconds.
+    pub start_s: f64,
+    /// `ramp`: the time to full speed, seconds.
+    pub ramp_s: f64,
+    /// `stop_and_go` and `sinusoid`: the period, seconds.
+    pub period_s: f64,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        Self {
+            velocity_m_s: [0.0; 3],
+            angular_velocity_rad_s: [0.0; 3],
+            pivot_m: [0.0; 3],
+            profile: "constant".into(),
+            start_s: 0.0,
+            ramp_s: 1.0,
+            period_s: 4.0,
+        }
+    }
+}
+
+impl MotionConfig {
+    /// The profile's travel s(t) = ∫₀ᵗ f: seconds at full speed.
+    #[must_use]
+    pub fn travel(&self, t_s: f64) -> f64 {
+        let t = (t_s - self.start_s).max(0.0);
+        match self.profile.as_str() {
+            "ramp" => {
+                if t < self.ramp_s {
+                    0.5 * t * t / self.ramp_s
+                } else {
+                    t - 0.5 * self.ramp_s
+                }
+            }
+            "stop_and_go" => {
+                let p = self.period_s;
+                let whole = (t / p).floor();
+                whole * 0.5 * p + (t - whole * p).min(0.5 * p)
+            }
+            "sinusoid" => {
+                let p = self.period_s;
+                p / std::f64::consts::TAU * (1.0 - (std::f64::consts::TAU * t / p).cos())
+            }
+            _ => t,
+        }
+    }
+
+    /// The speed's fraction f(t) of its full value (the travel's rate).
+    #[must_use]
+    pub fn rate(&self, t_s: f64) -> f64 {
+        let t = t_s - self.start_s;
+        if t < 0.0 {
+            return 0.0;
+        }
+        match self.profile.as_str() {
+            "ramp" => (t / self.ramp_s).min(1.0),
+            "stop_and_go" => {
+                let p = self.period_s;
+                if t - (t / p).floor() * p < 0.5 * p {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            "sinusoid" => (std::f64::consts::TAU * t / self.period_s).sin(),
+            _ => 1.0,
+        }
+    }
+
+    /// The object's displacement at `t_s`: X ↦ R X + p.
+    #[must_use]
+    pub fn displacement(&self, t_s: f64) -> (UnitQuaternion<f64>, Vector3<f64>) {
+        let s = self.travel(t_s);
+        let r = UnitQuaternion::from_scaled_axis(Vector3::from(self.angular_velocity_rad_s) * s);
+        let pivot = Vector3::from(self.pivot_m);
+        (r, pivot - r * pivot + Vector3::from(self.velocity_m_s) * s)
+    }
+
+    /// Checks every key (under `object.motion`).
+    ///
+    /// # Errors
+    /// The first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let k = |name: &str| format!("object.motion.{name}");
+        for i in 0..3 {
+            in_range(
+                &format!("{}[{i}]", k("velocity_m_s")),
+                self.velocity_m_s[i],
+                -2.0,
+                2.0,
+            )?;
+            in_range(
+                &format!("{}[{i}]", k("angular_velocity_rad_s")),
+                self.angular_velocity_rad_s[i],
+                -2.0,
+                2.0,
+            )?;
+            in_range(
+                &format!("{}[{i}]", k("pivot_m")),
+                self.pivot_m[i],
+                -100.0,
+                100.0,
+            )?;
+        }
+        if !matches!(
+            self.profile.as_str(),
+            "constant" | "ramp" | "stop_and_go" | "sinusoid"
+        ) {
+            return Err(ConfigError::new(
+                k("profile"),
+                format!(
+                    "`{}` is not one of: constant, ramp, stop_and_go, sinusoid",
+                    self.profile
+                ),
+            ));
+        }
+        in_range(&k("start_s"), self.start_s, 0.0, 3600.0)?;
+        in_range_open_low(&k("ramp_s"), self.ramp_s, 0.0, 3600.0)?;
+        in_range_open_low(&k("period_s"), self.period_s, 0.0, 3600.0)?;
+        Ok(())
+    }
 }
 
 const fn default_face() -> f64 {
@@ -402,6 +554,9 @@ impl Scenario {
         }
         in_range_open_low("object.face_size_m", self.object.face_size_m, 0.0, 100.0)?;
         in_range_open_low("object.depth_m", self.object.depth_m, 0.0, 100.0)?;
+        if let Some(m) = &self.object.motion {
+            m.validate()?;
+        }
         in_range_open_low("goal.distance_m", self.goal.distance_m, 0.0, 100.0)?;
         let n = Vector3::from(self.goal.normal_in_goal);
         if !(n.iter().all(|x| x.is_finite()) && n.norm() > 1e-9 && n.z > 0.0) {

@@ -154,3 +154,63 @@ fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell(
         }
     }
 }
+
+/// Issue 26's starting point, measured on the lockstep loop `reach demo`
+/// runs: a face that comes towards the camera along its normal at V leaves
+/// the plain distance law (no feedforward) lagging by V/λ_t in steady state
+/// (its translation along n is λ_t (r − r*), which must equal the face's
+/// speed: the camera holds r = r* − V/λ_t, closer than the goal, and backs
+/// away at V). Graded by the emulator's truth: the distance to the moving
+/// face, and the camera's speed.
+#[test]
+fn a_face_coming_at_the_camera_leaves_the_plain_law_lagging_by_v_over_lambda() {
+    let mut s = scenario("workcell");
+    s.noise = reach_sim::scene::NoiseConfig::default();
+    let n = reach_sim::Simulator::new(s.clone())
+        .unwrap()
+        .world()
+        .face_normal;
+    let speed = 0.02;
+    s.object.motion = Some(reach_sim::scenario::MotionConfig {
+        // Against the grasping face's normal (which points away from the
+        // camera): towards the camera.
+        velocity_m_s: (-n * speed).into(),
+        start_s: 2.0,
+        ..reach_sim::scenario::MotionConfig::default()
+    });
+    let run = run_in_process(&s, &servo_config(&s, ControllerKind::Quaternion), 20.0);
+    let lambda = s.control.gains.translation_per_s;
+    let expected = -speed / lambda;
+    // The last 2 s: 18 time constants after the motion began.
+    let tail: Vec<_> = run
+        .truth
+        .iter()
+        .filter(|t| t.header.sim_time_ns as f64 * 1e-9 > 18.0)
+        .collect();
+    assert!(!tail.is_empty());
+    for t in &tail {
+        let lag = t.distance_m - s.goal.distance_m;
+        assert!(
+            (lag - expected).abs() < 0.02 * expected.abs(),
+            "at {:.2} s the camera is {:.2} mm from the goal distance; V/λ_t predicts {:.2} mm",
+            t.header.sim_time_ns as f64 * 1e-9,
+            lag * 1e3,
+            expected * 1e3
+        );
+    }
+    let (first, last) = (tail[0], tail[tail.len() - 1]);
+    let dt = (last.header.sim_time_ns - first.header.sim_time_ns) as f64 * 1e-9;
+    let moved = (nalgebra::Vector3::from(last.camera_in_world.position_m)
+        - nalgebra::Vector3::from(first.camera_in_world.position_m))
+    .dot(&(-n));
+    assert!(
+        (moved / dt - speed).abs() < 0.02 * speed,
+        "the camera backs away at {:.4} m/s, the face comes at {speed}",
+        moved / dt
+    );
+    eprintln!(
+        "plain law on a face coming at {speed} m/s: lag {:.2} mm (V/λ_t {:.2} mm)",
+        (last.distance_m - s.goal.distance_m) * 1e3,
+        expected * 1e3
+    );
+}
