@@ -304,8 +304,31 @@ impl ZenohTf {
         };
         let tf = subscribe(&config.topics.tf, false)?;
         let tf_static = subscribe(&config.topics.tf_static, true)?;
-        // The caches of /tf_static's TRANSIENT_LOCAL publishers, those up
-        // now (history) and those to come.
+        // The caches of /tf_static's TRANSIENT_LOCAL publishers: first every
+        // cache up now at once (as rmw_zenoh's TRANSIENT_LOCAL subscriber
+        // asks at start, which also reaches a cache that announces no
+        // liveliness token), then each publisher that announces one, now
+        // (history) and later. A transform heard twice is stored twice: the
+        // tree keeps one.
+        let static_key = d.key(&config.topics.tf_static, &wire::TF_MESSAGE);
+        let this_tx = tx.clone();
+        let this_dropped = Arc::clone(&dropped);
+        let first = d
+            .session
+            .get(format!("{static_key}/@adv/**?_max={depth}").as_str())
+            .accept_replies(ReplyKeyExpr::Any)
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(10))
+            .callback(move |reply| {
+                if let Ok(sample) = reply.result() {
+                    forward_sample(&this_tx, &this_dropped, sample, true);
+                }
+            })
+            .wait();
+        if let Err(e) = first {
+            tracing::warn!("querying the caches of {static_key}: {e}");
+        }
         let caches_key = format!(
             "{}/@adv/pub/**",
             d.key(&config.topics.tf_static, &wire::TF_MESSAGE)
