@@ -274,7 +274,7 @@ impl TriggerServers for DdsServers {
 pub struct DdsServo {
     switch_command_type: Client<ServoCommandTypeRequest, ServoCommandTypeResponse>,
     pause_servo: Client<SetBoolRequest, SetBoolResponse>,
-    poll: Option<Poll>,
+    poll: Poll,
 }
 
 fn servo_clients(node: &mut Node, config: &RosConfig) -> anyhow::Result<DdsServo> {
@@ -299,18 +299,19 @@ fn servo_clients(node: &mut Node, config: &RosConfig) -> anyhow::Result<DdsServo
         )
         .map_err(|e| anyhow!("service client {name}: {e:?}"))
     }
-    let mut s = DdsServo {
-        switch_command_type: client(node, config, "switch_command_type", msg::SERVO_COMMAND_TYPE)?,
-        pause_servo: client(node, config, "pause_servo", msg::SET_BOOL)?,
-        poll: None,
-    };
+    let mut switch_command_type =
+        client(node, config, "switch_command_type", msg::SERVO_COMMAND_TYPE)?;
+    let mut pause_servo = client(node, config, "pause_servo", msg::SET_BOOL)?;
     let poll = Poll::new()?;
     poll.registry()
-        .register(&mut s.switch_command_type, Token(0), Interest::READABLE)?;
+        .register(&mut switch_command_type, Token(0), Interest::READABLE)?;
     poll.registry()
-        .register(&mut s.pause_servo, Token(1), Interest::READABLE)?;
-    s.poll = Some(poll);
-    Ok(s)
+        .register(&mut pause_servo, Token(1), Interest::READABLE)?;
+    Ok(DdsServo {
+        switch_command_type,
+        pause_servo,
+        poll,
+    })
 }
 
 impl ServoCalls for DdsServo {
@@ -320,8 +321,13 @@ impl ServoCalls for DdsServo {
         timeout: Duration,
         stop: &AtomicBool,
     ) -> Result<ServoCommandTypeResponse, String> {
-        let poll = self.poll.as_mut().ok_or("no poll")?;
-        call(&self.switch_command_type, poll, &request, timeout, stop)
+        call(
+            &self.switch_command_type,
+            &mut self.poll,
+            &request,
+            timeout,
+            stop,
+        )
     }
 
     fn pause_servo(
@@ -330,8 +336,7 @@ impl ServoCalls for DdsServo {
         timeout: Duration,
         stop: &AtomicBool,
     ) -> Result<SetBoolResponse, String> {
-        let poll = self.poll.as_mut().ok_or("no poll")?;
-        call(&self.pause_servo, poll, &request, timeout, stop)
+        call(&self.pause_servo, &mut self.poll, &request, timeout, stop)
     }
 }
 

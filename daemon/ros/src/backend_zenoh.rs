@@ -311,28 +311,7 @@ impl ZenohTf {
         // (history) and later. A transform heard twice is stored twice: the
         // tree keeps one.
         let static_key = d.key(&config.topics.tf_static, &wire::TF_MESSAGE);
-        let this_tx = tx.clone();
-        let this_dropped = Arc::clone(&dropped);
-        let first = d
-            .session
-            .get(format!("{static_key}/@adv/**?_max={depth}").as_str())
-            .accept_replies(ReplyKeyExpr::Any)
-            .target(QueryTarget::All)
-            .consolidation(ConsolidationMode::None)
-            .timeout(Duration::from_secs(10))
-            .callback(move |reply| {
-                if let Ok(sample) = reply.result() {
-                    forward_sample(&this_tx, &this_dropped, sample, true);
-                }
-            })
-            .wait();
-        if let Err(e) = first {
-            tracing::warn!("querying the caches of {static_key}: {e}");
-        }
-        let caches_key = format!(
-            "{}/@adv/pub/**",
-            d.key(&config.topics.tf_static, &wire::TF_MESSAGE)
-        );
+        let caches_key = format!("{static_key}/@adv/pub/**");
         let cache_tx = tx.clone();
         let caches = d
             .session
@@ -346,7 +325,7 @@ impl ZenohTf {
             })
             .wait()
             .map_err(|e| anyhow!("liveliness subscriber {caches_key}: {e}"))?;
-        Ok(Self {
+        let this = Self {
             rx,
             tx,
             session: d.session.clone(),
@@ -356,10 +335,13 @@ impl ZenohTf {
             _tf: tf,
             _tf_static: tf_static,
             _caches: caches,
-        })
+        };
+        this.query_cache(&format!("{static_key}/@adv/**"));
+        Ok(this)
     }
 
-    /// Asks a TRANSIENT_LOCAL publisher's cache for its history; the
+    /// Asks the TRANSIENT_LOCAL publisher caches under `cache` (one
+    /// publisher's, or every one on the topic) for their history; the
     /// replies (on the topic's key) arrive as `/tf_static` samples.
     fn query_cache(&self, cache: &str) {
         let (tx, dropped) = (self.tx.clone(), Arc::clone(&self.dropped));
