@@ -51,7 +51,7 @@ pub const fn bytes_per_pixel(pixel_format: u32) -> Option<u32> {
 /// What a frame is: size, format, exposure.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.FrameInfo.v8")]
+#[type_name("reach.FrameInfo.v9")]
 pub struct FrameInfo {
     /// seq per frame; stamp when published; sim (or sensor) time at
     /// mid-exposure.
@@ -105,7 +105,7 @@ impl FrameInfo {
 /// One camera frame: header, then the pixels.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Frame.v8")]
+#[type_name("reach.Frame.v9")]
 pub struct Frame {
     /// Size, format, exposure.
     pub info: FrameInfo,
@@ -137,7 +137,7 @@ impl Frame {
 /// reach-cam's counters, monotonic over its life (`{ns}/cam_status`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamCounters.v8")]
+#[type_name("reach.CamCounters.v9")]
 pub struct CamCounters {
     /// Frames received.
     pub frames: u64,
@@ -188,7 +188,7 @@ pub struct CamCounters {
 /// reach-cam's status after each frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.CamStatus.v8")]
+#[type_name("reach.CamStatus.v9")]
 pub struct CamStatus {
     /// seq per status; stamp when published; sim time of the frame.
     pub header: Header,
@@ -208,7 +208,7 @@ pub struct CamStatus {
 /// every scan line (column or row), for measuring an extraction against.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.LineTruth.v8")]
+#[type_name("reach.LineTruth.v9")]
 pub struct LineTruth {
     /// 1: scan lines are rows (the line runs vertically; `centre_px[v]` is
     /// a column); 0: columns (`centre_px[u]` is a row).
@@ -245,7 +245,7 @@ impl Default for LineTruth {
 /// that runs, tests and the demo keep (peaks mode has no frames).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.FrameTruth.v8")]
+#[type_name("reach.FrameTruth.v9")]
 pub struct FrameTruth {
     /// seq = the frame's seq (and frame id) and its `SimTruth`'s; stamp and
     /// sim time as the frame's.

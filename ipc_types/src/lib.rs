@@ -22,7 +22,7 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// Version of the binary layout of every type in this crate. Bump it with any
 /// change of a field, and change the `type_name` strings with it.
-pub const LAYOUT_VERSION: u32 = 8;
+pub const LAYOUT_VERSION: u32 = 9;
 
 /// Capacity of one sheet's profile: one peak per image row or column.
 pub const MAX_POINTS: usize = 1024;
@@ -112,7 +112,7 @@ pub fn service_name<'a>(
 /// Starts every payload.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Header.v8")]
+#[type_name("reach.Header.v9")]
 pub struct Header {
     /// Per-stream sequence number, +1 per message.
     pub seq: u64,
@@ -143,7 +143,7 @@ impl Header {
 /// One laser peak in the image.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripePoint.v8")]
+#[type_name("reach.StripePoint.v9")]
 pub struct StripePoint {
     /// Column, pixels (sub-pixel). f32 as laser heads report peaks: its
     /// resolution (below 1e-4 px across a 2k image) is far under peak noise.
@@ -161,7 +161,7 @@ pub struct StripePoint {
 /// The profile of one light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SheetProfile.v8")]
+#[type_name("reach.SheetProfile.v9")]
 pub struct SheetProfile {
     /// Index of the light sheet in the sensor's calibration.
     pub sheet_id: u32,
@@ -195,7 +195,7 @@ impl SheetProfile {
 /// One camera frame of the laser head: a profile per light sheet.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.StripeSample.v8")]
+#[type_name("reach.StripeSample.v9")]
 pub struct StripeSample {
     /// seq = frame number; stamp and sim time of the exposure.
     pub header: Header,
@@ -222,7 +222,7 @@ impl Default for StripeSample {
 /// A rigid pose: unit quaternion (w, x, y, z) and position, metres.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Pose.v8")]
+#[type_name("reach.Pose.v9")]
 pub struct Pose {
     /// Rotation, scalar first.
     pub orientation_wxyz: [f64; 4],
@@ -242,7 +242,7 @@ impl Default for Pose {
 /// A twist: linear velocity (m/s) and angular velocity (rad/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Twist.v8")]
+#[type_name("reach.Twist.v9")]
 pub struct Twist {
     /// Velocity of the frame origin, m/s.
     pub linear_m_s: [f64; 3],
@@ -262,7 +262,7 @@ impl Twist {
 /// What the robot reports each control period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.RobotState.v8")]
+#[type_name("reach.RobotState.v9")]
 pub struct RobotState {
     /// seq per message; sim time of the reading.
     pub header: Header,
@@ -285,7 +285,7 @@ pub const COMMAND_SAFETY_OVERRIDE: u32 = 4;
 /// The daemon's output each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.TwistCommand.v8")]
+#[type_name("reach.TwistCommand.v9")]
 pub struct TwistCommand {
     /// seq per command; stamp when published.
     pub header: Header,
@@ -338,6 +338,11 @@ pub enum ServoState {
     /// zero twist with halt, never a servo on a guess. `intrinsics_std`
     /// holds the bound reached; arming again retries.
     NotIdentifiable = 8,
+    /// The face moves faster than the robot may follow: the feed-forward
+    /// alone would need more than the twist limits allow
+    /// (`servo.motion.reach_margin`), so the servo halts and says so rather
+    /// than chase it at saturation (docs/moving.md).
+    Unreachable = 9,
 }
 
 impl ServoState {
@@ -353,6 +358,7 @@ impl ServoState {
             5 => Self::Halted,
             7 => Self::Disarmed,
             8 => Self::NotIdentifiable,
+            9 => Self::Unreachable,
             _ => Self::Fault,
         }
     }
@@ -370,6 +376,7 @@ impl ServoState {
             Self::Fault => "Fault",
             Self::Disarmed => "Disarmed",
             Self::NotIdentifiable => "NotIdentifiable",
+            Self::Unreachable => "Unreachable",
         }
     }
 }
@@ -378,7 +385,7 @@ impl ServoState {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
 #[repr(C)]
-#[type_name("reach.Counters.v8")]
+#[type_name("reach.Counters.v9")]
 pub struct Counters {
     /// Loop iterations.
     pub ticks: u64,
@@ -479,7 +486,7 @@ pub const MAX_FEATURES: usize = 2 * MAX_SHEETS;
 /// The daemon's status each tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ServoStatus.v8")]
+#[type_name("reach.ServoStatus.v9")]
 pub struct ServoStatus {
     /// seq per status; sim_time of the sample used.
     pub header: Header,
@@ -515,6 +522,41 @@ pub struct ServoStatus {
     pub timing: LoopTiming,
     /// Safety counters.
     pub counters: Counters,
+    /// The face's motion as the servo estimates it (docs/moving.md).
+    pub face_motion: FaceMotionStatus,
+}
+
+/// The face's motion, estimated from the stripe (`reach_core::face_motion`;
+/// docs/moving.md), and what the servo fed forward from it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
+#[repr(C)]
+#[type_name("reach.FaceMotionStatus.v9")]
+pub struct FaceMotionStatus {
+    /// 1 once the filter has settled and its rates are reported, else 0.
+    pub settled: u32,
+    /// 1 when the face's sliding within its plane is estimated, else 0.
+    pub sliding_observable: u32,
+    /// The face's velocity along its normal (the rate of its plane's
+    /// offset, world frame), m/s.
+    pub normal_velocity_m_s: f64,
+    /// Its standard deviation, m/s.
+    pub normal_velocity_std_m_s: f64,
+    /// The face normal's angular velocity, world frame, rad/s.
+    pub angular_velocity_rad_s: [f64; 3],
+    /// The standard deviation of its two components across the normal, rad/s.
+    pub angular_velocity_std_rad_s: [f64; 2],
+    /// The feed-forward added to the law's twist this step, camera frame:
+    /// linear, m/s (zero without `servo.motion.feedforward`).
+    pub feedforward_v_m_s: [f64; 3],
+    /// And angular, rad/s.
+    pub feedforward_w_rad_s: [f64; 3],
+    /// Measurements the filter's gate rejected.
+    pub rejected: u64,
+    /// Times the filter started again after implausible jumps.
+    pub resets: u64,
+    /// Steps halted as `Unreachable`.
+    pub unreachable_steps: u64,
 }
 
 /// The loop's timing as each status reports it (the same bytes, in the
@@ -522,7 +564,7 @@ pub struct ServoStatus {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[cfg_attr(feature = "wire", derive(serde::Serialize, schemars::JsonSchema))]
 #[repr(C)]
-#[type_name("reach.LoopTiming.v8")]
+#[type_name("reach.LoopTiming.v9")]
 pub struct LoopTiming {
     /// Time spent in `Servo::step`, ns.
     pub step_ns: u64,
@@ -544,7 +586,7 @@ pub struct LoopTiming {
 /// reachd.toml): distance r*, τ* and (θ*, ρ*) per sheet.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.Goal.v8")]
+#[type_name("reach.Goal.v9")]
 pub struct Goal {
     /// Goal face distance r*, metres.
     pub distance_m: f64,
@@ -647,7 +689,7 @@ impl ControlKind {
 /// A request on `{ns}/control`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRequest.v8")]
+#[type_name("reach.ControlRequest.v9")]
 pub struct ControlRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -697,7 +739,7 @@ pub mod refusal {
 /// The answer to every [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlResponse.v8")]
+#[type_name("reach.ControlResponse.v9")]
 pub struct ControlResponse {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -718,7 +760,7 @@ pub struct ControlResponse {
 /// applies it at the same tick and must give the same answer.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.ControlRecord.v8")]
+#[type_name("reach.ControlRecord.v9")]
 pub struct ControlRecord {
     /// seq per record; stamp when applied; sim time of the last sample stepped.
     pub header: Header,
@@ -740,13 +782,15 @@ pub struct ControlRecord {
 /// Ground truth from the simulator; never read by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("reach.SimTruth.v8")]
+#[type_name("reach.SimTruth.v9")]
 pub struct SimTruth {
     /// seq = the frame number of the matching `StripeSample`.
     pub header: Header,
     /// True T_WC.
     pub camera_in_world: Pose,
-    /// The goal camera pose T_WC*.
+    /// The goal camera pose T_WC*. It is fixed to the object: the world
+    /// is the goal camera frame at t = 0, so for a moving object
+    /// (`[object.motion]`) this is also the object's displacement since.
     pub goal_in_world: Pose,
     /// The camera pose at the start of the run.
     pub start_in_world: Pose,
@@ -764,6 +808,9 @@ pub struct SimTruth {
     pub features: [f64; MAX_FEATURES],
     /// Goal pixel (θ*, ρ*) per sheet.
     pub features_goal: [f64; MAX_FEATURES],
+    /// The object's velocity, world frame: that of its point at the goal
+    /// camera centre, and its angular velocity (zero for an object at rest).
+    pub object_velocity: Twist,
 }
 
 #[cfg(test)]
@@ -800,6 +847,7 @@ mod tests {
                 TwistCommand::type_name(),
                 ServoStatus::type_name(),
                 SimTruth::type_name(),
+                FaceMotionStatus::type_name(),
                 Goal::type_name(),
                 ControlRequest::type_name(),
                 ControlResponse::type_name(),

@@ -301,10 +301,27 @@ impl Simulator {
         let n_c = q.inverse() * self.world.face_normal;
         let r = self.world.face_offset - self.world.face_normal.dot(c);
         let features = self.scenario.model_features(&self.world, q, c);
+        // The world is the goal camera frame at t = 0 and the goal is fixed
+        // to the object: it moves with the object's displacement.
+        let (goal_in_world, object_velocity) = match &self.scenario.object.motion {
+            Some(m) => {
+                let (r, p) = m.displacement(self.time_ns() as f64 * 1e-9);
+                let (v, w) = self.object_velocity_at(&p);
+                (
+                    pose_of(&r, &p),
+                    Twist {
+                        linear_m_s: v.into(),
+                        angular_rad_s: w.into(),
+                    },
+                )
+            }
+            None => (Pose::default(), Twist::default()),
+        };
         *out = SimTruth {
             header: Header::new(self.tick + 1, stamp_ns, self.time_ns()),
             camera_in_world: pose_of(q, c),
-            goal_in_world: Pose::default(),
+            goal_in_world,
+            object_velocity,
             start_in_world: pose_of(&self.world.start.0, &self.world.start.1),
             normal_in_camera: n_c.into(),
             distance_m: r,

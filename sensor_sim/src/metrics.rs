@@ -61,20 +61,29 @@ pub fn distance_from_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64
     (p - (a + d * s)).norm()
 }
 
+/// The camera centre in the object's frame, which is the goal camera
+/// frame: the goal moves with the object (for an object at rest, the world).
+#[must_use]
+pub fn position_in_object(t: &SimTruth) -> Vector3<f64> {
+    let goal = orientation(t.goal_in_world.orientation_wxyz);
+    goal.inverse() * (position(t) - Vector3::from(t.goal_in_world.position_m))
+}
+
 /// Path metrics of `truth` (the servo phase: its first sample is where the
-/// segment starts; the goal is the truth's goal pose).
+/// segment starts; the goal is the truth's goal pose), in the object's
+/// frame: for a moving object, straightness is judged relative to it.
 #[must_use]
 pub fn path(truth: &[SimTruth]) -> PathMetrics {
     let Some(first) = truth.first() else {
         return PathMetrics::default();
     };
-    let start = position(first);
-    let goal = Vector3::from(first.goal_in_world.position_m);
+    let start = position_in_object(first);
+    let goal = Vector3::zeros();
     let segment_m = (goal - start).norm();
     let (mut max, mut weighted, mut path_m) = (0.0f64, 0.0, 0.0);
     let mut previous = (start, 0.0);
     for t in truth {
-        let p = position(t);
+        let p = position_in_object(t);
         let dev = distance_from_segment(&p, &start, &goal);
         max = max.max(dev);
         let step = (p - previous.0).norm();

@@ -291,6 +291,18 @@ pub struct ScenarioControl {
     /// fraction of its distance (the face's extent around the stripe).
     #[serde(default = "default_excitation_shift")]
     pub excitation_max_shift_fraction: f64,
+    /// Feed the face's estimated motion forward (reachd's
+    /// `servo.motion.feedforward`; docs/moving.md): for a moving object.
+    #[serde(default)]
+    pub feedforward: bool,
+    /// The normal estimator's memory, seconds (reachd's
+    /// `servo.normal.forget_time_s`): short for a face that turns.
+    #[serde(default = "default_normal_forget")]
+    pub normal_forget_time_s: f64,
+}
+
+const fn default_normal_forget() -> f64 {
+    5.0
 }
 
 const fn default_excitation_shift() -> f64 {
@@ -655,6 +667,12 @@ impl Scenario {
             ctl.excitation_max_tilt_rad,
             0.0,
             0.6,
+        )?;
+        in_range_open_low(
+            "control.normal_forget_time_s",
+            ctl.normal_forget_time_s,
+            0.0,
+            1e6,
         )?;
         Ok(())
     }

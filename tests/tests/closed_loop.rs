@@ -214,3 +214,66 @@ fn a_face_coming_at_the_camera_leaves_the_plain_law_lagging_by_v_over_lambda() {
         expected * 1e3
     );
 }
+
+/// Issue 26's laws: the same face coming at the camera, now at 0.05 m/s
+/// (a plain-law lag of 100 mm), with the face's motion estimated from the
+/// stripe and fed forward (`servo.motion.feedforward`). Every law tracks
+/// it: in the last 2 s the camera holds the goal distance to the moving
+/// face within 1 mm and its normal within 0.2°, by the emulator's truth,
+/// with the stripe noise on. The start is one every law reaches (IBVS
+/// loses the stripe from the workcell's own), and the face starts moving
+/// once they have.
+#[test]
+fn with_the_face_motion_fed_forward_every_law_holds_the_goal_on_a_moving_face() {
+    let mut s = scenario("workcell");
+    s.start.tau = 1.3;
+    s.start.angle_rad = 0.1;
+    let n = reach_sim::Simulator::new(s.clone())
+        .unwrap()
+        .world()
+        .face_normal;
+    let speed = 0.05;
+    s.object.motion = Some(reach_sim::scenario::MotionConfig {
+        velocity_m_s: (-n * speed).into(),
+        start_s: 8.0,
+        ..reach_sim::scenario::MotionConfig::default()
+    });
+    let goal_normal = nalgebra::Vector3::from(s.goal.normal_in_goal).normalize();
+    for controller in ControllerKind::ALL {
+        let mut config = servo_config(&s, controller);
+        config.motion.feedforward = true;
+        let run = run_in_process(&s, &config, 22.0);
+        let tail: Vec<_> = run
+            .truth
+            .iter()
+            .filter(|t| t.header.sim_time_ns as f64 * 1e-9 > 20.0)
+            .collect();
+        assert!(!tail.is_empty());
+        let (mut worst_d, mut worst_n) = (0.0f64, 0.0f64);
+        for t in &tail {
+            worst_d = worst_d.max((t.distance_m - s.goal.distance_m).abs());
+            worst_n = worst_n.max(nalgebra::Vector3::from(t.normal_in_camera).angle(&goal_normal));
+        }
+        eprintln!(
+            "{}: face coming at {speed} m/s with feed-forward: worst distance error {:.3} mm, normal {:.4}° in the last 2 s (plain-law lag {:.1} mm)",
+            controller.name(),
+            worst_d * 1e3,
+            worst_n.to_degrees(),
+            speed / s.control.gains.translation_per_s * 1e3
+        );
+        assert!(
+            worst_d < 1e-3,
+            "{}: {:.3} mm",
+            controller.name(),
+            worst_d * 1e3
+        );
+        assert!(
+            worst_n < 0.2f64.to_radians(),
+            "{}: {:.4}°",
+            controller.name(),
+            worst_n.to_degrees()
+        );
+        let last = run.last();
+        assert_eq!(last.state, ServoState::Converged, "{}", controller.name());
+    }
+}

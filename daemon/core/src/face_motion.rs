@@ -32,6 +32,9 @@ pub struct FaceMotionConfig {
     /// Before this many updates since (re)start the estimate is not
     /// reported: its rates are not yet measured.
     pub settle_updates: u32,
+    /// A measurement this long after the last one starts the filter again
+    /// (the face was out of view: its motion since is not known), seconds.
+    pub max_gap_s: f64,
 }
 
 impl Default for FaceMotionConfig {
@@ -45,6 +48,7 @@ impl Default for FaceMotionConfig {
             gate_chi2: 30.7,
             reset_after: 3,
             settle_updates: 20,
+            max_gap_s: 0.1,
         }
     }
 }
@@ -183,6 +187,12 @@ impl FaceMotion {
         self.updates = 0;
     }
 
+    /// The configuration.
+    #[must_use]
+    pub const fn config(&self) -> &FaceMotionConfig {
+        &self.config
+    }
+
     /// Resets so far.
     #[must_use]
     pub const fn resets(&self) -> u64 {
@@ -236,6 +246,10 @@ impl FaceMotion {
         let dt = time_s - self.time_s;
         if dt <= 0.0 {
             return Update::Refused;
+        }
+        if dt > self.config.max_gap_s {
+            self.restart(time_s, n, d_w, var_d, var_n);
+            return Update::Started;
         }
         let saved = (self.offset, self.tilt);
         self.offset.predict(dt, self.config.accel_m_s2);

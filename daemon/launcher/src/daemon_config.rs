@@ -56,6 +56,8 @@ pub fn servo_config(
     cfg.ekf.max_acquire_s = control.acquire_max_s;
     cfg.ekf.excitation.max_tilt_rad = control.excitation_max_tilt_rad;
     cfg.ekf.excitation.max_shift_fraction = control.excitation_max_shift_fraction;
+    cfg.motion.feedforward = control.feedforward;
+    cfg.normal.forget_time_s = control.normal_forget_time_s;
     cfg.max_range_m = 10.0 * scenario.goal.distance_m * scenario.start.tau.max(1.0);
     // A scenario is one reach from its start pose: armed from the first
     // sample. (`reach demo` starts the daemon disarmed instead and arms it

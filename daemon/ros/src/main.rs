@@ -602,7 +602,8 @@ fn commands_out(
 }
 
 /// What reachd's state says of its arming: armed in the states only an
-/// armed servo reaches (Acquiring, Servoing, Converged, NotIdentifiable),
+/// armed servo reaches (Acquiring, Servoing, Converged, NotIdentifiable,
+/// Unreachable),
 /// disarmed in Disarmed, nothing in the others (Starting, WaitingForSensor,
 /// Halted and Fault are reported armed or not). A halt or a fault keeps
 /// Servo running: reach-ros sends a zero twist and Servo's own timeout
@@ -612,7 +613,8 @@ fn servo_engaged(state: ServoState) -> Option<bool> {
         ServoState::Acquiring
         | ServoState::Servoing
         | ServoState::Converged
-        | ServoState::NotIdentifiable => Some(true),
+        | ServoState::NotIdentifiable
+        | ServoState::Unreachable => Some(true),
         ServoState::Disarmed => Some(false),
         _ => None,
     }

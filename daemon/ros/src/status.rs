@@ -58,7 +58,9 @@ pub fn diagnostic(
             kv("deadline_misses", s.counters.deadline_misses.to_string());
             let lvl = match state {
                 ServoState::Fault => level::ERROR,
-                ServoState::Halted | ServoState::NotIdentifiable => level::WARN,
+                ServoState::Halted | ServoState::NotIdentifiable | ServoState::Unreachable => {
+                    level::WARN
+                }
                 _ => level::OK,
             };
             (lvl, state.name().to_string())

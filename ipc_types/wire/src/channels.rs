@@ -9,8 +9,9 @@
 //! back as NaN.
 
 use ipc_types::{
-    COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters as WireCounters, LAYOUT_VERSION, LoopTiming,
-    MAX_SHEETS, RobotState, ServoState, ServoStatus, SimTruth, StripeSample, TwistCommand,
+    COMMAND_SAFETY_OVERRIDE, COMMAND_VALID, Counters as WireCounters, FaceMotionStatus,
+    LAYOUT_VERSION, LoopTiming, MAX_SHEETS, RobotState, ServoState, ServoStatus, SimTruth,
+    StripeSample, TwistCommand,
 };
 use schemars::{JsonSchema, Schema};
 use serde::{Deserialize, Deserializer, Serialize};
@@ -150,6 +151,15 @@ pub struct Truth {
     pub normal: [f64; 3],
     /// Grasping face distance, m.
     pub distance_m: f64,
+    /// The goal camera position, fixed to the object (it moves with a
+    /// moving object), m.
+    pub goal_position: [f64; 3],
+    /// The goal camera orientation (w, x, y, z).
+    pub goal_orientation: [f64; 4],
+    /// The object's velocity at the goal camera centre, world frame, m/s.
+    pub object_velocity: [f64; 3],
+    /// The object's angular velocity, world frame, rad/s.
+    pub object_angular_velocity: [f64; 3],
 }
 
 impl From<&SimTruth> for Truth {
@@ -166,6 +176,10 @@ impl From<&SimTruth> for Truth {
             features_goal: features(&t.features_goal, t.sheet_count),
             normal: t.normal_in_camera,
             distance_m: t.distance_m,
+            goal_position: t.goal_in_world.position_m,
+            goal_orientation: t.goal_in_world.orientation_wxyz,
+            object_velocity: t.object_velocity.linear_m_s,
+            object_angular_velocity: t.object_velocity.angular_rad_s,
         }
     }
 }
@@ -247,6 +261,8 @@ pub struct Status {
     pub timing: LoopTiming,
     /// The safety counters.
     pub counters: Counters,
+    /// The face's estimated motion and the feed-forward (docs/moving.md).
+    pub face_motion: FaceMotionStatus,
 }
 
 impl From<&ServoStatus> for Status {
@@ -279,6 +295,7 @@ impl From<&ServoStatus> for Status {
             cond: if s.cond.is_finite() { s.cond } else { -1.0 },
             timing: s.timing,
             counters: Counters::from(&s.counters),
+            face_motion: s.face_motion,
         }
     }
 }

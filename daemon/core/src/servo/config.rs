@@ -288,6 +288,100 @@ pub struct ServoConfig {
     /// What to do once converged: keep servoing on the goal, or disarm.
     #[serde(default)]
     pub on_converged: OnConverged,
+    /// A moving face: its motion's estimate and the feed-forward.
+    #[serde(default)]
+    pub motion: MotionConfig,
+}
+
+/// Tracking a face that moves (`[servo.motion]`; docs/moving.md): the
+/// filter that estimates the face's motion from the stripe, which every
+/// step runs, and whether the laws feed that motion forward.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionConfig {
+    /// Add the face's estimated motion to every law's twist (translation
+    /// along the normal, rotation), so that relative to the face the
+    /// camera moves as the law asks for a face at rest.
+    pub feedforward: bool,
+    /// The filter's white-acceleration density along the normal, m/s^(3/2).
+    pub accel_m_s2: f64,
+    /// The same for the normal's angle, rad/s^(3/2).
+    pub angular_accel_rad_s2: f64,
+    /// χ²(3) gate on the filter's innovation.
+    pub gate_chi2: f64,
+    /// Implausible measurements in a row that start the filter again.
+    pub reset_after: u32,
+    /// Updates before the filter's rates are used.
+    pub settle_updates: u32,
+    /// A gap in the face's measurements this long starts the filter again, s.
+    pub max_gap_s: f64,
+    /// One sample's face distance standard deviation, m.
+    pub distance_std_m: f64,
+    /// One sample's face normal standard deviation about each axis across
+    /// it, rad.
+    pub normal_std_rad: f64,
+    /// The face is unreachable when the feed-forward alone needs more than
+    /// this fraction of `v_max_m_s` or `w_max_rad_s`: the servo halts
+    /// (`Unreachable`) rather than chase it at saturation.
+    pub reach_margin: f64,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        let f = crate::face_motion::FaceMotionConfig::default();
+        Self {
+            feedforward: false,
+            accel_m_s2: f.accel_m_s2,
+            angular_accel_rad_s2: f.angular_accel_rad_s2,
+            gate_chi2: f.gate_chi2,
+            reset_after: f.reset_after,
+            settle_updates: f.settle_updates,
+            max_gap_s: f.max_gap_s,
+            distance_std_m: 0.0005,
+            normal_std_rad: 0.002,
+            reach_margin: 0.9,
+        }
+    }
+}
+
+impl MotionConfig {
+    /// The filter's own settings.
+    #[must_use]
+    pub const fn filter(&self) -> crate::face_motion::FaceMotionConfig {
+        crate::face_motion::FaceMotionConfig {
+            accel_m_s2: self.accel_m_s2,
+            angular_accel_rad_s2: self.angular_accel_rad_s2,
+            gate_chi2: self.gate_chi2,
+            reset_after: self.reset_after,
+            settle_updates: self.settle_updates,
+            max_gap_s: self.max_gap_s,
+        }
+    }
+
+    /// Checks every key under `key` (e.g. `servo.motion`).
+    pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        let k = |name: &str| format!("{key}.{name}");
+        in_range_open_low(&k("accel_m_s2"), self.accel_m_s2, 0.0, 100.0)?;
+        in_range_open_low(
+            &k("angular_accel_rad_s2"),
+            self.angular_accel_rad_s2,
+            0.0,
+            100.0,
+        )?;
+        in_range_open_low(&k("gate_chi2"), self.gate_chi2, 0.0, 1e6)?;
+        count_in_range(&k("reset_after"), self.reset_after as usize, 1, 1000)?;
+        count_in_range(
+            &k("settle_updates"),
+            self.settle_updates as usize,
+            1,
+            1_000_000,
+        )?;
+        in_range_open_low(&k("max_gap_s"), self.max_gap_s, 0.0, 60.0)?;
+        in_range_open_low(&k("distance_std_m"), self.distance_std_m, 0.0, 1.0)?;
+        in_range_open_low(&k("normal_std_rad"), self.normal_std_rad, 0.0, 1.0)?;
+        in_range_open_low(&k("reach_margin"), self.reach_margin, 0.0, 1.0)?;
+        Ok(())
+    }
 }
 
 /// What the servo does once converged.
@@ -363,6 +457,7 @@ impl ServoConfig {
             ekf: crate::intrinsics::EkfConfig::default(),
             start_armed: false,
             on_converged: OnConverged::Hold,
+            motion: MotionConfig::default(),
         }
     }
 
@@ -412,6 +507,7 @@ impl ServoConfig {
             ));
         }
         self.ekf.validate(&k("ekf"))?;
+        self.motion.validate(&k("motion"))?;
         Ok(())
     }
 }

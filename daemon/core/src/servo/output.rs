@@ -3,7 +3,7 @@
 
 use crate::control::{CameraTwist, LineFeatures};
 use crate::profile::ProfileError;
-use ipc_types::{Counters, MAX_SHEETS, ServoState, ServoStatus, refusal};
+use ipc_types::{Counters, FaceMotionStatus, MAX_SHEETS, ServoState, ServoStatus, refusal};
 use nalgebra::Vector3;
 
 /// Why a sample was refused: one variant, and one counter, per cause.
@@ -139,6 +139,8 @@ pub struct Report {
     pub intrinsics_std: [f64; 4],
     /// Each sheet's fitted (θ, ρ) covariance, pixels.
     pub line_covariance: [nalgebra::Matrix2<f64>; MAX_SHEETS],
+    /// The face's estimated motion and the feed-forward.
+    pub motion: FaceMotionStatus,
 }
 
 /// The face as the face stage found it.
@@ -166,6 +168,7 @@ pub(super) struct Trace {
     pub observability: Option<f64>,
     pub face: Option<FaceReady>,
     pub cond: Option<f64>,
+    pub motion: Option<FaceMotionStatus>,
 }
 
 impl Report {
@@ -195,6 +198,9 @@ impl Report {
         }
         if let Some(c) = t.cond {
             self.cond = c;
+        }
+        if let Some(m) = t.motion {
+            self.motion = m;
         }
         self
     }
@@ -270,6 +276,7 @@ impl Output {
         status.intrinsics = r.intrinsics;
         status.intrinsics_std = r.intrinsics_std;
         status.cond = r.cond;
+        status.face_motion = r.motion;
         status.twist_in_camera.linear_m_s = self.twist.v.into();
         status.twist_in_camera.angular_rad_s = self.twist.w.into();
     }
