@@ -535,7 +535,8 @@ pub struct ServoStatus {
 pub struct FaceMotionStatus {
     /// 1 once the filter has settled and its rates are reported, else 0.
     pub settled: u32,
-    /// 1 when the face's sliding within its plane is estimated, else 0.
+    /// Bit s set when the face's sliding along sheet s's line is estimated
+    /// (both of the stripe's ends on the face's edges recently).
     pub sliding_observable: u32,
     /// The face's velocity along its normal (the rate of its plane's
     /// offset, world frame), m/s.
@@ -551,7 +552,16 @@ pub struct FaceMotionStatus {
     pub feedforward_v_m_s: [f64; 3],
     /// And angular, rad/s.
     pub feedforward_w_rad_s: [f64; 3],
-    /// Measurements the filter's gate rejected.
+    /// The face's velocity along each sheet's line (world frame), m/s.
+    pub sliding_rate_m_s: [f64; MAX_SHEETS],
+    /// Its standard deviation, m/s.
+    pub sliding_rate_std_m_s: [f64; MAX_SHEETS],
+    /// How far the face segment's centre lies ahead of the lines' crossing
+    /// along each line, m (what `servo.goal.centre_on_face` drives to 0).
+    pub centre_offset_m: [f64; MAX_SHEETS],
+    /// The centring term added this step, camera frame, m/s.
+    pub centring_v_m_s: [f64; 3],
+    /// Measurements the filters' gates rejected.
     pub rejected: u64,
     /// Times the filter started again after implausible jumps.
     pub resets: u64,
@@ -811,6 +821,10 @@ pub struct SimTruth {
     /// The object's velocity, world frame: that of its point at the goal
     /// camera centre, and its angular velocity (zero for an object at rest).
     pub object_velocity: Twist,
+    /// Where the sheets' lines cross on the grasping face (one sheet: its
+    /// line's point nearest the optical axis) less the face's centre,
+    /// within the face's plane, world frame, m; NaN when a line misses it.
+    pub centre_offset_m: [f64; 3],
 }
 
 #[cfg(test)]

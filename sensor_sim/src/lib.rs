@@ -317,7 +317,9 @@ impl Simulator {
             }
             None => (Pose::default(), Twist::default()),
         };
+        let centre_offset_m = self.centre_offset(q, c).map_or([f64::NAN; 3], Into::into);
         *out = SimTruth {
+            centre_offset_m,
             header: Header::new(self.tick + 1, stamp_ns, self.time_ns()),
             camera_in_world: pose_of(q, c),
             goal_in_world,
@@ -337,6 +339,44 @@ impl Simulator {
             out.features_goal[2 * i] = g[0];
             out.features_goal[2 * i + 1] = g[1];
         }
+    }
+
+    /// The truth's `centre_offset_m`: where the true sheets' lines cross on
+    /// the grasping face (one sheet: its line's point nearest the optical
+    /// axis) less the centre of the face's polygon, within its plane, world
+    /// frame. No allocation.
+    fn centre_offset(&self, q: &UnitQuaternion<f64>, c: &Vector3<f64>) -> Option<Vector3<f64>> {
+        // The closest points of p₁ + s d₁ and p₂ + t d₂: the s.
+        let along_first =
+            |p1: Vector3<f64>, d1: Vector3<f64>, p2: Vector3<f64>, d2: Vector3<f64>| {
+                let (d1, d2) = (d1.try_normalize(1e-12)?, d2.try_normalize(1e-12)?);
+                let b = d1.dot(&d2);
+                let det = 1.0 - b * b;
+                let w = p1 - p2;
+                (det > 1e-9)
+                    .then(|| (b * d2.dot(&w) - d1.dot(&w)) / det)
+                    .map(|s| p1 + d1 * s)
+            };
+        let n_w = self.world.face_normal;
+        let n_c = q.inverse() * n_w;
+        let r = self.world.face_offset - n_w.dot(c);
+        let sheets = &self.world.sheets;
+        let (p1, d1) = sheets.first()?.meet(&n_c, r)?;
+        let cross_c = match sheets.get(1) {
+            Some(second) => {
+                let (p2, d2) = second.meet(&n_c, r)?;
+                along_first(p1, d1, p2, d2)?
+            }
+            None => along_first(p1, d1, Vector3::zeros(), Vector3::z())?,
+        };
+        let face = self.world.faces.first()?;
+        let count = face.vertices.len();
+        if count == 0 {
+            return None;
+        }
+        let centre = face.vertices.iter().sum::<Vector3<f64>>() / count as f64;
+        let offset = c + q * cross_c - centre;
+        Some(offset - n_w * n_w.dot(&offset))
     }
 
     /// Puts the flange where an external robot reports it (`reach-sim

@@ -340,6 +340,63 @@ pub fn evaluate(
     })
 }
 
+/// Tracking a moving face (docs/moving.md, "Metrics"): the errors relative
+/// to the face over a window of the run, by the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct TrackingError {
+    /// Samples in the window.
+    pub samples: usize,
+    /// Mean of the distance to the face less the goal distance, m (signed:
+    /// negative is closer than the goal, as the plain law lags on a face
+    /// that comes at the camera).
+    pub distance_mean_m: f64,
+    /// Largest |distance − goal distance|, m.
+    pub distance_max_m: f64,
+    /// Largest angle between the face normal in the camera and the goal's, rad.
+    pub normal_max_rad: f64,
+    /// Largest offset of the lines' crossing from the face's centre within
+    /// its plane, m (NaN when a line missed the face's plane).
+    pub centre_offset_max_m: f64,
+    /// That offset at the window's last sample, m.
+    pub centre_offset_last_m: f64,
+}
+
+/// The tracking errors of the truth samples from `from_s` (sim seconds) on.
+#[must_use]
+pub fn tracking_error(
+    truth: &[SimTruth],
+    goal_distance_m: f64,
+    goal_normal_in_camera: &Vector3<f64>,
+    from_s: f64,
+) -> TrackingError {
+    let mut e = TrackingError::default();
+    let mut sum = 0.0;
+    for t in truth
+        .iter()
+        .filter(|t| seconds(t.header.sim_time_ns) >= from_s)
+    {
+        let d = t.distance_m - goal_distance_m;
+        sum += d;
+        e.samples += 1;
+        e.distance_max_m = e.distance_max_m.max(d.abs());
+        e.normal_max_rad = e
+            .normal_max_rad
+            .max(Vector3::from(t.normal_in_camera).angle(goal_normal_in_camera));
+        let c = Vector3::from(t.centre_offset_m).norm();
+        // NaN wins: a line off the face's plane is reported, not hidden.
+        e.centre_offset_max_m = if c.is_nan() || e.centre_offset_max_m.is_nan() {
+            f64::NAN
+        } else {
+            e.centre_offset_max_m.max(c)
+        };
+        e.centre_offset_last_m = c;
+    }
+    if e.samples > 0 {
+        e.distance_mean_m = sum / e.samples as f64;
+    }
+    e
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

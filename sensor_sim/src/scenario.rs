@@ -295,6 +295,10 @@ pub struct ScenarioControl {
     /// `servo.motion.feedforward`; docs/moving.md): for a moving object.
     #[serde(default)]
     pub feedforward: bool,
+    /// Hold the stripe centred on the face (reachd's
+    /// `servo.goal.centre_on_face`).
+    #[serde(default)]
+    pub centre_on_face: bool,
     /// The normal estimator's memory, seconds (reachd's
     /// `servo.normal.forget_time_s`): short for a face that turns.
     #[serde(default = "default_normal_forget")]
@@ -478,6 +482,7 @@ impl Scenario {
         match name {
             "paper" => Some(include_str!("../../config/scenarios/paper.toml")),
             "workcell" => Some(include_str!("../../config/scenarios/workcell.toml")),
+            "moving" => Some(include_str!("../../config/scenarios/moving.toml")),
             _ => None,
         }
     }
@@ -855,11 +860,14 @@ impl Scenario {
             .collect()
     }
 
-    /// A scenario by name (`paper`, `workcell`, `random`: a seeded
-    /// workcell-like case) or TOML file, with an optional seed override.
+    /// A scenario by name (`paper`, `workcell`, `moving`, `random`: a
+    /// seeded workcell-like case, `random-moving`: a seeded case whose
+    /// object moves) or TOML file, with an optional seed override.
     pub fn load(spec: &str, seed: Option<u64>) -> Result<Self, ScenarioError> {
         let mut scenario = if spec == "random" {
             Self::random_rig(seed.unwrap_or(0))
+        } else if spec == "random-moving" {
+            Self::random_moving(seed.unwrap_or(0))
         } else if let Some(text) = Self::bundled(spec) {
             Self::from_toml(text).map_err(|source| ScenarioError::Bundled {
                 name: spec.to_owned(),
@@ -920,6 +928,66 @@ impl Scenario {
             }
         }
         s
+    }
+
+    /// `--scenario random-moving` (issue 26): a workcell-like case whose
+    /// object moves from `start_s` in [0, 1] s: a speed in [0.02, 0.2] m/s
+    /// in a direction drawn uniformly on the sphere, and a yaw (about the
+    /// world's vertical, through the grasping face's centre) of up to
+    /// 0.2 rad/s either way, on a constant, ramp or sinusoid profile. The
+    /// face is 0.12 m across, so that at the goal the stripe's ends lie on
+    /// its edges; the daemon feeds the motion forward and centres the face
+    /// (`control.feedforward`, `control.centre_on_face`), with a short
+    /// normal memory for a face that turns, and |v| up to 0.35 m/s (the
+    /// robot's 0.5). A start whose stripes miss the face is drawn again.
+    #[must_use]
+    pub fn random_moving(seed: u64) -> Self {
+        let mut rng = Rng::new(seed ^ 0x0026_0000_0000_0000);
+        let mut last = None;
+        for attempt in 0..50u64 {
+            let mut s = Self::random_workcell(seed.wrapping_add(attempt << 32));
+            s.name = format!("moving-seed{seed}");
+            s.seed = seed;
+            s.duration_s = 15.0;
+            s.object.face_size_m = 0.12;
+            s.object.depth_m = 0.1;
+            s.start.tau = rng.range(1.3, 2.0);
+            s.start.angle_rad = rng.range(1f64.to_radians(), 6f64.to_radians());
+            let direction = loop {
+                let v = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                );
+                let norm = v.norm();
+                if norm > 0.1 && norm <= 1.0 {
+                    break v / norm;
+                }
+            };
+            let speed = rng.range(0.02, 0.2);
+            let yaw = rng.range(-0.2, 0.2);
+            let n = Vector3::from(s.goal.normal_in_goal).normalize();
+            let profile = ["constant", "ramp", "sinusoid"][(rng.range(0.0, 3.0) as usize).min(2)];
+            s.object.motion = Some(MotionConfig {
+                velocity_m_s: (direction * speed).into(),
+                angular_velocity_rad_s: [0.0, yaw, 0.0],
+                pivot_m: (n * s.goal.distance_m).into(),
+                profile: profile.into(),
+                start_s: rng.range(0.0, 1.0),
+                ramp_s: 2.0,
+                period_s: 8.0,
+            });
+            s.control.feedforward = true;
+            s.control.centre_on_face = true;
+            s.control.normal_forget_time_s = 0.05;
+            s.control.v_max_m_s = 0.35;
+            let visible = crate::Simulator::new(s.clone()).is_ok();
+            last = Some(s);
+            if visible {
+                break;
+            }
+        }
+        last.expect("at least one attempt")
     }
 
     /// A seeded workcell-like case: random face tilt, start distance and

@@ -277,3 +277,67 @@ fn with_the_face_motion_fed_forward_every_law_holds_the_goal_on_a_moving_face() 
         assert_eq!(last.state, ServoState::Converged, "{}", controller.name());
     }
 }
+
+/// `servo.goal.centre_on_face` (issue 26): a face small enough that the
+/// stripe's ends lie on its edges slides within its own plane at 0.05 m/s.
+/// Its sliding is estimated from the stripe's end points and fed forward,
+/// and the centring term holds the lines' crossing on the face's centre:
+/// by the emulator's truth the stripe never leaves the face, and in the
+/// last 2 s the crossing is within 2 mm of the face's centre and the
+/// distance within 1 mm of the goal's. Without centring the same face
+/// carries the stripe off its edge.
+#[test]
+fn a_face_sliding_sideways_stays_centred_under_the_stripe() {
+    let mut s = scenario("workcell");
+    s.object.face_size_m = 0.15;
+    s.start.tau = 1.5;
+    s.start.angle_rad = 0.15;
+    let n = reach_sim::Simulator::new(s.clone())
+        .unwrap()
+        .world()
+        .face_normal;
+    let across = (nalgebra::Vector3::x() - n * n.x).normalize();
+    let speed = 0.05;
+    s.object.motion = Some(reach_sim::scenario::MotionConfig {
+        velocity_m_s: (across * speed).into(),
+        start_s: 6.0,
+        ..reach_sim::scenario::MotionConfig::default()
+    });
+    let moving_from = 6.0;
+    for centre in [true, false] {
+        let mut config = servo_config(&s, ControllerKind::Quaternion);
+        config.motion.feedforward = true;
+        config.goal.centre_on_face = centre;
+        let run = run_in_process(&s, &config, 16.0);
+        let lost = run
+            .ticks
+            .iter()
+            .find(|t| t.time_s > moving_from && t.state == ServoState::Halted)
+            .map(|t| t.time_s);
+        if !centre {
+            eprintln!("without centring the stripe is lost at {lost:?} s");
+            assert!(lost.is_some(), "the sliding face must carry the stripe off");
+            continue;
+        }
+        assert_eq!(lost, None, "the stripe left the face");
+        let tail: Vec<_> = run
+            .truth
+            .iter()
+            .filter(|t| t.header.sim_time_ns as f64 * 1e-9 > 14.0)
+            .collect();
+        let (mut worst_c, mut worst_d) = (0.0f64, 0.0f64);
+        for t in &tail {
+            worst_c = worst_c.max(nalgebra::Vector3::from(t.centre_offset_m).norm());
+            worst_d = worst_d.max((t.distance_m - s.goal.distance_m).abs());
+        }
+        let first = nalgebra::Vector3::from(run.truth[0].centre_offset_m).norm();
+        eprintln!(
+            "face sliding at {speed} m/s, centred: offset from the face centre {:.3} mm at the start, worst {:.3} mm in the last 2 s; distance error {:.3} mm",
+            first * 1e3,
+            worst_c * 1e3,
+            worst_d * 1e3
+        );
+        assert!(worst_c < 2e-3, "{:.3} mm", worst_c * 1e3);
+        assert!(worst_d < 1e-3, "{:.3} mm", worst_d * 1e3);
+    }
+}

@@ -13,6 +13,7 @@
 //! normal's two tangent angles about a basis carried with the estimate.
 //! Fixed-size state, no allocation: it runs inside reachd's loop.
 
+use ipc_types::MAX_SHEETS;
 use nalgebra::{Matrix2, Unit, UnitQuaternion, Vector2, Vector3};
 
 /// The filter's settings.
@@ -339,6 +340,163 @@ impl FaceMotion {
     }
 }
 
+/// One sheet's sliding track: the face segment's midpoint along the line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SlideTrack {
+    channel: Channel,
+    /// The line's direction in the world the positions are measured along
+    /// (kept pointing the same way from sample to sample).
+    direction: Vector3<f64>,
+    time_s: f64,
+    started: bool,
+    updates: u32,
+    in_a_row: u32,
+}
+
+/// The face's sliding along each sheet's line (docs/moving.md, "Sliding"):
+/// per sheet, where the face segment's midpoint lies along the line in the
+/// world, and its rate. Only a sample whose stripe ends on the face's edges
+/// at both ends measures it (an end at the image border says nothing of
+/// the face); without such samples the track goes stale and its rate is
+/// not reported (unobservable).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sliding {
+    config: FaceMotionConfig,
+    tracks: [SlideTrack; MAX_SHEETS],
+    rejected: u64,
+    resets: u64,
+}
+
+/// One sheet's sliding estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Slide {
+    /// The line's direction, world frame (unit).
+    pub direction: Vector3<f64>,
+    /// The segment midpoint's position along it, m.
+    pub position_m: f64,
+    /// Its rate: the face's velocity along the line, m/s.
+    pub rate_m_s: f64,
+    /// The rate's standard deviation, m/s.
+    pub rate_std_m_s: f64,
+}
+
+impl Sliding {
+    /// No track yet.
+    #[must_use]
+    pub fn new(config: FaceMotionConfig) -> Self {
+        Self {
+            config,
+            tracks: [SlideTrack {
+                channel: Channel::start(0.0, 1.0, START_RATE_VAR),
+                direction: Vector3::x(),
+                time_s: 0.0,
+                started: false,
+                updates: 0,
+                in_a_row: 0,
+            }; MAX_SHEETS],
+            rejected: 0,
+            resets: 0,
+        }
+    }
+
+    /// Measurements the gate rejected, all sheets.
+    #[must_use]
+    pub const fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    /// Restarts after implausible jumps, all sheets.
+    #[must_use]
+    pub const fn resets(&self) -> u64 {
+        self.resets
+    }
+
+    fn restart(track: &mut SlideTrack, time_s: f64, direction: Vector3<f64>, x: f64, var: f64) {
+        track.channel = Channel::start(x, var, START_RATE_VAR);
+        track.direction = direction;
+        track.time_s = time_s;
+        track.started = true;
+        track.updates = 1;
+        track.in_a_row = 0;
+    }
+
+    /// Folds in sheet `sheet`'s face segment at `time_s`: its line's
+    /// direction and the segment's midpoint, world frame, the midpoint's
+    /// deviation along the line `std_m`.
+    pub fn update(
+        &mut self,
+        sheet: usize,
+        time_s: f64,
+        direction_w: &Vector3<f64>,
+        midpoint_w: &Vector3<f64>,
+        std_m: f64,
+    ) -> Update {
+        let finite = time_s.is_finite()
+            && std_m.is_finite()
+            && std_m > 0.0
+            && midpoint_w.iter().all(|v| v.is_finite());
+        let (Some(track), Some(d)) = (
+            self.tracks.get_mut(sheet),
+            Unit::try_new(*direction_w, 1e-9).filter(|_| finite),
+        ) else {
+            return Update::Refused;
+        };
+        // The segment's ends come in profile order: keep the direction
+        // pointing the way it did.
+        let mut d = d.into_inner();
+        if track.started && d.dot(&track.direction) < 0.0 {
+            d = -d;
+        }
+        let x = d.dot(midpoint_w);
+        let var = std_m * std_m;
+        let dt = time_s - track.time_s;
+        if !track.started || dt > self.config.max_gap_s {
+            Self::restart(track, time_s, d, x, var);
+            return Update::Started;
+        }
+        if dt <= 0.0 {
+            return Update::Refused;
+        }
+        let saved = track.channel;
+        track.channel.predict(dt, self.config.accel_m_s2);
+        let (y, s) = track.channel.innovation(x, var);
+        if y.is_nan() || y * y / s > self.config.gate_chi2 {
+            self.rejected += 1;
+            track.in_a_row += 1;
+            if track.in_a_row >= self.config.reset_after {
+                self.resets += 1;
+                Self::restart(track, time_s, d, x, var);
+                return Update::Reset;
+            }
+            track.channel = saved;
+            return Update::Rejected;
+        }
+        track.in_a_row = 0;
+        track.channel.update(y, s);
+        track.direction = d;
+        track.time_s = time_s;
+        track.updates = track.updates.saturating_add(1);
+        Update::Updated
+    }
+
+    /// Sheet `sheet`'s estimate at `now_s`: `None` before it settles, or
+    /// once its last measurement is older than `max_gap_s` (no edge in
+    /// view: unobservable).
+    #[must_use]
+    pub fn estimate(&self, sheet: usize, now_s: f64) -> Option<Slide> {
+        let t = self.tracks.get(sheet)?;
+        let fresh = t.started
+            && t.updates >= self.config.settle_updates
+            && now_s - t.time_s <= self.config.max_gap_s;
+        fresh.then(|| Slide {
+            direction: t.direction,
+            position_m: t.channel.x[0] + t.channel.x[1] * (now_s - t.time_s),
+            rate_m_s: t.channel.x[1],
+            rate_std_m_s: t.channel.p[(1, 1)].sqrt(),
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -449,5 +607,38 @@ mod tests {
             "time going back"
         );
         assert_eq!(f.update(1.005, &n, 0.65, STD_D, STD_N), Update::Updated);
+    }
+
+    #[test]
+    fn a_face_sliding_along_the_line_is_measured_and_goes_stale_without_edges() {
+        let mut f = Sliding::new(FaceMotionConfig::default());
+        let mut noise = Noise(9);
+        let d = Vector3::new(1.0, 0.2, 0.0).normalize();
+        for k in 0..2000u32 {
+            let t = f64::from(k) * 1e-3;
+            // The midpoint slides along the line at 0.1 m/s; the segment's
+            // ends come in either order.
+            let mid = Vector3::new(0.0, 0.0, 0.6) + d * (0.1 * t + 0.001 * noise.gauss());
+            let dir = if k % 2 == 0 { d } else { -d };
+            let u = f.update(1, t, &dir, &mid, 0.001);
+            assert!(matches!(u, Update::Started | Update::Updated), "{k}: {u:?}");
+        }
+        let e = f.estimate(1, 1.999).unwrap();
+        assert!((e.rate_m_s - 0.1).abs() < 3.0 * e.rate_std_m_s, "{e:?}");
+        assert!((e.rate_m_s - 0.1).abs() < 0.01, "{e:?}");
+        assert!(f.estimate(0, 1.999).is_none(), "sheet 0 was never measured");
+        // No edge in view for longer than max_gap_s: unobservable.
+        assert!(f.estimate(1, 2.2).is_none());
+        // A 5 cm jump that stays: rejected twice, then a reset.
+        let far = Vector3::new(0.0, 0.0, 0.6) + d * 0.25;
+        assert_eq!(f.update(1, 2.0, &d, &far, 0.001), Update::Rejected);
+        assert_eq!(f.update(1, 2.001, &d, &far, 0.001), Update::Rejected);
+        assert_eq!(f.update(1, 2.002, &d, &far, 0.001), Update::Reset);
+        assert_eq!((f.resets(), f.rejected()), (1, 3));
+        assert_eq!(
+            f.update(1, 2.003, &Vector3::zeros(), &far, 0.001),
+            Update::Refused
+        );
+        assert_eq!(f.update(7, 2.003, &d, &far, 0.001), Update::Refused);
     }
 }

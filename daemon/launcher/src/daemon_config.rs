@@ -38,6 +38,7 @@ pub fn servo_config(
         distance_m: scenario.goal.distance_m,
         tau: 1.0,
         features: goal,
+        centre_on_face: scenario.control.centre_on_face,
     };
     let control = &scenario.control;
     cfg.gains = Gains {
@@ -57,6 +58,7 @@ pub fn servo_config(
     cfg.ekf.excitation.max_tilt_rad = control.excitation_max_tilt_rad;
     cfg.ekf.excitation.max_shift_fraction = control.excitation_max_shift_fraction;
     cfg.motion.feedforward = control.feedforward;
+    cfg.motion.image_size_px = scenario.camera.image_size;
     cfg.normal.forget_time_s = control.normal_forget_time_s;
     cfg.max_range_m = 10.0 * scenario.goal.distance_m * scenario.start.tau.max(1.0);
     // A scenario is one reach from its start pose: armed from the first

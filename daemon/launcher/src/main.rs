@@ -676,9 +676,11 @@ fn demo(
             break;
         }
         let sim_now = truth.last().map_or(0, |t| t.header.sim_time_ns);
-        if inside_since.is_some_and(|c| sim_now.saturating_sub(c) > settle_ns)
-            || stop.load(Ordering::Acquire)
-        {
+        // A moving object is tracked to the scenario's end (reach-sim
+        // stops there): holding it is the task.
+        let settled = scenario.object.motion.is_none()
+            && inside_since.is_some_and(|c| sim_now.saturating_sub(c) > settle_ns);
+        if settled || stop.load(Ordering::Acquire) {
             break;
         }
         if !armed {
@@ -803,16 +805,28 @@ fn demo(
             );
         }
     }
-    match plots::write_all(&dir, &truth, &status) {
-        Ok(files) => {
-            summary["plots"] = serde_json::json!(
-                files
-                    .iter()
-                    .map(|f| f.display().to_string())
-                    .collect::<Vec<_>>()
-            );
+    let mut plot_files = match plots::write_all(&dir, &truth, &status) {
+        Ok(files) => files,
+        Err(e) => {
+            eprintln!("reach: plots not written: {e}");
+            Vec::new()
         }
-        Err(e) => eprintln!("reach: plots not written: {e}"),
+    };
+    if scenario.object.motion.is_some() {
+        let (moving, plain) = moving_summary(&scenario, controller, intrinsics, &truth);
+        match plots::write_tracking(&dir, &truth, &plain, scenario.goal.distance_m) {
+            Ok(f) => plot_files.push(f),
+            Err(e) => eprintln!("reach: tracking plot not written: {e}"),
+        }
+        summary["moving"] = moving;
+    }
+    if !plot_files.is_empty() {
+        summary["plots"] = serde_json::json!(
+            plot_files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+        );
     }
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     std::fs::write(dir.join("summary.json"), &text).map_err(|e| (3, e.to_string()))?;
@@ -821,6 +835,73 @@ fn demo(
         return Err((3, format!("{why}; logs in {}", dir.display())));
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A moving object's verdict (docs/moving.md, "Metrics"), by the truth:
+/// the tracking errors over the run's last 2 s, beside the same scenario
+/// under the plain law (no feed-forward, no centring) in the lockstep loop,
+/// with the lag nᵀV/λ_t that law is expected to show. Returns the summary's
+/// `moving` block and the plain law's truth (for the plot).
+fn moving_summary(
+    scenario: &Scenario,
+    controller: ControllerKind,
+    intrinsics: IntrinsicsMode,
+    truth: &[SimTruth],
+) -> (serde_json::Value, Vec<SimTruth>) {
+    let n_goal = Vector3::from(scenario.goal.normal_in_goal).normalize();
+    let window = |t: &[SimTruth]| {
+        t.last()
+            .map_or(0.0, |l| l.header.sim_time_ns as f64 * 1e-9 - 2.0)
+    };
+    let tracked = metrics::tracking_error(truth, scenario.goal.distance_m, &n_goal, window(truth));
+    let mut plain_truth = Vec::new();
+    let plain = daemon_config::servo_config(scenario, controller, intrinsics).map(|mut cfg| {
+        cfg.motion.feedforward = false;
+        cfg.goal.centre_on_face = false;
+        let limits = reach_launcher::lockstep::Limits {
+            time_limit_s: scenario.duration_s,
+            ..reach_launcher::lockstep::Limits::for_scenario(scenario)
+        };
+        reach_launcher::lockstep::run_observed(scenario, &cfg, &limits, false, false, |s| {
+            plain_truth.push(*s.truth);
+        })
+    });
+    let plain_eval = match plain {
+        Ok(Ok(e)) => serde_json::json!(e),
+        Ok(Err(e)) => serde_json::json!({ "error": e.to_string() }),
+        Err(e) => serde_json::json!({ "error": e.to_string() }),
+    };
+    // The plain law's steady lag: the face's velocity along its normal
+    // (world frame) over λ_t, at the end of the run.
+    let lag = truth.last().map_or(f64::NAN, |t| {
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            t.camera_in_world.orientation_wxyz[0],
+            t.camera_in_world.orientation_wxyz[1],
+            t.camera_in_world.orientation_wxyz[2],
+            t.camera_in_world.orientation_wxyz[3],
+        ));
+        let n_w = q * Vector3::from(t.normal_in_camera);
+        n_w.dot(&Vector3::from(t.object_velocity.linear_m_s))
+            / scenario.control.gains.translation_per_s
+    });
+    let plain_error = metrics::tracking_error(
+        &plain_truth,
+        scenario.goal.distance_m,
+        &n_goal,
+        window(&plain_truth),
+    );
+    (
+        serde_json::json!({
+            "window": "the last 2 s of sim time",
+            "tracked": tracked,
+            "plain_law": plain_error,
+            "plain_law_run": plain_eval,
+            "plain_law_expected_lag_m": lag,
+            "feedforward": scenario.control.feedforward,
+            "centre_on_face": scenario.control.centre_on_face,
+        }),
+        plain_truth,
+    )
 }
 
 fn summarise(

@@ -355,6 +355,71 @@ pub fn write_all(
     Ok(files)
 }
 
+/// A moving object's run (docs/moving.md): by the truth, the distance to
+/// the moving face less the goal's (mm) and the lines' crossing's offset
+/// from the face's centre (mm) of this run, beside the same scenario under
+/// the plain law (no feed-forward, no centring; `plain`, a lockstep run).
+/// Writes `tracking.png`; returns it.
+pub fn write_tracking(
+    dir: &Path,
+    tracked: &[SimTruth],
+    plain: &[SimTruth],
+    goal_distance_m: f64,
+) -> Result<PathBuf, String> {
+    let tt_ns = |s: &SimTruth| s.header.sim_time_ns;
+    let secs = |t: Option<&SimTruth>| t.map_or(f64::NAN, |t| t.header.sim_time_ns as f64 * 1e-9);
+    let span_s = (
+        secs(tracked.first()).min(secs(plain.first())),
+        secs(tracked.last()).max(secs(plain.last())),
+    );
+    let distance = |truth: &[SimTruth]| {
+        segments(truth, tt_ns, |t| {
+            Some((t.distance_m - goal_distance_m) * 1e3)
+        })
+    };
+    let offset = |truth: &[SimTruth]| {
+        segments(truth, tt_ns, |t| {
+            let c = t.centre_offset_m;
+            Some((c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt() * 1e3)
+        })
+    };
+    let plot = TimePlot {
+        file: "tracking.png",
+        title: "moving face, by the truth: r − r* and the offset from the face centre (mm)",
+        lines: vec![
+            Line {
+                name: "r − r*, plain law",
+                segments: distance(plain),
+                color: RGBColor(255, 140, 120),
+                style: Style::Truth,
+            },
+            Line {
+                name: "offset from centre, plain law",
+                segments: offset(plain),
+                color: RGBColor(150, 200, 150),
+                style: Style::Truth,
+            },
+            Line {
+                name: "r − r*, this run",
+                segments: distance(tracked),
+                color: BLUE,
+                style: Style::Servo,
+            },
+            Line {
+                name: "offset from centre, this run",
+                segments: offset(tracked),
+                color: RGBColor(0, 120, 0),
+                style: Style::Servo,
+            },
+        ],
+        span_s,
+    };
+    let text = reach_launcher::fonts::register_plot_font();
+    let p = dir.join(plot.file);
+    time_plot(&p, &plot, text)?;
+    Ok(p)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

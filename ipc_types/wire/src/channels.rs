@@ -160,6 +160,9 @@ pub struct Truth {
     pub object_velocity: [f64; 3],
     /// The object's angular velocity, world frame, rad/s.
     pub object_angular_velocity: [f64; 3],
+    /// The lines' crossing less the grasping face's centre, in its plane,
+    /// world frame, m (`null` when a line misses the face's plane).
+    pub centre_offset: [Option<f64>; 3],
 }
 
 impl From<&SimTruth> for Truth {
@@ -180,6 +183,7 @@ impl From<&SimTruth> for Truth {
             goal_orientation: t.goal_in_world.orientation_wxyz,
             object_velocity: t.object_velocity.linear_m_s,
             object_angular_velocity: t.object_velocity.angular_rad_s,
+            centre_offset: t.centre_offset_m.map(|v| v.is_finite().then_some(v)),
         }
     }
 }

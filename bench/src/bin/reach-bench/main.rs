@@ -28,6 +28,7 @@ mod camera_report;
 mod compare;
 mod intrinsics;
 mod latency;
+mod moving;
 mod peers;
 mod plot;
 mod pool;
@@ -145,6 +146,19 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Where calibrate.md and calibrate.json go (runs under calibrate-runs/).
+        #[arg(long, default_value = "bench/results")]
+        out: PathBuf,
+    },
+    /// Reaching and holding a moving face (issue 26): random-moving cases
+    /// in lockstep, the laws with feed-forward beside the plain law.
+    Moving {
+        /// Random-moving cases.
+        #[arg(long, default_value_t = 100)]
+        cases: usize,
+        /// The first case's seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where moving.md and moving.json go.
         #[arg(long, default_value = "bench/results")]
         out: PathBuf,
     },
@@ -272,6 +286,13 @@ fn main() -> ExitCode {
             }
 
             calibrate::run(rigs, seed, &out)
+        }
+        Cmd::Moving { cases, seed, out } => {
+            if !(1..=10_000).contains(&cases) {
+                eprintln!("reach-bench: --cases within [1, 10000]");
+                return ExitCode::from(2);
+            }
+            moving::run(cases, seed, &out)
         }
         Cmd::Ros { seconds, out } => {
             if !(seconds > 1.0 && seconds <= 3600.0) {

@@ -27,6 +27,11 @@ pub struct GoalConfig {
     pub tau: f64,
     /// (θ*, ρ*) per sheet, radians and pixels.
     pub features: Vec<[f64; 2]>,
+    /// Also hold the stripe's segment centred on the face along each line
+    /// (from its end points; docs/moving.md), so that a face sliding
+    /// sideways stays under the stripe.
+    #[serde(default)]
+    pub centre_on_face: bool,
 }
 
 impl GoalConfig {
@@ -299,6 +304,10 @@ pub struct ServoConfig {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MotionConfig {
+    /// Run the estimators of the face's motion (off: the servo as it was
+    /// before them, and the status's `face_motion` stays zero; for
+    /// measuring what they cost).
+    pub estimate: bool,
     /// Add the face's estimated motion to every law's twist (translation
     /// along the normal, rotation), so that relative to the face the
     /// camera moves as the law asks for a face at rest.
@@ -324,12 +333,21 @@ pub struct MotionConfig {
     /// this fraction of `v_max_m_s` or `w_max_rad_s`: the servo halts
     /// (`Unreachable`) rather than chase it at saturation.
     pub reach_margin: f64,
+    /// The camera's image, pixels (`[0, 0]`: not given, and the face's
+    /// sliding is then never estimated): a stripe's end this far inside
+    /// it is where the face ends.
+    pub image_size_px: [u32; 2],
+    /// How far inside the image an end must be, pixels.
+    pub edge_margin_px: f64,
+    /// One sample's face segment midpoint deviation along its line, m.
+    pub slide_std_m: f64,
 }
 
 impl Default for MotionConfig {
     fn default() -> Self {
         let f = crate::face_motion::FaceMotionConfig::default();
         Self {
+            estimate: true,
             feedforward: false,
             accel_m_s2: f.accel_m_s2,
             angular_accel_rad_s2: f.angular_accel_rad_s2,
@@ -340,6 +358,9 @@ impl Default for MotionConfig {
             distance_std_m: 0.0005,
             normal_std_rad: 0.002,
             reach_margin: 0.9,
+            image_size_px: [0, 0],
+            edge_margin_px: 3.0,
+            slide_std_m: 0.001,
         }
     }
 }
@@ -380,6 +401,20 @@ impl MotionConfig {
         in_range_open_low(&k("distance_std_m"), self.distance_std_m, 0.0, 1.0)?;
         in_range_open_low(&k("normal_std_rad"), self.normal_std_rad, 0.0, 1.0)?;
         in_range_open_low(&k("reach_margin"), self.reach_margin, 0.0, 1.0)?;
+        count_in_range(
+            &k("image_size_px[0]"),
+            self.image_size_px[0] as usize,
+            0,
+            65_536,
+        )?;
+        count_in_range(
+            &k("image_size_px[1]"),
+            self.image_size_px[1] as usize,
+            0,
+            65_536,
+        )?;
+        in_range(&k("edge_margin_px"), self.edge_margin_px, 0.0, 1000.0)?;
+        in_range_open_low(&k("slide_std_m"), self.slide_std_m, 0.0, 1.0)?;
         Ok(())
     }
 }
@@ -437,6 +472,7 @@ impl ServoConfig {
                 distance_m: 0.25,
                 tau: 1.0,
                 features: goal_features,
+                centre_on_face: false,
             },
             gains: Gains {
                 translation_per_s: 0.5,
@@ -508,6 +544,12 @@ impl ServoConfig {
         }
         self.ekf.validate(&k("ekf"))?;
         self.motion.validate(&k("motion"))?;
+        if !self.motion.estimate && (self.motion.feedforward || self.goal.centre_on_face) {
+            return Err(ConfigError::new(
+                k("motion.estimate"),
+                "feedforward and goal.centre_on_face need the motion estimated",
+            ));
+        }
         Ok(())
     }
 }

@@ -12,7 +12,7 @@ use crate::intrinsics::model::Pose;
 use crate::profile::{LineFit, ProfileConfig, ProfileError, ProfileProcessor};
 use crate::sheet::LightSheet;
 use ipc_types::{MAX_SHEETS, RobotState, StripeSample};
-use nalgebra::{Matrix2, UnitQuaternion, Vector3};
+use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
 
 /// Stage 1: a sample the servo can use, with its robot state.
 #[derive(Debug, Clone, Copy)]
@@ -67,6 +67,11 @@ pub(super) struct Measurement {
     pub directions: [Vector3<f64>; MAX_SHEETS],
     /// Mean reverse-projected stripe point; NaN when no pixel reverse-projects.
     pub mean_points: [Vector3<f64>; MAX_SHEETS],
+    /// The face segment's two end points, reverse-projected (camera frame),
+    /// and their pixels: where the stripe leaves the face, or the image
+    /// (docs/moving.md, sliding). NaN when no pixel reverse-projects.
+    pub ends: [[Vector3<f64>; 2]; MAX_SHEETS],
+    pub ends_px: [[Vector2<f64>; 2]; MAX_SHEETS],
 }
 
 impl Measurement {
@@ -200,6 +205,8 @@ impl Measurer {
             }; MAX_SHEETS],
             directions: [Vector3::zeros(); MAX_SHEETS],
             mean_points: [Vector3::zeros(); MAX_SHEETS],
+            ends: [[Vector3::from_element(f64::NAN); 2]; MAX_SHEETS],
+            ends_px: [[Vector2::from_element(f64::NAN); 2]; MAX_SHEETS],
         };
         // pixel_to_normalised with the divisions taken once per sample.
         let (iu, iv) = (1.0 / k.alpha_u, 1.0 / k.alpha_v);
@@ -218,6 +225,13 @@ impl Measurer {
                     sx += x * z;
                     sy += y * z;
                     sz += z;
+                    let point = Vector3::new(x * z, y * z, z);
+                    if count == 0 {
+                        m.ends[s][0] = point;
+                        m.ends_px[s][0] = p;
+                    }
+                    m.ends[s][1] = point;
+                    m.ends_px[s][1] = p;
                     count += 1;
                 }
             }

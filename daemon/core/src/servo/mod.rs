@@ -19,6 +19,7 @@ mod measure;
 mod mode;
 mod output;
 mod sigma;
+mod track;
 
 pub use config::{
     AcquireConfig, Gains, GoalConfig, IntrinsicsMode, MotionConfig, OnConverged, RotationError,
@@ -27,12 +28,11 @@ pub use config::{
 pub use output::{Output, Refusal, Rejection, Report};
 
 use crate::camera::Intrinsics;
-use crate::control::{CameraTwist, ControllerKind, LineFeatures};
-use crate::face_motion::{FaceMotion, Update};
+use crate::control::{ControllerKind, LineFeatures};
 use crate::normal::NormalEstimator;
 use crate::sheet::LightSheet;
 use goal::{Goal, Limits, pixel_line};
-use ipc_types::{Counters, FaceMotionStatus, MAX_SHEETS, RobotState, ServoState, StripeSample};
+use ipc_types::{Counters, MAX_SHEETS, RobotState, ServoState, StripeSample};
 use law::{IbvsLaw, KalmanIbvsLaw, Law, LawGains, LawInputs, QuaternionLaw};
 use measure::{Checked, Lines, Measurement, Measurer};
 use mode::{Convergence, Mode, acquisition_twist};
@@ -91,11 +91,9 @@ pub struct Servo {
     distance_fresh: bool,
     /// `MoveTo`'s target camera pose (R_WC, centre), while it runs.
     move_target: Option<(nalgebra::UnitQuaternion<f64>, Vector3<f64>)>,
-    /// The face's motion (docs/moving.md), its settings, and what the
-    /// status last said of it.
-    motion: FaceMotion,
-    motion_config: MotionConfig,
-    motion_status: FaceMotionStatus,
+    /// The face's motion (docs/moving.md) and what it adds to the laws.
+    tracker: track::Tracker,
+    reach_margin: f64,
 }
 
 /// The configured head's sheets (the rest unused).
@@ -198,9 +196,12 @@ impl Servo {
             on_converged: config.on_converged,
             distance_fresh: false,
             move_target: None,
-            motion: FaceMotion::new(config.motion.filter()),
-            motion_config: config.motion,
-            motion_status: FaceMotionStatus::default(),
+            tracker: track::Tracker::new(
+                config.motion,
+                config.goal.centre_on_face,
+                config.gains.translation_per_s,
+            ),
+            reach_margin: config.motion.reach_margin,
         };
         servo.explain_goal()?;
         Ok(servo)
@@ -353,29 +354,30 @@ impl Servo {
         };
         trace.face = Some(face);
         self.distance_fresh = true;
-        let feedforward = self.track(&checked, &face, trace);
+        let tracking = self
+            .tracker
+            .step(&checked, &face, &features, self.measure.sheet_count);
+        trace.motion = Some(tracking.status);
         if !self.armed {
             return Ok(Command::Halt(ServoState::Disarmed));
         }
         let mut twist = self.twist(&checked, &features, &face)?;
         trace.cond = Some(twist.cond);
         trace.intrinsics = Some(self.sigma.intrinsics.to_array());
-        if let Some(ff) = feedforward {
-            let margin = self.motion_config.reach_margin;
+        if let Some(ff) = tracking.feedforward {
+            let margin = self.reach_margin;
             if ff.v.norm() > margin * self.limits.v_max || ff.w.norm() > margin * self.limits.w_max
             {
                 // The face outruns the robot: halt and say so, never chase
                 // it at saturation.
-                self.motion_status.unreachable_steps += 1;
-                if let Some(m) = trace.motion.as_mut() {
-                    m.unreachable_steps = self.motion_status.unreachable_steps;
-                }
+                trace.motion = Some(self.tracker.unreachable());
                 self.law.interrupt();
                 return Ok(Command::Halt(ServoState::Unreachable));
             }
             twist.twist.v += ff.v;
             twist.twist.w += ff.w;
         }
+        twist.twist.v += tracking.centring_m_s;
         let guarded = self.limits.guard(twist.twist)?;
         let sheets = self.measure.sheet_count;
         self.mode = self.convergence.update(
@@ -479,66 +481,6 @@ impl Servo {
             cond,
             line_error,
         })
-    }
-
-    /// The face's motion (docs/moving.md): its plane in the world from this
-    /// step's face and camera pose into the filter; with
-    /// `servo.motion.feedforward`, the camera twist that keeps the face
-    /// where it is in the camera, once the filter has settled: along the
-    /// normal at the plane's rate at the camera centre, ḋ − (Ω × n)ᵀ c, and
-    /// turning with the normal at Ω.
-    fn track(
-        &mut self,
-        checked: &Checked<'_>,
-        face: &FaceReady,
-        trace: &mut Trace,
-    ) -> Option<CameraTwist> {
-        let c = Vector3::from(checked.robot.camera_in_world.position_m);
-        let n_w = face.normal_w;
-        let d_w = face.distance_m + n_w.dot(&c);
-        let cfg = &self.motion_config;
-        let update = self.motion.update(
-            checked.time_s,
-            &n_w,
-            d_w,
-            cfg.distance_std_m,
-            cfg.normal_std_rad,
-        );
-        let estimate = self.motion.estimate();
-        let s = &mut self.motion_status;
-        s.rejected = self.motion.rejected();
-        s.resets = self.motion.resets();
-        s.settled = u32::from(estimate.is_some());
-        let feedforward = estimate.filter(|_| cfg.feedforward && update != Update::Refused);
-        let e = estimate.unwrap_or(crate::face_motion::Estimate {
-            normal: Vector3::zeros(),
-            offset_m: 0.0,
-            normal_velocity_m_s: 0.0,
-            normal_velocity_std_m_s: 0.0,
-            angular_velocity_rad_s: Vector3::zeros(),
-            angular_velocity_std_rad_s: [0.0; 2],
-            sliding_observable: false,
-        });
-        s.sliding_observable = u32::from(e.sliding_observable);
-        s.normal_velocity_m_s = e.normal_velocity_m_s;
-        s.normal_velocity_std_m_s = e.normal_velocity_std_m_s;
-        s.angular_velocity_rad_s = e.angular_velocity_rad_s.into();
-        s.angular_velocity_std_rad_s = e.angular_velocity_std_rad_s;
-        let ff = feedforward.map(|e| {
-            let omega = e.angular_velocity_rad_s;
-            let approach = e.normal_velocity_m_s - omega.cross(&e.normal).dot(&c);
-            let to_camera = checked.orientation.inverse();
-            CameraTwist {
-                v: to_camera * (e.normal * approach),
-                w: to_camera * omega,
-            }
-        });
-        let zero = CameraTwist::zero();
-        let shown = ff.as_ref().unwrap_or(&zero);
-        s.feedforward_v_m_s = shown.v.into();
-        s.feedforward_w_rad_s = shown.w.into();
-        trace.motion = Some(*s);
-        ff
     }
 
     /// Self-calibration gave up: zero twist with halt, state NotIdentifiable.

@@ -1,0 +1,257 @@
+//! Tracking a face that moves (docs/moving.md): each step's face into the
+//! estimators of its motion (its plane, and its sliding along each sheet's
+//! line from the stripe's end points), and what the laws add from them:
+//! the feed-forward (`servo.motion.feedforward`) and the centring goal
+//! term (`servo.goal.centre_on_face`). Fixed-size state: it runs inside
+//! reachd's loop.
+
+use super::config::MotionConfig;
+use super::measure::{Checked, Measurement};
+use super::output::FaceReady;
+use crate::control::CameraTwist;
+use crate::face_motion::{Estimate, FaceMotion, Sliding, Update};
+use ipc_types::{FaceMotionStatus, MAX_SHEETS};
+use nalgebra::{Matrix2, Vector2, Vector3};
+
+/// What tracking adds to a step's twist.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Tracking {
+    /// The face's estimated motion, as the camera twist that keeps the
+    /// face where it is in the camera (with feed-forward on and the
+    /// estimate settled): along the normal, turning with it, and sliding
+    /// with it where that is observed and the face is to be centred.
+    pub feedforward: Option<CameraTwist>,
+    /// The centring term, camera frame, m/s (zero unless centring).
+    pub centring_m_s: Vector3<f64>,
+    /// The status of both.
+    pub status: FaceMotionStatus,
+}
+
+/// The estimators and what they add.
+#[derive(Debug, Clone)]
+pub(super) struct Tracker {
+    plane: FaceMotion,
+    sliding: Sliding,
+    config: MotionConfig,
+    /// `servo.goal.centre_on_face`.
+    centre: bool,
+    /// The centring gain, per second (λ_t).
+    gain: f64,
+    status: FaceMotionStatus,
+}
+
+/// The closest points of the lines p₁ + s d₁ and p₂ + t d₂ (unit
+/// directions): (s, t); `None` for lines nearly parallel.
+fn closest_points(
+    p1: &Vector3<f64>,
+    d1: &Vector3<f64>,
+    p2: &Vector3<f64>,
+    d2: &Vector3<f64>,
+) -> Option<(f64, f64)> {
+    let b = d1.dot(d2);
+    let det = 1.0 - b * b;
+    if det < 1e-6 {
+        return None;
+    }
+    let w = p1 - p2;
+    let (d, e) = (d1.dot(&w), d2.dot(&w));
+    Some(((b * e - d) / det, (e - b * d) / det))
+}
+
+/// The velocity in the lines' plane whose component along each line is
+/// what that line asks for (the lines need not be perpendicular; nearly
+/// parallel ones fall back to the first).
+fn in_plane(directions: &[Vector3<f64>], along: &[f64]) -> Vector3<f64> {
+    match (directions, along) {
+        ([l1, l2, ..], [a1, a2, ..]) => {
+            let g = Matrix2::new(1.0, l1.dot(l2), l1.dot(l2), 1.0);
+            match g.try_inverse().filter(|_| g.determinant() > 0.1) {
+                Some(gi) => {
+                    let a = gi * Vector2::new(*a1, *a2);
+                    l1 * a[0] + l2 * a[1]
+                }
+                None => l1 * *a1,
+            }
+        }
+        ([l1, ..], [a1, ..]) => l1 * *a1,
+        _ => Vector3::zeros(),
+    }
+}
+
+impl Tracker {
+    pub fn new(config: MotionConfig, centre: bool, gain: f64) -> Self {
+        Self {
+            plane: FaceMotion::new(config.filter()),
+            sliding: Sliding::new(config.filter()),
+            config,
+            centre,
+            gain,
+            status: FaceMotionStatus::default(),
+        }
+    }
+
+    /// Whether a pixel of a stripe's end is inside the image by the margin:
+    /// an end there is where the face ends, not where the image does.
+    fn on_edge(&self, px: &Vector2<f64>) -> bool {
+        let [w, h] = self.config.image_size_px;
+        let m = self.config.edge_margin_px;
+        w > 0
+            && h > 0
+            && px.x > m
+            && px.y > m
+            && px.x < f64::from(w) - 1.0 - m
+            && px.y < f64::from(h) - 1.0 - m
+    }
+
+    /// Where the sheets' lines cross on the face (one sheet: the line's
+    /// point nearest the optical axis), camera frame: the point centring
+    /// puts at the face's centre.
+    fn reference(m: &Measurement, sheets: usize) -> Option<Vector3<f64>> {
+        let line = |s: usize| {
+            let [a, b] = m.ends[s];
+            let d = (b - a).try_normalize(1e-9)?;
+            Some((0.5 * (a + b), d))
+        };
+        let (p1, d1) = line(0)?;
+        let (s, _) = if sheets >= 2 {
+            let (p2, d2) = line(1)?;
+            closest_points(&p1, &d1, &p2, &d2)?
+        } else {
+            closest_points(&p1, &d1, &Vector3::zeros(), &Vector3::z())?
+        };
+        Some(p1 + d1 * s)
+    }
+
+    /// One step on the face the face stage found.
+    pub fn step(
+        &mut self,
+        checked: &Checked<'_>,
+        face: &FaceReady,
+        m: &Measurement,
+        sheets: usize,
+    ) -> Tracking {
+        if !self.config.estimate {
+            return Tracking {
+                feedforward: None,
+                centring_m_s: Vector3::zeros(),
+                status: self.status,
+            };
+        }
+        let time = checked.time_s;
+        let r_wc = checked.orientation;
+        let c = Vector3::from(checked.robot.camera_in_world.position_m);
+        let cfg = self.config;
+        let n_w = face.normal_w;
+        let update = self.plane.update(
+            time,
+            &n_w,
+            face.distance_m + n_w.dot(&c),
+            cfg.distance_std_m,
+            cfg.normal_std_rad,
+        );
+        let estimate = self.plane.estimate();
+        let plane = estimate.filter(|_| cfg.feedforward && update != Update::Refused);
+
+        // Sliding along each line whose two ends lie on the face's edges.
+        let reference = Self::reference(m, sheets).map(|x| c + r_wc * x);
+        let mut rows = [(Vector3::zeros(), 0.0, 0.0); MAX_SHEETS];
+        let mut observed = 0usize;
+        let mut mask = 0u32;
+        let s_out = &mut self.status;
+        s_out.sliding_rate_m_s = [0.0; MAX_SHEETS];
+        s_out.sliding_rate_std_m_s = [0.0; MAX_SHEETS];
+        s_out.centre_offset_m = [0.0; MAX_SHEETS];
+        for s in 0..sheets {
+            let [a, b] = m.ends[s];
+            let [pa, pb] = m.ends_px[s];
+            let ends_on_edges = self.on_edge(&pa) && self.on_edge(&pb);
+            if ends_on_edges {
+                let (a, b) = (c + r_wc * a, c + r_wc * b);
+                self.sliding
+                    .update(s, time, &(b - a), &(0.5 * (a + b)), cfg.slide_std_m);
+            }
+            let Some(slide) = self.sliding.estimate(s, time) else {
+                continue;
+            };
+            mask |= 1 << s;
+            self.status.sliding_rate_m_s[s] = slide.rate_m_s;
+            self.status.sliding_rate_std_m_s[s] = slide.rate_std_m_s;
+            // The segment's centre ahead of the reference along the line.
+            let offset = reference.map_or(0.0, |x| slide.position_m - slide.direction.dot(&x));
+            self.status.centre_offset_m[s] = offset;
+            rows[observed] = (slide.direction, slide.rate_m_s, offset);
+            observed += 1;
+        }
+
+        let to_camera = r_wc.inverse();
+        let dirs: [Vector3<f64>; MAX_SHEETS] = core::array::from_fn(|i| rows[i].0);
+        let slide_w = if self.centre && cfg.feedforward {
+            in_plane(&dirs[..observed], &rows.map(|r| r.1)[..observed])
+        } else {
+            Vector3::zeros()
+        };
+        let centring_m_s = if self.centre {
+            to_camera * (in_plane(&dirs[..observed], &rows.map(|r| r.2)[..observed]) * self.gain)
+        } else {
+            Vector3::zeros()
+        };
+        let feedforward = plane.map(|e: Estimate| {
+            let omega = e.angular_velocity_rad_s;
+            let approach = e.normal_velocity_m_s - omega.cross(&e.normal).dot(&c);
+            CameraTwist {
+                v: to_camera * (e.normal * approach + slide_w),
+                w: to_camera * omega,
+            }
+        });
+
+        let s = &mut self.status;
+        s.rejected = self.plane.rejected() + self.sliding.rejected();
+        s.resets = self.plane.resets() + self.sliding.resets();
+        s.settled = u32::from(estimate.is_some());
+        s.sliding_observable = mask;
+        let (v, sd, w, sw) = estimate.map_or((0.0, 0.0, Vector3::zeros(), [0.0; 2]), |e| {
+            (
+                e.normal_velocity_m_s,
+                e.normal_velocity_std_m_s,
+                e.angular_velocity_rad_s,
+                e.angular_velocity_std_rad_s,
+            )
+        });
+        s.normal_velocity_m_s = v;
+        s.normal_velocity_std_m_s = sd;
+        s.angular_velocity_rad_s = w.into();
+        s.angular_velocity_std_rad_s = sw;
+        let shown = feedforward.unwrap_or_else(CameraTwist::zero);
+        s.feedforward_v_m_s = shown.v.into();
+        s.feedforward_w_rad_s = shown.w.into();
+        s.centring_v_m_s = centring_m_s.into();
+        Tracking {
+            feedforward,
+            centring_m_s,
+            status: *s,
+        }
+    }
+
+    /// A step halted as `Unreachable`: counted; the status to report.
+    pub fn unreachable(&mut self) -> FaceMotionStatus {
+        self.status.unreachable_steps += 1;
+        self.status
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crossing_lines_meet_where_both_pass() {
+        let x = Vector3::new(0.1, -0.2, 0.5);
+        let d1 = Vector3::new(1.0, 0.1, 0.0).normalize();
+        let d2 = Vector3::new(-0.2, 1.0, 0.3).normalize();
+        let (p1, p2) = (x + d1 * 0.3, x - d2 * 0.7);
+        let (s, t) = closest_points(&p1, &d1, &p2, &d2).unwrap();
+        assert!((p1 + d1 * s - x).norm() < 1e-12);
+        assert!((p2 + d2 * t - x).norm() < 1e-12);
+        assert!(closest_points(&p1, &d1, &p2, &d1).is_none());
+    }
+}
