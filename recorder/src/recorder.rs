@@ -621,6 +621,12 @@ impl Recorder {
             .last_scene_ns
             .is_none_or(|s| log.saturating_sub(s) >= 100_000_000)
         {
+            // The object (a moving part's faces are drawn in its frame) and
+            // the goal fixed to it, at the scene's rate.
+            let object = tf("object", &t.goal_in_world);
+            self.write(self.channels.tf, t.header.seq, log, publish, &object)?;
+            let goal = tf("camera_goal", &t.goal_in_world);
+            self.write(self.channels.tf, t.header.seq, log, publish, &goal)?;
             let stripe = self.stripe_points();
             let mut buf = Vec::new();
             let _ = crate::scene::dynamic_scene(&stripe, &self.path, log).encode(&mut buf);

@@ -50,11 +50,14 @@ fn entity(id: &str, frame: &str, stamp: foxglove::messages::Timestamp) -> SceneE
     }
 }
 
-/// The static part: faces (world) and light sheets (camera frame).
+/// The static part: faces (object frame) and light sheets (camera frame).
 #[must_use]
 pub fn static_scene(scenario: &Scenario, world: &World, stamp_ns: u64) -> SceneUpdate {
     let stamp = crate::encode::timestamp(stamp_ns);
-    let mut faces = entity("faces", "world", stamp);
+    // In the object's frame (`/tf` world → object: the object's
+    // displacement, the identity for one at rest), so a moving part moves.
+    let mut faces = entity("faces", "object", stamp);
+    faces.frame_locked = true;
     for (i, face) in world.faces.iter().enumerate() {
         let vertices: Vec<V3<f64>> = if face.vertices.is_empty() {
             // An unbounded plane: draw 2 m around the goal's foot point.

@@ -979,7 +979,7 @@ impl Scenario {
             });
             s.control.feedforward = true;
             s.control.centre_on_face = true;
-            s.control.normal_forget_time_s = 0.05;
+            s.control.normal_forget_time_s = 0.02;
             s.control.v_max_m_s = 0.35;
             let visible = crate::Simulator::new(s.clone()).is_ok();
             last = Some(s);

@@ -192,7 +192,7 @@ fn a_lockstep_recording_is_complete_indexed_and_replays_bit_for_bit() {
         .unwrap();
     let frame = foxglove::messages::FrameTransform::decode(&tf.data[..]).unwrap();
     assert_eq!(frame.parent_frame_id, "world");
-    assert!(frame.child_frame_id == "camera" || frame.child_frame_id == "camera_goal");
+    assert!(["camera", "camera_goal", "object"].contains(&frame.child_frame_id.as_str()));
 
     // Replay: zero differing commands.
     let out = std::process::Command::new(binary("reach"))

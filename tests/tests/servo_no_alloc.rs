@@ -84,6 +84,9 @@ fn step_allocates_nothing_over_ten_thousand_warm_calls() {
         ("workcell", ControllerKind::Quaternion),
         ("workcell", ControllerKind::IbvsKf),
         ("paper", ControllerKind::Quaternion),
+        // A moving part, its motion estimated and fed forward, centred.
+        ("moving", ControllerKind::Quaternion),
+        ("moving", ControllerKind::IbvsKf),
     ] {
         let n = count_step_allocations(name, controller);
         assert_eq!(
@@ -112,7 +115,7 @@ fn the_face_motion_filter_allocates_nothing() {
         // then a jump of 5 cm for good.
         let jump = if k == 2_000 || k >= 3_000 { 0.05 } else { 0.0 };
         let n = Vector3::new(0.2 + 0.01 * t, -0.1, 1.0);
-        let _ = f.update(t, &n, 0.6 - 0.1 * t + jump, 0.0005, 0.002);
+        let _ = f.update(t, &n, 0.6 - 0.1 * t + jump, 0.0, 0.0005, 0.002);
         seen += usize::from(f.estimate().is_some()) + usize::from(f.predict(0.05).is_some());
     }
     ARMED.with(|a| a.set(false));

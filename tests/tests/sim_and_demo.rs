@@ -330,3 +330,97 @@ fn demo_reports_a_rig_that_cannot_identify_its_intrinsics_and_reachd_logs_the_bo
     assert!(line.contains("Cramér–Rao bound reached"), "{line}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue 26's demo, as a user runs it: the bundled `moving` scenario (a part
+/// on a conveyor at 0.1 m/s, sideways and towards the camera) through
+/// reach-sim, reachd and reach-rec. Judged by the ground truth the launcher
+/// received: the face reached and held, in the last 2 s within 1 mm of the
+/// goal distance, 0.2° of the goal normal and 2 mm of the face's centre;
+/// beside it the plain law (no feed-forward, no centring) on the same
+/// scenario loses the stripe. The recorded truth carries the moving goal.
+#[test]
+fn demo_on_a_moving_part_holds_it_where_the_plain_law_loses_it() {
+    let out = std::env::temp_dir().join(format!("reach-demo-moving-{}", std::process::id()));
+    let status = std::process::Command::new(binary("reach"))
+        .args([
+            "demo",
+            "--scenario",
+            "moving",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .expect("run reach demo");
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["success"], true, "{summary}");
+    let tracked = &summary["moving"]["tracked"];
+    let number = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    assert!(number(&tracked["samples"]) > 1000.0, "{tracked}");
+    assert!(number(&tracked["distance_max_m"]) < 1e-3, "{tracked}");
+    assert!(
+        number(&tracked["normal_max_rad"]) < 0.2f64.to_radians(),
+        "{tracked}"
+    );
+    assert!(number(&tracked["centre_offset_max_m"]) < 2e-3, "{tracked}");
+    assert_eq!(
+        summary["moving"]["plain_law_run"]["failure"]["cause"], "stripe-lost",
+        "{summary}"
+    );
+    assert!(out.join("tracking.png").exists());
+    // The recording's truth: the goal moved with the part, 0.1 m/s for 17 s.
+    let bytes = std::fs::read(out.join("run.mcap")).unwrap();
+    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let last: serde_json::Value = mcap::read::MessageStream::new_with_options(&bytes, options)
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|m| m.channel.topic == "/sim/truth")
+        .last()
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .expect("truth recorded");
+    let goal: Vec<f64> = last["goal_position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(number)
+        .collect();
+    let moved = goal.iter().map(|g| g * g).sum::<f64>().sqrt();
+    assert!((moved - 1.7).abs() < 0.05, "the goal moved {moved} m");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `reach-sim --scenario random-moving --seed N --print-config` prints a
+/// case as a scenario file that loads back as the same case.
+#[test]
+fn a_printed_random_moving_case_is_a_scenario_file_of_the_same_case() {
+    let out = std::process::Command::new(binary("reach-sim"))
+        .args([
+            "--scenario",
+            "random-moving",
+            "--seed",
+            "7",
+            "--print-config",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let path = std::env::temp_dir().join(format!("reach-moving-{}.toml", std::process::id()));
+    std::fs::write(&path, &out.stdout).unwrap();
+    let loaded = reach_sim::scenario::Scenario::load(path.to_str().unwrap(), None).unwrap();
+    assert_eq!(loaded, reach_sim::scenario::Scenario::random_moving(7));
+    let motion = loaded.object.motion.expect("it moves");
+    let speed = nalgebra::Vector3::from(motion.velocity_m_s).norm();
+    assert!((0.02..=0.2).contains(&speed), "{speed}");
+    assert!(motion.angular_velocity_rad_s[1].abs() <= 0.2);
+    assert!(loaded.control.feedforward && loaded.control.centre_on_face);
+    let _ = std::fs::remove_file(&path);
+}

@@ -44,7 +44,7 @@ impl Default for FaceMotionConfig {
             // A conveyor's or a second robot's part: nearly constant
             // velocity; a stop or a start is a jump the gate resets on.
             accel_m_s2: 0.05,
-            angular_accel_rad_s2: 0.1,
+            angular_accel_rad_s2: 0.05,
             // χ²(3) exceeds 30.7 with probability 10⁻⁶.
             gate_chi2: 30.7,
             reset_after: 3,
@@ -69,11 +69,14 @@ impl Channel {
         }
     }
 
-    /// Constant velocity over `dt` with white acceleration of density `q`.
-    fn predict(&mut self, dt: f64, q: f64) {
+    /// Constant velocity over `dt` with white acceleration of density `q`;
+    /// the position also moves at `−input` (the observer's own known
+    /// motion: the position is measured relative to it).
+    fn predict(&mut self, dt: f64, q: f64, input: f64) {
         let f = Matrix2::new(1.0, dt, 0.0, 1.0);
         let qm = Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * (q * q);
         self.x = f * self.x;
+        self.x[0] -= input * dt;
         self.p = f * self.p * f.transpose() + qm;
     }
 
@@ -118,9 +121,10 @@ pub enum Update {
 pub struct Estimate {
     /// The normal (unit, pointing away from the camera).
     pub normal: Vector3<f64>,
-    /// The offset `d` of `normalᵀ X = d`, m.
-    pub offset_m: f64,
-    /// `ḋ`: the face's velocity along its normal, m/s.
+    /// The face's distance from the camera centre at the last update, m.
+    pub distance_m: f64,
+    /// The face's velocity along its normal at the camera centre,
+    /// `n_wᵀ V(c)`, m/s (negative: coming at the camera).
     pub normal_velocity_m_s: f64,
     /// Its standard deviation, m/s.
     pub normal_velocity_std_m_s: f64,
@@ -217,20 +221,24 @@ impl FaceMotion {
         self.in_a_row = 0;
     }
 
-    /// Folds in one measurement of the face's plane in the world at
-    /// `time_s`: its normal `n_w` (any length; normalised here) and offset
-    /// `d_w`, with standard deviations `std_d_m` and `std_n_rad` (the
-    /// normal's angular error about each tangent axis).
+    /// Folds in one measurement of the face at `time_s`: its normal in the
+    /// world `n_w` (any length; normalised here) and its distance from the
+    /// camera centre `d_w`, with standard deviations `std_d_m` and
+    /// `std_n_rad` (the normal's angular error about each tangent axis);
+    /// `camera_rate_m_s` is the camera centre's own velocity along the
+    /// normal (`n_wᵀ ċ`, from the robot), which moves the distance too.
     pub fn update(
         &mut self,
         time_s: f64,
         n_w: &Vector3<f64>,
         d_w: f64,
+        camera_rate_m_s: f64,
         std_d_m: f64,
         std_n_rad: f64,
     ) -> Update {
         let finite = time_s.is_finite()
             && d_w.is_finite()
+            && camera_rate_m_s.is_finite()
             && n_w.iter().all(|v| v.is_finite())
             && std_d_m.is_finite()
             && std_n_rad.is_finite()
@@ -253,9 +261,10 @@ impl FaceMotion {
             return Update::Started;
         }
         let saved = (self.offset, self.tilt);
-        self.offset.predict(dt, self.config.accel_m_s2);
+        self.offset
+            .predict(dt, self.config.accel_m_s2, camera_rate_m_s);
         for c in &mut self.tilt {
-            c.predict(dt, self.config.angular_accel_rad_s2);
+            c.predict(dt, self.config.angular_accel_rad_s2, 0.0);
         }
         // The measured normal's tangent angles about the anchor: n ≈
         // anchor + φ × anchor for small φ, φ = anchor × n.
@@ -315,7 +324,7 @@ impl FaceMotion {
         let omega = t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1];
         Some(Estimate {
             normal: self.anchor.into_inner(),
-            offset_m: self.offset.x[0],
+            distance_m: self.offset.x[0],
             normal_velocity_m_s: self.offset.x[1],
             normal_velocity_std_m_s: self.offset.p[(1, 1)].sqrt(),
             angular_velocity_rad_s: omega,
@@ -327,20 +336,22 @@ impl FaceMotion {
         })
     }
 
-    /// The plane predicted `ahead_s` after the last update (the feed-forward
-    /// a tracking law uses): (normal, offset); `None` before settling.
+    /// The face predicted `ahead_s` after the last update for a camera
+    /// that stands still from then: (normal, distance); `None` before
+    /// settling.
     #[must_use]
     pub fn predict(&self, ahead_s: f64) -> Option<(Vector3<f64>, f64)> {
         let e = self.estimate()?;
         let turn = UnitQuaternion::from_scaled_axis(e.angular_velocity_rad_s * ahead_s);
         Some((
             turn * e.normal,
-            e.offset_m + e.normal_velocity_m_s * ahead_s,
+            e.distance_m + e.normal_velocity_m_s * ahead_s,
         ))
     }
 }
 
-/// One sheet's sliding track: the face segment's midpoint along the line.
+/// One sheet's sliding track: the face segment's midpoint along the line,
+/// relative to the camera's reference point on it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct SlideTrack {
     channel: Channel,
@@ -354,8 +365,12 @@ struct SlideTrack {
 }
 
 /// The face's sliding along each sheet's line (docs/moving.md, "Sliding"):
-/// per sheet, where the face segment's midpoint lies along the line in the
-/// world, and its rate. Only a sample whose stripe ends on the face's edges
+/// per sheet, how far the face segment's midpoint lies ahead of a reference
+/// point the camera carries (where the lines cross), along the line, and
+/// the face's velocity along the line (the offset's rate less the
+/// reference point's own, which the robot reports). Measured relative to
+/// the camera, no absolute position enters: a line that turns with the
+/// camera does not bias the rate. Only a sample whose stripe ends on the face's edges
 /// at both ends measures it (an end at the image border says nothing of
 /// the face); without such samples the track goes stale and its rate is
 /// not reported (unobservable).
@@ -372,8 +387,8 @@ pub struct Sliding {
 pub struct Slide {
     /// The line's direction, world frame (unit).
     pub direction: Vector3<f64>,
-    /// The segment midpoint's position along it, m.
-    pub position_m: f64,
+    /// The segment midpoint's offset ahead of the reference along it, m.
+    pub offset_m: f64,
     /// Its rate: the face's velocity along the line, m/s.
     pub rate_m_s: f64,
     /// The rate's standard deviation, m/s.
@@ -421,20 +436,23 @@ impl Sliding {
     }
 
     /// Folds in sheet `sheet`'s face segment at `time_s`: its line's
-    /// direction and the segment's midpoint, world frame, the midpoint's
-    /// deviation along the line `std_m`.
+    /// direction, the segment's midpoint less the reference point, and the
+    /// reference point's velocity, world frame; the midpoint's deviation
+    /// along the line `std_m`.
     pub fn update(
         &mut self,
         sheet: usize,
         time_s: f64,
         direction_w: &Vector3<f64>,
-        midpoint_w: &Vector3<f64>,
+        midpoint_less_reference_w: &Vector3<f64>,
+        reference_velocity_w: &Vector3<f64>,
         std_m: f64,
     ) -> Update {
         let finite = time_s.is_finite()
             && std_m.is_finite()
             && std_m > 0.0
-            && midpoint_w.iter().all(|v| v.is_finite());
+            && midpoint_less_reference_w.iter().all(|v| v.is_finite())
+            && reference_velocity_w.iter().all(|v| v.is_finite());
         let (Some(track), Some(d)) = (
             self.tracks.get_mut(sheet),
             Unit::try_new(*direction_w, 1e-9).filter(|_| finite),
@@ -447,7 +465,8 @@ impl Sliding {
         if track.started && d.dot(&track.direction) < 0.0 {
             d = -d;
         }
-        let x = d.dot(midpoint_w);
+        let x = d.dot(midpoint_less_reference_w);
+        let input = d.dot(reference_velocity_w);
         let var = std_m * std_m;
         let dt = time_s - track.time_s;
         if !track.started || dt > self.config.max_gap_s {
@@ -458,7 +477,7 @@ impl Sliding {
             return Update::Refused;
         }
         let saved = track.channel;
-        track.channel.predict(dt, self.config.accel_m_s2);
+        track.channel.predict(dt, self.config.accel_m_s2, input);
         let (y, s) = track.channel.innovation(x, var);
         if y.is_nan() || y * y / s > self.config.gate_chi2 {
             self.rejected += 1;
@@ -490,7 +509,7 @@ impl Sliding {
             && now_s - t.time_s <= self.config.max_gap_s;
         fresh.then(|| Slide {
             direction: t.direction,
-            position_m: t.channel.x[0] + t.channel.x[1] * (now_s - t.time_s),
+            offset_m: t.channel.x[0],
             rate_m_s: t.channel.x[1],
             rate_std_m_s: t.channel.p[(1, 1)].sqrt(),
         })
@@ -534,7 +553,7 @@ mod tests {
             let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
             let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
             let measured = UnitQuaternion::from_scaled_axis(e) * n;
-            let u = f.update(t, &measured, d, STD_D, STD_N);
+            let u = f.update(t, &measured, d, 0.0, STD_D, STD_N);
             assert!(
                 matches!(u, Update::Started | Update::Updated),
                 "step {k}: {u:?}"
@@ -584,29 +603,41 @@ mod tests {
         let mut f = fly(0.0, Vector3::zeros(), 1.0, 4);
         let n = Vector3::new(0.2, -0.1, 1.0);
         // One implausible sample: left out, the track goes on.
-        assert_eq!(f.update(1.0, &n, 0.65, STD_D, STD_N), Update::Rejected);
-        assert_eq!(f.update(1.001, &n, 0.6, STD_D, STD_N), Update::Updated);
+        assert_eq!(f.update(1.0, &n, 0.65, 0.0, STD_D, STD_N), Update::Rejected);
+        assert_eq!(f.update(1.001, &n, 0.6, 0.0, STD_D, STD_N), Update::Updated);
         assert!(f.estimate().is_some());
         // The face 5 cm away for good: rejected twice, then a reset.
-        assert_eq!(f.update(1.002, &n, 0.65, STD_D, STD_N), Update::Rejected);
-        assert_eq!(f.update(1.003, &n, 0.65, STD_D, STD_N), Update::Rejected);
-        assert_eq!(f.update(1.004, &n, 0.65, STD_D, STD_N), Update::Reset);
+        assert_eq!(
+            f.update(1.002, &n, 0.65, 0.0, STD_D, STD_N),
+            Update::Rejected
+        );
+        assert_eq!(
+            f.update(1.003, &n, 0.65, 0.0, STD_D, STD_N),
+            Update::Rejected
+        );
+        assert_eq!(f.update(1.004, &n, 0.65, 0.0, STD_D, STD_N), Update::Reset);
         assert_eq!((f.resets(), f.rejected()), (1, 4));
         assert!(
             f.estimate().is_none(),
             "a restarted filter has no rates yet"
         );
         assert_eq!(
-            f.update(1.005, &Vector3::zeros(), 0.65, STD_D, STD_N),
+            f.update(1.005, &Vector3::zeros(), 0.65, 0.0, STD_D, STD_N),
             Update::Refused
         );
-        assert_eq!(f.update(1.005, &n, f64::NAN, STD_D, STD_N), Update::Refused);
         assert_eq!(
-            f.update(0.5, &n, 0.65, STD_D, STD_N),
+            f.update(1.005, &n, f64::NAN, 0.0, STD_D, STD_N),
+            Update::Refused
+        );
+        assert_eq!(
+            f.update(0.5, &n, 0.65, 0.0, STD_D, STD_N),
             Update::Refused,
             "time going back"
         );
-        assert_eq!(f.update(1.005, &n, 0.65, STD_D, STD_N), Update::Updated);
+        assert_eq!(
+            f.update(1.005, &n, 0.65, 0.0, STD_D, STD_N),
+            Update::Updated
+        );
     }
 
     #[test]
@@ -614,31 +645,55 @@ mod tests {
         let mut f = Sliding::new(FaceMotionConfig::default());
         let mut noise = Noise(9);
         let d = Vector3::new(1.0, 0.2, 0.0).normalize();
+        let still = Vector3::zeros();
         for k in 0..2000u32 {
             let t = f64::from(k) * 1e-3;
-            // The midpoint slides along the line at 0.1 m/s; the segment's
-            // ends come in either order.
-            let mid = Vector3::new(0.0, 0.0, 0.6) + d * (0.1 * t + 0.001 * noise.gauss());
+            // The camera follows at 0.06 m/s along the line; the midpoint
+            // slides at 0.1 m/s, so it draws ahead at 0.04 m/s. The
+            // segment's ends come in either order.
+            let ahead = d * (0.01 + 0.04 * t + 0.001 * noise.gauss());
             let dir = if k % 2 == 0 { d } else { -d };
-            let u = f.update(1, t, &dir, &mid, 0.001);
+            let u = f.update(1, t, &dir, &ahead, &(d * 0.06), 0.001);
             assert!(matches!(u, Update::Started | Update::Updated), "{k}: {u:?}");
         }
         let e = f.estimate(1, 1.999).unwrap();
         assert!((e.rate_m_s - 0.1).abs() < 3.0 * e.rate_std_m_s, "{e:?}");
         assert!((e.rate_m_s - 0.1).abs() < 0.01, "{e:?}");
+        assert!((e.offset_m - 0.09).abs() < 0.002, "{e:?}");
         assert!(f.estimate(0, 1.999).is_none(), "sheet 0 was never measured");
         // No edge in view for longer than max_gap_s: unobservable.
         assert!(f.estimate(1, 2.2).is_none());
         // A 5 cm jump that stays: rejected twice, then a reset.
-        let far = Vector3::new(0.0, 0.0, 0.6) + d * 0.25;
-        assert_eq!(f.update(1, 2.0, &d, &far, 0.001), Update::Rejected);
-        assert_eq!(f.update(1, 2.001, &d, &far, 0.001), Update::Rejected);
-        assert_eq!(f.update(1, 2.002, &d, &far, 0.001), Update::Reset);
+        let far = d * 0.14;
+        assert_eq!(f.update(1, 2.0, &d, &far, &still, 0.001), Update::Rejected);
+        assert_eq!(
+            f.update(1, 2.001, &d, &far, &still, 0.001),
+            Update::Rejected
+        );
+        assert_eq!(f.update(1, 2.002, &d, &far, &still, 0.001), Update::Reset);
         assert_eq!((f.resets(), f.rejected()), (1, 3));
         assert_eq!(
-            f.update(1, 2.003, &Vector3::zeros(), &far, 0.001),
+            f.update(1, 2.003, &Vector3::zeros(), &far, &still, 0.001),
             Update::Refused
         );
-        assert_eq!(f.update(7, 2.003, &d, &far, 0.001), Update::Refused);
+        assert_eq!(f.update(7, 2.003, &d, &far, &still, 0.001), Update::Refused);
+    }
+
+    #[test]
+    fn the_cameras_own_motion_is_taken_out_of_the_faces() {
+        // The face comes at 0.1 m/s and the camera backs away at the same
+        // speed: the distance stays, the face's velocity is still -0.1.
+        let mut f = FaceMotion::new(FaceMotionConfig::default());
+        let mut noise = Noise(5);
+        let n = Vector3::new(0.2, -0.1, 1.0);
+        for k in 0..2000u32 {
+            let t = f64::from(k) * 1e-3;
+            let d = 0.3 + STD_D * noise.gauss();
+            f.update(t, &n, d, -0.1, STD_D, STD_N);
+        }
+        let e = f.estimate().unwrap();
+        let err = e.normal_velocity_m_s + 0.1;
+        assert!(err.abs() < 3.0 * e.normal_velocity_std_m_s, "{e:?}");
+        assert!(err.abs() < 0.01, "{e:?}");
     }
 }

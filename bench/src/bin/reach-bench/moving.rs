@@ -205,19 +205,24 @@ fn transient(s: &Scenario) -> Result<Transient, String> {
     })
 }
 
-/// `Servo::step`'s time (ns, per step) on a moving case with the
-/// estimators, feed-forward and centring, and with the estimators off (the
-/// servo as before issue 26), interleaved in the same process.
+/// `Servo::step`'s time (ns, per step) with the estimators, feed-forward
+/// and centring, and with the estimators off (the servo as before issue
+/// 26), four runs of each interleaved in the same process. On the case's
+/// part standing still, so that both servos make the same reach: on a
+/// moving part the servo without them loses the stripe and its steps turn
+/// into cheap refusals.
 fn step_times(s: &Scenario) -> Result<(Vec<u64>, Vec<u64>), String> {
+    let mut s = s.clone();
+    s.object.motion = None;
+    let s = &s;
     let mut with = Vec::new();
     let mut without = Vec::new();
-    for round in 0..4 {
+    for _round in 0..4 {
         for tracked in [true, false] {
             let mut cfg = config(s, ControllerKind::Quaternion, tracked)?;
             cfg.motion.estimate = tracked;
             let limits = Limits::for_scenario(s);
             let times = if tracked { &mut with } else { &mut without };
-            let _ = round;
             lockstep::run_observed(s, &cfg, &limits, false, true, |step| {
                 if let Some(ns) = step.step_ns {
                     times.push(ns);
@@ -423,7 +428,8 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
     let _ = writeln!(
         md,
         "\n## `Servo::step` with the estimators\n\n\
-         Seed {}'s case, four interleaved lockstep runs each, {} and {} steps: median {} ns with the \
+         Seed {}'s case with its part standing still (both servos then make the same reach), \
+         four interleaved lockstep runs each, {} and {} steps: median {} ns with the \
          estimators, feed-forward and centring; {} ns without them (`servo.motion.estimate = false`, \
          the servo as before issue 26): ratio {:.3}. p99 {} ns / {} ns.",
         scenarios[0].seed,

@@ -355,12 +355,12 @@ impl Default for MotionConfig {
             reset_after: f.reset_after,
             settle_updates: f.settle_updates,
             max_gap_s: f.max_gap_s,
-            distance_std_m: 0.0005,
+            distance_std_m: 0.00005,
             normal_std_rad: 0.002,
             reach_margin: 0.9,
             image_size_px: [0, 0],
             edge_margin_px: 3.0,
-            slide_std_m: 0.001,
+            slide_std_m: 0.002,
         }
     }
 }

@@ -361,7 +361,7 @@ impl Servo {
         if !self.armed {
             return Ok(Command::Halt(ServoState::Disarmed));
         }
-        let mut twist = self.twist(&checked, &features, &face)?;
+        let mut twist = self.twist(&checked, &features, &face, tracking.feedforward.as_ref())?;
         trace.cond = Some(twist.cond);
         trace.intrinsics = Some(self.sigma.intrinsics.to_array());
         if let Some(ff) = tracking.feedforward {
@@ -378,6 +378,14 @@ impl Servo {
             twist.twist.w += ff.w;
         }
         twist.twist.v += tracking.centring_m_s;
+        if let Some(x) = tracking.centred_point {
+            // What was set is the velocity of the centred point X along the
+            // face; the camera centre moves at that less ω × X (its part
+            // along the face: the distance law sets the normal part).
+            let n = face.normal_c.normalize();
+            let wx = twist.twist.w.cross(&x);
+            twist.twist.v -= wx - n * n.dot(&wx);
+        }
         let guarded = self.limits.guard(twist.twist)?;
         let sheets = self.measure.sheet_count;
         self.mode = self.convergence.update(
@@ -462,13 +470,22 @@ impl Servo {
         checked: &Checked<'_>,
         m: &Measurement,
         face: &FaceReady,
+        face_twist: Option<&crate::control::CameraTwist>,
     ) -> Result<Steering, Rejection> {
         self.ensure_goal_interaction(&face.normal_c);
         let model = law::Model {
             sheets: self.measure.head(),
             intrinsics: &self.sigma.intrinsics,
         };
-        let x = LawInputs::at(model, m, checked, face, (&self.goal, &self.gains))?;
+        let mut x = LawInputs::at(model, m, checked, face, (&self.goal, &self.gains))?;
+        if let Some(f) = face_twist {
+            // The features change with the camera's motion relative to the
+            // face: what a law that learns from them (ibvs-kf) must see.
+            for i in 0..3 {
+                x.robot_twist[i] -= f.v[i];
+                x.robot_twist[3 + i] -= f.w[i];
+            }
+        }
         let out = self.law.twist(&x, self.measure.sheet_count)?;
         let line_error = x.line_error;
         let g = &self.gains;

@@ -23,6 +23,11 @@ pub(super) struct Tracking {
     pub feedforward: Option<CameraTwist>,
     /// The centring term, camera frame, m/s (zero unless centring).
     pub centring_m_s: Vector3<f64>,
+    /// While centring: the point the lines cross at (camera frame), whose
+    /// velocity along the face the feed-forward's sliding and the centring
+    /// term set. The camera centre's velocity differs from it by ω × X: the
+    /// step takes that out once the twist's ω is known.
+    pub centred_point: Option<Vector3<f64>>,
     /// The status of both.
     pub status: FaceMotionStatus,
 }
@@ -134,26 +139,35 @@ impl Tracker {
             return Tracking {
                 feedforward: None,
                 centring_m_s: Vector3::zeros(),
+                centred_point: None,
                 status: self.status,
             };
         }
         let time = checked.time_s;
         let r_wc = checked.orientation;
-        let c = Vector3::from(checked.robot.camera_in_world.position_m);
         let cfg = self.config;
         let n_w = face.normal_w;
+        // The camera's own motion, world frame (the robot's report).
+        let twist = &checked.robot.twist_in_camera;
+        let (v_c, w_c) = (
+            Vector3::from(twist.linear_m_s),
+            Vector3::from(twist.angular_rad_s),
+        );
         let update = self.plane.update(
             time,
             &n_w,
-            face.distance_m + n_w.dot(&c),
+            face.distance_m,
+            n_w.dot(&(r_wc * v_c)),
             cfg.distance_std_m,
             cfg.normal_std_rad,
         );
         let estimate = self.plane.estimate();
         let plane = estimate.filter(|_| cfg.feedforward && update != Update::Refused);
 
-        // Sliding along each line whose two ends lie on the face's edges.
-        let reference = Self::reference(m, sheets).map(|x| c + r_wc * x);
+        // Sliding along each line whose two ends lie on the face's edges,
+        // relative to the reference point the camera carries.
+        let reference = Self::reference(m, sheets);
+        let reference_velocity = reference.map(|x| r_wc * (v_c + w_c.cross(&x)));
         let mut rows = [(Vector3::zeros(), 0.0, 0.0); MAX_SHEETS];
         let mut observed = 0usize;
         let mut mask = 0u32;
@@ -165,10 +179,15 @@ impl Tracker {
             let [a, b] = m.ends[s];
             let [pa, pb] = m.ends_px[s];
             let ends_on_edges = self.on_edge(&pa) && self.on_edge(&pb);
-            if ends_on_edges {
-                let (a, b) = (c + r_wc * a, c + r_wc * b);
-                self.sliding
-                    .update(s, time, &(b - a), &(0.5 * (a + b)), cfg.slide_std_m);
+            if let (true, Some(x), Some(vx)) = (ends_on_edges, reference, reference_velocity) {
+                self.sliding.update(
+                    s,
+                    time,
+                    &(r_wc * (b - a)),
+                    &(r_wc * (0.5 * (a + b) - x)),
+                    &vx,
+                    cfg.slide_std_m,
+                );
             }
             let Some(slide) = self.sliding.estimate(s, time) else {
                 continue;
@@ -176,8 +195,7 @@ impl Tracker {
             mask |= 1 << s;
             self.status.sliding_rate_m_s[s] = slide.rate_m_s;
             self.status.sliding_rate_std_m_s[s] = slide.rate_std_m_s;
-            // The segment's centre ahead of the reference along the line.
-            let offset = reference.map_or(0.0, |x| slide.position_m - slide.direction.dot(&x));
+            let offset = slide.offset_m;
             self.status.centre_offset_m[s] = offset;
             rows[observed] = (slide.direction, slide.rate_m_s, offset);
             observed += 1;
@@ -195,13 +213,9 @@ impl Tracker {
         } else {
             Vector3::zeros()
         };
-        let feedforward = plane.map(|e: Estimate| {
-            let omega = e.angular_velocity_rad_s;
-            let approach = e.normal_velocity_m_s - omega.cross(&e.normal).dot(&c);
-            CameraTwist {
-                v: to_camera * (e.normal * approach + slide_w),
-                w: to_camera * omega,
-            }
+        let feedforward = plane.map(|e: Estimate| CameraTwist {
+            v: to_camera * (e.normal * e.normal_velocity_m_s + slide_w),
+            w: to_camera * e.angular_velocity_rad_s,
         });
 
         let s = &mut self.status;
@@ -228,6 +242,7 @@ impl Tracker {
         Tracking {
             feedforward,
             centring_m_s,
+            centred_point: reference.filter(|_| self.centre && observed > 0),
             status: *s,
         }
     }
