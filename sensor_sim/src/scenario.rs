@@ -939,7 +939,9 @@ impl Scenario {
     /// its edges; the daemon feeds the motion forward and centres the face
     /// (`control.feedforward`, `control.centre_on_face`), with a short
     /// normal memory for a face that turns, and |v| up to 0.35 m/s (the
-    /// robot's 0.5). A start whose stripes miss the face is drawn again.
+    /// robot's 0.5). A case whose stripes are not well on the face (40
+    /// points a sheet) at the start, or not on it at the goal, is drawn
+    /// again.
     #[must_use]
     pub fn random_moving(seed: u64) -> Self {
         let mut rng = Rng::new(seed ^ 0x0026_0000_0000_0000);
@@ -981,7 +983,21 @@ impl Scenario {
             s.control.centre_on_face = true;
             s.control.normal_forget_time_s = 0.02;
             s.control.v_max_m_s = 0.35;
-            let visible = crate::Simulator::new(s.clone()).is_ok();
+            // The stripes well on the face at the start (not at an edge it
+            // would leave at once) and at the goal (where they are taught).
+            let visible = crate::Simulator::new(s.clone()).is_ok_and(|mut sim| {
+                (0..sim.world().sheets.len()).all(|k| {
+                    sim.render_sheet_noise_free(k)
+                        .iter()
+                        .filter(|p| p.face == 0)
+                        .count()
+                        >= 40
+                }) && s.world().is_ok_and(|w| {
+                    s.goal_features(&w)
+                        .iter()
+                        .all(|f| f.iter().all(|v| v.is_finite()))
+                })
+            });
             last = Some(s);
             if visible {
                 break;

@@ -341,3 +341,52 @@ fn a_face_sliding_sideways_stays_centred_under_the_stripe() {
         assert!(worst_d < 1e-3, "{:.3} mm", worst_d * 1e3);
     }
 }
+
+/// Bad input for issue 26: a face that comes at the camera faster than the
+/// daemon may move (0.3 m/s against a 0.25 m/s limit). Once the estimate
+/// says so the servo halts as `Unreachable` rather than chase it at
+/// saturation: zero twist with halt on those steps, counted in the status,
+/// and no commanded twist ever beyond the limits.
+#[test]
+fn a_face_faster_than_the_limits_is_reported_unreachable_not_chased() {
+    let mut s = scenario("workcell");
+    s.start.tau = 1.3;
+    s.start.angle_rad = 0.1;
+    let n = reach_sim::Simulator::new(s.clone())
+        .unwrap()
+        .world()
+        .face_normal;
+    s.object.motion = Some(reach_sim::scenario::MotionConfig {
+        velocity_m_s: (-n * 0.3).into(),
+        start_s: 6.0,
+        ..reach_sim::scenario::MotionConfig::default()
+    });
+    let mut config = servo_config(&s, ControllerKind::Quaternion);
+    config.motion.feedforward = true;
+    let (v_max, w_max) = (config.v_max_m_s, config.w_max_rad_s);
+    let limits = reach_launcher::lockstep::Limits {
+        time_limit_s: 7.0,
+        ..reach_launcher::lockstep::Limits::for_scenario(&s)
+    };
+    let (mut unreachable, mut worst_v, mut worst_w, mut counted) = (0u64, 0.0f64, 0.0f64, 0u64);
+    let mut before_motion = true;
+    reach_launcher::lockstep::run_observed(&s, &config, &limits, false, false, |step| {
+        let out = step.output;
+        worst_v = worst_v.max(out.twist.v.norm());
+        worst_w = worst_w.max(out.twist.w.norm());
+        if out.state == ServoState::Unreachable {
+            unreachable += 1;
+            assert!(out.halt && out.twist.v.norm() == 0.0 && out.twist.w.norm() == 0.0);
+            assert!(!before_motion, "unreachable before the face moved");
+        }
+        before_motion = step.truth.header.sim_time_ns < 6_000_000_000;
+        counted = out.report.motion.unreachable_steps;
+    })
+    .unwrap();
+    eprintln!(
+        "a face at 0.3 m/s: {unreachable} steps Unreachable (counted {counted}); largest |v| {worst_v:.4} m/s, |w| {worst_w:.4} rad/s"
+    );
+    assert!(unreachable > 100, "{unreachable}");
+    assert_eq!(counted, unreachable);
+    assert!(worst_v <= v_max * (1.0 + 1e-9) && worst_w <= w_max * (1.0 + 1e-9));
+}

@@ -45,11 +45,25 @@ struct Outcome {
     error: Option<String>,
 }
 
-fn config(s: &Scenario, law: ControllerKind, track: bool) -> Result<ServoConfig, String> {
+/// How much of the tracking a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Tracking {
+    /// Feed-forward of the whole motion, and centring.
+    Full,
+    /// Centring with the sliding fed forward, the distance law and the
+    /// rotation plain: the plain law's lag, on a face that stays under the
+    /// stripe.
+    SlidingOnly,
+    /// Neither: the plain law.
+    None,
+}
+
+fn config(s: &Scenario, law: ControllerKind, track: Tracking) -> Result<ServoConfig, String> {
     let mut cfg = reach_launcher::daemon_config::servo_config(s, law, IntrinsicsMode::Known)
         .map_err(|e| e.to_string())?;
-    cfg.motion.feedforward = track;
-    cfg.goal.centre_on_face = track;
+    cfg.motion.feedforward = track != Tracking::None;
+    cfg.motion.feedforward_normal = track == Tracking::Full;
+    cfg.goal.centre_on_face = track != Tracking::None;
     Ok(cfg)
 }
 
@@ -81,7 +95,7 @@ fn straightness(servo: &[SimTruth], end: &nalgebra::Vector3<f64>) -> f64 {
         / len
 }
 
-fn run_case(s: &Scenario, law: ControllerKind, track: bool, label: &str) -> Outcome {
+fn run_case(s: &Scenario, law: ControllerKind, track: Tracking, label: &str) -> Outcome {
     let m = s.object.motion.clone().unwrap_or_default();
     let speed = nalgebra::Vector3::from(m.velocity_m_s).norm();
     let mut out = Outcome {
@@ -164,7 +178,7 @@ struct Transient {
 }
 
 fn transient(s: &Scenario) -> Result<Transient, String> {
-    let cfg = config(s, ControllerKind::Quaternion, true)?;
+    let cfg = config(s, ControllerKind::Quaternion, Tracking::Full)?;
     let limits = Limits::for_scenario(s);
     let mut truth = Vec::new();
     let eval = lockstep::run_observed(s, &cfg, &limits, false, false, |step| {
@@ -219,7 +233,12 @@ fn step_times(s: &Scenario) -> Result<(Vec<u64>, Vec<u64>), String> {
     let mut without = Vec::new();
     for _round in 0..4 {
         for tracked in [true, false] {
-            let mut cfg = config(s, ControllerKind::Quaternion, tracked)?;
+            let track = if tracked {
+                Tracking::Full
+            } else {
+                Tracking::None
+            };
+            let mut cfg = config(s, ControllerKind::Quaternion, track)?;
             cfg.motion.estimate = tracked;
             let limits = Limits::for_scenario(s);
             let times = if tracked { &mut with } else { &mut without };
@@ -253,19 +272,32 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
     let scenarios: Vec<Scenario> = (0..cases as u64)
         .map(|i| Scenario::random_moving(seed + i))
         .collect();
-    let laws: [(ControllerKind, bool, &str); 4] = [
+    let laws: [(ControllerKind, Tracking, &str); 5] = [
         (
             ControllerKind::Quaternion,
-            true,
+            Tracking::Full,
             "quaternion + feed-forward + centring",
         ),
-        (ControllerKind::Ibvs, true, "ibvs + feed-forward + centring"),
+        (
+            ControllerKind::Ibvs,
+            Tracking::Full,
+            "ibvs + feed-forward + centring",
+        ),
         (
             ControllerKind::IbvsKf,
-            true,
+            Tracking::Full,
             "ibvs-kf + feed-forward + centring",
         ),
-        (ControllerKind::Quaternion, false, "quaternion, plain law"),
+        (
+            ControllerKind::Quaternion,
+            Tracking::SlidingOnly,
+            "quaternion, plain distance law and rotation (centring, sliding fed forward)",
+        ),
+        (
+            ControllerKind::Quaternion,
+            Tracking::None,
+            "quaternion, plain law",
+        ),
     ];
     let jobs: Vec<(usize, usize)> = (0..laws.len())
         .flat_map(|l| (0..scenarios.len()).map(move |c| (l, c)))
@@ -341,21 +373,23 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
             percentile(&straight, 1.0),
         );
     }
-    // The plain law's lag against nᵀV/λ_t where it kept the stripe.
-    let plain: Vec<&Outcome> = outcomes
+    // The plain distance law's lag against nᵀV/λ_t, on the cases where the
+    // face stayed under the stripe (centring, with the sliding fed forward).
+    let lagging: Vec<&Outcome> = outcomes
         .iter()
         .filter(|o| o.law == laws[3].2 && o.failure.is_none() && o.steady.samples > 0)
         .collect();
     let lag_ratio = finite_sorted(
-        plain
+        lagging
             .iter()
             .filter(|o| o.expected_lag_m.abs() > 0.005)
             .map(|o| o.steady.distance_mean_m / o.expected_lag_m),
     );
+    let lag_mm = finite_sorted(lagging.iter().map(|o| o.steady.distance_mean_m.abs()));
     let plain_lost = outcomes
         .iter()
         .filter(|o| {
-            o.law == laws[3].2
+            o.law == laws[4].2
                 && o.failure
                     .as_deref()
                     .is_some_and(|f| f.starts_with("stripe-lost"))
@@ -363,9 +397,16 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
         .count();
     let _ = writeln!(
         md,
-        "\nThe plain law (no feed-forward, no centring) lost the stripe on {plain_lost} of {cases} cases \
-         (a face sliding sideways carries it off). Where it kept it to the end and its expected lag \
-         |nᵀV/λ_t| is over 5 mm ({} cases), its steady mean r − r* over nᵀV/λ_t: p5 {:.3}, p50 {:.3}, p95 {:.3}.\n",
+        "\nThe plain distance law's lag, on the same cases with the face held under the stripe \
+         (centring, the sliding fed forward, nothing along the normal or in rotation): its steady \
+         |mean r − r*| p50 {:.1} mm, p95 {:.1} mm, max {:.1} mm over the {} cases it held to the end; \
+         over nᵀV/λ_t where that is over 5 mm ({} cases): p5 {:.3}, p50 {:.3}, p95 {:.3}. \
+         The plain law (no feed-forward, no centring) lost the stripe on {plain_lost} of {cases} \
+         cases (a face sliding sideways carries it off).\n",
+        percentile(&lag_mm, 0.5) * 1e3,
+        percentile(&lag_mm, 0.95) * 1e3,
+        percentile(&lag_mm, 1.0) * 1e3,
+        lagging.len(),
         lag_ratio.len(),
         percentile(&lag_ratio, 0.05),
         percentile(&lag_ratio, 0.5),
@@ -373,7 +414,7 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
     );
     let failures: Vec<String> = outcomes
         .iter()
-        .filter(|o| !o.success && o.law != laws[3].2)
+        .filter(|o| !o.success && o.law != laws[3].2 && o.law != laws[4].2)
         .map(|o| {
             format!(
                 "- seed {} ({}, {:.3} m/s, yaw {:.3} rad/s, {}): {}",

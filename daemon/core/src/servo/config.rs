@@ -312,6 +312,10 @@ pub struct MotionConfig {
     /// along the normal, rotation), so that relative to the face the
     /// camera moves as the law asks for a face at rest.
     pub feedforward: bool,
+    /// With `feedforward`: also the face's motion along its normal and its
+    /// turning (false feeds forward only its sliding, leaving the distance
+    /// law plain: for measuring that law's lag).
+    pub feedforward_normal: bool,
     /// The filter's white-acceleration density along the normal, m/s^(3/2).
     pub accel_m_s2: f64,
     /// The same for the normal's angle, rad/s^(3/2).
@@ -349,6 +353,7 @@ impl Default for MotionConfig {
         Self {
             estimate: true,
             feedforward: false,
+            feedforward_normal: true,
             accel_m_s2: f.accel_m_s2,
             angular_accel_rad_s2: f.angular_accel_rad_s2,
             gate_chi2: f.gate_chi2,

@@ -213,9 +213,18 @@ impl Tracker {
         } else {
             Vector3::zeros()
         };
-        let feedforward = plane.map(|e: Estimate| CameraTwist {
-            v: to_camera * (e.normal * e.normal_velocity_m_s + slide_w),
-            w: to_camera * e.angular_velocity_rad_s,
+        let feedforward = plane.map(|e: Estimate| {
+            if cfg.feedforward_normal {
+                CameraTwist {
+                    v: to_camera * (e.normal * e.normal_velocity_m_s + slide_w),
+                    w: to_camera * e.angular_velocity_rad_s,
+                }
+            } else {
+                CameraTwist {
+                    v: to_camera * slide_w,
+                    w: Vector3::zeros(),
+                }
+            }
         });
 
         let s = &mut self.status;
