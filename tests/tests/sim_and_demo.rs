@@ -391,6 +391,24 @@ fn demo_on_a_moving_part_holds_it_where_the_plain_law_loses_it() {
         .collect();
     let moved = goal.iter().map(|g| g * g).sum::<f64>().sqrt();
     assert!((moved - 1.7).abs() < 0.05, "the goal moved {moved} m");
+    // Foxglove's scene: the part's faces are drawn in the `object` frame,
+    // which /tf moves with it.
+    let object = mcap::read::MessageStream::new_with_options(&bytes, options)
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|m| m.channel.topic == "/tf")
+        .filter_map(|m| {
+            <foxglove::messages::FrameTransform as foxglove::Decode>::decode(&m.data[..]).ok()
+        })
+        .filter(|t| t.child_frame_id == "object")
+        .last()
+        .expect("the object's frame on /tf");
+    let t = object.translation.expect("a translation");
+    let shown = (t.x * t.x + t.y * t.y + t.z * t.z).sqrt();
+    assert!(
+        (shown - moved).abs() < 0.02,
+        "/tf shows the part {shown} m away, the truth {moved} m"
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 

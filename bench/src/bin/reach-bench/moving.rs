@@ -45,15 +45,25 @@ struct Outcome {
     error: Option<String>,
 }
 
+/// The case with its part moving only along the face's normal, at the
+/// velocity's component there, and not turning: a face the plain law keeps
+/// under the stripe, so that its lag nᵀV/λ_t shows.
+fn along_normal(s: &Scenario) -> Scenario {
+    let mut s = s.clone();
+    let n = nalgebra::Vector3::from(s.goal.normal_in_goal).normalize();
+    if let Some(m) = s.object.motion.as_mut() {
+        let v = nalgebra::Vector3::from(m.velocity_m_s);
+        m.velocity_m_s = (n * n.dot(&v)).into();
+        m.angular_velocity_rad_s = [0.0; 3];
+    }
+    s
+}
+
 /// How much of the tracking a run uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Tracking {
     /// Feed-forward of the whole motion, and centring.
     Full,
-    /// Centring with the sliding fed forward, the distance law and the
-    /// rotation plain: the plain law's lag, on a face that stays under the
-    /// stripe.
-    SlidingOnly,
     /// Neither: the plain law.
     None,
 }
@@ -290,8 +300,8 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
         ),
         (
             ControllerKind::Quaternion,
-            Tracking::SlidingOnly,
-            "quaternion, plain distance law and rotation (centring, sliding fed forward)",
+            Tracking::None,
+            "quaternion, plain law, the case's motion along the normal only",
         ),
         (
             ControllerKind::Quaternion,
@@ -306,7 +316,11 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
     let missing = None;
     let results: Vec<Option<Outcome>> = crate::pool::map(&jobs, &missing, |&(l, c)| {
         let (law, track, label) = laws[l];
-        Some(run_case(&scenarios[c], law, track, label))
+        if l == 3 {
+            Some(run_case(&along_normal(&scenarios[c]), law, track, label))
+        } else {
+            Some(run_case(&scenarios[c], law, track, label))
+        }
     });
     let outcomes: Vec<Outcome> = results.into_iter().flatten().collect();
 
@@ -373,11 +387,19 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
             percentile(&straight, 1.0),
         );
     }
-    // The plain distance law's lag against nᵀV/λ_t, on the cases where the
-    // face stayed under the stripe (centring, with the sliding fed forward).
+    // The plain law's lag against nᵀV/λ_t, on the cases' motion along the
+    // normal, where it held the face to the end.
     let lagging: Vec<&Outcome> = outcomes
         .iter()
-        .filter(|o| o.law == laws[3].2 && o.failure.is_none() && o.steady.samples > 0)
+        .filter(|o| {
+            // Held to the end: lagging, it never converges (timed out),
+            // but neither lost the stripe nor diverged.
+            o.law == laws[3].2
+                && o.steady.samples > 0
+                && o.failure
+                    .as_deref()
+                    .is_none_or(|f| f.starts_with("timed-out"))
+        })
         .collect();
     let lag_ratio = finite_sorted(
         lagging
@@ -397,9 +419,10 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
         .count();
     let _ = writeln!(
         md,
-        "\nThe plain distance law's lag, on the same cases with the face held under the stripe \
-         (centring, the sliding fed forward, nothing along the normal or in rotation): its steady \
-         |mean r − r*| p50 {:.1} mm, p95 {:.1} mm, max {:.1} mm over the {} cases it held to the end; \
+        "\nThe plain law's lag, on the same cases with the part moving along the face's normal \
+         only (the velocity's component there, no yaw): its steady \
+         |mean r − r*| p50 {:.1} mm, p95 {:.1} mm, max {:.1} mm over the {} cases it held to the end \
+         without losing the stripe or diverging; \
          over nᵀV/λ_t where that is over 5 mm ({} cases): p5 {:.3}, p50 {:.3}, p95 {:.3}. \
          The plain law (no feed-forward, no centring) lost the stripe on {plain_lost} of {cases} \
          cases (a face sliding sideways carries it off).\n",
