@@ -155,6 +155,36 @@ fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell(
     }
 }
 
+/// The workcell from a start at `tau` and `angle_rad`, with its grasping
+/// face's normal in the world (away from the camera): the moving-face
+/// tests' scene.
+fn workcell_from(
+    tau: f64,
+    angle_rad: f64,
+) -> (reach_sim::scenario::Scenario, nalgebra::Vector3<f64>) {
+    let mut s = scenario("workcell");
+    s.start.tau = tau;
+    s.start.angle_rad = angle_rad;
+    let n = reach_sim::Simulator::new(s.clone())
+        .unwrap()
+        .world()
+        .face_normal;
+    (s, n)
+}
+
+/// Sets the object moving rigidly at `velocity` (world frame) from `start_s`.
+fn set_moving(
+    s: &mut reach_sim::scenario::Scenario,
+    velocity: nalgebra::Vector3<f64>,
+    start_s: f64,
+) {
+    s.object.motion = Some(reach_sim::scenario::MotionConfig {
+        velocity_m_s: velocity.into(),
+        start_s,
+        ..reach_sim::scenario::MotionConfig::default()
+    });
+}
+
 /// Issue 26's starting point, measured on the lockstep loop `reach demo`
 /// runs: a face that comes towards the camera along its normal at V leaves
 /// the plain distance law (no feedforward) lagging by V/λ_t in steady state
@@ -164,20 +194,13 @@ fn baselines_never_drive_away_and_current_jacobian_ibvs_is_straight_on_workcell(
 /// face, and the camera's speed.
 #[test]
 fn a_face_coming_at_the_camera_leaves_the_plain_law_lagging_by_v_over_lambda() {
-    let mut s = scenario("workcell");
+    // The workcell's own start.
+    let (mut s, n) = workcell_from(3.0, std::f64::consts::FRAC_PI_6);
     s.noise = reach_sim::scene::NoiseConfig::default();
-    let n = reach_sim::Simulator::new(s.clone())
-        .unwrap()
-        .world()
-        .face_normal;
     let speed = 0.02;
-    s.object.motion = Some(reach_sim::scenario::MotionConfig {
-        // Against the grasping face's normal (which points away from the
-        // camera): towards the camera.
-        velocity_m_s: (-n * speed).into(),
-        start_s: 2.0,
-        ..reach_sim::scenario::MotionConfig::default()
-    });
+    // Against the grasping face's normal (which points away from the
+    // camera): towards the camera.
+    set_moving(&mut s, -n * speed, 2.0);
     let run = run_in_process(&s, &servo_config(&s, ControllerKind::Quaternion), 20.0);
     let lambda = s.control.gains.translation_per_s;
     let expected = -speed / lambda;
@@ -225,19 +248,9 @@ fn a_face_coming_at_the_camera_leaves_the_plain_law_lagging_by_v_over_lambda() {
 /// once they have.
 #[test]
 fn with_the_face_motion_fed_forward_every_law_holds_the_goal_on_a_moving_face() {
-    let mut s = scenario("workcell");
-    s.start.tau = 1.3;
-    s.start.angle_rad = 0.1;
-    let n = reach_sim::Simulator::new(s.clone())
-        .unwrap()
-        .world()
-        .face_normal;
+    let (mut s, n) = workcell_from(1.3, 0.1);
     let speed = 0.05;
-    s.object.motion = Some(reach_sim::scenario::MotionConfig {
-        velocity_m_s: (-n * speed).into(),
-        start_s: 8.0,
-        ..reach_sim::scenario::MotionConfig::default()
-    });
+    set_moving(&mut s, -n * speed, 8.0);
     let goal_normal = nalgebra::Vector3::from(s.goal.normal_in_goal).normalize();
     for controller in ControllerKind::ALL {
         let mut config = servo_config(&s, controller);
@@ -288,21 +301,11 @@ fn with_the_face_motion_fed_forward_every_law_holds_the_goal_on_a_moving_face() 
 /// carries the stripe off its edge.
 #[test]
 fn a_face_sliding_sideways_stays_centred_under_the_stripe() {
-    let mut s = scenario("workcell");
+    let (mut s, n) = workcell_from(1.5, 0.15);
     s.object.face_size_m = 0.15;
-    s.start.tau = 1.5;
-    s.start.angle_rad = 0.15;
-    let n = reach_sim::Simulator::new(s.clone())
-        .unwrap()
-        .world()
-        .face_normal;
     let across = (nalgebra::Vector3::x() - n * n.x).normalize();
     let speed = 0.05;
-    s.object.motion = Some(reach_sim::scenario::MotionConfig {
-        velocity_m_s: (across * speed).into(),
-        start_s: 6.0,
-        ..reach_sim::scenario::MotionConfig::default()
-    });
+    set_moving(&mut s, across * speed, 6.0);
     let moving_from = 6.0;
     for centre in [true, false] {
         let mut config = servo_config(&s, ControllerKind::Quaternion);
@@ -349,18 +352,8 @@ fn a_face_sliding_sideways_stays_centred_under_the_stripe() {
 /// and no commanded twist ever beyond the limits.
 #[test]
 fn a_face_faster_than_the_limits_is_reported_unreachable_not_chased() {
-    let mut s = scenario("workcell");
-    s.start.tau = 1.3;
-    s.start.angle_rad = 0.1;
-    let n = reach_sim::Simulator::new(s.clone())
-        .unwrap()
-        .world()
-        .face_normal;
-    s.object.motion = Some(reach_sim::scenario::MotionConfig {
-        velocity_m_s: (-n * 0.3).into(),
-        start_s: 6.0,
-        ..reach_sim::scenario::MotionConfig::default()
-    });
+    let (mut s, n) = workcell_from(1.3, 0.1);
+    set_moving(&mut s, -n * 0.3, 6.0);
     let mut config = servo_config(&s, ControllerKind::Quaternion);
     config.motion.feedforward = true;
     let (v_max, w_max) = (config.v_max_m_s, config.w_max_rad_s);
