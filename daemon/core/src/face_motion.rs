@@ -54,6 +54,42 @@ impl Default for FaceMotionConfig {
     }
 }
 
+/// The gate's verdict on a measurement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    Plausible,
+    /// Implausible: left out.
+    Rejected,
+    /// Implausible [`FaceMotionConfig::reset_after`] times in a row: start again.
+    Reset,
+}
+
+impl FaceMotionConfig {
+    /// Judges an innovation's normalised square (NaN is implausible), with
+    /// the bookkeeping both filters share: the run of implausible ones so
+    /// far (`in_a_row`), and the counts of rejections and resets.
+    fn judge(
+        &self,
+        chi2: f64,
+        in_a_row: &mut u32,
+        rejected: &mut u64,
+        resets: &mut u64,
+    ) -> Verdict {
+        if chi2 <= self.gate_chi2 {
+            *in_a_row = 0;
+            return Verdict::Plausible;
+        }
+        *rejected += 1;
+        *in_a_row += 1;
+        if *in_a_row >= self.reset_after {
+            *resets += 1;
+            Verdict::Reset
+        } else {
+            Verdict::Rejected
+        }
+    }
+}
+
 /// One position-and-rate channel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Channel {
@@ -274,21 +310,26 @@ impl FaceMotion {
         let (y1, s1) = self.tilt[0].innovation(z[0], var_n);
         let (y2, s2) = self.tilt[1].innovation(z[1], var_n);
         let chi2 = yd * yd / sd + y1 * y1 / s1 + y2 * y2 / s2;
-        if chi2.is_nan() || chi2 > self.config.gate_chi2 {
-            self.rejected += 1;
-            self.in_a_row += 1;
-            if self.in_a_row >= self.config.reset_after {
-                self.resets += 1;
+        let verdict = self.config.judge(
+            chi2,
+            &mut self.in_a_row,
+            &mut self.rejected,
+            &mut self.resets,
+        );
+        match verdict {
+            Verdict::Plausible => {}
+            Verdict::Reset => {
                 self.restart(time_s, n, d_w, var_d, var_n);
                 return Update::Reset;
             }
-            // Left out: the state goes back to the last update's (the
-            // prediction is made again from there next time).
-            self.offset = saved.0;
-            self.tilt = saved.1;
-            return Update::Rejected;
+            Verdict::Rejected => {
+                // Left out: the state goes back to the last update's (the
+                // prediction is made again from there next time).
+                self.offset = saved.0;
+                self.tilt = saved.1;
+                return Update::Rejected;
+            }
         }
-        self.in_a_row = 0;
         self.offset.update(yd, sd);
         self.tilt[0].update(y1, s1);
         self.tilt[1].update(y2, s2);
@@ -479,18 +520,23 @@ impl Sliding {
         let saved = track.channel;
         track.channel.predict(dt, self.config.accel_m_s2, input);
         let (y, s) = track.channel.innovation(x, var);
-        if y.is_nan() || y * y / s > self.config.gate_chi2 {
-            self.rejected += 1;
-            track.in_a_row += 1;
-            if track.in_a_row >= self.config.reset_after {
-                self.resets += 1;
+        let verdict = self.config.judge(
+            y * y / s,
+            &mut track.in_a_row,
+            &mut self.rejected,
+            &mut self.resets,
+        );
+        match verdict {
+            Verdict::Plausible => {}
+            Verdict::Reset => {
                 Self::restart(track, time_s, d, x, var);
                 return Update::Reset;
             }
-            track.channel = saved;
-            return Update::Rejected;
+            Verdict::Rejected => {
+                track.channel = saved;
+                return Update::Rejected;
+            }
         }
-        track.in_a_row = 0;
         track.channel.update(y, s);
         track.direction = d;
         track.time_s = time_s;

@@ -93,7 +93,6 @@ pub struct Servo {
     move_target: Option<(nalgebra::UnitQuaternion<f64>, Vector3<f64>)>,
     /// The face's motion (docs/moving.md) and what it adds to the laws.
     tracker: track::Tracker,
-    reach_margin: f64,
 }
 
 /// The configured head's sheets (the rest unused).
@@ -201,7 +200,6 @@ impl Servo {
                 config.goal.centre_on_face,
                 config.gains.translation_per_s,
             ),
-            reach_margin: config.motion.reach_margin,
         };
         servo.explain_goal()?;
         Ok(servo)
@@ -365,12 +363,10 @@ impl Servo {
         trace.cond = Some(twist.cond);
         trace.intrinsics = Some(self.sigma.intrinsics.to_array());
         if let Some(ff) = tracking.feedforward {
-            let margin = self.reach_margin;
-            if ff.v.norm() > margin * self.limits.v_max || ff.w.norm() > margin * self.limits.w_max
-            {
-                // The face outruns the robot: halt and say so, never chase
-                // it at saturation.
-                trace.motion = Some(self.tracker.unreachable());
+            let (v_max, w_max) = (self.limits.v_max, self.limits.w_max);
+            if let Some(status) = self.tracker.outruns(&ff, v_max, w_max) {
+                // Halt and say so, never chase the face at saturation.
+                trace.motion = Some(status);
                 self.law.interrupt();
                 return Ok(Command::Halt(ServoState::Unreachable));
             }
@@ -481,10 +477,7 @@ impl Servo {
         if let Some(f) = face_twist {
             // The features change with the camera's motion relative to the
             // face: what a law that learns from them (ibvs-kf) must see.
-            for i in 0..3 {
-                x.robot_twist[i] -= f.v[i];
-                x.robot_twist[3 + i] -= f.w[i];
-            }
+            x.robot_twist -= nalgebra::Vector6::new(f.v.x, f.v.y, f.v.z, f.w.x, f.w.y, f.w.z);
         }
         let out = self.law.twist(&x, self.measure.sheet_count)?;
         let line_error = x.line_error;

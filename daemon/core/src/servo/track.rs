@@ -168,13 +168,15 @@ impl Tracker {
         // relative to the reference point the camera carries.
         let reference = Self::reference(m, sheets);
         let reference_velocity = reference.map(|x| r_wc * (v_c + w_c.cross(&x)));
-        let mut rows = [(Vector3::zeros(), 0.0, 0.0); MAX_SHEETS];
+        // Per observed line: its direction, the face's velocity along it,
+        // and the chord centre's offset ahead of the reference.
+        let mut dirs = [Vector3::zeros(); MAX_SHEETS];
+        let (mut rates, mut offsets) = ([0.0; MAX_SHEETS], [0.0; MAX_SHEETS]);
         let mut observed = 0usize;
         let mut mask = 0u32;
-        let s_out = &mut self.status;
-        s_out.sliding_rate_m_s = [0.0; MAX_SHEETS];
-        s_out.sliding_rate_std_m_s = [0.0; MAX_SHEETS];
-        s_out.centre_offset_m = [0.0; MAX_SHEETS];
+        self.status.sliding_rate_m_s = [0.0; MAX_SHEETS];
+        self.status.sliding_rate_std_m_s = [0.0; MAX_SHEETS];
+        self.status.centre_offset_m = [0.0; MAX_SHEETS];
         for s in 0..sheets {
             let [a, b] = m.ends[s];
             let [pa, pb] = m.ends_px[s];
@@ -195,21 +197,22 @@ impl Tracker {
             mask |= 1 << s;
             self.status.sliding_rate_m_s[s] = slide.rate_m_s;
             self.status.sliding_rate_std_m_s[s] = slide.rate_std_m_s;
-            let offset = slide.offset_m;
-            self.status.centre_offset_m[s] = offset;
-            rows[observed] = (slide.direction, slide.rate_m_s, offset);
+            self.status.centre_offset_m[s] = slide.offset_m;
+            dirs[observed] = slide.direction;
+            rates[observed] = slide.rate_m_s;
+            offsets[observed] = slide.offset_m;
             observed += 1;
         }
 
         let to_camera = r_wc.inverse();
-        let dirs: [Vector3<f64>; MAX_SHEETS] = core::array::from_fn(|i| rows[i].0);
+        let dirs = &dirs[..observed];
         let slide_w = if self.centre && cfg.feedforward {
-            in_plane(&dirs[..observed], &rows.map(|r| r.1)[..observed])
+            in_plane(dirs, &rates[..observed])
         } else {
             Vector3::zeros()
         };
         let centring_m_s = if self.centre {
-            to_camera * (in_plane(&dirs[..observed], &rows.map(|r| r.2)[..observed]) * self.gain)
+            to_camera * (in_plane(dirs, &offsets[..observed]) * self.gain)
         } else {
             Vector3::zeros()
         };
@@ -256,10 +259,22 @@ impl Tracker {
         }
     }
 
-    /// A step halted as `Unreachable`: counted; the status to report.
-    pub fn unreachable(&mut self) -> FaceMotionStatus {
-        self.status.unreachable_steps += 1;
-        self.status
+    /// Whether the face outruns the robot: the feed-forward alone needs
+    /// more than `reach_margin` of the limits. If so the step halts as
+    /// `Unreachable`, which is counted; the status to report then.
+    pub fn outruns(
+        &mut self,
+        feedforward: &CameraTwist,
+        v_max: f64,
+        w_max: f64,
+    ) -> Option<FaceMotionStatus> {
+        let margin = self.config.reach_margin;
+        let outruns =
+            feedforward.v.norm() > margin * v_max || feedforward.w.norm() > margin * w_max;
+        outruns.then(|| {
+            self.status.unreachable_steps += 1;
+            self.status
+        })
     }
 }
 
