@@ -101,7 +101,7 @@ fn step_allocates_nothing_over_ten_thousand_warm_calls() {
 #[test]
 fn the_face_motion_filter_allocates_nothing() {
     use nalgebra::Vector3;
-    use reach_core::face_motion::{FaceMotion, FaceMotionConfig};
+    use reach_core::face_motion::{FaceMotion, FaceMotionConfig, FaceSample};
     let _one = ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -115,7 +115,14 @@ fn the_face_motion_filter_allocates_nothing() {
         // then a jump of 5 cm for good.
         let jump = if k == 2_000 || k >= 3_000 { 0.05 } else { 0.0 };
         let n = Vector3::new(0.2 + 0.01 * t, -0.1, 1.0);
-        let _ = f.update(t, &n, 0.6 - 0.1 * t + jump, 0.0, 0.0005, 0.002);
+        let sample = FaceSample {
+            time_s: t,
+            normal_w: n,
+            normal_age_s: 0.0195,
+            distance_m: 0.6 - 0.1 * t + jump,
+            camera_rate_m_s: 0.0,
+        };
+        let _ = f.update(&sample, 0.0005, 0.002);
         seen += usize::from(f.estimate().is_some()) + usize::from(f.predict(0.05).is_some());
     }
     ARMED.with(|a| a.set(false));

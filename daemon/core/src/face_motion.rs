@@ -1,29 +1,29 @@
 //! The face's motion, estimated from the stripe (issue 26; the method is in
 //! `docs/moving.md`). Each step the servo knows the face in the camera
-//! frame (its normal and distance) and the camera's pose in the world;
-//! together they give the face's plane in the world, `n_Wᵀ X = d_W` with
-//! `d_W = r + n_Wᵀ c_W`, which is where the camera's own motion drops out.
-//! A constant-velocity Kalman filter on that plane estimates how it moves:
-//! the offset's rate `ḋ` (the face's velocity along its normal, m/s) and
-//! the normal's angular velocity `Ω ⟂ n` (rad/s). The face's sliding within
-//! its own plane does not change the plane: it is not observable here, and
-//! [`Estimate::sliding_observable`] says so.
+//! frame (its normal and distance) and the camera's own motion from the
+//! robot. [`FaceMotion`] estimates the face's distance from the camera
+//! centre and its velocity there along its normal (the camera's own
+//! velocity along the normal is a known input), and the normal's angular
+//! velocity `Ω ⟂ n`. [`Sliding`] estimates the face's sliding along each
+//! sheet's line from the stripe's ends where they lie on the face's edges
+//! (the plane does not change when the face slides within it).
 //!
-//! Three channels, each a position and a rate: the offset, and the
-//! normal's two tangent angles about a basis carried with the estimate.
-//! Fixed-size state, no allocation: it runs inside reachd's loop.
+//! Every channel is a position, its rate and its acceleration (constant
+//! acceleration, white jerk): the distance, the normal's two tangent
+//! angles about a basis carried with the estimate, and each sheet's
+//! sliding. Fixed-size state, no allocation: it runs inside reachd's loop.
 
 use ipc_types::MAX_SHEETS;
-use nalgebra::{Matrix2, Unit, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Matrix3, Unit, UnitQuaternion, Vector3};
 
 /// The filter's settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FaceMotionConfig {
-    /// White-acceleration density of the offset, m/s² (how far from
-    /// constant velocity the face may move).
-    pub accel_m_s2: f64,
-    /// The same for the normal's angle, rad/s².
-    pub angular_accel_rad_s2: f64,
+    /// White-jerk density of the distance and of the sliding, m/s^(5/2)
+    /// (how far from constant acceleration the face may move).
+    pub jerk_m_s3: f64,
+    /// The same for the normal's angles, rad/s^(5/2).
+    pub angular_jerk_rad_s3: f64,
     /// An innovation whose normalised square (χ² with three degrees of
     /// freedom) exceeds this is implausible: the measurement is rejected.
     pub gate_chi2: f64,
@@ -31,20 +31,27 @@ pub struct FaceMotionConfig {
     /// face jumped (stopped dead, reversed, or another face is in view).
     pub reset_after: u32,
     /// Before this many updates since (re)start the estimate is not
-    /// reported: its rates are not yet measured.
+    /// reported, nor before its rate's variance is within 4× of the
+    /// steady one's (docs/moving.md, "Settling").
     pub settle_updates: u32,
     /// A measurement this long after the last one starts the filter again
     /// (the face was out of view: its motion since is not known), seconds.
     pub max_gap_s: f64,
 }
 
+/// The default white-jerk densities (docs/moving.md, "Why constant
+/// acceleration": how they were tuned).
+pub const JERK_M_S3: f64 = 1.0;
+/// The same for the normal's angles.
+pub const JERK_RAD_S3: f64 = 1.0;
+
 impl Default for FaceMotionConfig {
     fn default() -> Self {
         Self {
             // A conveyor's or a second robot's part: nearly constant
             // velocity; a stop or a start is a jump the gate resets on.
-            accel_m_s2: 0.05,
-            angular_accel_rad_s2: 0.05,
+            jerk_m_s3: JERK_M_S3,
+            angular_jerk_rad_s3: JERK_RAD_S3,
             // χ²(3) exceeds 30.7 with probability 10⁻⁶.
             gate_chi2: 30.7,
             reset_after: 3,
@@ -90,47 +97,107 @@ impl FaceMotionConfig {
     }
 }
 
-/// One position-and-rate channel.
+/// One channel: a position, its rate and its acceleration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Channel {
-    x: Vector2<f64>,
-    p: Matrix2<f64>,
+    x: Vector3<f64>,
+    p: Matrix3<f64>,
+    /// The covariance of a channel that was never restarted and started
+    /// knowing its state, propagated alongside with the same steps and
+    /// measurements: what `p` tends to.
+    /// A (re)started channel's rate is used once its variance is within
+    /// [`SETTLED_VAR_RATIO`] of this one's (see [`Channel::settled`]).
+    steady: Matrix3<f64>,
 }
 
+/// A rate is used once its variance is within this factor of the steady
+/// one's (its deviation within twice).
+const SETTLED_VAR_RATIO: f64 = 4.0;
+
 impl Channel {
-    fn start(value: f64, value_var: f64, rate_var: f64) -> Self {
+    fn start(value: f64, value_var: f64, rate_var: f64, accel_var: f64) -> Self {
         Self {
-            x: Vector2::new(value, 0.0),
-            p: Matrix2::new(value_var, 0.0, 0.0, rate_var),
+            x: Vector3::new(value, 0.0, 0.0),
+            p: Matrix3::from_diagonal(&Vector3::new(value_var, rate_var, accel_var)),
+            // As if the state were known exactly at the start: it grows
+            // with the process noise towards the steady covariance from
+            // below, as `p` shrinks towards it from above.
+            steady: Matrix3::zeros(),
         }
     }
 
-    /// Constant velocity over `dt` with white acceleration of density `q`;
-    /// the position also moves at `−input` (the observer's own known
-    /// motion: the position is measured relative to it).
+    /// Starts again from `value`, keeping the steady covariance.
+    fn restarted(&self, value: f64, value_var: f64, rate_var: f64, accel_var: f64) -> Self {
+        Self {
+            steady: self.steady,
+            ..Self::start(value, value_var, rate_var, accel_var)
+        }
+    }
+
+    /// Whether the rate has been measured about as well as it will be.
+    fn settled(&self) -> bool {
+        self.p[(1, 1)] <= SETTLED_VAR_RATIO * self.steady[(1, 1)]
+    }
+
+    /// Constant acceleration over `dt` with white jerk of density `q`; the
+    /// position also moves at `−input` (the observer's own known motion:
+    /// the position is measured relative to it).
     fn predict(&mut self, dt: f64, q: f64, input: f64) {
-        let f = Matrix2::new(1.0, dt, 0.0, 1.0);
-        let qm = Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * (q * q);
+        let h = 0.5 * dt * dt;
+        let f = Matrix3::new(1.0, dt, h, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
+        let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
+        let qm = Matrix3::new(
+            d5 / 20.0,
+            d4 / 8.0,
+            d3 / 6.0,
+            d4 / 8.0,
+            d3 / 3.0,
+            d2 / 2.0,
+            d3 / 6.0,
+            d2 / 2.0,
+            dt,
+        ) * (q * q);
         self.x = f * self.x;
         self.x[0] -= input * dt;
         self.p = f * self.p * f.transpose() + qm;
+        self.steady = f * self.steady * f.transpose() + qm;
     }
 
-    /// The innovation of a measurement of the position and its variance.
-    fn innovation(&self, z: f64, r: f64) -> (f64, f64) {
-        (z - self.x[0], self.p[(0, 0)] + r)
+    /// The innovation of a measurement of the position `lag` seconds ago
+    /// (`x₀ − lag x₁ + lag²/2 x₂`), its variance and the measurement's
+    /// variance; with that row.
+    fn innovation(&self, z: f64, r: f64, lag: f64) -> Innovation {
+        let h = Vector3::new(1.0, -lag, 0.5 * lag * lag);
+        let ph = self.p * h;
+        Innovation {
+            y: z - h.dot(&self.x),
+            s: h.dot(&ph) + r,
+            r,
+            h,
+        }
     }
 
-    fn update(&mut self, y: f64, s: f64) {
-        let k = Vector2::new(self.p[(0, 0)], self.p[(1, 0)]) / s;
-        self.x += k * y;
-        let row = Vector2::new(self.p[(0, 0)], self.p[(0, 1)]);
-        self.p -= k * row.transpose();
-        // Keep it symmetric against rounding.
-        let off = 0.5 * (self.p[(0, 1)] + self.p[(1, 0)]);
-        self.p[(0, 1)] = off;
-        self.p[(1, 0)] = off;
+    fn update(&mut self, i: Innovation) {
+        let ph = self.p * i.h;
+        let k = ph / i.s;
+        self.x += k * i.y;
+        self.p -= k * ph.transpose();
+        let sh = self.steady * i.h;
+        self.steady -= sh * sh.transpose() / (i.h.dot(&sh) + i.r);
+        // Keep them symmetric against rounding.
+        self.p = 0.5 * (self.p + self.p.transpose());
+        self.steady = 0.5 * (self.steady + self.steady.transpose());
     }
+}
+
+/// A measurement's innovation `y`, its variance `s`, the measurement's own
+/// variance `r`, and the measurement row `h`.
+#[derive(Debug, Clone, Copy)]
+struct Innovation {
+    y: f64,
+    s: f64,
+    r: f64,
+    h: Vector3<f64>,
 }
 
 /// What an update did.
@@ -164,13 +231,32 @@ pub struct Estimate {
     pub normal_velocity_m_s: f64,
     /// Its standard deviation, m/s.
     pub normal_velocity_std_m_s: f64,
-    /// The normal's angular velocity (perpendicular to it), rad/s.
+    /// The normal's angular velocity (perpendicular to it), rad/s; zero
+    /// until the tilts' rates have settled.
     pub angular_velocity_rad_s: Vector3<f64>,
     /// The standard deviation of each of its two components, rad/s.
     pub angular_velocity_std_rad_s: [f64; 2],
     /// Whether the face's sliding within its plane is estimated (never by
     /// this filter: the plane does not change when the face slides).
     pub sliding_observable: bool,
+}
+
+/// One measurement of the face.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaceSample {
+    /// When, seconds.
+    pub time_s: f64,
+    /// The normal in the world (any length), as it was `normal_age_s`
+    /// before `time_s`: the normal estimator's lag, the mean age of the
+    /// directions it averages (docs/moving.md, "The normal's lag").
+    pub normal_w: Vector3<f64>,
+    /// That lag, seconds.
+    pub normal_age_s: f64,
+    /// The face's distance from the camera centre at `time_s`, m.
+    pub distance_m: f64,
+    /// The camera centre's own velocity along the normal (`n_wᵀ ċ`, from
+    /// the robot), which moves the distance too, m/s.
+    pub camera_rate_m_s: f64,
 }
 
 /// The filter.
@@ -197,10 +283,12 @@ fn tangent_basis(n: &Unit<Vector3<f64>>) -> (Vector3<f64>, Vector3<f64>) {
     (b.column(0).into(), b.column(1).into())
 }
 
-/// The rate variance a (re)started filter assumes: a face moving at up to
-/// about 0.3 m/s, or turning at 0.5 rad/s.
+/// The rate and acceleration variances a (re)started filter assumes: a
+/// face moving at up to about 0.3 m/s, or turning at 0.5 rad/s, and
+/// accelerating at up to about 1 m/s² or 1 rad/s².
 const START_RATE_VAR: f64 = 0.1;
 const START_ANGULAR_RATE_VAR: f64 = 0.25;
+const START_ACCEL_VAR: f64 = 1.0;
 
 impl FaceMotion {
     /// A filter with no measurement yet.
@@ -211,8 +299,8 @@ impl FaceMotion {
             config,
             anchor,
             basis: tangent_basis(&anchor),
-            offset: Channel::start(0.0, 1.0, START_RATE_VAR),
-            tilt: [Channel::start(0.0, 1.0, START_ANGULAR_RATE_VAR); 2],
+            offset: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
+            tilt: [Channel::start(0.0, 1.0, START_ANGULAR_RATE_VAR, START_ACCEL_VAR); 2],
             time_s: 0.0,
             started: false,
             updates: 0,
@@ -249,30 +337,32 @@ impl FaceMotion {
     fn restart(&mut self, time_s: f64, n: Unit<Vector3<f64>>, d: f64, var_d: f64, var_n: f64) {
         self.anchor = n;
         self.basis = tangent_basis(&n);
-        self.offset = Channel::start(d, var_d, START_RATE_VAR);
-        self.tilt = [Channel::start(0.0, var_n, START_ANGULAR_RATE_VAR); 2];
+        self.offset = self
+            .offset
+            .restarted(d, var_d, START_RATE_VAR, START_ACCEL_VAR);
+        for c in &mut self.tilt {
+            *c = c.restarted(0.0, var_n, START_ANGULAR_RATE_VAR, START_ACCEL_VAR);
+        }
         self.time_s = time_s;
         self.started = true;
         self.updates = 1;
         self.in_a_row = 0;
     }
 
-    /// Folds in one measurement of the face at `time_s`: its normal in the
-    /// world `n_w` (any length; normalised here) and its distance from the
-    /// camera centre `d_w`, with standard deviations `std_d_m` and
-    /// `std_n_rad` (the normal's angular error about each tangent axis);
-    /// `camera_rate_m_s` is the camera centre's own velocity along the
-    /// normal (`n_wᵀ ċ`, from the robot), which moves the distance too.
-    pub fn update(
-        &mut self,
-        time_s: f64,
-        n_w: &Vector3<f64>,
-        d_w: f64,
-        camera_rate_m_s: f64,
-        std_d_m: f64,
-        std_n_rad: f64,
-    ) -> Update {
+    /// Folds in one measurement of the face, with its standard deviations:
+    /// `std_d_m` of the distance, `std_n_rad` of the normal's angle about
+    /// each tangent axis.
+    pub fn update(&mut self, m: &FaceSample, std_d_m: f64, std_n_rad: f64) -> Update {
+        let FaceSample {
+            time_s,
+            normal_w: n_w,
+            normal_age_s,
+            distance_m: d_w,
+            camera_rate_m_s,
+        } = *m;
         let finite = time_s.is_finite()
+            && normal_age_s.is_finite()
+            && normal_age_s >= 0.0
             && d_w.is_finite()
             && camera_rate_m_s.is_finite()
             && n_w.iter().all(|v| v.is_finite())
@@ -280,7 +370,7 @@ impl FaceMotion {
             && std_n_rad.is_finite()
             && std_d_m > 0.0
             && std_n_rad > 0.0;
-        let Some(n) = Unit::try_new(*n_w, 1e-9).filter(|_| finite) else {
+        let Some(n) = Unit::try_new(n_w, 1e-9).filter(|_| finite) else {
             return Update::Refused;
         };
         let (var_d, var_n) = (std_d_m * std_d_m, std_n_rad * std_n_rad);
@@ -298,18 +388,18 @@ impl FaceMotion {
         }
         let saved = (self.offset, self.tilt);
         self.offset
-            .predict(dt, self.config.accel_m_s2, camera_rate_m_s);
+            .predict(dt, self.config.jerk_m_s3, camera_rate_m_s);
         for c in &mut self.tilt {
-            c.predict(dt, self.config.angular_accel_rad_s2, 0.0);
+            c.predict(dt, self.config.angular_jerk_rad_s3, 0.0);
         }
         // The measured normal's tangent angles about the anchor: n ≈
         // anchor + φ × anchor for small φ, φ = anchor × n.
         let phi = self.anchor.cross(&n);
         let z = [phi.dot(&self.basis.0), phi.dot(&self.basis.1)];
-        let (yd, sd) = self.offset.innovation(d_w, var_d);
-        let (y1, s1) = self.tilt[0].innovation(z[0], var_n);
-        let (y2, s2) = self.tilt[1].innovation(z[1], var_n);
-        let chi2 = yd * yd / sd + y1 * y1 / s1 + y2 * y2 / s2;
+        let d = self.offset.innovation(d_w, var_d, 0.0);
+        let t1 = self.tilt[0].innovation(z[0], var_n, normal_age_s);
+        let t2 = self.tilt[1].innovation(z[1], var_n, normal_age_s);
+        let chi2 = d.y * d.y / d.s + t1.y * t1.y / t1.s + t2.y * t2.y / t2.s;
         let verdict = self.config.judge(
             chi2,
             &mut self.in_a_row,
@@ -330,9 +420,9 @@ impl FaceMotion {
                 return Update::Rejected;
             }
         }
-        self.offset.update(yd, sd);
-        self.tilt[0].update(y1, s1);
-        self.tilt[1].update(y2, s2);
+        self.offset.update(d);
+        self.tilt[0].update(t1);
+        self.tilt[1].update(t2);
         self.time_s = time_s;
         self.updates = self.updates.saturating_add(1);
         self.reanchor();
@@ -358,11 +448,18 @@ impl FaceMotion {
     /// The estimate now, once settled; `None` before.
     #[must_use]
     pub fn estimate(&self) -> Option<Estimate> {
-        if !self.started || self.updates < self.config.settle_updates {
+        if !self.started || self.updates < self.config.settle_updates || !self.offset.settled() {
             return None;
         }
         let (t1, t2) = self.basis;
-        let omega = t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1];
+        // The tilts' rates settle later than the distance's (their
+        // measurements are noisier): until then the face is taken not to
+        // turn.
+        let omega = if self.tilt.iter().all(Channel::settled) {
+            t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1]
+        } else {
+            Vector3::zeros()
+        };
         Some(Estimate {
             normal: self.anchor.into_inner(),
             distance_m: self.offset.x[0],
@@ -443,7 +540,7 @@ impl Sliding {
         Self {
             config,
             tracks: [SlideTrack {
-                channel: Channel::start(0.0, 1.0, START_RATE_VAR),
+                channel: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
                 direction: Vector3::x(),
                 time_s: 0.0,
                 started: false,
@@ -468,7 +565,9 @@ impl Sliding {
     }
 
     fn restart(track: &mut SlideTrack, time_s: f64, direction: Vector3<f64>, x: f64, var: f64) {
-        track.channel = Channel::start(x, var, START_RATE_VAR);
+        track.channel = track
+            .channel
+            .restarted(x, var, START_RATE_VAR, START_ACCEL_VAR);
         track.direction = direction;
         track.time_s = time_s;
         track.started = true;
@@ -518,10 +617,10 @@ impl Sliding {
             return Update::Refused;
         }
         let saved = track.channel;
-        track.channel.predict(dt, self.config.accel_m_s2, input);
-        let (y, s) = track.channel.innovation(x, var);
+        track.channel.predict(dt, self.config.jerk_m_s3, input);
+        let innovation = track.channel.innovation(x, var, 0.0);
         let verdict = self.config.judge(
-            y * y / s,
+            innovation.y * innovation.y / innovation.s,
             &mut track.in_a_row,
             &mut self.rejected,
             &mut self.resets,
@@ -537,7 +636,7 @@ impl Sliding {
                 return Update::Rejected;
             }
         }
-        track.channel.update(y, s);
+        track.channel.update(innovation);
         track.direction = d;
         track.time_s = time_s;
         track.updates = track.updates.saturating_add(1);
@@ -552,6 +651,7 @@ impl Sliding {
         let t = self.tracks.get(sheet)?;
         let fresh = t.started
             && t.updates >= self.config.settle_updates
+            && t.channel.settled()
             && now_s - t.time_s <= self.config.max_gap_s;
         fresh.then(|| Slide {
             direction: t.direction,
@@ -582,6 +682,17 @@ mod tests {
         }
     }
 
+    /// A measurement at `t` of a normal seen now.
+    fn at(t: f64, n: Vector3<f64>, d: f64, camera_rate: f64) -> FaceSample {
+        FaceSample {
+            time_s: t,
+            normal_w: n,
+            normal_age_s: 0.0,
+            distance_m: d,
+            camera_rate_m_s: camera_rate,
+        }
+    }
+
     const STD_D: f64 = 0.0005;
     const STD_N: f64 = 0.002;
 
@@ -599,7 +710,7 @@ mod tests {
             let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
             let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
             let measured = UnitQuaternion::from_scaled_axis(e) * n;
-            let u = f.update(t, &measured, d, 0.0, STD_D, STD_N);
+            let u = f.update(&at(t, measured, d, 0.0), STD_D, STD_N);
             assert!(
                 matches!(u, Update::Started | Update::Updated),
                 "step {k}: {u:?}"
@@ -645,43 +756,139 @@ mod tests {
     }
 
     #[test]
+    fn a_face_turning_faster_is_estimated_now_from_a_normal_seen_late() {
+        // The face turns ever faster (0.1 rad/s², constant acceleration);
+        // the normal arrives as it was 20 ms before, as the normal
+        // estimator gives it. Modelled, the lag leaves no error in the
+        // rate (unmodelled it would be 0.1 × 0.02 = 2 mrad/s) nor in the
+        // normal (2 s in: 4 mrad).
+        let n0 = Vector3::new(0.2, -0.1, 1.0).normalize();
+        let axis = n0.cross(&Vector3::x()).normalize();
+        let (alpha, lag, std_n) = (0.1, 0.02, 1e-5);
+        let normal_at =
+            |t: f64| UnitQuaternion::from_scaled_axis(axis * (0.5 * alpha * t * t)) * n0;
+        // A smooth face: a low jerk density, so the noise averages out.
+        let mut f = FaceMotion::new(FaceMotionConfig {
+            angular_jerk_rad_s3: 0.01,
+            ..FaceMotionConfig::default()
+        });
+        let mut noise = Noise(11);
+        let end = 2.0;
+        for k in 0..=2000u32 {
+            let t = f64::from(k) * 1e-3;
+            let seen = (t - lag).max(0.0);
+            let (t1, t2) = tangent_basis(&Unit::new_normalize(normal_at(seen)));
+            let e = t1 * (std_n * noise.gauss()) + t2 * (std_n * noise.gauss());
+            let measured = UnitQuaternion::from_scaled_axis(e) * normal_at(seen);
+            let sample = FaceSample {
+                normal_age_s: if t >= lag { lag } else { t },
+                ..at(t, measured, 0.6, 0.0)
+            };
+            let u = f.update(&sample, STD_D, std_n);
+            assert!(
+                matches!(u, Update::Started | Update::Updated),
+                "step {k}: {u:?}"
+            );
+        }
+        let e = f.estimate().unwrap();
+        let rate_err = (e.angular_velocity_rad_s - axis * (alpha * end)).norm();
+        assert!(rate_err < 2e-4, "rate off by {rate_err} rad/s: {e:?}");
+        let normal_err = e.normal.angle(&normal_at(end));
+        assert!(normal_err < 1e-4, "normal off by {normal_err} rad");
+    }
+
+    #[test]
+    fn a_restarted_filter_reports_each_rate_once_it_is_measured_about_as_well_as_it_will_be() {
+        // A face coming at 0.1 m/s and turning at 0.1 rad/s, 1 s of
+        // samples, then a jump of 5 cm: after the reset the distance's rate
+        // is reported first, the turning later, each within twice the
+        // deviation it has 1 s on (to 1 %: the samples the gate left out
+        // widen the reference's next step a little past its steady value).
+        let n0 = Vector3::new(0.2, -0.1, 1.0).normalize();
+        let w = n0.cross(&Vector3::x()).normalize() * 0.1;
+        let mut f = FaceMotion::new(FaceMotionConfig::default());
+        let mut noise = Noise(12);
+        let (mut back, mut turning) = (None, None);
+        for k in 0..3000u32 {
+            let t = f64::from(k) * 1e-3;
+            let jump = if k >= 1000 { 0.05 } else { 0.0 };
+            let n = UnitQuaternion::from_scaled_axis(w * t) * n0;
+            let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
+            let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
+            let measured = UnitQuaternion::from_scaled_axis(e) * n;
+            let d = 0.6 - 0.1 * t + jump + STD_D * noise.gauss();
+            f.update(&at(t, measured, d, 0.0), STD_D, STD_N);
+            let Some(e) = f.estimate().filter(|_| k > 1003) else {
+                continue;
+            };
+            back.get_or_insert((k, e.normal_velocity_std_m_s));
+            if e.angular_velocity_rad_s != Vector3::zeros() {
+                turning.get_or_insert((k, e.angular_velocity_std_rad_s[0]));
+            }
+        }
+        assert_eq!(f.resets(), 1);
+        let (back, std_v) = back.expect("reported again");
+        let (turning, std_w) = turning.expect("turning reported again");
+        let end = f.estimate().unwrap();
+        assert!(back >= 1003 + 20 && back < turning, "{back} then {turning}");
+        assert!(
+            std_v <= 2.02 * end.normal_velocity_std_m_s,
+            "{std_v} against {end:?}"
+        );
+        assert!(
+            std_w <= 2.02 * end.angular_velocity_std_rad_s[0],
+            "{std_w} against {end:?}"
+        );
+        assert!((end.normal_velocity_m_s + 0.1).abs() < 0.01, "{end:?}");
+    }
+
+    #[test]
     fn an_outlier_is_rejected_a_jump_resets_and_bad_input_is_refused() {
         let mut f = fly(0.0, Vector3::zeros(), 1.0, 4);
         let n = Vector3::new(0.2, -0.1, 1.0);
         // One implausible sample: left out, the track goes on.
-        assert_eq!(f.update(1.0, &n, 0.65, 0.0, STD_D, STD_N), Update::Rejected);
-        assert_eq!(f.update(1.001, &n, 0.6, 0.0, STD_D, STD_N), Update::Updated);
+        assert_eq!(
+            f.update(&at(1.0, n, 0.65, 0.0), STD_D, STD_N),
+            Update::Rejected
+        );
+        assert_eq!(
+            f.update(&at(1.001, n, 0.6, 0.0), STD_D, STD_N),
+            Update::Updated
+        );
         assert!(f.estimate().is_some());
         // The face 5 cm away for good: rejected twice, then a reset.
         assert_eq!(
-            f.update(1.002, &n, 0.65, 0.0, STD_D, STD_N),
+            f.update(&at(1.002, n, 0.65, 0.0), STD_D, STD_N),
             Update::Rejected
         );
         assert_eq!(
-            f.update(1.003, &n, 0.65, 0.0, STD_D, STD_N),
+            f.update(&at(1.003, n, 0.65, 0.0), STD_D, STD_N),
             Update::Rejected
         );
-        assert_eq!(f.update(1.004, &n, 0.65, 0.0, STD_D, STD_N), Update::Reset);
+        assert_eq!(
+            f.update(&at(1.004, n, 0.65, 0.0), STD_D, STD_N),
+            Update::Reset
+        );
         assert_eq!((f.resets(), f.rejected()), (1, 4));
         assert!(
             f.estimate().is_none(),
             "a restarted filter has no rates yet"
         );
         assert_eq!(
-            f.update(1.005, &Vector3::zeros(), 0.65, 0.0, STD_D, STD_N),
+            f.update(&at(1.005, Vector3::zeros(), 0.65, 0.0), STD_D, STD_N),
             Update::Refused
         );
         assert_eq!(
-            f.update(1.005, &n, f64::NAN, 0.0, STD_D, STD_N),
+            f.update(&at(1.005, n, f64::NAN, 0.0), STD_D, STD_N),
             Update::Refused
         );
         assert_eq!(
-            f.update(0.5, &n, 0.65, 0.0, STD_D, STD_N),
+            f.update(&at(0.5, n, 0.65, 0.0), STD_D, STD_N),
             Update::Refused,
             "time going back"
         );
         assert_eq!(
-            f.update(1.005, &n, 0.65, 0.0, STD_D, STD_N),
+            f.update(&at(1.005, n, 0.65, 0.0), STD_D, STD_N),
             Update::Updated
         );
     }
@@ -704,7 +911,9 @@ mod tests {
         }
         let e = f.estimate(1, 1.999).unwrap();
         assert!((e.rate_m_s - 0.1).abs() < 3.0 * e.rate_std_m_s, "{e:?}");
-        assert!((e.rate_m_s - 0.1).abs() < 0.01, "{e:?}");
+        // One sample's rate, not an average: its deviation is about 1 cm/s
+        // here (the law smooths it over 1/λ_t).
+        assert!(e.rate_std_m_s < 0.012, "{e:?}");
         assert!((e.offset_m - 0.09).abs() < 0.002, "{e:?}");
         assert!(f.estimate(0, 1.999).is_none(), "sheet 0 was never measured");
         // No edge in view for longer than max_gap_s: unobservable.
@@ -735,7 +944,7 @@ mod tests {
         for k in 0..2000u32 {
             let t = f64::from(k) * 1e-3;
             let d = 0.3 + STD_D * noise.gauss();
-            f.update(t, &n, d, -0.1, STD_D, STD_N);
+            f.update(&at(t, n, d, -0.1), STD_D, STD_N);
         }
         let e = f.estimate().unwrap();
         let err = e.normal_velocity_m_s + 0.1;

@@ -60,6 +60,10 @@ pub struct NormalEstimate {
     /// Whether `normal_in_world` comes from the current data (true) or is the
     /// last good estimate / prior held over (false).
     pub observed: bool,
+    /// The mean age of the directions in the scatter, by their weights,
+    /// seconds: a face that turns at Ω is seen where it was this long ago
+    /// (docs/moving.md, "The normal's lag").
+    pub mean_age_s: f64,
 }
 
 /// Face normal estimator.
@@ -67,6 +71,10 @@ pub struct NormalEstimate {
 pub struct NormalEstimator {
     config: NormalConfig,
     scatter: Matrix3<f64>,
+    /// The total weight of the directions in the scatter, and the sum of
+    /// their weights times their ages (seconds).
+    weight: f64,
+    weighted_age_s: f64,
     last_time_s: Option<f64>,
     held: Option<Vector3<f64>>,
     ever_observed: bool,
@@ -79,6 +87,8 @@ impl NormalEstimator {
         Self {
             config,
             scatter: Matrix3::zeros(),
+            weight: 0.0,
+            weighted_age_s: 0.0,
             last_time_s: None,
             held: prior.map(|p| p.normalize()),
             ever_observed: false,
@@ -90,6 +100,8 @@ impl NormalEstimator {
     /// since the directions were reconstructed through the nominal σ.
     pub fn restart_from(&mut self, normal: &Vector3<f64>) {
         self.scatter = Matrix3::zeros();
+        self.weight = 0.0;
+        self.weighted_age_s = 0.0;
         self.held = Some(normal.normalize());
     }
 
@@ -112,7 +124,10 @@ impl NormalEstimator {
     ) -> Option<NormalEstimate> {
         if let Some(last) = self.last_time_s {
             let dt = (time_s - last).max(0.0);
-            self.scatter *= (-dt / self.config.forget_time_s).exp();
+            let fade = (-dt / self.config.forget_time_s).exp();
+            self.scatter *= fade;
+            self.weighted_age_s = (self.weighted_age_s + self.weight * dt) * fade;
+            self.weight *= fade;
         }
         self.last_time_s = Some(time_s);
         for d in directions_in_camera {
@@ -120,6 +135,7 @@ impl NormalEstimator {
             if norm > 1e-12 && norm.is_finite() {
                 let w = camera_in_world * (d / norm);
                 self.scatter += w * w.transpose();
+                self.weight += 1.0;
             }
         }
         let eig = SymmetricEigen::new(self.scatter);
@@ -137,10 +153,16 @@ impl NormalEstimator {
             self.held = Some(n);
             self.ever_observed = true;
         }
+        let mean_age_s = if self.weight > 0.0 {
+            self.weighted_age_s / self.weight
+        } else {
+            0.0
+        };
         self.held.map(|normal_in_world| NormalEstimate {
             normal_in_world,
             observability,
             observed,
+            mean_age_s,
         })
     }
 }
@@ -227,5 +249,53 @@ mod tests {
             .update(10.0, &q, &[Vector3::x()], &Vector3::z())
             .unwrap();
         assert!(!e.observed && e.normal_in_world == good);
+    }
+
+    #[test]
+    fn a_turning_face_is_seen_where_it_was_the_mean_age_ago() {
+        // Two sheets at 1 kHz on a face turning at 0.2 rad/s, 20 ms memory:
+        // the estimate lags by the scatter's mean age, which is then
+        // dt e^(-dt/T) / (1 - e^(-dt/T)) (the weights of a geometric series).
+        let sheets = [
+            LightSheet::crossing_axis(0.05, 0.3, false),
+            LightSheet::crossing_axis(0.05, 0.3, true),
+        ];
+        let (dt, forget) = (0.001, 0.02);
+        let omega = Vector3::new(0.0, 0.2, 0.0);
+        let n0 = Vector3::new(0.1, -0.05, 1.0).normalize();
+        let q = UnitQuaternion::identity();
+        let c = Vector3::zeros();
+        let mut est = NormalEstimator::new(
+            NormalConfig {
+                forget_time_s: forget,
+                ..NormalConfig::default()
+            },
+            None,
+        );
+        let mut last = None;
+        for k in 0..400 {
+            let t = f64::from(k) * dt;
+            let n = UnitQuaternion::from_scaled_axis(omega * t) * n0;
+            let (a, p) = stripe_dir(&sheets[0], &q, &c, &n, 0.35);
+            let (b, _) = stripe_dir(&sheets[1], &q, &c, &n, 0.35);
+            last = est.update(t, &q, &[a, b], &p).map(|e| (e, n));
+        }
+        let (e, now) = last.unwrap();
+        let f = (-dt / forget).exp();
+        let expected_age = dt * f / (1.0 - f);
+        assert!(
+            (e.mean_age_s - expected_age).abs() < 1e-6,
+            "mean age {} s against {expected_age} s",
+            e.mean_age_s
+        );
+        let raw = e.normal_in_world.angle(&now);
+        let led = (UnitQuaternion::from_scaled_axis(omega * e.mean_age_s) * e.normal_in_world)
+            .angle(&now);
+        assert!(
+            (raw - 0.2 * expected_age).abs() < 2e-4,
+            "lag {raw} rad against {}",
+            0.2 * expected_age
+        );
+        assert!(led < 2e-5, "turned by the mean age: {led} rad off");
     }
 }

@@ -231,17 +231,16 @@ fn transient(s: &Scenario) -> Result<Transient, String> {
 
 /// `Servo::step`'s time (ns, per step) with the estimators, feed-forward
 /// and centring, and with the estimators off (the servo as before issue
-/// 26), four runs of each interleaved in the same process. On the case's
+/// 26), [`ROUNDS`] runs of each interleaved in the same process. On the case's
 /// part standing still, so that both servos make the same reach: on a
 /// moving part the servo without them loses the stripe and its steps turn
 /// into cheap refusals.
-fn step_times(s: &Scenario) -> Result<(Vec<u64>, Vec<u64>), String> {
+fn step_times(s: &Scenario) -> Result<StepTimes, String> {
     let mut s = s.clone();
     s.object.motion = None;
     let s = &s;
-    let mut with = Vec::new();
-    let mut without = Vec::new();
-    for _round in 0..4 {
+    let mut t = StepTimes::default();
+    for _round in 0..ROUNDS {
         for tracked in [true, false] {
             let track = if tracked {
                 Tracking::Full
@@ -251,18 +250,42 @@ fn step_times(s: &Scenario) -> Result<(Vec<u64>, Vec<u64>), String> {
             let mut cfg = config(s, ControllerKind::Quaternion, track)?;
             cfg.motion.estimate = tracked;
             let limits = Limits::for_scenario(s);
-            let times = if tracked { &mut with } else { &mut without };
+            let mut run = Vec::new();
             lockstep::run_observed(s, &cfg, &limits, false, true, |step| {
                 if let Some(ns) = step.step_ns {
-                    times.push(ns);
+                    run.push(ns);
                 }
             })
             .map_err(|e| e.to_string())?;
+            run.sort_unstable();
+            let (all, medians) = if tracked {
+                (&mut t.with, &mut t.with_runs)
+            } else {
+                (&mut t.without, &mut t.without_runs)
+            };
+            medians.push(percentile(&run, 0.5));
+            all.extend(run);
         }
     }
-    with.sort_unstable();
-    without.sort_unstable();
-    Ok((with, without))
+    t.with.sort_unstable();
+    t.without.sort_unstable();
+    Ok(t)
+}
+
+/// Interleaved runs of each servo.
+const ROUNDS: usize = 8;
+
+/// `Servo::step`'s times: every step of every run pooled, and each run's
+/// median. This machine (a shared VM) runs the same servo at one of two
+/// speeds from run to run (medians near 12 µs or 20 µs), so the pooled
+/// median depends on how many runs of each land in the slow mode; the
+/// fastest run of each is the least disturbed.
+#[derive(Debug, Default)]
+struct StepTimes {
+    with: Vec<u64>,
+    without: Vec<u64>,
+    with_runs: Vec<u64>,
+    without_runs: Vec<u64>,
 }
 
 fn pct_mm(v: &[f64], p: f64) -> f64 {
@@ -345,7 +368,7 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
         .into_iter()
         .flatten()
         .collect();
-    let (with, without) = step_times(&scenarios[0])?;
+    let steps = step_times(&scenarios[0])?;
     let wall_s = started.elapsed().as_secs_f64();
 
     let mut md = String::new();
@@ -488,22 +511,34 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
             steps.join("; ")
         );
     }
-    let (m_with, m_without) = (percentile(&with, 0.5), percentile(&without, 0.5));
+    let (with, without) = (&steps.with, &steps.without);
+    let (m_with, m_without) = (percentile(with, 0.5), percentile(without, 0.5));
+    let best = |runs: &[u64]| runs.iter().copied().min().unwrap_or(0);
+    let (b_with, b_without) = (best(&steps.with_runs), best(&steps.without_runs));
     let _ = writeln!(
         md,
         "\n## `Servo::step` with the estimators\n\n\
          Seed {}'s case with its part standing still (both servos then make the same reach), \
-         four interleaved lockstep runs each, {} and {} steps: median {} ns with the \
-         estimators, feed-forward and centring; {} ns without them (`servo.motion.estimate = false`, \
-         the servo as before issue 26): ratio {:.3}. p99 {} ns / {} ns.",
+         {ROUNDS} interleaved lockstep runs each, {} and {} steps, with the estimators, \
+         feed-forward and centring against without them (`servo.motion.estimate = false`, \
+         the servo as before issue 26). Fastest run's median: {} ns against {} ns, ratio {:.3}. \
+         All steps pooled: median {} ns against {} ns, ratio {:.3}; p99 {} ns / {} ns. \
+         Each run's median (ns), with: {:?}; without: {:?} (this shared machine runs the same \
+         servo at one of two speeds from run to run, so the pooled median depends on how \
+         many runs land in the slow one).",
         scenarios[0].seed,
         with.len(),
         without.len(),
+        b_with,
+        b_without,
+        b_with as f64 / b_without.max(1) as f64,
         m_with,
         m_without,
         m_with as f64 / m_without.max(1) as f64,
-        percentile(&with, 0.99),
-        percentile(&without, 0.99),
+        percentile(with, 0.99),
+        percentile(without, 0.99),
+        steps.with_runs,
+        steps.without_runs,
     );
     std::fs::write(out.join("moving.md"), &md).map_err(|e| e.to_string())?;
     let json = serde_json::json!({
@@ -513,8 +548,8 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
         "outcomes": outcomes,
         "stop_and_go": transients,
         "step_ns": {
-            "with_estimators": {"p50": m_with, "p99": percentile(&with, 0.99), "n": with.len()},
-            "without": {"p50": m_without, "p99": percentile(&without, 0.99), "n": without.len()},
+            "with_estimators": {"p50": m_with, "p99": percentile(with, 0.99), "n": with.len(), "run_p50": steps.with_runs, "fastest_run_p50": b_with},
+            "without": {"p50": m_without, "p99": percentile(without, 0.99), "n": without.len(), "run_p50": steps.without_runs, "fastest_run_p50": b_without},
         },
     });
     std::fs::write(

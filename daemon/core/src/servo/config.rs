@@ -316,15 +316,17 @@ pub struct MotionConfig {
     /// turning (false feeds forward only its sliding, leaving the distance
     /// law plain: for measuring that law's lag).
     pub feedforward_normal: bool,
-    /// The filter's white-acceleration density along the normal, m/s^(3/2).
-    pub accel_m_s2: f64,
-    /// The same for the normal's angle, rad/s^(3/2).
-    pub angular_accel_rad_s2: f64,
+    /// The filters' white-jerk density for the distance and the sliding,
+    /// m/s^(5/2): how far from constant acceleration the face may move.
+    pub jerk_m_s3: f64,
+    /// The same for the normal's angles, rad/s^(5/2).
+    pub angular_jerk_rad_s3: f64,
     /// χ²(3) gate on the filter's innovation.
     pub gate_chi2: f64,
     /// Implausible measurements in a row that start the filter again.
     pub reset_after: u32,
-    /// Updates before the filter's rates are used.
+    /// Updates before the filter's rates are used (at the least: also not
+    /// before each rate's deviation is within twice its steady one).
     pub settle_updates: u32,
     /// A gap in the face's measurements this long starts the filter again, s.
     pub max_gap_s: f64,
@@ -354,8 +356,8 @@ impl Default for MotionConfig {
             estimate: true,
             feedforward: false,
             feedforward_normal: true,
-            accel_m_s2: f.accel_m_s2,
-            angular_accel_rad_s2: f.angular_accel_rad_s2,
+            jerk_m_s3: f.jerk_m_s3,
+            angular_jerk_rad_s3: f.angular_jerk_rad_s3,
             gate_chi2: f.gate_chi2,
             reset_after: f.reset_after,
             settle_updates: f.settle_updates,
@@ -375,8 +377,8 @@ impl MotionConfig {
     #[must_use]
     pub const fn filter(&self) -> crate::face_motion::FaceMotionConfig {
         crate::face_motion::FaceMotionConfig {
-            accel_m_s2: self.accel_m_s2,
-            angular_accel_rad_s2: self.angular_accel_rad_s2,
+            jerk_m_s3: self.jerk_m_s3,
+            angular_jerk_rad_s3: self.angular_jerk_rad_s3,
             gate_chi2: self.gate_chi2,
             reset_after: self.reset_after,
             settle_updates: self.settle_updates,
@@ -387,12 +389,12 @@ impl MotionConfig {
     /// Checks every key under `key` (e.g. `servo.motion`).
     pub fn validate(&self, key: &str) -> Result<(), ConfigError> {
         let k = |name: &str| format!("{key}.{name}");
-        in_range_open_low(&k("accel_m_s2"), self.accel_m_s2, 0.0, 100.0)?;
+        in_range_open_low(&k("jerk_m_s3"), self.jerk_m_s3, 0.0, 1000.0)?;
         in_range_open_low(
-            &k("angular_accel_rad_s2"),
-            self.angular_accel_rad_s2,
+            &k("angular_jerk_rad_s3"),
+            self.angular_jerk_rad_s3,
             0.0,
-            100.0,
+            1000.0,
         )?;
         in_range_open_low(&k("gate_chi2"), self.gate_chi2, 0.0, 1e6)?;
         count_in_range(&k("reset_after"), self.reset_after as usize, 1, 1000)?;

@@ -428,6 +428,8 @@ impl Servo {
             return Ok(FaceStage::Acquiring);
         };
         let mut normal_w = e.normal_in_world;
+        // A normal held over (not observed now) is not the scatter's.
+        let mut age_s = if e.observed { e.mean_age_s } else { 0.0 };
         if self.armed {
             let seen = Seen {
                 checked,
@@ -444,15 +446,23 @@ impl Servo {
                     // directions reconstructed through the nominal σ.
                     self.normal.restart_from(&face.normal);
                     normal_w = face.normal;
+                    age_s = 0.0;
                 }
                 Gate::Wait => return Ok(FaceStage::Acquiring),
                 Gate::NotIdentifiable => return Ok(FaceStage::NotIdentifiable),
             }
         }
+        let seen_normal_w = normal_w;
+        // On a turning face the scatter lags by its mean age (zero just
+        // after a restart): turned on by the tracked rotation.
+        let age_s = self.tracker.modelled_lag(age_s);
+        let normal_w = self.tracker.turned_on(&normal_w, age_s);
         let normal_c = checked.orientation.inverse() * normal_w;
         let distance_m = self.measure.distance(m, &normal_c)?;
         Ok(FaceStage::Ready(FaceReady {
             normal_w,
+            seen_normal_w,
+            seen_age_s: age_s,
             normal_c,
             distance_m,
             tau: distance_m / self.goal.distance_m,

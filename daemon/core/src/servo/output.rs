@@ -146,7 +146,15 @@ pub struct Report {
 /// The face as the face stage found it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct FaceReady {
+    /// The face's normal now, world frame: the estimator's, turned on by
+    /// the face's estimated rotation over the estimator's lag when the
+    /// rotation is tracked (docs/moving.md, "The normal's lag").
     pub normal_w: Vector3<f64>,
+    /// The estimator's own normal (where the face was its mean age ago):
+    /// what the face-motion filter measures.
+    pub seen_normal_w: Vector3<f64>,
+    /// That age, seconds.
+    pub seen_age_s: f64,
     pub normal_c: Vector3<f64>,
     pub distance_m: f64,
     pub tau: f64,

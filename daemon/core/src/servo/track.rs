@@ -9,9 +9,9 @@ use super::config::MotionConfig;
 use super::measure::{Checked, Measurement};
 use super::output::FaceReady;
 use crate::control::CameraTwist;
-use crate::face_motion::{Estimate, FaceMotion, Sliding, Update};
+use crate::face_motion::{Estimate, FaceMotion, FaceSample, Sliding, Update};
 use ipc_types::{FaceMotionStatus, MAX_SHEETS};
-use nalgebra::{Matrix2, Vector2, Vector3};
+use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
 
 /// What tracking adds to a step's twist.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -153,14 +153,16 @@ impl Tracker {
             Vector3::from(twist.linear_m_s),
             Vector3::from(twist.angular_rad_s),
         );
-        let update = self.plane.update(
-            time,
-            &n_w,
-            face.distance_m,
-            n_w.dot(&(r_wc * v_c)),
-            cfg.distance_std_m,
-            cfg.normal_std_rad,
-        );
+        let seen = FaceSample {
+            time_s: time,
+            normal_w: face.seen_normal_w,
+            normal_age_s: face.seen_age_s,
+            distance_m: face.distance_m,
+            camera_rate_m_s: n_w.dot(&(r_wc * v_c)),
+        };
+        let update = self
+            .plane
+            .update(&seen, cfg.distance_std_m, cfg.normal_std_rad);
         let estimate = self.plane.estimate();
         let plane = estimate.filter(|_| cfg.feedforward && update != Update::Refused);
 
@@ -256,6 +258,32 @@ impl Tracker {
             centring_m_s,
             centred_point: reference.filter(|_| self.centre && observed > 0),
             status: *s,
+        }
+    }
+
+    /// The normal estimator's lag the filter models: `age_s`, up to
+    /// `max_gap_s`. A longer memory (a face taken to stand still) is taken
+    /// as it is: turning it on by a rate over seconds would turn it by that
+    /// rate's noise times seconds.
+    pub fn modelled_lag(&self, age_s: f64) -> f64 {
+        if age_s <= self.config.max_gap_s {
+            age_s
+        } else {
+            0.0
+        }
+    }
+
+    /// `normal_w` turned on by the face's estimated rotation over `lag_s`:
+    /// where a normal seen that long ago is now. Unchanged unless the
+    /// rotation is estimated and fed forward (the plain law sees the face
+    /// as the estimator does).
+    pub fn turned_on(&self, normal_w: &Vector3<f64>, lag_s: f64) -> Vector3<f64> {
+        let cfg = &self.config;
+        match self.plane.estimate() {
+            Some(e) if cfg.estimate && cfg.feedforward && cfg.feedforward_normal => {
+                UnitQuaternion::from_scaled_axis(e.angular_velocity_rad_s * lag_s) * normal_w
+            }
+            _ => *normal_w,
         }
     }
 
