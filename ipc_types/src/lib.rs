@@ -538,8 +538,8 @@ pub struct FaceMotionStatus {
     /// Bit s set when the face's sliding along sheet s's line is estimated
     /// (both of the stripe's ends on the face's edges recently).
     pub sliding_observable: u32,
-    /// The face's velocity along its normal (the rate of its plane's
-    /// offset, world frame), m/s.
+    /// The face's velocity along its normal at the camera centre
+    /// (`n_Wᵀ V(c)`: what the camera must match to keep its distance), m/s.
     pub normal_velocity_m_s: f64,
     /// Its standard deviation, m/s.
     pub normal_velocity_std_m_s: f64,

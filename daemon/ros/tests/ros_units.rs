@@ -271,3 +271,57 @@ mod config {
         }
     }
 }
+
+mod status {
+    use ipc_types::{FaceMotionStatus, ServoState, ServoStatus};
+    use reach_ros::counters::Counters;
+    use reach_ros::status::diagnostic;
+
+    fn value<'a>(d: &'a reach_ros::msg::DiagnosticStatus, key: &str) -> &'a str {
+        d.values
+            .iter()
+            .find(|kv| kv.key == key)
+            .map_or_else(|| panic!("no {key} in {d:?}"), |kv| kv.value.as_str())
+    }
+
+    #[test]
+    fn the_faces_motion_is_in_the_status_per_sheet() {
+        let status = ServoStatus {
+            state: ServoState::Unreachable as u32,
+            sheet_count: 2,
+            face_motion: FaceMotionStatus {
+                settled: 1,
+                sliding_observable: 0b10,
+                normal_velocity_m_s: -0.05,
+                angular_velocity_rad_s: [0.0, 0.125, 0.0],
+                feedforward_v_m_s: [0.5, 0.25, -0.5],
+                feedforward_w_rad_s: [0.0, 0.125, 0.0],
+                sliding_rate_m_s: [0.0, 0.0625],
+                centre_offset_m: [0.0, -0.001],
+                centring_v_m_s: [0.0, 0.0, 0.25],
+                rejected: 7,
+                resets: 2,
+                unreachable_steps: 555,
+                ..FaceMotionStatus::default()
+            },
+            ..ServoStatus::default()
+        };
+        let d = diagnostic("/reach", "reach", Some(&status), &Counters::default());
+        assert_eq!(d.message, "Unreachable");
+        for (key, expected) in [
+            ("face_motion_settled", "1"),
+            ("face_normal_velocity_m_s", "-0.05"),
+            ("face_angular_velocity_rad_s", "0,0.125,0"),
+            ("face_sliding_observable", "2"),
+            ("face_sliding_rate_m_s", "0,0.0625"),
+            ("face_centre_offset_m", "0,-0.001"),
+            ("feedforward_in_camera", "0.5,0.25,-0.5,0,0.125,0"),
+            ("centring_v_m_s", "0,0,0.25"),
+            ("face_motion_rejected", "7"),
+            ("face_motion_resets", "2"),
+            ("unreachable_steps", "555"),
+        ] {
+            assert_eq!(value(&d, key), expected, "{key}");
+        }
+    }
+}
