@@ -4,7 +4,7 @@
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{StripeSample, service as leaf};
 use reach_rt::ipc::service;
-use reach_tests::{binary, start_workcell_sim, unique_namespace};
+use reach_tests::{binary, start_workcell_sim, temp_path, unique_namespace};
 use std::time::{Duration, Instant};
 
 #[test]
@@ -431,7 +431,7 @@ fn a_printed_random_moving_case_is_a_scenario_file_of_the_same_case() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let path = std::env::temp_dir().join(format!("reach-moving-{}.toml", std::process::id()));
+    let path = temp_path("reach-moving", "toml");
     std::fs::write(&path, &out.stdout).unwrap();
     let loaded = reach_sim::scenario::Scenario::load(path.to_str().unwrap(), None).unwrap();
     assert_eq!(loaded, reach_sim::scenario::Scenario::random_moving(7));

@@ -455,8 +455,7 @@ impl Servo {
         let seen_normal_w = normal_w;
         // On a turning face the scatter lags by its mean age (zero just
         // after a restart): turned on by the tracked rotation.
-        let age_s = self.tracker.modelled_lag(age_s);
-        let normal_w = self.tracker.turned_on(&normal_w, age_s);
+        let (normal_w, age_s) = self.tracker.seen_now(&normal_w, age_s);
         let normal_c = checked.orientation.inverse() * normal_w;
         let distance_m = self.measure.distance(m, &normal_c)?;
         Ok(FaceStage::Ready(FaceReady {

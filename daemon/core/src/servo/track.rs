@@ -261,29 +261,24 @@ impl Tracker {
         }
     }
 
-    /// The normal estimator's lag the filter models: `age_s`, up to
-    /// `max_gap_s`. A longer memory (a face taken to stand still) is taken
-    /// as it is: turning it on by a rate over seconds would turn it by that
-    /// rate's noise times seconds.
-    pub fn modelled_lag(&self, age_s: f64) -> f64 {
-        if age_s <= self.config.max_gap_s {
-            age_s
-        } else {
-            0.0
-        }
-    }
-
-    /// `normal_w` turned on by the face's estimated rotation over `lag_s`:
-    /// where a normal seen that long ago is now. Unchanged unless the
-    /// rotation is estimated and fed forward (the plain law sees the face
-    /// as the estimator does).
-    pub fn turned_on(&self, normal_w: &Vector3<f64>, lag_s: f64) -> Vector3<f64> {
+    /// A normal the estimator saw `age_s` ago (its mean age), as the face
+    /// is now: turned on by the face's estimated rotation over that lag,
+    /// and the lag the filter is to model. The lag counts only up to
+    /// `max_gap_s`: a longer memory (a face taken to stand still) is taken
+    /// as it is, since turning it on by a rate over seconds would turn it
+    /// by that rate's noise times seconds. The normal is turned only when
+    /// the rotation is estimated and fed forward (the plain law sees the
+    /// face as the estimator does).
+    pub fn seen_now(&self, normal_w: &Vector3<f64>, age_s: f64) -> (Vector3<f64>, f64) {
         let cfg = &self.config;
-        match self.plane.estimate() {
-            Some(e) if cfg.estimate && cfg.feedforward && cfg.feedforward_normal => {
-                UnitQuaternion::from_scaled_axis(e.angular_velocity_rad_s * lag_s) * normal_w
-            }
-            _ => *normal_w,
+        let lag_s = if age_s <= cfg.max_gap_s { age_s } else { 0.0 };
+        let turning = cfg.estimate && cfg.feedforward && cfg.feedforward_normal;
+        match self.plane.estimate().filter(|_| turning) {
+            Some(e) => (
+                UnitQuaternion::from_scaled_axis(e.angular_velocity_rad_s * lag_s) * normal_w,
+                lag_s,
+            ),
+            None => (*normal_w, lag_s),
         }
     }
 
