@@ -255,6 +255,8 @@ struct Alone {
     tf_to_state: Series,
     ros_cpu_pct: f64,
     ros_seconds: f64,
+    /// The middleware's own cost of the same traffic (DDS only).
+    cpu_floor: Option<CpuFloor>,
 }
 
 struct Measured {
@@ -472,7 +474,12 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
     )?;
     drop(ros);
     drop(tf);
+    let cpu_floor = match side {
+        Side::Dds => Some(dds_cpu_floor(net, dir, seconds)?),
+        Side::Zenoh => None,
+    };
     Ok(Alone {
+        cpu_floor,
         side,
         floor_sent: floor.values_ns.len(),
         floor,
@@ -483,6 +490,80 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
         ros_cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
         ros_seconds: wall,
     })
+}
+
+/// The DDS floor of reach-ros's CPU, right after reach-ros's own figure:
+/// `reach-ros-floor` (a bare ros2-client node with reach-ros's topics and
+/// QoS, a TwistStamped every millisecond from its own timer, every TF sample
+/// taken, nothing else) against the same peers, over the same window.
+fn dds_cpu_floor(net: &Netns, dir: &Path, seconds: f64) -> Result<CpuFloor, String> {
+    eprintln!("ros: the DDS floor of reach-ros's CPU (a bare ros2-client node)…");
+    let mut c = net.command(&sibling("reach-ros-floor")?);
+    c.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(
+        std::fs::File::create(dir.join("reach-ros-floor.log"))
+            .map_or_else(|_| Stdio::null(), Stdio::from),
+    );
+    let mut node = Guard(c.spawn().map_err(|e| err("reach-ros-floor", e))?);
+    let stdin = node.0.stdin.take();
+    let mut stdout = std::io::BufReader::new(node.0.stdout.take().ok_or("floor stdout")?);
+    let tf_secs = format!("{}", seconds + 10.0);
+    let mut tf = Py::start(
+        net,
+        dir,
+        "cpu-floor-tf-500",
+        &["tf", "--rate", "500", "--seconds", &tf_secs],
+    )?;
+    tf.matched()?;
+    let out = dir.join("cpu-floor.json");
+    let mut reader = Py::start(
+        net,
+        dir,
+        "cpu-floor-sub",
+        &[
+            "sub",
+            "--seconds",
+            &format!("{seconds}"),
+            "--out",
+            out.to_str().unwrap_or_default(),
+        ],
+    )?;
+    reader.matched()?;
+    // As for reach-ros: half a second for discovery to settle.
+    std::thread::sleep(Duration::from_millis(500));
+    let cpu0 = cpu_seconds(node.id()).ok_or("reach-ros-floor CPU")?;
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs_f64(seconds + 1.0));
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu1 = cpu_seconds(node.id()).ok_or("reach-ros-floor CPU")?;
+    // Closing its input stops it; it then says what it wrote and took.
+    drop(stdin);
+    let mut said = String::new();
+    for _ in 0..2 {
+        said.clear();
+        let _ = stdout.read_line(&mut said);
+        if said.trim_start().starts_with('{') {
+            break;
+        }
+    }
+    let said: serde_json::Value =
+        serde_json::from_str(said.trim()).map_err(|e| err("reach-ros-floor's counts", e))?;
+    reader.wait(Duration::from_secs(60))?;
+    let (twists, _) = latencies(&out, "floor twists")?;
+    drop(node);
+    Ok(CpuFloor {
+        cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
+        seconds: wall,
+        twists_received: twists.values_ns.len(),
+        tf_taken: said["tf_taken"].as_u64().unwrap_or(0),
+    })
+}
+
+/// A bare node's CPU with reach-ros's traffic.
+struct CpuFloor {
+    cpu_pct: f64,
+    seconds: f64,
+    twists_received: usize,
+    tf_taken: u64,
 }
 
 /// Whether the rmw_zenoh peer can run.
@@ -547,6 +628,14 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
             "twist_frame_ids": a.frames,
             "tf_to_robot_state": a.tf_to_state.json(),
             "reach_ros_cpu_pct": a.ros_cpu_pct,
+            "cpu_floor": a.cpu_floor.as_ref().map(|f| serde_json::json!({
+                "what": "reach-ros-floor: a bare ros2-client node, reach-ros's topics and QoS, \
+                         TwistStamped at 1 kHz from its own timer, every /tf sample taken",
+                "cpu_pct": f.cpu_pct,
+                "seconds": f.seconds,
+                "twists_received": f.twists_received,
+                "tf_samples_taken": f.tf_taken,
+            })),
         })
     };
     let json = serde_json::json!({
@@ -944,6 +1033,21 @@ fn markdown(m: &Measured, seconds: f64) -> String {
             a.frames,
             a.floor_sent
         );
+        if let Some(f) = &a.cpu_floor {
+            let _ = writeln!(
+                md,
+                "  - the middleware's own cost of that traffic, the same peers right after: \
+                 `reach-ros-floor` (a bare ros2-client node with reach-ros's topics and QoS, a \
+                 TwistStamped every millisecond from its own timer, every `/tf` sample taken, \
+                 nothing else) **{:.1} % of one core** over {:.1} s ({} twists received, {} TF \
+                 samples taken); reach-ros's own work is the {:.1} points above it.",
+                f.cpu_pct,
+                f.seconds,
+                f.twists_received,
+                f.tf_taken,
+                a.ros_cpu_pct - f.cpu_pct
+            );
+        }
     }
     if let Some(b) = &m.beside {
         let row = |w: &(ServoStatus, ServoStatus)| {
