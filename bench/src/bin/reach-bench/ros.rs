@@ -255,7 +255,7 @@ struct Alone {
     tf_to_state: Series,
     ros_cpu_pct: f64,
     ros_seconds: f64,
-    /// The middleware's own cost of the same traffic (DDS only).
+    /// The middleware's own cost of the same traffic.
     cpu_floor: Option<CpuFloor>,
 }
 
@@ -474,10 +474,7 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
     )?;
     drop(ros);
     drop(tf);
-    let cpu_floor = match side {
-        Side::Dds => Some(dds_cpu_floor(net, dir, seconds)?),
-        Side::Zenoh => None,
-    };
+    let cpu_floor = Some(cpu_floor(net, dir, seconds, side)?);
     Ok(Alone {
         cpu_floor,
         side,
@@ -492,13 +489,19 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
     })
 }
 
-/// The DDS floor of reach-ros's CPU, right after reach-ros's own figure:
-/// `reach-ros-floor` (a bare ros2-client node with reach-ros's topics and
+/// The middleware's floor of reach-ros's CPU, right after reach-ros's own
+/// figure: `reach-ros-floor` (a bare node with reach-ros's topics, types and
 /// QoS, a TwistStamped every millisecond from its own timer, every TF sample
 /// taken, nothing else) against the same peers, over the same window.
-fn dds_cpu_floor(net: &Netns, dir: &Path, seconds: f64) -> Result<CpuFloor, String> {
-    eprintln!("ros: the DDS floor of reach-ros's CPU (a bare ros2-client node)…");
+fn cpu_floor(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<CpuFloor, String> {
+    eprintln!(
+        "ros: the {} floor of reach-ros's CPU (a bare node)…",
+        side.name()
+    );
     let mut c = net.command(&sibling("reach-ros-floor")?);
+    if side == Side::Zenoh {
+        c.arg("--zenoh");
+    }
     c.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(
         std::fs::File::create(dir.join("reach-ros-floor.log"))
             .map_or_else(|_| Stdio::null(), Stdio::from),
@@ -507,7 +510,8 @@ fn dds_cpu_floor(net: &Netns, dir: &Path, seconds: f64) -> Result<CpuFloor, Stri
     let stdin = node.0.stdin.take();
     let mut stdout = std::io::BufReader::new(node.0.stdout.take().ok_or("floor stdout")?);
     let tf_secs = format!("{}", seconds + 10.0);
-    let mut tf = Py::start(
+    let mut tf = Py::start_on(
+        side,
         net,
         dir,
         "cpu-floor-tf-500",
@@ -515,7 +519,8 @@ fn dds_cpu_floor(net: &Netns, dir: &Path, seconds: f64) -> Result<CpuFloor, Stri
     )?;
     tf.matched()?;
     let out = dir.join("cpu-floor.json");
-    let mut reader = Py::start(
+    let mut reader = Py::start_on(
+        side,
         net,
         dir,
         "cpu-floor-sub",
@@ -629,7 +634,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
             "tf_to_robot_state": a.tf_to_state.json(),
             "reach_ros_cpu_pct": a.ros_cpu_pct,
             "cpu_floor": a.cpu_floor.as_ref().map(|f| serde_json::json!({
-                "what": "reach-ros-floor: a bare ros2-client node, reach-ros's topics and QoS, \
+                "what": "reach-ros-floor: a bare node, reach-ros's topics, types and QoS, \
                          TwistStamped at 1 kHz from its own timer, every /tf sample taken",
                 "cpu_pct": f.cpu_pct,
                 "seconds": f.seconds,
@@ -1037,7 +1042,7 @@ fn markdown(m: &Measured, seconds: f64) -> String {
             let _ = writeln!(
                 md,
                 "  - the middleware's own cost of that traffic, the same peers right after: \
-                 `reach-ros-floor` (a bare ros2-client node with reach-ros's topics and QoS, a \
+                 `reach-ros-floor` (a bare node with reach-ros's topics, types and QoS, a \
                  TwistStamped every millisecond from its own timer, every `/tf` sample taken, \
                  nothing else) **{:.1} % of one core** over {:.1} s ({} twists received, {} TF \
                  samples taken); reach-ros's own work is the {:.1} points above it.",
