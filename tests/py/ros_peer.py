@@ -9,7 +9,7 @@ It stands in for MoveIt Servo (subscribes to the twist input), for the
 robot (publishes /tf and /tf_static) and for an operator (`ros2 service
 call /reach/arm std_srvs/srv/Trigger`, `ros2 topic echo /reach/status`).
 
-Usage: ros_peer.py [--servo-silent] -- REACH_ROS [ARGS...]: starts reach-ros as its child
+Usage: ros_peer.py [--servo-silent] [--tf-best-effort] -- REACH_ROS [ARGS...]: starts reach-ros as its child
 (sent SIGTERM when this process dies), then reads one JSON command per line on stdin
 and writes one JSON event per line on stdout:
 
@@ -36,7 +36,8 @@ The peer also serves MoveIt Servo's `~/switch_command_type`
 (`std_srvs/srv/SetBool`) as `servo_node`: it answers success while
 `answer` is true (the default) and ignores requests while it is false, and
 keeps Servo's state (the command type, paused or not); `--servo-silent`
-starts it ignoring requests. A `robot` started
+starts it ignoring requests; `--tf-best-effort` makes its /tf writer
+BEST_EFFORT (RELIABLE otherwise). A `robot` started
 with `"servo_strict": true` applies twists only as a stock Servo does: when
 TWIST is the command type and Servo is not paused; others are counted in
 `robot_stopped` as `refused`.
@@ -314,7 +315,13 @@ def main():
     dp = DomainParticipant(0)
     twist_reader = DataReader(dp, Topic(dp, "rt/servo_node/delta_twist_cmds", TwistStamped), qos=reliable(100))
     status_reader = DataReader(dp, Topic(dp, "rt/reach/status", DiagnosticStatus), qos=reliable(10))
-    tf_writer = DataWriter(dp, Topic(dp, "rt/tf", TFMessage), qos=reliable(100))
+    if "--tf-best-effort" in sys.argv[1:sys.argv.index("--")]:
+        # A robot whose /tf publisher is BEST_EFFORT (as some drivers'
+        # are): only a BEST_EFFORT subscription matches it.
+        tf_qos = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(100))
+    else:
+        tf_qos = reliable(100)
+    tf_writer = DataWriter(dp, Topic(dp, "rt/tf", TFMessage), qos=tf_qos)
     tf_static_writer = DataWriter(dp, Topic(dp, "rt/tf_static", TFMessage), qos=reliable(1, transient_local=True))
     services = {}
     for name in ("arm", "disarm", "teach"):

@@ -104,14 +104,19 @@ impl Peer {
     /// The peer with reach-ros's config extended by `extra` (TOML tables);
     /// its MoveIt Servo answers from the start if `servo_answers`.
     fn start_with(namespace: &str, extra: &str, servo_answers: bool) -> Self {
+        Self::start_flags(
+            namespace,
+            extra,
+            if servo_answers { "" } else { "--servo-silent" },
+        )
+    }
+
+    /// The Cyclone peer with its command-line `flags`.
+    fn start_flags(namespace: &str, extra: &str, flags: &str) -> Self {
         // The peer speaks rmw_cyclonedds's service mapping.
         let extra = format!("[node]\nservice_mapping = \"cyclone\"\n{extra}");
         let peer = concat!(env!("CARGO_MANIFEST_DIR"), "/py/ros_peer.py");
-        let program = format!(
-            "python3 {peer} {}",
-            if servo_answers { "" } else { "--servo-silent" }
-        );
-        Self::launch(namespace, &extra, &program, false)
+        Self::launch(namespace, &extra, &format!("python3 {peer} {flags}"), false)
     }
 
     /// The Fast DDS peer, with reach-ros on its defaults (the `enhanced`
@@ -380,13 +385,21 @@ impl Ports {
 
     /// The next robot state reach-ros publishes.
     fn next_robot(&self) -> RobotState {
-        let give_up = Instant::now() + GUARD;
+        self.robot_within(GUARD)
+            .expect("hang guard: no robot state")
+    }
+
+    /// The next robot state, if one comes within `wait`.
+    fn robot_within(&self, wait: Duration) -> Option<RobotState> {
+        let give_up = Instant::now() + wait;
         loop {
             let _ = self.robot.update_connections();
             if let Ok(Some(s)) = self.robot.receive() {
-                return *s.payload();
+                return Some(*s.payload());
             }
-            assert!(Instant::now() < give_up, "hang guard: no robot state");
+            if Instant::now() >= give_up {
+                return None;
+            }
             std::thread::sleep(Duration::from_millis(1));
         }
     }
@@ -610,6 +623,42 @@ fn with_the_camera_frame_on_the_flange_reach_ros_reports_and_drives_the_flange()
             && close(&floats(&twist["angular"]), &[0.1, 0.0, 0.0], 1e-12),
         "{twist}"
     );
+}
+
+/// With `qos.tf_reliability = "best_effort"` a robot whose TF publisher is
+/// BEST_EFFORT drives the robot state (the default RELIABLE subscription
+/// never matches such a writer: DDS matches a reader only with writers at
+/// least as reliable as it asks), and the state follows each new pose.
+#[test]
+fn a_best_effort_tf_publisher_drives_the_robot_state_on_a_best_effort_subscription() {
+    if !can_run() {
+        return;
+    }
+    let ns = reach_tests::unique_namespace("rosbe");
+    let ports = Ports::open(&ns);
+    let mut peer = Peer::start_flags(
+        &ns,
+        "[frames]\ncamera = \"tool0\"\n[qos]\ntf_reliability = \"best_effort\"\n",
+        "--tf-best-effort",
+    );
+    // As a robot does, each pose again every 20 ms until reach-ros has it: a
+    // BEST_EFFORT sample that arrives before reach-ros has matched the
+    // writer is dropped, and nothing sends it again.
+    for p in [[0.4, 0.1, 0.5], [0.5, 0.2, 0.5]] {
+        let give_up = Instant::now() + GUARD;
+        loop {
+            peer.tf(false, "base_link", "tool0", p, [0.0, 0.0, H, H], 0.0);
+            if let Some(state) = ports.robot_within(Duration::from_millis(20))
+                && close(&state.camera_in_world.position_m, &p, 1e-12)
+            {
+                break;
+            }
+            assert!(
+                Instant::now() < give_up,
+                "hang guard: no robot state at {p:?} from a BEST_EFFORT /tf"
+            );
+        }
+    }
 }
 
 /// rmw_zenoh's services both ways: `/reach/{arm,disarm}` answered with
@@ -974,6 +1023,10 @@ fn a_bad_config_key_exits_2_naming_it() {
         ("[timing]\ntf_max_age_s = -1\n", "timing.tf_max_age_s"),
         ("[topics]\ntwist = \"servo\"\n", "topics.twist"),
         ("[qos]\ndepth = 0\n", "qos.depth"),
+        (
+            "[qos]\ntf_reliability = \"sometimes\"\n",
+            "qos.tf_reliability",
+        ),
         ("[services]\narm = true\n", "services.arm"),
         ("[node]\nmiddleware = \"mqtt\"\n", "node.middleware"),
         ("[zenoh]\nconnect = [\"nowhere\"]\n", "zenoh.connect"),

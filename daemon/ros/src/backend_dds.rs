@@ -5,7 +5,7 @@
 use crate::{IDLE, Outlet, ServoCalls, TfInlet, TriggerServers};
 use anyhow::anyhow;
 use ipc_types::ControlKind;
-use reach_ros::config::RosConfig;
+use reach_ros::config::{Reliability, RosConfig};
 use reach_ros::msg::{
     self, ServoCommandTypeRequest, ServoCommandTypeResponse, SetBoolRequest, SetBoolResponse,
     TfMessage, TriggerRequest, TriggerResponse, TwistStamped,
@@ -87,12 +87,12 @@ pub fn open(config: &RosConfig) -> anyhow::Result<Dds> {
     } else {
         None
     };
-    let tf_topic = topic(
-        &node,
-        &config.topics.tf,
-        msg::TF_MESSAGE,
-        &qos(depth.max(100), Durability::Volatile),
-    )?;
+    let tf_qos = qos(depth.max(100), Durability::Volatile);
+    let tf_qos = match config.qos.tf_reliability {
+        Reliability::Reliable => tf_qos,
+        Reliability::BestEffort => tf_qos.reliability_best_effort(),
+    };
+    let tf_topic = topic(&node, &config.topics.tf, msg::TF_MESSAGE, &tf_qos)?;
     let tf_sub: Subscription<TfMessage> = node
         .create_subscription(&tf_topic, None)
         .map_err(|e| anyhow!("subscription {}: {e:?}", config.topics.tf))?;

@@ -21,7 +21,7 @@
 use crate::{IDLE, Outlet, ServoCalls, TfInlet, TriggerServers};
 use anyhow::anyhow;
 use ipc_types::ControlKind;
-use reach_ros::config::RosConfig;
+use reach_ros::config::{Reliability, RosConfig};
 use reach_ros::msg::{
     self, ServoCommandTypeRequest, ServoCommandTypeResponse, SetBoolRequest, SetBoolResponse,
     TfMessage, TriggerRequest, TriggerResponse, TwistStamped,
@@ -285,9 +285,12 @@ impl ZenohTf {
         let (tx, rx) = std::sync::mpsc::sync_channel(TF_QUEUE);
         let dropped = Arc::new(AtomicU64::new(0));
         let depth = config.qos.depth.max(100);
+        let tf_reliable = config.qos.tf_reliability == Reliability::Reliable;
         let mut subscribe = |name: &str, transient_local: bool| {
+            // rmw_zenoh advertises the reliability in the token; the
+            // subscription itself takes whatever the publisher sends.
             let q = Qos {
-                reliable: true,
+                reliable: transient_local || tf_reliable,
                 transient_local,
                 depth,
             };

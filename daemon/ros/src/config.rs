@@ -108,12 +108,32 @@ impl Default for Frames {
 pub struct Qos {
     /// KEEP_LAST depth of the twist publisher and the TF subscriptions.
     pub depth: usize,
+    /// The `/tf` subscription's reliability. RELIABLE (the default, tf2's
+    /// own listener's choice) matches only RELIABLE publishers and has a
+    /// lost sample sent again; BEST_EFFORT matches RELIABLE and BEST_EFFORT
+    /// publishers (a robot driver whose `/tf` is BEST_EFFORT) and never
+    /// asks for a pose a newer one has replaced. `/tf_static` is always
+    /// RELIABLE and TRANSIENT_LOCAL.
+    pub tf_reliability: Reliability,
 }
 
 impl Default for Qos {
     fn default() -> Self {
-        Self { depth: 10 }
+        Self {
+            depth: 10,
+            tf_reliability: Reliability::Reliable,
+        }
     }
+}
+
+/// `qos.tf_reliability`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reliability {
+    /// Delivered at most once; nothing lost is sent again.
+    BestEffort,
+    /// Every sample acknowledged, a lost one sent again.
+    Reliable,
 }
 
 /// `[timing]`.

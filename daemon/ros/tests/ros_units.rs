@@ -249,6 +249,10 @@ mod config {
             ("[frames]\ncamera = \"base_link\"", "frames.camera"),
             ("[frames]\ncommand = \"\"", "frames.command"),
             ("[qos]\ndepth = 0", "qos.depth"),
+            (
+                "[qos]\ntf_reliability = \"sometimes\"",
+                "qos.tf_reliability",
+            ),
             ("[timing]\ntf_max_age_s = 0", "timing.tf_max_age_s"),
             (
                 "[timing]\ncommand_max_age_s = 2",
