@@ -257,6 +257,8 @@ struct Alone {
     ros_seconds: f64,
     /// The middleware's own cost of the same traffic.
     cpu_floor: Option<CpuFloor>,
+    /// (reach-ros, floor) CPU %, pairs measured back to back.
+    cpu_pairs: Vec<(f64, f64)>,
 }
 
 struct Measured {
@@ -375,29 +377,92 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
         ),
     )?;
 
-    // 2. reach-ros alone.
+    // 2. reach-ros alone, then the middleware's floor of its CPU; then
+    // more pairs of the two, shorter, since this machine's speed moves
+    // from minute to minute (each pair is measured back to back).
     eprintln!(
         "ros: reach-ros on {}, 1 kHz commands and 500 Hz TF…",
         side.name()
     );
-    let ns = format!("bros{}{}", side.short().to_lowercase(), std::process::id());
-    let ros = start_reach_ros(net, dir, &ns, &format!("reach-ros-{}", side.short()), side)?;
+    let main = ros_window(net, dir, seconds, side, 0)?;
+    let first_floor = cpu_floor(net, dir, seconds, side)?;
+    let mut pairs = vec![(main.cpu_pct, first_floor.cpu_pct)];
+    for round in 1..CPU_PAIRS {
+        eprintln!("ros: CPU pair {} of {CPU_PAIRS}…", round + 1);
+        let w = ros_window(net, dir, CPU_PAIR_S, side, round)?;
+        let f = cpu_floor(net, dir, CPU_PAIR_S, side)?;
+        pairs.push((w.cpu_pct, f.cpu_pct));
+    }
+    Ok(Alone {
+        cpu_floor: Some(first_floor),
+        cpu_pairs: pairs,
+        side,
+        floor_sent: floor.values_ns.len(),
+        floor,
+        twist: main.twist,
+        commands: main.commands,
+        frames: main.frames,
+        tf_to_state: main.tf_to_state,
+        ros_cpu_pct: main.cpu_pct,
+        ros_seconds: main.seconds,
+    })
+}
+
+/// Pairs of (reach-ros, floor) CPU windows per middleware: the first of
+/// `seconds`, the others of [`CPU_PAIR_S`].
+const CPU_PAIRS: usize = 3;
+const CPU_PAIR_S: f64 = 5.0;
+
+/// One window of reach-ros on a middleware: its CPU, and what the readers saw.
+struct RosWindow {
+    twist: Series,
+    frames: serde_json::Value,
+    commands: u64,
+    tf_to_state: Series,
+    cpu_pct: f64,
+    seconds: f64,
+}
+
+/// reach-ros started fresh with its peers (TF at 500 Hz, a twist reader),
+/// 1 kHz commands into `{ns}/command` for `seconds` + 1 s, its CPU over
+/// that window.
+fn ros_window(
+    net: &Netns,
+    dir: &Path,
+    seconds: f64,
+    side: Side,
+    round: usize,
+) -> Result<RosWindow, String> {
+    let secs = format!("{seconds}");
+    let ns = format!(
+        "bros{}{}r{round}",
+        side.short().to_lowercase(),
+        std::process::id()
+    );
+
+    let ros = start_reach_ros(
+        net,
+        dir,
+        &ns,
+        &format!("reach-ros-{}-{round}", side.short()),
+        side,
+    )?;
     let ros = Guard(ros);
     let tf_secs = format!("{}", seconds + 10.0);
     let mut tf = Py::start_on(
         side,
         net,
         dir,
-        "tf-500",
+        &format!("tf-500-{round}"),
         &["tf", "--rate", "500", "--seconds", &tf_secs],
     )?;
     tf.matched()?;
-    let twist_out = dir.join("alone.json");
+    let twist_out = dir.join(format!("alone-{round}.json"));
     let mut reader = Py::start_on(
         side,
         net,
         dir,
-        "alone-sub",
+        &format!("alone-sub-{round}"),
         &[
             "sub",
             "--seconds",
@@ -474,18 +539,13 @@ fn alone(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<Alone, Str
     )?;
     drop(ros);
     drop(tf);
-    let cpu_floor = Some(cpu_floor(net, dir, seconds, side)?);
-    Ok(Alone {
-        cpu_floor,
-        side,
-        floor_sent: floor.values_ns.len(),
-        floor,
+    Ok(RosWindow {
         twist,
-        commands: seq,
         frames,
+        commands: seq,
         tf_to_state,
-        ros_cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
-        ros_seconds: wall,
+        cpu_pct: 100.0 * (cpu1 - cpu0) / wall,
+        seconds: wall,
     })
 }
 
@@ -571,6 +631,16 @@ struct CpuFloor {
     tf_taken: u64,
 }
 
+/// The median of `v` (NaN when empty).
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
 /// Whether the rmw_zenoh peer can run.
 fn zenoh_available() -> bool {
     std::process::Command::new("python3")
@@ -633,6 +703,7 @@ pub fn run(seconds: f64, out: &Path) -> Result<(), String> {
             "twist_frame_ids": a.frames,
             "tf_to_robot_state": a.tf_to_state.json(),
             "reach_ros_cpu_pct": a.ros_cpu_pct,
+            "cpu_pairs_ros_floor_pct": a.cpu_pairs,
             "cpu_floor": a.cpu_floor.as_ref().map(|f| serde_json::json!({
                 "what": "reach-ros-floor: a bare node, reach-ros's topics, types and QoS, \
                          TwistStamped at 1 kHz from its own timer, every /tf sample taken",
@@ -1051,6 +1122,27 @@ fn markdown(m: &Measured, seconds: f64) -> String {
                 f.twists_received,
                 f.tf_taken,
                 a.ros_cpu_pct - f.cpu_pct
+            );
+        }
+        if a.cpu_pairs.len() > 1 {
+            let list = |v: Vec<String>| v.join(", ");
+            let mut over: Vec<f64> = a.cpu_pairs.iter().map(|(r, f)| r - f).collect();
+            let mut ros: Vec<f64> = a.cpu_pairs.iter().map(|(r, _)| *r).collect();
+            let _ = writeln!(
+                md,
+                "  - {} pairs back to back (the first above, then {CPU_PAIR_S:.0} s each), reach-ros / \
+                 floor in % of one core: {}; reach-ros above its floor by {} points (median {:.1}); \
+                 reach-ros's median {:.1} %.",
+                a.cpu_pairs.len(),
+                list(
+                    a.cpu_pairs
+                        .iter()
+                        .map(|(r, f)| format!("{r:.1} / {f:.1}"))
+                        .collect()
+                ),
+                list(over.iter().map(|d| format!("{d:.1}")).collect()),
+                median(&mut over),
+                median(&mut ros)
             );
         }
     }
