@@ -13,24 +13,15 @@
 //! endpoints exist, runs until its standard input closes, then prints the
 //! twists it wrote and the TF samples it took as one JSON line.
 
+use reach_ros::dds_endpoint::{qos, topic};
 use reach_ros::msg::{self, TfMessage, TwistStamped};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
-use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{
-    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile, Subscription,
-};
+use ros2_client::qos::Durability;
+use ros2_client::{Context, ContextOptions, NodeName, NodeOptions, Subscription};
 use std::io::Write;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
-
-/// reach-ros's QoS (backend_dds): RELIABLE, KEEP_LAST `depth`.
-fn qos(depth: usize, durability: Durability) -> QosProfile {
-    QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
-        .durability(durability)
-        .history(History::KeepLast { depth })
-}
 
 fn realtime_ns() -> i64 {
     std::time::SystemTime::now()
@@ -109,26 +100,22 @@ fn dds_floor(stop: &Arc<AtomicBool>, written: &Arc<AtomicU64>) -> Result<u64, St
             NodeOptions::new().enable_rosout(false),
         )
         .map_err(|err| format!("node: {err:?}"))?;
-    let topic = |name: &str, base: &str, t: msg::TypeName, q: &QosProfile| {
-        node.create_topic(
-            &Name::new(name, base).map_err(|err| format!("{err:?}"))?,
-            MessageTypeName::new(t.0, t.1),
-            q,
-        )
-        .map_err(|err| format!("topic {base}: {err:?}"))
+    // reach-ros's own topics and QoS (its DDS backend's depths).
+    let topic = |name: &str, t: msg::TypeName, depth: usize, durability: Durability| {
+        topic(&node, name, t, &qos(depth, durability)).map_err(|err| err.to_string())
     };
     let twist_topic = topic(
-        "/servo_node",
-        "delta_twist_cmds",
+        "/servo_node/delta_twist_cmds",
         msg::TWIST_STAMPED,
-        &qos(10, Durability::Volatile),
+        10,
+        Durability::Volatile,
     )?;
-    let tf_topic = topic("/", "tf", msg::TF_MESSAGE, &qos(100, Durability::Volatile))?;
+    let tf_topic = topic("/tf", msg::TF_MESSAGE, 100, Durability::Volatile)?;
     let tf_static_topic = topic(
-        "/",
-        "tf_static",
+        "/tf_static",
         msg::TF_MESSAGE,
-        &qos(100, Durability::TransientLocal),
+        100,
+        Durability::TransientLocal,
     )?;
     let twist = node
         .create_publisher::<TwistStamped>(&twist_topic, None)

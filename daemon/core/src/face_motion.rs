@@ -680,6 +680,13 @@ mod tests {
             let (a, b) = (self.next().max(1e-300), self.next());
             (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
         }
+        /// `n` as measured: tilted about each of its tangent axes by a
+        /// normal error of deviation `std` (radians).
+        fn tilted(&mut self, n: Vector3<f64>, std: f64) -> Vector3<f64> {
+            let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
+            let e = t1 * (std * self.gauss()) + t2 * (std * self.gauss());
+            UnitQuaternion::from_scaled_axis(e) * n
+        }
     }
 
     /// A measurement at `t` of a normal seen now.
@@ -707,9 +714,7 @@ mod tests {
             let t = k as f64 * 1e-3;
             let n = UnitQuaternion::from_scaled_axis(w * t) * n0;
             let d = 0.6 + v * t + STD_D * noise.gauss();
-            let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
-            let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
-            let measured = UnitQuaternion::from_scaled_axis(e) * n;
+            let measured = noise.tilted(n, STD_N);
             let u = f.update(&at(t, measured, d, 0.0), STD_D, STD_N);
             assert!(
                 matches!(u, Update::Started | Update::Updated),
@@ -777,9 +782,7 @@ mod tests {
         for k in 0..=2000u32 {
             let t = f64::from(k) * 1e-3;
             let seen = (t - lag).max(0.0);
-            let (t1, t2) = tangent_basis(&Unit::new_normalize(normal_at(seen)));
-            let e = t1 * (std_n * noise.gauss()) + t2 * (std_n * noise.gauss());
-            let measured = UnitQuaternion::from_scaled_axis(e) * normal_at(seen);
+            let measured = noise.tilted(normal_at(seen), std_n);
             let sample = FaceSample {
                 normal_age_s: if t >= lag { lag } else { t },
                 ..at(t, measured, 0.6, 0.0)
@@ -813,9 +816,7 @@ mod tests {
             let t = f64::from(k) * 1e-3;
             let jump = if k >= 1000 { 0.05 } else { 0.0 };
             let n = UnitQuaternion::from_scaled_axis(w * t) * n0;
-            let (t1, t2) = tangent_basis(&Unit::new_normalize(n));
-            let e = t1 * (STD_N * noise.gauss()) + t2 * (STD_N * noise.gauss());
-            let measured = UnitQuaternion::from_scaled_axis(e) * n;
+            let measured = noise.tilted(n, STD_N);
             let d = 0.6 - 0.1 * t + jump + STD_D * noise.gauss();
             f.update(&at(t, measured, d, 0.0), STD_D, STD_N);
             let Some(e) = f.estimate().filter(|_| k > 1003) else {

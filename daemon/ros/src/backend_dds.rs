@@ -6,41 +6,19 @@ use crate::{IDLE, Outlet, ServoCalls, TfInlet, TriggerServers};
 use anyhow::anyhow;
 use ipc_types::ControlKind;
 use reach_ros::config::{Reliability, RosConfig};
+use reach_ros::dds_endpoint::{qos, ros_name, topic};
 use reach_ros::msg::{
     self, ServoCommandTypeRequest, ServoCommandTypeResponse, SetBoolRequest, SetBoolResponse,
     TfMessage, TriggerRequest, TriggerResponse, TwistStamped,
 };
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
-use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::qos::Durability;
 use ros2_client::{
-    Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
-    QosProfile, Server, ServiceTypeName, Subscription,
+    Client, Context, ContextOptions, Node, NodeName, NodeOptions, Publisher, Server,
+    ServiceTypeName, Subscription,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
-
-fn qos(depth: usize, durability: Durability) -> QosProfile {
-    QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
-        .durability(durability)
-        .history(History::KeepLast { depth })
-}
-
-fn ros_name(full: &str) -> anyhow::Result<Name> {
-    let (ns, base) = full.rsplit_once('/').unwrap_or(("", full));
-    let ns = if ns.is_empty() { "/" } else { ns };
-    Name::new(ns, base).map_err(|e| anyhow!("ROS name `{full}`: {e:?}"))
-}
-
-fn topic(
-    node: &Node,
-    name: &str,
-    t: msg::TypeName,
-    q: &QosProfile,
-) -> anyhow::Result<ros2_client::dds::rustdds::Topic> {
-    node.create_topic(&ros_name(name)?, MessageTypeName::new(t.0, t.1), q)
-        .map_err(|e| anyhow!("DDS topic {name}: {e:?}"))
-}
 
 /// The node and every endpoint, before they go to their threads.
 pub struct Dds {

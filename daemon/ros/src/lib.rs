@@ -22,6 +22,7 @@
 pub mod command;
 pub mod config;
 pub mod counters;
+pub mod dds_endpoint;
 pub mod geometry;
 pub mod msg;
 pub mod rmw_zenoh;

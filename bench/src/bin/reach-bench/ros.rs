@@ -433,7 +433,6 @@ fn ros_window(
     side: Side,
     round: usize,
 ) -> Result<RosWindow, String> {
-    let secs = format!("{seconds}");
     let ns = format!(
         "bros{}{}r{round}",
         side.short().to_lowercase(),
@@ -448,30 +447,15 @@ fn ros_window(
         side,
     )?;
     let ros = Guard(ros);
-    let tf_secs = format!("{}", seconds + 10.0);
-    let mut tf = Py::start_on(
-        side,
-        net,
-        dir,
-        &format!("tf-500-{round}"),
-        &["tf", "--rate", "500", "--seconds", &tf_secs],
-    )?;
-    tf.matched()?;
     let twist_out = dir.join(format!("alone-{round}.json"));
-    let mut reader = Py::start_on(
-        side,
+    let (tf, mut reader) = tf_and_reader(
         net,
         dir,
-        &format!("alone-sub-{round}"),
-        &[
-            "sub",
-            "--seconds",
-            &secs,
-            "--out",
-            twist_out.to_str().unwrap_or_default(),
-        ],
+        side,
+        &format!("alone-{round}"),
+        seconds,
+        &twist_out,
     )?;
-    reader.matched()?;
     let node = node("bench-ros").map_err(|e| e.to_string())?;
     let commands = service::<TwistCommand>(&node, &ns, leaf::COMMAND)
         .map_err(|e| e.to_string())?
@@ -569,30 +553,8 @@ fn cpu_floor(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<CpuFlo
     let mut node = Guard(c.spawn().map_err(|e| err("reach-ros-floor", e))?);
     let stdin = node.0.stdin.take();
     let mut stdout = std::io::BufReader::new(node.0.stdout.take().ok_or("floor stdout")?);
-    let tf_secs = format!("{}", seconds + 10.0);
-    let mut tf = Py::start_on(
-        side,
-        net,
-        dir,
-        "cpu-floor-tf-500",
-        &["tf", "--rate", "500", "--seconds", &tf_secs],
-    )?;
-    tf.matched()?;
     let out = dir.join("cpu-floor.json");
-    let mut reader = Py::start_on(
-        side,
-        net,
-        dir,
-        "cpu-floor-sub",
-        &[
-            "sub",
-            "--seconds",
-            &format!("{seconds}"),
-            "--out",
-            out.to_str().unwrap_or_default(),
-        ],
-    )?;
-    reader.matched()?;
+    let (_tf, mut reader) = tf_and_reader(net, dir, side, "cpu-floor", seconds, &out)?;
     // As for reach-ros: half a second for discovery to settle.
     std::thread::sleep(Duration::from_millis(500));
     let cpu0 = cpu_seconds(node.id()).ok_or("reach-ros-floor CPU")?;
@@ -621,6 +583,43 @@ fn cpu_floor(net: &Netns, dir: &Path, seconds: f64, side: Side) -> Result<CpuFlo
         twists_received: twists.values_ns.len(),
         tf_taken: said["tf_taken"].as_u64().unwrap_or(0),
     })
+}
+
+/// The peers of a reach-ros window or a floor's: TF at 500 Hz (for
+/// `seconds` + 10 s) and a twist reader that records `seconds` of arrivals
+/// into `out`, each matched to the node under test before this returns.
+fn tf_and_reader(
+    net: &Netns,
+    dir: &Path,
+    side: Side,
+    tag: &str,
+    seconds: f64,
+    out: &Path,
+) -> Result<(Py, Py), String> {
+    let tf_secs = format!("{}", seconds + 10.0);
+    let mut tf = Py::start_on(
+        side,
+        net,
+        dir,
+        &format!("{tag}-tf-500"),
+        &["tf", "--rate", "500", "--seconds", &tf_secs],
+    )?;
+    tf.matched()?;
+    let mut reader = Py::start_on(
+        side,
+        net,
+        dir,
+        &format!("{tag}-sub"),
+        &[
+            "sub",
+            "--seconds",
+            &format!("{seconds}"),
+            "--out",
+            out.to_str().unwrap_or_default(),
+        ],
+    )?;
+    reader.matched()?;
+    Ok((tf, reader))
 }
 
 /// A bare node's CPU with reach-ros's traffic.
