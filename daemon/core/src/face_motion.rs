@@ -643,6 +643,17 @@ impl Sliding {
         Update::Updated
     }
 
+    /// Sheet `sheet`'s line direction (world frame) and its chord centre's
+    /// offset ahead of the reference, m, from its first measurement on
+    /// (before the rate settles); `None` once the last measurement is older
+    /// than `max_gap_s`.
+    #[must_use]
+    pub fn position(&self, sheet: usize, now_s: f64) -> Option<(Vector3<f64>, f64)> {
+        let t = self.tracks.get(sheet)?;
+        (t.started && now_s - t.time_s <= self.config.max_gap_s)
+            .then_some((t.direction, t.channel.x[0]))
+    }
+
     /// Sheet `sheet`'s estimate at `now_s`: `None` before it settles, or
     /// once its last measurement is older than `max_gap_s` (no edge in
     /// view: unobservable).

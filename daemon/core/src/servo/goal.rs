@@ -282,6 +282,23 @@ impl Servo {
         best.filter(|(d, _)| *d < 0.05).map(|(_, n)| n)
     }
 
+    /// Where the sheets' lines will cross at the goal, relative to the
+    /// camera centre there, turned into the current camera's orientation
+    /// (camera frame): the goal face's crossing `X*` turned by the rotation
+    /// that takes the goal normal `n*` to the current one `normal_c` (the
+    /// laws turn the camera about axes across the normal, never about it).
+    /// Without a goal normal (intrinsics not yet estimated) `n* = normal_c`.
+    pub(super) fn goal_crossing(&self, normal_c: &Vector3<f64>) -> Option<Vector3<f64>> {
+        if !self.tracker.centres() {
+            return None;
+        }
+        let n = normal_c.try_normalize(1e-9)?;
+        let n_goal = self.goal_normal(Some(&n)).unwrap_or(n);
+        let x =
+            super::track::crossing_on_plane(self.measure.head(), &n_goal, self.goal.distance_m)?;
+        Some(nalgebra::UnitQuaternion::rotation_between(&n_goal, &n)? * x)
+    }
+
     /// The interaction matrix at the goal, once (IBVS and its Kalman filter).
     pub(super) fn ensure_goal_interaction(&mut self, normal_c: &Vector3<f64>) {
         if self.goal.interaction.is_none() {

@@ -352,9 +352,14 @@ impl Servo {
         };
         trace.face = Some(face);
         self.distance_fresh = true;
-        let tracking = self
-            .tracker
-            .step(&checked, &face, &features, self.measure.sheet_count);
+        let goal_crossing = self.goal_crossing(&face.normal_c);
+        let tracking = self.tracker.step(
+            &checked,
+            &face,
+            &features,
+            self.measure.head(),
+            goal_crossing.as_ref(),
+        );
         trace.motion = Some(tracking.status);
         if !self.armed {
             return Ok(Command::Halt(ServoState::Disarmed));
@@ -372,16 +377,17 @@ impl Servo {
             }
             twist.twist.v += ff.v;
             twist.twist.w += ff.w;
+            if let Some(x) = tracking.centred_point {
+                // The sliding fed forward is the face's velocity at X; at
+                // the camera centre the face moves at that less Ω × X (its
+                // part along the face: the normal part is measured at the
+                // camera centre already).
+                let n = face.normal_c.normalize();
+                let wx = ff.w.cross(&x);
+                twist.twist.v -= wx - n * n.dot(&wx);
+            }
         }
         twist.twist.v += tracking.centring_m_s;
-        if let Some(x) = tracking.centred_point {
-            // What was set is the velocity of the centred point X along the
-            // face; the camera centre moves at that less ω × X (its part
-            // along the face: the distance law sets the normal part).
-            let n = face.normal_c.normalize();
-            let wx = twist.twist.w.cross(&x);
-            twist.twist.v -= wx - n * n.dot(&wx);
-        }
         let guarded = self.limits.guard(twist.twist)?;
         let sheets = self.measure.sheet_count;
         self.mode = self.convergence.update(

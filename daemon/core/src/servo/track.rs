@@ -10,8 +10,9 @@ use super::measure::{Checked, Measurement};
 use super::output::FaceReady;
 use crate::control::CameraTwist;
 use crate::face_motion::{Estimate, FaceMotion, FaceSample, Sliding, Update};
+use crate::sheet::LightSheet;
 use ipc_types::{FaceMotionStatus, MAX_SHEETS};
-use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, UnitQuaternion, Vector2, Vector3};
 
 /// What tracking adds to a step's twist.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -24,9 +25,9 @@ pub(super) struct Tracking {
     /// The centring term, camera frame, m/s (zero unless centring).
     pub centring_m_s: Vector3<f64>,
     /// While centring: the point the lines cross at (camera frame), whose
-    /// velocity along the face the feed-forward's sliding and the centring
-    /// term set. The camera centre's velocity differs from it by ω × X: the
-    /// step takes that out once the twist's ω is known.
+    /// velocity along the face the feed-forward's sliding is. The face moves
+    /// the camera centre at that less Ω × X (Ω the face's turning, which the
+    /// feed-forward's ω is): the step takes that out.
     pub centred_point: Option<Vector3<f64>>,
     /// The status of both.
     pub status: FaceMotionStatus,
@@ -63,6 +64,42 @@ fn closest_points(
     Some(((b * e - d) / det, (e - b * d) / det))
 }
 
+/// Where the sheets' lines would cross on a face of normal `n` (camera
+/// frame, unit, away from the camera) at distance `r`, as
+/// [`Tracker::reference`] finds it on a measured face: the sheets' planes
+/// and the face's meet there (one sheet: its line's point nearest the
+/// optical axis). `None` when the planes nearly share a line.
+pub(super) fn crossing_on_plane(
+    sheets: &[LightSheet],
+    n: &Vector3<f64>,
+    r: f64,
+) -> Option<Vector3<f64>> {
+    match sheets {
+        [a, b, ..] => {
+            let m =
+                Matrix3::from_rows(&[a.normal.transpose(), b.normal.transpose(), n.transpose()]);
+            let x = m.try_inverse()? * Vector3::new(a.z0, b.z0, r);
+            x.iter().all(|v| v.is_finite()).then_some(x)
+        }
+        [a] => {
+            // The line where the sheet meets the face: its point nearest the
+            // camera centre, then the point nearest the optical axis.
+            let d = a.normal.cross(n).try_normalize(1e-9)?;
+            let g = Matrix2::new(
+                a.normal.norm_squared(),
+                a.normal.dot(n),
+                a.normal.dot(n),
+                n.norm_squared(),
+            );
+            let k = g.try_inverse()? * Vector2::new(a.z0, r);
+            let p = a.normal * k[0] + n * k[1];
+            let (s, _) = closest_points(&p, &d, &Vector3::zeros(), &Vector3::z())?;
+            Some(p + d * s)
+        }
+        [] => None,
+    }
+}
+
 /// The velocity in the lines' plane whose component along each line is
 /// what that line asks for (the lines need not be perpendicular; nearly
 /// parallel ones fall back to the first).
@@ -93,6 +130,11 @@ impl Tracker {
             gain,
             status: FaceMotionStatus::default(),
         }
+    }
+
+    /// Whether the goal centres the face (`servo.goal.centre_on_face`).
+    pub const fn centres(&self) -> bool {
+        self.centre && self.config.estimate
     }
 
     /// Whether a pixel of a stripe's end is inside the image by the margin:
@@ -127,14 +169,52 @@ impl Tracker {
         Some(p1 + d1 * s)
     }
 
-    /// One step on the face the face stage found.
+    /// How fast the crossing X moves in the camera frame (camera frame,
+    /// m/s): X is where the sheets meet the face, so it moves as the face's
+    /// plane moves relative to the camera, `ṙ = u − n_Wᵀ R v_C` and
+    /// `ṅ_C = Rᵀ (Ω_⊥ × n_W) − ω_C × n_C` (the face's motion as estimated,
+    /// none before it settles). Not sliding: the sliding channels take it
+    /// out with the rest of the camera's own motion.
+    fn crossing_rate(
+        head: &[LightSheet],
+        face: &FaceReady,
+        r_wc: &UnitQuaternion<f64>,
+        (v_c, w_c): (&Vector3<f64>, &Vector3<f64>),
+        estimate: Option<&Estimate>,
+    ) -> Vector3<f64> {
+        // A millisecond's step of the plane: the crossing's rate by a
+        // difference of the exact crossing (a function of the plane only).
+        const H: f64 = 1e-3;
+        let n = face.normal_c.normalize();
+        let n_w = r_wc * n;
+        let (u, omega) = estimate.map_or((0.0, Vector3::zeros()), |e| {
+            (e.normal_velocity_m_s, e.angular_velocity_rad_s)
+        });
+        let r_rate = u - n_w.dot(&(r_wc * v_c));
+        let n_rate = r_wc.inverse() * omega.cross(&n_w) - w_c.cross(&n);
+        let r = face.distance_m;
+        match (
+            crossing_on_plane(head, &n, r),
+            crossing_on_plane(head, &(n + n_rate * H).normalize(), r + r_rate * H),
+        ) {
+            (Some(a), Some(b)) => (b - a) / H,
+            _ => Vector3::zeros(),
+        }
+    }
+
+    /// One step on the face the face stage found. `goal_crossing`: where
+    /// the lines will cross at the goal, relative to the camera centre
+    /// there, in this camera's orientation (camera frame; docs/moving.md,
+    /// "Centring"), for the centring term.
     pub fn step(
         &mut self,
         checked: &Checked<'_>,
         face: &FaceReady,
         m: &Measurement,
-        sheets: usize,
+        head: &[LightSheet],
+        goal_crossing: Option<&Vector3<f64>>,
     ) -> Tracking {
+        let sheets = head.len();
         if !self.config.estimate {
             return Tracking {
                 feedforward: None,
@@ -169,12 +249,19 @@ impl Tracker {
         // Sliding along each line whose two ends lie on the face's edges,
         // relative to the reference point the camera carries.
         let reference = Self::reference(m, sheets);
-        let reference_velocity = reference.map(|x| r_wc * (v_c + w_c.cross(&x)));
+        let reference_velocity = reference.map(|x| {
+            let own = Self::crossing_rate(head, face, &r_wc, (&v_c, &w_c), estimate.as_ref());
+            r_wc * (v_c + w_c.cross(&x) + own)
+        });
         // Per observed line: its direction, the face's velocity along it,
         // and the chord centre's offset ahead of the reference.
         let mut dirs = [Vector3::zeros(); MAX_SHEETS];
-        let (mut rates, mut offsets) = ([0.0; MAX_SHEETS], [0.0; MAX_SHEETS]);
+        let mut rates = [0.0; MAX_SHEETS];
         let mut observed = 0usize;
+        // Per line whose chord centre is tracked: its direction and offset.
+        let mut placed_dirs = [Vector3::zeros(); MAX_SHEETS];
+        let mut placed_offsets = [0.0; MAX_SHEETS];
+        let mut placed = 0usize;
         let mut mask = 0u32;
         self.status.sliding_rate_m_s = [0.0; MAX_SHEETS];
         self.status.sliding_rate_std_m_s = [0.0; MAX_SHEETS];
@@ -193,16 +280,22 @@ impl Tracker {
                     cfg.slide_std_m,
                 );
             }
+            // Centring needs only where the chord's centre is, from the
+            // first sample on; the feed-forward waits for the rate.
+            if let Some((d, x)) = self.sliding.position(s, time) {
+                placed_dirs[placed] = d;
+                placed_offsets[placed] = x;
+                self.status.centre_offset_m[s] = x;
+                placed += 1;
+            }
             let Some(slide) = self.sliding.estimate(s, time) else {
                 continue;
             };
             mask |= 1 << s;
             self.status.sliding_rate_m_s[s] = slide.rate_m_s;
             self.status.sliding_rate_std_m_s[s] = slide.rate_std_m_s;
-            self.status.centre_offset_m[s] = slide.offset_m;
             dirs[observed] = slide.direction;
             rates[observed] = slide.rate_m_s;
-            offsets[observed] = slide.offset_m;
             observed += 1;
         }
 
@@ -213,8 +306,20 @@ impl Tracker {
         } else {
             Vector3::zeros()
         };
+        // Centring moves the camera centre straight to where it will be
+        // when the lines cross on the face's centre: that is the centre's
+        // offset ahead of X plus how far X lies from where it will lie
+        // relative to the camera there, along each observed line.
         let centring_m_s = if self.centre {
-            to_camera * (in_plane(dirs, &offsets[..observed]) * self.gain)
+            let lever = match (reference, goal_crossing) {
+                (Some(x), Some(g)) => r_wc * (x - g),
+                _ => Vector3::zeros(),
+            };
+            let mut ahead = [0.0; MAX_SHEETS];
+            for (k, a) in ahead.iter_mut().enumerate().take(placed) {
+                *a = placed_offsets[k] + placed_dirs[k].dot(&lever);
+            }
+            to_camera * (in_plane(&placed_dirs[..placed], &ahead[..placed]) * self.gain)
         } else {
             Vector3::zeros()
         };
