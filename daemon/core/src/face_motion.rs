@@ -217,6 +217,9 @@ pub enum Update {
     /// A measurement that is not finite, or a time that does not advance:
     /// ignored.
     Refused,
+    /// A chord whose length changes too fast to end on the face's edges
+    /// ([`CHORD_RATE_LIMIT_M_S`]): left out, not counted as rejected.
+    Unbounded,
 }
 
 /// The face's plane and its motion, world frame.
@@ -500,7 +503,27 @@ struct SlideTrack {
     started: bool,
     updates: u32,
     in_a_row: u32,
+    /// The chord's length at `chord_time_s` and how fast it changes
+    /// (smoothed), m and m/s: see [`CHORD_RATE_LIMIT_M_S`].
+    chord_m: f64,
+    chord_time_s: f64,
+    chord_rate_m_s: f64,
 }
+
+/// A chord whose length changes faster than this is not bounded by the
+/// face's edges at both ends (m/s): a rigid face turning about its normal
+/// changes it by `L tan α Ω`, a few cm/s at most; a stripe that ends where
+/// it is still coming into view (it grows by tenths of a metre a second)
+/// does not measure the face's sliding.
+pub const CHORD_RATE_LIMIT_M_S: f64 = 0.05;
+
+/// The chord rate's smoothing time, s.
+const CHORD_RATE_TIME_S: f64 = 0.01;
+
+/// A step of the chord's length larger than this is one end dropped or
+/// misplaced for one sample (the gate's business), not the chord
+/// growing, m.
+const CHORD_STEP_M: f64 = 0.002;
 
 /// The face's sliding along each sheet's line (docs/moving.md, "Sliding"):
 /// per sheet, how far the face segment's midpoint lies ahead of a reference
@@ -546,6 +569,9 @@ impl Sliding {
                 started: false,
                 updates: 0,
                 in_a_row: 0,
+                chord_m: f64::NAN,
+                chord_time_s: 0.0,
+                chord_rate_m_s: 0.0,
             }; MAX_SHEETS],
             rejected: 0,
             resets: 0,
@@ -599,6 +625,23 @@ impl Sliding {
         ) else {
             return Update::Refused;
         };
+        // A chord still growing or shrinking fast does not end on edges.
+        let chord = direction_w.norm();
+        let dt_chord = time_s - track.chord_time_s;
+        if track.chord_m.is_finite() && dt_chord > 0.0 && dt_chord <= self.config.max_gap_s {
+            let step = chord - track.chord_m;
+            if step.abs() <= CHORD_STEP_M {
+                let k = 1.0 - (-dt_chord / CHORD_RATE_TIME_S).exp();
+                track.chord_rate_m_s += k * (step / dt_chord - track.chord_rate_m_s);
+            }
+        } else {
+            track.chord_rate_m_s = 0.0;
+        }
+        track.chord_m = chord;
+        track.chord_time_s = time_s;
+        if track.chord_rate_m_s.abs() > CHORD_RATE_LIMIT_M_S {
+            return Update::Unbounded;
+        }
         // The segment's ends come in profile order: keep the direction
         // pointing the way it did.
         let mut d = d.into_inner();
@@ -944,6 +987,35 @@ mod tests {
             Update::Refused
         );
         assert_eq!(f.update(7, 2.003, &d, &far, &still, 0.001), Update::Refused);
+    }
+
+    #[test]
+    fn a_stripe_still_coming_into_view_does_not_measure_sliding() {
+        // One end of the segment runs out at 0.4 m/s for 0.15 s (the stripe
+        // is still coming into view: that end is not the face's edge), so
+        // the midpoint runs at 0.2 m/s over a face at rest; then it stays.
+        let mut f = Sliding::new(FaceMotionConfig::default());
+        let mut noise = Noise(4);
+        let d = Vector3::new(0.3, 1.0, 0.0).normalize();
+        let still = Vector3::zeros();
+        let mut unbounded = 0;
+        for k in 0..400u32 {
+            let t = f64::from(k) * 1e-3;
+            let grown = 0.4 * t.min(0.15);
+            let chord = d * (0.06 + grown);
+            let ahead = d * (0.5 * grown + 0.0002 * noise.gauss());
+            match f.update(0, t, &chord, &ahead, &still, 0.002) {
+                Update::Unbounded => unbounded += 1,
+                u => assert!(matches!(u, Update::Started | Update::Updated), "{k}: {u:?}"),
+            }
+            if (0.02..0.15).contains(&t) {
+                assert!(f.estimate(0, t).is_none(), "{t}: {:?}", f.estimate(0, t));
+            }
+        }
+        assert!(unbounded > 120, "{unbounded}");
+        assert_eq!(f.rejected(), 0);
+        let e = f.estimate(0, 0.399).unwrap();
+        assert!(e.rate_m_s.abs() < 0.01, "{e:?}");
     }
 
     #[test]
