@@ -69,6 +69,29 @@ pub fn position_in_object(t: &SimTruth) -> Vector3<f64> {
     goal.inverse() * (position(t) - Vector3::from(t.goal_in_world.position_m))
 }
 
+/// Straightness of the servo phase's path in the object's frame towards
+/// `end` (object frame) instead of the goal: the largest distance of the
+/// camera centre from the segment between its first position and `end`,
+/// over that segment's length (NaN without samples). With centring a
+/// reach ends off the taught goal pose, on the face's centre: judged
+/// towards where the run ended (`reach-bench moving`).
+#[must_use]
+pub fn straightness_towards(servo: &[SimTruth], end: &Vector3<f64>) -> f64 {
+    let Some(first) = servo.first() else {
+        return f64::NAN;
+    };
+    let a = position_in_object(first);
+    let len = (end - a).norm();
+    if len <= 0.0 {
+        return 0.0;
+    }
+    servo
+        .iter()
+        .map(|t| distance_from_segment(&position_in_object(t), &a, end))
+        .fold(0.0, f64::max)
+        / len
+}
+
 /// Path metrics of `truth` (the servo phase: its first sample is where the
 /// segment starts; the goal is the truth's goal pose), in the object's
 /// frame: for a moving object, straightness is judged relative to it.

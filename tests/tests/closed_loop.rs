@@ -383,3 +383,69 @@ fn a_face_faster_than_the_limits_is_reported_unreachable_not_chased() {
     assert_eq!(counted, unreachable);
     assert!(worst_v <= v_max * (1.0 + 1e-9) && worst_w <= w_max * (1.0 + 1e-9));
 }
+
+/// `servo.goal.centring = "camera"` (the default, docs/moving.md
+/// "Centring"): centring drives the camera centre straight to where it is
+/// once the lines cross on the face's centre. On three `random-moving`
+/// cases with the part held still (their crossing starts about 50 mm off the
+/// face's centre), by the emulator's truth: the camera centre's path in the
+/// object's frame stays within 1 % of its length of the straight segment to
+/// where the run ended, and the crossing ends within 2 mm of the face's
+/// centre. Centring the crossing instead (`"crossing"`) bends the same
+/// reach; its figure is printed beside.
+#[test]
+fn centring_the_camera_centre_reaches_the_face_centre_on_a_straight_line() {
+    use reach_core::servo::Centring;
+    for seed in [3u64, 10, 20] {
+        let mut s = reach_sim::scenario::Scenario::random_moving(seed);
+        s.object.motion = None;
+        let mut straightness = [0.0; 2];
+        for (k, centring) in [Centring::Camera, Centring::Crossing]
+            .into_iter()
+            .enumerate()
+        {
+            let mut config = servo_config(&s, ControllerKind::Quaternion);
+            config.goal.centring = centring;
+            assert!(config.goal.centre_on_face && config.motion.feedforward);
+            let run = run_in_process(&s, &config, 15.0);
+            let start = run
+                .ticks
+                .iter()
+                .position(|t| matches!(t.state, ServoState::Servoing | ServoState::Converged))
+                .expect("the servo ran");
+            let servo = &run.truth[start..];
+            let last = servo.last().unwrap();
+            straightness[k] = reach_sim::metrics::straightness_towards(
+                servo,
+                &reach_sim::metrics::position_in_object(last),
+            );
+            let offset = nalgebra::Vector3::from(last.centre_offset_m).norm();
+            let first = nalgebra::Vector3::from(servo[0].centre_offset_m).norm();
+            eprintln!(
+                "seed {seed} {centring:?}: straightness {:.2} %, crossing {:.1} mm off the centre at the start, {:.2} mm at the end",
+                straightness[k] * 100.0,
+                first * 1e3,
+                offset * 1e3
+            );
+            assert_eq!(
+                last_state(&run),
+                ServoState::Converged,
+                "seed {seed} {centring:?}"
+            );
+            assert!(
+                offset < 2e-3,
+                "seed {seed} {centring:?}: {:.2} mm",
+                offset * 1e3
+            );
+        }
+        assert!(
+            straightness[0] < 0.01,
+            "seed {seed}: {:.2} %",
+            straightness[0] * 100.0
+        );
+    }
+}
+
+fn last_state(run: &Run) -> ServoState {
+    run.ticks.last().map_or(ServoState::Halted, |t| t.state)
+}

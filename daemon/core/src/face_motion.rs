@@ -134,6 +134,19 @@ impl Channel {
         }
     }
 
+    /// Moved to `value` (a jump of the position alone), the rate and the
+    /// acceleration kept with their covariance.
+    fn repositioned(&self, value: f64, value_var: f64) -> Self {
+        let mut c = *self;
+        c.x[0] = value;
+        for k in 1..3 {
+            c.p[(0, k)] = 0.0;
+            c.p[(k, 0)] = 0.0;
+        }
+        c.p[(0, 0)] = value_var;
+        c
+    }
+
     /// Whether the rate has been measured about as well as it will be.
     fn settled(&self) -> bool {
         self.p[(1, 1)] <= SETTLED_VAR_RATIO * self.steady[(1, 1)]
@@ -660,6 +673,7 @@ impl Sliding {
             return Update::Refused;
         }
         let saved = track.channel;
+        let was_settled = track.updates >= self.config.settle_updates && track.channel.settled();
         track.channel.predict(dt, self.config.jerk_m_s3, input);
         let innovation = track.channel.innovation(x, var, 0.0);
         let verdict = self.config.judge(
@@ -670,6 +684,18 @@ impl Sliding {
         );
         match verdict {
             Verdict::Plausible => {}
+            Verdict::Reset if was_settled => {
+                // The chord's centre jumped (an end misplaced for a while,
+                // or found again), or the face changed its pace: start the
+                // position again from here and keep the rate, which the
+                // next samples correct if the pace did change (a restart
+                // would leave the line without a rate until it settles).
+                track.channel = track.channel.repositioned(x, var);
+                track.direction = d;
+                track.time_s = time_s;
+                track.in_a_row = 0;
+                return Update::Reset;
+            }
             Verdict::Reset => {
                 Self::restart(track, time_s, d, x, var);
                 return Update::Reset;
@@ -982,6 +1008,17 @@ mod tests {
         );
         assert_eq!(f.update(1, 2.002, &d, &far, &still, 0.001), Update::Reset);
         assert_eq!((f.resets(), f.rejected()), (1, 3));
+        // The line had settled: its position starts again from the jump,
+        // its rate is kept (the next samples correct it if the pace
+        // changed), so the line is not left without a rate.
+        let after = f
+            .estimate(1, 2.002)
+            .expect("a settled line keeps its rate over a reset");
+        assert!((after.offset_m - 0.14).abs() < 1e-9, "{after:?}");
+        assert!(
+            (after.rate_m_s - e.rate_m_s).abs() < 0.01,
+            "{after:?} against {e:?}"
+        );
         assert_eq!(
             f.update(1, 2.003, &Vector3::zeros(), &far, &still, 0.001),
             Update::Refused

@@ -39,6 +39,7 @@ pub fn servo_config(
         tau: 1.0,
         features: goal,
         centre_on_face: scenario.control.centre_on_face,
+        centring: reach_core::servo::Centring::default(),
     };
     let control = &scenario.control;
     cfg.gains = Gains {

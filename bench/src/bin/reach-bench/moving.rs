@@ -10,7 +10,7 @@
 
 use ipc_types::SimTruth;
 use reach_core::control::ControllerKind;
-use reach_core::servo::{IntrinsicsMode, ServoConfig};
+use reach_core::servo::{Centring, IntrinsicsMode, ServoConfig};
 use reach_launcher::lockstep::{self, Limits};
 use reach_sim::metrics::{self, Evaluation, TrackingError, percentile};
 use reach_sim::scenario::Scenario;
@@ -68,12 +68,26 @@ enum Tracking {
     None,
 }
 
+/// What each law's centring drives, the better of the two for it by
+/// success over these cases (docs/moving.md, "Centring"): IBVS the
+/// crossing, which keeps its stripe on the face (its own motion carries the
+/// crossing across the face faster than a camera-centre target takes it
+/// back); the quaternion law and IBVS with the Kalman-filter matrix the
+/// camera centre.
+const fn centring_for(law: ControllerKind) -> Centring {
+    match law {
+        ControllerKind::Ibvs => Centring::Crossing,
+        ControllerKind::Quaternion | ControllerKind::IbvsKf => Centring::Camera,
+    }
+}
+
 fn config(s: &Scenario, law: ControllerKind, track: Tracking) -> Result<ServoConfig, String> {
     let mut cfg = reach_launcher::daemon_config::servo_config(s, law, IntrinsicsMode::Known)
         .map_err(|e| e.to_string())?;
     cfg.motion.feedforward = track != Tracking::None;
     cfg.motion.feedforward_normal = track == Tracking::Full;
     cfg.goal.centre_on_face = track != Tracking::None;
+    cfg.goal.centring = centring_for(law);
     Ok(cfg)
 }
 
@@ -85,24 +99,6 @@ fn expected_lag(s: &Scenario, t: &SimTruth) -> f64 {
     let n_w = q * nalgebra::Vector3::from(t.normal_in_camera);
     n_w.dot(&nalgebra::Vector3::from(t.object_velocity.linear_m_s))
         / s.control.gains.translation_per_s
-}
-
-/// Straightness of the servo phase's path in the object's frame towards
-/// `end` (object frame).
-fn straightness(servo: &[SimTruth], end: &nalgebra::Vector3<f64>) -> f64 {
-    let Some(first) = servo.first() else {
-        return f64::NAN;
-    };
-    let a = metrics::position_in_object(first);
-    let len = (end - a).norm();
-    if len <= 0.0 {
-        return 0.0;
-    }
-    servo
-        .iter()
-        .map(|t| metrics::distance_from_segment(&metrics::position_in_object(t), &a, end))
-        .fold(0.0, f64::max)
-        / len
 }
 
 fn run_case(s: &Scenario, law: ControllerKind, track: Tracking, label: &str) -> Outcome {
@@ -169,8 +165,10 @@ fn run_case(s: &Scenario, law: ControllerKind, track: Tracking, label: &str) -> 
     }
     let servo = &truth[servo_start.unwrap_or(truth.len())..];
     if let Some(last) = servo.last() {
-        out.straightness_to_final = straightness(servo, &metrics::position_in_object(last));
-        out.straightness_to_goal = straightness(servo, &nalgebra::Vector3::zeros());
+        out.straightness_to_final =
+            metrics::straightness_towards(servo, &metrics::position_in_object(last));
+        out.straightness_to_goal =
+            metrics::straightness_towards(servo, &nalgebra::Vector3::zeros());
     }
     out
 }
@@ -378,7 +376,11 @@ pub fn run(cases: usize, seed: u64, out: &Path) -> Result<(), String> {
          Lockstep, judged by the emulator's truth relative to the moving face \
          (docs/moving.md). Steady state: the last {STEADY_S} s of each 15 s run. \
          The baselines run the comparison's shipped settings with the same \
-         feed-forward and centring options as the quaternion law. \
+         feed-forward and centring options as the quaternion law; each law's \
+         centring drives the better of the two for it by success on these \
+         cases (`servo.goal.centring`): IBVS's the crossing, which keeps its \
+         stripe on the face; the quaternion law's and IBVS-KF's the camera \
+         centre (docs/moving.md, \"Centring\"). \
          Wall time {wall_s:.0} s.\n"
     );
     let _ = writeln!(

@@ -32,6 +32,27 @@ pub struct GoalConfig {
     /// sideways stays under the stripe.
     #[serde(default)]
     pub centre_on_face: bool,
+    /// What centring drives (docs/moving.md, "Centring"): `"camera"` (the
+    /// camera centre, straight to where it is when the lines cross on the
+    /// face's centre) or `"crossing"` (the crossing itself, towards the
+    /// centre, at every step).
+    #[serde(default)]
+    pub centring: Centring,
+}
+
+/// What `servo.goal.centre_on_face` drives (docs/moving.md, "Centring").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Centring {
+    /// The camera centre, on a straight line relative to the face to where
+    /// it will be once the crossing is on the centre, at λ_t (with the
+    /// quaternion law's distance, a straight reach).
+    #[default]
+    Camera,
+    /// The crossing, towards the centre at λ_t, whatever the law's own
+    /// motion does to it (the first version; the IBVS baselines keep the
+    /// stripe on the face with it: `reach-bench moving`).
+    Crossing,
 }
 
 impl GoalConfig {
@@ -367,7 +388,7 @@ impl Default for MotionConfig {
             reach_margin: 0.9,
             image_size_px: [0, 0],
             edge_margin_px: 3.0,
-            slide_std_m: 0.002,
+            slide_std_m: 0.0003,
         }
     }
 }
@@ -480,6 +501,7 @@ impl ServoConfig {
                 tau: 1.0,
                 features: goal_features,
                 centre_on_face: false,
+                centring: Centring::Camera,
             },
             gains: Gains {
                 translation_per_s: 0.5,

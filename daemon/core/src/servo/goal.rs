@@ -289,7 +289,7 @@ impl Servo {
     /// laws turn the camera about axes across the normal, never about it).
     /// Without a goal normal (intrinsics not yet estimated) `n* = normal_c`.
     pub(super) fn goal_crossing(&self, normal_c: &Vector3<f64>) -> Option<Vector3<f64>> {
-        if !self.tracker.centres() {
+        if !self.tracker.centres_camera() {
             return None;
         }
         let n = normal_c.try_normalize(1e-9)?;

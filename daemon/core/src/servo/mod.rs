@@ -22,8 +22,8 @@ mod sigma;
 mod track;
 
 pub use config::{
-    AcquireConfig, Gains, GoalConfig, IntrinsicsMode, MotionConfig, OnConverged, RotationError,
-    ServoConfig, SheetConfig, ToleranceConfig,
+    AcquireConfig, Centring, Gains, GoalConfig, IntrinsicsMode, MotionConfig, OnConverged,
+    RotationError, ServoConfig, SheetConfig, ToleranceConfig,
 };
 pub use output::{Output, Refusal, Rejection, Report};
 
@@ -198,6 +198,7 @@ impl Servo {
             tracker: track::Tracker::new(
                 config.motion,
                 config.goal.centre_on_face,
+                config.goal.centring,
                 config.gains.translation_per_s,
             ),
         };
@@ -377,17 +378,24 @@ impl Servo {
             }
             twist.twist.v += ff.v;
             twist.twist.w += ff.w;
-            if let Some(x) = tracking.centred_point {
-                // The sliding fed forward is the face's velocity at X; at
-                // the camera centre the face moves at that less Ω × X (its
-                // part along the face: the normal part is measured at the
-                // camera centre already).
-                let n = face.normal_c.normalize();
-                let wx = ff.w.cross(&x);
-                twist.twist.v -= wx - n * n.dot(&wx);
-            }
         }
         twist.twist.v += tracking.centring_m_s;
+        if let Some(x) = tracking.centred_point {
+            // What was set is X's velocity along the face (docs/moving.md,
+            // "Centring"): the camera centre moves at that less ω × X, its
+            // part along the face (the distance law sets the normal part).
+            // Centring the camera centre sets only the sliding fed forward
+            // at X, and ω is then the face's turning; centring the
+            // crossing sets X's whole velocity, and ω is the step's.
+            let w = match (tracking.centring, tracking.feedforward) {
+                (Centring::Crossing, _) => twist.twist.w,
+                (Centring::Camera, Some(ff)) => ff.w,
+                (Centring::Camera, None) => Vector3::zeros(),
+            };
+            let n = face.normal_c.normalize();
+            let wx = w.cross(&x);
+            twist.twist.v -= wx - n * n.dot(&wx);
+        }
         let guarded = self.limits.guard(twist.twist)?;
         let sheets = self.measure.sheet_count;
         self.mode = self.convergence.update(

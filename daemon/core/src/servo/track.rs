@@ -5,7 +5,7 @@
 //! term (`servo.goal.centre_on_face`). Fixed-size state: it runs inside
 //! reachd's loop.
 
-use super::config::MotionConfig;
+use super::config::{Centring, MotionConfig};
 use super::measure::{Checked, Measurement};
 use super::output::FaceReady;
 use crate::control::CameraTwist;
@@ -25,10 +25,12 @@ pub(super) struct Tracking {
     /// The centring term, camera frame, m/s (zero unless centring).
     pub centring_m_s: Vector3<f64>,
     /// While centring: the point the lines cross at (camera frame), whose
-    /// velocity along the face the feed-forward's sliding is. The face moves
-    /// the camera centre at that less Ω × X (Ω the face's turning, which the
-    /// feed-forward's ω is): the step takes that out.
+    /// velocity along the face the feed-forward's sliding is (and, centring
+    /// the crossing, the centring term too). The camera centre moves at that
+    /// less ω × X: the step takes that out (docs/moving.md, "Centring").
     pub centred_point: Option<Vector3<f64>>,
+    /// What centring drives (how the step treats `centred_point`).
+    pub centring: Centring,
     /// The status of both.
     pub status: FaceMotionStatus,
 }
@@ -41,6 +43,8 @@ pub(super) struct Tracker {
     config: MotionConfig,
     /// `servo.goal.centre_on_face`.
     centre: bool,
+    /// `servo.goal.centring`.
+    centring: Centring,
     /// The centring gain, per second (λ_t).
     gain: f64,
     status: FaceMotionStatus,
@@ -121,20 +125,22 @@ fn in_plane(directions: &[Vector3<f64>], along: &[f64]) -> Vector3<f64> {
 }
 
 impl Tracker {
-    pub fn new(config: MotionConfig, centre: bool, gain: f64) -> Self {
+    pub fn new(config: MotionConfig, centre: bool, centring: Centring, gain: f64) -> Self {
         Self {
             plane: FaceMotion::new(config.filter()),
             sliding: Sliding::new(config.filter()),
             config,
             centre,
+            centring,
             gain,
             status: FaceMotionStatus::default(),
         }
     }
 
-    /// Whether the goal centres the face (`servo.goal.centre_on_face`).
-    pub const fn centres(&self) -> bool {
-        self.centre && self.config.estimate
+    /// Whether the goal centres the camera centre on the face
+    /// (`servo.goal.centre_on_face`, `servo.goal.centring = "camera"`).
+    pub fn centres_camera(&self) -> bool {
+        self.centre && self.config.estimate && self.centring == Centring::Camera
     }
 
     /// Whether a pixel of a stripe's end is inside the image by the margin:
@@ -220,6 +226,7 @@ impl Tracker {
                 feedforward: None,
                 centring_m_s: Vector3::zeros(),
                 centred_point: None,
+                centring: self.centring,
                 status: self.status,
             };
         }
@@ -311,8 +318,8 @@ impl Tracker {
         // offset ahead of X plus how far X lies from where it will lie
         // relative to the camera there, along each observed line.
         let centring_m_s = if self.centre {
-            let lever = match (reference, goal_crossing) {
-                (Some(x), Some(g)) => r_wc * (x - g),
+            let lever = match (self.centring, reference, goal_crossing) {
+                (Centring::Camera, Some(x), Some(g)) => r_wc * (x - g),
                 _ => Vector3::zeros(),
             };
             let mut ahead = [0.0; MAX_SHEETS];
@@ -361,7 +368,11 @@ impl Tracker {
         Tracking {
             feedforward,
             centring_m_s,
-            centred_point: reference.filter(|_| self.centre && observed > 0),
+            centred_point: reference.filter(|_| match self.centring {
+                Centring::Camera => self.centre && observed > 0,
+                Centring::Crossing => self.centre && placed > 0,
+            }),
+            centring: self.centring,
             status: *s,
         }
     }
