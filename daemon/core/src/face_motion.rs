@@ -523,6 +523,14 @@ struct SlideTrack {
     chord_rate_m_s: f64,
 }
 
+impl SlideTrack {
+    /// Whether its rate is in use: measured `settle_updates` times and
+    /// about as well as it will be.
+    fn settled(&self, settle_updates: u32) -> bool {
+        self.updates >= settle_updates && self.channel.settled()
+    }
+}
+
 /// A chord whose length changes faster than this is not bounded by the
 /// face's edges at both ends (m/s): a rigid face turning about its normal
 /// changes it by `L tan α Ω`, a few cm/s at most; a stripe that ends where
@@ -673,7 +681,7 @@ impl Sliding {
             return Update::Refused;
         }
         let saved = track.channel;
-        let was_settled = track.updates >= self.config.settle_updates && track.channel.settled();
+        let was_settled = track.settled(self.config.settle_updates);
         track.channel.predict(dt, self.config.jerk_m_s3, input);
         let innovation = track.channel.innovation(x, var, 0.0);
         let verdict = self.config.judge(
@@ -730,8 +738,7 @@ impl Sliding {
     pub fn estimate(&self, sheet: usize, now_s: f64) -> Option<Slide> {
         let t = self.tracks.get(sheet)?;
         let fresh = t.started
-            && t.updates >= self.config.settle_updates
-            && t.channel.settled()
+            && t.settled(self.config.settle_updates)
             && now_s - t.time_s <= self.config.max_gap_s;
         fresh.then(|| Slide {
             direction: t.direction,
