@@ -547,6 +547,12 @@ pub struct FaceMotionStatus {
     pub angular_velocity_rad_s: [f64; 3],
     /// The standard deviation of its two components across the normal, rad/s.
     pub angular_velocity_std_rad_s: [f64; 2],
+    /// The face's turning about its own normal (world frame, the normal
+    /// pointing away from the camera), from the chords' lengths under the
+    /// camera's dither, rad/s; 0 when not observed (`spin_std_rad_s` 0).
+    pub spin_rad_s: f64,
+    /// Its standard deviation, rad/s (0: not observed).
+    pub spin_std_rad_s: f64,
     /// The feed-forward added to the law's twist this step, camera frame:
     /// linear, m/s (zero without `servo.motion.feedforward`).
     pub feedforward_v_m_s: [f64; 3],

@@ -750,11 +750,11 @@ impl Sliding {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// SplitMix64 and Box–Muller.
-    struct Noise(u64);
+    pub(crate) struct Noise(pub(crate) u64);
     impl Noise {
         fn next(&mut self) -> f64 {
             self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -763,7 +763,7 @@ mod tests {
             z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
             ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
         }
-        fn gauss(&mut self) -> f64 {
+        pub(crate) fn gauss(&mut self) -> f64 {
             let (a, b) = (self.next().max(1e-300), self.next());
             (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
         }

@@ -11,6 +11,7 @@
 pub mod camera;
 pub mod control;
 pub mod face_motion;
+pub mod face_spin;
 pub mod geometry;
 pub mod intrinsics;
 pub mod jacobian;

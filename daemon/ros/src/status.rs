@@ -40,6 +40,7 @@ fn face_motion(kv: &mut impl FnMut(&str, String), m: &FaceMotionStatus, sheets: 
         "face_angular_velocity_rad_s",
         list(&m.angular_velocity_rad_s),
     );
+    kv("face_spin_rad_s", format!("{}", m.spin_rad_s));
     kv("face_sliding_observable", m.sliding_observable.to_string());
     kv("face_sliding_rate_m_s", list(&m.sliding_rate_m_s[..sheets]));
     kv("face_centre_offset_m", list(&m.centre_offset_m[..sheets]));

@@ -368,6 +368,16 @@ pub struct MotionConfig {
     pub edge_margin_px: f64,
     /// One sample's face segment midpoint deviation along its line, m.
     pub slide_std_m: f64,
+    /// One sample's chord length deviation, m (the face's turning about
+    /// its normal, docs/moving.md "Spin").
+    pub chord_std_m: f64,
+    /// With `feedforward` and `feedforward_normal`: the camera's dither
+    /// about the face's normal that makes the face's turning about it
+    /// observable, amplitude rad/s (0: no dither, and that turning is
+    /// then neither estimated nor fed forward).
+    pub spin_dither_rad_s: f64,
+    /// Its frequency, Hz.
+    pub spin_dither_hz: f64,
 }
 
 impl Default for MotionConfig {
@@ -389,6 +399,9 @@ impl Default for MotionConfig {
             image_size_px: [0, 0],
             edge_margin_px: 3.0,
             slide_std_m: 0.0003,
+            chord_std_m: 0.0004,
+            spin_dither_rad_s: 0.1,
+            spin_dither_hz: 1.0,
         }
     }
 }
@@ -405,6 +418,23 @@ impl MotionConfig {
             settle_updates: self.settle_updates,
             max_gap_s: self.max_gap_s,
         }
+    }
+
+    /// The turning estimator's settings.
+    #[must_use]
+    pub fn spin(&self) -> crate::face_spin::SpinConfig {
+        crate::face_spin::SpinConfig {
+            chord_std_m: self.chord_std_m,
+            max_gap_s: self.max_gap_s,
+            ..crate::face_spin::SpinConfig::default()
+        }
+    }
+
+    /// Whether the face's turning about its normal is estimated and fed
+    /// forward (with the camera's dither that makes it observable).
+    #[must_use]
+    pub fn spins(&self) -> bool {
+        self.estimate && self.feedforward && self.feedforward_normal && self.spin_dither_rad_s > 0.0
     }
 
     /// Checks every key under `key` (e.g. `servo.motion`).
@@ -443,6 +473,9 @@ impl MotionConfig {
         )?;
         in_range(&k("edge_margin_px"), self.edge_margin_px, 0.0, 1000.0)?;
         in_range_open_low(&k("slide_std_m"), self.slide_std_m, 0.0, 1.0)?;
+        in_range_open_low(&k("chord_std_m"), self.chord_std_m, 0.0, 1.0)?;
+        in_range(&k("spin_dither_rad_s"), self.spin_dither_rad_s, 0.0, 1.0)?;
+        in_range_open_low(&k("spin_dither_hz"), self.spin_dither_hz, 0.0, 100.0)?;
         Ok(())
     }
 }

@@ -396,6 +396,7 @@ impl Servo {
             let wx = w.cross(&x);
             twist.twist.v -= wx - n * n.dot(&wx);
         }
+        twist.twist.w += tracking.dither_w;
         let guarded = self.limits.guard(twist.twist)?;
         let sheets = self.measure.sheet_count;
         self.mode = self.convergence.update(

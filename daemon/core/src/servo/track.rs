@@ -10,6 +10,7 @@ use super::measure::{Checked, Measurement};
 use super::output::FaceReady;
 use crate::control::CameraTwist;
 use crate::face_motion::{Estimate, FaceMotion, FaceSample, Sliding, Update};
+use crate::face_spin::{self, Spin, SpinSample};
 use crate::sheet::LightSheet;
 use ipc_types::{FaceMotionStatus, MAX_SHEETS};
 use nalgebra::{Matrix2, Matrix3, UnitQuaternion, Vector2, Vector3};
@@ -31,6 +32,10 @@ pub(super) struct Tracking {
     pub centred_point: Option<Vector3<f64>>,
     /// What centring drives (how the step treats `centred_point`).
     pub centring: Centring,
+    /// The camera's dither about the face's normal (camera frame, rad/s),
+    /// about the camera centre: added to the twist after the centring's
+    /// `ω × X` is taken out (docs/moving.md, "Spin").
+    pub dither_w: Vector3<f64>,
     /// The status of both.
     pub status: FaceMotionStatus,
 }
@@ -40,6 +45,7 @@ pub(super) struct Tracking {
 pub(super) struct Tracker {
     plane: FaceMotion,
     sliding: Sliding,
+    spin: Spin,
     config: MotionConfig,
     /// `servo.goal.centre_on_face`.
     centre: bool,
@@ -129,6 +135,7 @@ impl Tracker {
         Self {
             plane: FaceMotion::new(config.filter()),
             sliding: Sliding::new(config.filter()),
+            spin: Spin::new(config.spin()),
             config,
             centre,
             centring,
@@ -227,6 +234,7 @@ impl Tracker {
                 centring_m_s: Vector3::zeros(),
                 centred_point: None,
                 centring: self.centring,
+                dither_w: Vector3::zeros(),
                 status: self.status,
             };
         }
@@ -270,6 +278,7 @@ impl Tracker {
         let mut placed_offsets = [0.0; MAX_SHEETS];
         let mut placed = 0usize;
         let mut mask = 0u32;
+        let mut spin_samples = [None; MAX_SHEETS];
         self.status.sliding_rate_m_s = [0.0; MAX_SHEETS];
         self.status.sliding_rate_std_m_s = [0.0; MAX_SHEETS];
         self.status.centre_offset_m = [0.0; MAX_SHEETS];
@@ -277,8 +286,9 @@ impl Tracker {
             let [a, b] = m.ends[s];
             let [pa, pb] = m.ends_px[s];
             let ends_on_edges = self.on_edge(&pa) && self.on_edge(&pb);
+            let mut chord = None;
             if let (true, Some(x), Some(vx)) = (ends_on_edges, reference, reference_velocity) {
-                self.sliding.update(
+                let u = self.sliding.update(
                     s,
                     time,
                     &(r_wc * (b - a)),
@@ -286,7 +296,14 @@ impl Tracker {
                     &vx,
                     cfg.slide_std_m,
                 );
+                if u != Update::Unbounded && u != Update::Refused {
+                    chord = Some((b - a).norm());
+                }
             }
+            spin_samples[s] = Some(SpinSample {
+                direction_w: r_wc * m.directions[s],
+                chord_m: chord,
+            });
             // Centring needs only where the chord's centre is, from the
             // first sample on; the feed-forward waits for the rate.
             if let Some((d, x)) = self.sliding.position(s, time) {
@@ -306,7 +323,22 @@ impl Tracker {
             observed += 1;
         }
 
+        // The face's turning about its normal, from the chords' lengths
+        // and the camera's own turning about it.
+        let spins = cfg.spins();
+        let spin = if spins {
+            self.spin.step(time, &n_w, &spin_samples);
+            self.spin.estimate()
+        } else {
+            None
+        };
+        let spin_w = spin.map_or_else(Vector3::zeros, |e| n_w * e.rate_rad_s);
         let to_camera = r_wc.inverse();
+        let dither_w = if spins {
+            to_camera * (n_w * face_spin::dither(time, cfg.spin_dither_rad_s, cfg.spin_dither_hz))
+        } else {
+            Vector3::zeros()
+        };
         let dirs = &dirs[..observed];
         let slide_w = if self.centre && cfg.feedforward {
             in_plane(dirs, &rates[..observed])
@@ -334,7 +366,7 @@ impl Tracker {
             if cfg.feedforward_normal {
                 CameraTwist {
                     v: to_camera * (e.normal * e.normal_velocity_m_s + slide_w),
-                    w: to_camera * e.angular_velocity_rad_s,
+                    w: to_camera * (e.angular_velocity_rad_s + spin_w),
                 }
             } else {
                 CameraTwist {
@@ -345,8 +377,8 @@ impl Tracker {
         });
 
         let s = &mut self.status;
-        s.rejected = self.plane.rejected() + self.sliding.rejected();
-        s.resets = self.plane.resets() + self.sliding.resets();
+        s.rejected = self.plane.rejected() + self.sliding.rejected() + self.spin.rejected();
+        s.resets = self.plane.resets() + self.sliding.resets() + self.spin.resets();
         s.settled = u32::from(estimate.is_some());
         s.sliding_observable = mask;
         let (v, sd, w, sw) = estimate.map_or((0.0, 0.0, Vector3::zeros(), [0.0; 2]), |e| {
@@ -361,6 +393,7 @@ impl Tracker {
         s.normal_velocity_std_m_s = sd;
         s.angular_velocity_rad_s = w.into();
         s.angular_velocity_std_rad_s = sw;
+        (s.spin_rad_s, s.spin_std_rad_s) = spin.map_or((0.0, 0.0), |e| (e.rate_rad_s, e.std_rad_s));
         let shown = feedforward.unwrap_or_else(CameraTwist::zero);
         s.feedforward_v_m_s = shown.v.into();
         s.feedforward_w_rad_s = shown.w.into();
@@ -373,6 +406,7 @@ impl Tracker {
                 Centring::Crossing => self.centre && placed > 0,
             }),
             centring: self.centring,
+            dither_w,
             status: *s,
         }
     }
