@@ -147,6 +147,13 @@ impl Channel {
         c
     }
 
+    /// Takes a fast twin's state with its covariance (see
+    /// [`PACE_JERK_FACTOR`]).
+    fn take(&mut self, fast: &Self) {
+        self.x = fast.x;
+        self.p = fast.p;
+    }
+
     /// Whether the rate has been measured about as well as it will be.
     fn settled(&self) -> bool {
         self.p[(1, 1)] <= SETTLED_VAR_RATIO * self.steady[(1, 1)]
@@ -285,6 +292,21 @@ pub struct FaceMotion {
     basis: (Vector3<f64>, Vector3<f64>),
     offset: Channel,
     tilt: [Channel; 2],
+    /// The channels at [`PACE_JERK_FACTOR`] times their jerk densities:
+    /// they follow a change of pace within milliseconds. On a settled
+    /// filter's reset (the face started, stopped or turned back) the
+    /// channels take their state and go on, rather than start again and
+    /// wait to settle.
+    fast_offset: Channel,
+    fast_tilt: [Channel; 2],
+    /// Samples in a row the distance's two rates disagreed (see
+    /// [`PACE_CHI2`]).
+    pace_run: u32,
+    /// The channels took the fast ones' state since the last restart.
+    paced: bool,
+    /// The fast channels took the last measurement (a face that jumped
+    /// is rejected by them too: the filter then starts again).
+    fast_followed: bool,
     time_s: f64,
     started: bool,
     updates: u32,
@@ -317,6 +339,11 @@ impl FaceMotion {
             basis: tangent_basis(&anchor),
             offset: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
             tilt: [Channel::start(0.0, 1.0, START_ANGULAR_RATE_VAR, START_ACCEL_VAR); 2],
+            fast_offset: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
+            fast_tilt: [Channel::start(0.0, 1.0, START_ANGULAR_RATE_VAR, START_ACCEL_VAR); 2],
+            pace_run: 0,
+            paced: false,
+            fast_followed: false,
             time_s: 0.0,
             started: false,
             updates: 0,
@@ -359,6 +386,11 @@ impl FaceMotion {
         for c in &mut self.tilt {
             *c = c.restarted(0.0, var_n, START_ANGULAR_RATE_VAR, START_ACCEL_VAR);
         }
+        self.fast_offset = self.offset;
+        self.fast_tilt = self.tilt;
+        self.pace_run = 0;
+        self.paced = false;
+        self.fast_followed = false;
         self.time_s = time_s;
         self.started = true;
         self.updates = 1;
@@ -403,6 +435,7 @@ impl FaceMotion {
             return Update::Started;
         }
         let saved = (self.offset, self.tilt);
+        let settled = self.settled();
         self.offset
             .predict(dt, self.config.jerk_m_s3, camera_rate_m_s);
         for c in &mut self.tilt {
@@ -412,6 +445,25 @@ impl FaceMotion {
         // anchor + φ × anchor for small φ, φ = anchor × n.
         let phi = self.anchor.cross(&n);
         let z = [phi.dot(&self.basis.0), phi.dot(&self.basis.1)];
+        // The fast channels, gated only against a wild sample.
+        let (jerk, angular) = (
+            self.config.jerk_m_s3 * PACE_JERK_FACTOR,
+            self.config.angular_jerk_rad_s3 * PACE_JERK_FACTOR,
+        );
+        self.fast_offset.predict(dt, jerk, camera_rate_m_s);
+        for c in &mut self.fast_tilt {
+            c.predict(dt, angular, 0.0);
+        }
+        let fd = self.fast_offset.innovation(d_w, var_d, 0.0);
+        let f1 = self.fast_tilt[0].innovation(z[0], var_n, normal_age_s);
+        let f2 = self.fast_tilt[1].innovation(z[1], var_n, normal_age_s);
+        self.fast_followed =
+            fd.y * fd.y / fd.s + f1.y * f1.y / f1.s + f2.y * f2.y / f2.s <= self.config.gate_chi2;
+        if self.fast_followed {
+            self.fast_offset.update(fd);
+            self.fast_tilt[0].update(f1);
+            self.fast_tilt[1].update(f2);
+        }
         let d = self.offset.innovation(d_w, var_d, 0.0);
         let t1 = self.tilt[0].innovation(z[0], var_n, normal_age_s);
         let t2 = self.tilt[1].innovation(z[1], var_n, normal_age_s);
@@ -424,6 +476,18 @@ impl FaceMotion {
         );
         match verdict {
             Verdict::Plausible => {}
+            Verdict::Reset if settled && self.fast_followed => {
+                // The face changed its pace: the fast channels have
+                // followed it; go on from them, at the distance measured
+                // now (what the twin still lags of it would be caught up
+                // by overshooting the rate).
+                self.take_fast();
+                self.offset = self.offset.repositioned(d_w, var_d);
+                self.fast_offset = self.offset;
+                self.time_s = time_s;
+                self.reanchor();
+                return Update::Reset;
+            }
             Verdict::Reset => {
                 self.restart(time_s, n, d_w, var_d, var_n);
                 return Update::Reset;
@@ -441,8 +505,42 @@ impl FaceMotion {
         self.tilt[1].update(t2);
         self.time_s = time_s;
         self.updates = self.updates.saturating_add(1);
+        // A change of pace the gate does not see at once: the distance's
+        // fast rate away from the channel's by more than its deviation
+        // allows, for a few samples.
+        let gap = self.fast_offset.x[1] - self.offset.x[1];
+        if settled && gap * gap > PACE_CHI2 * self.fast_offset.p[(1, 1)] {
+            self.pace_run += 1;
+        } else {
+            self.pace_run = 0;
+        }
+        if self.pace_run >= PACE_RUN {
+            self.take_fast();
+            self.resets += 1;
+            self.reanchor();
+            return Update::Reset;
+        }
         self.reanchor();
         Update::Updated
+    }
+
+    /// Whether the estimate is reported.
+    fn settled(&self) -> bool {
+        self.started
+            && self.updates >= self.config.settle_updates
+            && (self.offset.settled() || self.paced)
+    }
+
+    /// The channels take the fast ones' state.
+    fn take_fast(&mut self) {
+        self.offset.take(&self.fast_offset);
+        self.fast_offset = self.offset;
+        for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
+            c.take(f);
+            *f = *c;
+        }
+        self.pace_run = 0;
+        self.paced = true;
     }
 
     /// Moves the anchor to the estimated normal, the basis turned with it,
@@ -456,7 +554,8 @@ impl FaceMotion {
         // Turned, not chosen afresh: a fixed rule would spin the basis and
         // mix the channels' rates.
         self.basis = (turn * t1, turn * t2);
-        for c in &mut self.tilt {
+        for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
+            f.x[0] -= c.x[0];
             c.x[0] = 0.0;
         }
     }
@@ -464,14 +563,14 @@ impl FaceMotion {
     /// The estimate now, once settled; `None` before.
     #[must_use]
     pub fn estimate(&self) -> Option<Estimate> {
-        if !self.started || self.updates < self.config.settle_updates || !self.offset.settled() {
+        if !self.settled() {
             return None;
         }
         let (t1, t2) = self.basis;
         // The tilts' rates settle later than the distance's (their
         // measurements are noisier): until then the face is taken not to
         // turn.
-        let omega = if self.tilt.iter().all(Channel::settled) {
+        let omega = if self.paced || self.tilt.iter().all(Channel::settled) {
             t1 * self.tilt[0].x[1] + t2 * self.tilt[1].x[1]
         } else {
             Vector3::zeros()
@@ -509,6 +608,15 @@ impl FaceMotion {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct SlideTrack {
     channel: Channel,
+    /// The same channel at [`PACE_JERK_FACTOR`] times the jerk density:
+    /// it follows a change of pace within milliseconds, and the channel
+    /// takes its state when the two disagree (see [`PACE_CHI2`]).
+    fast: Channel,
+    /// Samples in a row the two rates disagreed.
+    pace_run: u32,
+    /// The channel took the fast one's state since it last (re)started:
+    /// its rate is in use at the fast one's variance.
+    paced: bool,
     /// The line's direction in the world the positions are measured along
     /// (kept pointing the same way from sample to sample).
     direction: Vector3<f64>,
@@ -527,7 +635,7 @@ impl SlideTrack {
     /// Whether its rate is in use: measured `settle_updates` times and
     /// about as well as it will be.
     fn settled(&self, settle_updates: u32) -> bool {
-        self.updates >= settle_updates && self.channel.settled()
+        self.updates >= settle_updates && (self.channel.settled() || self.paced)
     }
 }
 
@@ -545,6 +653,19 @@ const CHORD_RATE_TIME_S: f64 = 0.01;
 /// misplaced for one sample (the gate's business), not the chord
 /// growing, m.
 const CHORD_STEP_M: f64 = 0.002;
+
+/// The fast twin's jerk density over the channel's: a change of pace
+/// (a part that starts, stops or turns back) shows in it within a few
+/// milliseconds, at a few times the rate's noise.
+pub const PACE_JERK_FACTOR: f64 = 10.0;
+
+/// The channel takes the fast twin's state when their rates differ by
+/// more than this in units of the twin's rate variance (χ²(1))
+/// [`PACE_RUN`] samples in a row.
+pub const PACE_CHI2: f64 = 9.0;
+
+/// See [`PACE_CHI2`].
+pub const PACE_RUN: u32 = 3;
 
 /// The face's sliding along each sheet's line (docs/moving.md, "Sliding"):
 /// per sheet, how far the face segment's midpoint lies ahead of a reference
@@ -585,6 +706,9 @@ impl Sliding {
             config,
             tracks: [SlideTrack {
                 channel: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
+                fast: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
+                pace_run: 0,
+                paced: false,
                 direction: Vector3::x(),
                 time_s: 0.0,
                 started: false,
@@ -615,6 +739,11 @@ impl Sliding {
         track.channel = track
             .channel
             .restarted(x, var, START_RATE_VAR, START_ACCEL_VAR);
+        track.fast = track
+            .fast
+            .restarted(x, var, START_RATE_VAR, START_ACCEL_VAR);
+        track.pace_run = 0;
+        track.paced = false;
         track.direction = direction;
         track.time_s = time_s;
         track.started = true;
@@ -683,6 +812,13 @@ impl Sliding {
         let saved = track.channel;
         let was_settled = track.settled(self.config.settle_updates);
         track.channel.predict(dt, self.config.jerk_m_s3, input);
+        track
+            .fast
+            .predict(dt, self.config.jerk_m_s3 * PACE_JERK_FACTOR, input);
+        let fast = track.fast.innovation(x, var, 0.0);
+        if fast.y * fast.y / fast.s <= self.config.gate_chi2 {
+            track.fast.update(fast);
+        }
         let innovation = track.channel.innovation(x, var, 0.0);
         let verdict = self.config.judge(
             innovation.y * innovation.y / innovation.s,
@@ -699,6 +835,7 @@ impl Sliding {
                 // next samples correct if the pace did change (a restart
                 // would leave the line without a rate until it settles).
                 track.channel = track.channel.repositioned(x, var);
+                track.fast = track.fast.repositioned(x, var);
                 track.direction = d;
                 track.time_s = time_s;
                 track.in_a_row = 0;
@@ -714,9 +851,26 @@ impl Sliding {
             }
         }
         track.channel.update(innovation);
+        // A change of pace: the fast twin's rate is away from the
+        // channel's by more than its own deviation allows, for a few
+        // samples; the channel takes its state.
+        let gap = track.fast.x[1] - track.channel.x[1];
+        if was_settled && gap * gap > PACE_CHI2 * track.fast.p[(1, 1)] {
+            track.pace_run += 1;
+        } else {
+            track.pace_run = 0;
+        }
         track.direction = d;
         track.time_s = time_s;
         track.updates = track.updates.saturating_add(1);
+        if track.pace_run >= PACE_RUN {
+            track.channel.take(&track.fast);
+            track.fast = track.channel;
+            track.pace_run = 0;
+            track.paced = true;
+            self.resets += 1;
+            return Update::Reset;
+        }
         Update::Updated
     }
 
@@ -928,6 +1082,80 @@ pub(crate) mod tests {
             "{std_w} against {end:?}"
         );
         assert!((end.normal_velocity_m_s + 0.1).abs() < 0.01, "{end:?}");
+    }
+
+    /// A face at rest for 1 s that then comes at `v` along its normal,
+    /// 1 kHz: per millisecond after the start, the reported normal
+    /// velocity (`None`: not reported).
+    fn start_at(v: f64, seed: u64) -> (FaceMotion, Vec<Option<f64>>) {
+        // The servo's distance deviation (servo.motion.distance_std_m).
+        const STD: f64 = 0.00005;
+        let mut f = FaceMotion::new(FaceMotionConfig::default());
+        let mut noise = Noise(seed);
+        let n = Vector3::new(0.2, -0.1, 1.0).normalize();
+        let mut after = Vec::new();
+        for k in 0..1100u32 {
+            let t = f64::from(k) * 1e-3;
+            let d = 0.6 + v * (t - 1.0).max(0.0) + STD * noise.gauss();
+            f.update(&at(t, noise.tilted(n, STD_N), d, 0.0), STD, STD_N);
+            if k >= 1000 {
+                after.push(f.estimate().map(|e| e.normal_velocity_m_s));
+            }
+        }
+        (f, after)
+    }
+
+    #[test]
+    fn a_face_that_starts_moving_is_followed_within_milliseconds() {
+        // A part that starts at full speed, unannounced: the gate sees the
+        // distance run away within a few samples, and the filter goes on
+        // from its fast channels, which have followed it, rather than
+        // start again and wait 30 ms to settle. What the feed-forward
+        // loses is the rate's error summed: the camera's lag behind the
+        // face.
+        for (v, seed) in [(-0.15, 1), (0.05, 2), (0.2, 3)] {
+            let (f, after) = start_at(v, seed);
+            let mut lag = 0.0f64;
+            let mut peak = 0.0f64;
+            for r in &after {
+                let r = r.expect("the estimate is reported throughout");
+                lag += (v - r) * 1e-3;
+                peak = peak.max(lag.abs());
+            }
+            // As if unfed for 8 ms at most, then caught up.
+            assert!(peak < 0.008 * v.abs(), "v {v}: lag peaks at {peak} m");
+            assert!(
+                lag.abs() < 0.004 * v.abs(),
+                "v {v}: lag {lag} m after 0.1 s"
+            );
+            assert!(f.resets() <= 3, "v {v}: {} resets", f.resets());
+        }
+    }
+
+    #[test]
+    fn a_line_that_starts_sliding_is_followed_within_milliseconds() {
+        // At the sliding's measured noise (0.3 mm), a face that starts
+        // sliding at 0.1 m/s along the line after 1 s at rest.
+        let mut f = Sliding::new(FaceMotionConfig::default());
+        let mut noise = Noise(5);
+        let d = Vector3::new(1.0, 0.2, 0.0).normalize();
+        let still = Vector3::zeros();
+        let mut within = None;
+        for k in 0..1200u32 {
+            let t = f64::from(k) * 1e-3;
+            let x = 0.01 + 0.1 * (t - 1.0).max(0.0) + 0.0003 * noise.gauss();
+            f.update(0, t, &(d * 0.1), &(d * x), &still, 0.0003);
+            if k >= 1000 {
+                let e = f.estimate(0, t).expect("reported throughout");
+                if within.is_none() && (e.rate_m_s - 0.1).abs() < 0.02 {
+                    within = Some(k - 1000);
+                }
+            }
+        }
+        let within = within.expect("followed");
+        assert!(within <= 20, "within 2 cm/s after {within} ms");
+        let e = f.estimate(0, 1.199).unwrap();
+        assert!((e.rate_m_s - 0.1).abs() < 3.0 * e.rate_std_m_s, "{e:?}");
     }
 
     #[test]
