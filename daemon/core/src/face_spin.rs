@@ -63,7 +63,7 @@ impl Default for SpinConfig {
             reset_after: 5,
             max_gap_s: 0.1,
             slope_sigmas: 4.0,
-            settled_std_rad_s: 0.02,
+            settled_std_rad_s: 0.01,
         }
     }
 }
