@@ -1,9 +1,9 @@
 //! The face's turning about its own normal, estimated from the lengths of
-//! the stripe's chords across it (docs/moving.md, "Spin"). The normal does
-//! not change when the face turns about it, so [`crate::face_motion`]
-//! cannot see that turn; the chords can. A chord whose ends lie on two
-//! parallel edges `W` apart, at angle `α` from their normal, is
-//! `L = W / cos α` long. In the face's plane the edges turn at `Ω`, the
+//! the stripe's chords across it (docs/moving.md, "The turn about the
+//! normal"). The normal does not change when the face turns about it, so
+//! [`crate::face_motion`] cannot see that turn; the chords can. A chord
+//! whose ends lie on two parallel edges `W` apart, at angle `α` from their
+//! normal, is `L = W / cos α` long. In the face's plane the edges turn at `Ω`, the
 //! face's turning about its normal, and the line at `ψ̇`, which the line's
 //! measured direction in the world gives (the camera's own turning and
 //! its tilt relative to the face both turn it): `α̇ = Ω − ψ̇`. So

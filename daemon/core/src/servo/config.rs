@@ -369,7 +369,7 @@ pub struct MotionConfig {
     /// One sample's face segment midpoint deviation along its line, m.
     pub slide_std_m: f64,
     /// One sample's chord length deviation, m (the face's turning about
-    /// its normal, docs/moving.md "Spin").
+    /// its normal, docs/moving.md "The turn about the normal").
     pub chord_std_m: f64,
     /// With `feedforward` and `feedforward_normal`: the camera's dither
     /// about the face's normal that makes the face's turning about it

@@ -34,7 +34,7 @@ pub(super) struct Tracking {
     pub centring: Centring,
     /// The camera's dither about the face's normal (camera frame, rad/s),
     /// about the camera centre: added to the twist after the centring's
-    /// `ω × X` is taken out (docs/moving.md, "Spin").
+    /// `ω × X` is taken out (docs/moving.md, "The turn about the normal").
     pub dither_w: Vector3<f64>,
     /// The status of both.
     pub status: FaceMotionStatus,
@@ -324,7 +324,7 @@ impl Tracker {
         }
 
         // The face's turning about its normal, from the chords' lengths
-        // and the camera's own turning about it.
+        // and the lines' own turning on the face.
         let spins = cfg.spins();
         let spin = if spins {
             self.spin.step(time, &n_w, &spin_samples);
