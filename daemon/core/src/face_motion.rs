@@ -148,10 +148,29 @@ impl Channel {
     }
 
     /// Takes a fast twin's state with its covariance (see
-    /// [`PACE_JERK_FACTOR`]).
-    fn take(&mut self, fast: &Self) {
+    /// [`PACE_JERK_FACTOR`]), and sets the twin to go on from it.
+    fn take(&mut self, fast: &mut Self) {
         self.x = fast.x;
         self.p = fast.p;
+        *fast = *self;
+    }
+
+    /// Whether the face changed its pace: the fast twin's rate has been
+    /// away from this channel's by more than [`PACE_CHI2`] times the twin's
+    /// rate variance for [`PACE_RUN`] samples in a row (counted in `run`,
+    /// which starts again then), on a `settled` channel.
+    fn outpaced(&self, fast: &Self, settled: bool, run: &mut u32) -> bool {
+        let gap = fast.x[1] - self.x[1];
+        if settled && gap * gap > PACE_CHI2 * fast.p[(1, 1)] {
+            *run += 1;
+        } else {
+            *run = 0;
+        }
+        let outpaced = *run >= PACE_RUN;
+        if outpaced {
+            *run = 0;
+        }
+        outpaced
     }
 
     /// Whether the rate has been measured about as well as it will be.
@@ -505,16 +524,11 @@ impl FaceMotion {
         self.tilt[1].update(t2);
         self.time_s = time_s;
         self.updates = self.updates.saturating_add(1);
-        // A change of pace the gate does not see at once: the distance's
-        // fast rate away from the channel's by more than its deviation
-        // allows, for a few samples.
-        let gap = self.fast_offset.x[1] - self.offset.x[1];
-        if settled && gap * gap > PACE_CHI2 * self.fast_offset.p[(1, 1)] {
-            self.pace_run += 1;
-        } else {
-            self.pace_run = 0;
-        }
-        if self.pace_run >= PACE_RUN {
+        // A change of pace the gate does not see at once, in the distance.
+        if self
+            .offset
+            .outpaced(&self.fast_offset, settled, &mut self.pace_run)
+        {
             self.take_fast();
             self.resets += 1;
             self.reanchor();
@@ -533,11 +547,9 @@ impl FaceMotion {
 
     /// The channels take the fast ones' state.
     fn take_fast(&mut self) {
-        self.offset.take(&self.fast_offset);
-        self.fast_offset = self.offset;
+        self.offset.take(&mut self.fast_offset);
         for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
             c.take(f);
-            *f = *c;
         }
         self.pace_run = 0;
         self.paced = true;
@@ -851,22 +863,15 @@ impl Sliding {
             }
         }
         track.channel.update(innovation);
-        // A change of pace: the fast twin's rate is away from the
-        // channel's by more than its own deviation allows, for a few
-        // samples; the channel takes its state.
-        let gap = track.fast.x[1] - track.channel.x[1];
-        if was_settled && gap * gap > PACE_CHI2 * track.fast.p[(1, 1)] {
-            track.pace_run += 1;
-        } else {
-            track.pace_run = 0;
-        }
+        // A change of pace: the channel takes the fast twin's state.
+        let outpaced = track
+            .channel
+            .outpaced(&track.fast, was_settled, &mut track.pace_run);
         track.direction = d;
         track.time_s = time_s;
         track.updates = track.updates.saturating_add(1);
-        if track.pace_run >= PACE_RUN {
-            track.channel.take(&track.fast);
-            track.fast = track.channel;
-            track.pace_run = 0;
+        if outpaced {
+            track.channel.take(&mut track.fast);
             track.paced = true;
             self.resets += 1;
             return Update::Reset;

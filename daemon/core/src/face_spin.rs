@@ -179,8 +179,8 @@ impl Spin {
         }
         let c = self.config;
         for (k, sample) in samples.iter().enumerate() {
-            let mut line = self.lines[k];
             let Some(sample) = sample else { continue };
+            let mut line = self.lines[k];
             let Some(d) = sample.direction_w.try_normalize(1e-9) else {
                 continue;
             };
