@@ -449,3 +449,93 @@ fn centring_the_camera_centre_reaches_the_face_centre_on_a_straight_line() {
 fn last_state(run: &Run) -> ServoState {
     run.ticks.last().map_or(ServoState::Halted, |t| t.state)
 }
+
+/// The face's turn about its own normal (docs/moving.md, "The turn about
+/// the normal"): `random-moving` seed 12 turns at about 0.026 rad/s about
+/// it, which the plane cannot show. With the shipped settings the camera
+/// dithers about the normal, the turn is estimated from the chords and fed
+/// forward: by the emulator's truth, the estimate over the last 5 s is
+/// within 8 mrad/s of the true turn on average (the wrong sign would be
+/// 50 mrad/s off), and the reach stays within 2 % of
+/// straight in the object's frame. Without the dither the turn is never
+/// reported and the camera centre orbits the crossing: that reach is
+/// printed beside, and is less straight.
+#[test]
+fn the_faces_turn_about_its_normal_is_estimated_under_the_dither_and_fed_forward() {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    use reach_launcher::lockstep::{self, Limits};
+    let s = reach_sim::scenario::Scenario::random_moving(12);
+    let mut straightness = [0.0; 2];
+    for (k, dither) in [true, false].into_iter().enumerate() {
+        let mut config = reach_launcher::daemon_config::servo_config(
+            &s,
+            ControllerKind::Quaternion,
+            reach_core::servo::IntrinsicsMode::Known,
+        )
+        .unwrap();
+        assert!(
+            config.motion.spin_dither_rad_s > 0.0,
+            "shipped with the dither"
+        );
+        if !dither {
+            config.motion.spin_dither_rad_s = 0.0;
+        }
+        let mut truth = Vec::new();
+        let mut start = None;
+        // Over the last 5 s: (steps, steps reporting the turn, |error| summed).
+        let (mut steps, mut reported, mut error) = (0u32, 0u32, 0.0f64);
+        let eval = lockstep::run_observed(
+            &s,
+            &config,
+            &Limits::for_scenario(&s),
+            false,
+            false,
+            |step| {
+                let t = step.truth;
+                truth.push(*t);
+                if start.is_none()
+                    && matches!(
+                        step.output.state,
+                        ServoState::Servoing | ServoState::Converged
+                    )
+                {
+                    start = Some(truth.len() - 1);
+                }
+                if t.header.sim_time_ns as f64 * 1e-9 < s.duration_s - 5.0 {
+                    return;
+                }
+                let q = t.camera_in_world.orientation_wxyz;
+                let r = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
+                let n_w = r * Vector3::from(t.normal_in_camera).normalize();
+                let spin = n_w.dot(&Vector3::from(t.object_velocity.angular_rad_s));
+                let m = &step.output.report.motion;
+                steps += 1;
+                if m.spin_std_rad_s > 0.0 {
+                    reported += 1;
+                    error += (m.spin_rad_s - spin).abs();
+                }
+            },
+        )
+        .unwrap();
+        assert!(eval.success, "dither {dither}: {:?}", eval.failure);
+        let servo = &truth[start.expect("the servo ran")..];
+        straightness[k] = reach_sim::metrics::straightness_towards(
+            servo,
+            &reach_sim::metrics::position_in_object(servo.last().unwrap()),
+        );
+        let mean = error / f64::from(reported.max(1));
+        eprintln!(
+            "seed 12, dither {dither}: straightness {:.2} %, the turn reported on {reported} of the last {steps} steps, mean error {:.4} rad/s",
+            straightness[k] * 100.0,
+            mean
+        );
+        if dither {
+            assert!(reported * 2 > steps, "reported on {reported} of {steps}");
+            assert!(mean < 0.008, "mean error {mean} rad/s");
+        } else {
+            assert_eq!(reported, 0, "without the dither the turn is not observable");
+        }
+    }
+    assert!(straightness[0] < 0.02, "{:.2} %", straightness[0] * 100.0);
+    assert!(straightness[1] > straightness[0], "{straightness:?}");
+}
