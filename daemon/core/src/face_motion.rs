@@ -326,6 +326,10 @@ pub struct FaceMotion {
     /// The fast channels took the last measurement (a face that jumped
     /// is rejected by them too: the filter then starts again).
     fast_followed: bool,
+    /// The last update took the fast channels' state (a change of pace).
+    changed_pace: bool,
+    /// Until then the channels follow the fast ones, s.
+    follow_until_s: f64,
     time_s: f64,
     started: bool,
     updates: u32,
@@ -363,6 +367,8 @@ impl FaceMotion {
             pace_run: 0,
             paced: false,
             fast_followed: false,
+            changed_pace: false,
+            follow_until_s: f64::NEG_INFINITY,
             time_s: 0.0,
             started: false,
             updates: 0,
@@ -410,6 +416,7 @@ impl FaceMotion {
         self.pace_run = 0;
         self.paced = false;
         self.fast_followed = false;
+        self.follow_until_s = f64::NEG_INFINITY;
         self.time_s = time_s;
         self.started = true;
         self.updates = 1;
@@ -441,6 +448,7 @@ impl FaceMotion {
             return Update::Refused;
         };
         let (var_d, var_n) = (std_d_m * std_d_m, std_n_rad * std_n_rad);
+        self.changed_pace = false;
         if !self.started {
             self.restart(time_s, n, d_w, var_d, var_n);
             return Update::Started;
@@ -501,6 +509,7 @@ impl FaceMotion {
                 // now (what the twin still lags of it would be caught up
                 // by overshooting the rate).
                 self.take_fast();
+                self.follow_until_s = time_s + PACE_FOLLOW_S;
                 self.offset = self.offset.repositioned(d_w, var_d);
                 self.fast_offset = self.offset;
                 self.time_s = time_s;
@@ -530,9 +539,16 @@ impl FaceMotion {
             .outpaced(&self.fast_offset, settled, &mut self.pace_run)
         {
             self.take_fast();
+            self.follow_until_s = time_s + PACE_FOLLOW_S;
             self.resets += 1;
             self.reanchor();
             return Update::Reset;
+        }
+        if time_s <= self.follow_until_s && self.fast_followed {
+            self.offset.take(&mut self.fast_offset);
+            for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
+                c.take(f);
+            }
         }
         self.reanchor();
         Update::Updated
@@ -553,6 +569,15 @@ impl FaceMotion {
         }
         self.pace_run = 0;
         self.paced = true;
+        self.changed_pace = true;
+    }
+
+    /// Whether the last update found the face changing its pace and took
+    /// the fast channels' state: the part as a whole started, stopped or
+    /// turned back, so its sliding changed pace too ([`Sliding::change_pace`]).
+    #[must_use]
+    pub const fn changed_pace(&self) -> bool {
+        self.changed_pace
     }
 
     /// Moves the anchor to the estimated normal, the basis turned with it,
@@ -629,6 +654,9 @@ struct SlideTrack {
     /// The channel took the fast one's state since it last (re)started:
     /// its rate is in use at the fast one's variance.
     paced: bool,
+    /// Until then the channel follows its fast twin (a change of pace was
+    /// seen), s.
+    follow_until_s: f64,
     /// The line's direction in the world the positions are measured along
     /// (kept pointing the same way from sample to sample).
     direction: Vector3<f64>,
@@ -668,8 +696,16 @@ const CHORD_STEP_M: f64 = 0.002;
 
 /// The fast twin's jerk density over the channel's: a change of pace
 /// (a part that starts, stops or turns back) shows in it within a few
-/// milliseconds, at a few times the rate's noise.
-pub const PACE_JERK_FACTOR: f64 = 10.0;
+/// milliseconds, at a few times the rate's noise (docs/moving.md, "A
+/// change of pace": 10 before [`PACE_FOLLOW_S`]; with it, 30 was measured
+/// best of 10, 20, 30 and 50).
+pub const PACE_JERK_FACTOR: f64 = 30.0;
+
+/// After taking the fast twin's state the channel follows the twin for
+/// this long, s: the twin has only begun to answer the change when it is
+/// taken, and the channel at its own jerk density would answer the rest
+/// over its own time constant.
+pub const PACE_FOLLOW_S: f64 = 0.05;
 
 /// The channel takes the fast twin's state when their rates differ by
 /// more than this in units of the twin's rate variance (χ²(1))
@@ -721,6 +757,7 @@ impl Sliding {
                 fast: Channel::start(0.0, 1.0, START_RATE_VAR, START_ACCEL_VAR),
                 pace_run: 0,
                 paced: false,
+                follow_until_s: f64::NEG_INFINITY,
                 direction: Vector3::x(),
                 time_s: 0.0,
                 started: false,
@@ -756,6 +793,7 @@ impl Sliding {
             .restarted(x, var, START_RATE_VAR, START_ACCEL_VAR);
         track.pace_run = 0;
         track.paced = false;
+        track.follow_until_s = f64::NEG_INFINITY;
         track.direction = direction;
         track.time_s = time_s;
         track.started = true;
@@ -873,10 +911,31 @@ impl Sliding {
         if outpaced {
             track.channel.take(&mut track.fast);
             track.paced = true;
+            track.follow_until_s = time_s + PACE_FOLLOW_S;
             self.resets += 1;
             return Update::Reset;
         }
+        if time_s <= track.follow_until_s {
+            track.channel.take(&mut track.fast);
+        }
         Update::Updated
+    }
+
+    /// The part changed its pace (the plane filter saw it first:
+    /// [`FaceMotion::changed_pace`]): every settled line takes its fast
+    /// twin's state now rather than wait for its own samples to show it
+    /// (counted in the resets).
+    pub fn change_pace(&mut self, now_s: f64) {
+        let (settle, gap) = (self.config.settle_updates, self.config.max_gap_s);
+        for track in &mut self.tracks {
+            if track.started && now_s - track.time_s <= gap && track.settled(settle) {
+                track.channel.take(&mut track.fast);
+                track.pace_run = 0;
+                track.paced = true;
+                track.follow_until_s = now_s + PACE_FOLLOW_S;
+                self.resets += 1;
+            }
+        }
     }
 
     /// Sheet `sheet`'s line direction (world frame) and its chord centre's
@@ -1161,6 +1220,68 @@ pub(crate) mod tests {
         assert!(within <= 20, "within 2 cm/s after {within} ms");
         let e = f.estimate(0, 1.199).unwrap();
         assert!((e.rate_m_s - 0.1).abs() < 3.0 * e.rate_std_m_s, "{e:?}");
+    }
+
+    /// A line that starts sliding at `v` after 1 s at rest, at the sliding's
+    /// noise; the plane filter's change of pace passed on `told_ms` after
+    /// the start (never: `None`). The camera's lag behind the line (the
+    /// rate's error summed) over the next 0.1 s: its peak, and where it
+    /// ends.
+    fn slide_lag(v: f64, seed: u64, told_ms: Option<u32>) -> (f64, f64) {
+        let mut f = Sliding::new(FaceMotionConfig::default());
+        let mut noise = Noise(seed);
+        let d = Vector3::new(1.0, 0.2, 0.0).normalize();
+        let still = Vector3::zeros();
+        let (mut lag, mut peak) = (0.0f64, 0.0f64);
+        for k in 0..1100u32 {
+            let t = f64::from(k) * 1e-3;
+            if told_ms.is_some_and(|ms| k == 1000 + ms) {
+                f.change_pace(t);
+            }
+            let x = 0.01 + v * (t - 1.0).max(0.0) + 0.0003 * noise.gauss();
+            f.update(0, t, &(d * 0.1), &(d * x), &still, 0.0003);
+            if k >= 1000 {
+                let e = f.estimate(0, t).expect("reported throughout");
+                lag += (v - e.rate_m_s) * 1e-3;
+                peak = peak.max(lag.abs());
+            }
+        }
+        (peak, lag)
+    }
+
+    #[test]
+    fn a_change_of_pace_the_plane_sees_takes_the_lines_along() {
+        // A rigid part starts as a whole: the plane filter sees it first
+        // (its distance is 6 times less noisy than a chord's centre) and
+        // passes it on. Each line then follows its fast twin for
+        // PACE_FOLLOW_S rather than wait for its own samples to show it.
+        for (v, seed) in [(0.15, 7), (-0.1, 8), (0.05, 9)] {
+            let (told, told_end) = slide_lag(v, seed, Some(6));
+            let (alone, _) = slide_lag(v, seed, None);
+            eprintln!(
+                "v {v}: lag peaks at {:.3} mm told at 6 ms ({:.3} mm after 0.1 s), {:.3} mm alone",
+                told * 1e3,
+                told_end * 1e3,
+                alone * 1e3
+            );
+            assert!(told < 0.85 * alone, "v {v}: {told} m against {alone} m");
+            assert!(told < 0.01 * v.abs(), "v {v}: lag peaks at {told} m");
+            assert!(told_end.abs() < 0.004 * v.abs(), "v {v}: {told_end} m");
+        }
+        // A line already settled at rest that is told of a change it does
+        // not share (the part moved only along its normal) stays at rest.
+        // It follows its twin's noise for PACE_FOLLOW_S: the camera would
+        // wander by less than 0.5 mm (0.06-0.2 mm untold, measured).
+        for seed in 10..14 {
+            let (peak, lag) = slide_lag(0.0, seed, Some(6));
+            let (alone, _) = slide_lag(0.0, seed, None);
+            eprintln!(
+                "at rest: {:.3} mm told, {:.3} mm alone",
+                peak * 1e3,
+                alone * 1e3
+            );
+            assert!(peak < 5e-4 && lag.abs() < 5e-4, "{peak} {lag}");
+        }
     }
 
     #[test]

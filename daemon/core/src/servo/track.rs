@@ -258,6 +258,9 @@ impl Tracker {
         let update = self
             .plane
             .update(&seen, cfg.distance_std_m, cfg.normal_std_rad);
+        if self.plane.changed_pace() {
+            self.sliding.change_pace(time);
+        }
         let estimate = self.plane.estimate();
         let plane = estimate.filter(|_| cfg.feedforward && update != Update::Refused);
 
