@@ -657,6 +657,9 @@ struct SlideTrack {
     /// Until then the channel follows its fast twin (a change of pace was
     /// seen), s.
     follow_until_s: f64,
+    /// The interval before the last sample the channel took, s (infinite
+    /// after a restart).
+    interval_s: f64,
     /// The line's direction in the world the positions are measured along
     /// (kept pointing the same way from sample to sample).
     direction: Vector3<f64>,
@@ -715,6 +718,11 @@ pub const PACE_CHI2: f64 = 9.0;
 /// See [`PACE_CHI2`].
 pub const PACE_RUN: u32 = 3;
 
+/// A line's sample that comes more than this many times its last
+/// interval after the last one it took follows missed samples: its fast
+/// twin goes on from the channel's prediction (see [`Sliding::update`]).
+pub const PACE_GAP_RATIO: f64 = 2.5;
+
 /// The face's sliding along each sheet's line (docs/moving.md, "Sliding"):
 /// per sheet, how far the face segment's midpoint lies ahead of a reference
 /// point the camera carries (where the lines cross), along the line, and
@@ -758,6 +766,7 @@ impl Sliding {
                 pace_run: 0,
                 paced: false,
                 follow_until_s: f64::NEG_INFINITY,
+                interval_s: f64::INFINITY,
                 direction: Vector3::x(),
                 time_s: 0.0,
                 started: false,
@@ -794,6 +803,7 @@ impl Sliding {
         track.pace_run = 0;
         track.paced = false;
         track.follow_until_s = f64::NEG_INFINITY;
+        track.interval_s = f64::INFINITY;
         track.direction = direction;
         track.time_s = time_s;
         track.started = true;
@@ -862,9 +872,18 @@ impl Sliding {
         let saved = track.channel;
         let was_settled = track.settled(self.config.settle_updates);
         track.channel.predict(dt, self.config.jerk_m_s3, input);
-        track
-            .fast
-            .predict(dt, self.config.jerk_m_s3 * PACE_JERK_FACTOR, input);
+        if dt > PACE_GAP_RATIO * track.interval_s {
+            // Samples were missed: over the gap the twin's prediction has
+            // spread at its high jerk density, so far that the next sample
+            // would move its rate by about a tenth of a metre a second (a
+            // chord centre found again a millimetre along reads as
+            // sliding). It goes on from the channel's prediction instead.
+            track.fast = track.channel;
+        } else {
+            track
+                .fast
+                .predict(dt, self.config.jerk_m_s3 * PACE_JERK_FACTOR, input);
+        }
         let fast = track.fast.innovation(x, var, 0.0);
         if fast.y * fast.y / fast.s <= self.config.gate_chi2 {
             track.fast.update(fast);
@@ -888,6 +907,7 @@ impl Sliding {
                 track.fast = track.fast.repositioned(x, var);
                 track.direction = d;
                 track.time_s = time_s;
+                track.interval_s = dt;
                 track.in_a_row = 0;
                 return Update::Reset;
             }
@@ -908,6 +928,7 @@ impl Sliding {
         track.direction = d;
         track.time_s = time_s;
         track.updates = track.updates.saturating_add(1);
+        track.interval_s = dt;
         if outpaced {
             track.channel.take(&mut track.fast);
             track.paced = true;
@@ -1281,6 +1302,43 @@ pub(crate) mod tests {
                 alone * 1e3
             );
             assert!(peak < 5e-4 && lag.abs() < 5e-4, "{peak} {lag}");
+        }
+    }
+
+    #[test]
+    fn a_chord_centre_that_moved_while_out_of_view_is_not_taken_for_a_change_of_pace() {
+        // A line at rest whose ends leave the face's edges for 9 ms and
+        // come back with its centre 1 mm along (an end found again on
+        // another point of the edge): the twin, whose prediction has
+        // spread over the gap at its high jerk density, would read the
+        // step as sliding and the channel take it (0.12, 0.06 and 0.09 m/s
+        // at most for these three, measured; 0.04, 0.06 and 0.07 with the
+        // twin going on from the channel).
+        for (jump, seed) in [(0.001, 11), (-0.0015, 12), (0.002, 13)] {
+            let mut f = Sliding::new(FaceMotionConfig::default());
+            let mut noise = Noise(seed);
+            let d = Vector3::new(1.0, 0.2, 0.0).normalize();
+            let still = Vector3::zeros();
+            let mut worst = 0.0f64;
+            for k in 0..1300u32 {
+                if (1000..1009).contains(&k) {
+                    continue;
+                }
+                let t = f64::from(k) * 1e-3;
+                let x = 0.01 + if k >= 1009 { jump } else { 0.0 } + 0.0003 * noise.gauss();
+                f.update(0, t, &(d * 0.1), &(d * x), &still, 0.0003);
+                if k >= 1009 {
+                    if let Some(e) = f.estimate(0, t) {
+                        worst = worst.max(e.rate_m_s.abs());
+                    }
+                }
+            }
+            eprintln!(
+                "jump {:.1} mm: the rate reaches {:.3} m/s",
+                jump * 1e3,
+                worst
+            );
+            assert!(worst < 0.08, "jump {jump}: {worst} m/s");
         }
     }
 
