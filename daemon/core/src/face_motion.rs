@@ -1327,10 +1327,10 @@ pub(crate) mod tests {
                 let t = f64::from(k) * 1e-3;
                 let x = 0.01 + if k >= 1009 { jump } else { 0.0 } + 0.0003 * noise.gauss();
                 f.update(0, t, &(d * 0.1), &(d * x), &still, 0.0003);
-                if k >= 1009 {
-                    if let Some(e) = f.estimate(0, t) {
-                        worst = worst.max(e.rate_m_s.abs());
-                    }
+                if k >= 1009
+                    && let Some(e) = f.estimate(0, t)
+                {
+                    worst = worst.max(e.rate_m_s.abs());
                 }
             }
             eprintln!(
