@@ -508,8 +508,7 @@ impl FaceMotion {
                 // followed it; go on from them, at the distance measured
                 // now (what the twin still lags of it would be caught up
                 // by overshooting the rate).
-                self.take_fast();
-                self.follow_until_s = time_s + PACE_FOLLOW_S;
+                self.take_fast(time_s);
                 self.offset = self.offset.repositioned(d_w, var_d);
                 self.fast_offset = self.offset;
                 self.time_s = time_s;
@@ -538,17 +537,13 @@ impl FaceMotion {
             .offset
             .outpaced(&self.fast_offset, settled, &mut self.pace_run)
         {
-            self.take_fast();
-            self.follow_until_s = time_s + PACE_FOLLOW_S;
+            self.take_fast(time_s);
             self.resets += 1;
             self.reanchor();
             return Update::Reset;
         }
         if time_s <= self.follow_until_s && self.fast_followed {
-            self.offset.take(&mut self.fast_offset);
-            for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
-                c.take(f);
-            }
+            self.follow_fast();
         }
         self.reanchor();
         Update::Updated
@@ -562,14 +557,21 @@ impl FaceMotion {
     }
 
     /// The channels take the fast ones' state.
-    fn take_fast(&mut self) {
+    fn follow_fast(&mut self) {
         self.offset.take(&mut self.fast_offset);
         for (c, f) in self.tilt.iter_mut().zip(&mut self.fast_tilt) {
             c.take(f);
         }
+    }
+
+    /// A change of pace at `time_s`: the channels take the fast ones'
+    /// state and follow them for [`PACE_FOLLOW_S`].
+    fn take_fast(&mut self, time_s: f64) {
+        self.follow_fast();
         self.pace_run = 0;
         self.paced = true;
         self.changed_pace = true;
+        self.follow_until_s = time_s + PACE_FOLLOW_S;
     }
 
     /// Whether the last update found the face changing its pace and took
@@ -675,6 +677,15 @@ struct SlideTrack {
 }
 
 impl SlideTrack {
+    /// A change of pace at `now_s`: the channel takes its twin's state and
+    /// follows it for [`PACE_FOLLOW_S`].
+    fn take_fast(&mut self, now_s: f64) {
+        self.channel.take(&mut self.fast);
+        self.pace_run = 0;
+        self.paced = true;
+        self.follow_until_s = now_s + PACE_FOLLOW_S;
+    }
+
     /// Whether its rate is in use: measured `settle_updates` times and
     /// about as well as it will be.
     fn settled(&self, settle_updates: u32) -> bool {
@@ -930,9 +941,7 @@ impl Sliding {
         track.updates = track.updates.saturating_add(1);
         track.interval_s = dt;
         if outpaced {
-            track.channel.take(&mut track.fast);
-            track.paced = true;
-            track.follow_until_s = time_s + PACE_FOLLOW_S;
+            track.take_fast(time_s);
             self.resets += 1;
             return Update::Reset;
         }
@@ -950,10 +959,7 @@ impl Sliding {
         let (settle, gap) = (self.config.settle_updates, self.config.max_gap_s);
         for track in &mut self.tracks {
             if track.started && now_s - track.time_s <= gap && track.settled(settle) {
-                track.channel.take(&mut track.fast);
-                track.pace_run = 0;
-                track.paced = true;
-                track.follow_until_s = now_s + PACE_FOLLOW_S;
+                track.take_fast(now_s);
                 self.resets += 1;
             }
         }
